@@ -1,0 +1,68 @@
+"""The retention interface: what a policy sees after each geometry step, and the `full` policy.
+
+After frame t's VGGT pass, the memory of every global layer g holds the candidate set
+C_t^g = M_{t-1}^g ∪ (K_t^g, V_t^g). `GeometryStream` then calls `policy.select(memory, evidence)`,
+which evicts in place to give M_t^g. Selection therefore changes the context of frame t+1, never
+that of frame t.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import torch
+
+from adageovln.memory.store import KVMemory
+
+# Names of the per-frame outputs a policy may ask the stream to compute (`RetentionPolicy.needs`).
+EVIDENCE_FIELDS = frozenset({"depth", "depth_conf", "point_conf", "pose_enc", "patch_embed_tokens"})
+
+
+@dataclass
+class FrameEvidence:
+    """What the geometry model said about the frame just inserted (batch size 1).
+
+    - `frame_index`: index of the frame in the episode (0-based).
+    - `features`: aggregator depth -> patch tokens `[grid_h * grid_w, 2C]` (frame ‖ global output).
+    - `depth`: `[H, W]` metric-free depth (exp activation), `depth_conf` / `point_conf`: `[H, W]` in (1, ∞).
+    - `pose_enc`: `[9]` absT_quaR_FoV camera encoding.
+    - `patch_embed_tokens`: `[grid_h * grid_w, C]` patch-embedding output (DINO tokens).
+    Fields the policy did not ask for (see `RetentionPolicy.needs`) may be None.
+    """
+
+    frame_index: int
+    features: dict[int, torch.Tensor] = field(default_factory=dict)
+    depth: torch.Tensor | None = None
+    depth_conf: torch.Tensor | None = None
+    point_conf: torch.Tensor | None = None
+    pose_enc: torch.Tensor | None = None
+    patch_embed_tokens: torch.Tensor | None = None
+
+
+class RetentionPolicy(ABC):
+    """Decides which candidate K/V entries each global layer keeps.
+
+    Subclasses set `name`, declare the evidence they read in `needs` (a subset of
+    `EVIDENCE_FIELDS`) and the aggregator depths they read in `needs_depths`.
+    """
+
+    name: str = ""
+    needs: frozenset[str] = frozenset()
+    needs_depths: frozenset[int] = frozenset()
+
+    def reset(self) -> None:
+        """Forget per-episode state; called when a new stream starts."""
+
+    @abstractmethod
+    def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
+        """Evict in place from every layer of `memory` (see `LayerKV.keep`)."""
+
+
+class FullRetention(RetentionPolicy):
+    """Keep everything (StreamVGGT): memory grows by one frame of tokens per step."""
+
+    name = "full"
+
+    def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
+        return None

@@ -1,0 +1,39 @@
+"""Shared test configuration: where the upstream parity fixtures live.
+
+The fixtures are read in place from `../shared/fixtures` beside the repository (override with the
+environment variable ADAGEOVLN_FIXTURES). Where they are absent the parity tests skip with a reason,
+except under CI (`CI=true`), where a missing fixture is a failure so the parity tests can never
+silently stop running.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def fixtures_root() -> Path:
+    override = os.environ.get("ADAGEOVLN_FIXTURES")
+    return Path(override) if override else REPO_ROOT.parent / "shared" / "fixtures"
+
+
+def require_fixture(relative: str) -> Path:
+    """Path of a fixture file or folder; skip (or fail under CI) when it is missing."""
+    path = fixtures_root() / relative
+    if not path.exists():
+        message = f"fixture {path} not found (set ADAGEOVLN_FIXTURES to the shared/fixtures folder)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(message)
+        pytest.skip(message)
+    return path
+
+
+@pytest.fixture(autouse=True)
+def _deterministic_torch():
+    torch.manual_seed(0)
+    yield
