@@ -51,8 +51,12 @@ class RetentionPolicy(ABC):
     needs: frozenset[str] = frozenset()
     needs_depths: frozenset[int] = frozenset()
 
-    def reset(self) -> None:
-        """Forget per-episode state; called when a new stream starts."""
+    def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
+        """Forget per-episode state; called when a new episode starts.
+
+        `segment_embeddings: [J, D]`, one L2-normalised embedding per instruction segment (used by
+        instruction-aware policies; None when there is no instruction).
+        """
 
     @abstractmethod
     def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
@@ -66,3 +70,13 @@ class FullRetention(RetentionPolicy):
 
     def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
         return None
+
+
+def build_retention(name: str, **kwargs) -> RetentionPolicy:
+    """Build a retention policy by its config name (`full`, ...)."""
+    if name not in RETENTION_POLICIES:
+        raise KeyError(f"unknown retention policy {name!r}; choose one of {sorted(RETENTION_POLICIES)}")
+    return RETENTION_POLICIES[name](**kwargs)
+
+
+RETENTION_POLICIES: dict[str, type[RetentionPolicy]] = {"full": FullRetention}
