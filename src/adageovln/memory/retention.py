@@ -8,11 +8,14 @@ that of frame t.
 
 from __future__ import annotations
 
+import inspect
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 
+from adageovln.memory.accounting import MemoryMeter
 from adageovln.memory.store import KVMemory
 
 # Names of the per-frame outputs a policy may ask the stream to compute (`RetentionPolicy.needs`).
@@ -44,23 +47,35 @@ class RetentionPolicy(ABC):
     """Decides which candidate K/V entries each global layer keeps.
 
     Subclasses set `name`, declare the evidence they read in `needs` (a subset of
-    `EVIDENCE_FIELDS`) and the aggregator depths they read in `needs_depths`.
+    `EVIDENCE_FIELDS`) and the aggregator depths they read in `needs_depths`, and implement `evict`.
+    `select` (what the stream calls) records the exact candidate and retained bytes of every step in
+    `self.meter` around `evict`.
     """
 
     name: str = ""
     needs: frozenset[str] = frozenset()
     needs_depths: frozenset[int] = frozenset()
 
+    def __init__(self) -> None:
+        self.meter = MemoryMeter()
+
     def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
-        """Forget per-episode state; called when a new episode starts.
+        """Forget per-episode state (and the meter); called when a new episode starts.
 
         `segment_embeddings: [J, D]`, one L2-normalised embedding per instruction segment (used by
         instruction-aware policies; None when there is no instruction).
         """
+        self.meter.reset()
+
+    def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
+        """Evict in place from every layer of `memory` (see `LayerKV.retain`), recording the bytes."""
+        candidate_bytes = memory.layer_bytes()
+        self.evict(memory, evidence)
+        self.meter.record(evidence.frame_index, candidate_bytes, memory)
 
     @abstractmethod
-    def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
-        """Evict in place from every layer of `memory` (see `LayerKV.keep`)."""
+    def evict(self, memory: KVMemory, evidence: FrameEvidence) -> None:
+        """Turn the candidate set of every layer into its retained memory, in place."""
 
 
 class FullRetention(RetentionPolicy):
@@ -68,15 +83,37 @@ class FullRetention(RetentionPolicy):
 
     name = "full"
 
-    def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
+    def evict(self, memory: KVMemory, evidence: FrameEvidence) -> None:
         return None
 
 
 def build_retention(name: str, **kwargs) -> RetentionPolicy:
-    """Build a retention policy by its config name (`full`, ...)."""
+    """Build a retention policy by its config name (see `RETENTION_POLICIES`).
+
+    The shared context kwargs (`budgets`, `relevance_encoder`, `num_layers`) are passed only to the
+    policies that take them, so one call site can build any policy; any other kwarg the policy does not
+    take is an error.
+    """
     if name not in RETENTION_POLICIES:
         raise KeyError(f"unknown retention policy {name!r}; choose one of {sorted(RETENTION_POLICIES)}")
-    return RETENTION_POLICIES[name](**kwargs)
+    factory = RETENTION_POLICIES[name]
+    accepted = set(inspect.signature(factory).parameters)
+    passed = {k: v for k, v in kwargs.items() if k in accepted or k not in SHARED_KWARGS}
+    unknown = set(passed) - accepted
+    if unknown:
+        raise TypeError(f"retention policy {name!r} takes no argument(s) {sorted(unknown)}; it takes {sorted(accepted)}")
+    return factory(**passed)
 
 
-RETENTION_POLICIES: dict[str, type[RetentionPolicy]] = {"full": FullRetention}
+# Context every call site may pass; policies that do not use it ignore it.
+SHARED_KWARGS = frozenset({"budgets", "relevance_encoder", "num_layers"})
+
+# name -> factory (a class or a function returning a policy). Filled by the policy modules, which
+# `adageovln.memory` imports, so every name is registered once the package is imported.
+RETENTION_POLICIES: dict[str, Callable[..., RetentionPolicy]] = {"full": FullRetention}
+
+
+def register_retention(name: str, factory: Callable[..., RetentionPolicy]) -> None:
+    if name in RETENTION_POLICIES:
+        raise ValueError(f"retention policy {name!r} is registered twice")
+    RETENTION_POLICIES[name] = factory

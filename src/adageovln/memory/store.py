@@ -11,7 +11,15 @@ Batch size 1 only (one memory per episode). Per layer the tensors are
 but heads may hold different tokens (InfiniteVGGT prunes per head).
 
 Storage grows in place (capacity doubles), so appending a frame never copies the retained cache,
-and a step's attention reads a view of the buffer. Eviction compacts the kept entries to the front.
+and a step's attention reads a view of the buffer. Eviction compacts the kept entries to the front
+in one of two ways:
+- `keep(index)`: keeps entries in the given order; it moves only the entries from the first changed
+  position on (an unchanged prefix is not copied).
+- `retain(mask)`: keeps the masked entries as a set. Kept entries already inside the new length stay
+  where they are and each kept entry beyond it fills one evicted hole, so a step that evicts E entries
+  moves at most E entries per head, whatever the cache size. Entries are then no longer in time order;
+  global attention is invariant to key order (RoPE is applied per token before caching), and `ids`
+  always say which frame and slot every entry came from. The retention policies use `retain`.
 """
 
 from __future__ import annotations
@@ -136,29 +144,70 @@ class LayerKV:
     def keep(self, index: torch.Tensor) -> None:
         """Keep only the entries at `index` (positions into the current N), in the given order.
 
-        `index: [M]` keeps the same positions in every head; `[H, M]` keeps per head. Callers pass
-        ascending positions so that the memory stays in time order.
+        `index: [M]` keeps the same positions in every head; `[H, M]` keeps per head. Ascending
+        positions keep the memory in its current order.
         """
         if index.dim() == 1:
-            m = index.shape[0]
-            if m == self.length and bool((index == torch.arange(m, device=index.device)).all()):
-                return
-            k = self.keys.index_select(1, index)
-            v = self.values.index_select(1, index)
-            ids = self.ids.index_select(1, index)
-        elif index.dim() == 2 and index.shape[0] == self.num_heads:
-            m = index.shape[1]
-            gather = index.unsqueeze(-1).expand(-1, -1, self.head_dim)
-            k = torch.gather(self.keys, 1, gather)
-            v = torch.gather(self.values, 1, gather)
-            ids = torch.gather(self.ids, 1, index)
-        else:
+            index = index.unsqueeze(0).expand(self.num_heads, -1)
+        elif index.dim() != 2 or index.shape[0] != self.num_heads:
             raise ValueError(f"LayerKV.keep: index must be [M] or [{self.num_heads}, M], got {tuple(index.shape)}")
+        m = index.shape[1]
         if m and (int(index.min()) < 0 or int(index.max()) >= self.length):
             raise IndexError(f"LayerKV.keep: positions must lie in [0, {self.length})")
-        self._k[:, :m] = k
-        self._v[:, :m] = v
-        self._ids[:, :m] = ids
+        # Entries before the first changed position are already in place: copy only from there.
+        changed = (index != torch.arange(m, device=index.device)).any(dim=0)
+        start = int(torch.nonzero(changed)[0]) if bool(changed.any()) else m
+        if start < m:
+            tail = index[:, start:]
+            gather = tail.unsqueeze(-1).expand(-1, -1, self.head_dim)
+            k = torch.gather(self.keys, 1, gather)
+            v = torch.gather(self.values, 1, gather)
+            ids = torch.gather(self.ids, 1, tail)
+            self._k[:, start:m] = k
+            self._v[:, start:m] = v
+            self._ids[:, start:m] = ids
+        self.length = m
+
+    def retain(self, mask: torch.Tensor) -> None:
+        """Keep the entries where `mask` is True, as a set (order not preserved, see module doc).
+
+        `mask: [N]` bool keeps the same positions in every head; `[H, N]` keeps per head, and then
+        every head must keep the same number of entries. Moves at most (number evicted) entries per head.
+        """
+        n = self.length
+        if mask.dtype != torch.bool or mask.shape not in ((n,), (self.num_heads, n)):
+            raise ValueError(
+                f"LayerKV.retain: mask must be bool [{n}] or [{self.num_heads}, {n}], "
+                f"got {mask.dtype} {tuple(mask.shape)}"
+            )
+        if mask.dim() == 1:
+            m = int(mask.sum())
+            if m == n:
+                return
+            holes = torch.nonzero(~mask[:m]).squeeze(1)
+            movers = torch.nonzero(mask[m:]).squeeze(1) + m
+            if holes.numel():
+                self._k[:, holes] = self._k[:, movers]
+                self._v[:, holes] = self._v[:, movers]
+                self._ids[:, holes] = self._ids[:, movers]
+            self.length = m
+            return
+        counts = mask.sum(dim=1)
+        m = int(counts[0])
+        if bool((counts != m).any()):
+            raise ValueError(f"LayerKV.retain: every head must keep the same number of entries, got {counts.tolist()}")
+        if m == n:
+            return
+        # Per head, the i-th hole below m takes the i-th kept entry at or beyond m. nonzero() lists
+        # (head, position) pairs head-major and position-ascending, and each head has as many holes
+        # as movers, so the two lists pair up head by head.
+        hole_h, hole_p = torch.nonzero(~mask[:, :m], as_tuple=True)
+        move_h, move_p = torch.nonzero(mask[:, m:], as_tuple=True)
+        if hole_h.numel():
+            move_p = move_p + m
+            self._k[hole_h, hole_p] = self._k[move_h, move_p]
+            self._v[hole_h, hole_p] = self._v[move_h, move_p]
+            self._ids[hole_h, hole_p] = self._ids[move_h, move_p]
         self.length = m
 
 
