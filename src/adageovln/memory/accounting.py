@@ -106,6 +106,7 @@ def predict_layer_tokens(
     tokens_per_frame: int,
     num_layers: int,
     layer_budgets: tuple[int, ...] | None = None,
+    total_budget: int | None = None,
     start_frames: int = 8,
     recent_frames: int = 48,
 ) -> PredictedStep:
@@ -114,10 +115,10 @@ def predict_layer_tokens(
     - `full`: (t+1)·P everywhere.
     - `start_recent`: min(t+1, S+R) frames of P tokens.
     - `navigation`, `ghost`: min((t+1)·P, B_g) — both fill their layer budget exactly (TopK over the
-      candidates, special tokens included); needs B_g ≥ P (checked by the policies too).
+      candidates, special tokens included); ghost needs B_g ≥ P for its frame-0 anchor.
     - `infinite`: budgets are re-split every step from the keys, so only the total is predictable once
       pruning starts: the layers then hold at most min(L·(t+1)·P, B_total) tokens in all (returned
-      spread evenly, remainder on layer 0, with `exact` False). `layer_budgets` only give B_total.
+      spread evenly, remainder on layer 0, with `exact` False); it needs `total_budget`.
     `strategy` is the base name (leave-one-out variants of `navigation` count as `navigation`).
     """
     if step < 0:
@@ -131,23 +132,24 @@ def predict_layer_tokens(
         kept_before = min(step, start_frames + recent_frames) * p
         kept_after = min(step + 1, start_frames + recent_frames) * p
         return PredictedStep(step, (kept_before + p,) * num_layers, (kept_after,) * num_layers, True)
+    if strategy == "infinite":
+        # Exact while no layer has pruned yet (InfiniteVGGT starts from a uniform split); after that the
+        # split follows the keys, and only the total is known: at most min(L·(t+1)·P, B_total).
+        if total_budget is None:
+            raise ValueError("predict_layer_tokens: 'infinite' needs total_budget")
+        exact = full_after <= total_budget // num_layers
+        after = _spread(min(num_layers * full_after, total_budget), num_layers)
+        before = _spread(min(num_layers * full_before, total_budget), num_layers, plus=p)
+        return PredictedStep(step, before, after, exact)
     if layer_budgets is None or len(layer_budgets) != num_layers:
         raise ValueError(f"predict_layer_tokens: {strategy!r} needs {num_layers} layer budgets, got {layer_budgets}")
     if strategy in ("navigation", "ghost"):
         for b in layer_budgets:
-            if b < p:
-                raise ValueError(f"predict_layer_tokens: layer budget {b} is below one frame ({p} tokens)")
+            if strategy == "ghost" and b < p:
+                raise ValueError(f"predict_layer_tokens: ghost layer budget {b} is below its frame-0 anchor ({p} tokens)")
         before = tuple(min(full_before, b) + p for b in layer_budgets)
         after = tuple(min(full_after, b) for b in layer_budgets)
         return PredictedStep(step, before, after, True)
-    if strategy == "infinite":
-        # Exact while no layer has pruned yet (InfiniteVGGT starts from a uniform split); after that the
-        # split follows the keys, and only the total is known: at most min(L·(t+1)·P, B_total).
-        total = sum(layer_budgets)
-        exact = full_after <= total // num_layers
-        after = _spread(min(num_layers * full_after, total), num_layers)
-        before = _spread(min(num_layers * full_before, total), num_layers, plus=p)
-        return PredictedStep(step, before, after, exact)
     raise KeyError(f"predict_layer_tokens: unknown strategy {strategy!r}; choose full, start_recent, navigation, ghost or infinite")
 
 

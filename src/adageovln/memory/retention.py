@@ -90,7 +90,7 @@ class FullRetention(RetentionPolicy):
 def build_retention(name: str, **kwargs) -> RetentionPolicy:
     """Build a retention policy by its config name (see `RETENTION_POLICIES`).
 
-    The shared context kwargs (`budgets`, `relevance_encoder`, `num_layers`) are passed only to the
+    The shared context kwargs (`budgets`, `budget_profile`, `relevance_encoder`) are passed only to the
     policies that take them, so one call site can build any policy; any other kwarg the policy does not
     take is an error.
     """
@@ -106,7 +106,7 @@ def build_retention(name: str, **kwargs) -> RetentionPolicy:
 
 
 # Context every call site may pass; policies that do not use it ignore it.
-SHARED_KWARGS = frozenset({"budgets", "relevance_encoder", "num_layers"})
+SHARED_KWARGS = frozenset({"budgets", "budget_profile", "relevance_encoder"})
 
 # name -> factory (a class or a function returning a policy). Filled by the policy modules, which
 # `adageovln.memory` imports, so every name is registered once the package is imported.
