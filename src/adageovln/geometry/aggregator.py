@@ -47,8 +47,12 @@ class Aggregator(nn.Module):
         self.camera_token = nn.Parameter(torch.randn(1, 2, 1, c) * 1e-6)
         self.register_token = nn.Parameter(torch.randn(1, 2, config.num_register_tokens, c) * 1e-6)
         self.patch_start_idx = config.num_special_tokens
-        self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.reset_buffers()
+
+    def reset_buffers(self, device: torch.device | str | None = None) -> None:
+        """(Re)create the non-persistent ImageNet normalisation buffers (float32), e.g. after a meta-device load."""
+        self.register_buffer("_mean", torch.tensor(IMAGENET_MEAN, device=device).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("_std", torch.tensor(IMAGENET_STD, device=device).view(1, 3, 1, 1), persistent=False)
 
     def grid(self, height: int, width: int) -> tuple[int, int]:
         p = self.config.patch_size

@@ -93,7 +93,7 @@ class GeometryStream:
         self.model = model.eval()
         self.retention = retention or FullRetention()
         self.depths = tuple(depths)
-        wanted = set(heads) | {_EVIDENCE_HEADS[n] for n in self.retention.needs if n in _EVIDENCE_HEADS}
+        wanted = set(model.check_heads(heads)) | {_EVIDENCE_HEADS[n] for n in self.retention.needs if n in _EVIDENCE_HEADS}
         self.heads = model.check_heads(h for h in ("camera", "depth", "point") if h in wanted)
         self.evidence_depths = tuple(sorted(set(self.retention.needs_depths)))
         self._keep = model.layers_needed(self.heads, self.depths + self.evidence_depths)
