@@ -139,6 +139,8 @@ class LayerKV:
         `index: [M]` keeps the same positions in every head; `[H, M]` keeps per head. Callers pass
         ascending positions so that the memory stays in time order.
         """
+        if index.numel() and (int(index.min()) < 0 or int(index.max()) >= self.length):
+            raise IndexError(f"LayerKV.keep: positions must lie in [0, {self.length})")
         if index.dim() == 1:
             m = index.shape[0]
             if m == self.length and bool((index == torch.arange(m, device=index.device)).all()):
@@ -154,8 +156,6 @@ class LayerKV:
             ids = torch.gather(self.ids, 1, index)
         else:
             raise ValueError(f"LayerKV.keep: index must be [M] or [{self.num_heads}, M], got {tuple(index.shape)}")
-        if m and (int(index.min()) < 0 or int(index.max()) >= self.length):
-            raise IndexError(f"LayerKV.keep: positions must lie in [0, {self.length})")
         self._k[:, :m] = k
         self._v[:, :m] = v
         self._ids[:, :m] = ids
