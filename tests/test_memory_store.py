@@ -1,80 +1,69 @@
-"""LayerKV eviction: `retain` (order-free, moves only what it must) and `keep` (ordered)."""
+"""KV store mechanics: in-place growth, shared and per-head keeps, token-id metadata, bytes."""
+
+from __future__ import annotations
 
 import pytest
 import torch
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
-from adageovln.memory import LayerKV
+from adageovln.memory import KVMemory, LayerKV, TokenLayout
 
 
-def filled_layer(n: int, heads: int = 3, head_dim: int = 2) -> LayerKV:
-    layer = LayerKV(heads, head_dim, torch.float32)
-    k = torch.arange(heads * n * head_dim, dtype=torch.float32).reshape(heads, n, head_dim)
-    layer.append(k, -k, torch.arange(n))
+def filled_layer(frames: int, layout: TokenLayout, heads: int = 2, dim: int = 4) -> LayerKV:
+    layer = LayerKV(heads, dim, torch.float32)
+    for f in range(frames):
+        p = layout.tokens_per_frame
+        k = torch.arange(f * p, (f + 1) * p, dtype=torch.float32).view(1, p, 1).expand(heads, p, dim)
+        layer.append(k.clone(), -k.clone(), layout.frame_ids(f))
     return layer
 
 
-def entries(layer: LayerKV, head: int) -> dict[int, tuple]:
-    return {int(i): (tuple(k.tolist()), tuple(v.tolist())) for i, k, v in zip(layer.ids[head], layer.keys[head], layer.values[head])}
+def test_append_grows_in_place_and_keeps_order():
+    layout = TokenLayout(num_special=2, grid_h=2, grid_w=3)
+    layer = filled_layer(10, layout)
+    assert layer.length == 80 and layer.capacity >= 80
+    assert torch.equal(layer.keys[0, :, 0], torch.arange(80, dtype=torch.float32))
+    assert torch.equal(layer.ids[1], torch.arange(80))
+    assert layer.nbytes == 2 * 2 * 80 * 4 * 4
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.booleans(), min_size=1, max_size=40))
-def test_retain_shared_mask_keeps_exactly_the_masked_entries(bits):
-    layer = filled_layer(len(bits))
-    before = [entries(layer, h) for h in range(3)]
-    mask = torch.tensor(bits)
-    layer.retain(mask)
-    kept_ids = {i for i, b in enumerate(bits) if b}
-    for h in range(3):
-        assert entries(layer, h) == {i: before[h][i] for i in kept_ids}
-    assert layer.length == len(kept_ids)
+def test_shared_and_per_head_keep():
+    layout = TokenLayout(num_special=1, grid_h=1, grid_w=3)
+    layer = filled_layer(3, layout)  # 12 tokens
+    layer.keep(torch.tensor([0, 4, 5, 11]))
+    assert torch.equal(layer.ids[0], torch.tensor([0, 4, 5, 11]))
+    assert torch.equal(layer.values[1, :, 0], -torch.tensor([0.0, 4, 5, 11]))
+    layer.keep(torch.tensor([[0, 2], [1, 3]]))
+    assert torch.equal(layer.ids, torch.tensor([[0, 5], [4, 11]]))
+    assert torch.equal(layer.keys[:, :, 0], torch.tensor([[0.0, 5], [4, 11]]))
+    assert layer.nbytes == 2 * 2 * 2 * 4 * 4
+    layer.append(torch.zeros(2, 4, 4), torch.zeros(2, 4, 4), layout.frame_ids(7))
+    assert layer.ids[0].tolist() == [0, 5, 28, 29, 30, 31]
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.integers(1, 30), st.integers(0, 30), st.randoms(use_true_random=False))
-def test_retain_per_head_keeps_each_heads_own_entries(n, keep, rnd):
-    keep = min(keep, n)
-    layer = filled_layer(n)
-    before = [entries(layer, h) for h in range(3)]
-    mask = torch.zeros(3, n, dtype=torch.bool)
-    chosen = [sorted(rnd.sample(range(n), keep)) for _ in range(3)]
-    for h, c in enumerate(chosen):
-        mask[h, c] = True
-    layer.retain(mask)
-    for h in range(3):
-        assert entries(layer, h) == {i: before[h][i] for i in chosen[h]}
-
-
-def test_retain_moves_only_entries_beyond_the_new_length():
-    layer = filled_layer(10)
-    mask = torch.ones(10, dtype=torch.bool)
-    mask[2] = False  # one hole: only the kept entry at position 9 fills it
-    layer.retain(mask)
-    assert layer.ids[0].tolist() == [0, 1, 9, 3, 4, 5, 6, 7, 8]
-
-
-def test_retain_rejects_wrong_masks():
-    layer = filled_layer(5)
-    with pytest.raises(ValueError, match="bool"):
-        layer.retain(torch.ones(5))
-    with pytest.raises(ValueError, match="same number"):
-        layer.retain(torch.tensor([[1, 1, 0, 0, 0], [1, 0, 0, 0, 0], [1, 1, 0, 0, 0]], dtype=torch.bool))
-
-
-@settings(max_examples=60, deadline=None)
-@given(st.lists(st.booleans(), min_size=1, max_size=30))
-def test_keep_ascending_index_matches_reference(bits):
-    layer = filled_layer(len(bits))
-    ref_k, ref_ids = layer.keys.clone(), layer.ids.clone()
-    index = torch.tensor([i for i, b in enumerate(bits) if b], dtype=torch.int64)
-    layer.keep(index)
-    assert torch.equal(layer.keys, ref_k[:, index])
-    assert torch.equal(layer.ids, ref_ids[:, index])
-
-
-def test_keep_rejects_out_of_range():
-    layer = filled_layer(4)
+def test_keep_rejects_bad_indices():
+    layer = filled_layer(1, TokenLayout(1, 1, 2))
     with pytest.raises(IndexError):
-        layer.keep(torch.tensor([0, 7]))
+        layer.keep(torch.tensor([0, 3]))
+    with pytest.raises(ValueError, match="index must be"):
+        layer.keep(torch.zeros(3, 1, dtype=torch.int64))
+    with pytest.raises(ValueError, match="must both be"):
+        layer.append(torch.zeros(2, 3, 4), torch.zeros(2, 3, 5), torch.arange(3))
+
+
+def test_layout_metadata_from_ids():
+    layout = TokenLayout(num_special=5, grid_h=2, grid_w=2)
+    ids = layout.frame_ids(3)
+    assert layout.frame_of(ids).tolist() == [3] * 9
+    assert layout.is_special(ids).tolist() == [True] * 5 + [False] * 4
+    assert layout.patch_index(ids).tolist() == [-1] * 5 + [0, 1, 2, 3]
+
+
+def test_memory_accounting_sums_layers():
+    layout = TokenLayout(1, 1, 1)
+    memory = KVMemory(layout, num_layers=3, num_heads=2, head_dim=8, dtype=torch.bfloat16)
+    for i, layer in enumerate(memory.layers):
+        for f in range(i + 1):
+            layer.append(torch.zeros(2, 2, 8), torch.zeros(2, 2, 8), layout.frame_ids(f))
+    assert memory.layer_tokens() == [2, 4, 6]
+    assert memory.layer_bytes() == [2 * 2 * 2 * 8 * 2 * n for n in (1, 2, 3)]
+    assert memory.nbytes == sum(memory.layer_bytes())

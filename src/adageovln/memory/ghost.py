@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from adageovln.memory.budgets import BudgetSpec
-from adageovln.memory.retention import FrameEvidence, RetentionPolicy, register_retention
+from adageovln.memory.retention import UNCHANGED, FrameEvidence, RetentionPolicy, register_retention
 from adageovln.memory.signals import top_entries
 from adageovln.memory.store import KVMemory
 
@@ -75,7 +75,7 @@ class GhostRetention(RetentionPolicy):
         self.weights = weights or GhostWeights()
         self.reset()
 
-    def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
+    def reset(self, segment_embeddings=UNCHANGED) -> None:
         super().reset(segment_embeddings)
         self._camera: list[float] = []  # per frame, σ(pose change)
         self._geometry: list[float] = []  # per frame, σ(var of depth-gradient magnitude)

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 
 from adageovln.memory.budgets import BudgetSpec
-from adageovln.memory.retention import FrameEvidence, RetentionPolicy, register_retention
+from adageovln.memory.retention import UNCHANGED, FrameEvidence, RetentionPolicy, register_retention
 from adageovln.memory.store import KVMemory
 
 INFINITE_TEMPERATURE = 0.5
@@ -36,7 +36,7 @@ class InfiniteRetention(RetentionPolicy):
         self.budget_spec = BudgetSpec(budgets, budget_profile)
         self.last_scores: torch.Tensor | None = None  # [L] float32
 
-    def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
+    def reset(self, segment_embeddings=UNCHANGED) -> None:
         super().reset(segment_embeddings)
         self.last_scores = None
 

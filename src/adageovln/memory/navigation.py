@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from adageovln.memory.budgets import BudgetSpec
-from adageovln.memory.retention import FrameEvidence, RetentionPolicy, register_retention
+from adageovln.memory.retention import UNCHANGED, FrameEvidence, RetentionPolicy, register_retention
 from adageovln.memory.signals import (
     NoveltyTracker,
     confidence,
@@ -83,14 +83,10 @@ class NavigationRetention(RetentionPolicy):
         self.needs = frozenset({"depth_conf", "point_conf"}) if self.weights.confidence else frozenset()
         self.needs_depths = frozenset({relevance_depth}) if self.uses_u else frozenset()
         self.budget_spec = BudgetSpec(budgets, budget_profile)
-        self.segment_embeddings: torch.Tensor | None = None
         self.reset()
 
-    def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
+    def reset(self, segment_embeddings=UNCHANGED) -> None:
         super().reset(segment_embeddings)
-        if segment_embeddings is not None and segment_embeddings.dim() != 2:
-            raise ValueError(f"navigation.reset: segment_embeddings must be [J, D], got {tuple(segment_embeddings.shape)}")
-        self.segment_embeddings = segment_embeddings
         self.relevance_table: torch.Tensor | None = None  # [frames, num_patches] r per source patch
         self.confidence_table: torch.Tensor | None = None  # [frames, num_patches] c per source patch
         self.novelty = NoveltyTracker()

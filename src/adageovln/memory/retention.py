@@ -9,7 +9,6 @@ that of frame t.
 from __future__ import annotations
 
 import inspect
-from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -43,13 +42,24 @@ class FrameEvidence:
     patch_embed_tokens: torch.Tensor | None = None
 
 
-class RetentionPolicy(ABC):
+class _Unchanged:
+    """Default of `RetentionPolicy.reset`: keep the instruction of the previous reset."""
+
+    def __repr__(self) -> str:
+        return "UNCHANGED"
+
+
+UNCHANGED = _Unchanged()
+
+
+class RetentionPolicy:
     """Decides which candidate K/V entries each global layer keeps.
 
     Subclasses set `name`, declare the evidence they read in `needs` (a subset of
     `EVIDENCE_FIELDS`) and the aggregator depths they read in `needs_depths`, and implement `evict`.
     `select` (what the stream calls) records the exact candidate and retained bytes of every step in
-    `self.meter` around `evict`.
+    `self.meter` around `evict`. (A subclass may override `select` itself; it then does its own
+    accounting.)
     """
 
     name: str = ""
@@ -58,14 +68,23 @@ class RetentionPolicy(ABC):
 
     def __init__(self) -> None:
         self.meter = MemoryMeter()
+        self.segment_embeddings: torch.Tensor | None = None
 
-    def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
+    def reset(self, segment_embeddings: "torch.Tensor | None | _Unchanged" = UNCHANGED) -> None:
         """Forget per-episode state (and the meter); called when a new episode starts.
 
         `segment_embeddings: [J, D]`, one L2-normalised embedding per instruction segment (used by
-        instruction-aware policies; None when there is no instruction).
+        instruction-aware policies), or None when there is no instruction. Called without it — as
+        `GeometryStream.reset()` does — the instruction of the previous call is kept, so the agent's
+        `policy.reset(segments)` holds whether it runs before or after the stream's reset.
         """
-        self.meter.reset()
+        self.meter = MemoryMeter()
+        if not isinstance(segment_embeddings, _Unchanged):
+            if segment_embeddings is not None and segment_embeddings.dim() != 2:
+                raise ValueError(f"{type(self).__name__}.reset: segment_embeddings must be [J, D], got {tuple(segment_embeddings.shape)}")
+            self.segment_embeddings = segment_embeddings
+        elif not hasattr(self, "segment_embeddings"):
+            self.segment_embeddings = None
 
     def select(self, memory: KVMemory, evidence: FrameEvidence) -> None:
         """Evict in place from every layer of `memory` (see `LayerKV.retain`), recording the bytes."""
@@ -73,9 +92,9 @@ class RetentionPolicy(ABC):
         self.evict(memory, evidence)
         self.meter.record(evidence.frame_index, candidate_bytes, memory)
 
-    @abstractmethod
     def evict(self, memory: KVMemory, evidence: FrameEvidence) -> None:
         """Turn the candidate set of every layer into its retained memory, in place."""
+        raise NotImplementedError(f"{type(self).__name__} must implement evict() (or override select())")
 
 
 class FullRetention(RetentionPolicy):
