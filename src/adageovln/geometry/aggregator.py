@@ -48,6 +48,7 @@ class Aggregator(nn.Module):
         self.register_token = nn.Parameter(torch.randn(1, 2, config.num_register_tokens, c) * 1e-6)
         self.patch_start_idx = config.num_special_tokens
         self.reset_buffers()
+        self._positions: dict[tuple, torch.Tensor] = {}
 
     def reset_buffers(self, device: torch.device | str | None = None) -> None:
         """(Re)create the non-persistent ImageNet normalisation buffers (float32), e.g. after a meta-device load."""
@@ -62,6 +63,14 @@ class Aggregator(nn.Module):
                 f"resize or crop to e.g. {height // p * p}×{width // p * p}"
             )
         return height // p, width // p
+
+    def positions(self, grid_h: int, grid_w: int, frames: int, device: torch.device) -> torch.Tensor:
+        """RoPE positions of `frames` frames' tokens, `[frames·P, 2]`, cached so RoPE tables are reused."""
+        key = (grid_h, grid_w, frames, device)
+        if key not in self._positions:
+            one = token_positions(grid_h, grid_w, self.patch_start_idx, device)
+            self._positions[key] = one.repeat(frames, 1)
+        return self._positions[key]
 
     def embed_patches(self, images: torch.Tensor) -> torch.Tensor:
         """`images: [N, 3, H, W]` in [0, 1] → patch-embedding tokens `[N, grid_h·grid_w, C]`."""
@@ -97,8 +106,8 @@ class Aggregator(nn.Module):
         keep = set(range(self.config.depth)) if keep_layers is None else set(keep_layers)
         x, patches = self._tokens(images, 0)
         p, c = x.shape[1], x.shape[2]
-        pos = token_positions(grid_h, grid_w, self.patch_start_idx, x.device)
-        pos_global = pos.repeat(s, 1)
+        pos = self.positions(grid_h, grid_w, 1, x.device)
+        pos_global = self.positions(grid_h, grid_w, s, x.device)
         mask = frame_causal_mask(s, p, x.device) if causal else None
         outputs: dict[int, torch.Tensor] = {}
         for i in range(self.config.depth):
@@ -125,7 +134,7 @@ class Aggregator(nn.Module):
         grid_h, grid_w = self.grid(h, w)
         keep = set(keep_layers)
         x, patches = self._tokens(image.unsqueeze(1), frame_index)
-        pos = token_positions(grid_h, grid_w, self.patch_start_idx, x.device)
+        pos = self.positions(grid_h, grid_w, 1, x.device)
         outputs: dict[int, torch.Tensor] = {}
         for i in range(self.config.depth):
             x = self.frame_blocks[i](x, pos=pos)

@@ -4,6 +4,11 @@ The first half of each head's channels is rotated by the token's row (y), the se
 column (x), in "rotate-half" style with base frequency 100. Patches sit at (row + 1, col + 1) and
 the special tokens (camera, registers) at (0, 0), where the rotation is the identity. Positions are
 the same for every frame: there is no temporal encoding.
+
+Implementation: for given positions the per-token tables `cos [N, hd]` and `signed_sin [N, hd]`
+are built once and cached; applying the embedding is then `t·cos + swap(t)·signed_sin`, where
+`swap` exchanges the two quarters inside each half (the rotate-half pairing), and the sign of
+rotate-half is folded into `signed_sin`. This is the same arithmetic as upstream, in fewer passes.
 """
 
 from __future__ import annotations
@@ -22,39 +27,38 @@ def token_positions(grid_h: int, grid_w: int, num_special: int, device: torch.de
 
 
 class RotaryEmbedding2D(nn.Module):
-    """Applies the 2D RoPE to `tokens: [B, heads, N, head_dim]` given `positions: [N, 2]` or `[B, N, 2]`.
-
-    Holds no parameters and no state-dict entries; cos/sin tables are cached per (length, device, dtype).
-    """
+    """Applies the 2D RoPE to `tokens: [B, heads, N, head_dim]` given `positions: [N, 2]` int64
+    (shared by the batch). Holds no parameters and no state-dict entries."""
 
     def __init__(self, base: float = 100.0) -> None:
         super().__init__()
         self.base = base
         self._tables: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
 
-    def _table(self, dim: int, length: int, device: torch.device, dtype: torch.dtype):
-        key = (dim, length, device, dtype)
-        if key not in self._tables:
-            inv_freq = 1.0 / (self.base ** (torch.arange(0, dim, 2, device=device).float() / dim))
-            angles = torch.outer(torch.arange(length, device=device, dtype=torch.float32), inv_freq).to(dtype)
+    def tables(self, positions: torch.Tensor, head_dim: int, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """`(cos, signed_sin)`, each `[N, head_dim]` in `dtype`, for `positions: [N, 2]`."""
+        key = (positions.data_ptr(), tuple(positions.shape), positions.device, head_dim, dtype)
+        cached = self._tables.get(key)
+        if cached is not None and cached[0] is positions:
+            return cached[1]
+        half = head_dim // 2
+        inv_freq = 1.0 / (self.base ** (torch.arange(0, half, 2, device=positions.device).float() / half))
+        cos_parts, sin_parts = [], []
+        for axis in range(2):
+            # as upstream: angles in float32, cast to the compute dtype before cos/sin
+            angles = (positions[:, axis].float()[:, None] * inv_freq[None, :]).to(dtype)
             angles = torch.cat([angles, angles], dim=-1)
-            self._tables[key] = (angles.cos().to(dtype), angles.sin().to(dtype))
-        return self._tables[key]
-
-    @staticmethod
-    def _rotate_half(x: torch.Tensor) -> torch.Tensor:
-        x1, x2 = x.chunk(2, dim=-1)
-        return torch.cat([-x2, x1], dim=-1)
+            cos, sin = angles.cos().to(dtype), angles.sin().to(dtype)
+            quarter = half // 2
+            cos_parts.append(cos)
+            sin_parts.append(torch.cat([-sin[:, :quarter], sin[:, quarter:]], dim=-1))
+        result = (torch.cat(cos_parts, dim=-1), torch.cat(sin_parts, dim=-1))
+        if len(self._tables) > 64:
+            self._tables.clear()
+        self._tables[key] = (positions, result)
+        return result
 
     def forward(self, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
-        half = tokens.shape[-1] // 2
-        cos_table, sin_table = self._table(half, int(positions.max()) + 1, tokens.device, tokens.dtype)
-        if positions.dim() == 2:
-            positions = positions.unsqueeze(0)
-        out = []
-        for axis, part in enumerate(tokens.chunk(2, dim=-1)):
-            index = positions[..., axis]
-            cos = cos_table[index].unsqueeze(1)  # [B, 1, N, half]
-            sin = sin_table[index].unsqueeze(1)
-            out.append(part * cos + self._rotate_half(part) * sin)
-        return torch.cat(out, dim=-1)
+        cos, signed_sin = self.tables(positions, tokens.shape[-1], tokens.dtype)
+        swapped = tokens.unflatten(-1, (2, 2, -1)).flip(-2).flatten(-3)
+        return tokens * cos + swapped * signed_sin

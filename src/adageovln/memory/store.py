@@ -142,20 +142,24 @@ class LayerKV:
         if index.numel() and (int(index.min()) < 0 or int(index.max()) >= self.length):
             raise IndexError(f"LayerKV.keep: positions must lie in [0, {self.length})")
         if index.dim() == 1:
+            # entries already in place (an unchanged prefix) are not copied
             m = index.shape[0]
-            if m == self.length and bool((index == torch.arange(m, device=index.device)).all()):
-                return
-            k = self.keys.index_select(1, index)
-            v = self.values.index_select(1, index)
-            ids = self.ids.index_select(1, index)
-        elif index.dim() == 2 and index.shape[0] == self.num_heads:
-            m = index.shape[1]
-            gather = index.unsqueeze(-1).expand(-1, -1, self.head_dim)
-            k = torch.gather(self.keys, 1, gather)
-            v = torch.gather(self.values, 1, gather)
-            ids = torch.gather(self.ids, 1, index)
-        else:
+            moved = torch.nonzero(index != torch.arange(m, device=index.device))
+            first = int(moved[0]) if moved.numel() else m
+            if first < m:
+                tail = index[first:]
+                self._k[:, first:m] = self._k.index_select(1, tail)
+                self._v[:, first:m] = self._v.index_select(1, tail)
+                self._ids[:, first:m] = self._ids.index_select(1, tail)
+            self.length = m
+            return
+        if index.dim() != 2 or index.shape[0] != self.num_heads:
             raise ValueError(f"LayerKV.keep: index must be [M] or [{self.num_heads}, M], got {tuple(index.shape)}")
+        m = index.shape[1]
+        gather = index.unsqueeze(-1).expand(-1, -1, self.head_dim)
+        k = torch.gather(self.keys, 1, gather)
+        v = torch.gather(self.values, 1, gather)
+        ids = torch.gather(self.ids, 1, index)
         self._k[:, :m] = k
         self._v[:, :m] = v
         self._ids[:, :m] = ids
