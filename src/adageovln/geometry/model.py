@@ -43,6 +43,43 @@ class VGGT(nn.Module):
         return cls(VGGTConfig.preset(name))
 
     @classmethod
+    def random(
+        cls, config: VGGTConfig | str, dtype: torch.dtype = torch.float32, device: str = "cpu", seed: int = 0
+    ) -> "VGGT":
+        """A randomly initialised model built directly in `dtype` (no float32 copy of the whole
+        model): linear/conv weights N(0, 0.02²), zero biases, unit LayerNorms, LayerScale at its
+        init value, special tokens N(0, 1). For benchmarks and tests of the real dimensions."""
+        from adageovln.geometry.layers import LayerScale
+
+        config = VGGTConfig.preset(config) if isinstance(config, str) else config
+        with torch.device("meta"):
+            model = cls(config)
+        model = model.to_empty(device=device).to(dtype)
+        generator = torch.Generator(device=device).manual_seed(seed)
+        with torch.no_grad():
+            for name, module in model.named_modules():
+                if isinstance(module, (nn.Linear, nn.Conv2d, nn.ConvTranspose2d)):
+                    module.weight.normal_(0.0, 0.02, generator=generator)
+                    if module.bias is not None:
+                        module.bias.zero_()
+                elif isinstance(module, nn.LayerNorm) and module.weight is not None:
+                    module.weight.fill_(1.0)
+                    module.bias.zero_()
+                elif isinstance(module, LayerScale):
+                    init = config.dino.init_values if name.startswith("aggregator.patch_embed") else config.init_values
+                    module.gamma.fill_(init)
+            for param in (model.aggregator.camera_token, model.aggregator.register_token):
+                param.normal_(0.0, 1.0, generator=generator)
+            if config.patch_embed == "dinov2":
+                dino = model.aggregator.patch_embed
+                for param in (dino.pos_embed, dino.cls_token, dino.register_tokens, dino.mask_token):
+                    param.normal_(0.0, 0.02, generator=generator)
+            if model.camera_head is not None:
+                model.camera_head.empty_pose_tokens.zero_()
+        model.aggregator.reset_buffers(device)
+        return model.eval()
+
+    @classmethod
     def from_pretrained(cls, path: str | Path, dtype: torch.dtype = torch.float32, device: str = "cpu", **kwargs) -> "VGGT":
         """Load a local official checkpoint (see `adageovln.geometry.checkpoint.load_vggt`)."""
         from adageovln.geometry.checkpoint import load_vggt
