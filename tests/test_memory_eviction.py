@@ -78,3 +78,14 @@ def test_keep_rejects_out_of_range():
     layer = filled_layer(4)
     with pytest.raises(IndexError):
         layer.keep(torch.tensor([0, 7]))
+
+
+def test_reserve_preallocates_so_appends_do_not_reallocate():
+    layer = LayerKV(2, 4, torch.float32)
+    layer.reserve(30)
+    buffer = layer._k
+    for f in range(3):
+        layer.append(torch.ones(2, 10, 4), torch.ones(2, 10, 4), torch.arange(10) + 10 * f)
+    assert layer._k is buffer and layer.capacity == 30 and layer.length == 30
+    layer.reserve(5)  # never shrinks
+    assert layer.capacity == 30

@@ -279,3 +279,15 @@ def test_infinite_prunes_per_head_and_rebalances_layers():
     assert set(layer.ids[0].tolist()) != set(layer.ids[1].tolist())  # heads keep different tokens
     budgets = policy.layer_budgets(2, 80)
     assert budgets != [40, 40] and sum(budgets) <= 80
+
+
+def test_infinite_key_scores_are_cosines_to_the_mean_normalised_key():
+    from adageovln.memory.infinite import InfiniteRetention
+
+    keys = torch.randn(2, 9, 4)
+    anchor = torch.zeros(2, 9, dtype=torch.bool)
+    anchor[:, :3] = True
+    unit = F.normalize(keys, dim=-1)
+    mean = unit[:, 3:].mean(dim=1)
+    expected = torch.einsum("hnd,hd->hn", unit, mean)
+    assert torch.allclose(InfiniteRetention.key_scores(keys, anchor), expected, atol=1e-6)

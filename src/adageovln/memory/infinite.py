@@ -19,7 +19,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 
 from adageovln.memory.budgets import BudgetSpec
 from adageovln.memory.retention import UNCHANGED, FrameEvidence, RetentionPolicy, register_retention
@@ -46,6 +45,20 @@ class InfiniteRetention(RetentionPolicy):
         proportions = torch.softmax((1.0 - scores.double()) / INFINITE_TEMPERATURE, dim=0)
         return [int(p * total) for p in proportions.tolist()]
 
+    @staticmethod
+    def key_scores(keys: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+        """⟨k̂_n, mean of the non-anchor k̂⟩ per head, `[H, N]` float32, with k̂ = k / max(‖k‖, 1e-12).
+
+        `keys: [H, N, hd]`, `anchor: [H, N]` bool. Computed as (k · m) / ‖k‖ with m = Σ k/‖k‖ / count,
+        so the normalised keys are never materialised.
+        """
+        k = keys.float()
+        inv_norm = k.norm(dim=-1).clamp_min(1e-12).reciprocal()  # [H, N]
+        weight = inv_norm.masked_fill(anchor, 0.0)
+        count = (~anchor).sum(dim=1, keepdim=True).clamp(min=1)
+        mean_key = torch.einsum("hn,hnd->hd", weight, k) / count
+        return torch.einsum("hnd,hd->hn", k, mean_key) * inv_norm
+
     def evict(self, memory: KVMemory, evidence: FrameEvidence) -> None:
         num_layers = len(memory)
         total = self.budget_spec.resolve(memory.layout.tokens_per_frame, num_layers).total
@@ -62,17 +75,14 @@ class InfiniteRetention(RetentionPolicy):
                     f"raise the total budget (now {total})"
                 )
             anchor = memory.layout.frame_of(layer.ids) == 0  # [H, N]
-            keys = F.normalize(layer.keys.float(), dim=-1)  # [H, N, hd]
-            candidate = (~anchor).unsqueeze(-1)
-            count = (~anchor).sum(dim=1, keepdim=True).clamp(min=1)
-            mean_key = (keys * candidate).sum(dim=1) / count  # [H, hd]
-            scores = torch.einsum("hnd,hd->hn", keys, mean_key)
+            scores = self.key_scores(layer.keys, anchor)
             self.last_scores[g] = float(scores[~anchor].mean())
-            keep_count = budget - int(anchor[0].sum())
-            ranked = scores.masked_fill(anchor, float("inf"))
-            kept = torch.topk(ranked, keep_count, dim=1, largest=False).indices
-            mask = anchor.clone()
-            mask.scatter_(1, kept, True)
+            # Keeping the budget − anchor lowest scores = evicting the N − budget highest ones; the
+            # latter is a small top-k (about one frame per step).
+            ranked = scores.masked_fill(anchor, float("-inf"))
+            evicted = torch.topk(ranked, layer.length - budget, dim=1, largest=True).indices
+            mask = torch.ones_like(anchor)
+            mask.scatter_(1, evicted, False)
             layer.retain(mask)
 
 

@@ -141,10 +141,9 @@ def zscore(x: torch.Tensor) -> torch.Tensor:
 
 def top_entries(score: torch.Tensor, ids: torch.Tensor, count: int, prefer: torch.Tensor | None = None) -> torch.Tensor:
     """Mask `[N]` bool of the `count` highest scores (TopK). Ties: entries where `prefer` is True
-    first, then newer (higher) token ids. `score: [N]` (±inf allowed, no NaN), `ids: [N]` int64."""
-    order = torch.argsort(ids, descending=True)
-    if prefer is not None:
-        order = order[torch.argsort((~prefer[order]).to(torch.uint8), stable=True)]
+    first, then newer (higher) token ids. `score: [N]` (±inf allowed, no NaN), `ids: [N]` int64 ≥ 0."""
+    tiebreak = ids if prefer is None else ids + prefer.to(torch.int64) * (int(ids.max()) + 1 if ids.numel() else 0)
+    order = torch.argsort(tiebreak, descending=True)
     order = order[torch.argsort(score[order], descending=True, stable=True)]
     mask = torch.zeros_like(ids, dtype=torch.bool)
     mask[order[:count]] = True

@@ -114,10 +114,15 @@ class LayerKV:
         """Exact bytes of the retained K and V (ids and spare capacity are not counted)."""
         return 2 * self.num_heads * self.length * self.head_dim * self._k.element_size()
 
-    def _reserve(self, needed: int) -> None:
+    def reserve(self, capacity: int) -> None:
+        """Grow the buffer to hold `capacity` entries now (e.g. budget + one frame), so that later
+        appends never reallocate. Never shrinks."""
+        self._reserve(capacity, exact=True)
+
+    def _reserve(self, needed: int, exact: bool = False) -> None:
         if needed <= self.capacity:
             return
-        capacity = max(needed, 2 * self.capacity, 16)
+        capacity = needed if exact else max(needed, 2 * self.capacity, 16)
         for name in ("_k", "_v", "_ids"):
             old = getattr(self, name)
             new = old.new_empty((old.shape[0], capacity, *old.shape[2:]))
@@ -229,6 +234,13 @@ class KVMemory:
 
     def __len__(self) -> int:
         return len(self.layers)
+
+    def reserve(self, tokens_per_layer: list[int]) -> None:
+        """Pre-allocate every layer's buffer (`LayerKV.reserve`), e.g. to B_g + tokens_per_frame."""
+        if len(tokens_per_layer) != len(self.layers):
+            raise ValueError(f"KVMemory.reserve: {len(tokens_per_layer)} capacities for {len(self.layers)} layers")
+        for layer, capacity in zip(self.layers, tokens_per_layer):
+            layer.reserve(capacity)
 
     def layer_tokens(self) -> list[int]:
         """Retained tokens per layer (per head)."""
