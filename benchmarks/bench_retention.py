@@ -15,7 +15,8 @@ VGGT-1B step takes seconds on a CPU, so the run has two parts, measured in one p
    weights); its time is part of their selection time and is also reported alone. Per step: the
    time of `policy.select` and the exact retained bytes (the policy's meter), checked against the
    accounting prediction. `full` is not materialised (10.2 GB at 100 frames): its bytes are the exact
-   prediction and its selection is a no-op.
+   prediction and its selection is a no-op (`--predict-only` names such strategies; the accounting
+   tests show the prediction equals the running memory for every strategy but `infinite`).
 
     python benchmarks/bench_retention.py                      # 100 frames, the Table IV strategies
     python benchmarks/bench_retention.py --frames 30 --step-reps 1 --strategies navigation start_recent_8+48
@@ -41,7 +42,7 @@ from adageovln.geometry import VGGT, GeometryStream, VGGTConfig
 from adageovln.memory import MB, FrameEvidence, FullRetention, KVMemory, KVShape, TokenLayout, build_retention
 from adageovln.memory.sizing import predict_steps
 
-STRATEGIES = ("navigation", "start_recent_8+48", "start_recent_8+24", "ghost", "infinite", "full")
+STRATEGIES = ("navigation", "ghost", "infinite", "start_recent_8+24", "start_recent_8+48", "full")
 # the leave-one-signal-out variants hold the same bytes as `navigation` (same budgets, filled exactly);
 # add them with --strategies navigation_wo_instruction navigation_wo_confidence navigation_wo_transition
 PAPER_KV_MB = {"navigation": 3475.92, "start_recent_8+24": 3595.53, "start_recent_8+48": 5767.55,
@@ -179,7 +180,9 @@ def run_strategy(name: str, config: VGGTConfig, layout: TokenLayout, frames: int
 
 
 def predicted_only(name: str, config: VGGTConfig, layout: TokenLayout, frames: int) -> dict:
-    policy = build_retention(name)
+    if name == "infinite":
+        raise ValueError("infinite's per-layer split follows the data: materialise it (drop it from --predict-only)")
+    policy = build_retention(name, relevance_encoder=abs)
     shape = KVShape(config.depth, config.num_heads, config.head_dim, 2)
     retained = [s.retained_bytes(shape) for s in predict_steps(policy, layout, config.depth, frames)]
     return {"strategy": name, "materialised": False, "total_budget": None,
@@ -195,6 +198,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--step-reps", type=int, default=2)
     parser.add_argument("--strategies", nargs="+", default=list(STRATEGIES))
+    parser.add_argument("--predict-only", nargs="*", default=["full"],
+                        help="strategies whose bytes come from the exact accounting prediction instead of a materialised stream")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--out", default="benchmarks/results/retention.json")
     args = parser.parse_args()
@@ -219,7 +224,7 @@ def main() -> None:
             "threads": args.threads, "machine": platform.processor() or platform.machine(), "vggt_step": step}
     for name in args.strategies:
         print(f"part 2: {name} over {args.frames} frames ...", flush=True)
-        rows.append(predicted_only(name, config, layout, args.frames) if name == "full"
+        rows.append(predicted_only(name, config, layout, args.frames) if name in args.predict_only
                     else run_strategy(name, config, layout, args.frames, pool, encoder))
         r = rows[-1]
         print(f"  select median {1000 * r['select_s_median']:.1f} ms, retained mean {r['retained_mean_mb']:.1f} MB", flush=True)

@@ -101,3 +101,16 @@ def test_top_entries_breaks_ties_toward_preferred_then_newer():
     assert top_entries(score, ids, 2).tolist() == [False, True, True, False]
     prefer = torch.tensor([True, False, False, False])
     assert top_entries(score, ids, 2, prefer).tolist() == [True, True, False, False]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.sampled_from([-float("inf"), -1.5, -0.0, 0.0, 0.25, 3.0, float("inf")]), min_size=1, max_size=30),
+       st.integers(0, 31), st.randoms(use_true_random=False))
+def test_top_entries_equals_a_lexicographic_sort(scores, count, rnd):
+    n = len(scores)
+    ids = torch.tensor(rnd.sample(range(1000), n))
+    prefer = torch.tensor([rnd.random() < 0.3 for _ in range(n)])
+    order = sorted(range(n), key=lambda i: (-(scores[i] + 0.0), not bool(prefer[i]), -int(ids[i])))
+    expected = torch.zeros(n, dtype=torch.bool)
+    expected[order[:count]] = True
+    assert torch.equal(top_entries(torch.tensor(scores), ids, count, prefer), expected)

@@ -141,10 +141,26 @@ def zscore(x: torch.Tensor) -> torch.Tensor:
 
 def top_entries(score: torch.Tensor, ids: torch.Tensor, count: int, prefer: torch.Tensor | None = None) -> torch.Tensor:
     """Mask `[N]` bool of the `count` highest scores (TopK). Ties: entries where `prefer` is True
-    first, then newer (higher) token ids. `score: [N]` (±inf allowed, no NaN), `ids: [N]` int64 ≥ 0."""
-    tiebreak = ids if prefer is None else ids + prefer.to(torch.int64) * (int(ids.max()) + 1 if ids.numel() else 0)
-    order = torch.argsort(tiebreak, descending=True)
-    order = order[torch.argsort(score[order], descending=True, stable=True)]
-    mask = torch.zeros_like(ids, dtype=torch.bool)
-    mask[order[:count]] = True
+    first, then newer (higher) token ids. `score: [N]` float (±inf allowed, no NaN), `ids: [N]` int64 in
+    [0, 2^31).
+
+    One int64 key orders (score, prefer, id) exactly: the float32 score's bits mapped to an
+    order-preserving int32 in the high half, the tie-break in the low half; a small top-k then finds
+    the entries to drop (or to keep, whichever is fewer), with no full sort.
+    """
+    n = ids.shape[0]
+    if count >= n:
+        return torch.ones_like(ids, dtype=torch.bool)
+    if count <= 0:
+        return torch.zeros_like(ids, dtype=torch.bool)
+    bits = (score.float() + 0.0).view(torch.int32)  # + 0.0 turns -0.0 into +0.0
+    ordered = torch.where(bits < 0, bits ^ 0x7FFFFFFF, bits).to(torch.int64)
+    tiebreak = ids if prefer is None else ids + (prefer.to(torch.int64) << 31)
+    key = (ordered << 32) + tiebreak
+    if count >= n - count:
+        mask = torch.ones_like(ids, dtype=torch.bool)
+        mask[torch.topk(key, n - count, largest=False, sorted=False).indices] = False
+    else:
+        mask = torch.zeros_like(ids, dtype=torch.bool)
+        mask[torch.topk(key, count, largest=True, sorted=False).indices] = True
     return mask

@@ -192,9 +192,8 @@ class LayerKV:
             holes = torch.nonzero(~mask[:m]).squeeze(1)
             movers = torch.nonzero(mask[m:]).squeeze(1) + m
             if holes.numel():
-                self._k[:, holes] = self._k[:, movers]
-                self._v[:, holes] = self._v[:, movers]
-                self._ids[:, holes] = self._ids[:, movers]
+                rows = torch.arange(self.num_heads, device=holes.device)[:, None] * self.capacity
+                self._move_rows((rows + holes).reshape(-1), (rows + movers).reshape(-1))
             self.length = m
             return
         counts = mask.sum(dim=1)
@@ -209,11 +208,16 @@ class LayerKV:
         hole_h, hole_p = torch.nonzero(~mask[:, :m], as_tuple=True)
         move_h, move_p = torch.nonzero(mask[:, m:], as_tuple=True)
         if hole_h.numel():
-            move_p = move_p + m
-            self._k[hole_h, hole_p] = self._k[move_h, move_p]
-            self._v[hole_h, hole_p] = self._v[move_h, move_p]
-            self._ids[hole_h, hole_p] = self._ids[move_h, move_p]
+            cap = self.capacity
+            self._move_rows(hole_h * cap + hole_p, move_h * cap + move_p + m)
         self.length = m
+
+    def _move_rows(self, holes: torch.Tensor, movers: torch.Tensor) -> None:
+        """Copy the entries at flat rows `movers` to flat rows `holes` (row = head · capacity + position)."""
+        rows = self.num_heads * self.capacity
+        for buffer in (self._k, self._v, self._ids):
+            flat = buffer.view(rows, *buffer.shape[2:])
+            flat.index_copy_(0, holes, flat.index_select(0, movers))
 
 
 class KVMemory:
