@@ -1,0 +1,50 @@
+"""Strict JSON round-trips for the config dataclasses of `envs/` and `data/`.
+
+`config_from_dict` rebuilds a (possibly nested) dataclass from a dictionary; an unknown key is an
+error that names the closest valid key, lists become tuples where the field is a tuple.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def config_from_dict(cls: type[T], data: Any, where: str | None = None) -> T:
+    """Build dataclass `cls` from `data`; nested dataclass fields are built recursively."""
+    where = where or cls.__name__
+    if not isinstance(data, dict):
+        raise TypeError(f"{where}: expected a dictionary, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in fields:
+            close = difflib.get_close_matches(key, fields, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else f" (valid keys: {sorted(fields)})"
+            raise KeyError(f"{where}: unknown key {key!r}{hint}")
+        hint = hints[key]
+        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+            value = config_from_dict(hint, value, f"{where}.{key}")
+        elif isinstance(value, list) and typing.get_origin(hint) is tuple:
+            value = tuple(value)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def save_config(config: Any, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+
+
+def load_config(cls: type[T], path: str | Path) -> T:
+    try:
+        data = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc}); expected a {cls.__name__} dictionary") from exc
+    return config_from_dict(cls, data, f"{path}")

@@ -1,0 +1,322 @@
+"""Navigable space of a house for a disc-shaped agent: occupancy grid, exact collision tests,
+cached geodesic distance fields, shortest paths and the MOVE_FORWARD dynamics.
+
+A point is navigable when it lies inside the house and at least `radius` from every obstacle
+footprint (walls, collider furniture) -- an exact test in the plane, used by the dynamics. The grid
+(cell size `resolution`) marks a cell free when its centre is navigable; geodesics are Dijkstra
+distances on the grid with a 32-neighbourhood (moves up to (3, 2) cells whose swept cells are all
+free), whose worst-case excess over the euclidean length is about 1%. Unreachable -> inf.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections import OrderedDict
+
+import numpy as np
+
+_OFFSETS = [(0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1),
+            (1, 3), (3, 1), (1, -3), (3, -1), (2, 3), (3, 2), (2, -3), (3, -2)]  # (dz, dx); undirected
+
+
+@functools.lru_cache(maxsize=None)
+def _swept_cells(dz: int, dx: int) -> list[tuple[int, int]]:
+    cells = set()
+    for t in np.linspace(0.0, 1.0, 64):
+        cells.add((int(math.floor(t * dz + 0.5)), int(math.floor(t * dx + 0.5))))
+    return sorted(cells)
+
+
+class NavGrid:
+    """Navigation geometry of one house for one agent radius.
+
+    obstacles: float64 [N, 4] footprints (x0, z0, x1, z1); bounds (x0, z0, x1, z1) of the house;
+    positions are world [x, y, z] (y ignored, the floor is flat at `floor_y`).
+    """
+
+    def __init__(self, obstacles, bounds, radius: float = 0.1, resolution: float = 0.05, floor_y: float = 0.0,
+                 cache_size: int = 64):
+        if radius < 0 or resolution <= 0:
+            raise ValueError(f"NavGrid: radius must be >= 0 and resolution > 0, got {radius}, {resolution}")
+        self.obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 4)
+        self.bounds = tuple(float(b) for b in bounds)
+        self.radius = float(radius)
+        self.resolution = float(resolution)
+        self.floor_y = float(floor_y)
+        bx0, bz0, bx1, bz1 = self.bounds
+        self.nx = int(math.ceil((bx1 - bx0) / resolution))
+        self.nz = int(math.ceil((bz1 - bz0) / resolution))
+        xs = bx0 + (np.arange(self.nx) + 0.5) * resolution
+        zs = bz0 + (np.arange(self.nz) + 0.5) * resolution
+        gx, gz = np.meshgrid(xs, zs)
+        self.free = self._navigable_xz(gx.ravel(), gz.ravel()).reshape(self.nz, self.nx)
+        self._fields: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self._cache_size = cache_size
+        self._graph = None
+        self._node = None
+
+    # ----------------------------------------------------------------- point tests
+    def _navigable_xz(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        z = np.asarray(z, dtype=np.float64)
+        bx0, bz0, bx1, bz1 = self.bounds
+        ok = (x >= bx0 + self.radius) & (x <= bx1 - self.radius) & (z >= bz0 + self.radius) & (z <= bz1 - self.radius)
+        o = self.obstacles
+        if x.size and x.size < 4096:  # keep only obstacles near the queried points
+            r = self.radius
+            near = ((o[:, 0] <= x.max() + r) & (o[:, 2] >= x.min() - r) & (o[:, 1] <= z.max() + r) & (o[:, 3] >= z.min() - r))
+            o = o[near]
+        for start in range(0, len(o), 64):
+            ob = o[start:start + 64]
+            dx = np.maximum(np.maximum(ob[:, 0, None] - x[None], 0.0), x[None] - ob[:, 2, None])
+            dz = np.maximum(np.maximum(ob[:, 1, None] - z[None], 0.0), z[None] - ob[:, 3, None])
+            ok &= ((dx * dx + dz * dz) >= self.radius * self.radius).all(axis=0)
+        return ok
+
+    def is_navigable(self, position) -> bool:
+        """Whether the agent (a disc of `radius`) fits at world position [x, y, z]."""
+        p = np.asarray(position, dtype=np.float64)
+        return bool(self._navigable_xz(p[0:1], p[2:3])[0])
+
+    def clearance(self, position) -> float:
+        """Distance (m) from [x, y, z] to the nearest obstacle footprint or house boundary."""
+        p = np.asarray(position, dtype=np.float64)
+        o = self.obstacles
+        dx = np.maximum(np.maximum(o[:, 0] - p[0], 0.0), p[0] - o[:, 2])
+        dz = np.maximum(np.maximum(o[:, 1] - p[2], 0.0), p[2] - o[:, 3])
+        bx0, bz0, bx1, bz1 = self.bounds
+        wall = min(p[0] - bx0, bx1 - p[0], p[2] - bz0, bz1 - p[2])
+        return float(min(np.sqrt(dx * dx + dz * dz).min(initial=np.inf), wall))
+
+    def cell_of(self, position) -> tuple[int, int]:
+        """(row, col) = (z index, x index) of the cell containing [x, y, z] (clipped to the grid)."""
+        p = np.asarray(position, dtype=np.float64)
+        col = int(np.clip((p[0] - self.bounds[0]) // self.resolution, 0, self.nx - 1))
+        row = int(np.clip((p[2] - self.bounds[1]) // self.resolution, 0, self.nz - 1))
+        return row, col
+
+    def cell_center(self, row: int, col: int) -> np.ndarray:
+        return np.array([self.bounds[0] + (col + 0.5) * self.resolution, self.floor_y,
+                         self.bounds[1] + (row + 0.5) * self.resolution])
+
+    def free_cells(self) -> np.ndarray:
+        """int64 [M, 2] (row, col) of all free cells."""
+        return np.argwhere(self.free)
+
+    def segment_clear(self, a, b, step: float | None = None) -> bool:
+        """Whether every point of the segment a -> b (world [x, y, z]) is navigable (sampled)."""
+        a = np.asarray(a, dtype=np.float64)
+        b = np.asarray(b, dtype=np.float64)
+        step = step or self.resolution / 2.0
+        n = max(2, int(math.ceil(np.linalg.norm((b - a)[[0, 2]]) / step)) + 1)
+        t = np.linspace(0.0, 1.0, n)
+        return bool(self._navigable_xz(a[0] + t * (b[0] - a[0]), a[2] + t * (b[2] - a[2])).all())
+
+    # ----------------------------------------------------------------- geodesics
+    def _build_graph(self):
+        import scipy.sparse as sp
+
+        free = self.free
+        nz, nx = free.shape
+        node = -np.ones((nz, nx), dtype=np.int64)
+        flat = np.flatnonzero(free)
+        node.flat[flat] = np.arange(len(flat))
+        rows, cols, weights = [], [], []
+        self._move_ok = {}
+        for dz, dx in _OFFSETS:
+            ok = np.zeros_like(free)
+            z0, z1 = max(0, -dz), nz - max(0, dz)
+            x0, x1 = max(0, -dx), nx - max(0, dx)
+            if z1 <= z0 or x1 <= x0:
+                continue
+            valid = np.ones((z1 - z0, x1 - x0), dtype=bool)
+            for cz, cx in _swept_cells(dz, dx):
+                valid &= free[z0 + cz:z1 + cz, x0 + cx:x1 + cx]
+            ok[z0:z1, x0:x1] = valid
+            self._move_ok[(dz, dx)] = ok
+            zz, xx = np.nonzero(ok)
+            rows.append(node[zz, xx])
+            cols.append(node[zz + dz, xx + dx])
+            weights.append(np.full(len(zz), math.hypot(dz, dx) * self.resolution))
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        w = np.concatenate(weights)
+        n = len(flat)
+        self._graph = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
+        self._node = node
+
+    def _nearest_free_cell(self, position, max_cells: int = 10) -> tuple[int, int] | None:
+        row, col = self.cell_of(position)
+        p = np.asarray(position, dtype=np.float64)
+        best, best_d = None, np.inf
+        for r in range(max(0, row - max_cells), min(self.nz, row + max_cells + 1)):
+            for c in range(max(0, col - max_cells), min(self.nx, col + max_cells + 1)):
+                if self.free[r, c]:
+                    d = np.hypot(*(self.cell_center(r, c) - p)[[0, 2]])
+                    if d < best_d:
+                        best, best_d = (r, c), d
+            if best is not None and best_d < (abs(r - row) - 1) * self.resolution:
+                break
+        return best
+
+    def distance_field(self, goal) -> np.ndarray:
+        """float64 [nz, nx] geodesic distance (m) from every cell centre to world point `goal`
+        (inf where unreachable or blocked). Cached per goal cell (LRU)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        cell = self._nearest_free_cell(goal, max_cells=int(math.ceil(0.5 / self.resolution)))
+        key = cell if cell is not None else (-1, -1)
+        offset = 0.0
+        if key in self._fields:
+            self._fields.move_to_end(key)
+            field = self._fields[key]
+        else:
+            field = np.full((self.nz, self.nx), np.inf)
+            if cell is not None:
+                if self._graph is None:
+                    self._build_graph()
+                dist = dijkstra(self._graph, directed=True, indices=int(self._node[cell]))
+                field[self.free] = dist
+            self._fields[key] = field
+            if len(self._fields) > self._cache_size:
+                self._fields.popitem(last=False)
+        if cell is not None:
+            offset = float(np.hypot(*(self.cell_center(*cell) - np.asarray(goal, dtype=np.float64))[[0, 2]]))
+        return field + offset if offset else field
+
+    def geodesic_distance(self, start, goal) -> float:
+        """Shortest navigable path length (m) from `start` to `goal` (world [x, y, z]); inf if unreachable."""
+        return self.lookup(self.distance_field(goal), start)
+
+    def lookup(self, field: np.ndarray, position) -> float:
+        """Distance at a continuous position from a cell field: min over the 3x3 nearby free cells c
+        of field[c] + |position - centre(c)| (falls back to the nearest free cell within 4 cells)."""
+        return float(self.lookup_many(field, np.asarray(position, dtype=np.float64)[None])[0])
+
+    def lookup_many(self, field: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """`lookup` for float [K, 3] positions -> float64 [K]."""
+        p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        col = np.clip((p[:, 0] - self.bounds[0]) // self.resolution, 0, self.nx - 1).astype(np.int64)
+        row = np.clip((p[:, 2] - self.bounds[1]) // self.resolution, 0, self.nz - 1).astype(np.int64)
+        best = np.full(len(p), np.inf)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                r = np.clip(row + dr, 0, self.nz - 1)
+                c = np.clip(col + dc, 0, self.nx - 1)
+                cx = self.bounds[0] + (c + 0.5) * self.resolution
+                cz = self.bounds[1] + (r + 0.5) * self.resolution
+                best = np.minimum(best, field[r, c] + np.hypot(cx - p[:, 0], cz - p[:, 2]))
+        for i in np.flatnonzero(~np.isfinite(best)):
+            cell = self._nearest_free_cell(p[i], max_cells=4)
+            if cell is not None and np.isfinite(field[cell]):
+                best[i] = float(field[cell] + np.hypot(*(self.cell_center(*cell) - p[i])[[0, 2]]))
+        return best
+
+    def shortest_path(self, start, goal, smooth: bool = True, margin: float = 0.2) -> list[np.ndarray] | None:
+        """Waypoints float64 [3] from `start` to `goal` along the geodesic; None if unreachable.
+
+        The grid path is shortened by line-of-sight ("string pulling"), preferring segments that keep
+        `margin` extra clearance, so the polyline is collision-free for the agent.
+        """
+        field = self.distance_field(goal)
+        start = np.asarray(start, dtype=np.float64)
+        goal = np.asarray(goal, dtype=np.float64)
+        if not np.isfinite(self.lookup(field, start)):
+            return None
+        cell = self._nearest_free_cell(start, max_cells=4)
+        cells = [cell]
+        moves = []  # (dz, dx, mask, mask is indexed at the source (True) or at the target (False))
+        for (dz, dx), ok in self._move_ok.items():
+            moves.append((dz, dx, ok, True))
+            moves.append((-dz, -dx, ok, False))
+        while True:
+            r, c = cells[-1]
+            best, best_v = None, field[r, c]
+            for dz, dx, ok, at_source in moves:
+                rr, cc = r + dz, c + dx
+                if not (0 <= rr < self.nz and 0 <= cc < self.nx):
+                    continue
+                if not (ok[r, c] if at_source else ok[rr, cc]):
+                    continue
+                v = field[rr, cc]
+                if v < best_v - 1e-9:
+                    best, best_v = (rr, cc), v
+            if best is None:
+                break
+            cells.append(best)
+        points = [start] + [self.cell_center(r, c) for r, c in cells[1:]] + [goal]
+        points = [np.array([p[0], start[1], p[2]]) for p in points]
+        if not smooth:
+            return points
+        return self._string_pull(points, margin)
+
+    def inflated(self, margin: float) -> NavGrid:
+        """A view for point and segment tests with radius + margin (the grid and fields are shared,
+        so only `is_navigable`, `segment_clear` and `clearance`-style tests change)."""
+        view = NavGrid.__new__(NavGrid)
+        view.__dict__.update(self.__dict__)
+        view.radius = self.radius + margin
+        return view
+
+    def _string_pull(self, points: list[np.ndarray], margin: float) -> list[np.ndarray]:
+        safe = self.inflated(margin)
+        out = [points[0]]
+        i = 0
+        while i < len(points) - 1:
+            j = i + 1
+            k = i + 2
+            while k < len(points):
+                grid = safe if (safe.is_navigable(points[i]) and safe.is_navigable(points[k])) else self
+                if not grid.segment_clear(points[i], points[k]):
+                    break
+                j = k
+                k += 1 if len(points) - k < 4 else 2
+            out.append(points[j])
+            i = j
+        if not np.allclose(out[-1], points[-1]):
+            out.append(points[-1])
+        return out
+
+    # ----------------------------------------------------------------- dynamics
+    def try_move(self, position, displacement, allow_sliding: bool = True) -> tuple[np.ndarray, bool]:
+        """Move the agent from `position` by `displacement` (world [3], horizontal).
+
+        Returns (new position, collided). Without sliding a blocked move leaves the agent where it
+        was; with sliding the agent advances to contact (1 cm resolution) and slides the rest of the
+        way along the blocking surface's axis. The result is always navigable when `position` is.
+        """
+        new, collided = self.try_move_many(position, np.asarray(displacement, dtype=np.float64)[None], allow_sliding)
+        return new[0], bool(collided[0])
+
+    def try_move_many(self, position, displacements, allow_sliding: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """`try_move` from one position for float [K, 3] displacements -> (float [K, 3], bool [K])."""
+        p = np.asarray(position, dtype=np.float64)
+        d = np.asarray(displacements, dtype=np.float64).reshape(-1, 3)
+        frac = self._free_fractions(p, d)
+        collided = frac < 1.0
+        new = p + d * (frac[:, None] if allow_sliding else (frac[:, None] >= 1.0))
+        if allow_sliding and collided.any():
+            for i in np.flatnonzero(collided):
+                contact = new[i].copy()
+                rest = p + d[i] - contact
+                parts = np.array([[rest[0], 0.0, 0.0], [0.0, 0.0, rest[2]]])
+                f = self._free_fractions(contact, parts)
+                cands = contact + parts * f[:, None]
+                moved = np.linalg.norm((cands - p)[:, [0, 2]], axis=1)
+                j = int(np.argmax(moved))
+                if moved[j] > np.linalg.norm((contact - p)[[0, 2]]):
+                    new[i] = cands[j]
+        return new, collided
+
+    def _free_fractions(self, p: np.ndarray, d: np.ndarray, resolution: float = 0.01) -> np.ndarray:
+        """For each displacement row of float [K, 3]: the largest sampled t in [0, 1] such that every
+        sample p + s d with s <= t is navigable (1.0: the whole segment is clear)."""
+        length = float(np.linalg.norm(d[:, [0, 2]], axis=1).max(initial=0.0))
+        n = max(2, int(math.ceil(length / resolution)) + 1)
+        t = np.linspace(0.0, 1.0, n)[1:]
+        x = p[0] + d[:, 0, None] * t[None]
+        z = p[2] + d[:, 2, None] * t[None]
+        ok = self._navigable_xz(x.ravel(), z.ravel()).reshape(len(d), len(t))
+        first_bad = np.where(ok.all(axis=1), len(t), np.argmin(ok, axis=1))
+        return np.where(first_bad == len(t), 1.0, np.where(first_bad == 0, 0.0, t[np.maximum(first_bad - 1, 0)]))
