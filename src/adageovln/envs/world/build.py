@@ -72,6 +72,24 @@ def _resample(path: list[np.ndarray], spacing: float = 2.0) -> list[list[float]]
     return [[round(float(v), 4) for v in p] for p in out]
 
 
+def route_keys(house, path: list[np.ndarray], step: float = 0.1) -> list[np.ndarray]:
+    """Points where `path` crosses from one room into another (its doorways), in order: with the
+    goal they pin the oracle to the route the instruction describes."""
+    keys = []
+    prev_room, prev_point = None, None
+    for a, b in zip(path[:-1], path[1:], strict=True):
+        n = max(1, int(math.ceil(np.linalg.norm((b - a)[[0, 2]]) / step)))
+        for k in range(n + 1):
+            q = a + (b - a) * k / n
+            room = house.room_at(q[0], q[2])
+            if room < 0:
+                continue
+            if prev_room is not None and room != prev_room:
+                keys.append((prev_point + q) / 2)
+            prev_room, prev_point = room, q
+    return keys
+
+
 class _PathSampler:
     def __init__(self, store: SceneStore, cfg: WorldBuildConfig):
         self.store = store
@@ -121,6 +139,7 @@ class _PathSampler:
         rooms = [r.index for r in house.rooms]
         lo, hi = self.cfg.r2r_geodesic if kind == "r2r" else self.cfg.rxr_geodesic
         for _ in range(30):
+            vias = []
             goal_room = int(rng.choice([r for r in rooms if house.rooms[r].type != "hallway"] or rooms))
             start_room = int(rng.choice([r for r in rooms if r != goal_room]))
             goal = self.point_in_room(rng, scene, goal_room, near_object=rng.random() < 0.8)
@@ -133,7 +152,6 @@ class _PathSampler:
             path = grid.shortest_path(start, goal)
             if path is None:
                 continue
-            keys = [goal]
             if kind == "rxr":
                 others = [r for r in rooms if r not in (goal_room, start_room)]
                 if others and rng.random() < 0.8:
@@ -144,7 +162,12 @@ class _PathSampler:
                         combined = first + second[1:]
                         length = sum(np.linalg.norm((b - a)[[0, 2]]) for a, b in zip(combined[:-1], combined[1:], strict=True))
                         if length <= self.cfg.rxr_max_path:
-                            path, keys = combined, [via, goal]
+                            path, vias = combined, [(first, second)]
+            if vias:
+                first, second = vias[0]
+                keys = route_keys(house, first) + [first[-1]] + route_keys(house, second) + [second[-1]]
+            else:
+                keys = route_keys(house, path) + [path[-1]]
             heading = float(rng.uniform(-math.pi, math.pi))
             return start, heading, path, geo, keys
         return None
