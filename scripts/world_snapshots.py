@@ -37,6 +37,8 @@ def main() -> None:
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("rgb_*.png"):
+        old.unlink()
     cfg = WorldBuildConfig(seed=args.seed)
     store = SceneStore()
     scene = house_name("train", args.house, args.seed)

@@ -54,7 +54,7 @@ class WorldEnvConfig:
     render_rgb: bool = True
     render_depth: bool = True
     exact_dtw: bool = False
-    grid_resolution: float = 0.05
+    grid_resolution: float = 0.1
 
     def resolved_camera(self) -> CameraConfig:
         return self.camera if self.camera is not None else camera_preset(self.camera_preset)

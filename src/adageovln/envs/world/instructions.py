@@ -231,23 +231,25 @@ def r2r_instruction(desc: PathDescription, rng: np.random.Generator, max_words: 
     """An R2R-style instruction: 2-5 sub-steps, about 30 words."""
     events = desc.events
     goal = events[-1]
-    body = [e for e in events[:-1] if e.kind != "enter" or rng.random() < 0.7]
-    # priority: room changes, turns, landmarks
-    keep = []
-    for e in body:
-        if e.kind in ("exit", "enter", "start_turn"):
-            keep.append(e)
-    turns = [e for e in body if e.kind == "turn"]
-    passes = [e for e in body if e.kind == "pass"]
-    rng.shuffle(passes)
-    keep += turns[:2] + passes[:2]
-    keep.sort(key=lambda e: e.s)
+    body = list(events[:-1])
+    # drop lowest-priority events first (landmarks passed, then slight turns, then hallway entries)
+    rank = {"pass": 0, "turn": 1, "enter": 2, "start_turn": 3, "exit": 4}
+
+    def words(evts):
+        return sum(len(_clause(np.random.default_rng(0), e, False).split()) for e in evts)
+
+    order = sorted(range(len(body)), key=lambda i: (rank[body[i].kind], rng.random()))
+    removed = set()
+    for i in order:
+        kept = [e for k, e in enumerate(body) if k not in removed]
+        if len(kept) + 1 <= 5 and words(kept) + 6 <= max_words:
+            break
+        removed.add(i)
+    keep = [e for k, e in enumerate(body) if k not in removed]
     clauses = [_clause(rng, e, verbose=False) for e in keep]
-    if not clauses or (len(clauses) < 2 and rng.random() < 0.8):
+    if len(clauses) < 1 or (len(clauses) < 2 and rng.random() < 0.8):
         clauses.append(f"{_pick(rng, _WALK)} {_pick(rng, ['forward', 'straight ahead', 'ahead'])}")
     clauses.append(_clause(rng, goal, verbose=False))
-    while len(clauses) > 5 or (len(" ".join(clauses).split()) > max_words and len(clauses) > 2):
-        clauses.pop(len(clauses) // 2)
     return _join(rng, clauses)
 
 

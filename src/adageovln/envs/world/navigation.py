@@ -142,7 +142,7 @@ class NavGrid:
         r = np.concatenate(rows)
         c = np.concatenate(cols)
         w = np.concatenate(weights)
-        n = len(flat)
+        n = len(flat) + 1  # the last node is the virtual source of `distance_field`
         self._graph = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
         self._node = node
 
@@ -162,28 +162,49 @@ class NavGrid:
 
     def distance_field(self, goal) -> np.ndarray:
         """float64 [nz, nx] geodesic distance (m) from every cell centre to world point `goal`
-        (inf where unreachable or blocked). Cached per goal cell (LRU)."""
+        (inf where unreachable or blocked). Cached per goal position (LRU).
+
+        Dijkstra starts from a virtual source joined to the free cells around the goal by their
+        euclidean distance to it, so the goal's offset from cell centres adds no error.
+        """
+        import scipy.sparse as sp
         from scipy.sparse.csgraph import dijkstra
 
-        cell = self._nearest_free_cell(goal, max_cells=int(math.ceil(0.5 / self.resolution)))
-        key = cell if cell is not None else (-1, -1)
-        offset = 0.0
+        g = np.asarray(goal, dtype=np.float64)
+        key = (round(float(g[0]), 6), round(float(g[2]), 6))
         if key in self._fields:
             self._fields.move_to_end(key)
-            field = self._fields[key]
-        else:
-            field = np.full((self.nz, self.nx), np.inf)
+            return self._fields[key]
+        field = np.full((self.nz, self.nx), np.inf)
+        seeds = self._goal_seeds(g)
+        if seeds:
+            if self._graph is None:
+                self._build_graph()
+            n = self._graph.shape[0] - 1
+            cells, weights = zip(*seeds, strict=True)
+            extra = sp.csr_matrix((np.asarray(weights), (np.full(len(cells), n), [self._node[c] for c in cells])),
+                                  shape=self._graph.shape)
+            dist = dijkstra(self._graph + extra, directed=True, indices=n)
+            field[self.free] = dist[:n]
+        self._fields[key] = field
+        if len(self._fields) > self._cache_size:
+            self._fields.popitem(last=False)
+        return field
+
+    def _goal_seeds(self, g: np.ndarray) -> list[tuple[tuple[int, int], float]]:
+        """Free cells within two cells of the goal (or, failing that, the nearest free cell within
+        0.5 m) with their euclidean distance to it."""
+        row, col = self.cell_of(g)
+        seeds = []
+        for r in range(max(0, row - 2), min(self.nz, row + 3)):
+            for c in range(max(0, col - 2), min(self.nx, col + 3)):
+                if self.free[r, c]:
+                    seeds.append(((r, c), float(np.hypot(*(self.cell_center(r, c) - g)[[0, 2]]))))
+        if not seeds:
+            cell = self._nearest_free_cell(g, max_cells=int(math.ceil(0.5 / self.resolution)))
             if cell is not None:
-                if self._graph is None:
-                    self._build_graph()
-                dist = dijkstra(self._graph, directed=True, indices=int(self._node[cell]))
-                field[self.free] = dist
-            self._fields[key] = field
-            if len(self._fields) > self._cache_size:
-                self._fields.popitem(last=False)
-        if cell is not None:
-            offset = float(np.hypot(*(self.cell_center(*cell) - np.asarray(goal, dtype=np.float64))[[0, 2]]))
-        return field + offset if offset else field
+                seeds.append((cell, float(np.hypot(*(self.cell_center(*cell) - g)[[0, 2]]))))
+        return seeds
 
     def geodesic_distance(self, start, goal) -> float:
         """Shortest navigable path length (m) from `start` to `goal` (world [x, y, z]); inf if unreachable."""

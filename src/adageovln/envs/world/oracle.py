@@ -55,6 +55,10 @@ class PathFollower:
             return STOP
         field = self._field()
         here = self.grid.lookup(field, p)
+        ahead, _ = self.grid.try_move(p, self.forward_step * np.array([-math.sin(heading), 0.0, -math.cos(heading)]),
+                                      self.allow_sliding)
+        if here - self.grid.lookup(field, ahead) >= self.forward_step - 0.02:
+            return MOVE_FORWARD  # no heading can gain more than one step (the geodesic is 1-Lipschitz)
         h = heading + self._offsets
         moves = self.forward_step * np.stack([-np.sin(h), np.zeros_like(h), -np.cos(h)], axis=1)
         new, _ = self.grid.try_move_many(p, moves, self.allow_sliding)

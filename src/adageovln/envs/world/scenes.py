@@ -22,7 +22,7 @@ class SceneStore:
     """Loads or generates houses and builds their NavGrid for a given agent radius (LRU-free cache)."""
 
     def __init__(self, scenes_dir: str | Path | None = None, house_config: HouseGenConfig | None = None,
-                 resolution: float = 0.05, max_houses: int = 32):
+                 resolution: float = 0.1, max_houses: int = 32):
         self.scenes_dir = Path(scenes_dir) if scenes_dir is not None else None
         self.house_config = house_config
         self.resolution = resolution

@@ -1,0 +1,86 @@
+"""Navigation geometry and agent dynamics of the built-in world."""
+
+import math
+
+import numpy as np
+import pytest
+
+from adageovln.envs.world.generator import generate_house
+from adageovln.envs.world.navigation import NavGrid
+
+BOX = (0.0, 0.0, 10.0, 6.0)
+
+
+def test_empty_room_geodesic_is_euclidean_within_two_percent():
+    grid = NavGrid([], BOX, radius=0.1, resolution=0.1)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = np.array([rng.uniform(0.5, 9.5), 0.0, rng.uniform(0.5, 5.5)])
+        b = np.array([rng.uniform(0.5, 9.5), 0.0, rng.uniform(0.5, 5.5)])
+        d = np.linalg.norm(a - b)
+        g = grid.geodesic_distance(a, b)
+        assert d - 0.02 <= g <= d * 1.02 + 0.02
+
+
+def test_geodesic_around_a_wall_matches_the_taut_string_length():
+    # wall x in [4.9, 5.1], z in [0, 4]; the agent (r = 0.1) passes its end at z = 4.1
+    grid = NavGrid([(4.9, 0.0, 5.1, 4.0)], BOX, radius=0.1, resolution=0.05)
+    a, b = np.array([3.0, 0.0, 1.0]), np.array([7.0, 0.0, 1.0])
+    corner1, corner2 = np.array([4.9 - 0.1 * math.sqrt(0.5), 0, 4.0 + 0.1 * math.sqrt(0.5)]), None
+    expected = 2 * math.hypot(5.0 - 3.0, 4.1 - 1.0)  # through the tangent point, up to the rounded corner
+    g = grid.geodesic_distance(a, b)
+    assert expected * 0.99 <= g <= expected * 1.03
+    path = grid.shortest_path(a, b)
+    assert path is not None and all(grid.is_navigable(p) for p in path)
+    length = sum(np.linalg.norm(q - p) for p, q in zip(path[:-1], path[1:]))
+    assert length == pytest.approx(g, rel=0.03)
+    assert corner1 is not None and corner2 is None
+
+
+def test_unreachable_goal_is_inf_and_has_no_path():
+    grid = NavGrid([(4.9, 0.0, 5.1, 6.0)], BOX, radius=0.1, resolution=0.1)
+    a, b = np.array([2.0, 0.0, 3.0]), np.array([8.0, 0.0, 3.0])
+    assert grid.geodesic_distance(a, b) == math.inf
+    assert grid.shortest_path(a, b) is None
+
+
+def test_is_navigable_respects_radius_and_bounds():
+    grid = NavGrid([(4.0, 2.0, 6.0, 4.0)], BOX, radius=0.2, resolution=0.1)
+    assert grid.is_navigable([1.0, 0.0, 1.0])
+    assert not grid.is_navigable([5.0, 0.0, 3.0])  # inside the obstacle
+    assert not grid.is_navigable([3.85, 0.0, 3.0])  # 0.15 m from it, radius 0.2
+    assert grid.is_navigable([3.79, 0.0, 3.0])
+    assert not grid.is_navigable([0.1, 0.0, 3.0])  # closer than the radius to the outer wall
+
+
+def test_move_into_a_wall_slides_or_stops():
+    grid = NavGrid([(4.9, 0.0, 5.1, 6.0)], BOX, radius=0.1, resolution=0.1)
+    p = np.array([4.65, 0.0, 3.0])
+    d = 0.25 * np.array([math.cos(math.radians(30)), 0.0, math.sin(math.radians(30))])
+    slid, hit = grid.try_move(p, d, allow_sliding=True)
+    assert hit and grid.is_navigable(slid)
+    assert slid[0] <= 4.8 + 1e-9 and slid[2] > p[2] + 0.1  # reached contact, then slid along +z
+    stopped, hit2 = grid.try_move(p, d, allow_sliding=False)
+    assert hit2 and np.array_equal(stopped, p)
+    free, hit3 = grid.try_move(np.array([2.0, 0.0, 3.0]), np.array([0.25, 0.0, 0.0]))
+    assert not hit3 and free[0] == pytest.approx(2.25)
+
+
+@pytest.mark.parametrize("sliding", [True, False])
+def test_random_walks_never_enter_obstacles(sliding):
+    house = generate_house("train", 3)
+    grid = NavGrid(house.obstacle_footprints(), (0, 0, house.width, house.depth), radius=0.1, resolution=0.1)
+    rng = np.random.default_rng(1)
+    free = grid.free_cells()
+    p = grid.cell_center(*free[rng.integers(len(free))])
+    heading = 0.0
+    collisions = 0
+    for _ in range(1500):
+        if rng.random() < 0.3:
+            heading += rng.choice([-1, 1]) * math.radians(15)
+        else:
+            p, hit = grid.try_move(p, 0.25 * np.array([-math.sin(heading), 0.0, -math.cos(heading)]), sliding)
+            collisions += hit
+        assert grid.is_navigable(p)
+        assert grid.clearance(p) >= grid.radius - 1e-9
+    assert collisions > 10  # the walk did push against walls and furniture
