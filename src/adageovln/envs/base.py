@@ -26,7 +26,7 @@ class CameraConfig:
     height_px: int = 224
     hfov_deg: float = 90.0
     height: float = 1.25
-    near: float = 0.01
+    near: float = 0.05
     far: float = 50.0
 
     def __post_init__(self) -> None:

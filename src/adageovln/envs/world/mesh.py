@@ -110,16 +110,8 @@ def _prim(b: _Builder, prim: Prim) -> None:
 
 
 def house_mesh(house: House) -> np.ndarray:
-    """float32 [N, 12] triangle vertices of the whole house (floors, ceiling, walls, objects)."""
+    """float32 [N, 12] triangle vertices of the whole house (objects, walls, then floors and ceiling)."""
     b = _Builder()
-    for room in house.rooms:
-        x0, z0, x1, z1 = room.rect
-        corners = [(x0, 0.0, z1), (x1, 0.0, z1), (x1, 0.0, z0), (x0, 0.0, z0)]
-        b.quad(corners, (0, 1, 0), room.floor_rgb, room.floor_material, [(c[0], -c[2]) for c in corners])
-    h = house.wall_height
-    w, d = house.width, house.depth
-    corners = [(0.0, h, 0.0), (w, h, 0.0), (w, h, d), (0.0, h, d)]
-    b.quad(corners, (0, -1, 0), house.ceiling_rgb, "ceiling", [(c[0], c[2]) for c in corners])
 
     def wall_face(normal, center):
         if normal[1] != 0:
@@ -136,4 +128,13 @@ def house_mesh(house: House) -> np.ndarray:
     for obj in house.objects:
         for prim in obj.prims:
             _prim(b, prim)
+    # large surfaces last: what walls and furniture hide is rejected by the early depth test
+    for room in house.rooms:
+        x0, z0, x1, z1 = room.rect
+        corners = [(x0, 0.0, z1), (x1, 0.0, z1), (x1, 0.0, z0), (x0, 0.0, z0)]
+        b.quad(corners, (0, 1, 0), room.floor_rgb, room.floor_material, [(c[0], -c[2]) for c in corners])
+    h = house.wall_height
+    w, d = house.width, house.depth
+    corners = [(0.0, h, 0.0), (w, h, 0.0), (w, h, d), (0.0, h, d)]
+    b.quad(corners, (0, -1, 0), house.ceiling_rgb, "ceiling", [(c[0], c[2]) for c in corners])
     return b.array()

@@ -19,33 +19,25 @@ _VERTEX = """
 uniform mat4 u_view;
 uniform mat4 u_proj;
 in vec3 in_pos; in vec3 in_normal; in vec3 in_color; in vec2 in_uv; in float in_layer;
-out vec3 v_normal; out vec3 v_color; out vec2 v_uv; out float v_layer; out float v_depth; out vec3 v_world;
+out vec3 v_color; out vec2 v_uv; flat out float v_layer;
 void main() {
-    vec4 view = u_view * vec4(in_pos, 1.0);
-    v_depth = -view.z;
-    v_normal = in_normal; v_color = in_color; v_uv = in_uv; v_layer = in_layer; v_world = in_pos;
-    gl_Position = u_proj * view;
+    // faces are flat, so lighting is per vertex: two fixed lights, sky term, darker near the floor
+    vec3 n = normalize(in_normal);
+    float key = abs(dot(n, vec3(0.4759, 0.7932, 0.3701)));
+    float fill = abs(dot(n, vec3(-0.7107, 0.3554, -0.5923)));
+    float light = (0.42 + 0.33 * key + 0.15 * fill + 0.04 + 0.04 * n.y) * (0.85 + 0.15 * clamp(in_pos.y / 0.6, 0.0, 1.0));
+    v_color = in_color * light;
+    v_uv = in_uv; v_layer = in_layer;
+    gl_Position = u_proj * u_view * vec4(in_pos, 1.0);
 }
 """
 _FRAGMENT = """
 #version 330
 uniform sampler2DArray u_tex;
-in vec3 v_normal; in vec3 v_color; in vec2 v_uv; in float v_layer; in float v_depth; in vec3 v_world;
-layout(location = 0) out vec4 out_color;
-layout(location = 1) out float out_depth;
+in vec3 v_color; in vec2 v_uv; flat in float v_layer;
+out vec4 out_color;
 void main() {
-    vec3 n = normalize(v_normal);
-    float key = abs(dot(n, normalize(vec3(0.45, 0.75, 0.35))));
-    float fill = abs(dot(n, normalize(vec3(-0.6, 0.3, -0.5))));
-    float up = 0.5 + 0.5 * n.y;
-    // darker near the floor, a cheap stand-in for ambient occlusion
-    float height = clamp(v_world.y / 0.6, 0.0, 1.0);
-    float light = 0.42 + 0.33 * key + 0.15 * fill + 0.08 * up;
-    light *= 0.85 + 0.15 * height;
-    float tex = texture(u_tex, vec3(v_uv, v_layer)).r;
-    vec3 rgb = v_color * tex * light;
-    out_color = vec4(pow(clamp(rgb, 0.0, 1.0), vec3(1.0 / 1.15)), 1.0);
-    out_depth = v_depth;
+    out_color = vec4(v_color * texture(u_tex, vec3(v_uv, v_layer)).r, 1.0);
 }
 """
 
@@ -91,13 +83,13 @@ class Renderer:
 
         self._moderngl = moderngl
         self.ctx = create_context()
-        self.ctx.enable(moderngl.DEPTH_TEST)
+        self.ctx.enable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         self.program = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT)
         stack = texture_stack()
         layers, size, _ = stack.shape
         self.texture = self.ctx.texture_array((size, size, layers), 1, np.ascontiguousarray(stack).tobytes())
         self.texture.build_mipmaps()
-        self.texture.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        self.texture.filter = (moderngl.LINEAR_MIPMAP_NEAREST, moderngl.LINEAR)
         self.texture.repeat_x = True
         self.texture.repeat_y = True
         self.texture.use(0)
@@ -126,9 +118,8 @@ class Renderer:
         key = (w, h)
         if key not in self._targets:
             color = self.ctx.renderbuffer((w, h), 4)
-            depth_out = self.ctx.renderbuffer((w, h), 1, dtype="f4")
             depth = self.ctx.depth_renderbuffer((w, h))
-            fbo = self.ctx.framebuffer(color_attachments=[color, depth_out], depth_attachment=depth)
+            fbo = self.ctx.framebuffer(color_attachments=[color], depth_attachment=depth)
             self._targets[key] = (fbo, bytearray(w * h * 4), bytearray(w * h * 4))
         return self._targets[key]
 
@@ -153,8 +144,11 @@ class Renderer:
         rgb = np.frombuffer(color_buf, dtype=np.uint8).reshape(h, w, 4)[::-1, :, :3].copy()
         depth = None
         if with_depth:
-            fbo.read_into(depth_buf, components=1, attachment=1, dtype="f4")
-            depth = np.frombuffer(depth_buf, dtype=np.float32).reshape(h, w)[::-1].copy()
+            # depth buffer in [0, 1] -> metric z-depth: z = 2 n f / (f + n - (2 d - 1)(f - n))
+            fbo.read_into(depth_buf, components=1, attachment=-1, dtype="f4")
+            d = np.frombuffer(depth_buf, dtype=np.float32).reshape(h, w)[::-1].astype(np.float64)
+            n, f = camera.near, camera.far
+            depth = (2.0 * n * f / (f + n - (2.0 * d - 1.0) * (f - n))).astype(np.float32)
         return rgb, depth
 
     def close(self) -> None:
