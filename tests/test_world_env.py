@@ -93,3 +93,16 @@ def test_observation_pose_and_sensors(store):
     assert env.heading == pytest.approx(0.5 + math.radians(30))
     assert not np.array_equal(obs.rgb, obs2.rgb)
     env.close()
+
+
+def test_env_config_json_round_trip_is_strict(tmp_path):
+    from adageovln.envs._config import load_config, save_config
+    from adageovln.envs.base import CameraConfig
+
+    cfg = WorldEnvConfig(camera=CameraConfig(width=96, height_px=64, hfov_deg=70.0), agent=AgentConfig(radius=0.18))
+    save_config(cfg, tmp_path / "env.json")
+    again = load_config(WorldEnvConfig, tmp_path / "env.json")
+    assert again == cfg and again.resolved_camera().width == 96
+    (tmp_path / "bad.json").write_text('{"agent": {"raduis": 0.2}}')
+    with pytest.raises(KeyError, match="did you mean 'radius'"):
+        load_config(WorldEnvConfig, tmp_path / "bad.json")

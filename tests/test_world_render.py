@@ -102,3 +102,16 @@ def test_projection_matches_intrinsics():
     cv = np.array([0.3, 0.2, 2.0])  # the same point in OpenCV axes
     assert u == pytest.approx(k[0, 0] * cv[0] / cv[2] + k[0, 2])
     assert v == pytest.approx(k[1, 1] * cv[1] / cv[2] + k[1, 2])
+
+
+def test_topdown_map_draws_path_trajectory_and_goal():
+    from adageovln.envs.world.topdown import topdown_map
+
+    house = generate_house("train", 0)
+    ref = [(1.0, 0.0, 1.0), (3.0, 0.0, 1.0)]
+    traj = [(1.0, 0.0, 2.0), (3.0, 0.0, 2.0)]
+    img = np.asarray(topdown_map(house, ref, traj, goal=(3.0, 0.0, 1.0), pixels_per_metre=40))
+    assert img.shape == (int(np.ceil(house.depth * 40)) + 1, int(np.ceil(house.width * 40)) + 1, 3)
+    assert tuple(img[40, 80]) == (20, 170, 60)  # reference path at (2, 1)
+    assert tuple(img[80, 80]) == (40, 90, 230)  # trajectory at (2, 2)
+    assert tuple(img[40, 120]) == (220, 30, 30)  # goal dot at (3, 1)

@@ -29,13 +29,23 @@ def config_from_dict(cls: type[T], data: Any, where: str | None = None) -> T:
             close = difflib.get_close_matches(key, fields, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else f" (valid keys: {sorted(fields)})"
             raise KeyError(f"{where}: unknown key {key!r}{hint}")
-        hint = hints[key]
-        if dataclasses.is_dataclass(hint) and isinstance(value, dict):
+        hint = _dataclass_in(hints[key])
+        if hint is not None and isinstance(value, dict):
             value = config_from_dict(hint, value, f"{where}.{key}")
-        elif isinstance(value, list) and typing.get_origin(hint) is tuple:
+        elif isinstance(value, list) and typing.get_origin(hints[key]) is tuple:
             value = tuple(value)
         kwargs[key] = value
     return cls(**kwargs)
+
+
+def _dataclass_in(hint: Any) -> type | None:
+    """The dataclass a field holds: `C` for `C`, `C | None` and `Optional[C]`; else None."""
+    if dataclasses.is_dataclass(hint):
+        return hint
+    for arg in typing.get_args(hint):
+        if dataclasses.is_dataclass(arg):
+            return arg
+    return None
 
 
 def save_config(config: Any, path: str | Path) -> None:

@@ -105,13 +105,14 @@ def opencv_camera_from_world(camera_to_world_gl: np.ndarray) -> np.ndarray:
 class Observation:
     """What one step shows the agent.
 
-    rgb: uint8 [H, W, 3]; depth: float32 [H, W] metric z-depth (m) or None when disabled;
+    rgb: uint8 [H, W, 3] (None when the env renders nothing); depth: float32 [H, W] metric z-depth
+    (distance along the optical axis, m) or None when disabled;
     intrinsics: float64 [3, 3]; position: float64 [3] agent base (floor) position; rotation:
     float64 [4] quaternion [x, y, z, w]; camera_to_world: float64 [4, 4] (OpenGL camera axes);
     instruction: the episode's instruction text; step: actions taken so far.
     """
 
-    rgb: np.ndarray
+    rgb: np.ndarray | None
     depth: np.ndarray | None
     intrinsics: np.ndarray
     position: np.ndarray

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOM_TYPES = ("bedroom", "kitchen", "living room", "bathroom", "hallway", "office", "dining room")

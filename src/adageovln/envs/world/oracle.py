@@ -6,6 +6,7 @@ from that heading (with the env's collision and sliding) reduces the geodesic di
 current waypoint; it moves forward when the current heading is (within 2 cm) the best, and turns
 towards the best heading otherwise. A waypoint counts as reached within `waypoint_radius` (0.5 m),
 the last one within `goal_radius` (0.25 m, habitat-style), where the follower calls STOP.
+`PathFollower(grid, [goal])` is the shortest-path-to-goal oracle from any state (DAgger labels).
 `rollout` runs one episode in a `WorldEnv` and returns the gt record and, optionally, the
 (observation, action) pairs.
 """
