@@ -1,0 +1,24 @@
+"""The VLM policy: Qwen3.5 with hierarchical geometry fusion, its processor, and the streaming agent."""
+
+from adageovln.policy.config import PolicyConfig
+from adageovln.policy.modeling import AdaGeoVLNPolicy, Decision
+from adageovln.policy.processor import (
+    ACTION_NAMES,
+    Processor,
+    ProcessorConfig,
+    Prompt,
+    parse_actions,
+    sample_history,
+)
+
+__all__ = [
+    "ACTION_NAMES",
+    "AdaGeoVLNPolicy",
+    "Decision",
+    "PolicyConfig",
+    "Processor",
+    "ProcessorConfig",
+    "Prompt",
+    "parse_actions",
+    "sample_history",
+]

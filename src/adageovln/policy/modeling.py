@@ -1,0 +1,489 @@
+"""`AdaGeoVLNPolicy`: Qwen3.5 + hierarchical geometry fusion (+ a frozen GFM reference).
+
+Training: `forward(batch) -> loss`, next-token cross-entropy on the answer (action) tokens only.
+Inference: `prefill_prefix` / `decide`, the pieces the streaming `Agent` glues together.
+
+Action decoding: by default the policy *scores the action vocabulary* instead of generating
+free text: greedy decoding restricted to the action trie of the processor (each of the k answer
+positions chooses among the four actions' token sequences). With single-token actions (the
+compact vocabulary; Qwen3.5 arrows and STOP) each action costs one forward pass, the first one
+being the prompt pass itself; multi-token words (Qwen3.5 `TURN_LEFT` = `TURN`+`_LEFT`) need one
+extra single-token step where candidates share a prefix. This equals free greedy generation
+followed by `parse_actions` whenever the model's greedy output is a valid action sequence, and
+never produces unparseable text. `decoding="generate"` (free greedy text + parser) is available.
+
+The GFM is held outside the module tree: it is in no `parameters()`, `state_dict()` or optimizer,
+always in eval mode, and it follows `.to()` / `.cuda()` of the policy.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
+from adageovln.policy.config import PolicyConfig
+from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, Processor, ProcessorConfig, Prompt
+from adageovln.policy.tokenizer import QwenVocabTokenizer, TextTokenizer, build_compact_tokenizer, load_tokenizer
+from adageovln.policy.vlm import (
+    build_vlm,
+    check_token_ids,
+    decoder_layers,
+    hf_config_dict,
+    hidden_size,
+    load_vlm,
+    vlm_config,
+)
+
+MODEL_FILE = "model.safetensors"
+GFM_FOLDER = "gfm"
+GFM_CONFIG = "config.json"
+
+PRESET_GFM = {"tiny": "tiny", "small": "small", "full": "vggt-1b"}
+PRESET_IMAGE_SIZE = {"tiny": (64, 64), "small": (128, 128), "full": (448, 576)}
+PRESET_ADAPTER_HIDDEN = {"tiny": 128, "small": 512, "full": 4096}
+PRESET_COMPACT_VOCAB = {"tiny": 512, "small": 1024}
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+class _FrozenReference:
+    """Holds the GFM without registering it as a submodule."""
+
+    def __init__(self, module: nn.Module | None) -> None:
+        self.module = module
+
+
+@dataclass
+class Decision:
+    """Actions of one VLM call and how they were obtained."""
+
+    actions: list[int]
+    text: str
+    forward_passes: int
+
+
+class AdaGeoVLNPolicy(nn.Module):
+    def __init__(self, config: PolicyConfig, processor: Processor, vlm: nn.Module | None = None, gfm=None) -> None:
+        super().__init__()
+        self.config = config
+        self.processor = processor
+        dtype = _DTYPES[config.dtype]
+        self.vlm = vlm if vlm is not None else build_vlm(config.vlm, dtype)
+        check_token_ids(config.vlm, processor.tokenizer)
+        self._check_processor(processor.config)
+        fusion_config = config.fusion_config
+        if fusion_config.hidden_size != hidden_size(self.vlm):
+            raise ValueError(
+                f"fusion hidden_size {fusion_config.hidden_size} must equal the VLM width {hidden_size(self.vlm)}"
+            )
+        num_layers = len(decoder_layers(self.vlm))
+        if fusion_config.layers and max(fusion_config.layers) >= num_layers:
+            raise ValueError(f"fusion mapping {fusion_config.sites} targets layers beyond the VLM's {num_layers}")
+        self.fusion = HierarchicalFusion(fusion_config).to(dtype)
+        self._gfm = _FrozenReference(None)
+        if gfm is not None:
+            self.attach_gfm(gfm)
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_preset(
+        cls,
+        preset: str,
+        mapping: str | tuple = "hierarchical",
+        *,
+        gfm=None,
+        gfm_path: str | Path | None = None,
+        build_gfm: bool | None = None,
+        vlm_path: str | Path | None = None,
+        tokenizer: TextTokenizer | None = None,
+        corpus: tuple[str, ...] | list[str] = (),
+        processor: dict | None = None,
+        fusion: dict | None = None,
+        dtype: str = "float32",
+    ) -> "AdaGeoVLNPolicy":
+        """Build a policy of a preset (`tiny`, `small`, `full`), randomly initialised unless a
+        local Qwen3.5 folder `vlm_path` is given (`full`).
+
+        GFM: `gfm` (a VGGT instance), else `gfm_path` (VGGT.from_pretrained), else a random VGGT
+        of the preset when `build_gfm` (default: True for tiny/small, False for full). Small
+        models include their GFM weights in the checkpoint; a `gfm_path` is referenced.
+        `corpus`: texts for the compact vocabulary of tiny/small (e.g. training instructions).
+        `processor` / `fusion`: overrides of the preset's ProcessorConfig / FusionConfig fields.
+        """
+        from adageovln.geometry import VGGTConfig
+
+        if preset not in PRESET_GFM:
+            raise KeyError(f"unknown policy preset {preset!r}; choose one of {sorted(PRESET_GFM)}")
+        torch_dtype = _DTYPES[dtype]
+        processor_fields = {"image_size": PRESET_IMAGE_SIZE[preset], **(processor or {})}
+        processor_config = ProcessorConfig(**processor_fields)
+        if tokenizer is None:
+            if preset == "full":
+                tokenizer = load_tokenizer(vlm_path) if vlm_path is not None else QwenVocabTokenizer()
+            else:
+                corpus = [*corpus, processor_config.task_template, *processor_config.action_help.values()]
+                tokenizer = build_compact_tokenizer(
+                    corpus, PRESET_COMPACT_VOCAB[preset], reserved=(*ACTION_WORDS, *ACTION_ARROWS)
+                )
+        if vlm_path is not None:
+            vlm = load_vlm(vlm_path, torch_dtype)
+            vlm_dict = hf_config_dict(vlm)
+            preset_name = "custom"
+        else:
+            vlm_dict = vlm_config(preset, tokenizer)
+            vlm = build_vlm(vlm_dict, torch_dtype)
+            preset_name = preset
+        if build_gfm is None:
+            build_gfm = preset != "full"
+        if gfm is None and gfm_path is not None:
+            from adageovln.geometry import VGGT
+
+            gfm = VGGT.from_pretrained(str(gfm_path))
+        if gfm is None and build_gfm:
+            from adageovln.geometry import VGGT
+
+            gfm = VGGT(VGGTConfig.preset(PRESET_GFM[preset]))
+        feature_dim = gfm.config.feature_dim if gfm is not None else VGGTConfig.preset(PRESET_GFM[preset]).feature_dim
+        fusion_config = FusionConfig(
+            feature_dim=feature_dim,
+            hidden_size=int(vlm_dict["text_config"]["hidden_size"]),
+            mapping=mapping,
+            adapter_hidden=PRESET_ADAPTER_HIDDEN[preset],
+            **(fusion or {}),
+        )
+        config = PolicyConfig(
+            vlm_preset=preset_name,
+            vlm=vlm_dict,
+            fusion=fusion_config.to_dict(),
+            gfm_preset=PRESET_GFM[preset] if gfm is not None and gfm_path is None else None,
+            gfm_path=str(gfm_path) if gfm_path is not None else None,
+            gfm_included=gfm is not None and gfm_path is None and preset != "full",
+            dtype=dtype,
+        )
+        return cls(config, Processor(processor_config, tokenizer), vlm=vlm, gfm=gfm)
+
+    def _check_processor(self, pc: ProcessorConfig) -> None:
+        vision = self.config.vlm["vision_config"]
+        for ours, theirs, default in (
+            ("vlm_patch_size", "patch_size", 16),
+            ("merge_size", "spatial_merge_size", 2),
+            ("temporal_patch_size", "temporal_patch_size", 2),
+        ):
+            value = vision.get(theirs, default)
+            if getattr(pc, ours) != value:
+                raise ValueError(f"processor {ours}={getattr(pc, ours)} but the VLM vision tower has {theirs}={value}")
+
+    def attach_gfm(self, gfm) -> None:
+        """Use `gfm` (frozen, eval) as the policy's geometry model."""
+        fusion = self.config.fusion_config
+        if gfm.config.feature_dim != fusion.feature_dim:
+            raise ValueError(
+                f"GFM feature_dim {gfm.config.feature_dim} does not match the fusion's {fusion.feature_dim}"
+            )
+        if gfm.config.patch_size != self.processor.config.gfm_patch_size:
+            raise ValueError(
+                f"GFM patch size {gfm.config.patch_size} but the processor aligns grids for "
+                f"{self.processor.config.gfm_patch_size}"
+            )
+        gfm.requires_grad_(False)
+        gfm.eval()
+        self._gfm.module = gfm
+
+    @property
+    def gfm(self):
+        return self._gfm.module
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        if self._gfm.module is not None:
+            self._gfm.module._apply(fn, recurse)
+        return self
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self._gfm.module is not None:
+            self._gfm.module.eval()
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """VLM and fusion parameters (the GFM is never among them)."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    @property
+    def device(self) -> torch.device:
+        return self.vlm.get_input_embeddings().weight.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.vlm.get_input_embeddings().weight.dtype
+
+    # ------------------------------------------------------------------ building blocks
+    def embed_tokens(self, input_ids: torch.Tensor) -> torch.Tensor:
+        """VLM input embeddings `[..., D]` of token ids."""
+        return self.vlm.get_input_embeddings()(input_ids.to(self.device))
+
+    def encode_images(self, pixel_values: torch.Tensor, num_images: int) -> torch.Tensor:
+        """`pixel_values: [num_images * grid_h * grid_w, 3·T·p·p]` → merged image embeddings
+        `[num_images * tokens_per_image, D]`, image after image."""
+        grid = self.processor.image_grid_thw(num_images).to(self.device)
+        out = self.vlm.model.get_image_features(pixel_values.to(self.device, self.dtype), grid)
+        return torch.cat(out.pooler_output, dim=0)
+
+    def fusion_deltas(self, geometry: dict[int, torch.Tensor]) -> dict[int, torch.Tensor]:
+        """`geometry[depth]: [F, grid_h * grid_w, 2C]` for F frames → Δ per decoder layer `[F · n, D]`."""
+        gh, gw = self.processor.config.vlm_grid
+        needed = {d: geometry[d].to(self.device, self.dtype) for d in self.fusion.config.depths if d in geometry}
+        for depth, tokens in needed.items():
+            if tokens.dim() != 3 or tokens.shape[1] != gh * gw:
+                raise ValueError(
+                    f"GFM features of depth {depth} have shape {tuple(tokens.shape)}; expected "
+                    f"[frames, {gh * gw}, {self.fusion.config.feature_dim}] for the {gh}x{gw} patch grid of "
+                    f"VLM images {self.processor.config.image_size} (GFM input {self.processor.config.gfm_image_size})"
+                )
+        return self.fusion.deltas(needed, gh, gw)
+
+    def position_ids(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """`[4, B, T]`: the text position, then Qwen3.5's 3D M-RoPE positions (`get_rope_index`)
+        over the whole sequence, so that chunks fed on top of a cache can be sliced from it."""
+        input_ids = input_ids.to(self.device)
+        image_mask = input_ids == self.processor.image_token_id
+        num_images = int(image_mask.sum()) // self.processor.config.tokens_per_image
+        grid = self.processor.image_grid_thw(num_images).to(self.device) if num_images else None
+        mask = attention_mask.to(self.device) if attention_mask is not None else None
+        rope, _ = self.vlm.model.get_rope_index(input_ids, image_mask.int(), image_grid_thw=grid, attention_mask=mask)
+        if mask is None:
+            text = torch.arange(input_ids.shape[1], device=self.device).expand(input_ids.shape[0], -1)
+        else:
+            text = (mask.long().cumsum(-1) - 1).clamp_min(0)
+        return torch.cat([text[None], rope], dim=0)
+
+    def language_model(
+        self,
+        inputs_embeds: torch.Tensor,
+        position_ids: torch.Tensor,
+        *,
+        attention_mask: torch.Tensor | None = None,
+        cache=None,
+        plan: InjectionPlan | None = None,
+        logits_to_keep: int = 0,
+    ):
+        """One decoder pass with the fusion plan injected; returns the transformers output."""
+        with self.fusion.inject(decoder_layers(self.vlm), plan):
+            return self.vlm(
+                inputs_embeds=inputs_embeds,
+                position_ids=position_ids,
+                attention_mask=attention_mask,
+                cache=cache,
+                use_cache=cache is not None,
+                logits_to_keep=logits_to_keep,
+            )
+
+    def new_cache(self):
+        from transformers import DynamicCache
+
+        return DynamicCache(config=self.vlm.config)
+
+    # ------------------------------------------------------------------ training
+    def make_batch(self, examples: list[dict]) -> dict:
+        """Collate training examples (right padding).
+
+        Each example: `instruction: str`, `num_history: int`, `actions: list[int]` (k targets),
+        `pixel_values: [(num_history + 1) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
+        and `geometry: {depth: [num_history + 1, grid_h · grid_w, 2C]}` (frames oldest first).
+        """
+        rows, labels = [], []
+        for ex in examples:
+            prompt = self.processor.encode_prompt(ex["instruction"], ex["num_history"])
+            answer = self.processor.encode_actions(list(ex["actions"]))
+            rows.append(torch.cat([prompt.input_ids, torch.tensor(answer)]))
+            labels.append(torch.cat([torch.full((len(prompt),), -100), torch.tensor(answer)]))
+        length = max(len(r) for r in rows)
+        pad = self.processor.tokenizer.token_id("<|endoftext|>")
+        input_ids = torch.full((len(rows), length), pad, dtype=torch.long)
+        label_ids = torch.full((len(rows), length), -100, dtype=torch.long)
+        attention = torch.zeros((len(rows), length), dtype=torch.long)
+        for i, (r, lab) in enumerate(zip(rows, labels)):
+            input_ids[i, : len(r)] = r
+            label_ids[i, : len(r)] = lab
+            attention[i, : len(r)] = 1
+        depths = examples[0]["geometry"].keys()
+        return {
+            "input_ids": input_ids,
+            "attention_mask": attention,
+            "labels": label_ids,
+            "pixel_values": torch.cat([ex["pixel_values"] for ex in examples]),
+            "num_images": sum(ex["num_history"] + 1 for ex in examples),
+            "geometry": {d: torch.cat([ex["geometry"][d] for ex in examples]) for d in depths},
+        }
+
+    def forward(self, batch: dict) -> torch.Tensor:
+        """Mean next-token cross-entropy over the answer tokens of `batch` (see `make_batch`)."""
+        input_ids = batch["input_ids"].to(self.device)
+        attention = batch["attention_mask"].to(self.device)
+        labels = batch["labels"].to(self.device)
+        image_mask = input_ids == self.processor.image_token_id
+        embeds = self.embed_tokens(input_ids)
+        images = self.encode_images(batch["pixel_values"], batch["num_images"])
+        if images.shape[0] != int(image_mask.sum()):
+            raise ValueError(f"batch has {int(image_mask.sum())} image tokens but {images.shape[0]} image embeddings")
+        embeds = embeds.masked_scatter(image_mask[..., None], images.to(embeds.dtype))
+        plan = InjectionPlan.from_mask(image_mask, self.fusion_deltas(batch["geometry"]))
+        out = self.language_model(embeds, self.position_ids(input_ids, attention), attention_mask=attention, plan=plan)
+        logits = out.logits[:, :-1].float()
+        return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1), ignore_index=-100)
+
+    # ------------------------------------------------------------------ inference
+    @torch.no_grad()
+    def prefill_prefix(self, prompt: Prompt):
+        """KV/recurrent cache of the prompt's frame-independent prefix (constant per episode)."""
+        ids = prompt.input_ids[None, : prompt.prefix_len].to(self.device)
+        cache = self.new_cache()
+        positions = torch.arange(prompt.prefix_len, device=self.device).view(1, 1, -1).expand(4, 1, -1)
+        self.language_model(self.embed_tokens(ids), positions, cache=cache, logits_to_keep=1)
+        return cache
+
+    @torch.no_grad()
+    def decide(
+        self,
+        prompt: Prompt,
+        image_embeds: torch.Tensor,
+        deltas: dict[int, torch.Tensor],
+        prefix_cache=None,
+        decoding: str = "scores",
+    ) -> Decision:
+        """Actions for one prompt.
+
+        `image_embeds: [num_images · tokens_per_image, D]` and `deltas[layer]` (same rows) for the
+        prompt's images in order. With `prefix_cache` (from `prefill_prefix`, not modified) only
+        the tokens after the prefix are run, at positions sliced from the whole-sequence M-RoPE.
+        `decoding`: "scores" (action-vocabulary scoring, see module doc) or "generate".
+        """
+        ids = prompt.input_ids[None].to(self.device)
+        positions = self.position_ids(ids)
+        start = prompt.prefix_len if prefix_cache is not None else 0
+        cache = copy.deepcopy(prefix_cache) if prefix_cache is not None else self.new_cache()
+        chunk = ids[:, start:]
+        mask = chunk == self.processor.image_token_id
+        embeds = self.embed_tokens(chunk).masked_scatter(mask[..., None], image_embeds.to(self.dtype))
+        plan = InjectionPlan.from_mask(mask, deltas)
+        out = self.language_model(embeds, positions[:, :, start:], cache=cache, plan=plan, logits_to_keep=1)
+        state = _DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
+        logits = out.logits[0, -1]
+        if decoding == "scores":
+            return self._score_actions(logits, state)
+        if decoding == "generate":
+            return self._generate(logits, state)
+        raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
+
+    def _score_actions(self, logits: torch.Tensor, state: "_DecodeState") -> Decision:
+        actions: list[int] = []
+        pending: list[int] = []
+        for position in range(self.processor.config.actions_per_call):
+            pieces = self.processor.action_pieces(position)
+            alive = list(range(len(pieces)))
+            depth = 0
+            while len(alive) > 1:
+                if pending:
+                    logits = state.feed(pending)
+                    pending = []
+                options = sorted({pieces[a][depth] for a in alive})
+                best = max(options, key=lambda token: float(logits[token]))
+                alive = [a for a in alive if pieces[a][depth] == best]
+                pending.append(best)
+                depth += 1
+            actions.append(alive[0])
+            pending.extend(pieces[alive[0]][depth:])
+        return Decision(actions, self.processor.actions_text(actions), state.passes)
+
+    def _generate(self, logits: torch.Tensor, state: "_DecodeState", max_new_tokens: int = 24) -> Decision:
+        tokens: list[int] = []
+        for _ in range(max_new_tokens):
+            token = int(logits.argmax())
+            if token == self.processor.im_end_id:
+                break
+            tokens.append(token)
+            logits = state.feed([token])
+        text = self.processor.tokenizer.decode(tokens)
+        return Decision(self.processor.parse(text), text, state.passes)
+
+    # ------------------------------------------------------------------ io
+    def save_pretrained(self, folder: str | Path) -> None:
+        """`config.json` + `model.safetensors` (VLM + fusion) + processor files (+ `gfm/`)."""
+        from safetensors.torch import save_model
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.config.save(folder)
+        save_model(self, str(folder / MODEL_FILE))
+        self.processor.save_pretrained(folder)
+        if self.config.gfm_included:
+            if self.gfm is None:
+                raise ValueError("config says the GFM is included but the policy holds none")
+            gfm_folder = folder / GFM_FOLDER
+            gfm_folder.mkdir(exist_ok=True)
+            self.gfm.config.save(gfm_folder / GFM_CONFIG)
+            save_model(self.gfm, str(gfm_folder / MODEL_FILE))
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path, gfm=None) -> "AdaGeoVLNPolicy":
+        """Load a checkpoint written by `save_pretrained` (strict config and weights)."""
+        from safetensors.torch import load_model
+
+        folder = Path(folder)
+        config = PolicyConfig.load(folder)
+        processor = Processor.from_pretrained(folder)
+        if not (folder / MODEL_FILE).is_file():
+            raise FileNotFoundError(f"{folder / MODEL_FILE} not found; the checkpoint is incomplete")
+        if gfm is None:
+            gfm = _load_gfm(folder, config)
+        policy = cls(config, processor, gfm=gfm)
+        try:
+            load_model(policy, str(folder / MODEL_FILE), strict=True)
+        except RuntimeError as exc:
+            raise ValueError(f"{folder / MODEL_FILE} does not match config.json: {exc}") from exc
+        return policy
+
+
+def _load_gfm(folder: Path, config: PolicyConfig):
+    if config.gfm_included:
+        from safetensors.torch import load_model
+
+        from adageovln.geometry import VGGT, VGGTConfig
+
+        gfm = VGGT(VGGTConfig.load(folder / GFM_FOLDER / GFM_CONFIG))
+        load_model(gfm, str(folder / GFM_FOLDER / MODEL_FILE), strict=True)
+        return gfm
+    if config.gfm_path is not None:
+        from adageovln.geometry import VGGT
+
+        return VGGT.from_pretrained(config.gfm_path)
+    return None
+
+
+class _DecodeState:
+    """Feeds chosen tokens after the prompt, continuing its text and M-RoPE positions."""
+
+    def __init__(self, policy: AdaGeoVLNPolicy, cache, text_pos: int, rope_pos: int) -> None:
+        self.policy = policy
+        self.cache = cache
+        self.text_pos = text_pos
+        self.rope_pos = rope_pos
+        self.passes = 1
+
+    def feed(self, tokens: list[int]) -> torch.Tensor:
+        n = len(tokens)
+        device = self.policy.device
+        ids = torch.tensor([tokens], device=device)
+        text = torch.arange(self.text_pos, self.text_pos + n, device=device)
+        rope = torch.arange(self.rope_pos, self.rope_pos + n, device=device)
+        positions = torch.stack([text, rope, rope, rope])[:, None]
+        out = self.policy.language_model(self.policy.embed_tokens(ids), positions, cache=self.cache, logits_to_keep=1)
+        self.text_pos += n
+        self.rope_pos += n
+        self.passes += 1
+        return out.logits[0, -1]

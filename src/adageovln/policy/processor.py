@@ -1,0 +1,361 @@
+"""The policy's processor: image sizes, prompt template, action vocabulary and parser, tokenizer.
+
+Everything the prompt and the actions look like lives here and is saved with the checkpoint
+(`processor_config.json` + the tokenizer files), so training, evaluation and serving build the
+same prompt.
+
+Prompt (JanusVLN / StreamVLN style, Qwen chat format)::
+
+    <|im_start|>system\\n{system}<|im_end|>\\n<|im_start|>user\\n{task}      ← constant per episode
+    {history: " These are your historical observations: " + up to N images}   (omitted at t = 0)
+    " You can see " + current image + "."<|im_end|>\\n<|im_start|>assistant\\n
+
+with an image written as `<|vision_start|>` + `<|image_pad|>` × (merged tokens) + `<|vision_end|>`.
+The answer is k actions, words (`MOVE_FORWARD TURN_LEFT`) or arrows (`↑←`), then `<|im_end|>`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from adageovln.policy.tokenizer import (
+    IM_END,
+    IM_START,
+    IMAGE_PAD,
+    VISION_END,
+    VISION_START,
+    TextTokenizer,
+    load_tokenizer,
+)
+
+# Habitat action ids (VLN-CE): 0 STOP, 1 MOVE_FORWARD 0.25 m, 2 TURN_LEFT 15°, 3 TURN_RIGHT 15°.
+STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
+ACTION_NAMES = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
+ACTION_WORDS = ACTION_NAMES  # JanusVLN
+ACTION_ARROWS = ("STOP", "↑", "←", "→")  # StreamVLN
+ACTION_STYLES = {"words": ACTION_WORDS, "arrows": ACTION_ARROWS}
+_SEPARATOR = {"words": " ", "arrows": ""}
+
+_ACTION_PATTERN = re.compile(r"MOVE[_ ]FORWARD|TURN[_ ]LEFT|TURN[_ ]RIGHT|STOP|↑|←|→")
+_TOKEN_TO_ACTION = {
+    "MOVE_FORWARD": MOVE_FORWARD,
+    "MOVE FORWARD": MOVE_FORWARD,
+    "TURN_LEFT": TURN_LEFT,
+    "TURN LEFT": TURN_LEFT,
+    "TURN_RIGHT": TURN_RIGHT,
+    "TURN RIGHT": TURN_RIGHT,
+    "STOP": STOP,
+    "↑": MOVE_FORWARD,
+    "←": TURN_LEFT,
+    "→": TURN_RIGHT,
+}
+
+PROCESSOR_CONFIG = "processor_config.json"
+
+
+def parse_actions(text: str, k: int | None = None) -> list[int]:
+    """Habitat action ids named in model output, in order, at most `k`.
+
+    Accepts StreamVLN arrows (`↑ ← → STOP`, any number per call) and JanusVLN words
+    (`MOVE_FORWARD TURN_LEFT TURN_RIGHT STOP`, also with a space instead of `_`), mixed freely;
+    matching is case-sensitive and everything else is ignored. Output with no action at all
+    (garbage, empty text) gives `[STOP]`, the documented fallback of both upstream agents.
+    """
+    found = [_TOKEN_TO_ACTION[m.group(0)] for m in _ACTION_PATTERN.finditer(text)]
+    if k is not None:
+        found = found[:k]
+    return found or [STOP]
+
+
+@dataclass
+class ProcessorConfig:
+    """Image sizes, prompt template and action format.
+
+    - `image_size`: (H, W) of the VLM image, multiples of `vlm_patch_size * merge_size`.
+    - `gfm_image_size`: (H, W) of the GFM input; None derives it so that its `gfm_patch_size`
+      grid equals the VLM's pre-merge patch grid (H / 16 · 14). An explicit value must align.
+    - `num_history`: N, the most history frames in a prompt (uniformly sampled).
+    - `actions_per_call`: k actions answered per VLM call.
+    - `action_style`: "words" (JanusVLN) or "arrows" (StreamVLN).
+    """
+
+    image_size: tuple[int, int] = (64, 64)
+    gfm_image_size: tuple[int, int] | None = None
+    vlm_patch_size: int = 16
+    temporal_patch_size: int = 2
+    merge_size: int = 2
+    gfm_patch_size: int = 14
+    image_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    image_std: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    num_history: int = 8
+    actions_per_call: int = 1
+    action_style: str = "words"
+    system_prompt: str = "You are a helpful assistant."
+    task_template: str = (
+        "You are an autonomous navigation assistant. Your task is to {instruction} "
+        "Devise an action sequence to follow the instruction using the four actions: {actions}."
+    )
+    history_template: str = " These are your historical observations: {images}."
+    current_template: str = " You can see {image}."
+    action_help: dict = field(
+        default_factory=lambda: {
+            "words": "MOVE_FORWARD by 25 centimeters, TURN_LEFT or TURN_RIGHT by 15 degrees, or STOP",
+            "arrows": "TURN LEFT (←) or TURN RIGHT (→) by 15 degrees, MOVE FORWARD (↑) by 25 centimeters, or STOP",
+        }
+    )
+
+    def __post_init__(self) -> None:
+        self.image_size = tuple(int(v) for v in self.image_size)
+        unit = self.vlm_patch_size * self.merge_size
+        if len(self.image_size) != 2 or any(v <= 0 or v % unit for v in self.image_size):
+            raise ValueError(
+                f"ProcessorConfig.image_size {self.image_size} must be (H, W) multiples of "
+                f"{unit} (VLM patch {self.vlm_patch_size} × merge {self.merge_size})"
+            )
+        aligned = self.aligned_gfm_size()
+        if self.gfm_image_size is None:
+            self.gfm_image_size = aligned
+        self.gfm_image_size = tuple(int(v) for v in self.gfm_image_size)
+        if self.gfm_image_size != aligned:
+            h, w = self.gfm_image_size
+            gh, gw = self.vlm_grid
+            vlm_for_gfm = (h // self.gfm_patch_size * self.vlm_patch_size, w // self.gfm_patch_size * self.vlm_patch_size)
+            raise ValueError(
+                f"GFM input {h}x{w} (patch {self.gfm_patch_size}) gives a {h // self.gfm_patch_size}x"
+                f"{w // self.gfm_patch_size} patch grid, but the VLM image {self.image_size[0]}x{self.image_size[1]} "
+                f"has a {gh}x{gw} pre-merge grid, so 2x2 groups would not match merged image tokens. "
+                f"Use gfm_image_size={aligned} for this image_size, or image_size={vlm_for_gfm} for this GFM size "
+                f"(its grid sides must be even)."
+            )
+        if self.action_style not in ACTION_STYLES:
+            raise ValueError(f"ProcessorConfig.action_style must be one of {sorted(ACTION_STYLES)}, got {self.action_style!r}")
+        if self.num_history < 0 or self.actions_per_call < 1:
+            raise ValueError("ProcessorConfig: num_history must be >= 0 and actions_per_call >= 1")
+
+    def aligned_gfm_size(self) -> tuple[int, int]:
+        gh, gw = self.vlm_grid
+        return (gh * self.gfm_patch_size, gw * self.gfm_patch_size)
+
+    @property
+    def vlm_grid(self) -> tuple[int, int]:
+        """Pre-merge patch grid (grid_h, grid_w) of one image; the GFM patch grid equals it."""
+        return (self.image_size[0] // self.vlm_patch_size, self.image_size[1] // self.vlm_patch_size)
+
+    @property
+    def tokens_per_image(self) -> int:
+        gh, gw = self.vlm_grid
+        return (gh // self.merge_size) * (gw // self.merge_size)
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ProcessorConfig":
+        valid = [f.name for f in dataclasses.fields(cls)]
+        for key in data:
+            if key not in valid:
+                close = difflib.get_close_matches(key, valid, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise KeyError(f"ProcessorConfig: unknown key {key!r}{hint}")
+        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**data)
+
+
+@dataclass
+class Prompt:
+    """One tokenised prompt.
+
+    - `input_ids: int64 [T]`; `image_mask: bool [T]` (True at `<|image_pad|>`).
+    - `prefix_len`: tokens up to the end of the task text; they do not depend on the frames, so
+      their KV can be computed once per episode.
+    - `num_images`: images in order of appearance (history frames oldest first, then current).
+    """
+
+    input_ids: torch.Tensor
+    image_mask: torch.Tensor
+    prefix_len: int
+    num_images: int
+
+    def __len__(self) -> int:
+        return int(self.input_ids.shape[0])
+
+
+class Processor:
+    """Prompt building, image preprocessing and action encoding for one tokenizer."""
+
+    def __init__(self, config: ProcessorConfig, tokenizer: TextTokenizer) -> None:
+        self.config = config
+        self.tokenizer = tokenizer
+        self.image_token_id = tokenizer.token_id(IMAGE_PAD)
+        self.vision_start_id = tokenizer.token_id(VISION_START)
+        self.vision_end_id = tokenizer.token_id(VISION_END)
+        self.im_end_id = tokenizer.token_id(IM_END)
+        self._action_pieces = self._build_action_pieces()
+
+    # ------------------------------------------------------------------ actions
+    @property
+    def action_texts(self) -> tuple[str, ...]:
+        """Surface form of each Habitat action id in the configured style."""
+        return ACTION_STYLES[self.config.action_style]
+
+    def _build_action_pieces(self) -> tuple[tuple[tuple[int, ...], ...], tuple[tuple[int, ...], ...]]:
+        sep = _SEPARATOR[self.config.action_style]
+        first = tuple(tuple(self.tokenizer.encode(t)) for t in self.action_texts)
+        later = tuple(tuple(self.tokenizer.encode(sep + t)) for t in self.action_texts)
+        for pieces in (first, later):
+            for a, pa in enumerate(pieces):
+                for b, pb in enumerate(pieces):
+                    if a != b and pb[: len(pa)] == pa:
+                        raise ValueError(
+                            f"the tokenizer encodes action {self.action_texts[a]!r} as a prefix of "
+                            f"{self.action_texts[b]!r} ({pa} vs {pb}); actions must be prefix-free to be scored"
+                        )
+        return first, later
+
+    def action_pieces(self, position: int) -> tuple[tuple[int, ...], ...]:
+        """Token ids of each action (index = Habitat id) as the `position`-th action of an answer."""
+        return self._action_pieces[0 if position == 0 else 1]
+
+    def encode_actions(self, actions: list[int]) -> list[int]:
+        """Answer tokens for `actions` (k of them), ending with `<|im_end|>`."""
+        if not actions:
+            raise ValueError("encode_actions: need at least one action")
+        ids: list[int] = []
+        for i, action in enumerate(actions):
+            if action not in (STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT):
+                raise ValueError(f"encode_actions: {action!r} is not a Habitat action id (0..3)")
+            ids.extend(self.action_pieces(i)[action])
+        ids.append(self.im_end_id)
+        return ids
+
+    def actions_text(self, actions: list[int]) -> str:
+        return _SEPARATOR[self.config.action_style].join(self.action_texts[a] for a in actions)
+
+    def parse(self, text: str) -> list[int]:
+        return parse_actions(text, self.config.actions_per_call)
+
+    # ------------------------------------------------------------------ prompt
+    def _image_ids(self) -> list[int]:
+        return [self.vision_start_id, *[self.image_token_id] * self.config.tokens_per_image, self.vision_end_id]
+
+    def _with_images(self, template: str, key: str, count: int) -> list[int]:
+        before, after = template.split("{" + key + "}")
+        ids = self.tokenizer.encode(before)
+        for i in range(count):
+            if i:
+                ids += self.tokenizer.encode(" ")
+            ids += self._image_ids()
+        return ids + self.tokenizer.encode(after)
+
+    def encode_prompt(self, instruction: str, num_history: int) -> Prompt:
+        """Prompt for `num_history` history frames plus the current frame."""
+        instruction = instruction.strip()
+        if not instruction:
+            raise ValueError("encode_prompt: the instruction is empty")
+        c = self.config
+        head = (
+            f"{IM_START}system\n{c.system_prompt}{IM_END}\n{IM_START}user\n"
+            + c.task_template.format(instruction=instruction, actions=c.action_help[c.action_style])
+        )
+        ids = self.tokenizer.encode(head)
+        prefix_len = len(ids)
+        if num_history:
+            ids += self._with_images(c.history_template, "images", num_history)
+        ids += self._with_images(c.current_template, "image", 1)
+        ids += self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n")
+        input_ids = torch.tensor(ids, dtype=torch.long)
+        return Prompt(input_ids, input_ids == self.image_token_id, prefix_len, num_history + 1)
+
+    def segment_token_ids(self, text: str) -> list[int]:
+        """Tokens of an instruction segment, for its embedding (retention, paper §III-C)."""
+        return self.tokenizer.encode(text.strip())
+
+    # ------------------------------------------------------------------ images
+    def _to_float_image(self, rgb) -> torch.Tensor:
+        if isinstance(rgb, np.ndarray):
+            rgb = torch.from_numpy(np.ascontiguousarray(rgb))
+        if not isinstance(rgb, torch.Tensor) or rgb.dim() != 3 or rgb.shape[-1] != 3 or rgb.dtype != torch.uint8:
+            shape = tuple(rgb.shape) if hasattr(rgb, "shape") else type(rgb).__name__
+            raise ValueError(f"expected an RGB image uint8 [H, W, 3], got {shape} {getattr(rgb, 'dtype', '')}")
+        return rgb.permute(2, 0, 1).float().div_(255.0)
+
+    @staticmethod
+    def _resize(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        if tuple(image.shape[-2:]) == tuple(size):
+            return image
+        return F.interpolate(image[None], size=size, mode="bilinear", antialias=True, align_corners=False)[0].clamp_(0, 1)
+
+    def preprocess(self, rgb) -> tuple[torch.Tensor, torch.Tensor]:
+        """`rgb: uint8 [H, W, 3]` → (GFM frame `float [3, Hg, Wg] in [0, 1]`, VLM patches
+        `float [grid_h * grid_w, 3 · temporal · p · p]` in Qwen's merge order, normalised)."""
+        image = self._to_float_image(rgb)
+        gfm = self._resize(image, self.config.gfm_image_size)
+        vlm = self._resize(image, self.config.image_size)
+        return gfm, self.patchify(vlm)
+
+    def patchify(self, image: torch.Tensor) -> torch.Tensor:
+        """`image: float [3, H, W] in [0, 1]` at `image_size` → `[grid_h * grid_w, 3 · T · p · p]`.
+
+        Patches are ordered merge unit by merge unit (units row-major, the 2×2 patches of a unit
+        row-major), each patch repeated `temporal_patch_size` times, as Qwen's vision tower expects.
+        """
+        c = self.config
+        if tuple(image.shape) != (3, *c.image_size):
+            raise ValueError(f"patchify: expected [3, {c.image_size[0]}, {c.image_size[1]}], got {tuple(image.shape)}")
+        mean = torch.tensor(c.image_mean).view(3, 1, 1)
+        std = torch.tensor(c.image_std).view(3, 1, 1)
+        x = (image - mean) / std
+        p, m = c.vlm_patch_size, c.merge_size
+        gh, gw = c.vlm_grid
+        x = x.reshape(3, gh // m, m, p, gw // m, m, p).permute(1, 4, 2, 5, 0, 3, 6)  # [gh/m, gw/m, m, m, 3, p, p]
+        x = x.unsqueeze(5).expand(-1, -1, -1, -1, -1, c.temporal_patch_size, -1, -1)
+        return x.reshape(gh * gw, 3 * c.temporal_patch_size * p * p).contiguous()
+
+    def image_grid_thw(self, num_images: int) -> torch.Tensor:
+        gh, gw = self.config.vlm_grid
+        return torch.tensor([[1, gh, gw]] * num_images, dtype=torch.long)
+
+    # ------------------------------------------------------------------ io
+    def save_pretrained(self, folder: str | Path) -> None:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / PROCESSOR_CONFIG).write_text(json.dumps(self.config.to_dict(), indent=2, ensure_ascii=False) + "\n")
+        self.tokenizer.save(folder)
+
+    @classmethod
+    def from_pretrained(cls, folder: str | Path) -> "Processor":
+        folder = Path(folder)
+        path = folder / PROCESSOR_CONFIG
+        if not path.is_file():
+            raise FileNotFoundError(f"{path} not found; a policy checkpoint holds its processor_config.json")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        return cls(ProcessorConfig.from_dict(data), load_tokenizer(folder))
+
+
+def sample_history(step: int, num_history: int) -> list[int]:
+    """Frame indices of the history shown at step `step` (frames 0..step-1 exist before it).
+
+    All earlier frames while there are at most `num_history`; otherwise `num_history` indices
+    spread uniformly over [0, step - 1] (both ends included), ascending and distinct.
+    """
+    if step <= num_history:
+        return list(range(step))
+    if num_history == 0:
+        return []
+    if num_history == 1:
+        return [0]
+    return [round(i * (step - 1) / (num_history - 1)) for i in range(num_history)]

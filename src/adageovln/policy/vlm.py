@@ -1,0 +1,223 @@
+"""The VLM: Qwen3.5 (`transformers.Qwen3_5ForConditionalGeneration`), built from a config in code
+or loaded from a local Hugging Face folder. Nothing is downloaded.
+
+Presets (the token ids of `tiny`/`small` come from the compact tokenizer and are filled in by
+`vlm_config`; `full` uses the Qwen3.5 vocabulary ids):
+
+| preset | text: hidden × layers (linear/full) | vision: hidden × depth | vocab |
+|---|---|---|---|
+| `tiny` | 64 × 4 (3/1) | 32 × 1 | compact (~600) |
+| `small` | 256 × 4 (3/1) | 96 × 2 | compact (~1.1k) |
+| `full` | 2560 × 32 (24/8), Qwen3.5-4B | 1024 × 24 | 248,320 |
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from adageovln.policy.tokenizer import IMAGE_PAD, VIDEO_PAD, VISION_END, VISION_START, TextTokenizer
+
+_QWEN35_4B_TEXT = {
+    "vocab_size": 248320,
+    "hidden_size": 2560,
+    "intermediate_size": 9216,
+    "num_hidden_layers": 32,
+    "num_attention_heads": 16,
+    "num_key_value_heads": 4,
+    "head_dim": 256,
+    "linear_conv_kernel_dim": 4,
+    "linear_key_head_dim": 128,
+    "linear_value_head_dim": 128,
+    "linear_num_key_heads": 16,
+    "linear_num_value_heads": 32,
+    "max_position_embeddings": 262144,
+    "rms_norm_eps": 1e-6,
+    "tie_word_embeddings": True,
+    "eos_token_id": 248044,
+    "rope_parameters": {
+        "rope_type": "default",
+        "rope_theta": 10000000.0,
+        "partial_rotary_factor": 0.25,
+        "mrope_section": [11, 11, 10],
+        "mrope_interleaved": True,
+    },
+}
+_QWEN35_4B_VISION = {
+    "depth": 24,
+    "hidden_size": 1024,
+    "intermediate_size": 4096,
+    "num_heads": 16,
+    "out_hidden_size": 2560,
+    "patch_size": 16,
+    "spatial_merge_size": 2,
+    "temporal_patch_size": 2,
+    "num_position_embeddings": 2304,
+}
+
+VLM_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": {
+        "text_config": {
+            "vocab_size": 0,
+            "hidden_size": 64,
+            "intermediate_size": 128,
+            "num_hidden_layers": 4,
+            "num_attention_heads": 2,
+            "num_key_value_heads": 1,
+            "head_dim": 32,
+            "linear_num_key_heads": 2,
+            "linear_num_value_heads": 2,
+            "linear_key_head_dim": 16,
+            "linear_value_head_dim": 16,
+            "max_position_embeddings": 4096,
+            "tie_word_embeddings": True,
+            "rope_parameters": {
+                "rope_type": "default",
+                "rope_theta": 10000.0,
+                "partial_rotary_factor": 0.25,
+                "mrope_section": [2, 1, 1],
+                "mrope_interleaved": True,
+            },
+        },
+        "vision_config": {
+            "depth": 1,
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_heads": 2,
+            "out_hidden_size": 64,
+            "patch_size": 16,
+            "num_position_embeddings": 64,
+        },
+        "tie_word_embeddings": True,
+    },
+    "small": {
+        "text_config": {
+            "vocab_size": 0,
+            "hidden_size": 256,
+            "intermediate_size": 768,
+            "num_hidden_layers": 4,
+            "num_attention_heads": 4,
+            "num_key_value_heads": 2,
+            "head_dim": 64,
+            "linear_num_key_heads": 4,
+            "linear_num_value_heads": 4,
+            "linear_key_head_dim": 32,
+            "linear_value_head_dim": 32,
+            "max_position_embeddings": 16384,
+            "tie_word_embeddings": True,
+            "rope_parameters": {
+                "rope_type": "default",
+                "rope_theta": 100000.0,
+                "partial_rotary_factor": 0.25,
+                "mrope_section": [4, 2, 2],
+                "mrope_interleaved": True,
+            },
+        },
+        "vision_config": {
+            "depth": 2,
+            "hidden_size": 96,
+            "intermediate_size": 192,
+            "num_heads": 2,
+            "out_hidden_size": 256,
+            "patch_size": 16,
+            "num_position_embeddings": 256,
+        },
+        "tie_word_embeddings": True,
+    },
+    "full": {
+        "text_config": _QWEN35_4B_TEXT,
+        "vision_config": _QWEN35_4B_VISION,
+        "image_token_id": 248056,
+        "video_token_id": 248057,
+        "vision_start_token_id": 248053,
+        "vision_end_token_id": 248054,
+        "tie_word_embeddings": True,
+    },
+}
+
+
+def vlm_config(preset: str, tokenizer: TextTokenizer | None = None) -> dict[str, Any]:
+    """The `Qwen3_5Config` dictionary of a preset.
+
+    For `tiny`/`small` the vocabulary size and the vision token ids come from `tokenizer` (the
+    compact vocabulary); for `full` they are Qwen3.5's own and the tokenizer must agree.
+    """
+    if preset not in VLM_PRESETS:
+        close = difflib.get_close_matches(preset, VLM_PRESETS, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise KeyError(f"unknown VLM preset {preset!r}; choose one of {sorted(VLM_PRESETS)}.{hint}")
+    config = copy.deepcopy(VLM_PRESETS[preset])
+    if preset != "full":
+        if tokenizer is None:
+            raise ValueError(f"VLM preset {preset!r} needs its compact tokenizer for the vocabulary size and token ids")
+        config["text_config"]["vocab_size"] = tokenizer.vocab_size
+        config["image_token_id"] = tokenizer.token_id(IMAGE_PAD)
+        config["video_token_id"] = tokenizer.token_id(VIDEO_PAD)
+        config["vision_start_token_id"] = tokenizer.token_id(VISION_START)
+        config["vision_end_token_id"] = tokenizer.token_id(VISION_END)
+    if tokenizer is not None:
+        check_token_ids(config, tokenizer)
+    return config
+
+
+def check_token_ids(config: dict[str, Any], tokenizer: TextTokenizer) -> None:
+    """The VLM's vision token ids must be the tokenizer's; vocabulary must fit the embedding."""
+    for key, token in (
+        ("image_token_id", IMAGE_PAD),
+        ("vision_start_token_id", VISION_START),
+        ("vision_end_token_id", VISION_END),
+    ):
+        if key in config and config[key] != tokenizer.token_id(token):
+            raise ValueError(
+                f"VLM config {key}={config[key]} but the tokenizer maps {token} to {tokenizer.token_id(token)}"
+            )
+    if tokenizer.vocab_size > config["text_config"]["vocab_size"]:
+        raise ValueError(
+            f"tokenizer has {tokenizer.vocab_size} tokens but the VLM embeds {config['text_config']['vocab_size']}"
+        )
+
+
+def build_vlm(config: dict[str, Any], dtype: torch.dtype = torch.float32):
+    """A randomly initialised `Qwen3_5ForConditionalGeneration` from a config dictionary."""
+    from transformers import Qwen3_5Config, Qwen3_5ForConditionalGeneration
+
+    hf_config = Qwen3_5Config(**copy.deepcopy(config))
+    hf_config.text_config._attn_implementation = "sdpa"
+    hf_config.vision_config._attn_implementation = "sdpa"
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        model = Qwen3_5ForConditionalGeneration(hf_config)
+    finally:
+        torch.set_default_dtype(previous)
+    return model
+
+
+def load_vlm(folder: str | Path, dtype: torch.dtype = torch.bfloat16):
+    """A Qwen3.5 checkpoint from a local Hugging Face folder (config.json + safetensors), offline."""
+    from transformers import Qwen3_5ForConditionalGeneration
+
+    folder = Path(folder)
+    if not (folder / "config.json").is_file():
+        raise FileNotFoundError(f"{folder} is not a Hugging Face model folder (no config.json); give a local Qwen3.5 folder")
+    return Qwen3_5ForConditionalGeneration.from_pretrained(str(folder), dtype=dtype, local_files_only=True)
+
+
+def hf_config_dict(model) -> dict[str, Any]:
+    """The constructor dictionary of a loaded model's `Qwen3_5Config` (to rebuild it exactly)."""
+    data = model.config.to_dict()
+    keep = {"text_config", "vision_config", "image_token_id", "video_token_id", "vision_start_token_id",
+            "vision_end_token_id", "tie_word_embeddings"}
+    return {k: v for k, v in data.items() if k in keep}
+
+
+def decoder_layers(model) -> torch.nn.ModuleList:
+    return model.model.language_model.layers
+
+
+def hidden_size(model) -> int:
+    return int(model.config.text_config.hidden_size)
