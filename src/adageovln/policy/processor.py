@@ -127,20 +127,26 @@ class ProcessorConfig:
             self.gfm_image_size = aligned
         self.gfm_image_size = tuple(int(v) for v in self.gfm_image_size)
         if self.gfm_image_size != aligned:
-            h, w = self.gfm_image_size
-            gh, gw = self.vlm_grid
-            vlm_for_gfm = (h // self.gfm_patch_size * self.vlm_patch_size, w // self.gfm_patch_size * self.vlm_patch_size)
-            raise ValueError(
-                f"GFM input {h}x{w} (patch {self.gfm_patch_size}) gives a {h // self.gfm_patch_size}x"
-                f"{w // self.gfm_patch_size} patch grid, but the VLM image {self.image_size[0]}x{self.image_size[1]} "
-                f"has a {gh}x{gw} pre-merge grid, so 2x2 groups would not match merged image tokens. "
-                f"Use gfm_image_size={aligned} for this image_size, or image_size={vlm_for_gfm} for this GFM size "
-                f"(its grid sides must be even)."
-            )
+            raise ValueError(self._misalignment(aligned))
         if self.action_style not in ACTION_STYLES:
             raise ValueError(f"ProcessorConfig.action_style must be one of {sorted(ACTION_STYLES)}, got {self.action_style!r}")
         if self.num_history < 0 or self.actions_per_call < 1:
             raise ValueError("ProcessorConfig: num_history must be >= 0 and actions_per_call >= 1")
+
+    def _misalignment(self, aligned: tuple[int, int]) -> str:
+        h, w = self.gfm_image_size
+        gp, vp, m = self.gfm_patch_size, self.vlm_patch_size, self.merge_size
+        gh, gw = self.vlm_grid
+        options = []
+        for grid_h, grid_w in {(2 * (h // gp // 2), 2 * (w // gp // 2)), (2 * -(-h // gp // 2), 2 * -(-w // gp // 2))}:
+            if grid_h and grid_w:
+                options.append(f"image_size={(grid_h * vp, grid_w * vp)} with gfm_image_size={(grid_h * gp, grid_w * gp)}")
+        return (
+            f"GFM input {h}x{w} (patch {gp}) gives a {h // gp}x{w // gp} patch grid, but the VLM image "
+            f"{self.image_size[0]}x{self.image_size[1]} has a {gh}x{gw} pre-merge grid, so {m}x{m} groups would not "
+            f"match merged image tokens. Use gfm_image_size={aligned} for this image_size, or, to keep the GFM "
+            f"near {h}x{w}: " + "; ".join(sorted(options))
+        )
 
     def aligned_gfm_size(self) -> tuple[int, int]:
         gh, gw = self.vlm_grid

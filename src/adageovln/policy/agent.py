@@ -1,0 +1,209 @@
+"""The streaming agent: one object per episode that turns observations into actions.
+
+One step (`act`):
+
+1. GFM: `GeometryStream.step(frame)` runs the aggregator on the new frame with global attention
+   over the retained GFM-KV memory, then the retention policy selects what frame t+1 will see.
+   The retention policy reads the relevance encoder u = Φ_11(Group2x2(RMSNorm(G¹¹))) of this
+   policy's fusion (navigation retention), the confidences and its own descriptors.
+2. Feature buffer: G at the fusion depths of frame t, on CPU, frame-aligned (index = step).
+3. Prompt: instruction + up to N uniformly sampled history frames + the current frame.
+4. VLM with fusion: Δ of each frame's own geometry at its image tokens, then the actions.
+
+With `reuse_history=True` (default) what does not change between steps is computed once: the
+ViT embedding and the fusion Δ of each frame (cached per frame index) and the KV/recurrent cache
+of the frame-independent prompt prefix (system + task text, once per episode). With False every
+step re-encodes every prompt frame and the whole prompt, as JanusVLN does. Both give the same
+actions (up to floating-point reordering). Step stats split latency into GFM / retention / VLM.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+
+from adageovln.memory import RetentionPolicy, build_retention
+from adageovln.policy.modeling import AdaGeoVLNPolicy
+from adageovln.policy.processor import sample_history
+
+GEOMETRY_DEPTHS = (11, 17, 23)
+
+
+@dataclass
+class StepStats:
+    """What one `act` call cost. Latencies in seconds; `kv_bytes` = retained GFM-KV K+V bytes
+    after this step's selection; `prompt_tokens` = VLM prompt length."""
+
+    step: int
+    actions: list[int]
+    latency_gfm_s: float
+    latency_retention_s: float
+    latency_vlm_s: float
+    kv_bytes: int
+    prompt_tokens: int
+    history_frames: int
+    vlm_forward_passes: int
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class _TimedRetention(RetentionPolicy):
+    """Delegates to a retention policy and measures the time spent in `select`."""
+
+    def __init__(self, inner: RetentionPolicy) -> None:
+        self.inner = inner
+        self.name = inner.name
+        self.needs = inner.needs
+        self.needs_depths = inner.needs_depths
+        self.elapsed_s = 0.0
+
+    def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
+        self.inner.reset(segment_embeddings=segment_embeddings)
+
+    def select(self, memory, evidence) -> None:
+        start = time.perf_counter()
+        try:
+            self.inner.select(memory, evidence)
+        finally:
+            self.elapsed_s += time.perf_counter() - start
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+class Agent:
+    """Streaming AdaGeoVLN agent.
+
+    `retention`: a retention policy name for `adageovln.memory.build_retention` (`full`,
+    `start_recent`, `infinite`, `ghost`, `navigation`, ...) with `retention_kwargs`; the
+    `navigation` policy gets this policy's relevance encoder unless one is given.
+    `decoding`: "scores" (action-vocabulary scoring) or "generate" (free text + parser).
+    """
+
+    def __init__(
+        self,
+        policy: AdaGeoVLNPolicy,
+        retention: str = "full",
+        retention_kwargs: dict | None = None,
+        *,
+        reuse_history: bool = True,
+        decoding: str = "scores",
+    ) -> None:
+        from adageovln.geometry import GeometryStream
+
+        if policy.gfm is None:
+            raise ValueError("the Agent needs a policy with a GFM (build it with a gfm, gfm_path or build_gfm=True)")
+        self.policy = policy.eval()
+        self.processor = policy.processor
+        self.reuse_history = reuse_history
+        self.decoding = decoding
+        kwargs = dict(retention_kwargs or {})
+        if retention == "navigation" and "relevance_encoder" not in kwargs:
+            gh, gw = self.processor.config.vlm_grid
+            kwargs["relevance_encoder"] = policy.fusion.relevance_encoder(gh, gw)
+        self.retention = _TimedRetention(build_retention(retention, **kwargs))
+        depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
+        self.stream = GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=("depth", "point"))
+        self.fusion_depths = policy.fusion.config.depths
+        self.instruction: str | None = None
+        self.stats: list[StepStats] = []
+
+    @property
+    def last_stats(self) -> StepStats | None:
+        return self.stats[-1] if self.stats else None
+
+    @torch.no_grad()
+    def segment_embeddings(self, instruction: str) -> torch.Tensor:
+        """`[J, D]` float32: per instruction segment, the L2-normalised mean of its VLM input embeddings."""
+        from adageovln.memory.segmentation import split_instruction
+
+        segments = [s for s in split_instruction(instruction) if str(s).strip()] or [instruction]
+        rows = []
+        for segment in segments:
+            ids = self.processor.segment_token_ids(str(segment))
+            mean = self.policy.embed_tokens(torch.tensor(ids)).float().mean(0)
+            rows.append(torch.nn.functional.normalize(mean, dim=0))
+        return torch.stack(rows)
+
+    def reset(self, instruction: str, episode_info: dict | None = None) -> None:
+        """Start an episode: clear every per-episode state, embed the instruction segments."""
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise ValueError("Agent.reset: the instruction must be a non-empty string")
+        self.instruction = instruction
+        self.episode_info = dict(episode_info or {})
+        self.step = 0
+        self.stats = []
+        self.features: list[dict[int, torch.Tensor]] = []
+        self.pixels: list[torch.Tensor] = []
+        self._image_cache: list[torch.Tensor] = []
+        self._delta_cache: list[dict[int, torch.Tensor]] = []
+        self.stream.reset()
+        self.retention.reset(segment_embeddings=self.segment_embeddings(instruction).to(self.policy.device))
+        self._prefix_cache = None
+        if self.reuse_history:
+            self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0))
+
+    @torch.no_grad()
+    def act(self, rgb) -> list[int]:
+        """`rgb: uint8 [H, W, 3]` → the k actions of this step (Habitat ids); see `last_stats`."""
+        if self.instruction is None:
+            raise RuntimeError("Agent.act called before Agent.reset(instruction)")
+        device = self.policy.device
+        frame, pixels = self.processor.preprocess(rgb)
+
+        self.retention.elapsed_s = 0.0
+        start = time.perf_counter()
+        out = self.stream.step(frame.to(device))
+        _sync(device)
+        gfm_and_retention = time.perf_counter() - start
+        retention_s = self.retention.elapsed_s
+        self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
+        self.pixels.append(pixels)
+
+        start = time.perf_counter()
+        history = sample_history(self.step, self.processor.config.num_history)
+        frames = [*history, self.step]
+        prompt = self.processor.encode_prompt(self.instruction, len(history))
+        if self.reuse_history:
+            self._extend_caches()
+            images = torch.cat([self._image_cache[f] for f in frames])
+            deltas = {k: torch.cat([self._delta_cache[f][k] for f in frames]) for k in self._delta_cache[0]}
+        else:
+            images = self.policy.encode_images(torch.cat([self.pixels[f] for f in frames]), len(frames))
+            deltas = self.policy.fusion_deltas(self._geometry(frames))
+        decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding)
+        _sync(device)
+        vlm_s = time.perf_counter() - start
+
+        self.stats.append(
+            StepStats(
+                step=self.step,
+                actions=list(decision.actions),
+                latency_gfm_s=gfm_and_retention - retention_s,
+                latency_retention_s=retention_s,
+                latency_vlm_s=vlm_s,
+                kv_bytes=int(out.memory_bytes),
+                prompt_tokens=len(prompt),
+                history_frames=len(history),
+                vlm_forward_passes=decision.forward_passes,
+            )
+        )
+        self.step += 1
+        return list(decision.actions)
+
+    def _geometry(self, frames: list[int]) -> dict[int, torch.Tensor]:
+        return {d: torch.stack([self.features[f][d] for f in frames]) for d in self.fusion_depths}
+
+    def _extend_caches(self) -> None:
+        """ViT embedding and fusion Δ of every frame not yet cached (only the newest, normally)."""
+        for f in range(len(self._image_cache), len(self.features)):
+            self._image_cache.append(self.policy.encode_images(self.pixels[f], 1))
+            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([f])))
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
