@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from adageovln.memory import RetentionPolicy, build_retention
+from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.processor import sample_history
 
@@ -48,30 +48,6 @@ class StepStats:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-class _TimedRetention(RetentionPolicy):
-    """Delegates to a retention policy and measures the time spent in `select`."""
-
-    def __init__(self, inner: RetentionPolicy) -> None:
-        self.inner = inner
-        self.name = inner.name
-        self.needs = inner.needs
-        self.needs_depths = inner.needs_depths
-        self.elapsed_s = 0.0
-
-    def reset(self, segment_embeddings: torch.Tensor | None = None) -> None:
-        self.inner.reset(segment_embeddings=segment_embeddings)
-
-    def select(self, memory, evidence) -> None:
-        start = time.perf_counter()
-        try:
-            self.inner.select(memory, evidence)
-        finally:
-            self.elapsed_s += time.perf_counter() - start
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
 
 
 class Agent:
@@ -101,15 +77,17 @@ class Agent:
         self.reuse_history = reuse_history
         self.decoding = decoding
         kwargs = dict(retention_kwargs or {})
-        if retention == "navigation" and "relevance_encoder" not in kwargs:
+        if retention.startswith("navigation") and "relevance_encoder" not in kwargs:
             gh, gw = self.processor.config.vlm_grid
             kwargs["relevance_encoder"] = policy.fusion.relevance_encoder(gh, gw)
-        self.retention = _TimedRetention(build_retention(retention, **kwargs))
+        self.retention = build_retention(retention, **kwargs)
         depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
-        self.stream = GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=("depth", "point"))
+        # heads=(): the stream adds the heads the retention policy reads (its `needs`)
+        self.stream = GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
         self.fusion_depths = policy.fusion.config.depths
         self.instruction: str | None = None
         self.stats: list[StepStats] = []
+        self.decisions: list = []
 
     @property
     def last_stats(self) -> StepStats | None:
@@ -136,6 +114,7 @@ class Agent:
         self.episode_info = dict(episode_info or {})
         self.step = 0
         self.stats = []
+        self.decisions = []
         self.features: list[dict[int, torch.Tensor]] = []
         self.pixels: list[torch.Tensor] = []
         self._image_cache: list[torch.Tensor] = []
@@ -154,12 +133,11 @@ class Agent:
         device = self.policy.device
         frame, pixels = self.processor.preprocess(rgb)
 
-        self.retention.elapsed_s = 0.0
         start = time.perf_counter()
         out = self.stream.step(frame.to(device))
         _sync(device)
         gfm_and_retention = time.perf_counter() - start
-        retention_s = self.retention.elapsed_s
+        retention_s = out.seconds["retention"]
         self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
         self.pixels.append(pixels)
 
@@ -177,6 +155,7 @@ class Agent:
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding)
         _sync(device)
         vlm_s = time.perf_counter() - start
+        self.decisions.append(decision)
 
         self.stats.append(
             StepStats(

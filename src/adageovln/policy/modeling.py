@@ -42,7 +42,6 @@ from adageovln.policy.vlm import (
 
 MODEL_FILE = "model.safetensors"
 GFM_FOLDER = "gfm"
-GFM_CONFIG = "config.json"
 
 PRESET_GFM = {"tiny": "tiny", "small": "small", "full": "vggt-1b"}
 PRESET_IMAGE_SIZE = {"tiny": (64, 64), "small": (128, 128), "full": (448, 576)}
@@ -65,6 +64,7 @@ class Decision:
     actions: list[int]
     text: str
     forward_passes: int
+    first_logits: torch.Tensor  # [4] float32: logit of each action's first token at the first answer position
 
 
 class AdaGeoVLNPolicy(nn.Module):
@@ -247,6 +247,22 @@ class AdaGeoVLNPolicy(nn.Module):
                 )
         return self.fusion.deltas(needed, gh, gw)
 
+    @torch.no_grad()
+    def geometry_features(self, frames: torch.Tensor) -> dict[int, torch.Tensor]:
+        """GFM features of one sample's frames for training: `frames: float [S, 3, Hg, Wg] in [0, 1]`
+        (oldest first) streamed causally through the frozen GFM with full retention, as at
+        inference → `{depth: [S, grid_h · grid_w, 2C]}` for the fusion depths."""
+        from adageovln.geometry import GeometryStream
+
+        if self.gfm is None:
+            raise ValueError("geometry_features needs a policy with a GFM")
+        depths = self.fusion.config.depths
+        if not depths:
+            return {}
+        stream = GeometryStream(self.gfm, depths=depths, heads=())
+        steps = stream.run(frames.to(self.device))
+        return {d: torch.stack([s.features[d] for s in steps]) for d in depths}
+
     def position_ids(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None) -> torch.Tensor:
         """`[4, B, T]`: the text position, then Qwen3.5's 3D M-RoPE positions (`get_rope_index`)
         over the whole sequence, so that chunks fed on top of a cache can be sliced from it."""
@@ -380,7 +396,11 @@ class AdaGeoVLNPolicy(nn.Module):
             return self._generate(logits, state)
         raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
 
+    def _first_logits(self, logits: torch.Tensor) -> torch.Tensor:
+        return logits[[p[0] for p in self.processor.action_pieces(0)]].float().cpu()
+
     def _score_actions(self, logits: torch.Tensor, state: "_DecodeState") -> Decision:
+        first = self._first_logits(logits)
         actions: list[int] = []
         pending: list[int] = []
         for position in range(self.processor.config.actions_per_call):
@@ -398,9 +418,10 @@ class AdaGeoVLNPolicy(nn.Module):
                 depth += 1
             actions.append(alive[0])
             pending.extend(pieces[alive[0]][depth:])
-        return Decision(actions, self.processor.actions_text(actions), state.passes)
+        return Decision(actions, self.processor.actions_text(actions), state.passes, first)
 
     def _generate(self, logits: torch.Tensor, state: "_DecodeState", max_new_tokens: int = 24) -> Decision:
+        first = self._first_logits(logits)
         tokens: list[int] = []
         for _ in range(max_new_tokens):
             token = int(logits.argmax())
@@ -409,7 +430,7 @@ class AdaGeoVLNPolicy(nn.Module):
             tokens.append(token)
             logits = state.feed([token])
         text = self.processor.tokenizer.decode(tokens)
-        return Decision(self.processor.parse(text), text, state.passes)
+        return Decision(self.processor.parse(text), text, state.passes, first)
 
     # ------------------------------------------------------------------ io
     def save_pretrained(self, folder: str | Path) -> None:
@@ -424,10 +445,7 @@ class AdaGeoVLNPolicy(nn.Module):
         if self.config.gfm_included:
             if self.gfm is None:
                 raise ValueError("config says the GFM is included but the policy holds none")
-            gfm_folder = folder / GFM_FOLDER
-            gfm_folder.mkdir(exist_ok=True)
-            self.gfm.config.save(gfm_folder / GFM_CONFIG)
-            save_model(self.gfm, str(gfm_folder / MODEL_FILE))
+            self.gfm.save_pretrained(folder / GFM_FOLDER)
 
     @classmethod
     def from_pretrained(cls, folder: str | Path, gfm=None) -> "AdaGeoVLNPolicy":
@@ -450,17 +468,11 @@ class AdaGeoVLNPolicy(nn.Module):
 
 
 def _load_gfm(folder: Path, config: PolicyConfig):
+    from adageovln.geometry import VGGT
+
     if config.gfm_included:
-        from safetensors.torch import load_model
-
-        from adageovln.geometry import VGGT, VGGTConfig
-
-        gfm = VGGT(VGGTConfig.load(folder / GFM_FOLDER / GFM_CONFIG))
-        load_model(gfm, str(folder / GFM_FOLDER / MODEL_FILE), strict=True)
-        return gfm
+        return VGGT.from_pretrained(folder / GFM_FOLDER)
     if config.gfm_path is not None:
-        from adageovln.geometry import VGGT
-
         return VGGT.from_pretrained(config.gfm_path)
     return None
 
