@@ -1,0 +1,122 @@
+"""The streaming Agent on the tiny preset: every retention policy, determinism, save/load, reuse."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pytest
+import torch
+
+from adageovln.memory import RETENTION_POLICIES
+from adageovln.policy import AdaGeoVLNPolicy, Agent
+
+INSTRUCTION = "Walk past the table, turn left at the door and stop in front of the sofa."
+STEPS = 30
+BUDGET = 24 * 21 * 6  # tiny GFM: 24 global layers × 21 tokens per frame × 6 frames
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 1.0})
+
+
+def _observations(n=STEPS, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, size=(60, 80, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def _retention_kwargs(name):
+    params = inspect.signature(RETENTION_POLICIES[name]).parameters
+    kwargs = {}
+    if "budgets" in params:
+        kwargs["budgets"] = BUDGET
+    if "start_frames" in params:
+        kwargs.update(start_frames=2, recent_frames=4)
+    return kwargs
+
+
+def _episode(agent, observations=None):
+    agent.reset(INSTRUCTION, {"episode_id": "0"})
+    actions = [agent.act(rgb) for rgb in (observations or _observations())]
+    logits = torch.stack([d.first_logits for d in agent.decisions])
+    return actions, logits
+
+
+@pytest.mark.parametrize("retention", sorted(RETENTION_POLICIES))
+def test_tiny_agent_runs_an_episode_with_every_retention_policy(policy, retention):
+    agent = Agent(policy, retention, _retention_kwargs(retention))
+    actions, _ = _episode(agent)
+    assert len(actions) == STEPS and all(len(a) == 1 and a[0] in (0, 1, 2, 3) for a in actions)
+    stats = agent.stats
+    assert [s.step for s in stats] == list(range(STEPS))
+    assert [s.history_frames for s in stats] == [min(t, 8) for t in range(STEPS)]
+    tokens = policy.processor.config.tokens_per_image
+    assert all(s.prompt_tokens > (s.history_frames + 1) * tokens for s in stats)
+    assert all(s.latency_gfm_s > 0 and s.latency_vlm_s > 0 and s.latency_retention_s >= 0 for s in stats)
+    assert stats[-1].kv_bytes == agent.stream.memory.nbytes > 0
+    full_bytes = 2 * 24 * STEPS * 21 * policy.gfm.config.embed_dim * 4  # K+V, 24 layers, fp32
+    if retention == "full":
+        assert stats[-1].kv_bytes == full_bytes
+    else:
+        assert stats[-1].kv_bytes <= full_bytes
+    if "budgets" in _retention_kwargs(retention) or retention == "start_recent":
+        assert stats[-1].kv_bytes < full_bytes
+
+
+def test_the_agent_is_deterministic_and_episodes_are_independent(policy):
+    torch.manual_seed(0)
+    twin = AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 1.0})
+    first = _episode(Agent(policy, "navigation", {"budgets": BUDGET}))
+    second = _episode(Agent(twin, "navigation", {"budgets": BUDGET}))
+    assert first[0] == second[0] and torch.equal(first[1], second[1])
+    agent = Agent(policy, "navigation", {"budgets": BUDGET})
+    _episode(agent, _observations(seed=5))  # a different episode first
+    again = _episode(agent)
+    assert torch.equal(again[1], first[1])
+
+
+def test_save_then_load_reproduces_identical_actions(policy, tmp_path):
+    before = _episode(Agent(policy, "start_recent", _retention_kwargs("start_recent")))
+    policy.save_pretrained(tmp_path / "tiny")
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "tiny")
+    after = _episode(Agent(loaded, "start_recent", _retention_kwargs("start_recent")))
+    assert before[0] == after[0] and torch.equal(before[1], after[1])
+
+
+def test_reusing_history_equals_re_encoding_it(policy):
+    reuse = _episode(Agent(policy, "full", reuse_history=True))
+    encode = _episode(Agent(policy, "full", reuse_history=False))
+    assert reuse[0] == encode[0]
+    assert torch.allclose(reuse[1], encode[1], atol=1e-4)
+
+
+def test_segment_embeddings_are_unit_rows(policy):
+    from adageovln.memory.segmentation import split_instruction
+
+    agent = Agent(policy)
+    e = agent.segment_embeddings(INSTRUCTION)
+    assert e.shape == (len(split_instruction(INSTRUCTION)), 64)
+    assert torch.allclose(e.norm(dim=1), torch.ones(e.shape[0]), atol=1e-5)
+
+
+def test_agent_input_errors(policy):
+    agent = Agent(policy)
+    with pytest.raises(RuntimeError, match="reset"):
+        agent.act(_observations(1)[0])
+    agent.reset(INSTRUCTION)
+    with pytest.raises(ValueError, match="uint8"):
+        agent.act(np.zeros((60, 80, 3), dtype=np.float32))
+    with pytest.raises(ValueError, match="non-empty"):
+        agent.reset("  ")
+    with pytest.raises(ValueError, match="GFM"):
+        Agent(AdaGeoVLNPolicy.from_preset("tiny", build_gfm=False))
