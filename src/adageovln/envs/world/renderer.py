@@ -146,9 +146,11 @@ class Renderer:
         if with_depth:
             # depth buffer in [0, 1] -> metric z-depth: z = 2 n f / (f + n - (2 d - 1)(f - n))
             fbo.read_into(depth_buf, components=1, attachment=-1, dtype="f4")
-            d = np.frombuffer(depth_buf, dtype=np.float32).reshape(h, w)[::-1].astype(np.float64)
             n, f = camera.near, camera.far
-            depth = (2.0 * n * f / (f + n - (2.0 * d - 1.0) * (f - n))).astype(np.float32)
+            depth = np.frombuffer(depth_buf, dtype=np.float32).reshape(h, w)[::-1].copy()
+            depth *= np.float32(-2.0 * (f - n))
+            depth += np.float32(2.0 * f)  # f + n - (2 d - 1)(f - n) = 2 f - 2 d (f - n)
+            np.divide(np.float32(2.0 * n * f), depth, out=depth)
         return rgb, depth
 
     def close(self) -> None:
