@@ -1,6 +1,6 @@
 """Write a few RGB frames, a depth frame and a top-down map of one built-in episode to a folder.
 
-    python scripts/world_snapshots.py --out runs/world_snapshots [--house 0] [--camera vlnce_224]
+    python scripts/world_snapshots.py --out runs/world_snapshots [--group train] [--house 0] [--camera vlnce_224]
 
 The episode is sampled like `adageovln world build` does; the oracle drives it, and every
 `--every`-th frame is saved (rgb_XXX.png), plus depth_000.png (colour-mapped, near = bright),
@@ -30,6 +30,7 @@ from adageovln.envs.world.topdown import topdown_map
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
+    ap.add_argument("--group", default="train", help="house pool: train or val_unseen")
     ap.add_argument("--house", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--camera", default="vlnce_224")
@@ -41,7 +42,7 @@ def main() -> None:
         old.unlink()
     cfg = WorldBuildConfig(seed=args.seed)
     store = SceneStore()
-    scene = house_name("train", args.house, args.seed)
+    scene = house_name(args.group, args.house, args.seed)
     sampler = _PathSampler(store, cfg)
     rng = np.random.default_rng(args.seed)
     start, heading, path, geo, keys = sampler.sample(rng, scene, "r2r")

@@ -115,3 +115,16 @@ def test_topdown_map_draws_path_trajectory_and_goal():
     assert tuple(img[40, 80]) == (20, 170, 60)  # reference path at (2, 1)
     assert tuple(img[80, 80]) == (40, 90, 230)  # trajectory at (2, 2)
     assert tuple(img[40, 120]) == (220, 30, 30)  # goal dot at (3, 1)
+
+
+def test_renderer_that_cannot_start_says_what_to_install(monkeypatch):
+    import moderngl
+
+    from adageovln.envs.world import renderer as renderer_module
+
+    def fail(**kwargs):
+        raise Exception("eglGetDisplay failed")
+
+    monkeypatch.setattr(moderngl, "create_standalone_context", fail)
+    with pytest.raises(RuntimeError, match="libegl1 libgl1-mesa-dri libegl-mesa0"):
+        renderer_module.create_context()
