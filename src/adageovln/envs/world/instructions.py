@@ -16,7 +16,7 @@ import numpy as np
 from adageovln.envs.world.house import House, WorldObject
 
 _ROOM_NAMES = {
-    "bedroom": ["bedroom", "bedroom", "bed room"],
+    "bedroom": ["bedroom"],
     "kitchen": ["kitchen"],
     "living room": ["living room", "lounge", "living room"],
     "bathroom": ["bathroom", "washroom", "bathroom"],
@@ -28,6 +28,8 @@ _WALK = ["walk", "go", "head", "move", "continue"]
 _ENTER = ["enter the {r}", "go into the {r}", "step into the {r}", "walk into the {r}"]
 _EXIT = ["exit the {r}", "leave the {r}", "walk out of the {r}", "go out of the {r}"]
 _THROUGH = ["through the doorway", "through the door", "via the doorway", "through the open door"]
+_MOVE = ["walk out of the {a} into the {b}", "go from the {a} into the {b}", "leave the {a} and enter the {b}",
+         "exit the {a} into the {b}", "head out of the {a} and into the {b}"]
 _PASS = ["pass the {o}", "walk past the {o}", "go past the {o}", "continue past the {o}"]
 _STOP_AT = ["stop next to the {o}", "stop by the {o}", "wait near the {o}", "stop in front of the {o}",
             "stand beside the {o}", "halt next to the {o}"]
@@ -197,6 +199,8 @@ def _clause(rng, e: PathEvent, verbose: bool) -> str:
         return text + (" " + _pick(rng, _THROUGH) if verbose or rng.random() < 0.4 else "")
     if e.kind == "enter":
         return _pick(rng, _ENTER).format(r=_room(rng, e.room))
+    if e.kind == "move":  # an exit and the next entry in one clause; `direction` holds the room left
+        return _pick(rng, _MOVE).format(a=_room(rng, e.direction), b=_room(rng, e.room))
     if e.kind == "turn":
         return _pick(rng, _TURN[e.direction])
     if e.kind == "pass":
@@ -231,14 +235,25 @@ def r2r_instruction(desc: PathDescription, rng: np.random.Generator, max_words: 
     """An R2R-style instruction: 2-5 sub-steps, about 30 words."""
     events = desc.events
     goal = events[-1]
-    body = list(events[:-1])
-    # drop lowest-priority events first (landmarks passed, then slight turns, then hallway entries)
-    rank = {"pass": 0, "turn": 1, "enter": 2, "start_turn": 3, "exit": 4}
+    body: list[PathEvent] = []
+    for e in events[:-1]:  # pair each exit with the entry that follows it
+        if e.kind == "enter" and body and body[-1].kind == "exit":
+            left = body.pop()
+            body.append(PathEvent("move", left.s, room=e.room, direction=left.room, doorway=True))
+        else:
+            body.append(e)
+    moves = [i for i, e in enumerate(body) if e.kind == "move"]
+    # drop lowest-priority events first: landmarks passed, turns, transitions through the middle
+    rank = {"pass": 0, "turn": 1, "exit": 2, "enter": 2, "move": 2, "start_turn": 3}
+    if moves:
+        rank_of = {i: 4 for i in (moves[0], moves[-1])}
+    else:
+        rank_of = {}
 
     def words(evts):
         return sum(len(_clause(np.random.default_rng(0), e, False).split()) for e in evts)
 
-    order = sorted(range(len(body)), key=lambda i: (rank[body[i].kind], rng.random()))
+    order = sorted(range(len(body)), key=lambda i: (rank_of.get(i, rank[body[i].kind]), rng.random()))
     removed = set()
     for i in order:
         kept = [e for k, e in enumerate(body) if k not in removed]
