@@ -385,18 +385,15 @@ def _furnish(rng, rooms, doorways, doors, width, depth, cfg: HouseGenConfig) -> 
                 objects.append(obj)
                 if obj.collider:
                     spec = ITEMS[category]
-                    occupied.append(_grow_front(obj.footprint, spec.clearance, obj))
+                    occupied.append(_grow(obj.footprint, spec.clearance / 2))
                 elif category == "rug":
                     rugs.append(obj.footprint)
     return objects
 
 
-def _grow_front(fp, clearance, obj):
-    # keep a clearance band around the item (all sides, cheap and conservative)
-    if clearance <= 0:
-        return fp
-    c = clearance / 2
-    return (fp[0] - c, fp[1] - c, fp[2] + c, fp[3] + c)
+def _grow(fp, margin: float):
+    """A footprint grown by `margin` on every side (the free band kept around an item)."""
+    return (fp[0] - margin, fp[1] - margin, fp[2] + margin, fp[3] + margin)
 
 
 def _place_item(rng, category, room, inner, zones, occupied, rugs) -> WorldObject | None:
@@ -412,8 +409,6 @@ def _place_item(rng, category, room, inner, zones, occupied, rugs) -> WorldObjec
         span_v = (iz1 - iz0) if side in ("z0", "z1") else (ix1 - ix0)
         if spec.placement == "wall":
             v0 = 0.0
-            if category == "painting":
-                v0 = 0.0
         else:
             free_v = span_v - d - 1.2
             if free_v < 0:
