@@ -53,21 +53,24 @@ def measure(steps: int) -> dict:
             env.reset(e)
         env.reset(episodes[0])
         k = 0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for a in actions:
             _, done, _ = env.step(int(a))
             if done:
                 k += 1
                 env.reset(episodes[k % len(episodes)])
-        dt = time.perf_counter() - t0
-        out[name] = {"steps_per_s": steps / dt, "ms_per_step": 1000 * dt / steps}
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        # process CPU time counts every thread of this process: on a shared machine it is what one
+        # core would need, wall time is what this machine gave
+        out[name] = {"steps_per_s": steps / dt, "steps_per_cpu_s": steps / dc, "ms_per_step": 1000 * dt / steps}
         env.close()
     field = grid.distance_field(episodes[0].goal_position)
     pts = np.stack([grid.cell_center(*free[i]) for i in rng.integers(len(free), size=5000)])
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for p in pts:
         grid.lookup(field, p)
-    out["geodesic query (cached field)"] = {"queries_per_s": len(pts) / (time.perf_counter() - t0)}
+    out["geodesic query (cached field)"] = {"queries_per_s": len(pts) / (time.perf_counter() - t0),
+                                            "queries_per_cpu_s": len(pts) / (time.process_time() - c0)}
     t0 = time.perf_counter()
     grid.lookup_many(field, pts)
     out["geodesic query (batched)"] = {"queries_per_s": len(pts) / (time.perf_counter() - t0)}
@@ -102,14 +105,18 @@ def main() -> None:
             proc.stdout.strip().splitlines()[-1])
     cols = list(results)
     rows = list(next(iter(results.values())))
-    print(f"{'measure':<32}" + "".join(f"{c:>22}" for c in cols))
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"load average {load:.1f} on {os.cpu_count()} CPUs; 'per CPU-s' divides by this process's CPU time")
+    print(f"{'measure':<32}" + "".join(f"{c + ' (wall)':>22}{c + ' (per CPU-s)':>24}" for c in cols))
     for row in rows:
         cells = []
         for c in cols:
             v = results[c][row]
             key = next(k for k in v if k.endswith("_per_s"))
-            cells.append(f"{v[key]:>14.0f} {key.split('_')[0]}/s")
-        print(f"{row:<32}" + "".join(f"{x:>22}" for x in cells))
+            unit = key.split("_")[0] + "/s"
+            cpu = next((v[k] for k in v if k.endswith("_per_cpu_s")), None)
+            cells.append(f"{v[key]:>14.0f} {unit:<7}" + (f"{cpu:>16.0f} {unit:<7}" if cpu else " " * 24))
+        print(f"{row:<32}" + "".join(cells))
     if len(cols) == 2:
         a, b = cols
         r = results[b]["224x224 rgb+depth"]["steps_per_s"] / results[a]["224x224 rgb+depth"]["steps_per_s"]
@@ -117,7 +124,7 @@ def main() -> None:
     out = Path(__file__).resolve().parent / "results" / "bench_world.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": platform.platform(), "cpus": os.cpu_count(), "steps": args.steps,
-                               "results": results}, indent=2) + "\n")
+                               "load_average": load, "results": results}, indent=2) + "\n")
     print(f"wrote {out}")
 
 

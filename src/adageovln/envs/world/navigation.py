@@ -213,6 +213,19 @@ class NavGrid:
     def lookup(self, field: np.ndarray, position) -> float:
         """Distance at a continuous position from a cell field: min over the 3x3 nearby free cells c
         of field[c] + |position - centre(c)| (falls back to the nearest free cell within 4 cells)."""
+        x, z = float(position[0]), float(position[2])
+        res, bx, bz = self.resolution, self.bounds[0], self.bounds[1]
+        col = min(max(int((x - bx) // res), 0), self.nx - 1)
+        row = min(max(int((z - bz) // res), 0), self.nz - 1)
+        best = math.inf
+        for r in range(max(row - 1, 0), min(row + 2, self.nz)):
+            cz = bz + (r + 0.5) * res
+            for c in range(max(col - 1, 0), min(col + 2, self.nx)):
+                f = field[r, c]
+                if f < math.inf:
+                    best = min(best, f + math.hypot(bx + (c + 0.5) * res - x, cz - z))
+        if best < math.inf:
+            return float(best)
         return float(self.lookup_many(field, np.asarray(position, dtype=np.float64)[None])[0])
 
     def lookup_many(self, field: np.ndarray, positions: np.ndarray) -> np.ndarray:
