@@ -51,6 +51,11 @@ CAMERA_PRESETS: dict[str, CameraConfig] = {
     "vlnce_224": CameraConfig(width=224, height_px=224, hfov_deg=90.0, height=1.25),
     # StreamVLN / JanusVLN config/vln_r2r.yaml: 640x480, HFOV 79, default sensor height 1.25 m.
     "streamvln_640x480": CameraConfig(width=640, height_px=480, hfov_deg=79.0, height=1.25),
+    # NaVILA's VLN-CE task config: 512x512, HFOV 90.
+    "navila_512": CameraConfig(width=512, height_px=512, hfov_deg=90.0, height=1.25),
+    # VLN-CE RxR challenge: 640x480, HFOV 79, camera at 0.88 m (its agent: radius 0.18, 30 deg turns,
+    # no sliding -- set those in the env's AgentConfig).
+    "rxr_challenge_640x480": CameraConfig(width=640, height_px=480, hfov_deg=79.0, height=0.88),
 }
 
 
