@@ -26,15 +26,13 @@ def test_geodesic_around_a_wall_matches_the_taut_string_length():
     # wall x in [4.9, 5.1], z in [0, 4]; the agent (r = 0.1) passes its end at z = 4.1
     grid = NavGrid([(4.9, 0.0, 5.1, 4.0)], BOX, radius=0.1, resolution=0.05)
     a, b = np.array([3.0, 0.0, 1.0]), np.array([7.0, 0.0, 1.0])
-    corner1, corner2 = np.array([4.9 - 0.1 * math.sqrt(0.5), 0, 4.0 + 0.1 * math.sqrt(0.5)]), None
-    expected = 2 * math.hypot(5.0 - 3.0, 4.1 - 1.0)  # through the tangent point, up to the rounded corner
+    expected = 2 * math.hypot(5.0 - 3.0, 4.1 - 1.0)  # over (5, 4.1), up to the rounded inflated corner
     g = grid.geodesic_distance(a, b)
     assert expected * 0.99 <= g <= expected * 1.03
     path = grid.shortest_path(a, b)
     assert path is not None and all(grid.is_navigable(p) for p in path)
     length = sum(np.linalg.norm(q - p) for p, q in zip(path[:-1], path[1:]))
     assert length == pytest.approx(g, rel=0.03)
-    assert corner1 is not None and corner2 is None
 
 
 def test_unreachable_goal_is_inf_and_has_no_path():
