@@ -11,6 +11,7 @@ OPTIONAL_PACKAGES = {
     "tokenizers": "policy (compact vocabularies)",
     "moderngl": "world (headless renderer)",
     "fastdtw": "world / metrics (VLN-CE nDTW)",
+    "scipy": "world (geodesic distance fields)",
     "websockets": "serve (policy server)",
     "msgpack": "serve (policy server)",
     "habitat": "habitat backend (optional extra)",
