@@ -90,3 +90,17 @@ def test_memory_command_prints_the_prediction(capsys):
     assert rows["navigation"]["final_mb"] <= 900_000 * 4096 / 1e6
     with pytest.raises(SystemExit):
         main(["memory", "--size", "500x392"])
+
+
+def test_calibrate_budget_on_the_built_in_world(tmp_path):
+    from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
+
+    world = tmp_path / "world"
+    build_world(world, WorldBuildConfig(train_houses=1, val_unseen_houses=1, r2r_paths=SplitSizes(2, 1, 1),
+                                        rxr_paths=SplitSizes(1, 1, 1), r2r_instructions_per_path=1), progress=False)
+    out = tmp_path / "world.json"
+    assert main(["calibrate-budget", "--preset", "tiny", "--world", str(world), "--episodes", "2", "--max-frames", "3",
+                 "--size", "42x42", "--out", str(out)]) == 0
+    profile = load_profile(out, num_layers=24)
+    assert "6 frames" in profile.source and "oracle rollouts" in profile.source
+    assert profile.cosine == "per_channel"

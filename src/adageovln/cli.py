@@ -149,7 +149,13 @@ def _calibrate_args(parser: argparse.ArgumentParser) -> None:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="local VGGT checkpoint folder or file (model.pt / model.safetensors)")
     source.add_argument("--preset", help="geometry preset with random weights (for trying the command only)")
-    parser.add_argument("--images", required=True, help="folder of frames (one sequence) or of sub-folders (one sequence each)")
+    frames = parser.add_mutually_exclusive_group(required=True)
+    frames.add_argument("--images", help="folder of frames (one sequence) or of sub-folders (one sequence each)")
+    frames.add_argument("--world", help="built-in world folder (`adageovln world build --out DIR`): oracle rollouts")
+    parser.add_argument("--dataset", default="r2r", help="with --world: r2r or rxr")
+    parser.add_argument("--split", default="train", help="with --world: episode split")
+    parser.add_argument("--episodes", type=int, default=13, help="with --world: number of episodes (GHOST: 13 sequences)")
+    parser.add_argument("--camera-preset", default="vlnce_224", help="with --world: camera preset rendered before resizing")
     parser.add_argument("--size", type=_parse_size, default=(518, 392), help="frame WIDTHxHEIGHT the frames are resized to")
     parser.add_argument("--max-frames", type=int, default=60, help="frames per sequence (GHOST: 60)")
     parser.add_argument("--cosine", choices=("per_channel", "per_token"), default="per_channel",
@@ -162,15 +168,22 @@ def _calibrate_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from adageovln.geometry import VGGT
-    from adageovln.memory.calibration import calibrate_profile, image_sequences, load_frames
+    from adageovln.memory.calibration import calibrate_profile, image_sequences, load_frames, world_sequences
 
     model = VGGT.from_pretrained(args.checkpoint) if args.checkpoint else VGGT.from_preset(args.preset)
     model.eval()
     width, height = args.size
-    sequences = image_sequences(args.images, width, height)
-    source = f"{args.checkpoint or 'random ' + args.preset} on {len(sequences)} sequences from {args.images} at {width}x{height}"
+    weights = args.checkpoint or "random " + args.preset
+    if args.world:
+        sequences = world_sequences(args.world, width, height, args.dataset, args.split, args.episodes,
+                                    args.max_frames, args.camera_preset)
+        source = f"{weights} on {args.episodes} oracle rollouts of {args.world} {args.dataset}/{args.split} at {width}x{height}"
+    else:
+        listed = image_sequences(args.images, width, height)
+        sequences = (load_frames(s) for s in listed)
+        source = f"{weights} on {len(listed)} sequences from {args.images} at {width}x{height}"
     name = args.name or Path(args.out).stem
-    profile, cosines = calibrate_profile(model, (load_frames(s) for s in sequences), name, args.cosine, args.max_frames, source=source)
+    profile, cosines = calibrate_profile(model, sequences, name, args.cosine, args.max_frames, source=source)
     profile.save(args.out)
     print(f"{'layer':>5} {'per_token':>10} {'per_channel':>12} {'rho':>8}")
     for g, rho in enumerate(profile.proportions):

@@ -147,3 +147,36 @@ def load_frames(sequence: list) -> Iterable[torch.Tensor]:
             rgb = image.convert("RGB").resize((width, height), Image.Resampling.BICUBIC)
             data = torch.frombuffer(bytearray(rgb.tobytes()), dtype=torch.uint8)
         yield data.reshape(height, width, 3).permute(2, 0, 1).float() / 255.0
+
+
+def world_sequences(world_dir, width: int, height: int, dataset: str = "r2r", split: str = "train",
+                    episodes: int = 13, max_frames: int = 60, camera_preset: str = "vlnce_224") -> Iterable[Iterable[torch.Tensor]]:
+    """Calibration sequences from the built-in world (`adageovln world build --out DIR`): the oracle
+    follows each of the first `episodes` episodes of (dataset, split); its RGB observations, resized
+    to width×height (bilinear, antialiased), form one sequence of at most `max_frames` frames each."""
+    from pathlib import Path
+
+    from adageovln.data import load_episodes
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+    from adageovln.envs.world.oracle import rollout
+
+    world_dir = Path(world_dir)
+    chosen = load_episodes(world_dir, dataset, split)[:episodes]
+    if not chosen:
+        raise ValueError(f"calibration world: no {dataset}/{split} episodes under {world_dir}")
+    env = WorldEnv(WorldEnvConfig(camera_preset=camera_preset, render_depth=False, max_steps=max_frames),
+                   scenes_dir=world_dir / "scenes")
+    try:
+        for episode in chosen:
+            _, steps, _ = rollout(env, episode, collect_observations=True)
+            yield [_resize(torch.from_numpy(obs.rgb.copy()), width, height) for obs, _ in steps[:max_frames]]
+    finally:
+        env.close()
+
+
+def _resize(rgb: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """uint8 `[H0, W0, 3]` → float `[3, height, width]` in [0, 1]."""
+    frame = rgb.permute(2, 0, 1).float() / 255.0
+    if frame.shape[1:] != (height, width):
+        frame = F.interpolate(frame[None], size=(height, width), mode="bilinear", antialias=True, align_corners=False)[0]
+    return frame.clamp_(0.0, 1.0)
