@@ -163,6 +163,8 @@ def run_strategy(name: str, config: VGGTConfig, layout: TokenLayout, frames: int
     matches = all(m == q.retained_bytes(shape) for m, q, e in zip(measured, predicted, exact) if e)
     bounded = all(m <= q.retained_bytes(shape) for m, q in zip(measured, predicted))
     summary = policy.meter.summary()
+    evicting = [t for t, rec in enumerate(policy.meter.steps) if rec.retained_bytes < rec.candidate_bytes]
+    evict_s = [select_s[t] for t in evicting]
     spec_total = None if spec is None else spec.resolve(p, config.depth).total
     result = {
         "strategy": name, "materialised": True, "total_budget": spec_total,
@@ -172,6 +174,7 @@ def run_strategy(name: str, config: VGGTConfig, layout: TokenLayout, frames: int
         "prediction_exact_steps": sum(exact), "prediction_matches": matches, "within_prediction_bound": bounded,
         "select_s_median": statistics.median(select_s), "select_s_mean": statistics.mean(select_s),
         "select_s_max": max(select_s), "select_s_per_step": select_s,
+        "evicting_steps": len(evicting), "select_s_evicting_mean": statistics.mean(evict_s) if evict_s else 0.0,
         "encoder_s_median": statistics.median(encoder.seconds) if encoder.seconds else 0.0,
     }
     del memory, policy
@@ -189,7 +192,8 @@ def predicted_only(name: str, config: VGGTConfig, layout: TokenLayout, frames: i
             "retained_mean_mb": sum(retained) / len(retained) / MB, "retained_peak_mb": max(retained) / MB,
             "retained_final_mb": retained[-1] / MB, "candidate_peak_mb": max(retained) / MB,
             "retained_bytes_per_step": retained, "prediction_matches": True, "within_prediction_bound": True,
-            "select_s_median": 0.0, "select_s_mean": 0.0, "select_s_max": 0.0, "encoder_s_median": 0.0}
+            "select_s_median": 0.0, "select_s_mean": 0.0, "select_s_max": 0.0, "encoder_s_median": 0.0,
+            "evicting_steps": 0, "select_s_evicting_mean": 0.0}
 
 
 def main() -> None:
@@ -230,10 +234,12 @@ def main() -> None:
         print(f"  select median {1000 * r['select_s_median']:.1f} ms, retained mean {r['retained_mean_mb']:.1f} MB", flush=True)
         out.write_text(json.dumps({**meta, "strategies": rows, "complete": False}, indent=2) + "\n")  # progress
 
+    print("select ms: median over all steps (mean in brackets); evict ms: mean over the steps that evicted, "
+          "and % step = evict ms / VGGT step")
     print(f"\nvggt-1b bf16 {width}x{height}, {layout.tokens_per_frame} tokens/frame, {args.frames}-frame stream, "
           f"{args.threads} threads; VGGT step (900K memory) {step['step_s']:.2f} s")
     header = (f"{'strategy':<26} {'budget':>9} {'mean MB':>9} {'peak MB':>9} {'final MB':>9} "
-              f"{'select ms':>9} {'(mean)':>7} {'% step':>7} {'enc ms':>7} {'pred.':>6} {'paper MB':>9}")
+              f"{'select ms':>9} {'(mean)':>7} {'evict ms':>8} {'% step':>7} {'enc ms':>7} {'pred.':>6} {'paper MB':>9}")
     print(header)
     print("-" * len(header))
     for r in rows:
@@ -244,7 +250,8 @@ def main() -> None:
         mat = "" if r["materialised"] else "  (predicted, not materialised)"
         print(f"{r['strategy']:<26} {budget:>9} {r['retained_mean_mb']:>9.1f} {r['retained_peak_mb']:>9.1f} "
               f"{r['retained_final_mb']:>9.1f} {1000 * r['select_s_median']:>9.1f} {1000 * r['select_s_mean']:>7.1f} "
-              f"{100 * r['select_s_median'] / step['step_s']:>6.2f}% {1000 * r['encoder_s_median']:>7.1f} {pred:>6} "
+              f"{1000 * r['select_s_evicting_mean']:>8.1f} {100 * r['select_s_evicting_mean'] / step['step_s']:>6.2f}% "
+              f"{1000 * r['encoder_s_median']:>7.1f} {pred:>6} "
               f"{(f'{paper:.0f}' if paper else '-'):>9}{mat}")
     by_name = {r["strategy"]: r for r in rows}
     comparison = None
