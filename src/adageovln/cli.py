@@ -10,6 +10,8 @@ import argparse
 import sys
 from collections.abc import Callable
 
+from adageovln.evaluation.commands import COMMANDS as EVALUATION_COMMANDS
+
 Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 
 
@@ -119,6 +121,7 @@ COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
     ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
     ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
+    *EVALUATION_COMMANDS,
 ]
 
 

@@ -1,0 +1,198 @@
+"""The evaluation subcommands of `adageovln` (`eval`, `merge`, `ablate`, `report`): flag parsing only.
+
+Kept import-light: everything heavy is imported inside the `run` functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _episodes(text: str) -> int | None:
+    if text == "all":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--num-episodes takes a positive integer or 'all', got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"--num-episodes must be >= 1, got {value}")
+    return value
+
+
+def _budget(text: str) -> str | int | None:
+    if text == "default":
+        return None
+    return int(text) if text.isdigit() else text
+
+
+# Flags of `eval` that map one-to-one onto EvalConfig fields (flag -> field).
+_CONFIG_FLAGS = {
+    "checkpoint": "checkpoint", "fusion": "fusion", "backend": "backend", "dataset": "dataset", "split": "split",
+    "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
+    "num_episodes": "num_episodes", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
+    "camera_preset": "camera_preset", "decoding": "decoding", "seed": "seed", "view_episodes": "view_episodes",
+    "out": "output_dir", "device": "device", "threads": "threads",
+}
+_UNSET = object()
+
+
+def eval_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.evaluation.config import DEFAULT_CHECKPOINT, MAIN_JOB_EPISODES
+
+    d = argparse.SUPPRESS
+    parser.description = (
+        "Evaluate a checkpoint. Without arguments: the main job, the shipped small checkpoint "
+        f"({DEFAULT_CHECKPOINT}) on the built-in world's R2R-CE val_unseen split ({MAIN_JOB_EPISODES} episodes), "
+        "built on first use under $ADAGEOVLN_DATA (default ./data); results in runs/main."
+    )
+    parser.add_argument("--config", help="an EvalConfig JSON file (strict); the flags below override it")
+    parser.add_argument("--checkpoint", default=d, help=f"policy checkpoint folder (default {DEFAULT_CHECKPOINT})")
+    parser.add_argument("--fusion", default=d, help="fusion mapping the checkpoint must have (none, single_deep, deep_x3, hierarchical)")
+    parser.add_argument("--backend", default=d, choices=("world", "habitat"))
+    parser.add_argument("--dataset", default=d, choices=("r2r", "rxr"))
+    parser.add_argument("--split", default=d, help="split name (default val_unseen)")
+    parser.add_argument("--data-dir", default=d, help="world build folder, or habitat's data/datasets root")
+    parser.add_argument("--retention", default=d, help="retention policy (navigation, start_recent_8+24, start_recent_8+48, ghost, infinite, full, navigation_wo_*)")
+    parser.add_argument("--budget", default=d, type=_budget, help="600K, 800K, 900K, 1.2M (scaled to the GFM), a layer-token count, or 'default'")
+    parser.add_argument("--budget-profile", default=d, help="per-layer budget profile (ghost-vggt-1b, uniform or a JSON file)")
+    parser.add_argument("--num-episodes", default=d, type=_episodes, help=f"first N episodes of the split, or 'all' (default {MAIN_JOB_EPISODES})")
+    parser.add_argument("--max-steps", default=d, type=int, help="episode step limit (VLN-CE: 500; reaching it without STOP fails)")
+    parser.add_argument("--force-stop-at", default=d, type=int,
+                        help="PROTOCOL DEVIATION (JanusVLN): force STOP once this many steps were taken; off by default")
+    parser.add_argument("--camera-preset", default=d, help="world: vlnce_224 or streamvln_640x480; habitat: streamvln, vlnce_224, rxr_challenge")
+    parser.add_argument("--decoding", default=d, choices=("scores", "generate"))
+    parser.add_argument("--seed", default=d, type=int)
+    parser.add_argument("--view-episodes", default=d, type=int, help="episodes per rank whose frames are kept for the report")
+    parser.add_argument("--out", default=d, help="run folder (default runs/main for the main job, else runs/<name>-<hash>)")
+    parser.add_argument("--device", default=d, help="auto, cpu, cuda, cuda:1 ...")
+    parser.add_argument("--threads", default=d, type=int, help="torch CPU threads")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out (skips finished episodes)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def config_from_args(args: argparse.Namespace):
+    """(EvalConfig, resume): the config file or the defaults, overridden by the given flags. Without
+    --out the run folder is named after the config (runs/main for the defaults) and resumed."""
+    from adageovln.evaluation.config import EvalConfig
+
+    config = EvalConfig.load(args.config) if getattr(args, "config", None) else EvalConfig()
+    data = config.to_dict()
+    for flag, key in _CONFIG_FLAGS.items():
+        value = getattr(args, flag, _UNSET)
+        if value is not _UNSET:
+            data[key] = value
+    data["progress"] = not getattr(args, "no_progress", False)
+    resume = bool(getattr(args, "resume", False))
+    if getattr(args, "out", _UNSET) is _UNSET and not getattr(args, "config", None):
+        probe = EvalConfig.from_dict(data)
+        default = EvalConfig(progress=probe.progress, device=probe.device, threads=probe.threads)
+        if probe.config_hash() == default.config_hash():
+            data["output_dir"] = "runs/main"
+        else:
+            name = f"{probe.dataset}-{probe.split}-{probe.retention}-{Path(probe.checkpoint).name}"
+            data["output_dir"] = f"runs/{name}-{probe.config_hash()[:8]}"
+        resume = True
+    return EvalConfig.from_dict(data), resume
+
+
+def eval_run(args: argparse.Namespace) -> int:
+    from adageovln.evaluation.runner import run_eval
+    from adageovln.evaluation.tables import run_report
+
+    config, resume = config_from_args(args)
+    try:
+        summary = run_eval(config, resume=resume)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as exc:
+        print(f"adageovln eval: {exc}", file=sys.stderr)
+        return 2
+    if summary is None:
+        print(f"this rank is done; the last rank to finish writes {config.output_dir}/summary.json "
+              f"(or run `adageovln merge {config.output_dir}`)")
+        return 0
+    print(run_report(summary))
+    print(f"results: {config.output_dir}/summary.json, episodes.jsonl; report: adageovln report {config.output_dir}")
+    return 0
+
+
+def merge_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help="run folder (holds config.json, plan.json, episodes.rank*.jsonl)")
+    parser.add_argument("--json", action="store_true", help="print the summary JSON")
+
+
+def merge_run_command(args: argparse.Namespace) -> int:
+    from adageovln.evaluation.results import merge_run
+    from adageovln.evaluation.tables import run_report
+
+    try:
+        summary = merge_run(args.run)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"adageovln merge: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2) if args.json else run_report(summary))
+    if not summary["complete"]:
+        print(f"{len(summary['missing'])} planned episodes have no record (a rank died or is still running); "
+              f"resume with `adageovln eval --config {args.run}/config.json --out {args.run} --resume`", file=sys.stderr)
+    return 0
+
+
+def report_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help="run folder of `adageovln eval` or of `adageovln ablate`")
+    parser.add_argument("--out", help="report folder (default RUN/report)")
+    parser.add_argument("--max-episodes", type=int, default=50, help="per-episode rows in the table")
+
+
+def report_run(args: argparse.Namespace) -> int:
+    from adageovln.evaluation.report import write_report
+
+    try:
+        index = write_report(args.run, args.out, max_episodes=args.max_episodes)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"adageovln report: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {index} (static files; open it in a browser)")
+    return 0
+
+
+def ablate_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.evaluation.ablation import SUITES
+
+    parser.add_argument("table", choices=sorted(SUITES), help="; ".join(f"{k}: {v.title}" for k, v in SUITES.items()))
+    parser.add_argument("--checkpoint", default=None, help="checkpoint for table4/table5/fig3 (default: the shipped one)")
+    parser.add_argument("--checkpoints", nargs="+", default=None, metavar="VARIANT=PATH",
+                        help="table3/fig3: one checkpoint per fusion variant, e.g. none=ckpt/none hierarchical=ckpt/small")
+    parser.add_argument("--num-episodes", type=_episodes, default=None, help="episodes per row (default: the suite's)")
+    parser.add_argument("--max-steps", type=int, default=None)
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--split", default="val_unseen")
+    parser.add_argument("--data-dir", default=None)
+    parser.add_argument("--backend", default="world", choices=("world", "habitat"))
+    parser.add_argument("--camera-preset", default=None)
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--out", default=None, help="suite folder (default runs/ablate-<table>)")
+    parser.add_argument("--rows", nargs="+", default=None, help="run only these rows (names as in the table)")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def ablate_run(args: argparse.Namespace) -> int:
+    from adageovln.evaluation.ablation import run_suite
+
+    try:
+        result = run_suite(args)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        print(f"adageovln ablate: {exc}", file=sys.stderr)
+        return 2
+    print(result)
+    return 0
+
+
+COMMANDS = [
+    ("eval", "evaluate a checkpoint (no arguments: the main job on the built-in world)", eval_args, eval_run),
+    ("ablate", "run one of the paper's ablation suites (table3, table4, table5, fig3)", ablate_args, ablate_run),
+    ("report", "write the static HTML report of a run or suite", report_args, report_run),
+    ("merge", "merge the per-rank results of a run (offline, works if a rank died)", merge_args, merge_run_command),
+]

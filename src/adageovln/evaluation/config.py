@@ -1,0 +1,128 @@
+"""What one evaluation run is: `EvalConfig` (saved as the run folder's `config.json`, loaded strictly).
+
+Defaults are the main job: the shipped small checkpoint (`DEFAULT_CHECKPOINT`) on the built-in
+world's R2R-CE val_unseen split, navigation retention at the 900K preset (scaled to the GFM's
+tokens per frame, see `adageovln.memory.budgets`), VLN-CE's 500-step limit and no forced STOP.
+
+Data folder: `$ADAGEOVLN_DATA` if set, else `data/` under the current directory. The built-in
+world's evaluation split lives in `{data}/world_eval` (built on first use, see `world_data`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from adageovln.envs._config import config_from_dict
+
+DEFAULT_CHECKPOINT = "checkpoints/small"  # the shipped small policy (written by `adageovln train`)
+DATA_ENV = "ADAGEOVLN_DATA"
+DEFAULT_DATA_DIR = "data"
+WORLD_EVAL_FOLDER = "world_eval"
+MAIN_JOB_EPISODES = 10  # episodes of the default run: a few minutes on a 2-core CPU
+BACKENDS = ("world", "habitat")
+
+# Fields that say where and how a run is executed, not what it measures: left out of the hash,
+# so a resumed or sharded run of the same evaluation has the same config hash.
+_EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads")
+
+
+def data_root() -> Path:
+    """`$ADAGEOVLN_DATA`, else `./data`."""
+    return Path(os.environ.get(DATA_ENV) or DEFAULT_DATA_DIR)
+
+
+@dataclass
+class EvalConfig:
+    """One evaluation: checkpoint × backend × dataset/split × retention/budget × fusion variant.
+
+    - `checkpoint`: a policy folder (`AdaGeoVLNPolicy.save_pretrained`).
+    - `fusion`: the fusion mapping the checkpoint must have (`none`, `single_deep`, `deep_x3`,
+      `hierarchical`), checked on load; None accepts the checkpoint's own. A fusion variant is a
+      separately trained checkpoint (paper Table III), never switched at inference.
+    - `backend`: `world` (built-in) or `habitat` (optional extra); `data_dir`: the dataset root
+      (None: the built-in world's evaluation folder, built on first use; for habitat the
+      `data/datasets` root).
+    - `retention`: a name of `adageovln.memory.RETENTION_POLICIES`; `budget`: a preset (`600K`,
+      `800K`, `900K`, `1.2M`, scaled to the GFM's tokens per frame) or an int layer-token total
+      (None: the policy's default); `budget_profile`: per-layer split (None: the policy's default).
+    - `num_episodes`: the first N episodes of the split (file order) before sharding; None = all.
+    - `force_stop_at`: replace the action by STOP at this step (JanusVLN's protocol deviation);
+      None (default) follows VLN-CE: hitting `max_steps` without STOP is a failure.
+    - `camera_preset`: the world's camera (`vlnce_224`, `streamvln_640x480`) or, for habitat, a
+      habitat preset name (`streamvln`, `vlnce_224`, `rxr_challenge`).
+    - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the
+      per-step frames held by the memory).
+    - `memory_sample_every`: how often (steps) the live-tensor bytes are counted on CPU.
+    """
+
+    checkpoint: str = DEFAULT_CHECKPOINT
+    fusion: str | None = None
+    backend: str = "world"
+    dataset: str = "r2r"
+    split: str = "val_unseen"
+    data_dir: str | None = None
+    retention: str = "navigation"
+    budget: str | int | None = "900K"
+    budget_profile: str | None = None
+    num_episodes: int | None = MAIN_JOB_EPISODES
+    max_steps: int = 500
+    force_stop_at: int | None = None
+    camera_preset: str = "vlnce_224"
+    decoding: str = "scores"
+    reuse_history: bool = True
+    seed: int = 0
+    view_episodes: int = 3
+    memory_sample_every: int = 10
+    output_dir: str = "runs/main"
+    device: str = "auto"
+    threads: int | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.backend not in BACKENDS:
+            raise ValueError(f"EvalConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.dataset not in ("r2r", "rxr"):
+            raise ValueError(f"EvalConfig.dataset must be 'r2r' or 'rxr', got {self.dataset!r}")
+        if self.num_episodes is not None and self.num_episodes < 1:
+            raise ValueError(f"EvalConfig.num_episodes must be >= 1 or None (all), got {self.num_episodes}")
+        if self.max_steps < 1:
+            raise ValueError(f"EvalConfig.max_steps must be >= 1, got {self.max_steps}")
+        if self.force_stop_at is not None and self.force_stop_at < 1:
+            raise ValueError(f"EvalConfig.force_stop_at must be >= 1 or None, got {self.force_stop_at}")
+        if self.memory_sample_every < 1:
+            raise ValueError(f"EvalConfig.memory_sample_every must be >= 1, got {self.memory_sample_every}")
+        if self.decoding not in ("scores", "generate"):
+            raise ValueError(f"EvalConfig.decoding must be 'scores' or 'generate', got {self.decoding!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "EvalConfig") -> "EvalConfig":
+        return config_from_dict(cls, data, where)
+
+    def measured_dict(self) -> dict[str, Any]:
+        """The fields that define what is measured (the hashed part)."""
+        return {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS}
+
+    def config_hash(self) -> str:
+        """sha256 (first 16 hex digits) of the canonical JSON of `measured_dict()`."""
+        text = json.dumps(self.measured_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "EvalConfig":
+        try:
+            data = json.loads(Path(path).read_text())
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc}); expected an EvalConfig dictionary") from exc
+        return cls.from_dict(data, str(path))

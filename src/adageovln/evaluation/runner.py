@@ -1,0 +1,370 @@
+"""The evaluation runner: one checkpoint on one split, episode by episode, sharded and resumable.
+
+`run_eval(config)`:
+1. plans the episodes: the split's first `num_episodes` (file order), grouped by scene (scenes
+   sorted), and within each scene `episodes[rank::world]` (StreamVLN's sharding); rank and world
+   come from torchrun's RANK / WORLD_SIZE (1 process without them). No collective is used, so a
+   slow or dead rank never blocks the others.
+2. skips the episodes any rank file of the run folder already holds (`resume`), after checking that
+   the folder's config has the same hash.
+3. runs each episode: env.reset → agent.reset(instruction) → agent.act(rgb) gives k actions which
+   are executed one per env.step until the env reports done (STOP, or `max_steps` = failure). A
+   STOP is forced only with `force_stop_at`, and the record says so. Each episode is seeded from
+   (seed, episode_id), so its result does not depend on the rank or on what ran before.
+4. appends the episode's record to its rank file as soon as it ends (see `results`).
+5. marks the rank done; the rank that finds every rank done merges (`results.merge_run`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from adageovln.evaluation.config import EvalConfig
+from adageovln.evaluation.probes import MemoryProbe, device_description
+from adageovln.evaluation.results import (
+    append_record,
+    done_file,
+    merge_run,
+    rank_file,
+    repair_tail,
+    run_records,
+    write_json,
+)
+
+THUMBNAIL_WIDTH = 112
+
+
+@dataclass(frozen=True)
+class Shard:
+    rank: int = 0
+    world: int = 1
+
+    @classmethod
+    def from_env(cls) -> "Shard":
+        """torchrun's RANK / WORLD_SIZE (a single process without them)."""
+        rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+        if world < 1 or not 0 <= rank < world:
+            raise ValueError(f"RANK={rank} / WORLD_SIZE={world}: need 0 <= RANK < WORLD_SIZE")
+        return cls(rank, world)
+
+
+def plan_episodes(episodes: list, num_episodes: int | None) -> list:
+    """The run's episodes in evaluation order: the first `num_episodes` of the file, grouped by
+    scene (scenes sorted, file order inside a scene)."""
+    chosen = episodes if num_episodes is None else episodes[:num_episodes]
+    by_scene: dict[str, list] = {}
+    for ep in chosen:
+        by_scene.setdefault(ep.scene_id, []).append(ep)
+    return [ep for scene in sorted(by_scene) for ep in by_scene[scene]]
+
+
+def shard_episodes(planned: list, shard: Shard) -> list:
+    """Within each scene (in plan order) the episodes rank::world."""
+    by_scene: dict[str, list] = {}
+    for ep in planned:
+        by_scene.setdefault(ep.scene_id, []).append(ep)
+    return [ep for scene in by_scene for ep in by_scene[scene][shard.rank :: shard.world]]
+
+
+def episode_seed(seed: int, episode_id: str) -> int:
+    return (seed * 1_000_003 + zlib.crc32(str(episode_id).encode())) % (2**31)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} requested but CUDA is not available; use --device cpu")
+    return device
+
+
+def package_versions(backend: str) -> dict[str, str | None]:
+    from adageovln.info import _version
+
+    names = ["adageovln", "torch", "transformers", "numpy", "safetensors", "moderngl", "fastdtw"]
+    if backend == "habitat":
+        names += ["habitat-sim", "habitat-lab"]
+    return {"python": platform.python_version(), **{n: _version(n) for n in names}}
+
+
+# ---------------------------------------------------------------------------------------- setup
+def load_policy(config: EvalConfig, device: torch.device):
+    """The checkpoint's policy on `device`; a clear error if the folder is missing."""
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    folder = Path(config.checkpoint)
+    if not (folder / "config.json").is_file():
+        from adageovln.evaluation.config import DEFAULT_CHECKPOINT
+
+        how = ("the shipped small checkpoint is produced by `adageovln train` (see the README) "
+               if config.checkpoint == DEFAULT_CHECKPOINT else "")
+        raise FileNotFoundError(
+            f"checkpoint folder {folder} not found (no {folder / 'config.json'}); {how}"
+            f"pass --checkpoint PATH to a folder written by AdaGeoVLNPolicy.save_pretrained"
+        )
+    policy = AdaGeoVLNPolicy.from_pretrained(folder).to(device).eval()
+    mapping = policy.config.fusion_config.mapping
+    if config.fusion is not None and mapping != config.fusion:
+        raise ValueError(
+            f"checkpoint {folder} was trained with fusion {mapping!r}, but --fusion {config.fusion!r} was asked; "
+            f"a fusion variant is its own checkpoint: pass the checkpoint trained with {config.fusion!r}"
+        )
+    return policy
+
+
+def tokens_per_frame(policy) -> int:
+    """GFM tokens per frame: special tokens + the patch grid of the processor's GFM image size."""
+    gfm = policy.gfm.config
+    h, w = policy.processor.config.gfm_image_size
+    return gfm.num_special_tokens + (h // gfm.patch_size) * (w // gfm.patch_size)
+
+
+def retention_kwargs(config: EvalConfig) -> dict[str, Any]:
+    kwargs: dict[str, Any] = {}
+    if config.budget is not None:
+        kwargs["budgets"] = config.budget
+    if config.budget_profile is not None:
+        kwargs["budget_profile"] = config.budget_profile
+    return kwargs
+
+
+def budget_scaling(agent, policy) -> dict[str, Any]:
+    """How the configured budget maps onto this GFM (see `adageovln.memory.budgets`)."""
+    from adageovln.memory.budgets import REFERENCE_TOKENS_PER_FRAME
+
+    retention = agent.retention
+    p = tokens_per_frame(policy)
+    layers = policy.gfm.config.depth
+    out: dict[str, Any] = {"retention": retention.name, "tokens_per_frame": p, "layers": layers,
+                           "reference_tokens_per_frame": REFERENCE_TOKENS_PER_FRAME}
+    spec = getattr(retention, "budget_spec", None)
+    if spec is not None:
+        resolved = spec.resolve(p, layers)
+        budget = spec.budgets if isinstance(spec.budgets, (str, int)) else "explicit"
+        out.update(budget=budget, total_layer_tokens=resolved.total, per_layer=list(resolved.per_layer),
+                   profile=resolved.profile, frame_layers=resolved.total / p,
+                   rule=f"B_total = floor(preset * {p} / {REFERENCE_TOKENS_PER_FRAME}) for a preset, an int as given")
+    if hasattr(retention, "start_frames"):
+        out.update(start_frames=retention.start_frames, recent_frames=retention.recent_frames)
+    return out
+
+
+def make_env(config: EvalConfig):
+    """(env, episodes, env facts) for the configured backend and split."""
+    from adageovln.data.episodes import load_episodes, load_gt
+
+    if config.backend == "world":
+        from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+        from adageovln.evaluation.world_data import ensure_world_split
+
+        split = ensure_world_split(config.dataset, config.split, config.data_dir, progress=config.progress)
+        episodes = load_episodes(split.episode_file, config.dataset, config.split)
+        gt = load_gt(split.gt_file) if split.gt_file.is_file() else None
+        env = WorldEnv(WorldEnvConfig(camera_preset=config.camera_preset, max_steps=config.max_steps,
+                                      render_depth=False), scenes_dir=split.scenes_dir, gt=gt)
+        facts = {"backend": "world", "episode_file": str(split.episode_file), "camera_preset": config.camera_preset}
+        return env, episodes, facts
+    from adageovln.envs.habitat import make_habitat_env
+
+    return make_habitat_env(config)
+
+
+# ---------------------------------------------------------------------------------------- episode
+def frames_held(memory, frames: int) -> list[float]:
+    """Per frame 0..frames-1, the fraction of its tokens the GFM-KV memory holds, over every global
+    layer and head (1 = all of them, 0 = evicted everywhere)."""
+    if memory is None:
+        return [0.0] * frames
+    counts = torch.zeros(frames, dtype=torch.float64)
+    heads = 0
+    for layer in memory.layers:
+        ids = layer.ids
+        heads = max(heads, ids.shape[0])
+        if ids.numel():
+            counts += torch.bincount(memory.layout.frame_of(ids).reshape(-1).cpu(), minlength=frames)[:frames].double()
+    denom = max(heads, 1) * len(memory.layers) * memory.layout.tokens_per_frame
+    return [round(float(v), 4) for v in (counts / denom)]
+
+
+def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, views_dir: Path | None,
+                rank: int) -> dict[str, Any]:
+    """Run one episode to its end and return its record (see `results`)."""
+    from adageovln.envs.base import STOP, quaternion_to_heading
+
+    torch.manual_seed(episode_seed(config.seed, episode.episode_id))
+    start = time.perf_counter()
+    obs = env.reset(episode)
+    agent.reset(episode.instruction_text, {"episode_id": episode.episode_id, "scene_id": episode.scene_id})
+    probe.start_episode()
+    headings = [quaternion_to_heading(obs.rotation)]
+    kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
+    held, call_steps = [], []
+    queue: list[int] = []
+    forced = False
+    done, info, steps = False, {}, 0
+    if views_dir is not None:
+        views_dir.mkdir(parents=True, exist_ok=True)
+        _save_thumbnail(obs.rgb, views_dir / "frame_0000.jpg")
+    while not done:
+        if not queue:
+            queue = list(agent.act(obs.rgb))
+            stats = agent.last_stats
+            kv_bytes.append(stats.kv_bytes)
+            lat["gfm"].append(stats.latency_gfm_s)
+            lat["retention"].append(stats.latency_retention_s)
+            lat["vlm"].append(stats.latency_vlm_s)
+            call_steps.append(steps)
+            probe.sample(stats.step)
+            if views_dir is not None:
+                held.append(frames_held(agent.stream.memory, agent.step))
+        action = queue.pop(0)
+        if config.force_stop_at is not None and steps >= config.force_stop_at and action != STOP:
+            action, forced, queue = STOP, True, []
+        t0 = time.perf_counter()
+        obs, done, info = env.step(action)
+        lat["env"].append(time.perf_counter() - t0)
+        steps += 1
+        headings.append(quaternion_to_heading(obs.rotation))
+        if done:
+            break
+        if views_dir is not None:
+            _save_thumbnail(obs.rgb, views_dir / f"frame_{steps:04d}.jpg")
+    probe.sample(agent.step, last=True)
+    trajectory = info["trajectory"]
+    record = {
+        "episode_id": str(episode.episode_id),
+        "scene_id": episode.scene_id,
+        "instruction": episode.instruction_text,
+        "rank": rank,
+        "metrics": info["metrics"],
+        "steps": steps,
+        "stop": bool(trajectory["stop"]) and not forced,
+        "forced_stop": forced,
+        "positions": trajectory["positions"],
+        "headings": [round(h, 6) for h in headings],
+        "actions": trajectory["actions"],
+        "distance_to_goal": trajectory["distance_to_goal"],
+        "goal": list(episode.goal_position),
+        "reference_path": [list(p) for p in episode.reference_path],
+        "agent_call_steps": call_steps,
+        "kv_bytes": kv_bytes,
+        "latency_s": lat,
+        "memory": probe.summary(),
+        "wall_s": time.perf_counter() - start,
+    }
+    if views_dir is not None:
+        record["view"] = {"frames": f"views/{views_dir.name}", "held": held}
+    return record
+
+
+def _save_thumbnail(rgb, path: Path) -> None:
+    from PIL import Image
+
+    image = Image.fromarray(rgb)
+    h = max(1, round(image.height * THUMBNAIL_WIDTH / image.width))
+    image.resize((THUMBNAIL_WIDTH, h)).save(path, quality=80)
+
+
+# ---------------------------------------------------------------------------------------- run
+def prepare_run_dir(config: EvalConfig, resume: bool) -> Path:
+    """Create the run folder, or check that the existing one holds the same evaluation."""
+    out = Path(config.output_dir)
+    existing = out / "config.json"
+    if existing.is_file():
+        old = EvalConfig.load(existing)
+        if old.config_hash() != config.config_hash():
+            diff = sorted(k for k, v in config.measured_dict().items() if old.measured_dict().get(k) != v)
+            raise ValueError(
+                f"{out} holds a run of a different evaluation (fields differ: {diff}); "
+                f"pass another --out, or the same settings to resume it"
+            )
+        if not resume and any(out.glob("episodes.rank*of*.jsonl")):
+            raise FileExistsError(f"{out} already holds results; pass --resume to continue it or --out for a new run")
+    out.mkdir(parents=True, exist_ok=True)
+    if not existing.is_file():
+        tmp = out / f"config.json.tmp.{os.getpid()}"
+        config.save(tmp)
+        tmp.replace(existing)
+    return out
+
+
+def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = None) -> dict[str, Any] | None:
+    """Evaluate; returns the merged summary when this process merged it, else None (other ranks
+    still running; `adageovln merge RUN` gathers what exists at any time)."""
+    shard = shard or Shard.from_env()
+    if config.threads is not None:
+        torch.set_num_threads(config.threads)
+    device = resolve_device(config.device)
+    run_dir = prepare_run_dir(config, resume)
+    policy = load_policy(config, device)
+    env, episodes, env_facts = make_env(config)
+    planned = plan_episodes(episodes, config.num_episodes)
+    if not planned:
+        raise ValueError(f"split {config.dataset}/{config.split} has no episodes")
+    write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})
+    mine = shard_episodes(planned, shard)
+    done_ids = {str(r["episode_id"]) for r in run_records(run_dir)} if resume else set()
+    todo = [e for e in mine if str(e.episode_id) not in done_ids]
+
+    from adageovln.policy import Agent
+
+    agent = Agent(policy, config.retention, retention_kwargs(config), reuse_history=config.reuse_history,
+                  decoding=config.decoding)
+    meta = {
+        "versions": package_versions(config.backend),
+        "device": device_description(device),
+        "env": env_facts,
+        "checkpoint": {"path": config.checkpoint, "fusion": policy.config.fusion_config.mapping,
+                       "vlm_preset": policy.config.vlm_preset, "gfm_preset": policy.config.gfm_preset},
+        "budget_scaling": budget_scaling(agent, policy),
+    }
+    write_json(run_dir / f"rank{shard.rank}of{shard.world}.meta.json", meta)
+    path = rank_file(run_dir, shard.rank, shard.world)
+    repair_tail(path)
+    probe = MemoryProbe(device, config.memory_sample_every)
+    views_left = max(0, config.view_episodes - sum(1 for r in run_records(run_dir) if "view" in r and r["rank"] == shard.rank))
+    progress = _progress(len(mine), len(mine) - len(todo), shard, config.progress)
+    successes = [float(r["metrics"]["success"]) for r in run_records(run_dir) if str(r["episode_id"]) in
+                 {str(e.episode_id) for e in mine}] if resume else []
+    try:
+        for episode in todo:
+            views = run_dir / "views" / _safe(str(episode.episode_id)) if views_left > 0 else None
+            record = run_episode(env, agent, episode, config, probe, views, shard.rank)
+            views_left -= views is not None
+            append_record(path, record)
+            successes.append(float(record["metrics"]["success"]))
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(SR=f"{100 * sum(successes) / len(successes):.1f}%",
+                                     steps=record["steps"], refresh=True)
+    finally:
+        if progress is not None:
+            progress.close()
+        env.close()
+    done_file(run_dir, shard.rank, shard.world).write_text(json.dumps({"episodes": len(mine)}) + "\n")
+    if all(done_file(run_dir, r, shard.world).exists() for r in range(shard.world)):
+        return merge_run(run_dir, meta)
+    return None
+
+
+def _safe(name: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in name)
+
+
+def _progress(total: int, initial: int, shard: Shard, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    desc = "episodes" if shard.world == 1 else f"rank {shard.rank}/{shard.world}"
+    return tqdm(total=total, initial=initial, desc=desc, unit="ep", position=shard.rank, dynamic_ncols=True)
