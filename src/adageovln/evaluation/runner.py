@@ -305,8 +305,8 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     if config.threads is not None:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
-    run_dir = prepare_run_dir(config, resume)
     policy = load_policy(config, device)
+    run_dir = prepare_run_dir(config, resume)
     env, episodes, env_facts = make_env(config)
     planned = plan_episodes(episodes, config.num_episodes)
     if not planned:

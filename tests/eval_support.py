@@ -1,0 +1,75 @@
+"""Shared pieces of the evaluation tests: a tiny built world, tiny random checkpoints, a runner.
+
+Import the fixtures into a test module (`from eval_support import tiny_world, tiny_checkpoint`).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+MAX_STEPS = 8
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """A built world folder: 2 val_unseen houses, 3 R2R paths, 1 instruction each (3 episodes)."""
+    from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
+
+    out = tmp_path_factory.mktemp("world")
+    cfg = WorldBuildConfig(train_houses=1, val_unseen_houses=2, r2r_paths=SplitSizes(0, 0, 3),
+                           rxr_paths=SplitSizes(0, 0, 0), r2r_instructions_per_path=1)
+    build_world(out, cfg, progress=False)
+    return out
+
+
+def save_tiny_checkpoint(folder: Path, mapping: str = "hierarchical", seed: int = 0) -> Path:
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    torch.manual_seed(seed)
+    AdaGeoVLNPolicy.from_preset("tiny", mapping=mapping, fusion={"scale_init": 1.0}).save_pretrained(folder)
+    return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny")
+
+
+def eval_config(checkpoint: Path, world: Path, out: Path, **overrides):
+    from adageovln.evaluation.config import EvalConfig
+
+    fields = dict(checkpoint=str(checkpoint), data_dir=str(world), num_episodes=None, max_steps=MAX_STEPS,
+                  retention="navigation", budget=21 * 24 * 4, output_dir=str(out), threads=1, progress=False,
+                  view_episodes=1)
+    fields.update(overrides)
+    return EvalConfig(**fields)
+
+
+def cli_env() -> dict[str, str]:
+    """Environment for a child `python -m adageovln.cli`: this checkout's src first."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO_ROOT / "src"), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+    env["OMP_NUM_THREADS"] = "1"
+    return env
+
+
+def config_flags(checkpoint: Path, world: Path, out: Path) -> list[str]:
+    """The CLI flags that give `eval_config(checkpoint, world, out)`."""
+    return ["--checkpoint", str(checkpoint), "--data-dir", str(world), "--num-episodes", "all",
+            "--max-steps", str(MAX_STEPS), "--retention", "navigation", "--budget", str(21 * 24 * 4),
+            "--out", str(out), "--threads", "1", "--view-episodes", "1", "--no-progress"]
+
+
+def python_cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "adageovln.cli", *args]
+
+
+def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run(python_cli(*args), env=cli_env(), capture_output=True, text=True, timeout=timeout)

@@ -1,0 +1,205 @@
+"""The evaluation runner on the tiny preset and a tiny built world: records, summary, resume after
+SIGKILL, sharding across 2 torchrun processes, merge with a dead rank, labelled forced STOP."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from eval_support import MAX_STEPS, cli_env, config_flags, eval_config, python_cli, run_cli, tiny_checkpoint, tiny_world  # noqa: F401
+
+from adageovln.data.episodes import Episode
+from adageovln.evaluation.config import EvalConfig
+from adageovln.evaluation.metrics import aggregate
+from adageovln.evaluation.results import merge_run, rank_file, read_records, repair_tail
+from adageovln.evaluation.runner import Shard, plan_episodes, run_eval, shard_episodes
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def reference_run(tiny_checkpoint, tiny_world, tmp_path_factory):
+    """One uninterrupted single-process run of the 3 episodes."""
+    out = tmp_path_factory.mktemp("runs") / "reference"
+    summary = run_eval(eval_config(tiny_checkpoint, tiny_world, out), shard=Shard(0, 1))
+    return out, summary
+
+
+def _comparable(summary):
+    """What must not depend on how the run was executed: metrics and the GFM-KV bytes."""
+    return {"metrics": summary["metrics"], "kv": summary["memory"]["gfm_kv_mb"], "episodes": summary["episodes"],
+            "hash": summary["config_hash"], "env_steps": summary["env_steps"]}
+
+
+def test_records_hold_every_field_and_summary_is_their_aggregate(reference_run):
+    out, summary = reference_run
+    records = read_records(rank_file(out, 0, 1))
+    assert [r["episode_id"] for r in records] == json.loads((out / "plan.json").read_text())["episodes"]
+    assert len(records) == 3 and summary["complete"] and summary["missing"] == []
+    for r in records:
+        steps = r["steps"]
+        assert 1 <= steps <= MAX_STEPS and len(r["actions"]) == steps
+        assert len(r["positions"]) == len(r["distance_to_goal"]) == len(r["headings"]) == steps + 1
+        assert r["metrics"]["steps"] == steps
+        assert r["forced_stop"] is False
+        assert r["stop"] == (r["actions"][-1] == 0)
+        if not r["stop"]:
+            assert steps == MAX_STEPS and r["metrics"]["success"] == 0.0  # a timeout fails
+        assert len(r["kv_bytes"]) == len(r["latency_s"]["vlm"]) == len(r["agent_call_steps"]) >= 1
+        assert all(b > 0 for b in r["kv_bytes"]) and len(r["latency_s"]["env"]) == steps
+        assert r["memory"]["cpu_rss"]["peak"] > 0 and r["memory"]["cpu_live_tensors"]["mean"] > 0
+    assert aggregate([r["metrics"] for r in records]) == summary["metrics"]
+    kv = [b for r in records for b in r["kv_bytes"]]
+    assert summary["memory"]["gfm_kv_mb"]["mean"] == pytest.approx(sum(kv) / len(kv) / 1e6)
+    assert summary["memory"]["gfm_kv_mb"]["peak"] == pytest.approx(max(kv) / 1e6)
+    assert summary["config"] == EvalConfig.load(out / "config.json").to_dict()
+    assert summary["config_hash"] == EvalConfig.load(out / "config.json").config_hash()
+    assert summary["versions"]["torch"] == torch.__version__ and summary["device"]["type"] == "cpu"
+    assert summary["budget_scaling"]["total_layer_tokens"] == 21 * 24 * 4
+    views = [r for r in records if "view" in r]
+    assert len(views) == 1
+    held = views[0]["view"]["held"]
+    assert len(held) == len(views[0]["kv_bytes"]) and all(len(h) == i + 1 for i, h in enumerate(held))
+    assert all(0.0 <= v <= 1.0 for h in held for v in h) and held[0][0] == 1.0
+    frames = sorted((out / views[0]["view"]["frames"]).glob("frame_*.jpg"))
+    assert len(frames) == views[0]["steps"]  # the start frame and one per step before the end
+
+
+def test_resume_after_sigkill_gives_the_same_summary(reference_run, tiny_checkpoint, tiny_world, tmp_path):
+    out = tmp_path / "killed"
+    child = subprocess.Popen(python_cli("eval", *config_flags(tiny_checkpoint, tiny_world, out)), env=cli_env(),
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    path = rank_file(out, 0, 1)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and child.poll() is None:
+        if path.exists() and len(read_records(path)) >= 1:
+            break
+        time.sleep(0.05)
+    assert child.poll() is None, f"the run ended before it could be killed: {child.stderr.read().decode()[-2000:]}"
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait()
+    before = read_records(path)
+    assert 1 <= len(before) < 3 and not (out / "summary.json").exists()
+    resumed = run_eval(eval_config(tiny_checkpoint, tiny_world, out), resume=True, shard=Shard(0, 1))
+    after = read_records(path)
+    assert [r["episode_id"] for r in after[: len(before)]] == [r["episode_id"] for r in before]  # nothing redone
+    assert len(after) == 3
+    assert _comparable(resumed) == _comparable(reference_run[1])
+
+
+def test_two_torchrun_processes_merged_equal_one_process(reference_run, tiny_checkpoint, tiny_world, tmp_path):
+    out = tmp_path / "sharded"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29631",
+           "-m", "adageovln.cli", "eval", *config_flags(tiny_checkpoint, tiny_world, out)]
+    done = subprocess.run(cmd, env=cli_env(), capture_output=True, text=True, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    ranks = [read_records(rank_file(out, r, 2)) for r in (0, 1)]
+    assert all(ranks) and {r["rank"] for r in ranks[1]} == {1}
+    planned = json.loads((out / "plan.json").read_text())["episodes"]
+    assert sorted(r["episode_id"] for rs in ranks for r in rs) == sorted(planned)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["finished_ranks"] == [0, 1]
+    assert _comparable(summary) == _comparable(reference_run[1])
+    assert _comparable(merge_run(out)) == _comparable(reference_run[1])  # offline merge: same result
+
+
+def test_merge_works_when_a_rank_died(reference_run, tmp_path):
+    src, _ = reference_run
+    out = tmp_path / "dead_rank"
+    out.mkdir()
+    for name in ("config.json", "plan.json", "rank0of1.meta.json"):
+        (out / name).write_text((src / name).read_text())
+    plan = json.loads((src / "plan.json").read_text())
+    (out / "plan.json").write_text(json.dumps({**plan, "world_size": 2}))
+    records = read_records(rank_file(src, 0, 1))
+    text = "".join(json.dumps(r) + "\n" for r in records[:2])
+    rank_file(out, 0, 2).write_text(text + '{"episode_id": "trunc')  # rank 0 was killed mid-write
+    summary = merge_run(out)
+    assert summary["complete"] is False and summary["episodes"] == 2
+    assert summary["missing"] == [records[2]["episode_id"]] and summary["finished_ranks"] == []
+    assert summary["metrics"] == aggregate([r["metrics"] for r in records[:2]])
+    repair_tail(rank_file(out, 0, 2))
+    assert rank_file(out, 0, 2).read_text() == text
+
+
+def test_a_broken_line_inside_a_rank_file_is_an_error(tmp_path):
+    path = tmp_path / "episodes.rank0of1.jsonl"
+    path.write_text('{"episode_id": "1"}\nnot json\n{"episode_id": "2"}\n')
+    with pytest.raises(ValueError, match=r"episodes.rank0of1.jsonl:2"):
+        read_records(path)
+
+
+def test_forced_stop_only_with_the_flag_and_labelled(tiny_checkpoint, tiny_world, tmp_path):
+    summary = run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "forced", num_episodes=2, max_steps=50,
+                                   force_stop_at=3, view_episodes=0), shard=Shard(0, 1))
+    records = read_records(rank_file(tmp_path / "forced", 0, 1))
+    for r in records:
+        assert r["steps"] <= 4 and r["actions"][-1] == 0
+        assert r["forced_stop"] == (r["steps"] == 4 and 0 not in r["actions"][:-1])
+    assert summary["forced_stops"] == sum(r["forced_stop"] for r in records)
+    assert summary["config"]["force_stop_at"] == 3
+
+
+def test_plan_groups_by_scene_and_shards_rank_world():
+    def ep(i, scene):
+        return Episode(str(i), str(i), scene, (0, 0, 0), (0, 0, 0, 1), (1, 0, 1), 3.0, [], "go")
+
+    episodes = [ep(i, s) for i, s in enumerate("bababcaac")]
+    planned = plan_episodes(episodes, 8)
+    assert [e.scene_id for e in planned] == list("aaaabbbc")  # the first 8 of the file, by scene
+    assert [e.episode_id for e in planned] == ["1", "3", "6", "7", "0", "2", "4", "5"]
+    shards = [shard_episodes(planned, Shard(r, 3)) for r in range(3)]
+    ids = [e.episode_id for s in shards for e in s]
+    assert sorted(ids) == sorted(e.episode_id for e in planned) and len(set(ids)) == len(ids)
+    assert [e.episode_id for e in shards[0]] == ["1", "7", "0", "5"]  # each scene's list [0::3]
+    with pytest.raises(ValueError, match="RANK"):
+        os.environ["RANK"], os.environ["WORLD_SIZE"] = "2", "2"
+        try:
+            Shard.from_env()
+        finally:
+            del os.environ["RANK"], os.environ["WORLD_SIZE"]
+
+
+def test_a_run_folder_of_another_config_is_refused(reference_run, tiny_checkpoint, tiny_world):
+    out, _ = reference_run
+    with pytest.raises(ValueError, match=r"different evaluation .*max_steps"):
+        run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=MAX_STEPS + 1), resume=True, shard=Shard(0, 1))
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_eval(eval_config(tiny_checkpoint, tiny_world, out), shard=Shard(0, 1))
+
+
+def test_main_job_without_checkpoint_names_the_folder_and_how_to_make_it(tmp_path):
+    done = subprocess.run(python_cli("eval"), env={**cli_env(), "ADAGEOVLN_DATA": str(tmp_path / "data")},
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    assert "checkpoints/small" in done.stderr and "adageovln train" in done.stderr
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()  # nothing half-made
+
+
+def test_fusion_variant_must_match_the_checkpoint(tiny_checkpoint, tiny_world, tmp_path):
+    with pytest.raises(ValueError, match="trained with fusion 'hierarchical'"):
+        run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "f", fusion="deep_x3"), shard=Shard(0, 1))
+
+
+def test_config_is_strict_and_the_hash_ignores_execution_fields(tmp_path):
+    a = EvalConfig(output_dir="runs/a", threads=1, progress=False)
+    assert a.config_hash() == EvalConfig(output_dir="runs/b").config_hash() != EvalConfig(budget="600K").config_hash()
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps({"retension": "ghost"}))
+    with pytest.raises(KeyError, match="retention"):
+        EvalConfig.load(path)
+    with pytest.raises(ValueError, match="num_episodes"):
+        EvalConfig(num_episodes=0)
+    assert math.isfinite(float(a.max_steps))
