@@ -172,7 +172,8 @@ def make_env(config: EvalConfig):
         gt = load_gt(split.gt_file) if split.gt_file.is_file() else None
         env = WorldEnv(WorldEnvConfig(camera_preset=config.camera_preset, max_steps=config.max_steps,
                                       render_depth=False), scenes_dir=split.scenes_dir, gt=gt)
-        facts = {"backend": "world", "episode_file": str(split.episode_file), "camera_preset": config.camera_preset}
+        facts = {"backend": "world", "episode_file": str(split.episode_file), "scenes_dir": str(split.scenes_dir),
+                 "camera_preset": config.camera_preset}
         return env, episodes, facts
     from adageovln.envs.habitat import make_habitat_env
 
