@@ -54,8 +54,8 @@ class EvalConfig:
     - `num_episodes`: the first N episodes of the split (file order) before sharding; None = all.
     - `force_stop_at`: replace the action by STOP at this step (JanusVLN's protocol deviation);
       None (default) follows VLN-CE: hitting `max_steps` without STOP is a failure.
-    - `camera_preset`: the world's camera (`vlnce_224`, `streamvln_640x480`) or, for habitat, a
-      habitat preset name (`streamvln`, `vlnce_224`, `rxr_challenge`).
+    - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
+      habitat, a habitat preset (`streamvln` when None, `vlnce_224`, `rxr_challenge`, `navila_512`).
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the
       per-step frames held by the memory).
     - `memory_sample_every`: how often (steps) the live-tensor bytes are counted on CPU.
@@ -73,7 +73,7 @@ class EvalConfig:
     num_episodes: int | None = MAIN_JOB_EPISODES
     max_steps: int = 500
     force_stop_at: int | None = None
-    camera_preset: str = "vlnce_224"
+    camera_preset: str | None = None
     decoding: str = "scores"
     reuse_history: bool = True
     seed: int = 0

@@ -41,6 +41,7 @@ from adageovln.evaluation.results import (
 )
 
 THUMBNAIL_WIDTH = 112
+WORLD_CAMERA = "vlnce_224"  # the built-in world's camera when the config names none
 
 
 @dataclass(frozen=True)
@@ -170,10 +171,11 @@ def make_env(config: EvalConfig):
         split = ensure_world_split(config.dataset, config.split, config.data_dir, progress=config.progress)
         episodes = load_episodes(split.episode_file, config.dataset, config.split)
         gt = load_gt(split.gt_file) if split.gt_file.is_file() else None
-        env = WorldEnv(WorldEnvConfig(camera_preset=config.camera_preset, max_steps=config.max_steps,
+        camera = config.camera_preset or WORLD_CAMERA
+        env = WorldEnv(WorldEnvConfig(camera_preset=camera, max_steps=config.max_steps,
                                       render_depth=False), scenes_dir=split.scenes_dir, gt=gt)
         facts = {"backend": "world", "episode_file": str(split.episode_file), "scenes_dir": str(split.scenes_dir),
-                 "camera_preset": config.camera_preset}
+                 "camera_preset": camera}
         return env, episodes, facts
     from adageovln.envs.habitat import make_habitat_env
 
@@ -263,6 +265,8 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "memory": probe.summary(),
         "wall_s": time.perf_counter() - start,
     }
+    if "habitat_metrics" in info:
+        record["habitat_metrics"] = info["habitat_metrics"]
     if views_dir is not None:
         record["view"] = {"frames": f"views/{views_dir.name}", "held": held}
     return record
@@ -341,6 +345,7 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
         for episode in todo:
             views = run_dir / "views" / _safe(str(episode.episode_id)) if views_left > 0 else None
             record = run_episode(env, agent, episode, config, probe, views, shard.rank)
+            record["preset"] = env_facts["camera_preset"]
             views_left -= views is not None
             append_record(path, record)
             successes.append(float(record["metrics"]["success"]))
