@@ -6,7 +6,8 @@ same config in two suites is the same folder and runs once (Table V's "All signa
 crash continues it. Tables are written as `{out}/{table}.md` and `{out}/{table}.json`.
 
 - table3 (fusion): one checkpoint per fusion variant (none / single_deep / deep_x3 / hierarchical),
-  each with navigation retention at 900K.
+  each with the same retention, start_recent 8+48 by default (`FUSION_RETENTION`: navigation
+  retention needs the hierarchical fusion's Φ_11, which the other variants lack).
 - table4 (retention): start_recent 8+24 and 8+48 (JanusVLN's hybrid incremental update), ghost and
   infinite at 1.2M, navigation at 600K / 800K / 900K; with mean GFM-KV and allocated memory.
 - table5 (leave-one-signal-out): navigation at 900K with all signals and without each one.
@@ -32,6 +33,10 @@ FUSION_LABELS = {"none": "None", "single_deep": "Single deep G23->L2", "deep_x3"
                  "hierarchical": "Hier. G11/17/23"}
 # Where table3 looks for the variant checkpoints without --checkpoints (hierarchical = the shipped one).
 FUSION_CHECKPOINT_TEMPLATE = "checkpoints/small-{variant}"
+# Table III's memory, the same for every variant: navigation retention reads the relevance encoder
+# Φ_11 of the hierarchical fusion, which the none / single_deep / deep_x3 policies do not have, so
+# the rows use JanusVLN's start+recent window (--retention changes it).
+FUSION_RETENTION = "start_recent_8+48"
 DEFAULT_EPISODES = 10
 DEFAULT_OUT = "runs/ablate"
 
@@ -68,8 +73,9 @@ def _fusion_rows(args) -> list[Row]:
         if not (Path(path) / "config.json").is_file():
             missing.append(f"{variant}: {path}")
             continue
-        rows.append(Row(FUSION_LABELS[variant], {"checkpoint": str(path), "fusion": variant,
-                                                 "retention": "navigation", "budget": "900K"}))
+        retention = args.retention or FUSION_RETENTION
+        rows.append(Row(FUSION_LABELS[variant], {"checkpoint": str(path), "fusion": variant, "retention": retention,
+                                                 "budget": "900K" if retention.startswith("navigation") else None}))
     if missing or not rows:
         raise FileNotFoundError(
             "table3 needs one trained checkpoint per fusion variant; missing " + (", ".join(missing) or "all")

@@ -164,7 +164,9 @@ def ablate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="checkpoint for table4/table5/fig3 (default: the shipped one)")
     parser.add_argument("--checkpoints", nargs="+", default=None, metavar="VARIANT=PATH",
                         help="table3/fig3: one checkpoint per fusion variant, e.g. none=ckpt/none hierarchical=ckpt/small")
-    parser.add_argument("--num-episodes", type=_episodes, default=None, help="episodes per row (default: the suite's)")
+    parser.add_argument("--retention", default=None,
+                        help="table3/fig3(a): the retention of every fusion row (default start_recent_8+48)")
+    parser.add_argument("--num-episodes", type=_episodes, default=None, help="episodes per row (default 10)")
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
     parser.add_argument("--split", default="val_unseen")
