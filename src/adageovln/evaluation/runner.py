@@ -107,7 +107,8 @@ def load_policy(config: EvalConfig, device: torch.device):
     if not (folder / "config.json").is_file():
         from adageovln.evaluation.config import DEFAULT_CHECKPOINT
 
-        how = ("the shipped small checkpoint is produced by `adageovln train` (see the README) "
+        how = ("the shipped small checkpoint comes from the project's training pipeline (adageovln.training, "
+               "see the README's training section) and is not in this checkout yet; "
                if config.checkpoint == DEFAULT_CHECKPOINT else "")
         raise FileNotFoundError(
             f"checkpoint folder {folder} not found (no {folder / 'config.json'}); {how}"
