@@ -83,3 +83,16 @@ def test_table3_names_missing_variant_checkpoints(tiny_world, tmp_path, tiny_che
         run_suite(args)
     with pytest.raises(ValueError, match="unknown fusion variant"):
         run_suite(_args("table3", tiny_world, tmp_path, "--checkpoints", f"hier={tiny_checkpoint}"))
+
+
+def test_suite_report_shows_the_tables_and_links_the_rows(fig3):
+    from adageovln.evaluation.report import format_number, write_report
+
+    out, _, _ = fig3
+    index = write_report(out)
+    page = index.read_text()
+    data = json.loads((out / "fig3.json").read_text())
+    for i, row in enumerate(data["rows"]):
+        assert f'data-key="fig3.rows.{i}.KV">{format_number(row["KV"], 2)}<' in page
+    assert "fig3a_fusion.png" in page and (index.parent / "fig3b_retention_memory.png").is_file()
+    assert page.count("/report/index.html'>") == len(data["rows"])  # every row links its run report

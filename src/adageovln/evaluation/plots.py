@@ -117,6 +117,24 @@ def series_plot(values: list[float], ylabel: str, path: str | Path, steps: list[
     return _save(fig, path)
 
 
+def episodes_plot(series: list[tuple[list[int], list[float]]], ylabel: str, path: str | Path,
+                  hline: float | None = None) -> Path:
+    """One line per episode (steps, values), e.g. distance to goal or GFM-KV MB over the episode;
+    `hline` marks a threshold (the 3 m success distance)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(4.6, 2.6), dpi=110)
+    for steps, values in series:
+        ax.plot(steps, values, lw=1.0, alpha=0.7)
+    if hline is not None:
+        ax.axhline(hline, color=SPL_COLOR, lw=1.0, ls="--")
+    ax.set_xlabel("step", fontsize=8)
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(color="#E5E5E5")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

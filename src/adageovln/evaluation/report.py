@@ -177,6 +177,23 @@ def _episode_view(record: dict[str, Any], summary: dict[str, Any], run_dir: Path
     return "".join(parts)
 
 
+def _summary_plots(records: list[dict[str, Any]], out: Path) -> str:
+    """Distance to goal and GFM-KV over the steps of every episode (one line each)."""
+    from adageovln.evaluation.plots import episodes_plot
+
+    if not records:
+        return ""
+    distance = [(list(range(len(r["distance_to_goal"]))), [float("nan") if d is None else d for d in r["distance_to_goal"]])
+                for r in records]
+    kv = [(r["agent_call_steps"], [b / 1e6 for b in r["kv_bytes"]]) for r in records]
+    episodes_plot(distance, "distance to goal (m)", out / "distance.png", hline=3.0)
+    episodes_plot(kv, "GFM-KV (MB)", out / "kv.png")
+    return ("<div class='row'><figure><img src='distance.png' alt='distance to goal per step'><figcaption>geodesic "
+            "distance to goal per step, every episode (dashed: 3 m success distance)</figcaption></figure>"
+            "<figure><img src='kv.png' alt='GFM-KV per step'><figcaption>retained GFM-KV per step, every episode"
+            "</figcaption></figure></div>")
+
+
 def write_run_report(run_dir: Path, out: Path, max_episodes: int = 50) -> Path:
     summary = load_summary(run_dir)
     records = read_records(run_dir / "episodes.jsonl")
@@ -185,7 +202,8 @@ def write_run_report(run_dir: Path, out: Path, max_episodes: int = 50) -> Path:
     title = f"AdaGeoVLN evaluation: {summary['run']}"
     views = [r for r in records if "view" in r]
     body = [f"<h1>{html.escape(title)}</h1>", _facts(summary), "<h2>Metrics</h2>", _metrics_table(summary),
-            "<h2>Memory and speed</h2>", _memory_table(summary), "<h2>Episodes</h2>", _episode_table(records, max_episodes),
+            "<h2>Memory and speed</h2>", _memory_table(summary), _summary_plots(records, out),
+            "<h2>Episodes</h2>", _episode_table(records, max_episodes),
             "<h2>Episode views</h2>", *(_episode_view(r, summary, run_dir, out) for r in views)]
     if not views:
         body.append("<p class='facts'>no episode kept views (--view-episodes 0)</p>")
