@@ -29,7 +29,7 @@ BACKENDS = ("world", "habitat")
 
 # Fields that say where and how a run is executed, not what it measures: left out of the hash,
 # so a resumed or sharded run of the same evaluation has the same config hash.
-_EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads")
+_EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "view_episodes")
 
 
 def data_root() -> Path:
