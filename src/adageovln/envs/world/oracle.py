@@ -6,6 +6,7 @@ from that heading (with the env's collision and sliding) reduces the geodesic di
 current waypoint; it moves forward when the current heading is (within 2 cm) the best, and turns
 towards the best heading otherwise. A waypoint counts as reached within `waypoint_radius` (0.5 m),
 the last one within `goal_radius` (0.25 m, habitat-style), where the follower calls STOP.
+`PathFollower(grid, [goal])` is the shortest-path-to-goal oracle from any state (DAgger labels).
 `rollout` runs one episode in a `WorldEnv` and returns the gt record and, optionally, the
 (observation, action) pairs.
 """
@@ -55,6 +56,10 @@ class PathFollower:
             return STOP
         field = self._field()
         here = self.grid.lookup(field, p)
+        ahead, _ = self.grid.try_move(p, self.forward_step * np.array([-math.sin(heading), 0.0, -math.cos(heading)]),
+                                      self.allow_sliding)
+        if here - self.grid.lookup(field, ahead) >= self.forward_step - 0.02:
+            return MOVE_FORWARD  # no heading can gain more than one step (the geodesic is 1-Lipschitz)
         h = heading + self._offsets
         moves = self.forward_step * np.stack([-np.sin(h), np.zeros_like(h), -np.cos(h)], axis=1)
         new, _ = self.grid.try_move_many(p, moves, self.allow_sliding)
