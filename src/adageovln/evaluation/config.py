@@ -59,6 +59,9 @@ class EvalConfig:
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the
       per-step frames held by the memory).
     - `memory_sample_every`: how often (steps) the live-tensor bytes are counted on CPU.
+    - `threads`: torch CPU threads per process; None = 1 on CPU (the small models gain little from
+      intra-op threads, and on a loaded machine two threads per process ran 10x slower than one;
+      use torchrun processes to fill the cores).
     """
 
     checkpoint: str = DEFAULT_CHECKPOINT

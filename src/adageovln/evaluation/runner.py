@@ -308,9 +308,8 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     """Evaluate; returns the merged summary when this process merged it, else None (other ranks
     still running; `adageovln merge RUN` gathers what exists at any time)."""
     shard = shard or Shard.from_env()
-    if config.threads is not None:
-        torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
+    torch.set_num_threads(config.threads or (1 if device.type == "cpu" else torch.get_num_threads()))
     policy = load_policy(config, device)
     run_dir = prepare_run_dir(config, resume)
     env, episodes, env_facts = make_env(config)
