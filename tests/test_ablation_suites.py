@@ -95,4 +95,5 @@ def test_suite_report_shows_the_tables_and_links_the_rows(fig3):
     for i, row in enumerate(data["rows"]):
         assert f'data-key="fig3.rows.{i}.KV">{format_number(row["KV"], 2)}<' in page
     assert "fig3a_fusion.png" in page and (index.parent / "fig3b_retention_memory.png").is_file()
-    assert page.count("/report/index.html'>") == len(data["rows"])  # every row links its run report
+    tables = [json.loads(p.read_text()) for p in out.glob("*.json")]  # fig3, and table4 from the sharing test
+    assert page.count("/report/index.html'>") == sum(len(t["rows"]) for t in tables)  # every row links its run
