@@ -92,12 +92,12 @@ def run_report(summary: dict[str, Any]) -> str:
         "",
         text_table([titles[k] for k in keys], [[format_metric(summary, k) for k in keys]]),
         "",
-        "memory (MB = 10^6 bytes)          mean       peak",
+        "memory (MB = 10^6 bytes)                 mean       peak",
     ]
     for name, label in MEMORY_LABELS.items():
         if name in summary.get("memory", {}):
             block = summary["memory"][name]
-            lines.append(f"  {label:<30} {block['mean']:>9.2f}  {block['peak']:>9.2f}")
+            lines.append(f"  {label:<34} {block['mean']:>9.2f}  {block['peak']:>9.2f}")
     lat = summary.get("latency_ms", {})
     if lat:
         parts = ", ".join(f"{k} {v:.1f}" for k, v in lat.items())
