@@ -101,7 +101,7 @@ def test_resume_after_sigkill_gives_the_same_summary(reference_run, tiny_checkpo
 
 def test_two_torchrun_processes_merged_equal_one_process(reference_run, tiny_checkpoint, tiny_world, tmp_path):
     out = tmp_path / "sharded"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29631",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "adageovln.cli", "eval", *config_flags(tiny_checkpoint, tiny_world, out)]
     done = subprocess.run(cmd, env=cli_env(), capture_output=True, text=True, timeout=240)
     assert done.returncode == 0, done.stderr[-3000:]
