@@ -184,7 +184,7 @@ def test_main_job_without_checkpoint_names_the_folder_and_how_to_make_it(tmp_pat
     done = subprocess.run(python_cli("eval"), env={**cli_env(), "ADAGEOVLN_DATA": str(tmp_path / "data")},
                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
-    assert "checkpoints/small" in done.stderr and "training pipeline" in done.stderr
+    assert "checkpoints/small" in done.stderr and "adageovln train" in done.stderr
     assert not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()  # nothing half-made
 
 

@@ -107,8 +107,9 @@ def load_policy(config: EvalConfig, device: torch.device):
     if not (folder / "config.json").is_file():
         from adageovln.evaluation.config import DEFAULT_CHECKPOINT
 
-        how = ("the shipped small checkpoint comes from the project's training pipeline (adageovln.training, "
-               "see the README's training section) and is not in this checkout yet; "
+        how = ("the shipped small checkpoint is not in this checkout; it comes from the training pipeline: "
+               "`adageovln train --preset small --data TRAJECTORIES --out RUN` writes RUN/final/, to be placed at "
+               f"{DEFAULT_CHECKPOINT} (see the README's training section); "
                if config.checkpoint == DEFAULT_CHECKPOINT else "")
         raise FileNotFoundError(
             f"checkpoint folder {folder} not found (no {folder / 'config.json'}); {how}"
