@@ -225,3 +225,17 @@ def test_geometry_of_the_wrong_grid_is_an_error():
     policy = AdaGeoVLNPolicy.from_preset("tiny", build_gfm=False)
     with pytest.raises(ValueError, match=r"4x4 patch grid"):
         policy.fusion_deltas({d: torch.randn(1, 20, 64) for d in (11, 17, 23)})
+
+
+@torch.no_grad()
+def test_free_generation_goes_through_the_parser():
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", build_gfm=False, processor={"actions_per_call": 2}).eval()
+    prompt = policy.processor.encode_prompt("Stop.", 0)
+    images = torch.randn(policy.processor.config.tokens_per_image, 64)
+    deltas = policy.fusion_deltas({d: torch.randn(1, 16, 64) for d in (11, 17, 23)})
+    decision = policy.decide(prompt, images, deltas, decoding="generate")
+    assert decision.actions == policy.processor.parse(decision.text)
+    assert 1 <= len(decision.actions) <= 2 and decision.forward_passes >= 1
+    with pytest.raises(ValueError, match="decoding"):
+        policy.decide(prompt, images, deltas, decoding="beam")

@@ -182,8 +182,13 @@ def check_token_ids(config: dict[str, Any], tokenizer: TextTokenizer) -> None:
 
 
 def build_vlm(config: dict[str, Any], dtype: torch.dtype = torch.float32):
-    """A randomly initialised `Qwen3_5ForConditionalGeneration` from a config dictionary."""
+    """A randomly initialised `Qwen3_5ForConditionalGeneration` from a config dictionary.
+
+    Parameters are allocated directly in `dtype` and initialised once by transformers' own
+    `initialize_weights` (torch's per-layer default init is skipped: it would be overwritten).
+    """
     from transformers import Qwen3_5Config, Qwen3_5ForConditionalGeneration
+    from transformers.initialization import no_init_weights
 
     hf_config = Qwen3_5Config(**copy.deepcopy(config))
     hf_config.text_config._attn_implementation = "sdpa"
@@ -191,9 +196,12 @@ def build_vlm(config: dict[str, Any], dtype: torch.dtype = torch.float32):
     previous = torch.get_default_dtype()
     torch.set_default_dtype(dtype)
     try:
-        model = Qwen3_5ForConditionalGeneration(hf_config)
+        with no_init_weights():
+            model = Qwen3_5ForConditionalGeneration(hf_config)
     finally:
         torch.set_default_dtype(previous)
+    model.initialize_weights()
+    model.tie_weights()
     return model
 
 
