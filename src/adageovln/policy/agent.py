@@ -6,7 +6,8 @@ One step (`act`):
    over the retained GFM-KV memory, then the retention policy selects what frame t+1 will see.
    The retention policy reads the relevance encoder u = Φ_11(Group2x2(RMSNorm(G¹¹))) of this
    policy's fusion (navigation retention), the confidences and its own descriptors.
-2. Feature buffer: G at the fusion depths of frame t, on CPU, frame-aligned (index = step).
+2. Feature buffer: G at the fusion depths of frame t, on CPU, frame-aligned (index = step);
+   `features[t][depth]: [grid_h · grid_w, 2C]` in the GFM's dtype.
 3. Prompt: instruction + up to N uniformly sampled history frames + the current frame.
 4. VLM with fusion: Δ of each frame's own geometry at its image tokens, then the actions.
 
@@ -95,7 +96,8 @@ class Agent:
 
     @torch.no_grad()
     def segment_embeddings(self, instruction: str) -> torch.Tensor:
-        """`[J, D]` float32: per instruction segment, the L2-normalised mean of its VLM input embeddings."""
+        """`[J, D]` float32: per instruction segment (`split_instruction`; the whole instruction if it
+        finds none), the L2-normalised mean of the segment's VLM input embeddings."""
         from adageovln.memory.segmentation import split_instruction
 
         segments = [s for s in split_instruction(instruction) if str(s).strip()] or [instruction]
@@ -116,7 +118,7 @@ class Agent:
         self.stats = []
         self.decisions = []
         self.features: list[dict[int, torch.Tensor]] = []
-        self.pixels: list[torch.Tensor] = []
+        self.pixels: list[torch.Tensor] = []  # VLM patches per frame, kept only to re-encode
         self._image_cache: list[torch.Tensor] = []
         self._delta_cache: list[dict[int, torch.Tensor]] = []
         self.stream.reset()
@@ -139,17 +141,18 @@ class Agent:
         gfm_and_retention = time.perf_counter() - start
         retention_s = out.seconds["retention"]
         self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
-        self.pixels.append(pixels)
 
         start = time.perf_counter()
         history = sample_history(self.step, self.processor.config.num_history)
         frames = [*history, self.step]
         prompt = self.processor.encode_prompt(self.instruction, len(history))
         if self.reuse_history:
-            self._extend_caches()
+            self._image_cache.append(self.policy.encode_images(pixels, 1))
+            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
             images = torch.cat([self._image_cache[f] for f in frames])
             deltas = {k: torch.cat([self._delta_cache[f][k] for f in frames]) for k in self._delta_cache[0]}
         else:
+            self.pixels.append(pixels)
             images = self.policy.encode_images(torch.cat([self.pixels[f] for f in frames]), len(frames))
             deltas = self.policy.fusion_deltas(self._geometry(frames))
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding)
@@ -175,12 +178,6 @@ class Agent:
 
     def _geometry(self, frames: list[int]) -> dict[int, torch.Tensor]:
         return {d: torch.stack([self.features[f][d] for f in frames]) for d in self.fusion_depths}
-
-    def _extend_caches(self) -> None:
-        """ViT embedding and fusion Δ of every frame not yet cached (only the newest, normally)."""
-        for f in range(len(self._image_cache), len(self.features)):
-            self._image_cache.append(self.policy.encode_images(self.pixels[f], 1))
-            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([f])))
 
 
 def _sync(device: torch.device) -> None:
