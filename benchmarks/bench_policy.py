@@ -9,8 +9,9 @@ the same actions; the table says whether they did. The two agents run in lockste
 one, then step t of the other) so that the machine's noise falls on both alike.
 
 - `tiny`, `small`: `--steps` steps (default 100), random weights, float32.
-- `full`: Qwen3.5-4B + VGGT-1B dimensions, random weights, bf16, `--full-steps` steps (default 3;
-  about 11 GB of RAM). Skip with `--skip-full`.
+- `full`: Qwen3.5-4B + VGGT-1B dimensions, random weights, bf16, `--full-steps` steps (default 2),
+  GFM and VLM timed one after the other (see `full_components`; peak about 10 GB). Skip with
+  `--skip-full`.
 
     python benchmarks/bench_policy.py
     python benchmarks/bench_policy.py --presets tiny --steps 30 --skip-full --retention start_recent
@@ -49,11 +50,6 @@ def observations(n: int, height: int = 480, width: int = 640, seed: int = 0) -> 
 
 def build(preset: str, dtype: str) -> AdaGeoVLNPolicy:
     torch.manual_seed(0)
-    if preset == "full":
-        from adageovln.geometry import VGGT
-
-        gfm = VGGT.random("vggt-1b", torch.bfloat16)
-        return AdaGeoVLNPolicy.from_preset("full", gfm=gfm, dtype=dtype, fusion={"scale_init": 1.0})
     return AdaGeoVLNPolicy.from_preset(preset, dtype=dtype, fusion={"scale_init": 1.0})
 
 
@@ -95,6 +91,82 @@ def run_pair(policy, retention: str, retention_kwargs: dict, frames) -> list[dic
     return [summarise(agent, r, reuse) for agent, r, reuse in zip(agents, resets, (True, False))]
 
 
+def full_components(steps: int, report: dict, out: Path) -> None:
+    """Qwen3.5-4B + VGGT-1B dimensions (random, bf16), one component per process phase.
+
+    Both models together need about 12 GB, more than this shared machine reliably has free, so
+    the GFM is timed first (VGGT-1B `GeometryStream.step` at the full preset's GFM size, full
+    retention), freed, and then the VLM side: each step t builds the real prompt with
+    min(t, N) history frames and runs `decide` with reuse (one new ViT frame + Δ, prefix cache)
+    and with re-encoding (all prompt frames, whole prompt), on GFM features of the right shape.
+    """
+    import gc
+
+    from adageovln.geometry import VGGT, GeometryStream
+    from adageovln.policy.processor import ProcessorConfig, sample_history
+
+    pc = ProcessorConfig(image_size=(448, 576))
+    frames = [torch.rand(3, *pc.gfm_image_size, generator=torch.Generator().manual_seed(t)) for t in range(steps)]
+    started = time.perf_counter()
+    gfm = VGGT.random("vggt-1b", torch.bfloat16)
+    stream = GeometryStream(gfm, depths=(11, 17, 23), heads=())
+    gfm_rows = []
+    for t, frame in enumerate(frames):
+        start = time.perf_counter()
+        out = stream.step(frame)
+        gfm_rows.append({"step": t, "gfm_s": time.perf_counter() - start, "kv_bytes": out.memory_bytes})
+        print(f"full   GFM step {t}: {1e3 * gfm_rows[-1]['gfm_s']:.0f} ms, KV {out.memory_bytes / MB:.1f} MB", flush=True)
+    report["full"] = {"gfm_build_s": time.perf_counter() - started, "gfm": gfm_rows}
+    out.write_text(json.dumps(report, indent=1) + "\n")
+    del gfm, stream
+    gc.collect()
+
+    started = time.perf_counter()
+    policy = AdaGeoVLNPolicy.from_preset("full", build_gfm=False, dtype="bfloat16", fusion={"scale_init": 1.0}).eval()
+    report["full"]["vlm_build_s"] = time.perf_counter() - started
+    gh, gw = pc.vlm_grid
+    g = torch.Generator().manual_seed(0)
+    geometry = [{d: torch.randn(1, gh * gw, 2048, generator=g).to(torch.bfloat16) for d in (11, 17, 23)} for _ in range(steps)]
+    rgbs = observations(steps)
+    pixels = [policy.processor.preprocess(rgb)[1] for rgb in rgbs]
+    prefix = policy.processor.encode_prompt(INSTRUCTION, 0)
+    start = time.perf_counter()
+    prefix_cache = policy.prefill_prefix(prefix)
+    report["full"]["prefix_prefill_s"] = time.perf_counter() - start
+    images, deltas, vlm_rows = [], [], []
+    with torch.no_grad():
+        for t in range(steps):
+            history = sample_history(t, policy.processor.config.num_history)
+            frames_t = [*history, t]
+            prompt = policy.processor.encode_prompt(INSTRUCTION, len(history))
+            start = time.perf_counter()
+            images.append(policy.encode_images(pixels[t], 1))
+            deltas.append(policy.fusion_deltas(geometry[t]))
+            reuse = policy.decide(
+                prompt,
+                torch.cat([images[f] for f in frames_t]),
+                {k: torch.cat([deltas[f][k] for f in frames_t]) for k in deltas[0]},
+                prefix_cache=prefix_cache,
+            )
+            reuse_s = time.perf_counter() - start
+            start = time.perf_counter()
+            encoded = policy.encode_images(torch.cat([pixels[f] for f in frames_t]), len(frames_t))
+            fused = policy.fusion_deltas({d: torch.cat([geometry[f][d] for f in frames_t]) for d in (11, 17, 23)})
+            again = policy.decide(prompt, encoded, fused)
+            encode_s = time.perf_counter() - start
+            vlm_rows.append(
+                {"step": t, "prompt_tokens": len(prompt), "vlm_reuse_s": reuse_s, "vlm_reencode_s": encode_s,
+                 "same_actions": reuse.actions == again.actions}
+            )
+            print(
+                f"full   VLM step {t}: {len(prompt)} tokens, reuse {reuse_s:.1f} s, re-encode {encode_s:.1f} s, "
+                f"same actions {reuse.actions == again.actions}",
+                flush=True,
+            )
+            report["full"]["vlm"] = vlm_rows
+            out.write_text(json.dumps(report, indent=1) + "\n")
+
+
 def print_row(preset: str, row: dict) -> None:
     print(
         f"{preset:6s} {row['mode']:9s} {row['steps']:5d} {row['gfm_ms']:9.1f} {row['retention_ms']:9.2f} "
@@ -108,7 +180,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="*", default=["tiny", "small"], choices=["tiny", "small"])
     parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--full-steps", type=int, default=3)
+    parser.add_argument("--full-steps", type=int, default=2)
     parser.add_argument("--skip-full", action="store_true")
     parser.add_argument("--retention", default="full")
     parser.add_argument("--retention-kwargs", default="{}", help="JSON dict passed to build_retention")
@@ -133,10 +205,7 @@ def main() -> int:
         f"{'step':>9s} {'step p50':>9s} {'KV MB':>9s} {'tokens':>7s}"
     )
     print(header)
-    plan = [(p, args.steps, "float32") for p in args.presets]
-    if not args.skip_full:
-        plan.append(("full", args.full_steps, "bfloat16"))
-    for preset, steps, dtype in plan:
+    for preset, steps, dtype in [(p, args.steps, "float32") for p in args.presets]:
         started = time.perf_counter()
         policy = build(preset, dtype).eval()
         build_s = time.perf_counter() - started
@@ -165,6 +234,8 @@ def main() -> int:
         }
         args.out.write_text(json.dumps(report, indent=1) + "\n")
         del policy
+    if not args.skip_full:
+        full_components(args.full_steps, report, args.out)
     print(f"wrote {args.out}")
     return 0
 
