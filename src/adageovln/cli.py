@@ -115,8 +115,63 @@ def _calibrate_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a policy folder written by save_pretrained")
+    parser.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs an API key)")
+    parser.add_argument("--port", type=int, default=8765)
+    parser.add_argument(
+        "--api-key", default=None, help="required key (default: the ADAGEOVLN_API_KEY environment variable)"
+    )
+    parser.add_argument("--config", default=None, help="a ServerConfig JSON file; flags given here override it")
+    parser.add_argument("--retention", default=None, help="retention policy of every session (default: full)")
+    parser.add_argument("--retention-kwargs", default=None, help='JSON, e.g. \'{"budgets": 4096}\'')
+    parser.add_argument("--max-sessions", type=int, default=None)
+    parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
+    parser.add_argument("--device", default="cpu", help="torch device of the policy, e.g. cuda:0")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def _serve_run(args: argparse.Namespace) -> int:
+    import asyncio
+    import json
+    import logging
+    import os
+    from pathlib import Path
+
+    import torch
+
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.serving import PolicyServer, ServerConfig
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    fields = json.loads(Path(args.config).read_text()) if args.config else {}
+    overrides = {
+        "host": args.host,
+        "port": args.port,
+        "api_key": args.api_key or os.environ.get("ADAGEOVLN_API_KEY") or fields.get("api_key"),
+        "retention": args.retention,
+        "retention_kwargs": json.loads(args.retention_kwargs) if args.retention_kwargs else None,
+        "max_sessions": args.max_sessions,
+        "idle_timeout_s": args.idle_timeout,
+    }
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    config = ServerConfig.from_dict(fields)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint).to(args.device)
+    server = PolicyServer(policy, config, name=Path(args.checkpoint).resolve().name)
+    try:
+        asyncio.run(server.serve_forever())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
+    ("serve", "serve a policy checkpoint to robots over WebSocket (msgpack)", _serve_args, _serve_run),
     ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
     ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
 ]

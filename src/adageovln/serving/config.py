@@ -1,0 +1,94 @@
+"""The server's settings (a dataclass; JSON with strict loading, like every config here)."""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import ipaddress
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class ServerConfig:
+    """How `adageovln serve` listens and what it accepts.
+
+    - `host`, `port`: where to listen (port 0 = any free port). A host that is not a loopback
+      address requires `api_key`.
+    - `api_key`: when set, every WebSocket handshake must carry it in the `X-API-Key` header
+      (or `Authorization: Bearer <key>`); `GET /healthz` stays open.
+    - `max_message_bytes`: the largest WebSocket message; a bigger one closes that connection
+      (code 1009) and nothing else.
+    - `max_image_pixels`: the largest image (H·W), checked before decoding.
+    - `max_sessions`: concurrent connections; the next one gets a `too_many_sessions` error.
+    - `idle_timeout_s`: a session with no message for this long gets `idle_timeout` and is closed.
+    - `max_episode_steps`: steps per episode before `episode_limit` (the KV memory of `full`
+      retention grows with every step).
+    - `max_instruction_chars`: the longest instruction.
+    - `retention`, `retention_kwargs`, `reuse_history`, `decoding`: passed to each session's Agent.
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8765
+    api_key: str | None = None
+    max_message_bytes: int = 8 * 2**20
+    max_image_pixels: int = 1920 * 1200
+    max_sessions: int = 8
+    idle_timeout_s: float = 300.0
+    max_episode_steps: int = 2000
+    max_instruction_chars: int = 4000
+    retention: str = "full"
+    retention_kwargs: dict = field(default_factory=dict)
+    reuse_history: bool = True
+    decoding: str = "scores"
+
+    def __post_init__(self) -> None:
+        for name in ("max_message_bytes", "max_image_pixels", "max_sessions", "max_episode_steps", "max_instruction_chars"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"ServerConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.idle_timeout_s <= 0:
+            raise ValueError(f"ServerConfig.idle_timeout_s must be positive, got {self.idle_timeout_s}")
+        if not 0 <= int(self.port) < 65536:
+            raise ValueError(f"ServerConfig.port must be in 0..65535, got {self.port}")
+        if self.api_key is not None and not self.api_key:
+            raise ValueError("ServerConfig.api_key must be None or a non-empty string")
+        if not is_loopback(self.host) and self.api_key is None:
+            raise ValueError(
+                f"binding {self.host!r} exposes the server beyond this machine: set an API key "
+                "(--api-key or the ADAGEOVLN_API_KEY environment variable), or bind 127.0.0.1"
+            )
+
+    def to_dict(self, redact: bool = True) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        if redact and data["api_key"] is not None:
+            data["api_key"] = "***"
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ServerConfig":
+        valid = [f.name for f in dataclasses.fields(cls)]
+        for key in data:
+            if key not in valid:
+                close = difflib.get_close_matches(key, valid, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise KeyError(f"ServerConfig: unknown key {key!r}{hint}")
+        return cls(**data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ServerConfig":
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc}); expected a ServerConfig dictionary") from exc
+
+
+def is_loopback(host: str) -> bool:
+    """True for `localhost` and loopback IP addresses (127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

@@ -1,0 +1,154 @@
+"""One connection's episode state and the validation of its messages.
+
+A Session owns one `Agent` (its GeometryStream KV memory, feature buffer, image/Δ caches and
+VLM prefix cache); all Agents share the loaded policy weights, which inference never writes.
+The Agent is created lazily on the first `reset` and touched only by the inference worker.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from adageovln_client.protocol import ProtocolError
+
+from adageovln.serving.config import ServerConfig
+
+INTRINSIC_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
+
+
+@dataclass
+class ResetRequest:
+    instruction: str
+    episode_id: str | None
+    intrinsics: dict | None
+
+
+@dataclass
+class StepRequest:
+    """`pose` is validated and accepted for the robot's own logs; the model uses no pose (the
+    GFM estimates its camera from the frames)."""
+
+    image: object  # the undecoded `image` field
+    timestamp: float | None
+    pose: dict | None
+
+
+@dataclass
+class Session:
+    """Per-connection state. `image_hw` is the frame size of the current episode: the size
+    declared by the reset's intrinsics, else that of the episode's first frame."""
+
+    session_id: str
+    agent_factory: Callable[[], object]
+    agent: object | None = None
+    instruction: str | None = None
+    episode_id: str | None = None
+    intrinsics: dict | None = None
+    image_hw: tuple[int, int] | None = None
+    steps: int = 0
+
+    def reset(self, request: ResetRequest) -> None:
+        """Runs on the inference worker: new episode, every per-episode state cleared."""
+        if self.agent is None:
+            self.agent = self.agent_factory()
+        self.instruction = None  # stays None if Agent.reset raises
+        info = {"episode_id": request.episode_id, "intrinsics": request.intrinsics}
+        self.agent.reset(request.instruction, info)
+        self.instruction = request.instruction
+        self.episode_id = request.episode_id
+        self.intrinsics = request.intrinsics
+        self.image_hw = (request.intrinsics["height"], request.intrinsics["width"]) if request.intrinsics else None
+        self.steps = 0
+
+    def check_frame(self, rgb: np.ndarray) -> None:
+        """The frame must keep the episode's size (the GFM's memory holds frames of one camera)."""
+        hw = (int(rgb.shape[0]), int(rgb.shape[1]))
+        if self.image_hw is None:
+            self.image_hw = hw
+        elif hw != self.image_hw:
+            source = "declared by the reset's intrinsics" if self.intrinsics else "of this episode's first frame"
+            raise ProtocolError(
+                "image_size",
+                f"image is {hw[0]}x{hw[1]} but the episode's frames are {self.image_hw[0]}x{self.image_hw[1]} "
+                f"({source}); send every frame at one size, or reset with new intrinsics",
+            )
+
+    def act(self, rgb: np.ndarray) -> dict:
+        """Runs on the inference worker: one Agent step → the fields of the `actions` answer."""
+        actions = self.agent.act(rgb)
+        stats = self.agent.last_stats
+        self.steps += 1
+        return {
+            "actions": [int(a) for a in actions],
+            "step": int(stats.step),
+            "gfm_s": float(stats.latency_gfm_s),
+            "retention_s": float(stats.latency_retention_s),
+            "vlm_s": float(stats.latency_vlm_s),
+            "kv_bytes": int(stats.kv_bytes),
+            "prompt_tokens": int(stats.prompt_tokens),
+            "action_logits": self.agent.decisions[-1].first_logits.detach().float().cpu().numpy(),
+        }
+
+
+def _field(message: dict, name: str, types: tuple, required: bool, what: str):
+    if name not in message or message[name] is None:
+        if required:
+            raise ProtocolError("missing_field", f'"{message["type"]}" needs the field "{name}" ({what})')
+        return None
+    value = message[name]
+    if not isinstance(value, types) or isinstance(value, bool) and bool not in types:
+        raise ProtocolError(
+            "bad_field", f'"{message["type"]}.{name}" must be {what}, got {type(value).__name__}'
+        )
+    return value
+
+
+def parse_reset(message: dict, config: ServerConfig) -> ResetRequest:
+    instruction = _field(message, "instruction", (str,), True, "a non-empty string")
+    if not instruction.strip():
+        raise ProtocolError("bad_field", '"reset.instruction" is empty; send the navigation instruction text')
+    if len(instruction) > config.max_instruction_chars:
+        raise ProtocolError(
+            "bad_field",
+            f'"reset.instruction" has {len(instruction)} characters, more than {config.max_instruction_chars}',
+        )
+    episode_id = _field(message, "episode_id", (str, int), False, "a string")
+    intrinsics = _field(message, "intrinsics", (dict,), False, f"a map with {', '.join(INTRINSIC_KEYS)}")
+    if intrinsics is not None:
+        intrinsics = _parse_intrinsics(intrinsics, config)
+    return ResetRequest(instruction, None if episode_id is None else str(episode_id), intrinsics)
+
+
+def _parse_intrinsics(value: dict, config: ServerConfig) -> dict:
+    missing = [k for k in INTRINSIC_KEYS if k not in value]
+    if missing:
+        raise ProtocolError("missing_field", f'"reset.intrinsics" lacks {missing}; give {list(INTRINSIC_KEYS)}')
+    out = {}
+    for key in INTRINSIC_KEYS:
+        v = value[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ProtocolError("bad_field", f'"reset.intrinsics.{key}" must be a finite number, got {v!r}')
+        out[key] = v
+    for key in ("width", "height"):
+        if not float(out[key]).is_integer() or out[key] <= 0:
+            raise ProtocolError("bad_field", f'"reset.intrinsics.{key}" must be a positive integer, got {out[key]!r}')
+        out[key] = int(out[key])
+    if out["width"] * out["height"] > config.max_image_pixels:
+        raise ProtocolError(
+            "image_size",
+            f"intrinsics declare {out['height']}x{out['width']} frames, more than the server's "
+            f"{config.max_image_pixels} pixels; resize on the robot and scale fx, fy, cx, cy with it",
+        )
+    return out
+
+
+def parse_step(message: dict) -> StepRequest:
+    image = message.get("image")
+    if image is None:
+        raise ProtocolError("missing_field", '"step" needs the field "image" (uint8 [H, W, 3] or {"format", "data"})')
+    timestamp = _field(message, "timestamp", (int, float), False, "a number (seconds)")
+    pose = _field(message, "pose", (dict,), False, 'a map such as {"position": [x, y, z], "rotation": [x, y, z, w]}')
+    return StepRequest(image, None if timestamp is None else float(timestamp), pose)
