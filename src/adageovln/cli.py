@@ -138,8 +138,6 @@ def _serve_run(args: argparse.Namespace) -> int:
     import os
     from pathlib import Path
 
-    import torch
-
     from adageovln.policy import AdaGeoVLNPolicy
     from adageovln.serving import PolicyServer, ServerConfig
 
@@ -153,11 +151,10 @@ def _serve_run(args: argparse.Namespace) -> int:
         "retention_kwargs": json.loads(args.retention_kwargs) if args.retention_kwargs else None,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,
+        "torch_threads": args.threads,
     }
     fields.update({k: v for k, v in overrides.items() if v is not None})
     config = ServerConfig.from_dict(fields)
-    if args.threads:
-        torch.set_num_threads(args.threads)
     policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint).to(args.device)
     server = PolicyServer(policy, config, name=Path(args.checkpoint).resolve().name)
     try:

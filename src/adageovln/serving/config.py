@@ -28,6 +28,7 @@ class ServerConfig:
       retention grows with every step).
     - `max_instruction_chars`: the longest instruction.
     - `retention`, `retention_kwargs`, `reuse_history`, `decoding`: passed to each session's Agent.
+    - `torch_threads`: CPU threads of the inference worker (None: torch's default).
     """
 
     host: str = "127.0.0.1"
@@ -43,11 +44,14 @@ class ServerConfig:
     retention_kwargs: dict = field(default_factory=dict)
     reuse_history: bool = True
     decoding: str = "scores"
+    torch_threads: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("max_message_bytes", "max_image_pixels", "max_sessions", "max_episode_steps", "max_instruction_chars"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"ServerConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.torch_threads is not None and self.torch_threads <= 0:
+            raise ValueError(f"ServerConfig.torch_threads must be positive or None, got {self.torch_threads}")
         if self.idle_timeout_s <= 0:
             raise ValueError(f"ServerConfig.idle_timeout_s must be positive, got {self.idle_timeout_s}")
         if not 0 <= int(self.port) < 65536:

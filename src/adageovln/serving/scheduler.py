@@ -29,7 +29,11 @@ class JobResult:
 
 
 class FairScheduler:
-    def __init__(self, name: str = "adageovln-inference") -> None:
+    """`initializer()` runs first on the worker thread (e.g. `torch.set_num_threads`, which is
+    per thread for OpenMP)."""
+
+    def __init__(self, name: str = "adageovln-inference", initializer: Callable[[], None] | None = None) -> None:
+        self._initializer = initializer
         self._queues: dict[str, deque[tuple[Callable[[], Any], Future, float]]] = {}
         self._rotation: deque[str] = deque()
         self._cond = threading.Condition()
@@ -87,6 +91,8 @@ class FairScheduler:
             return item
 
     def _work(self) -> None:
+        if self._initializer is not None:
+            self._initializer()
         while (item := self._next()) is not None:
             job, future, queued = item
             if not future.set_running_or_notify_cancel():

@@ -57,7 +57,7 @@ class PolicyServer:
         make_agent()  # a bad retention name or kwargs fails here, at start, not in the first session
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
-        self.scheduler = FairScheduler()
+        self.scheduler = FairScheduler(initializer=self._init_worker)
         self._decoders = ThreadPoolExecutor(max_workers=2, thread_name_prefix="adageovln-decode")
         self._ids = itertools.count()
         self.port: int | None = None
@@ -94,6 +94,12 @@ class PolicyServer:
         }
 
     # ------------------------------------------------------------------ lifecycle
+    def _init_worker(self) -> None:
+        if self.config.torch_threads is not None:
+            import torch
+
+            torch.set_num_threads(self.config.torch_threads)
+
     async def serve_forever(self, started: threading.Event | None = None, stop: asyncio.Event | None = None) -> None:
         c = self.config
         async with serve(
@@ -127,6 +133,7 @@ class PolicyServer:
                 "queued_steps": self.scheduler.pending,
             }
             response = connection.respond(HTTPStatus.OK, json.dumps(body) + "\n")
+            del response.headers["Content-Type"]  # a multi-dict: replace, do not add
             response.headers["Content-Type"] = "application/json"
             return response
         key = self.config.api_key

@@ -1,0 +1,422 @@
+"""The policy server over loopback (127.0.0.1): sessions, isolation, errors, limits, API key, fuzz."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from adageovln.policy import AdaGeoVLNPolicy, Agent
+from adageovln.serving import PolicyServer, ServerConfig, ServerThread
+from adageovln_client import PolicyClient, ServerError, encode_image, pack, unpack
+from adageovln_client.protocol import ERROR_CODES
+
+INSTRUCTIONS = (
+    "Walk past the table, turn left at the door and stop in front of the sofa.",
+    "Go up the stairs, pass the plant on your right and wait at the bedroom doorway.",
+)
+STEPS = 4
+CLIENT_SRC = Path(__file__).resolve().parents[1] / "packages" / "adageovln-client" / "src"
+
+
+def _frames(n=STEPS, seed=0, shape=(60, 80, 3)):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, size=shape, dtype=np.uint8) for _ in range(n)]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    folder = tmp_path_factory.mktemp("tiny_policy")
+    AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 1.0}).save_pretrained(folder)
+    yield folder
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def policy(checkpoint):
+    return AdaGeoVLNPolicy.from_pretrained(checkpoint)
+
+
+@pytest.fixture(scope="module")
+def running(policy):
+    with ServerThread(PolicyServer(policy, ServerConfig(port=0, torch_threads=1, max_sessions=6), name="tiny-test")) as server:
+        yield server
+
+
+def _in_process(policy, instruction, frames):
+    agent = Agent(policy)
+    agent.reset(instruction)
+    actions = [agent.act(f) for f in frames]
+    return actions, [d.first_logits.numpy() for d in agent.decisions]
+
+
+def _episode(url, instruction, frames, fmt="png", **connect_kwargs):
+    with PolicyClient.connect(url, **connect_kwargs) as client:
+        client.reset(instruction, episode_id="ep")
+        results = [client.step(f, image_format=fmt) for f in frames]
+    return [r.actions for r in results], [r.action_logits for r in results], results
+
+
+def _raw(url, headers=None):
+    ws = connect(url, additional_headers=headers or {}, open_timeout=10, max_size=2**24)
+    metadata = unpack(ws.recv(timeout=10))
+    assert metadata["type"] == "metadata"
+    return ws
+
+
+def _send(ws, data):
+    ws.send(data)
+    return unpack(ws.recv(timeout=30))
+
+
+def _healthz(running):
+    with urllib.request.urlopen(f"http://127.0.0.1:{running.server.port}/healthz", timeout=10) as response:
+        assert response.headers["Content-Type"] == "application/json"
+        return json.loads(response.read())
+
+
+def _wait_for_sessions(running, n, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while len(running.server.sessions) != n and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return len(running.server.sessions)
+
+
+# ---------------------------------------------------------------------------------------- sessions
+def test_metadata_comes_first_and_describes_the_model(running, policy):
+    with PolicyClient.connect(running.url) as client:
+        m = client.metadata
+    assert m["protocol_version"] == 1 and m["server_version"] == "0.1.0"
+    assert m["model"]["name"] == "tiny-test" and m["model"]["preset"] == "tiny"
+    assert m["action_space"]["names"] == ["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"]
+    assert m["image_size"] == list(policy.processor.config.image_size)
+    assert m["actions_per_call"] == policy.processor.config.actions_per_call
+    assert m["limits"]["max_sessions"] == 6 and m["session_id"]
+
+
+def test_a_served_episode_equals_the_in_process_agent_with_every_latency_part(running, policy):
+    frames = _frames()
+    expected_actions, expected_logits = _in_process(policy, INSTRUCTIONS[0], frames)
+    actions, logits, results = _episode(running.url, INSTRUCTIONS[0], frames, fmt="raw")
+    assert actions == expected_actions
+    assert all(np.array_equal(a, b) for a, b in zip(logits, expected_logits))
+    assert [r.step for r in results] == list(range(STEPS))
+    for r in results:
+        lat = r.latency
+        assert all(lat[k] >= 0 for k in ("decode_s", "queue_s", "gfm_s", "retention_s", "vlm_s", "server_s"))
+        assert lat["gfm_s"] > 0 and lat["vlm_s"] > 0
+        assert lat["server_s"] >= lat["inference_s"] >= lat["gfm_s"] + lat["vlm_s"]
+        assert lat["round_trip_s"] >= lat["server_s"]
+    assert results[-1].kv_bytes > results[0].kv_bytes > 0  # full retention: memory grows
+
+
+def test_two_concurrent_sessions_give_exactly_what_each_gets_alone(running, policy):
+    frames = [_frames(seed=1), _frames(seed=2)]
+    alone = [_in_process(policy, INSTRUCTIONS[i], frames[i]) for i in range(2)]
+    assert not all(np.array_equal(a, b) for a, b in zip(alone[0][1], alone[1][1]))
+    out: list = [None, None]
+    barrier = threading.Barrier(2)
+
+    def run(i):
+        with PolicyClient.connect(running.url) as client:
+            client.reset(INSTRUCTIONS[i])
+            barrier.wait()
+            results = [client.step(f) for f in frames[i]]
+            out[i] = ([r.actions for r in results], [r.action_logits for r in results], results)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    for i in range(2):
+        assert out[i][0] == alone[i][0]
+        assert all(np.array_equal(a, b) for a, b in zip(out[i][1], alone[i][1]))
+    # they really were served side by side: one of them waited for the other at least once
+    assert max(r.latency["queue_s"] for o in out for r in o[2]) > 0.005
+
+
+def test_reset_starts_a_fresh_episode_in_the_same_session(running, policy):
+    frames = _frames(3, seed=3)
+    expected = _in_process(policy, INSTRUCTIONS[1], frames)
+    with PolicyClient.connect(running.url) as client:
+        client.reset(INSTRUCTIONS[0])
+        client.step(frames[0])
+        client.step(frames[1])
+        assert client.reset(INSTRUCTIONS[1])["step"] == 0
+        results = [client.step(f) for f in frames]
+    assert [r.actions for r in results] == expected[0] and [r.step for r in results] == [0, 1, 2]
+    assert all(np.array_equal(r.action_logits, e) for r, e in zip(results, expected[1]))
+
+
+def test_jpeg_frames_are_served(running):
+    with PolicyClient.connect(running.url) as client:
+        client.reset(INSTRUCTIONS[0])
+        result = client.step(_frames(1)[0], image_format="jpeg", timestamp=12.5, pose={"position": [0, 0, 1]})
+    assert result.timestamp == 12.5 and len(result.actions) == 1 and 0 <= result.actions[0] <= 3
+
+
+def test_healthz_reports_sessions(running):
+    before = _healthz(running)
+    assert before["status"] == "ok" and before["model"] == "tiny-test" and before["max_sessions"] == 6
+    with PolicyClient.connect(running.url):
+        assert _healthz(running)["sessions"] == before["sessions"] + 1
+    assert _wait_for_sessions(running, before["sessions"]) == before["sessions"]
+
+
+# ---------------------------------------------------------------------------------------- bad input
+def _bad_inputs():
+    ok_image = encode_image(_frames(1)[0], "png")
+    reset = {"type": "reset", "instruction": INSTRUCTIONS[0]}
+    return [
+        ("not msgpack", b"\xc1\xc1", "bad_message"),
+        ("text frame", "hello", "bad_message"),
+        ("truncated", pack({"type": "step", "image": ok_image})[:-7], "bad_message"),
+        ("a list", msgpack.packb([1, 2, 3]), "bad_message"),
+        ("no type", msgpack.packb({"instruction": "x"}), "bad_message"),
+        ("unknown type", pack({"type": "fly"}), "unknown_type"),
+        ("reset without instruction", pack({"type": "reset"}), "missing_field"),
+        ("reset with a number", pack({"type": "reset", "instruction": 3}), "bad_field"),
+        ("reset with blank text", pack({"type": "reset", "instruction": "   "}), "bad_field"),
+        ("reset with a huge text", pack({"type": "reset", "instruction": "go " * 3000}), "bad_field"),
+        ("intrinsics lacking fx", pack({**reset, "intrinsics": {"width": 80, "height": 60}}), "missing_field"),
+        ("step before reset", pack({"type": "step", "image": ok_image}), "not_reset"),
+    ]
+
+
+def _bad_steps():
+    return [
+        ("step without image", pack({"type": "step"}), "missing_field"),
+        ("undecodable png", pack({"type": "step", "image": {"format": "png", "data": b"\x89PNG garbage"}}), "bad_image"),
+        ("float image", pack({"type": "step", "image": np.zeros((60, 80, 3), np.float32)}), "bad_image"),
+        ("gray image", pack({"type": "step", "image": np.zeros((60, 80), np.uint8)}), "bad_image"),
+        ("wrong-size image", pack({"type": "step", "image": encode_image(_frames(1, shape=(48, 64, 3))[0])}), "image_size"),
+        ("huge image", pack({"type": "step", "image": np.zeros((1300, 1900, 3), np.uint8)}), "image_size"),
+        ("bad array header", msgpack.packb({"type": "step", "image": {"__ndarray__": True, "dtype": "|O",
+                                            "shape": [1], "data": b"x"}}), "bad_field"),
+        ("timestamp as text", pack({"type": "step", "image": encode_image(_frames(1)[0]), "timestamp": "now"}), "bad_field"),
+    ]
+
+
+def test_every_bad_input_gets_its_error_and_the_session_goes_on(running, policy):
+    frames = _frames(3, seed=4)
+    expected = _in_process(policy, INSTRUCTIONS[0], frames)
+    ws = _raw(running.url)
+    try:
+        for name, data, code in _bad_inputs():
+            answer = _send(ws, data)
+            assert answer["type"] == "error" and answer["code"] == code, (name, answer)
+            assert answer["message"]
+        assert _send(ws, pack({"type": "reset", "instruction": INSTRUCTIONS[0]}))["type"] == "reset_ok"
+        first = _send(ws, pack({"type": "step", "image": encode_image(frames[0])}))
+        assert first["type"] == "actions"
+        for name, data, code in _bad_steps():
+            answer = _send(ws, data)
+            assert answer["type"] == "error" and answer["code"] == code, (name, answer)
+        # the rejected steps left no trace: the episode goes on exactly as without them
+        rest = [_send(ws, pack({"type": "step", "image": encode_image(f)})) for f in frames[1:]]
+        actions = [first["actions"]] + [r["actions"] for r in rest]
+        assert actions == expected[0] and [r["step"] for r in rest] == [1, 2]
+        assert np.array_equal(rest[-1]["action_logits"], expected[1][-1])
+        assert _send(ws, pack({"type": "close"})) == {"type": "closed", "steps": 3}
+    finally:
+        ws.close()
+
+
+def test_intrinsics_fix_the_frame_size_of_the_episode(running):
+    intrinsics = {"width": 80, "height": 60, "fx": 70.0, "fy": 70.0, "cx": 40.0, "cy": 30.0}
+    with PolicyClient.connect(running.url) as client:
+        client.reset(INSTRUCTIONS[0], intrinsics=intrinsics)
+        with pytest.raises(ServerError, match="declared by the reset's intrinsics") as info:
+            client.step(_frames(1, shape=(64, 64, 3))[0])
+        assert info.value.code == "image_size"
+        assert client.step(_frames(1)[0]).step == 0
+        with pytest.raises(ServerError) as info:
+            client.reset(INSTRUCTIONS[0], intrinsics={**intrinsics, "width": 5000, "height": 5000})
+        assert info.value.code == "image_size"
+        with pytest.raises(ServerError) as info:
+            client.reset(INSTRUCTIONS[0], intrinsics={**intrinsics, "fx": float("nan")})
+        assert info.value.code == "bad_field"
+
+
+def test_an_oversized_message_closes_only_that_connection(policy):
+    config = ServerConfig(port=0, torch_threads=1, max_message_bytes=50_000)
+    with ServerThread(PolicyServer(policy, config)) as server:
+        ws = _raw(server.url)
+        ws.send(pack({"type": "step", "image": np.zeros((200, 200, 3), np.uint8)}))
+        with pytest.raises(ConnectionClosed) as info:
+            ws.recv(timeout=10)
+        assert info.value.rcvd.code == 1009
+        actions, _, _ = _episode(server.url, INSTRUCTIONS[0], _frames(1))
+        assert len(actions) == 1
+        assert _wait_for_sessions(server, 0) == 0
+
+
+def test_a_full_server_refuses_the_next_session_and_serves_again_when_one_leaves(policy):
+    with ServerThread(PolicyServer(policy, ServerConfig(port=0, torch_threads=1, max_sessions=2))) as server:
+        first, second = PolicyClient.connect(server.url), PolicyClient.connect(server.url)
+        ws = connect(server.url, open_timeout=10)
+        answer = unpack(ws.recv(timeout=10))
+        assert answer["type"] == "error" and answer["code"] == "too_many_sessions"
+        with pytest.raises(ConnectionClosed):
+            ws.recv(timeout=10)
+        first.close()
+        assert _wait_for_sessions(server, 1) == 1
+        third = PolicyClient.connect(server.url)
+        third.reset(INSTRUCTIONS[0])
+        assert len(third.step(_frames(1)[0]).actions) == 1
+        second.close()
+        third.close()
+
+
+def test_an_idle_session_is_closed_with_a_message(policy):
+    with ServerThread(PolicyServer(policy, ServerConfig(port=0, torch_threads=1, idle_timeout_s=0.3))) as server:
+        ws = _raw(server.url)
+        answer = unpack(ws.recv(timeout=10))
+        assert answer["code"] == "idle_timeout"
+        with pytest.raises(ConnectionClosed):
+            ws.recv(timeout=10)
+        assert _wait_for_sessions(server, 0) == 0
+
+
+def test_the_episode_step_limit_asks_for_a_reset(policy):
+    with ServerThread(PolicyServer(policy, ServerConfig(port=0, torch_threads=1, max_episode_steps=2))) as server:
+        with PolicyClient.connect(server.url) as client:
+            client.reset(INSTRUCTIONS[0])
+            client.step(_frames(1)[0])
+            client.step(_frames(1)[0])
+            with pytest.raises(ServerError) as info:
+                client.step(_frames(1)[0])
+            assert info.value.code == "episode_limit"
+            client.reset(INSTRUCTIONS[0])
+            assert client.step(_frames(1)[0]).step == 0
+
+
+# ---------------------------------------------------------------------------------------- API key
+def test_the_api_key_is_enforced_and_healthz_stays_open(policy):
+    config = ServerConfig(port=0, torch_threads=1, api_key="s3cret-key")
+    with ServerThread(PolicyServer(policy, config)) as server:
+        for key in (None, "wrong"):
+            with pytest.raises(PermissionError, match="API key"):
+                PolicyClient.connect(server.url, api_key=key, retries=0)
+        with PolicyClient.connect(server.url, api_key="s3cret-key") as client:
+            assert client.metadata["auth"] is True
+            client.reset(INSTRUCTIONS[0])
+            assert len(client.step(_frames(1)[0]).actions) == 1
+        ws = connect(server.url, additional_headers={"Authorization": "Bearer s3cret-key"}, open_timeout=10)
+        assert unpack(ws.recv(timeout=10))["type"] == "metadata"
+        ws.close()
+        assert _healthz(server)["status"] == "ok"
+
+
+def test_a_public_address_needs_an_api_key():
+    with pytest.raises(ValueError, match="set an API key"):
+        ServerConfig(host="0.0.0.0")
+    assert ServerConfig(host="0.0.0.0", api_key="k").host == "0.0.0.0"
+    assert ServerConfig(host="::1").api_key is None
+    with pytest.raises(KeyError, match="did you mean 'max_sessions'"):
+        ServerConfig.from_dict({"max_session": 3})
+
+
+def test_a_bad_retention_fails_when_the_server_is_built(policy):
+    with pytest.raises(KeyError):
+        PolicyServer(policy, ServerConfig(retention="no_such_policy"))
+
+
+def test_connect_retries_then_names_the_url():
+    start = time.monotonic()
+    with pytest.raises(ConnectionError, match="after 3 attempts"):
+        PolicyClient.connect("ws://127.0.0.1:9", timeout=1, retries=2, retry_delay=0.05)
+    assert time.monotonic() - start >= 0.15  # 0.05 + 0.1 of backoff
+
+
+# ---------------------------------------------------------------------------------------- fuzz
+_VALID = [
+    pack({"type": "reset", "instruction": INSTRUCTIONS[0], "episode_id": "f"}),
+    pack({"type": "step", "image": encode_image(_frames(1)[0], "png"), "timestamp": 1.0}),
+    pack({"type": "step", "image": _frames(1, shape=(12, 16, 3))[0]}),
+    pack({"type": "reset", "instruction": "go", "intrinsics": {"width": 16, "height": 12, "fx": 1, "fy": 1, "cx": 8, "cy": 6}}),
+]
+_messages = st.one_of(
+    st.binary(max_size=64),
+    st.tuples(st.sampled_from(_VALID), st.integers(0, 400)).map(lambda t: t[0][: t[1]]),
+    st.tuples(st.sampled_from(_VALID), st.integers(0, 200), st.integers(0, 255)).map(
+        lambda t: t[0][: t[1]] + bytes([t[2]]) + t[0][t[1] + 1 :]
+    ),
+    st.dictionaries(st.sampled_from(["type", "image", "instruction", "intrinsics", "timestamp", "pose", "episode_id"]),
+                    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=8),
+                              st.binary(max_size=16), st.sampled_from(["reset", "step", "close"])),
+                    max_size=4).map(lambda d: msgpack.packb(d, use_bin_type=True)),
+)
+
+
+def test_fuzzed_messages_never_crash_the_server_or_leak_a_session(running):
+    baseline = _wait_for_sessions(running, 0)
+    ws = _raw(running.url)
+    deadline = time.monotonic() + 15.0  # bounded time, whatever max_examples says
+    seen: set[str] = set()
+
+    @settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck), database=None)
+    @given(batch=st.lists(_messages, min_size=1, max_size=4))
+    def throw(batch):
+        nonlocal ws
+        if time.monotonic() > deadline:
+            return
+        for data in batch:
+            answer = _send(ws, data)
+            assert answer["type"] in ("error", "reset_ok", "actions", "closed")
+            if answer["type"] == "error":
+                assert answer["code"] in ERROR_CODES and answer["code"] != "internal", answer
+                seen.add(answer["code"])
+            if answer["type"] == "closed":  # a well-formed close ends the connection by design
+                ws.close()
+                ws = _raw(running.url)
+
+    try:
+        throw()
+    finally:
+        ws.close()
+    assert "bad_message" in seen
+    assert _wait_for_sessions(running, baseline) == baseline
+    assert _healthz(running)["status"] == "ok" and running.server.scheduler.pending == 0
+    actions, _, _ = _episode(running.url, INSTRUCTIONS[0], _frames(1))
+    assert len(actions) == 1
+
+
+# ---------------------------------------------------------------------------------------- torch-free
+def test_the_client_runs_where_torch_cannot_be_imported(running, policy):
+    frames = _frames(2, seed=5)
+    expected, _ = _in_process(policy, INSTRUCTIONS[0], frames)
+    script = f"""
+import sys
+sys.modules["torch"] = None  # any import of torch now raises ImportError
+import numpy as np
+from adageovln_client import PolicyClient
+rng = np.random.default_rng(5)
+frames = [rng.integers(0, 256, size=(60, 80, 3), dtype=np.uint8) for _ in range(2)]
+with PolicyClient.connect({running.url!r}, timeout=60) as client:
+    client.reset({INSTRUCTIONS[0]!r})
+    print([client.step(f).actions for f in frames])
+assert "adageovln" not in sys.modules and "torch" not in [m for m in sys.modules if sys.modules[m] is not None]
+"""
+    env = {**os.environ, "PYTHONPATH": str(CLIENT_SRC)}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(expected)
