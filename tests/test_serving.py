@@ -420,3 +420,63 @@ assert "adageovln" not in sys.modules and "torch" not in [m for m in sys.modules
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(expected)
+
+
+# ---------------------------------------------------------------------------------------- replay demo
+class _StandInWorld:
+    """A NavEnv stand-in rendered with numpy (until the built-in world is on main): a floor plane
+    whose colours depend on the pose, a goal marker whose column follows its bearing."""
+
+    def __init__(self, max_steps=5):
+        self.max_steps = max_steps
+
+    def reset(self, episode):
+        self.episode = episode
+        self.position = np.array(episode["start"], np.float64)
+        self.heading = 0.0
+        self.steps, self.stopped = 0, False
+        return self._observe()
+
+    def step(self, action):
+        if action == 1:
+            self.position += 0.25 * np.array([-np.sin(self.heading), -np.cos(self.heading)])
+        elif action in (2, 3):
+            self.heading += np.radians(15.0) * (1 if action == 2 else -1)
+        self.steps += 1
+        self.stopped = action == 0
+        done = self.stopped or self.steps >= self.max_steps
+        distance = float(np.linalg.norm(self.position - np.array(self.episode["goal"])))
+        info = {"distance_to_goal": distance}
+        if done:
+            info["metrics"] = {"success": float(self.stopped and distance < 3.0), "distance_to_goal": distance,
+                               "steps": float(self.steps)}
+        return self._observe(), done, info
+
+    def _observe(self):
+        h, w = 60, 80
+        y, x = np.mgrid[0:h, 0:w] / np.array([h, w])[:, None, None]
+        px, pz = self.position
+        rgb = np.stack([np.sin(6 * x + px + self.heading), np.cos(5 * y + pz), np.sin(4 * (x + y) - self.heading)], -1)
+        rgb = ((rgb + 1) * 127.5).astype(np.uint8)
+        goal = np.array(self.episode["goal"]) - self.position
+        bearing = np.arctan2(-goal[0], -goal[1]) - self.heading
+        column = int((0.5 - np.sin(bearing) / 2) * (w - 1))
+        rgb[:, max(0, column - 2) : column + 3] = (255, 255, 255)
+        intrinsics = np.array([[40.0, 0, 40], [0, 40.0, 30], [0, 0, 1]])
+        return type("Obs", (), {"rgb": rgb, "intrinsics": intrinsics, "instruction": self.episode["instruction"]})()
+
+
+def test_replayed_episodes_over_the_server_equal_in_process_evaluation(running, policy):
+    from adageovln.serving.replay import AgentDriver, ClientDriver, run_episode
+
+    episodes = [
+        {"episode_id": "a", "start": [0.0, 0.0], "goal": [0.0, -1.0], "instruction": INSTRUCTIONS[0]},
+        {"episode_id": "b", "start": [1.0, 2.0], "goal": [-3.0, -4.0], "instruction": INSTRUCTIONS[1]},
+    ]
+    env = _StandInWorld()
+    with PolicyClient.connect(running.url) as client:
+        served = [run_episode(env, e, ClientDriver(client, "png")) for e in episodes]
+    in_process = [run_episode(env, e, AgentDriver(Agent(policy))) for e in episodes]
+    assert served == in_process
+    assert [len(r["actions"]) for r in served] == [len(r["actions"]) for r in in_process]
+    assert all(1 <= len(r["actions"]) <= 5 and r["metrics"]["steps"] == len(r["actions"]) for r in served)
