@@ -218,6 +218,11 @@ def _bad_steps():
 def test_every_bad_input_gets_its_error_and_the_session_goes_on(running, policy):
     frames = _frames(3, seed=4)
     expected = _in_process(policy, INSTRUCTIONS[0], frames)
+    other_frames = _frames(2, seed=6)
+    other_expected = _in_process(policy, INSTRUCTIONS[1], other_frames)
+    other = PolicyClient.connect(running.url)  # a well-behaved neighbour, mid-episode meanwhile
+    other.reset(INSTRUCTIONS[1])
+    other_first = other.step(other_frames[0])
     ws = _raw(running.url)
     try:
         for name, data, code in _bad_inputs():
@@ -236,8 +241,12 @@ def test_every_bad_input_gets_its_error_and_the_session_goes_on(running, policy)
         assert actions == expected[0] and [r["step"] for r in rest] == [1, 2]
         assert np.array_equal(rest[-1]["action_logits"], expected[1][-1])
         assert _send(ws, pack({"type": "close"})) == {"type": "closed", "steps": 3}
+        other_second = other.step(other_frames[1])
+        assert [other_first.actions, other_second.actions] == other_expected[0]
+        assert np.array_equal(other_second.action_logits, other_expected[1][1])
     finally:
         ws.close()
+        other.close()
 
 
 def test_intrinsics_fix_the_frame_size_of_the_episode(running):

@@ -128,7 +128,7 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-sessions", type=int, default=None)
     parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
     parser.add_argument("--device", default="cpu", help="torch device of the policy, e.g. cuda:0")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the inference worker")
 
 
 def _serve_run(args: argparse.Namespace) -> int:

@@ -47,7 +47,8 @@ class ServerConfig:
     torch_threads: int | None = None
 
     def __post_init__(self) -> None:
-        for name in ("max_message_bytes", "max_image_pixels", "max_sessions", "max_episode_steps", "max_instruction_chars"):
+        for name in ("max_message_bytes", "max_image_pixels", "max_sessions", "max_episode_steps",
+                     "max_instruction_chars"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"ServerConfig.{name} must be positive, got {getattr(self, name)}")
         if self.torch_threads is not None and self.torch_threads <= 0:

@@ -1,11 +1,14 @@
-"""Fair inference scheduling: one worker thread, round-robin over sessions.
+"""Fair inference scheduling: a queue per session, served round-robin by worker threads.
 
-The model runs on a single worker thread, off the event loop (so sockets, health checks and
-decoding go on while a step computes). Jobs wait in one FIFO queue per session; the worker
-takes one job from the session at the head of a rotation and moves that session to the back, so
-a client that pipelines many requests cannot starve the others: with n busy sessions each waits
-at most n-1 other steps. Steps of different sessions are not batched (each Agent streams its own
-memory); the time a job waited is reported as its queueing time.
+The model runs on worker threads, off the event loop (so sockets, health checks and decoding go
+on while a step computes). Jobs wait in one FIFO queue per session. A free worker takes one job
+from the session at the head of a rotation; that session rejoins the back of the rotation when
+its job is done (if more are queued), so a client that pipelines requests cannot starve the
+others (with n busy sessions and one worker each waits at most n-1 other steps), and one session
+never runs two jobs at once (its Agent is sequential state). Steps of different sessions are not
+batched (each Agent streams its own memory). `workers > 1` runs different sessions in parallel,
+for a model that is safe to call from several threads at once (the server uses one worker: see
+PolicyServer). The time a job waited is reported as its queueing time.
 """
 
 from __future__ import annotations
@@ -29,17 +32,23 @@ class JobResult:
 
 
 class FairScheduler:
-    """`initializer()` runs first on the worker thread (e.g. `torch.set_num_threads`, which is
-    per thread for OpenMP)."""
+    """`workers` threads; `initializer()` runs first on each (e.g. `torch.set_num_threads`, which
+    is per thread for OpenMP)."""
 
-    def __init__(self, name: str = "adageovln-inference", initializer: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self, workers: int = 1, initializer: Callable[[], None] | None = None, name: str = "adageovln-inference"
+    ) -> None:
+        if workers < 1:
+            raise ValueError(f"FairScheduler needs at least one worker, got {workers}")
         self._initializer = initializer
         self._queues: dict[str, deque[tuple[Callable[[], Any], Future, float]]] = {}
-        self._rotation: deque[str] = deque()
+        self._rotation: deque[str] = deque()  # sessions with queued jobs and none running
+        self._running: set[str] = set()
         self._cond = threading.Condition()
         self._closed = False
-        self._thread = threading.Thread(target=self._work, name=name, daemon=True)
-        self._thread.start()
+        self._threads = [threading.Thread(target=self._work, name=f"{name}-{i}", daemon=True) for i in range(workers)]
+        for thread in self._threads:
+            thread.start()
 
     def submit(self, session_id: str, job: Callable[[], Any]) -> Future:
         """Queue `job()` for `session_id`; the Future resolves to a `JobResult` (or the job's exception)."""
@@ -48,9 +57,9 @@ class FairScheduler:
             if self._closed:
                 raise RuntimeError("the scheduler is closed")
             queue = self._queues.setdefault(session_id, deque())
-            if not queue and session_id not in self._rotation:
-                self._rotation.append(session_id)
             queue.append((job, future, time.perf_counter()))
+            if session_id not in self._running and session_id not in self._rotation:
+                self._rotation.append(session_id)
             self._cond.notify()
         return future
 
@@ -66,6 +75,7 @@ class FairScheduler:
 
     @property
     def pending(self) -> int:
+        """Jobs queued and not started, over all sessions."""
         with self._cond:
             return sum(len(q) for q in self._queues.values())
 
@@ -73,7 +83,8 @@ class FairScheduler:
         with self._cond:
             self._closed = True
             self._cond.notify_all()
-        self._thread.join()
+        for thread in self._threads:
+            thread.join()
 
     def _next(self):
         with self._cond:
@@ -84,23 +95,31 @@ class FairScheduler:
             session_id = self._rotation.popleft()
             queue = self._queues[session_id]
             item = queue.popleft()
-            if queue:
-                self._rotation.append(session_id)
-            else:
+            if not queue:
                 del self._queues[session_id]
-            return item
+            self._running.add(session_id)
+            return session_id, item
+
+    def _done(self, session_id: str) -> None:
+        with self._cond:
+            self._running.discard(session_id)
+            if session_id in self._queues:
+                self._rotation.append(session_id)
+                self._cond.notify()
 
     def _work(self) -> None:
         if self._initializer is not None:
             self._initializer()
-        while (item := self._next()) is not None:
-            job, future, queued = item
-            if not future.set_running_or_notify_cancel():
-                continue
-            start = time.perf_counter()
+        while (next_job := self._next()) is not None:
+            session_id, (job, future, queued) = next_job
             try:
-                value = job()
-            except BaseException as exc:  # delivered to the waiting session, the worker goes on
-                future.set_exception(exc)
-            else:
-                future.set_result(JobResult(value, start - queued, time.perf_counter() - start))
+                if future.set_running_or_notify_cancel():
+                    start = time.perf_counter()
+                    try:
+                        value = job()
+                    except BaseException as exc:  # delivered to the waiting session, the worker goes on
+                        future.set_exception(exc)
+                    else:
+                        future.set_result(JobResult(value, start - queued, time.perf_counter() - start))
+            finally:
+                self._done(session_id)

@@ -9,8 +9,8 @@ message gets an `error` and the session goes on; only `too_many_sessions`, `idle
 oversized message (WebSocket close 1009) end a connection. `GET /healthz` answers JSON.
 
 Threads: the event loop does I/O and validation; images are decoded on a small thread pool;
-every model call (Agent creation, reset, act) runs on the single inference worker of a
-`FairScheduler` (round-robin over sessions).
+every model call (Agent creation, reset, act) runs on the one inference worker of a
+`FairScheduler` (a queue per session, round-robin).
 """
 
 from __future__ import annotations
@@ -57,7 +57,9 @@ class PolicyServer:
         make_agent()  # a bad retention name or kwargs fails here, at start, not in the first session
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
-        self.scheduler = FairScheduler(initializer=self._init_worker)
+        # One worker: the policy is not re-entrant (fusion.inject registers forward hooks on the
+        # shared decoder layers for the duration of a VLM call), so steps must not overlap.
+        self.scheduler = FairScheduler(workers=1, initializer=self._init_worker)
         self._decoders = ThreadPoolExecutor(max_workers=2, thread_name_prefix="adageovln-decode")
         self._ids = itertools.count()
         self.port: int | None = None
