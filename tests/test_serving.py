@@ -489,3 +489,16 @@ def test_replayed_episodes_over_the_server_equal_in_process_evaluation(running, 
     assert served == in_process
     assert [len(r["actions"]) for r in served] == [len(r["actions"]) for r in in_process]
     assert all(1 <= len(r["actions"]) <= 5 and r["metrics"]["steps"] == len(r["actions"]) for r in served)
+
+
+def test_the_serve_command_refuses_a_public_address_without_a_key_and_a_missing_checkpoint(tmp_path, monkeypatch):
+    from adageovln.cli import main
+
+    monkeypatch.delenv("ADAGEOVLN_API_KEY", raising=False)
+    with pytest.raises(ValueError, match="set an API key"):
+        main(["serve", "--checkpoint", str(tmp_path), "--host", "0.0.0.0"])
+    with pytest.raises(FileNotFoundError, match="policy checkpoint"):
+        main(["serve", "--checkpoint", str(tmp_path / "absent"), "--port", "0"])
+    with pytest.raises(KeyError, match="did you mean 'max_sessions'"):
+        (tmp_path / "server.json").write_text('{"max_session": 2}')
+        main(["serve", "--checkpoint", str(tmp_path), "--config", str(tmp_path / "server.json")])
