@@ -502,3 +502,35 @@ def test_the_serve_command_refuses_a_public_address_without_a_key_and_a_missing_
     with pytest.raises(KeyError, match="did you mean 'max_sessions'"):
         (tmp_path / "server.json").write_text('{"max_session": 2}')
         main(["serve", "--checkpoint", str(tmp_path), "--config", str(tmp_path / "server.json")])
+
+
+def test_built_in_world_episodes_served_equal_in_process_evaluation(running, policy):
+    """Item 4's demo on the built-in world: SR and every action and metric equal, episode by episode."""
+    pytest.importorskip("adageovln.envs.world.env", reason="the built-in world is not merged yet")
+    from adageovln.data.episodes import Episode
+    from adageovln.envs.base import CameraConfig, heading_to_quaternion
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+    from adageovln.envs.world.generator import house_name
+    from adageovln.envs.world.scenes import SceneStore
+    from adageovln.serving.replay import AgentDriver, ClientDriver, compare
+
+    store = SceneStore()
+    scene = house_name("train", 0)
+    points = [store.grid(scene, 0.1).cell_center(r, c) for r, c in store.grid(scene, 0.1).free_cells()[::50]]
+    episodes = [
+        Episode(str(i), str(i), scene, tuple(points[i]), tuple(heading_to_quaternion(0.5 * i)), tuple(points[i + 3]),
+                3.0, [tuple(points[i]), tuple(points[i + 3])], INSTRUCTIONS[i])
+        for i in range(2)
+    ]
+    env = WorldEnv(WorldEnvConfig(camera=CameraConfig(width=80, height_px=60), max_steps=5, render_depth=False),
+                   store=store)
+    try:
+        with PolicyClient.connect(running.url) as client:
+            result = compare(env, episodes, AgentDriver(Agent(policy)), ClientDriver(client, "png"))
+    finally:
+        env.close()
+    served, local = result["records"]["served"], result["records"]["in_process"]
+    assert result["all_actions_equal"] and result["episodes"] == 2
+    assert [r["metrics"] for r in served] == [r["metrics"] for r in local]
+    assert result["success_rate"]["served"] == result["success_rate"]["in_process"] is not None
+    assert all(r["metrics"]["steps"] == len(r["actions"]) >= 1 for r in served)

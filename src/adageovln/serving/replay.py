@@ -115,6 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="val_unseen")
     parser.add_argument("--limit", type=int, default=10, help="first N episodes of the split")
     parser.add_argument("--camera", default="vlnce_224", help="WorldEnv camera preset")
+    parser.add_argument("--max-steps", type=int, default=500, help="actions before an episode times out")
     parser.add_argument("--url", default=None, help="a running `adageovln serve`; default: start one here")
     parser.add_argument("--api-key", default=None)
     parser.add_argument("--format", default="png", choices=["png", "raw", "jpeg"])
@@ -133,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     episodes = load_episodes(args.world, args.dataset, args.split)[: args.limit]
-    env = WorldEnv(WorldEnvConfig(camera_preset=args.camera), scenes_dir=args.world / "scenes")
+    env = WorldEnv(WorldEnvConfig(camera_preset=args.camera, max_steps=args.max_steps), scenes_dir=args.world / "scenes")
     policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint)
     running = None
     url = args.url
