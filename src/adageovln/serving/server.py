@@ -165,7 +165,7 @@ class PolicyServer:
             while True:
                 try:
                     data = await asyncio.wait_for(ws.recv(), self.config.idle_timeout_s)
-                except TimeoutError:
+                except asyncio.TimeoutError:  # TimeoutError itself from Python 3.11 on
                     text = f"no message for {self.config.idle_timeout_s} s; the session is closed"
                     await ws.send(pack(error_message("idle_timeout", text)))
                     await ws.close(1000, "idle timeout")
