@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -62,10 +63,12 @@ def test_the_client_installs_and_runs_in_a_virtualenv_without_torch(tmp_path):
     agent.reset(INSTRUCTION)
     expected = [agent.act(f) for f in frames]
 
+    source = tmp_path / "client"  # a copy: pip builds in the source folder
+    shutil.copytree(ROOT / "packages/adageovln-client", source, ignore=shutil.ignore_patterns("build", "*.egg-info"))
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=True, system_site_packages=False)
     python = env_dir / "bin" / "python"
-    install = [str(python), "-m", "pip", "install", "--quiet", str(ROOT / "packages/adageovln-client")]
+    install = [str(python), "-m", "pip", "install", "--quiet", str(source)]
     if wheelhouse := os.environ.get("ADAGEOVLN_CLIENT_WHEELHOUSE"):
         install += ["--no-index", "--find-links", wheelhouse]
     subprocess.run(install, check=True, timeout=600)
