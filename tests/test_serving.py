@@ -173,6 +173,23 @@ def test_jpeg_frames_are_served(running):
     assert result.timestamp == 12.5 and len(result.actions) == 1 and 0 <= result.actions[0] <= 3
 
 
+@pytest.mark.parametrize("request_ahead", [0, 1])
+def test_the_fixed_rate_loop_drives_a_served_episode(running, policy, request_ahead):
+    from adageovln_client import run_fixed_rate
+
+    frames = _frames(3, seed=8)
+    expected, _ = _in_process(policy, INSTRUCTIONS[0], frames)
+    captured = iter(frames)
+    executed: list[int] = []
+    with PolicyClient.connect(running.url) as client:
+        client.reset(INSTRUCTIONS[0])
+        report = run_fixed_rate(client, lambda: next(captured), executed.append, rate_hz=50.0,
+                                request_ahead=request_ahead, max_requests=3)
+    flat = [a for chunk in expected for a in chunk]
+    flat = flat[: flat.index(0) + 1] if 0 in flat else flat  # the loop ends at STOP
+    assert executed == report.actions == flat and report.stopped == (0 in flat)
+
+
 def test_healthz_reports_sessions(running):
     before = _healthz(running)
     assert before["status"] == "ok" and before["model"] == "tiny-test" and before["max_sessions"] == 6
