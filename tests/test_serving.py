@@ -523,7 +523,6 @@ def test_the_serve_command_refuses_a_public_address_without_a_key_and_a_missing_
 
 def test_built_in_world_episodes_served_equal_in_process_evaluation(running, policy):
     """Item 4's demo on the built-in world: SR and every action and metric equal, episode by episode."""
-    pytest.importorskip("adageovln.envs.world.env", reason="the built-in world is not merged yet")
     from adageovln.data.episodes import Episode
     from adageovln.envs.base import CameraConfig, heading_to_quaternion
     from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
