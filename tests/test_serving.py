@@ -387,7 +387,7 @@ _messages = st.one_of(
         lambda t: t[0][: t[1]] + bytes([t[2]]) + t[0][t[1] + 1 :]
     ),
     st.dictionaries(st.sampled_from(["type", "image", "instruction", "intrinsics", "timestamp", "pose", "episode_id"]),
-                    st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=8),
+                    st.one_of(st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(), st.text(max_size=8),
                               st.binary(max_size=16), st.sampled_from(["reset", "step", "close"])),
                     max_size=4).map(lambda d: msgpack.packb(d, use_bin_type=True)),
 )
