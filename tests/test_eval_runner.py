@@ -60,6 +60,7 @@ def test_records_hold_every_field_and_summary_is_their_aggregate(reference_run):
         assert len(r["kv_bytes"]) == len(r["latency_s"]["vlm"]) == len(r["agent_call_steps"]) >= 1
         assert all(b > 0 for b in r["kv_bytes"]) and len(r["latency_s"]["env"]) == steps
         assert r["memory"]["cpu_rss"]["peak"] > 0 and r["memory"]["cpu_live_tensors"]["mean"] > 0
+        assert r["memory"]["gfm_kv"]["peak"] == max(r["kv_bytes"]) and r["memory"]["gfm_kv"]["samples"] == len(r["kv_bytes"])
     assert aggregate([r["metrics"] for r in records]) == summary["metrics"]
     kv = [b for r in records for b in r["kv_bytes"]]
     assert summary["memory"]["gfm_kv_mb"]["mean"] == pytest.approx(sum(kv) / len(kv) / 1e6)

@@ -11,7 +11,7 @@ Run folder:
 An episode record: episode_id, scene_id, instruction, rank, metrics (adageovln.evaluation.metrics
 keys), steps, stop, forced_stop, positions [[x, y, z]] (T + 1), headings (T + 1), actions (T),
 distance_to_goal (T + 1, None = unreachable), per agent call kv_bytes and latency_s {gfm,
-retention, vlm}, per env step latency_s.env, memory {probe: {mean, peak, samples}} in bytes,
+retention, vlm}, per env step latency_s.env, memory {gfm_kv | probe: {mean, peak, samples}} in bytes,
 wall_s, and `view` for the report episodes.
 """
 
@@ -102,7 +102,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     kv = _weighted([_block(r["kv_bytes"]) for r in records])
     if kv is not None:
         memory["gfm_kv_mb"] = {"mean": kv["mean"] / MB, "peak": kv["peak"] / MB}
-    probes = sorted({name for r in records for name in r.get("memory", {})})
+    probes = sorted({name for r in records for name in r.get("memory", {})} - {"gfm_kv"})  # kv: from kv_bytes
     for name in probes:
         block = _weighted([r["memory"].get(name) for r in records])
         if block is not None:

@@ -264,7 +264,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "agent_call_steps": call_steps,
         "kv_bytes": kv_bytes,
         "latency_s": lat,
-        "memory": probe.summary(),
+        "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
         "wall_s": time.perf_counter() - start,
     }
     if "habitat_metrics" in info:
@@ -272,6 +272,10 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     if views_dir is not None:
         record["view"] = {"frames": f"views/{views_dir.name}", "held": held}
     return record
+
+
+def _per_episode(values: list[int]) -> dict[str, float]:
+    return {"mean": sum(values) / len(values), "peak": float(max(values)), "samples": len(values)}
 
 
 def _save_thumbnail(rgb, path: Path) -> None:
