@@ -96,7 +96,7 @@ def test_observation_pose_and_sensors(store):
 
 
 def test_env_config_json_round_trip_is_strict(tmp_path):
-    from adageovln.envs._config import load_config, save_config
+    from adageovln.config import load_config, save_config
     from adageovln.envs.base import CameraConfig
 
     cfg = WorldEnvConfig(camera=CameraConfig(width=96, height_px=64, hfov_deg=70.0), agent=AgentConfig(radius=0.18))

@@ -32,7 +32,7 @@ def test_layout_and_counts(world):
         assert find_gt_file(r2r).exists() and find_gt_file(rxr).exists()
     assert summary["datasets"]["r2r/train"]["episodes"] == 2 * summary["datasets"]["r2r/train"]["paths"]
     assert summary["datasets"]["r2r/train"]["paths"] == 6
-    from adageovln.envs._config import load_config
+    from adageovln.config import load_config
 
     cfg = load_config(WorldBuildConfig, out / "config.json")
     assert cfg.train_houses == 2 and cfg.rxr_paths == SplitSizes(3, 1, 2)

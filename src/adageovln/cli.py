@@ -48,7 +48,7 @@ def _world_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _world_run(args: argparse.Namespace) -> int:
-    from adageovln.envs._config import load_config
+    from adageovln.config import load_config
     from adageovln.envs.world.build import WorldBuildConfig, build_world
 
     cfg = load_config(WorldBuildConfig, args.config) if args.config else WorldBuildConfig()

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from adageovln.envs._config import config_from_dict
+from adageovln.config import config_from_dict
 
 DEFAULT_CHECKPOINT = "checkpoints/small"  # the shipped small policy (written by `adageovln train`)
 DATA_ENV = "ADAGEOVLN_DATA"

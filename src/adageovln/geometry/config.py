@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from adageovln.config import config_from_dict
+
 
 @dataclass
 class DinoConfig:
@@ -106,7 +108,7 @@ class VGGTConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "VGGTConfig":
         """Strict: an unknown key is an error naming the closest valid key."""
-        return _strict_build(cls, data, "VGGTConfig")
+        return config_from_dict(cls, data, "VGGTConfig")
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -126,28 +128,6 @@ class VGGTConfig:
             hint = f" Did you mean {close[0]!r}?" if close else ""
             raise KeyError(f"unknown geometry preset {name!r}; choose one of {sorted(PRESETS)}.{hint}")
         return PRESETS[name]()
-
-
-def _strict_build(cls: type, data: dict[str, Any], where: str):
-    if not isinstance(data, dict):
-        raise TypeError(f"{where}: expected a dictionary, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for key, value in data.items():
-        if key not in fields:
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise KeyError(f"{where}: unknown key {key!r}{hint}")
-        sub = _NESTED.get(fields[key].name)
-        if sub is not None and isinstance(value, dict):
-            value = _strict_build(sub, value, f"{where}.{key}")
-        elif isinstance(value, list):
-            value = tuple(value)
-        kwargs[key] = value
-    return cls(**kwargs)
-
-
-_NESTED = {"dino": DinoConfig, "camera_head": CameraHeadConfig, "dpt": DPTHeadConfig}
 
 
 def _vggt_1b() -> VGGTConfig:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import ipaddress
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from adageovln.config import config_from_dict
 
 
 @dataclass
@@ -73,13 +74,7 @@ class ServerConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ServerConfig":
-        valid = [f.name for f in dataclasses.fields(cls)]
-        for key in data:
-            if key not in valid:
-                close = difflib.get_close_matches(key, valid, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise KeyError(f"ServerConfig: unknown key {key!r}{hint}")
-        return cls(**data)
+        return config_from_dict(cls, data, "ServerConfig")
 
     @classmethod
     def load(cls, path: str | Path) -> "ServerConfig":

@@ -1,4 +1,4 @@
-"""Strict JSON round-trips for the config dataclasses of `envs/` and `data/`.
+"""Strict JSON round-trips for the project's config dataclasses (one implementation for all of them).
 
 `config_from_dict` rebuilds a (possibly nested) dataclass from a dictionary; an unknown key is an
 error that names the closest valid key, lists become tuples where the field is a tuple.
@@ -26,9 +26,7 @@ def config_from_dict(cls: type[T], data: Any, where: str | None = None) -> T:
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
         if key not in fields:
-            close = difflib.get_close_matches(key, fields, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else f" (valid keys: {sorted(fields)})"
-            raise KeyError(f"{where}: unknown key {key!r}{hint}")
+            raise closest_key_error(where, key, fields)
         hint = _dataclass_in(hints[key])
         if hint is not None and isinstance(value, dict):
             value = config_from_dict(hint, value, f"{where}.{key}")
@@ -46,6 +44,14 @@ def _dataclass_in(hint: Any) -> type | None:
         if dataclasses.is_dataclass(arg):
             return arg
     return None
+
+
+def closest_key_error(where: str, key: str, valid) -> KeyError:
+    """The error for an unknown key or name, naming the closest valid one."""
+    valid = list(valid)
+    close = difflib.get_close_matches(key, valid, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else f" (valid: {sorted(valid)})"
+    return KeyError(f"{where}: unknown key {key!r}{hint}")
 
 
 def save_config(config: Any, path: str | Path) -> None:
