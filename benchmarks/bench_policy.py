@@ -113,9 +113,9 @@ def full_components(steps: int, report: dict, out: Path) -> None:
     gfm_rows = []
     for t, frame in enumerate(frames):
         start = time.perf_counter()
-        out = stream.step(frame)
-        gfm_rows.append({"step": t, "gfm_s": time.perf_counter() - start, "kv_bytes": out.memory_bytes})
-        print(f"full   GFM step {t}: {1e3 * gfm_rows[-1]['gfm_s']:.0f} ms, KV {out.memory_bytes / MB:.1f} MB", flush=True)
+        result = stream.step(frame)
+        gfm_rows.append({"step": t, "gfm_s": time.perf_counter() - start, "kv_bytes": result.memory_bytes})
+        print(f"full   GFM step {t}: {1e3 * gfm_rows[-1]['gfm_s']:.0f} ms, KV {result.memory_bytes / MB:.1f} MB", flush=True)
     report["full"] = {"gfm_build_s": time.perf_counter() - started, "gfm": gfm_rows}
     out.write_text(json.dumps(report, indent=1) + "\n")
     del gfm, stream
