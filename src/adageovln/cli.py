@@ -30,8 +30,213 @@ def _info_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _world_args(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="world_command", required=True)
+    build = sub.add_parser("build", help="build R2R-CE / RxR-CE-format datasets over generated houses into a folder")
+    build.add_argument("--out", required=True, help="output folder (r2r/, rxr/, scenes/, summary.json)")
+    build.add_argument("--config", help="a WorldBuildConfig JSON file (strict); flags below override it")
+    build.add_argument("--seed", type=int)
+    build.add_argument("--train-houses", type=int)
+    build.add_argument("--val-unseen-houses", type=int)
+    for kind in ("r2r", "rxr"):
+        for split in ("train", "val_seen", "val_unseen"):
+            build.add_argument(f"--{kind}-{split.replace('_', '-')}-paths", type=int, dest=f"{kind}_{split}_paths",
+                               help=f"number of {kind} {split} paths")
+    build.add_argument("--quiet", action="store_true")
+
+
+def _world_run(args: argparse.Namespace) -> int:
+    from adageovln.envs._config import load_config
+    from adageovln.envs.world.build import WorldBuildConfig, build_world
+
+    cfg = load_config(WorldBuildConfig, args.config) if args.config else WorldBuildConfig()
+    for name in ("seed", "train_houses", "val_unseen_houses"):
+        if getattr(args, name) is not None:
+            setattr(cfg, name, getattr(args, name))
+    for kind in ("r2r", "rxr"):
+        sizes = getattr(cfg, f"{kind}_paths")
+        for split in ("train", "val_seen", "val_unseen"):
+            value = getattr(args, f"{kind}_{split}_paths")
+            if value is not None:
+                setattr(sizes, split, value)
+    summary = build_world(args.out, cfg, progress=not args.quiet)
+    for key, stats in summary["datasets"].items():
+        print(f"{key:<16} {stats['episodes']:>6} episodes  {stats['paths']:>5} paths  "
+              f"oracle SPL {stats['mean_oracle_spl'] or 0:.3f}  {stats['mean_words'] or 0:.0f} words")
+    print(f"built in {summary['build_seconds']} s -> {args.out}")
+    return 0
+
+
+def _metrics_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trajectories", required=True, help="a .jsonl of per-episode trajectory records")
+    parser.add_argument("--gt", help="the {split}_gt.json.gz file (enables nDTW / SDTW)")
+    parser.add_argument("--exact-dtw", action="store_true", help="exact DTW instead of fastdtw (radius 1)")
+    parser.add_argument("--success-distance", type=float, default=3.0)
+    parser.add_argument("--out", help="write {summary, episodes} JSON here")
+
+
+def _metrics_run(args: argparse.Namespace) -> int:
+    import json
+
+    from adageovln.evaluation.metrics import MetricsConfig, recompute
+
+    config = MetricsConfig(success_distance=args.success_distance, exact_dtw=args.exact_dtw)
+    episodes, summary = recompute(args.trajectories, args.gt, config)
+    print(f"{summary['episodes']} episodes")
+    for key, mean in summary["mean"].items():
+        bad = summary["non_finite"][key]
+        shown = "n/a" if mean is None else f"{mean:.4f}"
+        print(f"  {key:<24} {shown:>10}" + (f"   ({bad} non-finite, excluded)" if bad else ""))
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=2) + "\n")
+    return 0
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    """'518x392' -> (width, height)."""
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"frame size must be WIDTHxHEIGHT, e.g. 518x392, got {text!r}") from None
+    return width, height
+
+
+def _memory_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="vggt-1b", help="geometry preset (vggt-1b, small, tiny)")
+    parser.add_argument("--size", type=_parse_size, default=(518, 392), help="frame WIDTHxHEIGHT (multiples of the patch size)")
+    parser.add_argument("--steps", type=int, default=100, help="episode length in frames")
+    parser.add_argument("--strategies", nargs="+", default=None, help="retention policy names (default: the paper's comparison)")
+    parser.add_argument("--budget", default=None, help="override every budgeted policy's budget: 600K/800K/900K/1.2M or a token count")
+    parser.add_argument("--profile", default=None, help="layer-budget profile: ghost-vggt-1b, uniform or a JSON file")
+    parser.add_argument("--dtype", choices=("bf16", "fp16", "fp32"), default="bf16")
+    parser.add_argument("--json", action="store_true", help="print machine-readable JSON")
+
+
+def _memory_run(args: argparse.Namespace) -> int:
+    from adageovln.geometry import VGGTConfig
+    from adageovln.memory import MB, KVShape, TokenLayout
+    from adageovln.memory.sizing import DEFAULT_STRATEGIES, memory_table
+
+    config = VGGTConfig.preset(args.preset)
+    width, height = args.size
+    if width % config.patch_size or height % config.patch_size:
+        raise SystemExit(f"--size {width}x{height}: both sides must be multiples of the patch size {config.patch_size}")
+    layout = TokenLayout(config.num_special_tokens, height // config.patch_size, width // config.patch_size)
+    shape = KVShape(config.depth, config.num_heads, config.head_dim, {"bf16": 2, "fp16": 2, "fp32": 4}[args.dtype])
+    rows = memory_table(args.strategies or DEFAULT_STRATEGIES, layout, shape, args.steps, args.budget, args.profile)
+    if args.json:
+        import dataclasses
+        import json
+
+        print(json.dumps({"preset": args.preset, "size": [width, height], "steps": args.steps, "dtype": args.dtype,
+                          "tokens_per_frame": layout.tokens_per_frame, "bytes_per_token_layer": shape.token_bytes,
+                          "rows": [dataclasses.asdict(r) for r in rows]}, indent=2))
+        return 0
+    per_frame = layout.tokens_per_frame * shape.token_bytes * shape.num_layers / MB
+    print(f"{args.preset} at {width}x{height}, {args.dtype}: {layout.tokens_per_frame} tokens/frame, "
+          f"{per_frame:.2f} MB of K+V per frame over {shape.num_layers} layers; episode of {args.steps} frames (MB = 10^6 B)")
+    print(f"{'strategy':<26} {'budget':>10} {'final MB':>10} {'mean MB':>10} {'peak MB':>10} {'peak cand. MB':>13}")
+    for r in rows:
+        budget = f"{r.total_budget:,}" if r.total_budget is not None else "-"
+        mark = "" if r.exact else "  (upper bound: per-layer split follows the data)"
+        print(f"{r.strategy:<26} {budget:>10} {r.final_mb:>10.2f} {r.mean_mb:>10.2f} {r.peak_mb:>10.2f} {r.peak_candidate_mb:>13.2f}{mark}")
+    return 0
+
+
+def _calibrate_args(parser: argparse.ArgumentParser) -> None:
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", help="local VGGT checkpoint folder or file (model.pt / model.safetensors)")
+    source.add_argument("--preset", help="geometry preset with random weights (for trying the command only)")
+    parser.add_argument("--images", required=True, help="folder of frames (one sequence) or of sub-folders (one sequence each)")
+    parser.add_argument("--size", type=_parse_size, default=(518, 392), help="frame WIDTHxHEIGHT the frames are resized to")
+    parser.add_argument("--max-frames", type=int, default=60, help="frames per sequence (GHOST: 60)")
+    parser.add_argument("--cosine", choices=("per_channel", "per_token"), default="per_channel",
+                        help="per_channel: GHOST's code (default); per_token: cosine of each token's vectors")
+    parser.add_argument("--name", default=None, help="profile name (default: the output file's stem)")
+    parser.add_argument("--out", required=True, help="where to write the profile JSON")
+
+
+def _calibrate_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from adageovln.geometry import VGGT
+    from adageovln.memory.calibration import calibrate_profile, image_sequences, load_frames
+
+    model = VGGT.from_pretrained(args.checkpoint) if args.checkpoint else VGGT.from_preset(args.preset)
+    model.eval()
+    width, height = args.size
+    sequences = image_sequences(args.images, width, height)
+    source = f"{args.checkpoint or 'random ' + args.preset} on {len(sequences)} sequences from {args.images} at {width}x{height}"
+    name = args.name or Path(args.out).stem
+    profile, cosines = calibrate_profile(model, (load_frames(s) for s in sequences), name, args.cosine, args.max_frames, source=source)
+    profile.save(args.out)
+    print(f"{'layer':>5} {'per_token':>10} {'per_channel':>12} {'rho':>8}")
+    for g, rho in enumerate(profile.proportions):
+        print(f"{g:>5} {cosines.per_token[g]:>10.4f} {cosines.per_channel[g]:>12.4f} {rho:>8.4f}")
+    print(f"wrote {args.out} ({args.cosine} cosine, {cosines.frames} frames)")
+    return 0
+
+
+def _serve_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a policy folder written by save_pretrained")
+    parser.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs an API key)")
+    parser.add_argument("--port", type=int, default=8765)
+    parser.add_argument(
+        "--api-key", default=None, help="required key (default: the ADAGEOVLN_API_KEY environment variable)"
+    )
+    parser.add_argument("--config", default=None, help="a ServerConfig JSON file; flags given here override it")
+    parser.add_argument("--retention", default=None, help="retention policy of every session (default: full)")
+    parser.add_argument("--retention-kwargs", default=None, help='JSON, e.g. \'{"budgets": 4096}\'')
+    parser.add_argument("--max-sessions", type=int, default=None)
+    parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
+    parser.add_argument("--device", default="cpu", help="torch device of the policy, e.g. cuda:0")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the inference worker")
+
+
+def _serve_run(args: argparse.Namespace) -> int:
+    import asyncio
+    import json
+    import logging
+    import os
+    from pathlib import Path
+
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.serving import PolicyServer, ServerConfig
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    fields = json.loads(Path(args.config).read_text()) if args.config else {}
+    overrides = {
+        "host": args.host,
+        "port": args.port,
+        "api_key": args.api_key or os.environ.get("ADAGEOVLN_API_KEY") or fields.get("api_key"),
+        "retention": args.retention,
+        "retention_kwargs": json.loads(args.retention_kwargs) if args.retention_kwargs else None,
+        "max_sessions": args.max_sessions,
+        "idle_timeout_s": args.idle_timeout,
+        "torch_threads": args.threads,
+    }
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    config = ServerConfig.from_dict(fields)
+    policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint).to(args.device)
+    server = PolicyServer(policy, config, name=Path(args.checkpoint).resolve().name)
+    try:
+        asyncio.run(server.serve_forever())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
+    ("world", "the built-in navigation world (`world build --out DIR`)", _world_args, _world_run),
+    ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
+    ("serve", "serve a policy checkpoint to robots over WebSocket (msgpack)", _serve_args, _serve_run),
+    ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
+    ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
 ]
 
 
