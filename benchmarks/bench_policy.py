@@ -109,6 +109,7 @@ def full_components(steps: int, report: dict, out: Path) -> None:
     frames = [torch.rand(3, *pc.gfm_image_size, generator=torch.Generator().manual_seed(t)) for t in range(steps)]
     started = time.perf_counter()
     gfm = VGGT.random("vggt-1b", torch.bfloat16)
+    gfm_build_s = time.perf_counter() - started
     stream = GeometryStream(gfm, depths=(11, 17, 23), heads=())
     gfm_rows = []
     for t, frame in enumerate(frames):
@@ -116,7 +117,7 @@ def full_components(steps: int, report: dict, out: Path) -> None:
         result = stream.step(frame)
         gfm_rows.append({"step": t, "gfm_s": time.perf_counter() - start, "kv_bytes": result.memory_bytes})
         print(f"full   GFM step {t}: {1e3 * gfm_rows[-1]['gfm_s']:.0f} ms, KV {result.memory_bytes / MB:.1f} MB", flush=True)
-    report["full"] = {"gfm_build_s": time.perf_counter() - started, "gfm": gfm_rows}
+    report["full"] = {"gfm_build_s": gfm_build_s, "gfm": gfm_rows}
     out.write_text(json.dumps(report, indent=1) + "\n")
     del gfm, stream
     gc.collect()
