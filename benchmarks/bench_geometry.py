@@ -83,13 +83,15 @@ def peak_rss() -> int:
 
 
 def fill_history(stream: GeometryStream, frames: int, tokens: int) -> None:
-    """Put `frames` frames of random K/V into every layer (frame indices 0..frames-1)."""
+    """Put `frames` frames of random K/V into every layer (frame indices 0..frames-1); buffers
+    are rebuilt at exactly that size so an emptied stream gives its memory back."""
     memory = stream.memory
     cfg = stream.model.config
     generator = torch.Generator().manual_seed(1)
     k = torch.randn(cfg.num_heads, tokens, cfg.head_dim, generator=generator).to(memory.layers[0].dtype)
-    for layer in memory.layers:
-        layer.keep(torch.zeros(0, dtype=torch.int64))
+    for i, old in enumerate(memory.layers):
+        layer = memory.layers[i] = type(old)(old.num_heads, old.head_dim, old.dtype, old.device)
+        layer.reserve((frames + 1) * tokens)
         for f in range(frames):
             layer.append(k, k, memory.layout.frame_ids(f))
     memory.frames_seen = frames
@@ -139,12 +141,15 @@ def main() -> None:
         policy_stream.step(frame)
         bare_stream.step(frame)
         for history in args.history:
-            for stream in (policy_stream, bare_stream):
-                fill_history(stream, history, tokens)
+            # one stream holds a history at a time, so the peak RSS is that of one configuration
+            fill_history(policy_stream, history, tokens)
             reset_peak_rss()
             step_times, added = time_step(policy_stream, frame, history, args.reps)
             step_peak = peak_rss()
+            fill_history(policy_stream, 0, tokens)
+            fill_history(bare_stream, history, tokens)
             agg_times, _ = time_step(bare_stream, frame, history, args.reps)
+            fill_history(bare_stream, 0, tokens)
             rows.append(
                 {
                     "size": f"{width}x{height}",
