@@ -115,10 +115,56 @@ def _calibrate_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _threads(args: argparse.Namespace) -> None:
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
+def _pretrain_geometry_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped GFM) or tiny")
+    parser.add_argument("--data", required=True, help="trajectory root with depth + cameras (collect-trajectories --geometry)")
+    parser.add_argument("--val-data", help="held-out trajectory root for AbsRel / delta<1.25 (e.g. world val_unseen)")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--init", help="start from this GFM folder instead of a random init")
+    parser.add_argument("--max-steps", type=int)
+    parser.add_argument("--batch", type=int, help="global batch (clips per optimizer step)")
+    parser.add_argument("--grad-accum", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--save-every", type=int)
+    parser.add_argument("--val-every", type=int)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+
+
+def _pretrain_geometry_run(args: argparse.Namespace) -> int:
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.pretrain_geometry import geometry_preset, pretrain_geometry
+
+    _threads(args)
+    config = geometry_preset(args.preset)
+    config.data, config.val_data, config.init = args.data, args.val_data, args.init
+    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
+                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
+                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
+        if getattr(args, flag) is not None:
+            setattr(target, name, getattr(args, flag))
+    ctx = init_distributed()
+    try:
+        pretrain_geometry(config, args.out, resume=args.resume, ctx=ctx, log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
     ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
     ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
+    ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,
+     _pretrain_geometry_run),
 ]
 
 

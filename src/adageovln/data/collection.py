@@ -1,0 +1,225 @@
+"""Collecting training trajectories in an environment: oracle demonstrations, gt replays and DAgger.
+
+Every collector drives a `NavEnv` (`reset(episode) -> obs`, `step(action) -> (obs, done, info)`)
+and writes through a `TrajectoryWriter`, one trajectory per reference path: episodes that share
+(scene, trajectory_id), i.e. the same path with different instructions, become one trajectory
+whose `instructions` lists all of them (StreamVLN's layout), so each path is rendered once.
+
+- `collect_oracle`: the teacher drives and labels (expert demonstrations).
+- `collect_gt_replay`: the gt file's actions are replayed (R2R-CE / RxR-CE gt on any simulator).
+- `collect_dagger`: the learner drives (with probability 1 − β at each step, the teacher with β),
+  the teacher labels every visited state (DAgger). `actions` then holds the teacher's labels (as
+  StreamVLN's DAgger data does), the executed actions are kept under `executed_actions`.
+
+A teacher is a callable `teacher(env, episode) -> label_fn`, `label_fn() -> action id` for the
+env's current state; `world_teacher` is the built-in world's reference-path follower.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from adageovln.data.trajectories import FrameCameras, TrajectoryWriter
+
+STOP = 0
+Teacher = Callable[[object, object], Callable[[], int]]
+
+
+def world_teacher(env, episode) -> Callable[[], int]:
+    """The built-in world's oracle for `episode`: the greedy geodesic follower of its reference
+    path (`adageovln.envs.world.oracle.PathFollower`), queried at the env's current pose."""
+    from adageovln.envs.world.oracle import PathFollower
+
+    agent = env.config.agent
+    follower = PathFollower(env.grid, episode.reference_path, agent.forward_step, agent.turn_angle_deg,
+                            allow_sliding=agent.allow_sliding)
+    return lambda: follower.act(env.position, env.heading)
+
+
+def group_by_path(episodes: Iterable) -> "OrderedDict[str, list]":
+    """Episodes keyed by trajectory id `{scene}_{trajectory_id}` (one key per reference path)."""
+    groups: OrderedDict[str, list] = OrderedDict()
+    for ep in episodes:
+        scene = str(ep.scene_id).split("/")[-1].split(".")[0]
+        groups.setdefault(f"{scene}_{ep.dataset}_{int(ep.trajectory_id):06d}" if str(ep.trajectory_id).isdigit()
+                          else f"{scene}_{ep.dataset}_{ep.trajectory_id}", []).append(ep)
+    return groups
+
+
+@dataclass
+class CollectionStats:
+    written: int = 0
+    skipped_existing: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    frames: int = 0
+
+    def drop(self, reason: str) -> None:
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+
+
+@dataclass
+class _Recording:
+    rgb: list
+    depth: list
+    intrinsics: list
+    extrinsics: list
+    labels: list
+    executed: list
+    success: bool | None = None
+
+
+def _observe(rec: _Recording, obs, with_geometry: bool) -> None:
+    rec.rgb.append(obs.rgb)
+    if with_geometry:
+        rec.depth.append(obs.depth)
+        rec.intrinsics.append(obs.intrinsics)
+        rec.extrinsics.append(obs.camera_from_world_opencv())
+
+
+def _run(env, episode, teacher: Teacher, make_driver, max_actions: int, with_geometry: bool) -> _Recording:
+    """Step one episode: at each state record the frame and the teacher's label, execute
+    `drive_fn(label, obs)` (`make_driver(env, episode)`, built after the reset); stops when the env
+    ends the episode (STOP executed, step limit) or after `max_actions` actions."""
+    rec = _Recording([], [], [], [], [], [])
+    obs = env.reset(episode)
+    label_fn = teacher(env, episode)
+    drive_fn = make_driver(env, episode)
+    done, info = False, {}
+    while not done and len(rec.executed) < max_actions:
+        _observe(rec, obs, with_geometry)
+        label = int(label_fn())
+        action = int(drive_fn(label, obs))
+        rec.labels.append(label)
+        rec.executed.append(action)
+        obs, done, info = env.step(action)
+    metrics = info.get("metrics") if done else None
+    rec.success = bool(metrics.get("success")) if metrics else None
+    return rec
+
+
+def _write(writer: TrajectoryWriter, tid: str, group: list, rec: _Recording, with_geometry: bool, extra: dict) -> None:
+    # frames 0..T; actions[0] = -1, actions[i] = the label at frame i-1 (StreamVLN layout); the label
+    # of frame T is STOP by that layout, otherwise (DAgger cut off early) it is kept as `final_label`
+    actions = [-1, *rec.labels[:-1]]
+    if rec.labels[-1] != STOP:
+        extra = {**extra, "final_label": rec.labels[-1]}
+    cameras = FrameCameras(np.stack(rec.intrinsics), np.stack(rec.extrinsics)) if with_geometry else None
+    writer.add(tid, [ep.instruction_text for ep in group], actions, rec.rgb, rec.depth if with_geometry else None,
+               cameras, extra={"episode_ids": [str(ep.episode_id) for ep in group], "scene_id": group[0].scene_id, **extra})
+
+
+def collect_oracle(
+    env,
+    episodes: Iterable,
+    writer: TrajectoryWriter,
+    teacher: Teacher = world_teacher,
+    *,
+    with_geometry: bool = True,
+    max_actions: int = 498,
+    limit: int | None = None,
+    progress: bool = True,
+) -> CollectionStats:
+    """Expert trajectories: the teacher drives; dropped when it does not end with STOP within
+    `max_actions` actions (StreamVLN skips episodes with more than 498 actions)."""
+    return _collect(env, episodes, writer, teacher, None, 1.0, None, with_geometry, max_actions, limit, progress, "oracle")
+
+
+def collect_gt_replay(
+    env,
+    episodes: Iterable,
+    gt: dict,
+    writer: TrajectoryWriter,
+    *,
+    with_geometry: bool = True,
+    max_actions: int = 498,
+    limit: int | None = None,
+    progress: bool = True,
+) -> CollectionStats:
+    """Trajectories from a gt file (`{episode_id: GroundTruth}`): its actions are replayed in `env`."""
+
+    def replay(env_, episode):
+        record = gt.get(str(episode.episode_id))
+        if record is None:
+            raise KeyError(f"episode {episode.episode_id} has no gt record; pass the split's _gt.json.gz")
+        actions = iter(list(record.actions))
+        return lambda: next(actions, STOP)
+
+    return _collect(env, episodes, writer, replay, None, 1.0, None, with_geometry, max_actions, limit, progress, "gt")
+
+
+def collect_dagger(
+    env,
+    episodes: Iterable,
+    writer: TrajectoryWriter,
+    learner: Callable[[object, object], Callable[[object], int]],
+    teacher: Teacher = world_teacher,
+    *,
+    beta: float = 0.0,
+    seed: int = 0,
+    with_geometry: bool = False,
+    max_actions: int = 498,
+    limit: int | None = None,
+    progress: bool = True,
+) -> CollectionStats:
+    """DAgger: the learner drives (the teacher with probability `beta` per step), the teacher labels.
+
+    `learner(env, episode) -> act_fn`, `act_fn(obs) -> action id` (e.g. an `Agent` reset on the
+    episode's instruction). One trajectory per episode (each has its own instruction)."""
+    return _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress, "dagger")
+
+
+def _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress, kind):
+    stats = CollectionStats()
+    if learner is None:
+        groups = list(group_by_path(episodes).items())
+    else:
+        groups = [(f"{key}_dagger_{ep.episode_id}", [ep]) for key, group in group_by_path(episodes).items() for ep in group]
+    if limit is not None:
+        groups = groups[:limit]
+    rng = np.random.default_rng(seed)
+    bar = _progress(len(groups), progress, kind)
+    for tid, group in groups:
+        bar.update(1)
+        if writer.has(tid):
+            stats.skipped_existing += 1
+            continue
+        if learner is None:
+            rec = _run(env, group[0], teacher, lambda env_, ep: lambda label, obs: label, max_actions, with_geometry)
+        else:
+            def make_driver(env_, ep):
+                act = learner(env_, ep)
+                return lambda label, obs: label if rng.random() < beta else act(obs)
+
+            rec = _run(env, group[0], teacher, make_driver, max_actions, with_geometry)
+        if learner is None and (not rec.executed or rec.executed[-1] != STOP):
+            stats.drop(f"no STOP within {max_actions} actions")
+            continue
+        extra = {"collector": kind}
+        if learner is not None:
+            extra.update({"executed_actions": rec.executed, "beta": beta, "success": rec.success})
+        _write(writer, tid, group, rec, with_geometry, extra)
+        stats.written += 1
+        stats.frames += len(rec.rgb)
+    bar.close()
+    writer.flush()
+    return stats
+
+
+class _NoBar:
+    def update(self, n: int) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=f"collect {desc}", unit="traj")

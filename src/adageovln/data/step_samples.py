@@ -1,0 +1,75 @@
+"""Per-step SFT samples of trajectories (one sample per frame, JanusVLN style).
+
+Sample (trajectory j, frame t): one of the trajectory's instructions (drawn from (seed, position),
+so the data a step reads depends only on its position), the history frames
+`sample_history(t, N)` plus frame t, and the next k labels `step_labels[t : t + k]` (STOP past the
+end). VLM pixels come from the frames through the policy processor; GFM features at the fusion
+depths come from a `FeatureCache` or, without one, by streaming frames 0..t through the frozen GFM
+(`AdaGeoVLNPolicy.geometry_features`, full retention, as the cache's `full` setting).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from adageovln.data.feature_cache import FeatureCache
+from adageovln.data.geometry_clips import position_random
+from adageovln.data.trajectories import Trajectories
+
+
+class StepSamples:
+    def __init__(self, trajectories: Trajectories, policy, cache: FeatureCache | None = None, seed: int = 0) -> None:
+        self.trajectories = trajectories
+        self.policy = policy
+        self.processor = policy.processor
+        self.cache = cache
+        self.seed = seed
+        self.depths = policy.fusion.config.depths
+        if cache is not None:
+            missing = [d for d in self.depths if d not in cache.config.depths]
+            if missing:
+                raise ValueError(f"feature cache {cache.folder} lacks depths {missing} that the fusion reads; rebuild it with them")
+            absent = [e.id for e in trajectories.entries if e.id not in cache]
+            if absent and self.depths:
+                raise ValueError(f"feature cache {cache.folder} lacks {len(absent)} trajectories (e.g. {absent[0]}); extend it")
+            if tuple(cache.config.image_size) != tuple(self.processor.config.gfm_image_size):
+                raise ValueError(
+                    f"feature cache {cache.folder} was computed at {cache.config.image_size}, the policy's GFM input is "
+                    f"{self.processor.config.gfm_image_size}"
+                )
+        self.labels = [e.step_labels() for e in trajectories.entries]
+        self.index = [(j, t) for j, e in enumerate(trajectories.entries) for t in range(e.num_frames)]
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def actions(self, index: int) -> list[int]:
+        j, t = self.index[index]
+        k = self.processor.config.actions_per_call
+        labels = self.labels[j]
+        return [labels[i] if i < len(labels) else 0 for i in range(t, t + k)]
+
+    def example(self, index: int, position: int) -> dict:
+        """One example for `AdaGeoVLNPolicy.make_batch`."""
+        from adageovln.policy.processor import sample_history
+
+        j, t = self.index[index]
+        entry = self.trajectories.entry(j)
+        instructions = entry.instructions
+        instruction = instructions[int(position_random(self.seed, position, "instruction") * len(instructions))]
+        history = sample_history(t, self.processor.config.num_history)
+        frames = [*history, t]
+        rgb = self.trajectories.rgb(j, frames)
+        prepared = [self.processor.preprocess(np.ascontiguousarray(r)) for r in rgb]
+        pixels = torch.cat([p[1] for p in prepared])
+        if not self.depths:
+            geometry: dict[int, torch.Tensor] = {}
+        elif self.cache is not None:
+            geometry = self.cache.features(entry.id, frames)
+        else:
+            stream_frames = [self.processor.preprocess(np.ascontiguousarray(r))[0] for r in self.trajectories.rgb(j, list(range(t + 1)))]
+            features = self.policy.geometry_features(torch.stack(stream_frames))
+            geometry = {d: features[d][frames] for d in self.depths}
+        return {"instruction": instruction, "num_history": len(history), "actions": self.actions(index),
+                "pixel_values": pixels, "geometry": geometry}

@@ -1,0 +1,280 @@
+"""The optimisation loop shared by geometry pretraining and policy SFT.
+
+One optimizer step consumes one global batch of `global_batch` sample positions. Positions are
+global sample counters: position p reads sample `order(epoch)[p mod N]` with epoch = p // N and
+`order` a permutation seeded by (seed, epoch), so the data position of a run is just its step,
+and a resumed run reads exactly what the killed one would have read. Rank r of W takes the r-th
+contiguous slice of the global batch, split into `grad_accum` micro-batches.
+
+Losses are sums over *units* (answer tokens for SFT, samples for geometry); the loop divides by
+the global number of units of the step (all-reduced before the backward), times W because DDP
+averages gradients. The update therefore equals the single-process update of the same global
+batch, whatever W and `grad_accum` are.
+
+A `Task` supplies the model, the per-micro-batch loss, save/load in the save_pretrained layout
+and an optional validation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from torch import nn
+
+from adageovln.training.checkpoint import CheckpointManager, rng_state, set_rng_state
+from adageovln.training.distributed import DistContext
+
+
+@dataclass
+class OptimConfig:
+    """AdamW with a linear warm-up and a cosine decay to `min_lr_ratio · lr`; gradient clipping."""
+
+    lr: float = 3e-4
+    weight_decay: float = 0.05
+    beta1: float = 0.9
+    beta2: float = 0.95
+    warmup_steps: int = 20
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+
+
+@dataclass
+class LoopConfig:
+    """Step counts and batching.
+
+    - `max_steps`: optimizer steps of the run; `global_batch`: samples per step (all ranks);
+      `grad_accum`: micro-batches per rank and step (global_batch must divide by W · grad_accum).
+    - `log_every` / `save_every` / `val_every`: in steps (0 disables saving / validation).
+    - `keep`: complete checkpoints kept. `bf16`: autocast the forward in bfloat16.
+    - `seed`: data order and model init.
+    """
+
+    max_steps: int = 100
+    global_batch: int = 8
+    grad_accum: int = 1
+    seed: int = 0
+    log_every: int = 10
+    save_every: int = 50
+    val_every: int = 0
+    keep: int = 2
+    bf16: bool = False
+
+
+class Task(Protocol):
+    model: nn.Module
+
+    def num_samples(self) -> int: ...
+
+    def units(self, indices: list[int], positions: list[int]) -> float:
+        """Loss units of these samples, known before the forward (tokens, samples)."""
+
+    def micro_loss(self, module: nn.Module, indices: list[int], positions: list[int]) -> tuple[torch.Tensor, dict[str, float]]:
+        """(sum of the loss over the units of these samples, metric sums) through `module`; a metric
+    `x` with a companion `x#count` is averaged over that count, others over the loss units."""
+
+    def save_pretrained(self, folder: Path) -> None: ...
+
+    def load_pretrained(self, folder: Path) -> None: ...
+
+    def validate(self, step: int) -> dict[str, float] | None: ...
+
+
+def cosine_schedule(optimizer: torch.optim.Optimizer, warmup: int, total: int, min_ratio: float):
+    def factor(step: int) -> float:
+        if warmup and step < warmup:
+            return (step + 1) / warmup
+        progress = min(1.0, (step - warmup) / max(1, total - warmup))
+        return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def build_optimizer(parameters: list[nn.Parameter], config: OptimConfig) -> torch.optim.Optimizer:
+    """AdamW; no weight decay on vectors (norms, biases, scales, tokens with one axis)."""
+    decay = [p for p in parameters if p.dim() >= 2]
+    flat = [p for p in parameters if p.dim() < 2]
+    groups = [{"params": decay, "weight_decay": config.weight_decay}, {"params": flat, "weight_decay": 0.0}]
+    return torch.optim.AdamW([g for g in groups if g["params"]], lr=config.lr, betas=(config.beta1, config.beta2))
+
+
+def sample_order(num_samples: int, seed: int, epoch: int) -> torch.Tensor:
+    generator = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    return torch.randperm(num_samples, generator=generator)
+
+
+class _Order:
+    """Maps global sample positions to dataset indices (one seeded permutation per epoch)."""
+
+    def __init__(self, num_samples: int, seed: int) -> None:
+        if num_samples <= 0:
+            raise ValueError("the training set is empty")
+        self.n, self.seed = num_samples, seed
+        self._cache: dict[int, torch.Tensor] = {}
+
+    def __call__(self, position: int) -> int:
+        epoch = position // self.n
+        if epoch not in self._cache:
+            self._cache = {epoch: sample_order(self.n, self.seed, epoch)}
+        return int(self._cache[epoch][position % self.n])
+
+
+def rank_positions(step: int, loop: LoopConfig, ctx: DistContext) -> list[list[int]]:
+    """This rank's micro-batches of global sample positions at `step`."""
+    b, w, a = loop.global_batch, ctx.world_size, loop.grad_accum
+    if b % (w * a):
+        raise ValueError(f"global_batch {b} must be divisible by world_size {w} × grad_accum {a}")
+    per_rank = b // w
+    start = step * b + ctx.rank * per_rank
+    micro = per_rank // a
+    return [list(range(start + i * micro, start + (i + 1) * micro)) for i in range(a)]
+
+
+@dataclass
+class RunResult:
+    steps: int
+    seconds: float
+    last_metrics: dict[str, float]
+    resumed_from: int | None
+
+
+def train(
+    task: Task,
+    optim: OptimConfig,
+    loop: LoopConfig,
+    run_dir: str | Path,
+    run_config: dict,
+    ctx: DistContext | None = None,
+    resume: bool = False,
+    parameters: list[nn.Parameter] | None = None,
+    stop_after: int | None = None,
+    log: Callable[[str], None] = print,
+) -> RunResult:
+    """Run (or resume) `task` to `loop.max_steps` steps, checkpointing into `run_dir`.
+
+    `parameters`: what the optimizer trains (default: the model's parameters that require grad).
+    `stop_after`: stop (without saving) after this many steps, as if killed (tests).
+    """
+    ctx = ctx or DistContext()
+    run_dir = Path(run_dir)
+    manager = CheckpointManager(run_dir, run_config, keep=loop.keep)
+    if ctx.is_main:
+        manager.start(resume)
+    ctx.barrier()
+    model = task.model
+    params = parameters if parameters is not None else [p for p in model.parameters() if p.requires_grad]
+    optimizer = build_optimizer(params, optim)
+    scheduler = cosine_schedule(optimizer, optim.warmup_steps, loop.max_steps, optim.min_lr_ratio)
+    start_step, resumed_from = 0, None
+    if resume and manager.latest() is not None:
+        restored = manager.load(task.load_pretrained)
+        optimizer.load_state_dict(restored.extra["optimizer"])
+        scheduler.load_state_dict(restored.extra["scheduler"])
+        rngs = restored.extra["rng"]
+        set_rng_state(rngs[min(ctx.rank, len(rngs) - 1)] if isinstance(rngs, list) else rngs)
+        start_step = resumed_from = restored.step
+        log(f"resumed from {restored.folder} (step {restored.step})")
+    wrapped = ctx.wrap(model)
+    order = _Order(task.num_samples(), loop.seed)
+    log_path = run_dir / "log.jsonl"
+    started = time.perf_counter()
+    window: dict[str, float] = {}
+    last: dict[str, float] = {}
+    model.train()
+    step = start_step
+    autocast = (lambda: torch.autocast(ctx.device.type, dtype=torch.bfloat16)) if loop.bf16 else contextlib.nullcontext
+    while step < loop.max_steps:
+        if stop_after is not None and step >= stop_after:
+            break
+        micro = rank_positions(step, loop, ctx)
+        indices = [[order(p) for p in m] for m in micro]
+        local_units = sum(task.units(ix, pos) for ix, pos in zip(indices, micro))
+        total_units = float(ctx.all_reduce_sum(torch.tensor([local_units], dtype=torch.float64))[0])
+        sums: dict[str, float] = {}
+        loss_sum = 0.0
+        for i, (ix, pos) in enumerate(zip(indices, micro)):
+            sync = contextlib.nullcontext() if i == len(micro) - 1 else ctx.no_sync(wrapped)
+            with sync:
+                with autocast():
+                    loss, metrics = task.micro_loss(wrapped, ix, pos)
+                (loss * (ctx.world_size / total_units)).backward()
+            loss_sum += float(loss.detach())
+            for k, v in metrics.items():
+                sums[k] = sums.get(k, 0.0) + float(v)
+        grad_norm = torch.nn.utils.clip_grad_norm_(params, optim.grad_clip) if optim.grad_clip else None
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        step += 1
+        keys = sorted(sums)
+        reduced = ctx.all_reduce_sum(torch.tensor([loss_sum, *[sums[k] for k in keys]], dtype=torch.float64))
+        metrics = {"loss": float(reduced[0]) / total_units}
+        metrics.update(_normalise(dict(zip(keys, (float(v) for v in reduced[1:]))), total_units))
+        if grad_norm is not None:
+            metrics["grad_norm"] = float(grad_norm)
+        metrics["lr"] = scheduler.get_last_lr()[0]
+        for k, v in metrics.items():
+            window[k] = window.get(k, 0.0) + v
+        window["_n"] = window.get("_n", 0.0) + 1
+        last = metrics
+        if ctx.is_main:
+            with open(log_path, "a") as f:
+                f.write(json.dumps({"step": step, "time_s": round(time.perf_counter() - started, 3), **metrics}) + "\n")
+        if step % max(1, loop.log_every) == 0 or step == loop.max_steps:
+            n = window.pop("_n")
+            shown = " ".join(f"{k} {v / n:.4g}" for k, v in sorted(window.items()))
+            log(f"step {step}/{loop.max_steps} {shown} ({time.perf_counter() - started:.0f} s)")
+            window = {}
+        if loop.val_every and step % loop.val_every == 0 and ctx.is_main:
+            with torch.random.fork_rng(devices=[]):
+                model.eval()
+                result = task.validate(step)
+                model.train()
+            if result:
+                log(f"validation at step {step}: " + " ".join(f"{k} {v:.4g}" for k, v in result.items()))
+                with open(log_path, "a") as f:
+                    f.write(json.dumps({"step": step, "validation": result}) + "\n")
+        if loop.save_every and (step % loop.save_every == 0 or step == loop.max_steps):
+            _save(manager, task, optimizer, scheduler, step, step * loop.global_batch, ctx)
+    return RunResult(step, time.perf_counter() - started, last, resumed_from)
+
+
+def _normalise(sums: dict[str, float], units: float) -> dict[str, float]:
+    """Metric sums → means: `x` over `x#count` where the task gave one, else over the loss units."""
+    out = {}
+    for key, value in sums.items():
+        if key.endswith("#count"):
+            continue
+        count = sums.get(key + "#count")
+        if count is None:
+            out[key] = value / units
+        elif count > 0:
+            out[key] = value / count
+    return out
+
+
+def _save(manager: CheckpointManager, task: Task, optimizer, scheduler, step: int, position: int, ctx: DistContext) -> None:
+    rngs = [None] * ctx.world_size
+    mine = rng_state()
+    if ctx.enabled:
+        torch.distributed.all_gather_object(rngs, mine)
+    else:
+        rngs = [mine]
+    if ctx.is_main:
+        state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                 "rng": rngs if ctx.enabled else mine, "position": position}
+        manager.save(step, task.save_pretrained, state)
+    ctx.barrier()
+
+
+def config_dict(*configs: Any) -> dict:
+    """Merge dataclass configs into one JSON-able dictionary keyed by class name."""
+    return {type(c).__name__: dataclasses.asdict(c) for c in configs}

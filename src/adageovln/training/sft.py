@@ -1,0 +1,191 @@
+"""Policy SFT: teacher forcing on the action tokens with the GFM frozen.
+
+What trains: every VLM parameter (optionally not the vision tower, `freeze_vision`, as JanusVLN)
+and every fusion parameter. The GFM is held outside the policy's module tree: it is in no
+optimizer group, never in train mode, and its features come from a `FeatureCache` (or are
+streamed on the fly). Loss units are answer tokens: the loss of a step is the mean token
+cross-entropy over its global batch, whatever the process count and accumulation.
+
+Logged per step: loss, per-action accuracy of the first answer token (argmax over the four
+actions' first tokens, for the samples whose first target is that action) and overall accuracy.
+
+Presets: `small` (the shipped recipe), `tiny` (tests), `full` (Qwen3.5-4B + VGGT-1B on GPUs: the
+paper's R2R + RxR setting; see `adageovln.training.distributed` for the 8-GPU FSDP launch).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from adageovln.data.feature_cache import FeatureCache
+from adageovln.data.step_samples import StepSamples
+from adageovln.data.trajectories import Trajectories
+from adageovln.policy.processor import ACTION_NAMES
+from adageovln.training.distributed import DistContext
+from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, train
+
+
+@dataclass
+class SFTConfig:
+    """What to fine-tune and on what.
+
+    - `policy_preset` / `mapping`: `AdaGeoVLNPolicy.from_preset` arguments; `processor` and
+      `fusion`: overrides of the preset's fields; `vlm_path`: a local Qwen3.5 folder (`full`).
+    - `gfm`: the frozen GFM folder (None: the preset's random GFM; tests only).
+    - `init`: start from a policy checkpoint folder instead (its architecture wins).
+    - `data`: trajectory root (annotations.json); `cache`: its feature cache folder (optional).
+    - `freeze_vision`: keep the VLM vision tower fixed.
+    """
+
+    policy_preset: str = "small"
+    mapping: str | tuple = "hierarchical"
+    processor: dict = field(default_factory=lambda: {"num_history": 4})
+    fusion: dict = field(default_factory=dict)
+    vlm_path: str | None = None
+    gfm: str | None = None
+    init: str | None = None
+    data: str = ""
+    cache: str | None = None
+    freeze_vision: bool = False
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
+    loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=400, global_batch=8, save_every=25, log_every=10))
+
+
+SFT_PRESETS = {
+    "small": lambda: SFTConfig(),
+    "tiny": lambda: SFTConfig(policy_preset="tiny", processor={"num_history": 2}, optim=OptimConfig(lr=1e-3, warmup_steps=1),
+                              loop=LoopConfig(max_steps=4, global_batch=4, save_every=2, log_every=1)),
+    # paper §IV-A: all Qwen3.5-4B parameters + fusion, VGGT-1B frozen, R2R + RxR, 8 GPUs (FSDP), bf16
+    "full": lambda: SFTConfig(policy_preset="full", processor={"num_history": 8},
+                              optim=OptimConfig(lr=2e-5, warmup_steps=500, weight_decay=0.0),
+                              loop=LoopConfig(max_steps=20000, global_batch=64, grad_accum=2, save_every=500, bf16=True)),
+}
+
+
+def sft_preset(name: str) -> SFTConfig:
+    if name not in SFT_PRESETS:
+        close = difflib.get_close_matches(name, SFT_PRESETS, n=1)
+        hint = f" Did you mean {close[0]!r}?" if close else ""
+        raise KeyError(f"unknown train preset {name!r}; choose one of {sorted(SFT_PRESETS)}.{hint}")
+    return SFT_PRESETS[name]()
+
+
+def build_policy(config: SFTConfig, instructions: list[str]):
+    """The policy to fine-tune: from `init`, or the preset with the frozen GFM of `gfm`."""
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    if config.init:
+        return AdaGeoVLNPolicy.from_pretrained(config.init)
+    gfm = None
+    if config.gfm:
+        from adageovln.geometry import VGGT
+
+        gfm = VGGT.from_pretrained(config.gfm)
+    torch.manual_seed(config.loop.seed)
+    return AdaGeoVLNPolicy.from_preset(
+        config.policy_preset, config.mapping, gfm=gfm, vlm_path=config.vlm_path,
+        corpus=instructions if config.policy_preset != "full" else (),
+        processor=dict(config.processor), fusion=dict(config.fusion),
+    )
+
+
+class _FirstAnswerLogits:
+    """Captures the VLM's output logits of a training forward (a forward hook on lm_head)."""
+
+    def __init__(self, head: torch.nn.Module) -> None:
+        self.logits: torch.Tensor | None = None
+        self._handle = head.register_forward_hook(self._hook)
+
+    def _hook(self, module, inputs, output) -> None:
+        self.logits = output.detach()
+
+    def close(self) -> None:
+        self._handle.remove()
+
+
+class SFTTask:
+    """The `training.loop.Task` of policy SFT (loss units: answer tokens)."""
+
+    def __init__(self, config: SFTConfig, policy=None, validator: Callable | None = None) -> None:
+        self.config = config
+        self.trajectories = Trajectories(config.data)
+        if policy is None:
+            policy = build_policy(config, [t for e in self.trajectories.entries for t in e.instructions])
+        self.model = self.policy = policy
+        if config.freeze_vision:
+            policy.vlm.model.visual.requires_grad_(False)
+        cache = FeatureCache(config.cache) if config.cache else None
+        self.samples = StepSamples(self.trajectories, policy, cache, seed=config.loop.seed)
+        self.validator = validator
+        self._capture = _FirstAnswerLogits(policy.vlm.lm_head)
+        first = [p[0] for p in policy.processor.action_pieces(0)]
+        self._first_tokens = torch.tensor(first)
+
+    def parameters(self) -> list[torch.nn.Parameter]:
+        return self.policy.trainable_parameters()
+
+    def num_samples(self) -> int:
+        return len(self.samples)
+
+    def units(self, indices: list[int], positions: list[int]) -> float:
+        return float(sum(len(self.policy.processor.encode_actions(self.samples.actions(i))) for i in indices))
+
+    def micro_loss(self, module, indices: list[int], positions: list[int]):
+        examples = [self.samples.example(i, p) for i, p in zip(indices, positions)]
+        batch = self.policy.make_batch(examples)
+        count = int((batch["labels"][:, 1:] != -100).sum())
+        loss = module(batch) * count
+        return loss, self._accuracy(batch, examples)
+
+    def _accuracy(self, batch: dict, examples: list[dict]) -> dict[str, float]:
+        logits = self._capture.logits
+        if logits is None:
+            return {}
+        labels = batch["labels"]
+        first = (labels != -100).int().argmax(dim=1)  # first answer position of each row
+        rows = torch.arange(labels.shape[0])
+        scores = logits[rows, first - 1][:, self._first_tokens.to(logits.device)].float()
+        predicted = scores.argmax(dim=1).cpu()
+        target = torch.tensor([ex["actions"][0] for ex in examples])
+        out: dict[str, float] = {"accuracy": float((predicted == target).sum()), "accuracy#count": float(len(examples))}
+        for a, name in enumerate(ACTION_NAMES):
+            mask = target == a
+            out[f"acc_{name}"] = float((predicted[mask] == a).sum())
+            out[f"acc_{name}#count"] = float(mask.sum())
+        return out
+
+    def save_pretrained(self, folder: Path) -> None:
+        self.policy.save_pretrained(folder)
+
+    def load_pretrained(self, folder: Path) -> None:
+        from safetensors.torch import load_model
+
+        load_model(self.policy, str(Path(folder) / "model.safetensors"), strict=True)
+
+    def validate(self, step: int) -> dict[str, float] | None:
+        return None if self.validator is None else self.validator(self.policy)
+
+
+def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: DistContext | None = None,
+                 validator: Callable | None = None, stop_after: int | None = None, log=print, policy=None):
+    """SFT (or resume) into `out`; the final policy is written to `{out}/final` (save_pretrained)."""
+    task = SFTTask(config, policy=policy, validator=validator)
+    out = Path(out)
+    ctx = ctx or DistContext()
+    run_config = {"command": "train", **config_dict(config)}
+    result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
+                   parameters=task.parameters(), stop_after=stop_after, log=log)
+    if ctx.is_main and result.steps >= config.loop.max_steps:
+        task.policy.save_pretrained(out / "final")
+        summary = {"steps": result.steps, "seconds_this_session": round(result.seconds, 1),
+                   "last": result.last_metrics, "resumed_from": result.resumed_from,
+                   "config": dataclasses.asdict(config)}
+        (out / "final" / "training_summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    return task, result
