@@ -159,12 +159,141 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped policy), tiny, full (GPUs)")
+    parser.add_argument("--data", required=True, help="trajectory root (annotations.json + images/)")
+    parser.add_argument("--cache", help="GFM feature cache of --data (cache-features); without it features are streamed")
+    parser.add_argument("--gfm", help="frozen GFM folder (pretrain-geometry's final/); default: the preset's random GFM")
+    parser.add_argument("--mapping", help="fusion mapping: hierarchical, none, single_deep, deep_x3")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--init", help="start from this policy checkpoint folder")
+    parser.add_argument("--vlm-path", help="local Qwen3.5 folder (full preset)")
+    parser.add_argument("--num-history", type=int, help="history frames per prompt (processor num_history)")
+    parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
+    parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
+    parser.add_argument("--max-steps", type=int)
+    parser.add_argument("--batch", type=int, help="global batch (samples per optimizer step, all processes)")
+    parser.add_argument("--grad-accum", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--save-every", type=int)
+    parser.add_argument("--val-every", type=int, help="validate with the agent loop every N steps (needs --val-episodes)")
+    parser.add_argument("--val-episodes", help="built-in world dataset root (adageovln world build) for validation")
+    parser.add_argument("--val-split", default="val_unseen")
+    parser.add_argument("--val-num", type=int, default=4, help="episodes per validation")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+
+
+def _train_run(args: argparse.Namespace) -> int:
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.sft import sft_preset, train_policy
+
+    _threads(args)
+    config = sft_preset(args.preset)
+    config.data, config.cache, config.init = args.data, args.cache, args.init
+    config.gfm = args.gfm if args.gfm is not None else config.gfm
+    config.vlm_path = args.vlm_path or config.vlm_path
+    if args.mapping:
+        config.mapping = args.mapping
+    if args.num_history is not None:
+        config.processor = {**config.processor, "num_history": args.num_history}
+    config.freeze_vision = config.freeze_vision or args.freeze_vision
+    config.loop.bf16 = config.loop.bf16 or args.bf16
+    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
+                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
+                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
+        if getattr(args, flag) is not None:
+            setattr(target, name, getattr(args, flag))
+    validator = None
+    if args.val_episodes:
+        from adageovln.training.validation import world_validator
+
+        validator = world_validator(args.val_episodes, args.val_split, args.val_num)
+    ctx = init_distributed(args.sharding)
+    try:
+        train_policy(config, args.out, resume=args.resume, ctx=ctx, validator=validator,
+                     log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    return 0
+
+
+def _cache_args(parser: argparse.ArgumentParser) -> None:
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--gfm", help="GFM folder (pretrain-geometry's final/)")
+    source.add_argument("--policy", help="policy checkpoint whose GFM to use")
+    parser.add_argument("--data", required=True, help="trajectory root")
+    parser.add_argument("--out", required=True, help="cache folder (resumable)")
+    parser.add_argument("--depths", type=int, nargs="+", default=[11, 17, 23])
+    parser.add_argument("--image-size", type=_parse_size, default=(112, 112), help="GFM input WIDTHxHEIGHT (processor gfm_image_size)")
+    parser.add_argument("--retention", default="full", help="retention policy the stream runs with (build_retention name)")
+    parser.add_argument("--confidences", action="store_true", help="also store depth / point confidence maps")
+    parser.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    parser.add_argument("--threads", type=int)
+
+
+def _cache_run(args: argparse.Namespace) -> int:
+    from adageovln.data.feature_cache import FeatureCacheConfig, build_feature_cache
+    from adageovln.data.trajectories import Trajectories
+
+    _threads(args)
+    if args.gfm:
+        from adageovln.geometry import VGGT
+
+        gfm = VGGT.from_pretrained(args.gfm)
+    else:
+        from adageovln.policy import AdaGeoVLNPolicy
+
+        gfm = AdaGeoVLNPolicy.from_pretrained(args.policy).gfm
+    width, height = args.image_size
+    config = FeatureCacheConfig(depths=tuple(args.depths), retention=args.retention, image_size=(height, width),
+                                store_confidences=args.confidences, dtype=args.dtype)
+    cache = build_feature_cache(gfm, Trajectories(args.data), args.out, config)
+    print(f"{len(cache.index)} trajectories cached in {args.out} ({config.retention} retention)")
+    return 0
+
+
+def _collect_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--episodes", required=True, help="dataset root (adageovln world build output) or an episode file")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--out", required=True, help="trajectory root to write (resumable)")
+    parser.add_argument("--mode", choices=("oracle", "gt", "dagger"), default="oracle",
+                        help="oracle: the world's path follower; gt: replay the split's gt actions; dagger: learner drives")
+    parser.add_argument("--policy", help="learner policy checkpoint (dagger)")
+    parser.add_argument("--beta", type=float, default=0.0, help="dagger: probability that the teacher drives a step")
+    parser.add_argument("--geometry", action="store_true", help="also store depth and cameras (geometry pretraining)")
+    parser.add_argument("--limit", type=int, help="at most this many trajectories")
+    parser.add_argument("--image-format", choices=("png", "jpg"), default="png")
+    parser.add_argument("--camera-preset", default="vlnce_224", help="world camera preset")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int)
+
+
+def _collect_run(args: argparse.Namespace) -> int:
+    from adageovln.training.validation import collect_in_world
+
+    _threads(args)
+    stats = collect_in_world(args.episodes, args.dataset, args.split, args.out, mode=args.mode, policy=args.policy,
+                             beta=args.beta, with_geometry=args.geometry, limit=args.limit,
+                             image_format=args.image_format, camera_preset=args.camera_preset, seed=args.seed)
+    print(f"written {stats.written} trajectories ({stats.frames} frames), skipped {stats.skipped_existing} existing, "
+          f"dropped {stats.dropped}")
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
     ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
     ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
     ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,
      _pretrain_geometry_run),
+    ("train", "policy SFT with the GFM frozen (teacher forcing on action tokens)", _train_args, _train_run),
+    ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
+    ("collect-trajectories", "training trajectories in the built-in world: oracle, gt replay or DAgger", _collect_args,
+     _collect_run),
 ]
 
 

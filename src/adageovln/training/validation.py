@@ -1,0 +1,164 @@
+"""Agent-loop validation in the built-in world, baselines, and trajectory collection there.
+
+`evaluate_in_world` runs an actor through episodes of a world dataset (`adageovln world build`
+output) and aggregates the world's own VLN-CE metrics (`adageovln.evaluation.metrics`: SR = success,
+SPL, NE = distance_to_goal, OS = oracle_success, nDTW against the split's gt). Actors:
+`policy_actor` (the streaming `Agent`; its k actions per call are executed in order),
+`forward_until_blocked` and `random_actor` (trivial baselines). Everything here imports the world
+lazily, so the training package does not need it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+Actor = Callable[[object, object], Callable[[object, dict], int]]  # (env, episode) -> act(obs, info) -> action
+
+
+def world_env(root: str | Path, dataset: str = "r2r", split: str = "val_unseen", camera_preset: str = "vlnce_224",
+              with_gt: bool = True, render_depth: bool = True):
+    """(WorldEnv over the saved houses of `root`, episodes of (dataset, split))."""
+    from adageovln.data.episodes import find_episode_file, find_gt_file, load_episodes, load_gt
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+
+    root = Path(root)
+    episodes = load_episodes(root, dataset, split)
+    gt = None
+    if with_gt:
+        gt_file = find_gt_file(find_episode_file(root, dataset, split))
+        gt = load_gt(gt_file) if gt_file.exists() else None
+    env = WorldEnv(WorldEnvConfig(camera_preset=camera_preset, render_depth=render_depth), scenes_dir=root / "scenes", gt=gt)
+    return env, episodes
+
+
+def policy_actor(policy, retention: str = "full", retention_kwargs: dict | None = None) -> Actor:
+    """The streaming Agent as an actor; the k actions of a call are executed before it is called again."""
+    from adageovln.policy import Agent
+
+    agent = Agent(policy, retention=retention, retention_kwargs=retention_kwargs)
+
+    def make(env, episode):
+        agent.reset(episode.instruction_text, {"episode_id": episode.episode_id})
+        queue: list[int] = []
+
+        def act(obs, info) -> int:
+            if not queue:
+                queue.extend(agent.act(obs.rgb))
+            return queue.pop(0)
+
+        return act
+
+    return make
+
+
+def forward_until_blocked(env, episode):
+    """Trivial baseline: MOVE_FORWARD until a step collides, then STOP."""
+    def act(obs, info) -> int:
+        return 0 if info.get("collisions", {}).get("is_collision") else 1
+
+    return act
+
+
+def random_actor(seed: int = 0, probabilities=(0.05, 0.55, 0.2, 0.2)) -> Actor:
+    """Trivial baseline: i.i.d. actions (default: roughly the oracle's action frequencies)."""
+    rng = np.random.default_rng(seed)
+
+    def make(env, episode):
+        return lambda obs, info: int(rng.choice(4, p=probabilities))
+
+    return make
+
+
+def run_episodes(env, episodes, actor: Actor) -> list[dict]:
+    """Per-episode final metrics (the env's `info["metrics"]`; the env's step limit ends an episode)
+    plus episode id and wall time."""
+    records = []
+    for episode in episodes:
+        started = time.perf_counter()
+        obs = env.reset(episode)
+        act = actor(env, episode)
+        done, info = False, {}
+        while not done:
+            obs, done, info = env.step(act(obs, info))
+        records.append({"episode_id": str(episode.episode_id), **info["metrics"], "seconds": time.perf_counter() - started})
+    return records
+
+
+def summarize(records: list[dict]) -> dict[str, float]:
+    """SR, SPL, NE, OS, nDTW (paper's reporting: NE in metres, the rest ×100) over finite values."""
+    from adageovln.evaluation.metrics import aggregate
+
+    agg = aggregate(records)
+    mean = agg["mean"]
+
+    def pct(key):
+        return None if mean.get(key) is None else 100.0 * mean[key]
+
+    return {"episodes": agg["episodes"], "SR": pct("success"), "SPL": pct("spl"), "NE": mean.get("distance_to_goal"),
+            "OS": pct("oracle_success"), "nDTW": pct("ndtw"), "steps": mean.get("steps"),
+            "non_finite": {k: v for k, v in agg["non_finite"].items() if v}}
+
+
+def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | None = None, dataset: str = "r2r",
+                      out: str | Path | None = None) -> dict:
+    """Summary over the first `num` episodes of the split (all by default); per-episode records
+    are appended to `out` (jsonl) as they finish when given."""
+    env, episodes = world_env(root, dataset, split, render_depth=False)
+    episodes = episodes[:num] if num is not None else episodes
+    try:
+        records = []
+        for episode in episodes:
+            rec = run_episodes(env, [episode], actor)[0]
+            records.append(rec)
+            if out is not None:
+                with open(out, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+    finally:
+        env.close()
+    return summarize(records)
+
+
+def world_validator(root, split: str = "val_unseen", num: int = 4, retention: str = "full") -> Callable:
+    """Periodic SFT validation: the current policy's agent loop on `num` episodes → SR, SPL, ..."""
+    def validate(policy) -> dict[str, float]:
+        summary = evaluate_in_world(root, policy_actor(policy, retention), split, num)
+        return {k: v for k, v in summary.items() if isinstance(v, (int, float)) and v is not None}
+
+    return validate
+
+
+def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", policy: str | None = None,
+                     beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
+                     camera_preset: str = "vlnce_224", seed: int = 0):
+    """Collect trajectories of a world split (see `adageovln.data.collection`)."""
+    from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle
+    from adageovln.data.trajectories import TrajectoryWriter
+
+    env, episodes = world_env(root, dataset, split, camera_preset, with_gt=mode == "gt", render_depth=with_geometry)
+    writer = TrajectoryWriter(out, image_format=image_format, flush_every=10)
+    try:
+        if mode == "oracle":
+            return collect_oracle(env, episodes, writer, with_geometry=with_geometry, limit=limit)
+        if mode == "gt":
+            return collect_gt_replay(env, episodes, env.gt, writer, with_geometry=with_geometry, limit=limit)
+        if mode == "dagger":
+            if policy is None:
+                raise ValueError("--mode dagger needs --policy (the learner checkpoint)")
+            from adageovln.policy import AdaGeoVLNPolicy
+
+            actor = policy_actor(AdaGeoVLNPolicy.from_pretrained(policy))
+
+            def learner(env_, episode):
+                act = actor(env_, episode)
+                return lambda obs: act(obs, {})
+
+            return collect_dagger(env, episodes, writer, learner, beta=beta, seed=seed, with_geometry=with_geometry,
+                                  limit=limit)
+        raise ValueError(f"mode must be 'oracle', 'gt' or 'dagger', got {mode!r}")
+    finally:
+        env.close()

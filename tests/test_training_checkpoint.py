@@ -1,0 +1,138 @@
+"""Checkpoints: exact resume after a kill, corrupt and incompatible checkpoints are clear errors."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from adageovln.training.checkpoint import CheckpointError, CheckpointManager
+from adageovln.training.loop import LoopConfig
+from adageovln.training.sft import SFTTask, sft_preset, train_policy
+from training_support import write_synthetic
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpt_data")
+    write_synthetic(root, num_trajectories=3, frames=4, size=64)
+    return root
+
+
+def _config(data):
+    config = sft_preset("tiny")
+    config.data = str(data)
+    config.fusion = {"scale_init": 0.5}
+    config.loop = LoopConfig(max_steps=4, global_batch=4, grad_accum=2, save_every=2, log_every=1)
+    return config
+
+
+def _quiet(_message):
+    pass
+
+
+def test_resume_after_an_interruption_gives_the_uninterrupted_parameters(data, tmp_path):
+    config = _config(data)
+    straight, _ = train_policy(config, tmp_path / "straight", log=_quiet)
+    # killed after step 3: the step-2 checkpoint survives, step 3 is lost and redone on resume
+    train_policy(config, tmp_path / "killed", stop_after=3, log=_quiet)
+    resumed, result = train_policy(config, tmp_path / "killed", resume=True, log=_quiet)
+    assert result.resumed_from == 2 and result.steps == 4
+    a, b = straight.policy.state_dict(), resumed.policy.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    log_straight = (tmp_path / "straight" / "log.jsonl").read_text().splitlines()
+    log_resumed = (tmp_path / "killed" / "log.jsonl").read_text().splitlines()
+    import json
+
+    losses = lambda lines: {json.loads(x)["step"]: json.loads(x)["loss"] for x in lines if "loss" in x}  # noqa: E731
+    assert losses(log_straight) == losses(log_resumed)  # the redone step 3 equals the lost one
+
+
+def test_geometry_pretraining_killed_by_sigkill_resumes_exactly(tmp_path):
+    write_synthetic(tmp_path / "data", num_trajectories=2, frames=4, size=28)
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
+    base = [sys.executable, "-m", "adageovln.cli", "pretrain-geometry", "--preset", "tiny", "--data", str(tmp_path / "data"),
+            "--max-steps", "8", "--save-every", "2", "--threads", "1"]
+    subprocess.run([*base, "--out", str(tmp_path / "straight")], env=env, check=True, capture_output=True)
+    proc = subprocess.Popen([*base, "--out", str(tmp_path / "killed")], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    latest = tmp_path / "killed" / "checkpoints" / "latest"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if latest.is_file() and latest.read_text().strip() >= "step_00000004":
+            break
+        time.sleep(0.05)
+    killed = proc.poll() is None
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert killed, "the run finished before it could be killed; raise --max-steps"
+    assert not (tmp_path / "killed" / "final").exists()
+    out = subprocess.run([*base, "--out", str(tmp_path / "killed"), "--resume"], env=env, check=True,
+                         capture_output=True, text=True)
+    assert "resumed from" in out.stdout
+    a = load_file(str(tmp_path / "straight" / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "killed" / "final" / "model.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_corrupt_and_incomplete_checkpoints_are_clear_errors(data, tmp_path):
+    config = _config(data)
+    train_policy(config, tmp_path / "run", log=_quiet)
+    task = SFTTask(config)
+    from adageovln.training.loop import config_dict
+
+    manager = CheckpointManager(tmp_path / "run", {"command": "train", **config_dict(config)})
+    folder = manager.latest()
+    weights = folder / "model" / "model.safetensors"
+    blob = bytearray(weights.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    weights.write_bytes(bytes(blob))
+    with pytest.raises(CheckpointError, match="does not match its sha256"):
+        manager.load(task.load_pretrained)
+    (folder / "manifest.json").unlink()
+    with pytest.raises(CheckpointError, match="incomplete"):
+        manager.load(task.load_pretrained)
+    with pytest.raises(CheckpointError, match="incomplete"):
+        train_policy(config, tmp_path / "run", resume=True, log=_quiet)
+
+
+def test_incompatible_resume_and_reused_folders_are_refused(data, tmp_path):
+    config = _config(data)
+    train_policy(config, tmp_path / "run", stop_after=2, log=_quiet)
+    with pytest.raises(CheckpointError, match="already holds a run; pass --resume"):
+        train_policy(config, tmp_path / "run", log=_quiet)
+    changed = _config(data)
+    changed.optim.lr = 5e-3
+    with pytest.raises(CheckpointError, match=r"different config .*lr: 0.001 -> 0.005"):
+        train_policy(changed, tmp_path / "run", resume=True, log=_quiet)
+
+
+def test_saved_checkpoint_is_a_loadable_policy_folder(data, tmp_path):
+    config = _config(data)
+    task, _ = train_policy(config, tmp_path / "run", log=_quiet)
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    folder = CheckpointManager(tmp_path / "run", {}).latest() / "model"
+    loaded = AdaGeoVLNPolicy.from_pretrained(folder)
+    a, b = task.policy.state_dict(), loaded.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "run" / "final" / "training_summary.json").is_file()

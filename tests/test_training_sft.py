@@ -1,0 +1,144 @@
+"""Policy SFT: a step lowers the loss, the GFM never changes, the feature cache equals streaming,
+per-action accuracy, vision freezing."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
+from adageovln.data.trajectories import Trajectories
+from adageovln.training.loop import LoopConfig, OptimConfig
+from adageovln.training.sft import SFTTask, sft_preset, train_policy
+from training_support import write_synthetic
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sft_data")
+    write_synthetic(root, num_trajectories=3, frames=5, size=64)
+    return root
+
+
+def _config(data, **loop):
+    config = sft_preset("tiny")
+    config.data = str(data)
+    config.fusion = {"scale_init": 0.5}
+    config.loop = LoopConfig(**{"max_steps": 3, "global_batch": 4, "save_every": 0, "log_every": 1, **loop})
+    return config
+
+
+def test_one_step_lowers_the_loss_on_a_fixed_batch(data):
+    task = SFTTask(_config(data))
+    policy = task.policy.train()
+    opt = torch.optim.AdamW(task.parameters(), lr=1e-3)
+    indices, positions = [0, 3, 7, 12], [0, 1, 2, 3]
+    loss, _ = task.micro_loss(policy, indices, positions)
+    count = task.units(indices, positions)
+    (loss / count).backward()
+    opt.step()
+    with torch.no_grad():
+        after, _ = task.micro_loss(policy, indices, positions)
+    assert float(after) / count < float(loss.detach()) / count
+
+
+def test_gfm_is_frozen_outside_the_optimizer_and_unchanged_by_training(data, tmp_path):
+    config = _config(data)
+    task = SFTTask(config)
+    gfm = task.policy.gfm
+    before = {k: v.clone() for k, v in gfm.state_dict().items()}
+    trainable = {id(p) for p in task.parameters()}
+    assert not trainable & {id(p) for p in gfm.parameters()}
+    fusion_before = [p.detach().clone() for p in task.policy.fusion.parameters()]
+    train_policy(config, tmp_path / "run", policy=task.policy, log=lambda m: None)
+    assert all(torch.equal(before[k], v) for k, v in gfm.state_dict().items())
+    assert not gfm.training
+    assert any(not torch.equal(a, b) for a, b in zip(fusion_before, task.policy.fusion.parameters()))
+    assert (tmp_path / "run" / "final" / "gfm" / "model.safetensors").is_file()
+
+
+def test_freeze_vision_keeps_the_vision_tower_out_of_the_optimizer(data):
+    config = _config(data)
+    config.freeze_vision = True
+    task = SFTTask(config)
+    vision = {id(p) for p in task.policy.vlm.model.visual.parameters()}
+    trainable = {id(p) for p in task.parameters()}
+    assert vision and not vision & trainable
+    assert {id(p) for p in task.policy.fusion.parameters()} <= trainable
+
+
+def test_cached_features_equal_streaming_and_the_cache_resumes(data, tmp_path):
+    task = SFTTask(_config(data))
+    policy = task.policy
+    trajectories = Trajectories(data)
+    config = FeatureCacheConfig(depths=policy.fusion.config.depths, image_size=policy.processor.config.gfm_image_size,
+                                dtype="float32", shard_size=2)
+    partial = Trajectories(data)
+    partial.entries = partial.entries[:1]  # an interrupted build: one shard written
+    build_feature_cache(policy.gfm, partial, tmp_path / "cache", config, progress=False)
+    assert len(FeatureCache(tmp_path / "cache").index) == 1
+    cache = build_feature_cache(policy.gfm, trajectories, tmp_path / "cache", config, progress=False)
+    assert set(cache.index) == {e.id for e in trajectories.entries}
+    assert len(set(cache.index.values())) == 2  # the first shard was kept, the rest added
+    cached = SFTTask(_config(data), policy=policy)
+    cached.samples.cache = cache
+    for index in (4, 9):
+        streamed = task.samples.example(index, 0)["geometry"]
+        from_cache = cached.samples.example(index, 0)["geometry"]
+        for d in streamed:
+            assert torch.allclose(streamed[d], from_cache[d], atol=1e-5), d
+    other = FeatureCacheConfig(depths=(23,), image_size=config.image_size)
+    with pytest.raises(ValueError, match="another GFM or config"):
+        build_feature_cache(policy.gfm, trajectories, tmp_path / "cache", other, progress=False)
+
+
+def test_streaming_retention_policies_build_the_cache(data, tmp_path):
+    task = SFTTask(_config(data))
+    gfm = task.policy.gfm
+    trajectories = Trajectories(data)
+    trajectories.entries = trajectories.entries[:1]
+    size = task.policy.processor.config.gfm_image_size
+    full = build_feature_cache(gfm, trajectories, tmp_path / "full", FeatureCacheConfig(image_size=size, dtype="float32"),
+                               progress=False)
+    streamed = build_feature_cache(gfm, trajectories, tmp_path / "sr", FeatureCacheConfig(
+        image_size=size, dtype="float32", retention="start_recent", retention_kwargs={"start_frames": 1, "recent_frames": 1},
+        store_confidences=True), progress=False)
+    tid = trajectories.entries[0].id
+    a, b = full.features(tid), streamed.features(tid)
+    assert torch.allclose(a[23][:3], b[23][:3], atol=1e-5)  # identical while the window holds every frame
+    assert not torch.allclose(a[23][4], b[23][4], atol=1e-4)  # frame 4 attends to a trimmed memory
+
+
+def test_per_action_accuracy_counts_each_class(data):
+    task = SFTTask(_config(data))
+    indices = list(range(8))
+    _, metrics = task.micro_loss(task.policy, indices, indices)
+    targets = [task.samples.actions(i)[0] for i in indices]
+    assert metrics["accuracy#count"] == 8
+    for a, name in enumerate(("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")):
+        assert metrics[f"acc_{name}#count"] == targets.count(a)
+        assert 0 <= metrics[f"acc_{name}"] <= targets.count(a)
+    assert sum(metrics[f"acc_{n}"] for n in ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")) == metrics["accuracy"]
+
+
+def test_missing_cache_entries_and_unknown_presets_are_clear_errors(data, tmp_path):
+    task = SFTTask(_config(data))
+    trajectories = Trajectories(data)
+    trajectories.entries = trajectories.entries[:1]
+    size = task.policy.processor.config.gfm_image_size
+    build_feature_cache(task.policy.gfm, trajectories, tmp_path / "c", FeatureCacheConfig(image_size=size), progress=False)
+    config = _config(data)
+    config.cache = str(tmp_path / "c")
+    with pytest.raises(ValueError, match="lacks 2 trajectories"):
+        SFTTask(config, policy=task.policy)
+    with pytest.raises(KeyError, match="Did you mean 'small'"):
+        sft_preset("smal")
+    assert sft_preset("full").optim == OptimConfig(lr=2e-5, warmup_steps=500, weight_decay=0.0)
