@@ -58,7 +58,7 @@ class DistContext:
         from torch.nn.parallel import DistributedDataParallel
 
         ids = [self.device.index] if self.device.type == "cuda" else None
-        return DistributedDataParallel(model, device_ids=ids, broadcast_buffers=False)
+        return DistributedDataParallel(model, device_ids=ids)
 
     def no_sync(self, wrapped: nn.Module):
         """Skip the gradient all-reduce of accumulation micro-batches (DDP); a no-op otherwise."""
