@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 from adageovln.training.checkpoint import CheckpointError, CheckpointManager
 from adageovln.training.loop import LoopConfig
 from adageovln.training.sft import SFTTask, sft_preset, train_policy
-from training_support import write_synthetic
+from adageovln.data.synthetic_trajectories import write_synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,5 +1,5 @@
-"""Data-parallel training: 2 gloo processes (torchrun) give the losses and parameters of 1 process
-on the same global batch."""
+"""Multi-process training: 2 gloo processes (torchrun), data parallel (DDP) and sharded (FSDP2),
+give the losses and parameters of 1 process on the same global batch."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from safetensors.torch import load_file
 
 from adageovln.training.loop import LoopConfig
 from adageovln.training.sft import sft_preset, train_policy
-from training_support import write_synthetic
+from adageovln.data.synthetic_trajectories import write_synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -27,14 +27,15 @@ def _losses(run: Path) -> dict[int, float]:
 
 
 @pytest.mark.skipif(shutil.which("torchrun") is None, reason="torchrun is not on PATH")
-def test_two_process_ddp_matches_one_process(tmp_path):
+def test_two_processes_ddp_and_fsdp_match_one_process(tmp_path):
     write_synthetic(tmp_path / "data", num_trajectories=3, frames=4, size=64)
     env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
-    cmd = [shutil.which("torchrun"), "--standalone", "--nproc_per_node", "2", "-m", "adageovln.cli", "train",
-           "--preset", "tiny", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "two"), "--max-steps", "3",
-           "--batch", "4", "--save-every", "0", "--threads", "1"]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-3000:]
+    for name, sharding in (("two", "none"), ("fsdp", "fsdp")):
+        cmd = [shutil.which("torchrun"), "--standalone", "--nproc_per_node", "2", "-m", "adageovln.cli", "train",
+               "--preset", "tiny", "--data", str(tmp_path / "data"), "--out", str(tmp_path / name), "--max-steps", "3",
+               "--batch", "4", "--save-every", "2", "--threads", "1", "--sharding", sharding]
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
 
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -45,12 +46,19 @@ def test_two_process_ddp_matches_one_process(tmp_path):
         task, _ = train_policy(config, tmp_path / "one", log=lambda m: None)  # 1 process, 2 micro-batches
     finally:
         torch.set_num_threads(previous)
-    two, one = _losses(tmp_path / "two"), _losses(tmp_path / "one")
-    assert sorted(two) == sorted(one) == [1, 2, 3]
-    for step in one:
-        assert two[step] == pytest.approx(one[step], rel=1e-5, abs=1e-6), step
-    a = load_file(str(tmp_path / "two" / "final" / "model.safetensors"))
-    b = {k: v for k, v in task.policy.state_dict().items()}
-    assert set(a) <= set(b)
-    for key in a:
-        assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-6), key
+    one = _losses(tmp_path / "one")
+    b = task.policy.state_dict()
+    for name in ("two", "fsdp"):
+        other = _losses(tmp_path / name)
+        assert sorted(other) == sorted(one) == [1, 2, 3], name
+        for step in one:
+            assert other[step] == pytest.approx(one[step], rel=1e-5, abs=1e-6), (name, step)
+        a = load_file(str(tmp_path / name / "final" / "model.safetensors"))
+        assert set(a) <= set(b) and len(a) > 0
+        for key in a:
+            assert torch.allclose(a[key], b[key], rtol=1e-4, atol=1e-6), (name, key)
+    # the FSDP checkpoint (gathered on rank 0) is a loadable policy folder
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "fsdp" / "final")
+    assert all(torch.allclose(loaded.state_dict()[k], b[k], rtol=1e-4, atol=1e-6) for k in b)

@@ -19,7 +19,7 @@ from adageovln.training.geometry_losses import (
 )
 from adageovln.training.loop import LoopConfig
 from adageovln.training.pretrain_geometry import GeometryTask, evaluate_depth, geometry_preset
-from training_support import write_synthetic
+from adageovln.data.synthetic_trajectories import write_synthetic
 
 
 @pytest.fixture(autouse=True)

@@ -10,7 +10,7 @@ from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build
 from adageovln.data.trajectories import Trajectories
 from adageovln.training.loop import LoopConfig, OptimConfig
 from adageovln.training.sft import SFTTask, sft_preset, train_policy
-from training_support import write_synthetic
+from adageovln.data.synthetic_trajectories import write_synthetic
 
 
 @pytest.fixture(autouse=True)

@@ -162,6 +162,7 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
 def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped policy), tiny, full (GPUs)")
     parser.add_argument("--data", required=True, help="trajectory root (annotations.json + images/)")
+    parser.add_argument("--max-trajectories", type=int, help="train on the first N trajectories of --data only")
     parser.add_argument("--cache", help="GFM feature cache of --data (cache-features); without it features are streamed")
     parser.add_argument("--gfm", help="frozen GFM folder (pretrain-geometry's final/); default: the preset's random GFM")
     parser.add_argument("--mapping", help="fusion mapping: hierarchical, none, single_deep, deep_x3")
@@ -193,6 +194,7 @@ def _train_run(args: argparse.Namespace) -> int:
     _threads(args)
     config = sft_preset(args.preset)
     config.data, config.cache, config.init = args.data, args.cache, args.init
+    config.max_trajectories = args.max_trajectories
     config.gfm = args.gfm if args.gfm is not None else config.gfm
     config.vlm_path = args.vlm_path or config.vlm_path
     if args.mapping:
@@ -231,6 +233,7 @@ def _cache_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retention", default="full", help="retention policy the stream runs with (build_retention name)")
     parser.add_argument("--confidences", action="store_true", help="also store depth / point confidence maps")
     parser.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    parser.add_argument("--limit", type=int, help="cache the first N trajectories only")
     parser.add_argument("--threads", type=int)
 
 
@@ -250,7 +253,7 @@ def _cache_run(args: argparse.Namespace) -> int:
     width, height = args.image_size
     config = FeatureCacheConfig(depths=tuple(args.depths), retention=args.retention, image_size=(height, width),
                                 store_confidences=args.confidences, dtype=args.dtype)
-    cache = build_feature_cache(gfm, Trajectories(args.data), args.out, config)
+    cache = build_feature_cache(gfm, Trajectories(args.data), args.out, config, limit=args.limit)
     print(f"{len(cache.index)} trajectories cached in {args.out} ({config.retention} retention)")
     return 0
 

@@ -10,8 +10,7 @@ inference) and stored in safetensors shards:
     {cache}/index.json               trajectory id -> shard file, written after each shard
 
 Shards are written to a temporary name and renamed, then the index is updated, so an
-interrupted build resumes with the trajectories it has not cached yet. `full` retention is
-computed with the frame-causal batch forward, which equals streaming with full retention.
+interrupted build resumes with the trajectories it has not cached yet.
 """
 
 from __future__ import annotations
@@ -81,27 +80,19 @@ def _frames(trajectories: Trajectories, key, size: tuple[int, int]) -> torch.Ten
 
 @torch.no_grad()
 def trajectory_features(gfm, frames: torch.Tensor, config: FeatureCacheConfig) -> dict[str, torch.Tensor]:
-    """Features of one trajectory, `frames: float [T, 3, H, W] in [0, 1]` → {"g{d}": [T, n, 2C], ...}."""
+    """Features of one trajectory streamed frame by frame through `GeometryStream` (as the Agent
+    does), `frames: float [T, 3, H, W] in [0, 1]` → {"g{d}": [T, n, 2C], ...}. Streaming computes
+    only the causal attention, so for long trajectories it is also cheaper than the masked batch
+    forward (with `full` retention both give the same features)."""
     from adageovln.geometry import GeometryStream
     from adageovln.memory import build_retention
 
     dtype = DTYPES[config.dtype]
     heads = ("depth", "point") if config.store_confidences else ()
-    out: dict[str, torch.Tensor] = {}
-    if config.retention == "full" and not config.retention_kwargs:
-        result = gfm(frames[None], causal=True, heads=heads, depths=config.depths)
-        start = gfm.aggregator.patch_start_idx
-        for d in config.depths:
-            out[f"g{d}"] = result["features"][d][0, :, start:].to(dtype)
-        if config.store_confidences:
-            out["depth_conf"] = result["depth_conf"][0].to(dtype)
-            out["point_conf"] = result["world_points_conf"][0].to(dtype)
-        return out
     stream = GeometryStream(gfm, retention=build_retention(config.retention, **config.retention_kwargs),
                             depths=config.depths, heads=heads)
     steps = stream.run(frames)
-    for d in config.depths:
-        out[f"g{d}"] = torch.stack([s.features[d] for s in steps]).to(dtype)
+    out = {f"g{d}": torch.stack([s.features[d] for s in steps]).to(dtype) for d in config.depths}
     if config.store_confidences:
         out["depth_conf"] = torch.stack([s.depth_conf for s in steps]).to(dtype)
         out["point_conf"] = torch.stack([s.point_conf for s in steps]).to(dtype)
@@ -144,8 +135,8 @@ class FeatureCache:
 
 
 def build_feature_cache(gfm, trajectories: Trajectories, folder: str | Path, config: FeatureCacheConfig,
-                        progress: bool = True) -> FeatureCache:
-    """Compute (or complete) the cache of every trajectory of `trajectories` into `folder`."""
+                        progress: bool = True, limit: int | None = None) -> FeatureCache:
+    """Compute (or complete) the cache of the (first `limit`) trajectories of `trajectories` into `folder`."""
     from safetensors.torch import save_file
 
     folder = Path(folder)
@@ -164,7 +155,8 @@ def build_feature_cache(gfm, trajectories: Trajectories, folder: str | Path, con
     else:
         meta_path.write_text(json.dumps(meta, indent=2) + "\n")
     index: dict[str, str] = json.loads((folder / INDEX).read_text()) if (folder / INDEX).is_file() else {}
-    todo = [e.id for e in trajectories.entries if e.id not in index]
+    entries = trajectories.entries[:limit] if limit is not None else trajectories.entries
+    todo = [e.id for e in entries if e.id not in index]
     shard_no = len({*index.values()})
     bar = None
     if progress:

@@ -5,9 +5,9 @@
   the loop scales each rank's loss so that the averaged gradient equals the single-process
   gradient of the same global batch (see `training.loop`).
 - Sharded (the `full` preset on GPUs): `shard_fsdp` applies FSDP2 (`torch.distributed.fsdp.fully_shard`)
-  to every decoder layer and vision block and then to the root, with bf16 parameters / fp32
-  gradient reduction; checkpoints then gather full state dicts on rank 0
-  (`torch.distributed.checkpoint.state_dict`). The paper's setting is 8 GPUs on R2R + RxR:
+  to every decoder layer and vision block, with bf16 parameters / fp32 gradient reduction; the
+  embeddings, merger and fusion stay replicated with averaged gradients; checkpoints gather the
+  full weights on rank 0 (`torch.distributed.checkpoint.state_dict`). The paper's setting is 8 GPUs on R2R + RxR:
   `torchrun --nproc_per_node 8 -m adageovln.cli train --preset full --sharding fsdp ...`.
 """
 
@@ -93,28 +93,65 @@ def shutdown(ctx: DistContext) -> None:
 
 def _shard_units(model: nn.Module) -> list[nn.Module]:
     """Transformer blocks to shard one by one: the VLM's decoder layers and vision blocks."""
-    units: list[nn.Module] = []
-    vlm = getattr(model, "vlm", None)
-    if vlm is not None:
-        units += list(vlm.model.language_model.layers)
-        units += list(getattr(vlm.model.visual, "blocks", []))
-    return units
+    vlm = model.vlm
+    return [*vlm.model.language_model.layers, *getattr(vlm.model.visual, "blocks", [])]
 
 
 def shard_fsdp(model: nn.Module, ctx: DistContext) -> nn.Module:
-    """FSDP2 over the policy: each decoder layer / vision block is one shard unit, then the root.
-    bf16 compute parameters with fp32 gradient reduction on CUDA; fp32 on CPU (gloo)."""
+    """FSDP2 over the policy's transformer blocks (each decoder layer / vision block one unit: the
+    bulk of the weights); the rest stays replicated with gradients averaged by
+    `sync_replicated_grads`: the (tied) embeddings, which the policy calls outside the VLM's
+    forward, the vision patch embedding / merger, the final norm and the fusion (whose scalar
+    scales FSDP cannot shard). bf16 compute parameters with fp32
+    gradient reduction on CUDA; fp32 on CPU (gloo). Returns the policy (called as usual)."""
     from torch.distributed.fsdp import MixedPrecisionPolicy, fully_shard
 
+    if getattr(model, "vlm", None) is None:
+        raise ValueError("--sharding fsdp applies to the policy (a model with a .vlm); use DDP for the GFM")
     mp = MixedPrecisionPolicy(param_dtype=torch.bfloat16, reduce_dtype=torch.float32) if ctx.device.type == "cuda" else MixedPrecisionPolicy()
     for unit in _shard_units(model):
         fully_shard(unit, mp_policy=mp)
-    fully_shard(model, mp_policy=mp)
     return model
 
 
+def _is_sharded(tensor: torch.Tensor) -> bool:
+    from torch.distributed.tensor import DTensor
+
+    return isinstance(tensor, DTensor)
+
+
+def sync_replicated_grads(params: list[nn.Parameter], ctx: DistContext) -> None:
+    """Average the gradients of the parameters FSDP does not manage (the replicated fusion)."""
+    for p in params:
+        if p.grad is not None and not _is_sharded(p):
+            dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+            p.grad.div_(ctx.world_size)
+
+
+def clip_grad_norm(params: list[nn.Parameter], max_norm: float, ctx: DistContext) -> torch.Tensor:
+    """Global gradient-norm clipping over sharded (DTensor) and replicated parameters."""
+    if not (ctx.enabled and ctx.sharding == "fsdp"):
+        return torch.nn.utils.clip_grad_norm_(params, max_norm)
+    sharded = torch.zeros((), dtype=torch.float64, device=ctx.device)
+    replicated = torch.zeros((), dtype=torch.float64, device=ctx.device)
+    for p in params:
+        if p.grad is None:
+            continue
+        if _is_sharded(p.grad):
+            sharded += p.grad.to_local().double().pow(2).sum()
+        else:
+            replicated += p.grad.double().pow(2).sum()
+    dist.all_reduce(sharded, op=dist.ReduceOp.SUM)
+    total = (sharded + replicated).sqrt()
+    coef = (max_norm / (total + 1e-6)).clamp(max=1.0)
+    for p in params:
+        if p.grad is not None:
+            (p.grad.to_local() if _is_sharded(p.grad) else p.grad).mul_(coef.to(p.grad.dtype))
+    return total.float()
+
+
 def full_state_dict(model: nn.Module, ctx: DistContext) -> dict[str, torch.Tensor] | None:
-    """The unsharded state dict on rank 0 (None elsewhere); a plain state dict without sharding."""
+    """The unsharded state dict on rank 0 (None elsewhere; a collective under FSDP)."""
     if ctx.sharding != "fsdp" or not ctx.enabled:
         return {k: v.detach().cpu() for k, v in model.state_dict().items()}
     from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict

@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from adageovln.training.checkpoint import CheckpointManager, rng_state, set_rng_state
-from adageovln.training.distributed import DistContext
+from adageovln.training.distributed import DistContext, clip_grad_norm, sync_replicated_grads
 
 
 @dataclass
@@ -81,7 +81,8 @@ class Task(Protocol):
         """(sum of the loss over the units of these samples, metric sums) through `module`; a metric
     `x` with a companion `x#count` is averaged over that count, others over the loss units."""
 
-    def save_pretrained(self, folder: Path) -> None: ...
+    def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
+        """The model's save_pretrained layout; `state_dict` (gathered from FSDP shards) replaces its weights."""
 
     def load_pretrained(self, folder: Path) -> None: ...
 
@@ -170,7 +171,16 @@ def train(
         manager.start(resume)
     ctx.barrier()
     model = task.model
-    params = parameters if parameters is not None else [p for p in model.parameters() if p.requires_grad]
+    fsdp = ctx.enabled and ctx.sharding == "fsdp"
+    if fsdp and resume:
+        raise NotImplementedError(
+            "resuming an FSDP run is not implemented yet (its checkpoints hold the gathered full model "
+            "and no optimizer shards); restart with --init {run}/checkpoints/step_N/model"
+        )
+    wrapped = ctx.wrap(model) if fsdp else None  # FSDP replaces the parameters: shard before the optimizer
+    if fsdp or parameters is None:
+        parameters = [p for p in model.parameters() if p.requires_grad]
+    params = parameters
     optimizer = build_optimizer(params, optim)
     scheduler = cosine_schedule(optimizer, optim.warmup_steps, loop.max_steps, optim.min_lr_ratio)
     start_step, resumed_from = 0, None
@@ -182,7 +192,8 @@ def train(
         set_rng_state(rngs[min(ctx.rank, len(rngs) - 1)] if isinstance(rngs, list) else rngs)
         start_step = resumed_from = restored.step
         log(f"resumed from {restored.folder} (step {restored.step})")
-    wrapped = ctx.wrap(model)
+    if wrapped is None:
+        wrapped = ctx.wrap(model)
     order = _Order(task.num_samples(), loop.seed)
     log_path = run_dir / "log.jsonl"
     started = time.perf_counter()
@@ -209,7 +220,9 @@ def train(
             loss_sum += float(loss.detach())
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, optim.grad_clip) if optim.grad_clip else None
+        if fsdp:
+            sync_replicated_grads(params, ctx)
+        grad_norm = clip_grad_norm(params, optim.grad_clip, ctx) if optim.grad_clip else None
         optimizer.step()
         scheduler.step()
         optimizer.zero_grad(set_to_none=True)
@@ -268,6 +281,15 @@ def _save(manager: CheckpointManager, task: Task, optimizer, scheduler, step: in
         torch.distributed.all_gather_object(rngs, mine)
     else:
         rngs = [mine]
+    if ctx.sharding == "fsdp" and ctx.enabled:
+        from adageovln.training.distributed import full_state_dict
+
+        full = full_state_dict(task.model, ctx)  # a collective: every rank takes part
+        if ctx.is_main:
+            state = {"scheduler": scheduler.state_dict(), "rng": rngs, "position": position, "sharded_optimizer": True}
+            manager.save(step, lambda folder: task.save_pretrained(folder, state_dict=full), state)
+        ctx.barrier()
+        return
     if ctx.is_main:
         state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                  "rng": rngs if ctx.enabled else mine, "position": position}

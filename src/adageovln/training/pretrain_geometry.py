@@ -103,7 +103,9 @@ class GeometryTask:
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
         return total, sums
 
-    def save_pretrained(self, folder: Path) -> None:
+    def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
+        if state_dict is not None:
+            raise NotImplementedError("geometry pretraining runs with DDP only (--sharding none); small GFMs need no sharding")
         self.model.save_pretrained(folder)
 
     def load_pretrained(self, folder: Path) -> None:

@@ -40,7 +40,8 @@ class SFTConfig:
       `fusion`: overrides of the preset's fields; `vlm_path`: a local Qwen3.5 folder (`full`).
     - `gfm`: the frozen GFM folder (None: the preset's random GFM; tests only).
     - `init`: start from a policy checkpoint folder instead (its architecture wins).
-    - `data`: trajectory root (annotations.json); `cache`: its feature cache folder (optional).
+    - `data`: trajectory root (annotations.json); `max_trajectories`: use only its first N;
+      `cache`: its feature cache folder (optional).
     - `freeze_vision`: keep the VLM vision tower fixed.
     """
 
@@ -52,10 +53,11 @@ class SFTConfig:
     gfm: str | None = None
     init: str | None = None
     data: str = ""
+    max_trajectories: int | None = None
     cache: str | None = None
     freeze_vision: bool = False
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
-    loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=400, global_batch=8, save_every=25, log_every=10))
+    loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
 
 SFT_PRESETS = {
@@ -116,6 +118,8 @@ class SFTTask:
     def __init__(self, config: SFTConfig, policy=None, validator: Callable | None = None) -> None:
         self.config = config
         self.trajectories = Trajectories(config.data)
+        if config.max_trajectories is not None:
+            self.trajectories.entries = self.trajectories.entries[: config.max_trajectories]
         if policy is None:
             policy = build_policy(config, [t for e in self.trajectories.entries for t in e.instructions])
         self.model = self.policy = policy
@@ -161,8 +165,22 @@ class SFTTask:
             out[f"acc_{name}#count"] = float(mask.sum())
         return out
 
-    def save_pretrained(self, folder: Path) -> None:
-        self.policy.save_pretrained(folder)
+    def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
+        if state_dict is None:
+            self.policy.save_pretrained(folder)
+            return
+        # FSDP: the parameters are shards; write the gathered weights beside the policy's other files
+        from safetensors.torch import save_file
+
+        from adageovln.policy.modeling import GFM_FOLDER, MODEL_FILE
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.policy.config.save(folder)
+        self.policy.processor.save_pretrained(folder)
+        if self.policy.config.gfm_included:
+            self.policy.gfm.save_pretrained(folder / GFM_FOLDER)
+        save_file({k: v.contiguous() for k, v in _untied(state_dict).items()}, str(folder / MODEL_FILE))
 
     def load_pretrained(self, folder: Path) -> None:
         from safetensors.torch import load_model
@@ -171,6 +189,18 @@ class SFTTask:
 
     def validate(self, step: int) -> dict[str, float] | None:
         return None if self.validator is None else self.validator(self.policy)
+
+
+def _untied(state: dict) -> dict:
+    """Drop entries that share storage with an earlier one (tied embeddings), as save_model does."""
+    seen, out = set(), {}
+    for key, tensor in state.items():
+        ptr = (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
+        if ptr in seen:
+            continue
+        seen.add(ptr)
+        out[key] = tensor
+    return out
 
 
 def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: DistContext | None = None,
@@ -182,8 +212,16 @@ def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: 
     run_config = {"command": "train", **config_dict(config)}
     result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
                    parameters=task.parameters(), stop_after=stop_after, log=log)
-    if ctx.is_main and result.steps >= config.loop.max_steps:
+    done = result.steps >= config.loop.max_steps
+    if done and ctx.enabled and ctx.sharding == "fsdp":
+        from adageovln.training.distributed import full_state_dict
+
+        full = full_state_dict(task.policy, ctx)
+        if ctx.is_main:
+            task.save_pretrained(out / "final", state_dict=full)
+    elif done and ctx.is_main:
         task.policy.save_pretrained(out / "final")
+    if ctx.is_main and done:
         summary = {"steps": result.steps, "seconds_this_session": round(result.seconds, 1),
                    "last": result.last_metrics, "resumed_from": result.resumed_from,
                    "config": dataclasses.asdict(config)}

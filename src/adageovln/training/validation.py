@@ -21,7 +21,7 @@ Actor = Callable[[object, object], Callable[[object, dict], int]]  # (env, episo
 
 
 def world_env(root: str | Path, dataset: str = "r2r", split: str = "val_unseen", camera_preset: str = "vlnce_224",
-              with_gt: bool = True, render_depth: bool = True):
+              with_gt: bool = True, render_depth: bool = True, max_steps: int = 500):
     """(WorldEnv over the saved houses of `root`, episodes of (dataset, split))."""
     from adageovln.data.episodes import find_episode_file, find_gt_file, load_episodes, load_gt
     from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
@@ -32,7 +32,8 @@ def world_env(root: str | Path, dataset: str = "r2r", split: str = "val_unseen",
     if with_gt:
         gt_file = find_gt_file(find_episode_file(root, dataset, split))
         gt = load_gt(gt_file) if gt_file.exists() else None
-    env = WorldEnv(WorldEnvConfig(camera_preset=camera_preset, render_depth=render_depth), scenes_dir=root / "scenes", gt=gt)
+    env = WorldEnv(WorldEnvConfig(camera_preset=camera_preset, render_depth=render_depth, max_steps=max_steps),
+                   scenes_dir=root / "scenes", gt=gt)
     return env, episodes
 
 
@@ -105,11 +106,13 @@ def summarize(records: list[dict]) -> dict[str, float]:
 
 
 def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | None = None, dataset: str = "r2r",
-                      out: str | Path | None = None) -> dict:
-    """Summary over the first `num` episodes of the split (all by default); per-episode records
-    are appended to `out` (jsonl) as they finish when given."""
-    env, episodes = world_env(root, dataset, split, render_depth=False)
-    episodes = episodes[:num] if num is not None else episodes
+                      out: str | Path | None = None, max_steps: int = 500) -> dict:
+    """Summary over `num` episodes spread evenly over the split (all by default: index i·len/num);
+    per-episode records are appended to `out` (jsonl) as they finish when given. `max_steps`: the
+    episode step limit (500 = the VLN-CE protocol; lower only for quick periodic validation)."""
+    env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
+    if num is not None and num < len(episodes):
+        episodes = [episodes[i * len(episodes) // num] for i in range(num)]
     try:
         records = []
         for episode in episodes:
@@ -123,10 +126,11 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
     return summarize(records)
 
 
-def world_validator(root, split: str = "val_unseen", num: int = 4, retention: str = "full") -> Callable:
-    """Periodic SFT validation: the current policy's agent loop on `num` episodes → SR, SPL, ..."""
+def world_validator(root, split: str = "val_unseen", num: int = 4, retention: str = "full", max_steps: int = 150) -> Callable:
+    """Periodic SFT validation: the current policy's agent loop on `num` episodes → SR, SPL, ...
+    (episodes capped at `max_steps` actions to bound its cost; not the 500-step protocol)."""
     def validate(policy) -> dict[str, float]:
-        summary = evaluate_in_world(root, policy_actor(policy, retention), split, num)
+        summary = evaluate_in_world(root, policy_actor(policy, retention), split, num, max_steps=max_steps)
         return {k: v for k, v in summary.items() if isinstance(v, (int, float)) and v is not None}
 
     return validate

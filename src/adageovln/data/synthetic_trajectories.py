@@ -1,5 +1,5 @@
-"""Synthetic trajectory data for the training tests: random frames, a textured box room for depth
-and cameras that move forward and turn, written in the annotations.json layout."""
+"""Synthetic trajectories for tests and benchmarks: random frames, depth of a box room and cameras
+that move forward and turn, written in the annotations.json layout (no renderer needed)."""
 
 from __future__ import annotations
 

@@ -1,0 +1,113 @@
+"""Training throughput on this CPU: policy SFT with and without cached GFM features (fp32 and
+bf16 autocast), and geometry pretraining, for the small (or tiny) presets.
+
+Synthetic trajectories (random frames, box-room depth) are written to a temporary folder. Every
+configuration runs `--steps` optimizer steps after one warm-up step, interleaved round-robin (one
+step of each configuration in turn) so that the machine's noise falls on all alike; the table
+reports samples per second and the ratio to the cached fp32 SFT run.
+
+    python benchmarks/bench_training.py                 # small presets
+    python benchmarks/bench_training.py --preset tiny --steps 3
+
+Writes benchmarks/results/training.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from adageovln.data.feature_cache import FeatureCacheConfig, build_feature_cache
+from adageovln.data.synthetic_trajectories import write_synthetic
+from adageovln.data.trajectories import Trajectories
+from adageovln.training.loop import build_optimizer
+from adageovln.training.pretrain_geometry import GeometryTask, geometry_preset
+from adageovln.training.sft import SFTTask, sft_preset
+
+
+class Runner:
+    """One configuration: a task, its optimizer and a running sample position."""
+
+    def __init__(self, name: str, task, batch: int, bf16: bool = False) -> None:
+        self.name, self.task, self.batch, self.bf16 = name, task, batch, bf16
+        self.optimizer = build_optimizer([p for p in task.model.parameters() if p.requires_grad], sft_preset("small").optim)
+        self.position = 0
+        self.seconds: list[float] = []
+
+    def step(self) -> float:
+        n = self.task.num_samples()
+        positions = list(range(self.position, self.position + self.batch))
+        indices = [p % n for p in positions]
+        self.position += self.batch
+        started = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            loss, _ = self.task.micro_loss(self.task.model, indices, positions)
+        (loss / self.task.units(indices, positions)).backward()
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        return time.perf_counter() - started
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="small", choices=("small", "tiny"))
+    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=4, help="samples (SFT) / clips (GFM) per step")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--skip-uncached", action="store_true", help="skip SFT with features streamed per sample (slow)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    size = 128 if args.preset == "small" else 64
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "data"
+        write_synthetic(root, num_trajectories=4, frames=24, size=size * 2 if args.preset == "small" else size)
+        sft = sft_preset(args.preset)
+        sft.data = str(root)
+        cached_task = SFTTask(sft)
+        policy = cached_task.policy
+        cache_config = FeatureCacheConfig(depths=policy.fusion.config.depths, image_size=policy.processor.config.gfm_image_size)
+        started = time.perf_counter()
+        sft.cache = str(Path(tmp) / "cache")
+        build_feature_cache(policy.gfm, Trajectories(root), sft.cache, cache_config, progress=False)
+        cache_s = time.perf_counter() - started
+        frames = sum(e.num_frames for e in Trajectories(root).entries)
+        cached_task = SFTTask(sft, policy=policy)
+        runners = [Runner("sft cached fp32", cached_task, args.batch),
+                   Runner("sft cached bf16", cached_task, args.batch, bf16=True)]
+        if not args.skip_uncached:
+            sft.cache = None
+            runners.append(Runner("sft streamed fp32", SFTTask(sft, policy=policy), args.batch))
+        geo = geometry_preset(args.preset)
+        geo.data = str(root)
+        runners.append(Runner("gfm pretrain fp32", GeometryTask(geo), max(1, args.batch // 2)))
+        for r in runners:
+            r.step()  # warm-up
+        for _ in range(args.steps):
+            for r in runners:
+                r.seconds.append(r.step())
+    base = args.batch * args.steps / sum(runners[0].seconds)
+    rows = []
+    print(f"{args.preset} presets, {args.threads} thread(s), {args.steps} steps each (interleaved); "
+          f"feature cache built at {frames / cache_s:.1f} frames/s")
+    print(f"{'configuration':<20} {'batch':>5} {'s/step':>8} {'samples/s':>10} {'vs cached fp32':>15}")
+    for r in runners:
+        rate = r.batch * len(r.seconds) / sum(r.seconds)
+        rows.append({"name": r.name, "batch": r.batch, "seconds_per_step": sum(r.seconds) / len(r.seconds),
+                     "samples_per_s": rate})
+        print(f"{r.name:<20} {r.batch:>5} {sum(r.seconds) / len(r.seconds):>8.2f} {rate:>10.2f} {rate / base:>14.2f}x")
+    out = Path(__file__).resolve().parent / "results"
+    out.mkdir(exist_ok=True)
+    (out / "training.json").write_text(json.dumps({
+        "preset": args.preset, "threads": args.threads, "steps": args.steps, "cache_frames_per_s": frames / cache_s,
+        "machine": platform.processor() or platform.machine(), "torch": torch.__version__, "rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
