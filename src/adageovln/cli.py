@@ -351,6 +351,44 @@ def _collect_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _rollouts_args(parser: argparse.ArgumentParser) -> None:
+    actor = parser.add_mutually_exclusive_group(required=True)
+    actor.add_argument("--policy", help="policy checkpoint folder (runs the streaming Agent)")
+    actor.add_argument("--baseline", choices=("forward", "random"), help="forward: MOVE_FORWARD until blocked, then STOP")
+    parser.add_argument("--episodes", required=True, help="world dataset root (adageovln world build)")
+    parser.add_argument("--split", default="val_unseen")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--num", type=int, help="episodes spread evenly over the split (default: all)")
+    parser.add_argument("--retention", default="full", help="Agent retention policy")
+    parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
+    parser.add_argument("--out", help="append per-episode records (jsonl) and write the summary beside it")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int)
+
+
+def _rollouts_run(args: argparse.Namespace) -> int:
+    import json
+
+    from adageovln.training.validation import evaluate_in_world, forward_until_blocked, policy_actor, random_actor
+
+    _threads(args)
+    if args.policy:
+        from adageovln.policy import AdaGeoVLNPolicy
+
+        actor = policy_actor(AdaGeoVLNPolicy.from_pretrained(args.policy), args.retention)
+    else:
+        actor = forward_until_blocked if args.baseline == "forward" else random_actor(args.seed)
+    summary = evaluate_in_world(args.episodes, actor, args.split, args.num, args.dataset, out=args.out,
+                                max_steps=args.max_steps)
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).with_suffix(".summary.json").write_text(text + "\n")
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
     ("world", "the built-in navigation world (`world build --out DIR`)", _world_args, _world_run),
@@ -363,6 +401,8 @@ COMMANDS: list[Command] = [
     ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
     ("collect-trajectories", "training trajectories in the built-in world: oracle, gt replay or DAgger", _collect_args,
      _collect_run),
+    ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
+     _rollouts_run),
 ]
 
 

@@ -30,12 +30,19 @@ Teacher = Callable[[object, object], Callable[[], int]]
 
 
 def world_teacher(env, episode) -> Callable[[], int]:
-    """The built-in world's oracle for `episode`: the greedy geodesic follower of its reference
-    path (`adageovln.envs.world.oracle.PathFollower`), queried at the env's current pose."""
+    """The built-in world's oracle for `episode`, queried at the env's current pose: the greedy
+    geodesic follower (`adageovln.envs.world.oracle.PathFollower`) of the episode's gt route (the
+    build's oracle positions, when the env holds the split's gt) or else of its reference path."""
     from adageovln.envs.world.oracle import PathFollower
 
     agent = env.config.agent
-    follower = PathFollower(env.grid, episode.reference_path, agent.forward_step, agent.turn_angle_deg,
+    gt = (getattr(env, "gt", None) or {}).get(str(episode.episode_id))
+    waypoints = episode.reference_path
+    if gt is not None:
+        route = np.asarray(gt.locations, dtype=np.float64)
+        keep = np.r_[True, np.linalg.norm(np.diff(route, axis=0), axis=1) > 1e-6]
+        waypoints = route[keep][1:] if keep.sum() > 1 else route[-1:]
+    follower = PathFollower(env.grid, waypoints, agent.forward_step, agent.turn_angle_deg,
                             allow_sliding=agent.allow_sliding)
     return lambda: follower.act(env.position, env.heading)
 

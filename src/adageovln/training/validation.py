@@ -143,7 +143,7 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
     from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle
     from adageovln.data.trajectories import TrajectoryWriter
 
-    env, episodes = world_env(root, dataset, split, camera_preset, with_gt=mode == "gt", render_depth=with_geometry)
+    env, episodes = world_env(root, dataset, split, camera_preset, render_depth=with_geometry)
     writer = TrajectoryWriter(out, image_format=image_format, flush_every=10)
     try:
         if mode == "oracle":

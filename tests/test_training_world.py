@@ -1,0 +1,84 @@
+"""Training data from the built-in world: oracle and gt-replay trajectories match the build's gt,
+DAgger labels the learner's states with the teacher, and the agent-loop evaluation reports the
+world's metrics (the oracle as an actor succeeds)."""
+
+from __future__ import annotations
+
+import pytest
+
+from adageovln.data.collection import collect_dagger, world_teacher
+from adageovln.data.episodes import find_episode_file, find_gt_file, load_gt
+from adageovln.data.trajectories import Trajectories, TrajectoryWriter
+from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
+from adageovln.training.validation import collect_in_world, evaluate_in_world, forward_until_blocked, world_env
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    out = tmp_path_factory.mktemp("world")
+    cfg = WorldBuildConfig(train_houses=1, val_unseen_houses=1, r2r_paths=SplitSizes(2, 1, 2),
+                           rxr_paths=SplitSizes(1, 1, 1), r2r_instructions_per_path=2)
+    build_world(out, cfg, progress=False)
+    return out
+
+
+def _gt(world, split):
+    return load_gt(find_gt_file(find_episode_file(world, "r2r", split)))
+
+
+def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
+    gt = _gt(world, "train")
+    stats = collect_in_world(world, "r2r", "train", tmp_path / "oracle", with_geometry=True)
+    assert stats.written == 2 and stats.dropped == {}
+    data = Trajectories(tmp_path / "oracle")
+    for entry in data.entries:
+        assert len(entry.instructions) == 2  # the path's two episodes share one trajectory
+        first = gt[entry.extra["episode_ids"][0]]
+        labels = entry.step_labels()
+        assert labels[-1] == 0 and abs(len(labels) - len(first.actions)) <= 0.2 * len(first.actions)
+        assert data.has_geometry(entry.id) and data.cameras(entry.id).extrinsics.shape == (entry.num_frames, 3, 4)
+        assert data.rgb(entry.id, [0])[0].shape == (224, 224, 3)
+    replay = collect_in_world(world, "r2r", "train", tmp_path / "gt", mode="gt")
+    assert replay.written == 2
+    for entry in Trajectories(tmp_path / "gt").entries:
+        assert entry.step_labels() == gt[entry.extra["episode_ids"][0]].actions  # exactly the gt, STOP last
+    again = collect_in_world(world, "r2r", "train", tmp_path / "gt", mode="gt")
+    assert again.written == 0 and again.skipped_existing == 2  # resumable
+
+
+def test_dagger_labels_learner_states_with_the_teacher(world, tmp_path):
+    env, episodes = world_env(world, "r2r", "train", render_depth=False)
+    teacher_labels = []
+
+    def teacher(env_, episode):
+        label = world_teacher(env_, episode)
+
+        def record():
+            teacher_labels.append(label())
+            return teacher_labels[-1]
+
+        return record
+
+    def learner(env_, episode):
+        return lambda obs: 1  # always MOVE_FORWARD: leaves the oracle's path
+
+    writer = TrajectoryWriter(tmp_path / "dagger")
+    stats = collect_dagger(env, episodes[:1], writer, learner, teacher=teacher, beta=0.0, max_actions=12)
+    env.close()
+    entry = Trajectories(tmp_path / "dagger").entries[0]
+    assert stats.written == 1 and entry.extra["collector"] == "dagger"
+    assert entry.extra["executed_actions"] == [1] * len(entry.extra["executed_actions"])
+    assert entry.step_labels() == teacher_labels and entry.num_frames == len(teacher_labels)
+    assert set(teacher_labels) != {1}  # the teacher corrects the learner somewhere
+
+
+def test_world_evaluation_reports_the_metrics(world):
+    def oracle(env, episode):
+        label = world_teacher(env, episode)
+        return lambda obs, info: label()
+
+    best = evaluate_in_world(world, oracle, "val_unseen")
+    assert best["episodes"] == 4 and best["SR"] == 100.0 and best["OS"] == 100.0
+    assert best["SPL"] > 80 and best["NE"] < 3.0 and best["nDTW"] > 50
+    blind = evaluate_in_world(world, forward_until_blocked, "val_unseen", num=2)
+    assert blind["episodes"] == 2 and 0 <= blind["SR"] <= 100 and blind["NE"] >= 0
