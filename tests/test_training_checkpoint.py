@@ -72,7 +72,12 @@ def test_geometry_pretraining_killed_by_sigkill_resumes_exactly(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
     base = [sys.executable, "-m", "adageovln.cli", "pretrain-geometry", "--preset", "tiny", "--data", str(tmp_path / "data"),
             "--max-steps", "8", "--save-every", "2", "--threads", "1"]
-    subprocess.run([*base, "--out", str(tmp_path / "straight")], env=env, check=True, capture_output=True)
+    from adageovln.training.pretrain_geometry import geometry_preset, pretrain_geometry
+
+    config = geometry_preset("tiny")  # the same run as the command line's, uninterrupted and in process
+    config.data = str(tmp_path / "data")
+    config.loop.max_steps, config.loop.save_every = 8, 2
+    pretrain_geometry(config, tmp_path / "straight", log=_quiet)
     proc = subprocess.Popen([*base, "--out", str(tmp_path / "killed")], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     latest = tmp_path / "killed" / "checkpoints" / "latest"
@@ -136,3 +141,22 @@ def test_saved_checkpoint_is_a_loadable_policy_folder(data, tmp_path):
     a, b = task.policy.state_dict(), loaded.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert (tmp_path / "run" / "final" / "training_summary.json").is_file()
+
+
+def test_exported_float16_checkpoint_loads_with_rounded_weights(data, tmp_path):
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.training.export import export_checkpoint
+
+    config = _config(data)
+    task = SFTTask(config)
+    task.policy.save_pretrained(tmp_path / "src")
+    sizes = export_checkpoint(tmp_path / "src", tmp_path / "small")
+    assert sizes["weights_bytes_after"] < 0.6 * sizes["weights_bytes_before"]
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "small")
+    assert loaded.dtype == torch.float32
+    for key, value in task.policy.state_dict().items():
+        assert torch.equal(loaded.state_dict()[key], value.half().float()), key
+    for key, value in task.policy.gfm.state_dict().items():
+        assert torch.equal(loaded.gfm.state_dict()[key], value.half().float()), key
+    with pytest.raises(FileExistsError, match="exists"):
+        export_checkpoint(tmp_path / "src", tmp_path / "small")

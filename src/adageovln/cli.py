@@ -389,6 +389,20 @@ def _rollouts_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", help="policy checkpoint folder (e.g. a run's final/)")
+    parser.add_argument("target", help="new folder for the compact copy")
+    parser.add_argument("--dtype", choices=("float16", "bfloat16"), default="float16")
+
+
+def _export_run(args: argparse.Namespace) -> int:
+    from adageovln.training.export import export_checkpoint
+
+    sizes = export_checkpoint(args.source, args.target, args.dtype)
+    print(f"{args.target}: weights {sizes['weights_bytes_before'] / 1e6:.1f} MB -> {sizes['weights_bytes_after'] / 1e6:.1f} MB")
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
     ("world", "the built-in navigation world (`world build --out DIR`)", _world_args, _world_run),
@@ -401,6 +415,8 @@ COMMANDS: list[Command] = [
     ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
     ("collect-trajectories", "training trajectories in the built-in world: oracle, gt replay or DAgger", _collect_args,
      _collect_run),
+    ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
+     _export_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
      _rollouts_run),
 ]
