@@ -125,6 +125,9 @@ def test_incompatible_resume_and_reused_folders_are_refused(data, tmp_path):
     train_policy(config, tmp_path / "run", stop_after=2, log=_quiet)
     with pytest.raises(CheckpointError, match="already holds a run; pass --resume"):
         train_policy(config, tmp_path / "run", log=_quiet)
+    cadence = _config(data)
+    cadence.loop.log_every, cadence.loop.val_every = 5, 3  # logging / validation cadence may change on resume
+    train_policy(cadence, tmp_path / "run", resume=True, stop_after=3, log=_quiet)
     changed = _config(data)
     changed.optim.lr = 5e-3
     with pytest.raises(CheckpointError, match=r"different config .*lr: 0.001 -> 0.005"):

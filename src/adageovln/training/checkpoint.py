@@ -57,9 +57,20 @@ def _fsync_tree(folder: Path) -> None:
                 os.fsync(f.fileno())
 
 
+# cadence settings that do not change what a run computes: a resume may change them
+VOLATILE_KEYS = frozenset({"log_every", "save_every", "val_every", "keep"})
+
+
+def _stable(config):
+    if isinstance(config, dict):
+        return {k: _stable(v) for k, v in config.items() if k not in VOLATILE_KEYS}
+    return config
+
+
 def fingerprint(config: dict) -> str:
-    """sha256 of the canonical JSON of the parts of a run config that must not change on resume."""
-    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()
+    """sha256 of the canonical JSON of a run config without its `VOLATILE_KEYS` (logging, saving
+    and validation cadence): what must not change on resume."""
+    return hashlib.sha256(json.dumps(_stable(config), sort_keys=True, default=str).encode()).hexdigest()
 
 
 def rng_state() -> dict[str, Any]:
@@ -120,7 +131,7 @@ class CheckpointManager:
                     f"{self.run_dir} already holds a run; pass --resume to continue it or choose a new --out folder"
                 )
             if fingerprint(saved) != self.fingerprint:
-                diff = _diff(saved, self.config)
+                diff = _diff(_stable(saved), _stable(self.config))
                 raise CheckpointError(
                     f"{self.run_dir}: --resume with a different config than the run was started with "
                     f"({'; '.join(diff[:8])}); resume with the same flags or start a new run"
