@@ -120,7 +120,8 @@ class FeatureCache:
         return trajectory_id in self.index
 
     def features(self, trajectory_id: str, frames: list[int] | None = None) -> dict[int, torch.Tensor]:
-        """`{depth: float16 [len(frames), n, 2C]}` of one trajectory (all frames by default)."""
+        """`{depth: float32 [len(frames), n, 2C]}` of one trajectory (all frames by default), read
+        from the stored dtype (float32 so that they mix with any autocast dtype downstream)."""
         if trajectory_id not in self.index:
             raise KeyError(f"trajectory {trajectory_id!r} is not in the feature cache {self.folder}; rebuild or extend it")
         shard = self.index[trajectory_id]
@@ -129,8 +130,8 @@ class FeatureCache:
         handle = self._handles[shard]
         out = {}
         for d in self.config.depths:
-            sl = handle.get_slice(f"{trajectory_id}/g{d}")
-            out[d] = sl[:] if frames is None else torch.stack([sl[i] for i in frames])
+            stored = handle.get_tensor(f"{trajectory_id}/g{d}")
+            out[d] = (stored if frames is None else stored[torch.tensor(frames, dtype=torch.long)]).float()
         return out
 
 
