@@ -10,6 +10,8 @@ import argparse
 import sys
 from collections.abc import Callable
 
+from adageovln.evaluation.commands import COMMANDS as EVALUATION_COMMANDS
+
 Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 
 
@@ -46,7 +48,7 @@ def _world_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _world_run(args: argparse.Namespace) -> int:
-    from adageovln.envs._config import load_config
+    from adageovln.config import load_config
     from adageovln.envs.world.build import WorldBuildConfig, build_world
 
     cfg = load_config(WorldBuildConfig, args.config) if args.config else WorldBuildConfig()
@@ -149,7 +151,13 @@ def _calibrate_args(parser: argparse.ArgumentParser) -> None:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--checkpoint", help="local VGGT checkpoint folder or file (model.pt / model.safetensors)")
     source.add_argument("--preset", help="geometry preset with random weights (for trying the command only)")
-    parser.add_argument("--images", required=True, help="folder of frames (one sequence) or of sub-folders (one sequence each)")
+    frames = parser.add_mutually_exclusive_group(required=True)
+    frames.add_argument("--images", help="folder of frames (one sequence) or of sub-folders (one sequence each)")
+    frames.add_argument("--world", help="built-in world folder (`adageovln world build --out DIR`): oracle rollouts")
+    parser.add_argument("--dataset", default="r2r", help="with --world: r2r or rxr")
+    parser.add_argument("--split", default="train", help="with --world: episode split")
+    parser.add_argument("--episodes", type=int, default=13, help="with --world: number of episodes (GHOST: 13 sequences)")
+    parser.add_argument("--camera-preset", default="vlnce_224", help="with --world: camera preset rendered before resizing")
     parser.add_argument("--size", type=_parse_size, default=(518, 392), help="frame WIDTHxHEIGHT the frames are resized to")
     parser.add_argument("--max-frames", type=int, default=60, help="frames per sequence (GHOST: 60)")
     parser.add_argument("--cosine", choices=("per_channel", "per_token"), default="per_channel",
@@ -162,15 +170,22 @@ def _calibrate_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from adageovln.geometry import VGGT
-    from adageovln.memory.calibration import calibrate_profile, image_sequences, load_frames
+    from adageovln.memory.calibration import calibrate_profile, image_sequences, load_frames, world_sequences
 
     model = VGGT.from_pretrained(args.checkpoint) if args.checkpoint else VGGT.from_preset(args.preset)
     model.eval()
     width, height = args.size
-    sequences = image_sequences(args.images, width, height)
-    source = f"{args.checkpoint or 'random ' + args.preset} on {len(sequences)} sequences from {args.images} at {width}x{height}"
+    weights = args.checkpoint or "random " + args.preset
+    if args.world:
+        sequences = world_sequences(args.world, width, height, args.dataset, args.split, args.episodes,
+                                    args.max_frames, args.camera_preset)
+        source = f"{weights} on {args.episodes} oracle rollouts of {args.world} {args.dataset}/{args.split} at {width}x{height}"
+    else:
+        listed = image_sequences(args.images, width, height)
+        sequences = (load_frames(s) for s in listed)
+        source = f"{weights} on {len(listed)} sequences from {args.images} at {width}x{height}"
     name = args.name or Path(args.out).stem
-    profile, cosines = calibrate_profile(model, (load_frames(s) for s in sequences), name, args.cosine, args.max_frames, source=source)
+    profile, cosines = calibrate_profile(model, sequences, name, args.cosine, args.max_frames, source=source)
     profile.save(args.out)
     print(f"{'layer':>5} {'per_token':>10} {'per_channel':>12} {'rho':>8}")
     for g, rho in enumerate(profile.proportions):
@@ -403,10 +418,62 @@ def _export_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a policy folder written by save_pretrained")
+    parser.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs an API key)")
+    parser.add_argument("--port", type=int, default=8765)
+    parser.add_argument(
+        "--api-key", default=None, help="required key (default: the ADAGEOVLN_API_KEY environment variable)"
+    )
+    parser.add_argument("--config", default=None, help="a ServerConfig JSON file; flags given here override it")
+    parser.add_argument("--retention", default=None, help="retention policy of every session (default: full)")
+    parser.add_argument("--retention-kwargs", default=None, help='JSON, e.g. \'{"budgets": 4096}\'')
+    parser.add_argument("--max-sessions", type=int, default=None)
+    parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
+    parser.add_argument("--device", default="cpu", help="torch device of the policy, e.g. cuda:0")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the inference worker")
+
+
+def _serve_run(args: argparse.Namespace) -> int:
+    import asyncio
+    import json
+    import logging
+    import os
+    from pathlib import Path
+
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.serving import PolicyServer, ServerConfig
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    fields = json.loads(Path(args.config).read_text()) if args.config else {}
+    overrides = {
+        "host": args.host,
+        "port": args.port,
+        "api_key": args.api_key or os.environ.get("ADAGEOVLN_API_KEY") or fields.get("api_key"),
+        "retention": args.retention,
+        "retention_kwargs": json.loads(args.retention_kwargs) if args.retention_kwargs else None,
+        "max_sessions": args.max_sessions,
+        "idle_timeout_s": args.idle_timeout,
+        "torch_threads": args.threads,
+    }
+    fields.update({k: v for k, v in overrides.items() if v is not None})
+    config = ServerConfig.from_dict(fields)
+    policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint).to(args.device)
+    server = PolicyServer(policy, config, name=Path(args.checkpoint).resolve().name)
+    try:
+        asyncio.run(server.serve_forever())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
     ("world", "the built-in navigation world (`world build --out DIR`)", _world_args, _world_run),
     ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
+    ("serve", "serve a policy checkpoint to robots over WebSocket (msgpack)", _serve_args, _serve_run),
     ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
     ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
     ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,
@@ -419,6 +486,7 @@ COMMANDS: list[Command] = [
      _export_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
      _rollouts_run),
+    *EVALUATION_COMMANDS,
 ]
 
 

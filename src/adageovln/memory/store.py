@@ -114,10 +114,15 @@ class LayerKV:
         """Exact bytes of the retained K and V (ids and spare capacity are not counted)."""
         return 2 * self.num_heads * self.length * self.head_dim * self._k.element_size()
 
-    def _reserve(self, needed: int) -> None:
+    def reserve(self, capacity: int) -> None:
+        """Grow the buffer to hold `capacity` entries now (e.g. budget + one frame), so that later
+        appends never reallocate. Never shrinks."""
+        self._reserve(capacity, exact=True)
+
+    def _reserve(self, needed: int, exact: bool = False) -> None:
         if needed <= self.capacity:
             return
-        capacity = max(needed, 2 * self.capacity, 16)
+        capacity = needed if exact else max(needed, 2 * self.capacity, 16)
         for name in ("_k", "_v", "_ids"):
             old = getattr(self, name)
             new = old.new_empty((old.shape[0], capacity, *old.shape[2:]))
@@ -187,9 +192,8 @@ class LayerKV:
             holes = torch.nonzero(~mask[:m]).squeeze(1)
             movers = torch.nonzero(mask[m:]).squeeze(1) + m
             if holes.numel():
-                self._k[:, holes] = self._k[:, movers]
-                self._v[:, holes] = self._v[:, movers]
-                self._ids[:, holes] = self._ids[:, movers]
+                rows = torch.arange(self.num_heads, device=holes.device)[:, None] * self.capacity
+                self._move_rows((rows + holes).reshape(-1), (rows + movers).reshape(-1))
             self.length = m
             return
         counts = mask.sum(dim=1)
@@ -204,11 +208,16 @@ class LayerKV:
         hole_h, hole_p = torch.nonzero(~mask[:, :m], as_tuple=True)
         move_h, move_p = torch.nonzero(mask[:, m:], as_tuple=True)
         if hole_h.numel():
-            move_p = move_p + m
-            self._k[hole_h, hole_p] = self._k[move_h, move_p]
-            self._v[hole_h, hole_p] = self._v[move_h, move_p]
-            self._ids[hole_h, hole_p] = self._ids[move_h, move_p]
+            cap = self.capacity
+            self._move_rows(hole_h * cap + hole_p, move_h * cap + move_p + m)
         self.length = m
+
+    def _move_rows(self, holes: torch.Tensor, movers: torch.Tensor) -> None:
+        """Copy the entries at flat rows `movers` to flat rows `holes` (row = head · capacity + position)."""
+        rows = self.num_heads * self.capacity
+        for buffer in (self._k, self._v, self._ids):
+            flat = buffer.view(rows, *buffer.shape[2:])
+            flat.index_copy_(0, holes, flat.index_select(0, movers))
 
 
 class KVMemory:
@@ -229,6 +238,13 @@ class KVMemory:
 
     def __len__(self) -> int:
         return len(self.layers)
+
+    def reserve(self, tokens_per_layer: list[int]) -> None:
+        """Pre-allocate every layer's buffer (`LayerKV.reserve`), e.g. to B_g + tokens_per_frame."""
+        if len(tokens_per_layer) != len(self.layers):
+            raise ValueError(f"KVMemory.reserve: {len(tokens_per_layer)} capacities for {len(self.layers)} layers")
+        for layer, capacity in zip(self.layers, tokens_per_layer):
+            layer.reserve(capacity)
 
     def layer_tokens(self) -> list[int]:
         """Retained tokens per layer (per head)."""
