@@ -142,3 +142,19 @@ def test_missing_cache_entries_and_unknown_presets_are_clear_errors(data, tmp_pa
     with pytest.raises(KeyError, match="Did you mean 'small'"):
         sft_preset("smal")
     assert sft_preset("full").optim == OptimConfig(lr=2e-5, warmup_steps=500, weight_decay=0.0)
+
+
+def test_recipe_json_round_trips_strictly(data, tmp_path):
+    import json
+
+    from adageovln.config import load_config
+    from adageovln.training.sft import SFTConfig
+
+    config = _config(data)
+    train_policy(config, tmp_path / "run", stop_after=1, log=lambda m: None)
+    assert load_config(SFTConfig, tmp_path / "run" / "recipe.json") == config
+    raw = json.loads((tmp_path / "run" / "recipe.json").read_text())
+    raw["loop"]["max_step"] = 3
+    (tmp_path / "bad.json").write_text(json.dumps(raw))
+    with pytest.raises(KeyError, match="max_steps"):
+        load_config(SFTConfig, tmp_path / "bad.json")

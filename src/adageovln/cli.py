@@ -201,8 +201,20 @@ def _threads(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
 
 
+def _recipe(args: argparse.Namespace, preset, name: str):
+    """The run's config: `--config` (strict JSON of the dataclass) or the named `--preset`."""
+    if not args.config:
+        return preset(args.preset)
+    from adageovln.config import load_config
+    from adageovln.training.pretrain_geometry import GeometryPretrainConfig
+    from adageovln.training.sft import SFTConfig
+
+    return load_config({"GeometryPretrainConfig": GeometryPretrainConfig, "SFTConfig": SFTConfig}[name], args.config)
+
+
 def _pretrain_geometry_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped GFM) or tiny")
+    parser.add_argument("--config", help="a GeometryPretrainConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
     parser.add_argument("--data", required=True, help="trajectory root with depth + cameras (collect-trajectories --geometry)")
     parser.add_argument("--val-data", help="held-out trajectory root for AbsRel / delta<1.25 (e.g. world val_unseen)")
     parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
@@ -223,7 +235,7 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
     from adageovln.training.pretrain_geometry import geometry_preset, pretrain_geometry
 
     _threads(args)
-    config = geometry_preset(args.preset)
+    config = _recipe(args, geometry_preset, "GeometryPretrainConfig")
     config.data, config.val_data, config.init = args.data, args.val_data, args.init
     for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
                                ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
@@ -240,6 +252,7 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
 
 def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped policy), tiny, full (GPUs)")
+    parser.add_argument("--config", help="an SFTConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
     parser.add_argument("--data", required=True, help="trajectory root (annotations.json + images/)")
     parser.add_argument("--max-trajectories", type=int, help="train on the first N trajectories of --data only")
     parser.add_argument("--cache", help="GFM feature cache of --data (cache-features); without it features are streamed")
@@ -271,7 +284,7 @@ def _train_run(args: argparse.Namespace) -> int:
     from adageovln.training.sft import sft_preset, train_policy
 
     _threads(args)
-    config = sft_preset(args.preset)
+    config = _recipe(args, sft_preset, "SFTConfig")
     config.data, config.cache, config.init = args.data, args.cache, args.init
     config.max_trajectories = args.max_trajectories
     config.gfm = args.gfm if args.gfm is not None else config.gfm

@@ -148,6 +148,11 @@ def pretrain_geometry(config: GeometryPretrainConfig, out: str | Path, resume: b
     task = GeometryTask(config)
     out = Path(out)
     ctx = ctx or DistContext()
+    if ctx.is_main and not (out / "run_config.json").exists():
+        from adageovln.config import save_config
+
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(config, out / "recipe.json")  # the fresh run's recipe, reusable with --config
     run_config = {"command": "pretrain-geometry", **config_dict(config)}
     init_file = out / "init_validation.json"
     if ctx.is_main and task.val is not None and not resume and not init_file.exists():
