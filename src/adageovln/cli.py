@@ -194,6 +194,243 @@ def _calibrate_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _threads(args: argparse.Namespace) -> None:
+    if getattr(args, "threads", None):
+        import torch
+
+        torch.set_num_threads(args.threads)
+
+
+def _recipe(args: argparse.Namespace, preset, name: str):
+    """The run's config: `--config` (strict JSON of the dataclass) or the named `--preset`."""
+    if not args.config:
+        return preset(args.preset)
+    from adageovln.config import load_config
+    from adageovln.training.pretrain_geometry import GeometryPretrainConfig
+    from adageovln.training.sft import SFTConfig
+
+    return load_config({"GeometryPretrainConfig": GeometryPretrainConfig, "SFTConfig": SFTConfig}[name], args.config)
+
+
+def _pretrain_geometry_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped GFM) or tiny")
+    parser.add_argument("--config", help="a GeometryPretrainConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
+    parser.add_argument("--data", required=True, help="trajectory root with depth + cameras (collect-trajectories --geometry)")
+    parser.add_argument("--val-data", help="held-out trajectory root for AbsRel / delta<1.25 (e.g. world val_unseen)")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--init", help="start from this GFM folder instead of a random init")
+    parser.add_argument("--max-steps", type=int)
+    parser.add_argument("--batch", type=int, help="global batch (clips per optimizer step)")
+    parser.add_argument("--grad-accum", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--save-every", type=int)
+    parser.add_argument("--val-every", type=int)
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+
+
+def _pretrain_geometry_run(args: argparse.Namespace) -> int:
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.pretrain_geometry import geometry_preset, pretrain_geometry
+
+    _threads(args)
+    config = _recipe(args, geometry_preset, "GeometryPretrainConfig")
+    config.data, config.val_data, config.init = args.data, args.val_data, args.init
+    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
+                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
+                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
+        if getattr(args, flag) is not None:
+            setattr(target, name, getattr(args, flag))
+    ctx = init_distributed()
+    try:
+        pretrain_geometry(config, args.out, resume=args.resume, ctx=ctx, log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    return 0
+
+
+def _train_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped policy), tiny, full (GPUs)")
+    parser.add_argument("--config", help="an SFTConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
+    parser.add_argument("--data", required=True, help="trajectory root (annotations.json + images/)")
+    parser.add_argument("--max-trajectories", type=int, help="train on the first N trajectories of --data only")
+    parser.add_argument("--cache", help="GFM feature cache of --data (cache-features); without it features are streamed")
+    parser.add_argument("--gfm", help="frozen GFM folder (pretrain-geometry's final/); default: the preset's random GFM")
+    parser.add_argument("--mapping", help="fusion mapping: hierarchical, none, single_deep, deep_x3")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--init", help="start from this policy checkpoint folder")
+    parser.add_argument("--vlm-path", help="local Qwen3.5 folder (full preset)")
+    parser.add_argument("--num-history", type=int, help="history frames per prompt (processor num_history)")
+    parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
+    parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
+    parser.add_argument("--max-steps", type=int)
+    parser.add_argument("--batch", type=int, help="global batch (samples per optimizer step, all processes)")
+    parser.add_argument("--grad-accum", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--save-every", type=int)
+    parser.add_argument("--val-every", type=int, help="validate with the agent loop every N steps (needs --val-episodes)")
+    parser.add_argument("--val-episodes", help="built-in world dataset root (adageovln world build) for validation")
+    parser.add_argument("--val-split", default="val_unseen")
+    parser.add_argument("--val-num", type=int, default=4, help="episodes per validation")
+    parser.add_argument("--seed", type=int)
+    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
+
+
+def _train_run(args: argparse.Namespace) -> int:
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.sft import sft_preset, train_policy
+
+    _threads(args)
+    config = _recipe(args, sft_preset, "SFTConfig")
+    config.data, config.cache, config.init = args.data, args.cache, args.init
+    config.max_trajectories = args.max_trajectories
+    config.gfm = args.gfm if args.gfm is not None else config.gfm
+    config.vlm_path = args.vlm_path or config.vlm_path
+    if args.mapping:
+        config.mapping = args.mapping
+    if args.num_history is not None:
+        config.processor = {**config.processor, "num_history": args.num_history}
+    config.freeze_vision = config.freeze_vision or args.freeze_vision
+    config.loop.bf16 = config.loop.bf16 or args.bf16
+    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
+                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
+                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
+        if getattr(args, flag) is not None:
+            setattr(target, name, getattr(args, flag))
+    validator = None
+    if args.val_episodes:
+        from adageovln.training.validation import world_validator
+
+        validator = world_validator(args.val_episodes, args.val_split, args.val_num)
+    ctx = init_distributed(args.sharding)
+    try:
+        train_policy(config, args.out, resume=args.resume, ctx=ctx, validator=validator,
+                     log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    return 0
+
+
+def _cache_args(parser: argparse.ArgumentParser) -> None:
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--gfm", help="GFM folder (pretrain-geometry's final/)")
+    source.add_argument("--policy", help="policy checkpoint whose GFM to use")
+    parser.add_argument("--data", required=True, help="trajectory root")
+    parser.add_argument("--out", required=True, help="cache folder (resumable)")
+    parser.add_argument("--depths", type=int, nargs="+", default=[11, 17, 23])
+    parser.add_argument("--image-size", type=_parse_size, default=(112, 112), help="GFM input WIDTHxHEIGHT (processor gfm_image_size)")
+    parser.add_argument("--retention", default="full", help="retention policy the stream runs with (build_retention name)")
+    parser.add_argument("--confidences", action="store_true", help="also store depth / point confidence maps")
+    parser.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    parser.add_argument("--limit", type=int, help="cache the first N trajectories only")
+    parser.add_argument("--threads", type=int)
+
+
+def _cache_run(args: argparse.Namespace) -> int:
+    from adageovln.data.feature_cache import FeatureCacheConfig, build_feature_cache
+    from adageovln.data.trajectories import Trajectories
+
+    _threads(args)
+    if args.gfm:
+        from adageovln.geometry import VGGT
+
+        gfm = VGGT.from_pretrained(args.gfm)
+    else:
+        from adageovln.policy import AdaGeoVLNPolicy
+
+        gfm = AdaGeoVLNPolicy.from_pretrained(args.policy).gfm
+    width, height = args.image_size
+    config = FeatureCacheConfig(depths=tuple(args.depths), retention=args.retention, image_size=(height, width),
+                                store_confidences=args.confidences, dtype=args.dtype)
+    cache = build_feature_cache(gfm, Trajectories(args.data), args.out, config, limit=args.limit)
+    print(f"{len(cache.index)} trajectories cached in {args.out} ({config.retention} retention)")
+    return 0
+
+
+def _collect_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--episodes", required=True, help="dataset root (adageovln world build output) or an episode file")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--out", required=True, help="trajectory root to write (resumable)")
+    parser.add_argument("--mode", choices=("oracle", "gt", "dagger"), default="oracle",
+                        help="oracle: the world's path follower; gt: replay the split's gt actions; dagger: learner drives")
+    parser.add_argument("--policy", help="learner policy checkpoint (dagger)")
+    parser.add_argument("--beta", type=float, default=0.0, help="dagger: probability that the teacher drives a step")
+    parser.add_argument("--geometry", action="store_true", help="also store depth and cameras (geometry pretraining)")
+    parser.add_argument("--limit", type=int, help="at most this many trajectories")
+    parser.add_argument("--image-format", choices=("png", "jpg"), default="png")
+    parser.add_argument("--camera-preset", default="vlnce_224", help="world camera preset")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int)
+
+
+def _collect_run(args: argparse.Namespace) -> int:
+    from adageovln.training.validation import collect_in_world
+
+    _threads(args)
+    stats = collect_in_world(args.episodes, args.dataset, args.split, args.out, mode=args.mode, policy=args.policy,
+                             beta=args.beta, with_geometry=args.geometry, limit=args.limit,
+                             image_format=args.image_format, camera_preset=args.camera_preset, seed=args.seed)
+    print(f"written {stats.written} trajectories ({stats.frames} frames), skipped {stats.skipped_existing} existing, "
+          f"dropped {stats.dropped}")
+    return 0
+
+
+def _rollouts_args(parser: argparse.ArgumentParser) -> None:
+    actor = parser.add_mutually_exclusive_group(required=True)
+    actor.add_argument("--policy", help="policy checkpoint folder (runs the streaming Agent)")
+    actor.add_argument("--baseline", choices=("forward", "random"), help="forward: MOVE_FORWARD until blocked, then STOP")
+    parser.add_argument("--episodes", required=True, help="world dataset root (adageovln world build)")
+    parser.add_argument("--split", default="val_unseen")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--num", type=int, help="episodes spread evenly over the split (default: all)")
+    parser.add_argument("--retention", default="full", help="Agent retention policy")
+    parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
+    parser.add_argument("--out", help="append per-episode records (jsonl) and write the summary beside it")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int)
+
+
+def _rollouts_run(args: argparse.Namespace) -> int:
+    import json
+
+    from adageovln.training.validation import evaluate_in_world, forward_until_blocked, policy_actor, random_actor
+
+    _threads(args)
+    if args.policy:
+        from adageovln.policy import AdaGeoVLNPolicy
+
+        actor = policy_actor(AdaGeoVLNPolicy.from_pretrained(args.policy), args.retention)
+    else:
+        actor = forward_until_blocked if args.baseline == "forward" else random_actor(args.seed)
+    summary = evaluate_in_world(args.episodes, actor, args.split, args.num, args.dataset, out=args.out,
+                                max_steps=args.max_steps)
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).with_suffix(".summary.json").write_text(text + "\n")
+    return 0
+
+
+def _export_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", help="policy checkpoint folder (e.g. a run's final/)")
+    parser.add_argument("target", help="new folder for the compact copy")
+    parser.add_argument("--dtype", choices=("float16", "bfloat16"), default="float16")
+
+
+def _export_run(args: argparse.Namespace) -> int:
+    from adageovln.training.export import export_checkpoint
+
+    sizes = export_checkpoint(args.source, args.target, args.dtype)
+    print(f"{args.target}: weights {sizes['weights_bytes_before'] / 1e6:.1f} MB -> {sizes['weights_bytes_after'] / 1e6:.1f} MB")
+    return 0
+
+
 def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a policy folder written by save_pretrained")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs an API key)")
@@ -252,6 +489,16 @@ COMMANDS: list[Command] = [
     ("serve", "serve a policy checkpoint to robots over WebSocket (msgpack)", _serve_args, _serve_run),
     ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
     ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
+    ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,
+     _pretrain_geometry_run),
+    ("train", "policy SFT with the GFM frozen (teacher forcing on action tokens)", _train_args, _train_run),
+    ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
+    ("collect-trajectories", "training trajectories in the built-in world: oracle, gt replay or DAgger", _collect_args,
+     _collect_run),
+    ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
+     _export_run),
+    ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
+     _rollouts_run),
     *EVALUATION_COMMANDS,
 ]
 
