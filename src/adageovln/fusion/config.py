@@ -20,6 +20,8 @@ import difflib
 from dataclasses import dataclass, field
 from typing import Any
 
+from adageovln.config import closest_key_error
+
 MAPPINGS: dict[str, tuple[tuple[int, int], ...]] = {
     "none": (),
     "single_deep": ((23, 2),),
@@ -105,7 +107,5 @@ class FusionConfig:
         valid = [f.name for f in dataclasses.fields(cls) if f.init]
         for key in data:
             if key not in valid:
-                close = difflib.get_close_matches(key, valid, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise KeyError(f"FusionConfig: unknown key {key!r}{hint}")
+                raise closest_key_error("FusionConfig", key, valid)
         return cls(**data)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from adageovln.config import config_from_dict
+from adageovln.config import config_from_dict, load_config
 
 
 @dataclass
@@ -115,11 +115,7 @@ class VGGTConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> "VGGTConfig":
-        try:
-            data = json.loads(Path(path).read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc}); expected a VGGTConfig dictionary") from exc
-        return cls.from_dict(data)
+        return load_config(cls, path)
 
     @classmethod
     def preset(cls, name: str) -> "VGGTConfig":

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from adageovln.config import closest_key_error
 from adageovln.fusion import FusionConfig
 
 POLICY_CONFIG = "config.json"
@@ -53,9 +53,7 @@ class PolicyConfig:
         valid = [f.name for f in dataclasses.fields(cls)]
         for key in data:
             if key not in valid:
-                close = difflib.get_close_matches(key, valid, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise KeyError(f"PolicyConfig: unknown key {key!r}{hint}")
+                raise closest_key_error("PolicyConfig", key, valid)
         return cls(**data)
 
     def save(self, folder: str | Path) -> None:

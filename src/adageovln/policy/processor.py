@@ -17,7 +17,6 @@ The answer is k actions, words (`MOVE_FORWARD TURN_LEFT`) or arrows (`↑←`), 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 import re
 from dataclasses import dataclass, field
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from adageovln.config import closest_key_error
 from adageovln.policy.tokenizer import (
     IM_END,
     IM_START,
@@ -171,9 +171,7 @@ class ProcessorConfig:
         valid = [f.name for f in dataclasses.fields(cls)]
         for key in data:
             if key not in valid:
-                close = difflib.get_close_matches(key, valid, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise KeyError(f"ProcessorConfig: unknown key {key!r}{hint}")
+                raise closest_key_error("ProcessorConfig", key, valid)
         data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
         return cls(**data)
 
