@@ -52,7 +52,7 @@ def test_odd_grid_maps_uncovered_patches_to_the_nearest_group():
 
 
 def test_confidence_pools_groups_and_takes_the_minimum():
-    grid_h, grid_w, patch = 4, 2, 2
+    grid_h, grid_w = 4, 2  # 2×2-pixel patches: the maps are 8×4
     depth_conf = torch.full((8, 4), 2.0)  # 1 - 1/2 = 0.5
     point_conf = torch.full((8, 4), 4.0)  # 1 - 1/4 = 0.75
     point_conf[:4] = 1.25  # top group: 1 - 1/1.25 = 0.2

@@ -10,7 +10,6 @@ import torch
 
 from adageovln.data.geometry_clips import GeometryClips
 from adageovln.training.geometry_losses import (
-    GeometryLossConfig,
     camera_loss,
     confidence_regression_loss,
     depth_metrics,
