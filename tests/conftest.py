@@ -37,3 +37,13 @@ def require_fixture(relative: str) -> Path:
 def _deterministic_torch():
     torch.manual_seed(0)
     yield
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Run a test with one intra-op thread (small ops oversubscribe badly on a shared 2-core
+    machine); restores the previous count."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

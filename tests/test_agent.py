@@ -16,12 +16,7 @@ STEPS = 30
 BUDGET = 24 * 21 * 6  # tiny GFM: 24 global layers × 21 tokens per frame × 6 frames
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -14,12 +14,7 @@ from adageovln.policy.tokenizer import QwenVocabTokenizer, build_compact_tokeniz
 from adageovln.policy.vlm import vlm_config
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _frames(n, size=(56, 56), seed=0):

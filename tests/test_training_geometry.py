@@ -21,12 +21,7 @@ from adageovln.training.pretrain_geometry import GeometryTask, evaluate_depth, g
 from adageovln.data.synthetic_trajectories import write_synthetic
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:

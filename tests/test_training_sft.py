@@ -13,12 +13,7 @@ from adageovln.training.sft import SFTTask, sft_preset, train_policy
 from adageovln.data.synthetic_trajectories import write_synthetic
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
