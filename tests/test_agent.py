@@ -115,3 +115,35 @@ def test_agent_input_errors(policy):
         agent.reset("  ")
     with pytest.raises(ValueError, match="GFM"):
         Agent(AdaGeoVLNPolicy.from_preset("tiny", build_gfm=False))
+
+
+def test_agents_sharing_one_policy_in_parallel_threads_equal_each_alone(policy):
+    """Fusion injection is per thread: two sessions stepping concurrently on one policy get
+    exactly the logits each gets alone (what the server's several workers rely on)."""
+    import threading
+
+    episodes = [("Go through the kitchen and stop at the red sofa.", _observations(12, seed=1)),
+                ("Turn left, walk down the hallway and wait by the plant.", _observations(12, seed=2))]
+
+    def run(instruction, observations, out, index, barrier=None):
+        agent = Agent(policy, "full")
+        agent.reset(instruction)
+        for rgb in observations:
+            if barrier is not None:
+                barrier.wait()
+            agent.act(rgb)
+        out[index] = torch.stack([d.first_logits for d in agent.decisions])
+
+    alone = [None, None]
+    for i, (instruction, observations) in enumerate(episodes):
+        run(instruction, observations, alone, i)
+    together = [None, None]
+    barrier = threading.Barrier(2)
+    threads = [threading.Thread(target=run, args=(ins, obs, together, i, barrier)) for i, (ins, obs) in enumerate(episodes)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not torch.equal(alone[0], alone[1])
+    for i in range(2):
+        torch.testing.assert_close(together[i], alone[i], atol=1e-6, rtol=0)

@@ -10,6 +10,7 @@ rows of the current input are image tokens, and gives the Δ rows in the same or
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -118,28 +119,44 @@ class HierarchicalFusion(nn.Module):
 
     @contextmanager
     def inject(self, decoder_layers: nn.ModuleList, plan: InjectionPlan | None) -> Iterator[None]:
-        """Within the block, decoder layer k's output gains `plan.deltas[k]` at the plan's rows."""
+        """Within the block, decoder layer k's output gains `plan.deltas[k]` at the plan's rows.
+
+        Thread-safe: each target layer carries one persistent hook that reads the plan of the
+        calling thread, so concurrent forward passes (one per serving session) never see each
+        other's geometry.
+        """
         if plan is None or not plan.deltas:
             yield
             return
         for layer in plan.deltas:
             if layer >= len(decoder_layers):
                 raise ValueError(f"fusion targets decoder layer {layer} but the VLM has {len(decoder_layers)} layers")
-        b, t = plan.rows
-        handles = []
-
-        def make_hook(delta: torch.Tensor):
-            def hook(module, args, output):
-                hidden = output[0] if isinstance(output, tuple) else output
-                added = hidden.index_put((b.to(hidden.device), t.to(hidden.device)), delta.to(hidden), accumulate=True)
-                return (added, *output[1:]) if isinstance(output, tuple) else added
-
-            return hook
-
+            _install_hook(decoder_layers[layer], layer)
+        previous = getattr(_ACTIVE, "plan", None)
+        _ACTIVE.plan = plan
         try:
-            for layer, delta in plan.deltas.items():
-                handles.append(decoder_layers[layer].register_forward_hook(make_hook(delta)))
             yield
         finally:
-            for handle in handles:
-                handle.remove()
+            _ACTIVE.plan = previous
+
+
+_ACTIVE = threading.local()  # the injection plan of the forward pass running in this thread
+
+
+def _install_hook(module: nn.Module, layer: int) -> None:
+    """Give `module` (decoder layer `layer`) its injection hook, once."""
+    if getattr(module, "_adageovln_fusion_layer", None) == layer:
+        return
+
+    def hook(module, args, output):
+        plan = getattr(_ACTIVE, "plan", None)
+        if plan is None or layer not in plan.deltas:
+            return output
+        b, t = plan.rows
+        hidden = output[0] if isinstance(output, tuple) else output
+        delta = plan.deltas[layer]
+        added = hidden.index_put((b.to(hidden.device), t.to(hidden.device)), delta.to(hidden), accumulate=True)
+        return (added, *output[1:]) if isinstance(output, tuple) else added
+
+    module.register_forward_hook(hook)
+    module._adageovln_fusion_layer = layer

@@ -57,8 +57,9 @@ class PolicyServer:
         make_agent()  # a bad retention name or kwargs fails here, at start, not in the first session
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
-        # One worker: the policy is not re-entrant (fusion.inject registers forward hooks on the
-        # shared decoder layers for the duration of a VLM call), so steps must not overlap.
+        # One worker: on a CPU it already uses every intra-op thread. The policy itself is safe to
+        # step from several threads (fusion injection is per thread; tests/test_agent.py), so a GPU
+        # deployment may raise this to overlap sessions.
         self.scheduler = FairScheduler(workers=1, initializer=self._init_worker)
         self._decoders = ThreadPoolExecutor(max_workers=2, thread_name_prefix="adageovln-decode")
         self._ids = itertools.count()
