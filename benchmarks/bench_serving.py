@@ -35,6 +35,7 @@ import torch
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.serving import PolicyServer, ServerConfig, ServerThread
 from adageovln_client import PolicyClient, encode_image
+from bench_policy import observations  # the same synthetic frames; this script's folder is on sys.path
 
 INSTRUCTIONS = (
     "Walk out of the bedroom, turn left into the hallway and stop next to the kitchen table.",
@@ -45,15 +46,6 @@ INSTRUCTIONS = (
 SPLIT = ("encode_s", "decode_s", "queue_s", "gfm_s", "retention_s", "vlm_s", "server_s", "round_trip_s")
 
 
-def observations(n: int, height: int, width: int, seed: int = 0) -> list[np.ndarray]:
-    """Smoothly drifting synthetic RGB frames, uint8 [H, W, 3]."""
-    rng = np.random.default_rng(seed)
-    base = rng.integers(0, 256, size=(height // 8, width // 8, 3)).astype(np.float32)
-    frames = []
-    for t in range(n):
-        shifted = np.roll(base, shift=t, axis=1) + rng.normal(0, 8, size=base.shape)
-        frames.append(np.clip(np.kron(shifted, np.ones((8, 8, 1))), 0, 255).astype(np.uint8))
-    return frames
 
 
 def timed_step(client: PolicyClient, frame: np.ndarray, fmt: str) -> tuple[list[int], dict]:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from adageovln.config import config_from_dict
+from adageovln.config import config_from_dict, load_config, save_config
 
 DEFAULT_CHECKPOINT = "checkpoints/small"  # the shipped small policy (written by `adageovln train`)
 DATA_ENV = "ADAGEOVLN_DATA"
@@ -120,12 +120,8 @@ class EvalConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        save_config(self, path)
 
     @classmethod
     def load(cls, path: str | Path) -> "EvalConfig":
-        try:
-            data = json.loads(Path(path).read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc}); expected an EvalConfig dictionary") from exc
-        return cls.from_dict(data, str(path))
+        return load_config(cls, path)
