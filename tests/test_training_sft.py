@@ -153,3 +153,34 @@ def test_recipe_json_round_trips_strictly(data, tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps(raw))
     with pytest.raises(KeyError, match="max_steps"):
         load_config(SFTConfig, tmp_path / "bad.json")
+
+
+def test_action_weights_balance_the_classes_and_average_one():
+    from adageovln.training.sft import action_weights
+
+    first = [1] * 6 + [2] * 2 + [0] * 1 + [3] * 1
+    plain = action_weights(first, 0.0)
+    assert torch.allclose(plain, torch.ones(4))
+    full = action_weights(first, 1.0)
+    counts = torch.tensor([1.0, 6.0, 2.0, 1.0])
+    assert torch.allclose(full * counts, torch.full((4,), 2.5))  # each class carries the same total weight
+    assert float((full * counts).sum()) == pytest.approx(len(first))  # mean weight over the samples is 1
+    assert torch.equal(action_weights([1, 1, 2], 1.0)[[0, 3]], torch.zeros(2))  # absent classes
+    with pytest.raises(ValueError, match="class_balance"):
+        action_weights(first, -0.5)
+
+
+def test_class_balanced_loss_is_the_weighted_mean_of_the_rows(data):
+    config = _config(data)
+    config.class_balance = 1.0
+    task = SFTTask(config)
+    policy = task.policy.eval()
+    indices = [0, 3, 4, 9]
+    assert {task.samples.actions(i)[0] for i in indices} != {task.samples.actions(indices[0])[0]}
+    weights = [float(task.action_weights[task.samples.actions(i)[0]]) for i in indices]
+    tokens = [len(policy.processor.encode_actions(task.samples.actions(i))) for i in indices]
+    with torch.no_grad():
+        total, _ = task.micro_loss(policy, indices, indices)
+        rows = [float(task.micro_loss(policy, [i], [p])[0]) / w for i, p, w in zip(indices, indices, weights)]
+    assert task.units(indices, indices) == pytest.approx(sum(w * n for w, n in zip(weights, tokens)))
+    assert float(total) == pytest.approx(sum(w * r for w, r in zip(weights, rows)), rel=1e-4)

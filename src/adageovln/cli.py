@@ -230,6 +230,15 @@ def _pretrain_geometry_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
 
 
+def _override_loop(args: argparse.Namespace, config) -> None:
+    """Apply the loop / optimiser flags shared by `pretrain-geometry` and `train` to a recipe."""
+    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
+                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
+                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
+        if getattr(args, flag) is not None:
+            setattr(target, name, getattr(args, flag))
+
+
 def _pretrain_geometry_run(args: argparse.Namespace) -> int:
     from adageovln.training.distributed import init_distributed, shutdown
     from adageovln.training.pretrain_geometry import geometry_preset, pretrain_geometry
@@ -237,11 +246,7 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
     _threads(args)
     config = _recipe(args, geometry_preset, "GeometryPretrainConfig")
     config.data, config.val_data, config.init = args.data, args.val_data, args.init
-    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
-                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
-                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
-        if getattr(args, flag) is not None:
-            setattr(target, name, getattr(args, flag))
+    _override_loop(args, config)
     ctx = init_distributed()
     try:
         pretrain_geometry(config, args.out, resume=args.resume, ctx=ctx, log=print if ctx.is_main else (lambda _m: None))
@@ -265,6 +270,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-history", type=int, help="history frames per prompt (processor num_history)")
     parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    parser.add_argument("--class-balance", type=float,
+                        help="loss weight exponent p: weight (1/freq)^p of each sample's first action (0 plain, 1 balanced)")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
     parser.add_argument("--max-steps", type=int)
     parser.add_argument("--batch", type=int, help="global batch (samples per optimizer step, all processes)")
@@ -295,11 +302,9 @@ def _train_run(args: argparse.Namespace) -> int:
         config.processor = {**config.processor, "num_history": args.num_history}
     config.freeze_vision = config.freeze_vision or args.freeze_vision
     config.loop.bf16 = config.loop.bf16 or args.bf16
-    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
-                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
-                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
-        if getattr(args, flag) is not None:
-            setattr(target, name, getattr(args, flag))
+    _override_loop(args, config)
+    if args.class_balance is not None:
+        config.class_balance = args.class_balance
     validator = None
     if args.val_episodes:
         from adageovln.training.validation import world_validator

@@ -338,7 +338,8 @@ class AdaGeoVLNPolicy(nn.Module):
         }
 
     def forward(self, batch: dict) -> torch.Tensor:
-        """Mean next-token cross-entropy over the answer tokens of `batch` (see `make_batch`)."""
+        """Mean next-token cross-entropy over the answer tokens of `batch` (see `make_batch`); with
+        `batch["sample_weights"]: [B]` each row's tokens count with its weight (a weighted mean)."""
         input_ids = batch["input_ids"].to(self.device)
         attention = batch["attention_mask"].to(self.device)
         labels = batch["labels"].to(self.device)
@@ -351,7 +352,13 @@ class AdaGeoVLNPolicy(nn.Module):
         plan = InjectionPlan.from_mask(image_mask, self.fusion_deltas(batch["geometry"]))
         out = self.language_model(embeds, self.position_ids(input_ids, attention), attention_mask=attention, plan=plan)
         logits = out.logits[:, :-1].float()
-        return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels[:, 1:].reshape(-1), ignore_index=-100)
+        targets = labels[:, 1:]
+        weights = batch.get("sample_weights")
+        if weights is None:
+            return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), ignore_index=-100)
+        token_loss = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=-100, reduction="none")
+        token_weights = weights.to(token_loss)[:, None] * (targets != -100)
+        return (token_loss * token_weights).sum() / token_weights.sum()
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

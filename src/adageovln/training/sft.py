@@ -43,6 +43,11 @@ class SFTConfig:
     - `data`: trajectory root (annotations.json); `max_trajectories`: use only its first N;
       `cache`: its feature cache folder (optional).
     - `freeze_vision`: keep the VLM vision tower fixed.
+    - `class_balance`: exponent p of the per-sample loss weight `w_a ∝ (1 / freq_a)^p` of the sample's
+      first target action a (frequencies over the training samples, weights normalised to mean 1
+      over them): 0 is plain cross-entropy; 1 weighs the four actions equally. Oracle data is
+      mostly MOVE_FORWARD and STOP is one label per trajectory, so plain cross-entropy favours
+      the majority action.
     """
 
     policy_preset: str = "small"
@@ -56,6 +61,7 @@ class SFTConfig:
     max_trajectories: int | None = None
     cache: str | None = None
     freeze_vision: bool = False
+    class_balance: float = 0.0
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -127,6 +133,8 @@ class SFTTask:
             policy.vlm.model.visual.requires_grad_(False)
         cache = FeatureCache(config.cache) if config.cache else None
         self.samples = StepSamples(self.trajectories, policy, cache, seed=config.loop.seed)
+        self.action_weights = action_weights([self.samples.actions(i)[0] for i in range(len(self.samples))],
+                                             config.class_balance)
         self.validator = validator
         self._capture = _FirstAnswerLogits(policy.vlm.lm_head)
         first = [p[0] for p in policy.processor.action_pieces(0)]
@@ -138,14 +146,21 @@ class SFTTask:
     def num_samples(self) -> int:
         return len(self.samples)
 
+    def _weight(self, index: int) -> float:
+        return float(self.action_weights[self.samples.actions(index)[0]])
+
     def units(self, indices: list[int], positions: list[int]) -> float:
-        return float(sum(len(self.policy.processor.encode_actions(self.samples.actions(i))) for i in indices))
+        """Answer tokens of these samples, each sample's counted with its class-balance weight."""
+        encode = self.policy.processor.encode_actions
+        return float(sum(self._weight(i) * len(encode(self.samples.actions(i))) for i in indices))
 
     def micro_loss(self, module, indices: list[int], positions: list[int]):
         examples = [self.samples.example(i, p) for i, p in zip(indices, positions)]
         batch = self.policy.make_batch(examples)
-        count = int((batch["labels"][:, 1:] != -100).sum())
-        loss = module(batch) * count
+        weights = torch.tensor([self._weight(i) for i in indices])
+        batch["sample_weights"] = weights
+        tokens = (batch["labels"][:, 1:] != -100).sum(dim=1)
+        loss = module(batch) * float((weights * tokens).sum())
         return loss, self._accuracy(batch, examples)
 
     def _accuracy(self, batch: dict, examples: list[dict]) -> dict[str, float]:
@@ -189,6 +204,19 @@ class SFTTask:
 
     def validate(self, step: int) -> dict[str, float] | None:
         return None if self.validator is None else self.validator(self.policy)
+
+
+def action_weights(first_actions: list[int], power: float) -> torch.Tensor:
+    """`[4]` loss weight per action id: `(1 / freq_a)^power`, normalised so that the mean weight over
+    `first_actions` (one per sample) is 1; actions absent from the data get weight 0 (never used)."""
+    if power < 0:
+        raise ValueError(f"class_balance must be >= 0 (0 = plain cross-entropy), got {power}")
+    counts = torch.bincount(torch.tensor(first_actions, dtype=torch.long), minlength=len(ACTION_NAMES)).double()
+    present = counts > 0
+    weights = torch.zeros(len(ACTION_NAMES), dtype=torch.float64)
+    weights[present] = (counts.sum() / counts[present]) ** power
+    weights *= counts.sum() / (weights * counts).sum()
+    return weights.float()
 
 
 def _untied(state: dict) -> dict:
