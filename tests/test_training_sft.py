@@ -3,6 +3,8 @@ per-action accuracy, vision freezing."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -184,3 +186,22 @@ def test_class_balanced_loss_is_the_weighted_mean_of_the_rows(data):
         rows = [float(task.micro_loss(policy, [i], [p])[0]) / w for i, p, w in zip(indices, indices, weights)]
     assert task.units(indices, indices) == pytest.approx(sum(w * n for w, n in zip(weights, tokens)))
     assert float(total) == pytest.approx(sum(w * r for w, r in zip(weights, rows)), rel=1e-4)
+
+
+def test_held_out_validator_scores_teacher_forced_predictions(data):
+    from adageovln.training.sft import held_out_validator
+
+    task = SFTTask(_config(data))
+    policy = task.policy.train()
+    result = held_out_validator(data, max_samples=6, batch=4)(policy)
+    assert policy.training  # restored
+    # the same samples through the training path give the same hits
+    chosen = [round(i * (len(task.samples) - 1) / 5) for i in range(6)]
+    policy.eval()
+    with torch.no_grad():
+        _, hits = task.micro_loss(policy, chosen, chosen)
+    assert result["val_accuracy"] == pytest.approx(hits["accuracy"] / 6)
+    present = [n for n in ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT") if hits[f"acc_{n}#count"]]
+    assert result["val_balanced_accuracy"] == pytest.approx(
+        sum(hits[f"acc_{n}"] / hits[f"acc_{n}#count"] for n in present) / len(present))
+    assert math.isfinite(result["val_loss"]) and result["val_loss"] > 0

@@ -278,10 +278,12 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grad-accum", type=int)
     parser.add_argument("--lr", type=float)
     parser.add_argument("--save-every", type=int)
-    parser.add_argument("--val-every", type=int, help="validate with the agent loop every N steps (needs --val-episodes)")
+    parser.add_argument("--val-every", type=int, help="validate every N steps (with --val-data and/or --val-episodes)")
     parser.add_argument("--val-episodes", help="built-in world dataset root (adageovln world build) for validation")
     parser.add_argument("--val-split", default="val_unseen")
     parser.add_argument("--val-num", type=int, default=4, help="episodes per validation")
+    parser.add_argument("--val-data", help="held-out trajectory root: teacher-forced loss and accuracy every --val-every steps")
+    parser.add_argument("--val-cache", help="feature cache of --val-data")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
 
@@ -305,11 +307,16 @@ def _train_run(args: argparse.Namespace) -> int:
     _override_loop(args, config)
     if args.class_balance is not None:
         config.class_balance = args.class_balance
-    validator = None
+    validators = []
+    if args.val_data:
+        from adageovln.training.sft import held_out_validator
+
+        validators.append(held_out_validator(args.val_data, args.val_cache))
     if args.val_episodes:
         from adageovln.training.validation import world_validator
 
-        validator = world_validator(args.val_episodes, args.val_split, args.val_num)
+        validators.append(world_validator(args.val_episodes, args.val_split, args.val_num))
+    validator = (lambda policy: {k: v for check in validators for k, v in check(policy).items()}) if validators else None
     ctx = init_distributed(args.sharding)
     try:
         train_policy(config, args.out, resume=args.resume, ctx=ctx, validator=validator,

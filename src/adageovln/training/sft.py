@@ -167,18 +167,7 @@ class SFTTask:
         logits = self._capture.logits
         if logits is None:
             return {}
-        labels = batch["labels"]
-        first = (labels != -100).int().argmax(dim=1)  # first answer position of each row
-        rows = torch.arange(labels.shape[0])
-        scores = logits[rows, first - 1][:, self._first_tokens.to(logits.device)].float()
-        predicted = scores.argmax(dim=1).cpu()
-        target = torch.tensor([ex["actions"][0] for ex in examples])
-        out: dict[str, float] = {"accuracy": float((predicted == target).sum()), "accuracy#count": float(len(examples))}
-        for a, name in enumerate(ACTION_NAMES):
-            mask = target == a
-            out[f"acc_{name}"] = float((predicted[mask] == a).sum())
-            out[f"acc_{name}#count"] = float(mask.sum())
-        return out
+        return first_action_hits(logits, batch["labels"], self._first_tokens, [ex["actions"][0] for ex in examples])
 
     def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
         if state_dict is None:
@@ -204,6 +193,69 @@ class SFTTask:
 
     def validate(self, step: int) -> dict[str, float] | None:
         return None if self.validator is None else self.validator(self.policy)
+
+
+def first_action_hits(logits: torch.Tensor, labels: torch.Tensor, first_tokens: torch.Tensor,
+                      targets: list[int]) -> dict[str, float]:
+    """Hit counts of the first answer token: `logits [B, T, V]` of a teacher-forced forward, `labels
+    [B, T]` (-100 outside answers), `first_tokens [4]` (each action's first token id), `targets` the
+    rows' first actions. The prediction is the argmax over the four actions' first tokens. Returns
+    `accuracy` and `acc_{ACTION}` sums with their `#count` companions (see `training.loop`)."""
+    first = (labels != -100).int().argmax(dim=1)  # first answer position of each row
+    rows = torch.arange(labels.shape[0])
+    scores = logits[rows, first - 1][:, first_tokens.to(logits.device)].float()
+    predicted = scores.argmax(dim=1).cpu()
+    target = torch.tensor(targets)
+    out: dict[str, float] = {"accuracy": float((predicted == target).sum()), "accuracy#count": float(len(targets))}
+    for a, name in enumerate(ACTION_NAMES):
+        mask = target == a
+        out[f"acc_{name}"] = float((predicted[mask] == a).sum())
+        out[f"acc_{name}#count"] = float(mask.sum())
+    return out
+
+
+def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,
+                       batch: int = 16, seed: int = 0) -> Callable:
+    """Periodic SFT validation without an environment: teacher-forced loss and first-action accuracy
+    on the step samples of held-out trajectories (`data`, with its feature `cache`), at most
+    `max_samples` of them spread evenly over the set. Adds `val_balanced_accuracy`, the mean of the
+    per-action accuracies over the actions present (the majority action alone scores 1/4)."""
+    trajectories = Trajectories(data)
+
+    def validate(policy) -> dict[str, float]:
+        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed)
+        chosen = sorted({round(i * (len(samples) - 1) / max(1, max_samples - 1)) for i in range(min(max_samples, len(samples)))})
+        capture = _FirstAnswerLogits(policy.vlm.lm_head)
+        first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
+        was_training = policy.training
+        policy.eval()
+        sums: dict[str, float] = {}
+        loss_sum = tokens = 0.0
+        try:
+            with torch.no_grad():
+                for start in range(0, len(chosen), batch):
+                    examples = [samples.example(i, i) for i in chosen[start : start + batch]]
+                    encoded = policy.make_batch(examples)
+                    count = float((encoded["labels"][:, 1:] != -100).sum())
+                    loss_sum += float(policy(encoded)) * count
+                    tokens += count
+                    hits = first_action_hits(capture.logits, encoded["labels"], first_tokens,
+                                             [ex["actions"][0] for ex in examples])
+                    for key, value in hits.items():
+                        sums[key] = sums.get(key, 0.0) + value
+        finally:
+            capture.close()
+            policy.train(was_training)
+        out = {"val_loss": loss_sum / tokens, "val_accuracy": sums["accuracy"] / sums["accuracy#count"]}
+        per_action = []
+        for name in ACTION_NAMES:
+            if sums[f"acc_{name}#count"]:
+                out[f"val_acc_{name}"] = sums[f"acc_{name}"] / sums[f"acc_{name}#count"]
+                per_action.append(out[f"val_acc_{name}"])
+        out["val_balanced_accuracy"] = sum(per_action) / len(per_action)
+        return out
+
+    return validate
 
 
 def action_weights(first_actions: list[int], power: float) -> torch.Tensor:
