@@ -147,3 +147,16 @@ def test_agents_sharing_one_policy_in_parallel_threads_equal_each_alone(policy):
     assert not torch.equal(alone[0], alone[1])
     for i in range(2):
         torch.testing.assert_close(together[i], alone[i], atol=1e-6, rtol=0)
+
+
+def test_a_policy_without_fusion_never_runs_its_gfm():
+    torch.manual_seed(0)
+    plain = AdaGeoVLNPolicy.from_preset("tiny", "none")
+    calls = []
+    for module in plain.gfm.modules():  # any GFM computation at all would call one of these
+        module.register_forward_pre_hook(lambda *a: calls.append(1))
+    agent = Agent(plain, "start_recent", {"start_frames": 2, "recent_frames": 4})
+    actions, _ = _episode(agent, _observations(6))
+    assert not calls
+    assert all(s.kv_bytes == 0 and s.latency_gfm_s == 0 and s.latency_retention_s == 0 for s in agent.stats)
+    assert all(s.latency_vlm_s > 0 for s in agent.stats) and len(actions) == 6

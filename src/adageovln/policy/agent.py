@@ -16,6 +16,9 @@ ViT embedding and the fusion Δ of each frame (cached per frame index) and the K
 of the frame-independent prompt prefix (system + task text, once per episode). With False every
 step re-encodes every prompt frame and the whole prompt, as JanusVLN does. Both give the same
 actions (up to floating-point reordering). Step stats split latency into GFM / retention / VLM.
+
+A policy without geometry fusion (the `none` mapping) never runs its GFM: the agent is the plain
+VLM, its steps report zero GFM latency and zero GFM-KV bytes.
 """
 
 from __future__ import annotations
@@ -86,6 +89,7 @@ class Agent:
         # heads=(): the stream adds the heads the retention policy reads (its `needs`)
         self.stream = GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
         self.fusion_depths = policy.fusion.config.depths
+        self.uses_geometry = bool(self.fusion_depths)
         self.instruction: str | None = None
         self.stats: list[StepStats] = []
         self.decisions: list = []
@@ -135,12 +139,16 @@ class Agent:
         device = self.policy.device
         frame, pixels = self.processor.preprocess(rgb)
 
-        start = time.perf_counter()
-        out = self.stream.step(frame.to(device))
-        _sync(device)
-        gfm_and_retention = time.perf_counter() - start
-        retention_s = out.seconds["retention"]
-        self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
+        gfm_and_retention = retention_s = 0.0
+        kv_bytes = 0
+        if self.uses_geometry:
+            start = time.perf_counter()
+            out = self.stream.step(frame.to(device))
+            _sync(device)
+            gfm_and_retention = time.perf_counter() - start
+            retention_s = out.seconds["retention"]
+            kv_bytes = int(out.memory_bytes)
+            self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
 
         start = time.perf_counter()
         history = sample_history(self.step, self.processor.config.num_history)
@@ -167,7 +175,7 @@ class Agent:
                 latency_gfm_s=gfm_and_retention - retention_s,
                 latency_retention_s=retention_s,
                 latency_vlm_s=vlm_s,
-                kv_bytes=int(out.memory_bytes),
+                kv_bytes=kv_bytes,
                 prompt_tokens=len(prompt),
                 history_frames=len(history),
                 vlm_forward_passes=decision.forward_passes,

@@ -67,7 +67,12 @@ class SFTConfig:
 
 
 SFT_PRESETS = {
-    "small": lambda: SFTConfig(),
+    # the small VLM trains from scratch: nothing to preserve, so the fusion branches start active
+    # (s_m = 0.5 instead of the zero start that keeps a pretrained VLM unchanged); STOP is ~2% of
+    # the oracle's labels, hence the class-balanced loss
+    "small": lambda: SFTConfig(fusion={"scale_init": 0.5}, class_balance=0.5,
+                               optim=OptimConfig(lr=5e-4, warmup_steps=50, weight_decay=0.01),
+                               loop=LoopConfig(max_steps=1600, global_batch=8, save_every=100, log_every=10)),
     "tiny": lambda: SFTConfig(policy_preset="tiny", processor={"num_history": 2}, optim=OptimConfig(lr=1e-3, warmup_steps=1),
                               loop=LoopConfig(max_steps=4, global_batch=4, save_every=2, log_every=1)),
     # paper §IV-A: all Qwen3.5-4B parameters + fusion, VGGT-1B frozen, R2R + RxR, 8 GPUs (FSDP), bf16
