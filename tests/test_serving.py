@@ -153,6 +153,33 @@ def test_two_concurrent_sessions_give_exactly_what_each_gets_alone(running, poli
     assert max(r.latency["queue_s"] for o in out for r in o[2]) > 0.005
 
 
+def test_two_workers_step_two_sessions_at_once_with_the_same_results(policy):
+    frames = [_frames(seed=4), _frames(seed=5)]
+    alone = [_in_process(policy, INSTRUCTIONS[i], frames[i]) for i in range(2)]
+    config = ServerConfig(port=0, torch_threads=1, workers=2)
+    out: list = [None, None]
+    with ServerThread(PolicyServer(policy, config, name="tiny-test")) as running:
+        assert len(running.server.scheduler._threads) == 2
+        barrier = threading.Barrier(2)
+
+        def run(i):
+            with PolicyClient.connect(running.url) as client:
+                client.reset(INSTRUCTIONS[i])
+                barrier.wait()
+                out[i] = [client.step(f) for f in frames[i]]
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    for i in range(2):
+        assert [r.actions for r in out[i]] == alone[i][0]
+        assert all(np.array_equal(r.action_logits, b) for r, b in zip(out[i], alone[i][1]))
+    with pytest.raises(ValueError, match="workers"):
+        ServerConfig(workers=0)
+
+
 def test_reset_starts_a_fresh_episode_in_the_same_session(running, policy):
     frames = _frames(3, seed=3)
     expected = _in_process(policy, INSTRUCTIONS[1], frames)

@@ -456,7 +456,9 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-sessions", type=int, default=None)
     parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
     parser.add_argument("--device", default="cpu", help="torch device of the policy, e.g. cuda:0")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of the inference worker")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads of each inference worker")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="inference worker threads (sessions stepping at once; default 1, more for a GPU)")
 
 
 def _serve_run(args: argparse.Namespace) -> int:
@@ -480,6 +482,7 @@ def _serve_run(args: argparse.Namespace) -> int:
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,
         "torch_threads": args.threads,
+        "workers": args.workers,
     }
     fields.update({k: v for k, v in overrides.items() if v is not None})
     config = ServerConfig.from_dict(fields)

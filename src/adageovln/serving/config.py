@@ -29,7 +29,10 @@ class ServerConfig:
       retention grows with every step).
     - `max_instruction_chars`: the longest instruction.
     - `retention`, `retention_kwargs`, `reuse_history`, `decoding`: passed to each session's Agent.
-    - `torch_threads`: CPU threads of the inference worker (None: torch's default).
+    - `torch_threads`: CPU threads of each inference worker (None: torch's default).
+    - `workers`: inference worker threads, i.e. how many sessions step at the same time. 1 suits a
+      CPU (one step already uses every intra-op thread); a GPU deployment may overlap sessions with
+      more (the policy is safe to step from several threads: fusion injection is per thread).
     """
 
     host: str = "127.0.0.1"
@@ -46,10 +49,11 @@ class ServerConfig:
     reuse_history: bool = True
     decoding: str = "scores"
     torch_threads: int | None = None
+    workers: int = 1
 
     def __post_init__(self) -> None:
         for name in ("max_message_bytes", "max_image_pixels", "max_sessions", "max_episode_steps",
-                     "max_instruction_chars"):
+                     "max_instruction_chars", "workers"):
             if int(getattr(self, name)) <= 0:
                 raise ValueError(f"ServerConfig.{name} must be positive, got {getattr(self, name)}")
         if self.torch_threads is not None and self.torch_threads <= 0:

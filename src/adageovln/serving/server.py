@@ -9,8 +9,8 @@ message gets an `error` and the session goes on; only `too_many_sessions`, `idle
 oversized message (WebSocket close 1009) end a connection. `GET /healthz` answers JSON.
 
 Threads: the event loop does I/O and validation; images are decoded on a small thread pool;
-every model call (Agent creation, reset, act) runs on the one inference worker of a
-`FairScheduler` (a queue per session, round-robin).
+every model call (Agent creation, reset, act) runs on the inference workers of a
+`FairScheduler` (a queue per session, round-robin; `ServerConfig.workers`, default one).
 """
 
 from __future__ import annotations
@@ -57,10 +57,7 @@ class PolicyServer:
         make_agent()  # a bad retention name or kwargs fails here, at start, not in the first session
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
-        # One worker: on a CPU it already uses every intra-op thread. The policy itself is safe to
-        # step from several threads (fusion injection is per thread; tests/test_agent.py), so a GPU
-        # deployment may raise this to overlap sessions.
-        self.scheduler = FairScheduler(workers=1, initializer=self._init_worker)
+        self.scheduler = FairScheduler(workers=config.workers, initializer=self._init_worker)
         self._decoders = ThreadPoolExecutor(max_workers=2, thread_name_prefix="adageovln-decode")
         self._ids = itertools.count()
         self.port: int | None = None
