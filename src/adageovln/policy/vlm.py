@@ -109,6 +109,10 @@ VLM_PRESETS: dict[str, dict[str, Any]] = {
             "linear_value_head_dim": 32,
             "max_position_embeddings": 16384,
             "tie_word_embeddings": True,
+            # 1/sqrt(hidden) instead of Qwen's 0.02 (tuned for width 2560): at 0.02 a width-256 model
+            # trained from scratch starts with its answer position nearly blind to the image tokens
+            # (their share of its layer-2 state is ~1e-3) and SFT stalls at the majority action
+            "initializer_range": 0.0625,
             "rope_parameters": {
                 "rope_type": "default",
                 "rope_theta": 100000.0,
