@@ -429,6 +429,35 @@ def _rollouts_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _probe_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="training trajectory root")
+    parser.add_argument("--cache", required=True, help="its GFM feature cache (cache-features)")
+    parser.add_argument("--val-data", required=True, help="held-out trajectory root (e.g. val_unseen houses)")
+    parser.add_argument("--val-cache", required=True, help="its GFM feature cache")
+    parser.add_argument("--depth", type=int, default=23, help="aggregator depth whose features are probed")
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--out", help="write the result JSON here")
+    parser.add_argument("--threads", type=int)
+
+
+def _probe_run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from adageovln.training.probe import ProbeConfig, action_probe
+
+    _threads(args)
+    result = action_probe(args.data, args.cache, args.val_data, args.val_cache,
+                          ProbeConfig(depth=args.depth, epochs=args.epochs))
+    print(f"linear action probe on depth-{args.depth} GFM features ({result['features']} inputs, "
+          f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per action")
+    for split in ("train", "val", "majority_baseline_val"):
+        print(f"  {split:22s} " + "  ".join(f"{k} {v:.3f}" for k, v in result[split].items()))
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
 def _export_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", help="policy checkpoint folder (e.g. a run's final/)")
     parser.add_argument("target", help="new folder for the compact copy")
@@ -512,6 +541,8 @@ COMMANDS: list[Command] = [
      _collect_run),
     ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
      _export_run),
+    ("probe-actions", "how well a linear probe reads the oracle's actions from cached GFM features (held out)",
+     _probe_args, _probe_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
      _rollouts_run),
     *EVALUATION_COMMANDS,

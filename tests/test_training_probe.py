@@ -1,0 +1,64 @@
+"""The linear action probe: it reads actions that are linear in the features, stays at chance on
+noise, and builds its inputs from a feature cache frame by frame."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
+from adageovln.data.synthetic_trajectories import write_synthetic
+from adageovln.data.trajectories import Trajectories
+from adageovln.geometry import VGGT, VGGTConfig
+from adageovln.training.probe import ProbeConfig, action_probe, fit_linear_probe, per_action_recall, probe_features
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _separable(n, generator):
+    y = torch.randint(0, 4, (n,), generator=generator)
+    centres = torch.eye(4, 12) * 5
+    return centres[y] + torch.randn(n, 12, generator=generator), y
+
+
+def test_the_probe_reads_linearly_separable_actions_and_not_noise():
+    g = torch.Generator().manual_seed(0)
+    (xt, yt), (xv, yv) = _separable(800, g), _separable(200, g)
+    config = ProbeConfig(epochs=20, batch=64, lr=1e-2)
+    result = fit_linear_probe(xt, yt, xv, yv, config)
+    assert result["val"]["balanced_accuracy"] > 0.9
+    assert result["majority_baseline_val"]["balanced_accuracy"] == pytest.approx(0.25)
+    noise = fit_linear_probe(torch.randn(800, 12, generator=g), yt, torch.randn(200, 12, generator=g), yv, config)
+    assert noise["val"]["balanced_accuracy"] < 0.4
+
+
+def test_per_action_recall_covers_the_actions_present():
+    target = torch.tensor([1, 1, 1, 2, 0])
+    out = per_action_recall(torch.tensor([1, 1, 2, 2, 1]), target)
+    assert out == {"STOP": 0.0, "MOVE_FORWARD": pytest.approx(2 / 3), "TURN_LEFT": 1.0,
+                   "balanced_accuracy": pytest.approx((0 + 2 / 3 + 1) / 3)}
+
+
+def test_probe_features_are_pooled_frames_and_their_change(tmp_path):
+    write_synthetic(tmp_path / "traj", num_trajectories=2, frames=5, size=64)
+    trajectories = Trajectories(tmp_path / "traj")
+    torch.manual_seed(0)
+    gfm = VGGT(VGGTConfig.preset("tiny")).eval()
+    config = FeatureCacheConfig(depths=(23,), image_size=(56, 84), dtype="float32")
+    build_feature_cache(gfm, trajectories, tmp_path / "cache", config, progress=False)
+    x, y = probe_features(tmp_path / "traj", tmp_path / "cache", 23, (2, 3))
+    frames = sum(e.num_frames for e in trajectories.entries)
+    width = 2 * gfm.config.feature_dim * 6
+    assert x.shape == (frames, width) and y.tolist() == [a for e in trajectories.entries for a in e.step_labels()]
+    first = FeatureCache(tmp_path / "cache").features(trajectories.entries[0].id)[23]  # [5, 4*6, 2C]
+    grid = first.reshape(5, 4, 6, -1)
+    half = width // 2
+    top_left = grid[1, :2, :2].mean(dim=(0, 1))  # pooled cell (0, 0) of frame 1, every channel
+    assert torch.allclose(x[1, :half:6], top_left, atol=1e-5)  # channel-major, 6 cells per channel
+    assert torch.allclose(x[0, half:], torch.zeros(half))  # frame 0 has no change
+    assert torch.allclose(x[1, half:], x[1, :half] - x[0, :half], atol=1e-6)
+    result = action_probe(tmp_path / "traj", tmp_path / "cache", tmp_path / "traj", tmp_path / "cache",
+                          ProbeConfig(epochs=2, depth=23, pool=(2, 3)))
+    assert 0 <= result["val"]["balanced_accuracy"] <= 1 and result["samples"]["val"] == frames
+    with pytest.raises(ValueError, match="--depth"):
+        probe_features(tmp_path / "traj", tmp_path / "cache", 11, (2, 3))
