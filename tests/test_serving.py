@@ -99,6 +99,25 @@ def _wait_for_sessions(running, n, timeout=10.0):
     return len(running.server.sessions)
 
 
+def _side_by_side(url, frames):
+    """Two clients, each its own instruction and frames, stepping at the same time → their results."""
+    out: list = [None, None]
+    barrier = threading.Barrier(2)
+
+    def run(i):
+        with PolicyClient.connect(url) as client:
+            client.reset(INSTRUCTIONS[i])
+            barrier.wait()
+            out[i] = [client.step(f) for f in frames[i]]
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    return out
+
+
 # ---------------------------------------------------------------------------------------- sessions
 def test_metadata_comes_first_and_describes_the_model(running, policy):
     with PolicyClient.connect(running.url) as client:
@@ -131,48 +150,21 @@ def test_two_concurrent_sessions_give_exactly_what_each_gets_alone(running, poli
     frames = [_frames(seed=1), _frames(seed=2)]
     alone = [_in_process(policy, INSTRUCTIONS[i], frames[i]) for i in range(2)]
     assert not all(np.array_equal(a, b) for a, b in zip(alone[0][1], alone[1][1]))
-    out: list = [None, None]
-    barrier = threading.Barrier(2)
-
-    def run(i):
-        with PolicyClient.connect(running.url) as client:
-            client.reset(INSTRUCTIONS[i])
-            barrier.wait()
-            results = [client.step(f) for f in frames[i]]
-            out[i] = ([r.actions for r in results], [r.action_logits for r in results], results)
-
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(120)
+    out = _side_by_side(running.url, frames)
     for i in range(2):
-        assert out[i][0] == alone[i][0]
-        assert all(np.array_equal(a, b) for a, b in zip(out[i][1], alone[i][1]))
+        assert [r.actions for r in out[i]] == alone[i][0]
+        assert all(np.array_equal(r.action_logits, b) for r, b in zip(out[i], alone[i][1]))
     # they really were served side by side: one of them waited for the other at least once
-    assert max(r.latency["queue_s"] for o in out for r in o[2]) > 0.005
+    assert max(r.latency["queue_s"] for o in out for r in o) > 0.005
 
 
 def test_two_workers_step_two_sessions_at_once_with_the_same_results(policy):
     frames = [_frames(seed=4), _frames(seed=5)]
     alone = [_in_process(policy, INSTRUCTIONS[i], frames[i]) for i in range(2)]
     config = ServerConfig(port=0, torch_threads=1, workers=2)
-    out: list = [None, None]
     with ServerThread(PolicyServer(policy, config, name="tiny-test")) as running:
         assert len(running.server.scheduler._threads) == 2
-        barrier = threading.Barrier(2)
-
-        def run(i):
-            with PolicyClient.connect(running.url) as client:
-                client.reset(INSTRUCTIONS[i])
-                barrier.wait()
-                out[i] = [client.step(f) for f in frames[i]]
-
-        threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(120)
+        out = _side_by_side(running.url, frames)
     for i in range(2):
         assert [r.actions for r in out[i]] == alone[i][0]
         assert all(np.array_equal(r.action_logits, b) for r, b in zip(out[i], alone[i][1]))
