@@ -140,3 +140,19 @@ def test_cli_world_build_and_metrics(tmp_path, world, capsys):
     assert result["summary"]["mean"]["spl"] == pytest.approx(np.mean([m["spl"] for m in live]))
     assert result["summary"]["mean"]["ndtw"] == pytest.approx(np.mean([m["ndtw"] for m in live]))
     assert "success" in capsys.readouterr().out
+
+
+def test_the_evaluation_split_folder_is_named_after_the_generator_and_the_build_config(monkeypatch):
+    from adageovln.envs.world import generator
+    from adageovln.evaluation.world_data import split_build_config, split_folder_name
+
+    cfg = split_build_config("r2r", "val_unseen")
+    name = split_folder_name("r2r", "val_unseen", cfg)
+    assert name.startswith(f"r2r_val_unseen_g{generator.GENERATOR_VERSION}_")
+    assert split_folder_name("r2r", "val_unseen", split_build_config("r2r", "val_unseen")) == name
+    assert cfg.train_houses == 1 and cfg.r2r_paths.train == 0 and cfg.rxr_paths.val_unseen == 0
+    changed = split_build_config("r2r", "val_unseen")
+    changed.val_unseen_houses += 1
+    assert split_folder_name("r2r", "val_unseen", changed) != name
+    monkeypatch.setattr(generator, "GENERATOR_VERSION", generator.GENERATOR_VERSION + 1)
+    assert split_folder_name("r2r", "val_unseen", cfg) != name
