@@ -89,6 +89,16 @@ class Task(Protocol):
     def validate(self, step: int) -> dict[str, float] | None: ...
 
 
+def save_recipe(config, out: Path, ctx) -> None:
+    """A fresh run's recipe as `{out}/recipe.json` (reusable with `--config`), by the main process;
+    nothing once the run folder holds a run (`run_config.json`)."""
+    if ctx.is_main and not (out / "run_config.json").exists():
+        from adageovln.config import save_config
+
+        out.mkdir(parents=True, exist_ok=True)
+        save_config(config, out / "recipe.json")
+
+
 def cosine_schedule(optimizer: torch.optim.Optimizer, warmup: int, total: int, min_ratio: float):
     def factor(step: int) -> float:
         if warmup and step < warmup:

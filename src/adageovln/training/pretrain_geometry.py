@@ -23,7 +23,7 @@ from adageovln.data.geometry_clips import GeometryClips
 from adageovln.geometry import VGGT, VGGTConfig
 from adageovln.training.distributed import DistContext
 from adageovln.training.geometry_losses import GeometryLossConfig, depth_metrics, geometry_loss, make_targets
-from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, train
+from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
 
 
 @dataclass
@@ -148,11 +148,7 @@ def pretrain_geometry(config: GeometryPretrainConfig, out: str | Path, resume: b
     task = GeometryTask(config)
     out = Path(out)
     ctx = ctx or DistContext()
-    if ctx.is_main and not (out / "run_config.json").exists():
-        from adageovln.config import save_config
-
-        out.mkdir(parents=True, exist_ok=True)
-        save_config(config, out / "recipe.json")  # the fresh run's recipe, reusable with --config
+    save_recipe(config, out, ctx)
     run_config = {"command": "pretrain-geometry", **config_dict(config)}
     init_file = out / "init_validation.json"
     if ctx.is_main and task.val is not None and not resume and not init_file.exists():

@@ -29,7 +29,7 @@ from adageovln.data.step_samples import StepSamples
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy.processor import ACTION_NAMES
 from adageovln.training.distributed import DistContext
-from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, train
+from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
 
 
 @dataclass
@@ -294,11 +294,7 @@ def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: 
     task = SFTTask(config, policy=policy, validator=validator)
     out = Path(out)
     ctx = ctx or DistContext()
-    if ctx.is_main and not (out / "run_config.json").exists():
-        from adageovln.config import save_config
-
-        out.mkdir(parents=True, exist_ok=True)
-        save_config(config, out / "recipe.json")  # the fresh run's recipe, reusable with --config
+    save_recipe(config, out, ctx)
     run_config = {"command": "train", **config_dict(config)}
     result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
                    parameters=task.parameters(), stop_after=stop_after, log=log)
