@@ -60,5 +60,7 @@ def test_probe_features_are_pooled_frames_and_their_change(tmp_path):
     result = action_probe(tmp_path / "traj", tmp_path / "cache", tmp_path / "traj", tmp_path / "cache",
                           ProbeConfig(epochs=2, depth=23, pool=(2, 3)))
     assert 0 <= result["val"]["balanced_accuracy"] <= 1 and result["samples"]["val"] == frames
+    x_one, _ = probe_features(tmp_path / "traj", tmp_path / "cache", 23, (2, 3), limit=1)
+    assert torch.equal(x_one, x[: trajectories.entries[0].num_frames])
     with pytest.raises(ValueError, match="--depth"):
         probe_features(tmp_path / "traj", tmp_path / "cache", 11, (2, 3))

@@ -435,6 +435,7 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-data", required=True, help="held-out trajectory root (e.g. val_unseen houses)")
     parser.add_argument("--val-cache", required=True, help="its GFM feature cache")
     parser.add_argument("--depth", type=int, default=23, help="aggregator depth whose features are probed")
+    parser.add_argument("--limit", type=int, help="train on the first N trajectories of --data only")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--out", help="write the result JSON here")
     parser.add_argument("--threads", type=int)
@@ -448,7 +449,7 @@ def _probe_run(args: argparse.Namespace) -> int:
 
     _threads(args)
     result = action_probe(args.data, args.cache, args.val_data, args.val_cache,
-                          ProbeConfig(depth=args.depth, epochs=args.epochs))
+                          ProbeConfig(depth=args.depth, epochs=args.epochs, train_limit=args.limit))
     print(f"linear action probe on depth-{args.depth} GFM features ({result['features']} inputs, "
           f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per action")
     for split in ("train", "val", "majority_baseline_val"):

@@ -34,12 +34,17 @@ class ProbeConfig:
     batch: int = 256
     class_balance: float = 0.5
     seed: int = 0
+    train_limit: int | None = None  # use the first N training trajectories only
 
 
-def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[int, int],
+                   limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(X `[samples, 2 · 2C · rows · cols]` float32, y `[samples]` action ids) of every frame of the
-    trajectories in `data`, from their feature `cache` (see the module doc)."""
+    trajectories in `data` (its first `limit` only, if given), from their feature `cache` (see the
+    module doc)."""
     trajectories = Trajectories(data)
+    if limit is not None:
+        trajectories.entries = trajectories.entries[:limit]
     features = FeatureCache(cache)
     if depth not in features.config.depths:
         raise ValueError(f"feature cache {cache} holds depths {list(features.config.depths)}, not {depth}; "
@@ -99,9 +104,10 @@ def action_probe(data: str | Path, cache: str | Path, val_data: str | Path, val_
                  config: ProbeConfig | None = None) -> dict:
     """`fit_linear_probe` on the features of two trajectory sets (train on `data`, score `val_data`)."""
     config = config or ProbeConfig()
-    x_train, y_train = probe_features(data, cache, config.depth, config.pool)
+    x_train, y_train = probe_features(data, cache, config.depth, config.pool, config.train_limit)
     x_val, y_val = probe_features(val_data, val_cache, config.depth, config.pool)
     result = fit_linear_probe(x_train, y_train, x_val, y_val, config)
     result["config"] = {"depth": config.depth, "pool": list(config.pool), "epochs": config.epochs,
-                        "class_balance": config.class_balance, "seed": config.seed}
+                        "class_balance": config.class_balance, "seed": config.seed,
+                        "train_limit": config.train_limit}
     return result
