@@ -111,7 +111,8 @@ VLM_PRESETS: dict[str, dict[str, Any]] = {
             "tie_word_embeddings": True,
             # 1/sqrt(hidden) instead of Qwen's 0.02 (tuned for width 2560): at 0.02 a width-256 model
             # trained from scratch starts with its answer position nearly blind to the image tokens
-            # (changing the frames moves its layer-2 state by ~1e-3 of its size, ~4e-2 at 0.0625)
+            # (changing the frames moves its layer-2 state by ~2e-3 of its size, ~5e-2 at 0.0625:
+            # benchmarks/bench_image_sensitivity.py)
             # and SFT stalls at the majority action
             "initializer_range": 0.0625,
             "rope_parameters": {
