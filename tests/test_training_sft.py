@@ -205,3 +205,18 @@ def test_held_out_validator_scores_teacher_forced_predictions(data):
     assert result["val_balanced_accuracy"] == pytest.approx(
         sum(hits[f"acc_{n}"] / hits[f"acc_{n}#count"] for n in present) / len(present))
     assert math.isfinite(result["val_loss"]) and result["val_loss"] > 0
+    assert all(0 <= result[f"val_auc_{n}"] <= 1 for n in present if f"val_auc_{n}" in result)
+
+
+def test_one_vs_rest_auc_ranks_each_actions_probability():
+    from adageovln.training.sft import one_vs_rest_auc
+
+    target = torch.tensor([0, 1, 1, 2, 2, 3])
+    perfect = torch.nn.functional.one_hot(target, 4).float() * 5
+    assert one_vs_rest_auc(perfect, target) == {n: 1.0 for n in ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")}
+    assert all(v == 0.0 for v in one_vs_rest_auc(-perfect, target).values())
+    # STOP's probability ranks its one sample above 3 of the 5 others: AUC 3/5
+    scores = torch.zeros(6, 4)
+    scores[:, 0] = torch.tensor([0.5, 0.0, 1.0, 0.2, 0.9, 0.1])
+    assert one_vs_rest_auc(scores, target)["STOP"] == pytest.approx(3 / 5)
+    assert "STOP" not in one_vs_rest_auc(scores[1:], target[1:])  # absent action: no AUC

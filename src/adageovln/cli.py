@@ -429,6 +429,25 @@ def _rollouts_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _validate_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", required=True, help="policy checkpoint folder (e.g. a run's checkpoints/step_N/model)")
+    parser.add_argument("--data", required=True, help="held-out trajectory root")
+    parser.add_argument("--cache", help="its GFM feature cache (needed unless the policy has no fusion)")
+    parser.add_argument("--max-samples", type=int, default=256, help="step samples, spread evenly over the set")
+    parser.add_argument("--threads", type=int)
+
+
+def _validate_run(args: argparse.Namespace) -> int:
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.training.sft import held_out_validator
+
+    _threads(args)
+    policy = AdaGeoVLNPolicy.from_pretrained(args.policy)
+    result = held_out_validator(args.data, args.cache, max_samples=args.max_samples)(policy)
+    print(" ".join(f"{k} {v:.4g}" for k, v in result.items()))
+    return 0
+
+
 def _probe_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="training trajectory root")
     parser.add_argument("--cache", required=True, help="its GFM feature cache (cache-features)")
@@ -542,6 +561,8 @@ COMMANDS: list[Command] = [
      _collect_run),
     ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
      _export_run),
+    ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",
+     _validate_args, _validate_run),
     ("probe-actions", "how well a linear probe reads the oracle's actions from cached GFM features (held out)",
      _probe_args, _probe_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,

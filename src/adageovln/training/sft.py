@@ -200,16 +200,38 @@ class SFTTask:
         return None if self.validator is None else self.validator(self.policy)
 
 
+def first_action_scores(logits: torch.Tensor, labels: torch.Tensor, first_tokens: torch.Tensor) -> torch.Tensor:
+    """`[B, 4]` float32: each row's logits of the four actions' first tokens at its first answer
+    position (`logits [B, T, V]` of a teacher-forced forward, `labels [B, T]`, -100 outside answers)."""
+    first = (labels != -100).int().argmax(dim=1)  # first answer position of each row
+    rows = torch.arange(labels.shape[0])
+    return logits[rows, first - 1][:, first_tokens.to(logits.device)].float()
+
+
+def one_vs_rest_auc(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """Per action present with other actions beside it: the ROC AUC of its softmax probability
+    (over the four actions, `scores [N, 4]`) for telling its samples from the rest (Mann-Whitney;
+    0.5 = no information). It moves before argmax accuracy does, so it shows early learning."""
+    probs = scores.softmax(dim=1)
+    out = {}
+    for a, name in enumerate(ACTION_NAMES):
+        positive = target == a
+        n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+        if n_pos == 0 or n_neg == 0:
+            continue
+        ranks = torch.empty(len(target), dtype=torch.float64)
+        ranks[probs[:, a].argsort()] = torch.arange(1, len(target) + 1, dtype=torch.float64)
+        out[name] = float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+    return out
+
+
 def first_action_hits(logits: torch.Tensor, labels: torch.Tensor, first_tokens: torch.Tensor,
                       targets: list[int]) -> dict[str, float]:
     """Hit counts of the first answer token: `logits [B, T, V]` of a teacher-forced forward, `labels
     [B, T]` (-100 outside answers), `first_tokens [4]` (each action's first token id), `targets` the
     rows' first actions. The prediction is the argmax over the four actions' first tokens. Returns
     `accuracy` and `acc_{ACTION}` sums with their `#count` companions (see `training.loop`)."""
-    first = (labels != -100).int().argmax(dim=1)  # first answer position of each row
-    rows = torch.arange(labels.shape[0])
-    scores = logits[rows, first - 1][:, first_tokens.to(logits.device)].float()
-    predicted = scores.argmax(dim=1).cpu()
+    predicted = first_action_scores(logits, labels, first_tokens).argmax(dim=1).cpu()
     target = torch.tensor(targets)
     out: dict[str, float] = {"accuracy": float((predicted == target).sum()), "accuracy#count": float(len(targets))}
     for a, name in enumerate(ACTION_NAMES):
@@ -224,7 +246,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     """Periodic SFT validation without an environment: teacher-forced loss and first-action accuracy
     on the step samples of held-out trajectories (`data`, with its feature `cache`), at most
     `max_samples` of them spread evenly over the set. Adds `val_balanced_accuracy`, the mean of the
-    per-action accuracies over the actions present (the majority action alone scores 1/4)."""
+    per-action accuracies over the actions present (the majority action alone scores 1/4), and
+    `val_auc_{ACTION}` (`one_vs_rest_auc`)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
@@ -235,6 +258,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         was_training = policy.training
         policy.eval()
         sums: dict[str, float] = {}
+        scores, targets = [], []
         loss_sum = tokens = 0.0
         try:
             with torch.no_grad():
@@ -244,8 +268,10 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     count = float((encoded["labels"][:, 1:] != -100).sum())
                     loss_sum += float(policy(encoded)) * count
                     tokens += count
-                    hits = first_action_hits(capture.logits, encoded["labels"], first_tokens,
-                                             [ex["actions"][0] for ex in examples])
+                    first = [ex["actions"][0] for ex in examples]
+                    hits = first_action_hits(capture.logits, encoded["labels"], first_tokens, first)
+                    scores.append(first_action_scores(capture.logits, encoded["labels"], first_tokens).cpu())
+                    targets.extend(first)
                     for key, value in hits.items():
                         sums[key] = sums.get(key, 0.0) + value
         finally:
@@ -258,6 +284,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                 out[f"val_acc_{name}"] = sums[f"acc_{name}"] / sums[f"acc_{name}#count"]
                 per_action.append(out[f"val_acc_{name}"])
         out["val_balanced_accuracy"] = sum(per_action) / len(per_action)
+        for name, auc in one_vs_rest_auc(torch.cat(scores), torch.tensor(targets)).items():
+            out[f"val_auc_{name}"] = auc
         return out
 
     return validate
