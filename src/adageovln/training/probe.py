@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from adageovln.data.feature_cache import FeatureCache
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy.processor import ACTION_NAMES
+from adageovln.training.sft import action_weights, per_action_recall
 
 
 @dataclass
@@ -62,20 +63,10 @@ def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[
     return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
 
 
-def per_action_recall(predicted: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-    """Recall of each action present in `target`, and `balanced_accuracy`, their mean."""
-    out = {name: float((predicted[target == a] == a).float().mean()) for a, name in enumerate(ACTION_NAMES)
-           if bool((target == a).any())}
-    out["balanced_accuracy"] = sum(out.values()) / len(out)
-    return out
-
-
 def fit_linear_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor, y_val: torch.Tensor,
                      config: ProbeConfig | None = None) -> dict:
     """Train the probe on (x_train, y_train); per-action recall and balanced accuracy on both sets,
     next to the majority-action baseline (balanced accuracy 1 / number of actions present)."""
-    from adageovln.training.sft import action_weights
-
     config = config or ProbeConfig()
     torch.manual_seed(config.seed)
     mean, std = x_train.mean(0), x_train.std(0) + 1e-5

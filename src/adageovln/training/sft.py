@@ -172,7 +172,8 @@ class SFTTask:
         logits = self._capture.logits
         if logits is None:
             return {}
-        return first_action_hits(logits, batch["labels"], self._first_tokens, [ex["actions"][0] for ex in examples])
+        scores = first_action_scores(logits, batch["labels"], self._first_tokens)
+        return first_action_hits(scores, [ex["actions"][0] for ex in examples])
 
     def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
         if state_dict is None:
@@ -225,13 +226,11 @@ def one_vs_rest_auc(scores: torch.Tensor, target: torch.Tensor) -> dict[str, flo
     return out
 
 
-def first_action_hits(logits: torch.Tensor, labels: torch.Tensor, first_tokens: torch.Tensor,
-                      targets: list[int]) -> dict[str, float]:
-    """Hit counts of the first answer token: `logits [B, T, V]` of a teacher-forced forward, `labels
-    [B, T]` (-100 outside answers), `first_tokens [4]` (each action's first token id), `targets` the
-    rows' first actions. The prediction is the argmax over the four actions' first tokens. Returns
-    `accuracy` and `acc_{ACTION}` sums with their `#count` companions (see `training.loop`)."""
-    predicted = first_action_scores(logits, labels, first_tokens).argmax(dim=1).cpu()
+def first_action_hits(scores: torch.Tensor, targets: list[int]) -> dict[str, float]:
+    """Hit counts of the first answer token: `scores [B, 4]` (`first_action_scores`), `targets` the
+    rows' first actions; the prediction is the argmax over the four actions. Returns `accuracy` and
+    `acc_{ACTION}` sums with their `#count` companions (see `training.loop`)."""
+    predicted = scores.argmax(dim=1).cpu()
     target = torch.tensor(targets)
     out: dict[str, float] = {"accuracy": float((predicted == target).sum()), "accuracy#count": float(len(targets))}
     for a, name in enumerate(ACTION_NAMES):
@@ -241,13 +240,21 @@ def first_action_hits(logits: torch.Tensor, labels: torch.Tensor, first_tokens: 
     return out
 
 
+def per_action_recall(predicted: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """Recall of each action present in `target`, and `balanced_accuracy`, their mean."""
+    out = {name: float((predicted[target == a] == a).float().mean()) for a, name in enumerate(ACTION_NAMES)
+           if bool((target == a).any())}
+    out["balanced_accuracy"] = sum(out.values()) / len(out)
+    return out
+
+
 def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,
                        batch: int = 16, seed: int = 0) -> Callable:
     """Periodic SFT validation without an environment: teacher-forced loss and first-action accuracy
     on the step samples of held-out trajectories (`data`, with its feature `cache`), at most
-    `max_samples` of them spread evenly over the set. Adds `val_balanced_accuracy`, the mean of the
-    per-action accuracies over the actions present (the majority action alone scores 1/4), and
-    `val_auc_{ACTION}` (`one_vs_rest_auc`)."""
+    `max_samples` of them spread evenly over the set. Adds per-action recall `val_acc_{ACTION}`,
+    `val_balanced_accuracy`, their mean over the actions present (the majority action alone scores
+    1/4), and `val_auc_{ACTION}` (`one_vs_rest_auc`)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
@@ -257,7 +264,6 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
         policy.eval()
-        sums: dict[str, float] = {}
         scores, targets = [], []
         loss_sum = tokens = 0.0
         try:
@@ -268,24 +274,18 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     count = float((encoded["labels"][:, 1:] != -100).sum())
                     loss_sum += float(policy(encoded)) * count
                     tokens += count
-                    first = [ex["actions"][0] for ex in examples]
-                    hits = first_action_hits(capture.logits, encoded["labels"], first_tokens, first)
                     scores.append(first_action_scores(capture.logits, encoded["labels"], first_tokens).cpu())
-                    targets.extend(first)
-                    for key, value in hits.items():
-                        sums[key] = sums.get(key, 0.0) + value
+                    targets.extend(ex["actions"][0] for ex in examples)
         finally:
             capture.close()
             policy.train(was_training)
-        out = {"val_loss": loss_sum / tokens, "val_accuracy": sums["accuracy"] / sums["accuracy#count"]}
-        per_action = []
-        for name in ACTION_NAMES:
-            if sums[f"acc_{name}#count"]:
-                out[f"val_acc_{name}"] = sums[f"acc_{name}"] / sums[f"acc_{name}#count"]
-                per_action.append(out[f"val_acc_{name}"])
-        out["val_balanced_accuracy"] = sum(per_action) / len(per_action)
-        for name, auc in one_vs_rest_auc(torch.cat(scores), torch.tensor(targets)).items():
-            out[f"val_auc_{name}"] = auc
+        scores_all, target = torch.cat(scores), torch.tensor(targets)
+        predicted = scores_all.argmax(dim=1)
+        recall = per_action_recall(predicted, target)
+        out = {"val_loss": loss_sum / tokens, "val_accuracy": float((predicted == target).float().mean())}
+        out.update({f"val_acc_{name}": value for name, value in recall.items() if name != "balanced_accuracy"})
+        out["val_balanced_accuracy"] = recall["balanced_accuracy"]
+        out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
         return out
 
     return validate
