@@ -11,7 +11,7 @@ from adageovln.fusion import HierarchicalFusion
 from adageovln.policy import AdaGeoVLNPolicy
 from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS
 from adageovln.policy.tokenizer import QwenVocabTokenizer, build_compact_tokenizer
-from adageovln.policy.vlm import vlm_config
+from adageovln.policy.vlm import mrope_axis_frequencies, vlm_config
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -167,6 +167,32 @@ def test_full_preset_dimensions():
     assert tuple(branch.adapter[2].weight.shape) == (2560, 4096)
     assert tuple(branch.gate[0].weight.shape) == (2048, 8192) and tuple(branch.gate[2].weight.shape) == (1, 2048)
     assert sorted(fusion.branches) == ["g11_l0", "g17_l1", "g23_l2"]
+
+
+@pytest.mark.parametrize("preset", ["small", "full"])
+def test_mrope_axis_frequencies_match_the_rotary_embedding(preset):
+    """The helper's per-axis rotations equal the angles transformers' rotary embedding applies when
+    only the image column (W) or only the row (H) advances by one."""
+    from transformers import Qwen3_5Config
+    from transformers.models.qwen3_5.modeling_qwen3_5 import Qwen3_5TextRotaryEmbedding
+
+    tokenizer = build_compact_tokenizer(["walk to the door"]) if preset != "full" else None
+    text = vlm_config(preset, tokenizer)["text_config"]
+    rotary = Qwen3_5TextRotaryEmbedding(Qwen3_5Config(**vlm_config(preset, tokenizer)).text_config)
+    expected = mrope_axis_frequencies(text)
+    x = torch.zeros(1, 1, 8)
+    for axis, name in ((1, "h"), (2, "w")):
+        positions = torch.zeros(3, 1, 2, dtype=torch.long)
+        positions[axis, 0, 1] = 1
+        cos, sin = rotary(x, positions)
+        half = cos.shape[-1] // 2
+        angle = torch.atan2(sin[0, 1, :half], cos[0, 1, :half])
+        moved = sorted((float(a) for a in angle if abs(float(a)) > 1e-9), reverse=True)
+        assert moved == pytest.approx(expected[name], rel=1e-5)
+
+
+def test_full_preset_resolves_neighbouring_image_columns():
+    assert max(mrope_axis_frequencies(vlm_config("full")["text_config"])["w"]) == pytest.approx(1e7 ** (-4 / 64))  # pair 2 of 32
 
 
 def test_builds_from_a_local_hugging_face_folder(tmp_path):

@@ -170,6 +170,31 @@ def vlm_config(preset: str, tokenizer: TextTokenizer | None = None) -> dict[str,
     return config
 
 
+def mrope_axis_frequencies(text_config: dict[str, Any]) -> dict[str, list[float]]:
+    """Rotation per position step (radians) of each rotary pair, by the M-RoPE axis it serves.
+
+    Qwen3.5 rotates `head_dim · partial_rotary_factor` dimensions, i.e. that many / 2 pairs with
+    inverse frequencies `theta^(-2i / dim)`, and assigns them interleaved: pairs 1, 4, 7, … (first
+    `mrope_section[1]` of them) follow the image row (H), pairs 2, 5, 8, … (first `mrope_section[2]`)
+    the image column (W), all others the temporal / text position (T). Within one image, neighbouring
+    merged tokens differ by 1 in H or W, so `max(result["w"])` is the largest rotation an attention
+    score can see between horizontally adjacent image tokens (Qwen3.5-4B: 0.365).
+    Returns `{"t": [...], "h": [...], "w": [...]}`, each sorted high to low.
+    """
+    rope = text_config["rope_parameters"]
+    dim = int(text_config["head_dim"] * rope.get("partial_rotary_factor", 1.0))
+    pairs = dim // 2
+    inverse = [rope["rope_theta"] ** (-2 * i / dim) for i in range(pairs)]
+    section = rope.get("mrope_section", [11, 11, 10])
+    if sum(section) != pairs:
+        raise ValueError(f"mrope_section {section} must sum to the {pairs} rotary pairs (head_dim × partial_rotary_factor / 2)")
+    axis = ["t"] * pairs
+    for name, offset, count in (("h", 1, section[1]), ("w", 2, section[2])):
+        for i in range(offset, min(3 * count, pairs), 3):
+            axis[i] = name
+    return {name: sorted((f for f, a in zip(inverse, axis) if a == name), reverse=True) for name in ("t", "h", "w")}
+
+
 def check_token_ids(config: dict[str, Any], tokenizer: TextTokenizer) -> None:
     """The VLM's vision token ids must be the tokenizer's; vocabulary must fit the embedding."""
     for key, token in (
