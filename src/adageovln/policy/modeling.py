@@ -354,10 +354,10 @@ class AdaGeoVLNPolicy(nn.Module):
         logits = out.logits[:, :-1].float()
         targets = labels[:, 1:]
         weights = batch.get("sample_weights")
-        if weights is None:
-            return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1), ignore_index=-100)
         token_loss = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=-100, reduction="none")
-        token_weights = weights.to(token_loss)[:, None] * (targets != -100)
+        token_weights = (targets != -100).to(token_loss)
+        if weights is not None:
+            token_weights = token_weights * weights.to(token_loss)[:, None]
         return (token_loss * token_weights).sum() / token_weights.sum()
 
     # ------------------------------------------------------------------ inference
