@@ -1,5 +1,6 @@
-"""The linear action probe: it reads actions that are linear in the features, stays at chance on
-noise, and builds its inputs from a feature cache frame by frame."""
+"""The action probes: the linear one reads actions that are linear in the features and stays at
+chance on noise; the token-mean one needs its position embedding to tell where a token is; both
+build their inputs from a feature cache frame by frame."""
 
 from __future__ import annotations
 
@@ -10,7 +11,14 @@ from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.geometry import VGGT, VGGTConfig
-from adageovln.training.probe import ProbeConfig, action_probe, fit_linear_probe, per_action_recall, probe_features
+from adageovln.training.probe import (
+    ProbeConfig,
+    action_probe,
+    fit_probe,
+    per_action_recall,
+    probe_features,
+    token_features,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -25,11 +33,32 @@ def test_the_probe_reads_linearly_separable_actions_and_not_noise():
     g = torch.Generator().manual_seed(0)
     (xt, yt), (xv, yv) = _separable(800, g), _separable(200, g)
     config = ProbeConfig(epochs=20, batch=64, lr=1e-2)
-    result = fit_linear_probe(xt, yt, xv, yv, config)
+    result = fit_probe(xt, yt, xv, yv, config)
     assert result["val"]["balanced_accuracy"] > 0.9
     assert result["majority_baseline_val"]["balanced_accuracy"] == pytest.approx(0.25)
-    noise = fit_linear_probe(torch.randn(800, 12, generator=g), yt, torch.randn(200, 12, generator=g), yv, config)
+    noise = fit_probe(torch.randn(800, 12, generator=g), yt, torch.randn(200, 12, generator=g), yv, config)
     assert noise["val"]["balanced_accuracy"] < 0.4
+
+
+def _spike_at(n, generator, tokens=4, width=6):
+    """The action is the token position that carries a spike: the same bag of tokens per class."""
+    y = torch.randint(0, 4, (n,), generator=generator)
+    x = torch.randn(n, tokens, width, generator=generator) * 0.3
+    x[torch.arange(n), y, 0] += 3.0
+    return x, y
+
+
+def test_the_token_mean_probe_needs_its_position_embedding():
+    g = torch.Generator().manual_seed(0)
+    (xt, yt), (xv, yv) = _spike_at(1200, g), _spike_at(300, g)
+    config = ProbeConfig(readout="token_mean", epochs=40, batch=64, lr=3e-3, hidden=16)
+    assert fit_probe(xt, yt, xv, yv, config)["val"]["balanced_accuracy"] > 0.9
+    blind = ProbeConfig(readout="token_mean", epochs=40, batch=64, lr=3e-3, hidden=16, position=False)
+    assert fit_probe(xt, yt, xv, yv, blind)["val"]["balanced_accuracy"] < 0.4
+    with pytest.raises(ValueError, match="3 dimensions"):
+        fit_probe(xt[:, 0], yt, xv[:, 0], yv, config)
+    with pytest.raises(ValueError, match="readout"):
+        ProbeConfig(readout="mlp")
 
 
 def test_per_action_recall_covers_the_actions_present():
@@ -60,6 +89,13 @@ def test_probe_features_are_pooled_frames_and_their_change(tmp_path):
     result = action_probe(tmp_path / "traj", tmp_path / "cache", tmp_path / "traj", tmp_path / "cache",
                           ProbeConfig(epochs=2, depth=23, pool=(2, 3)))
     assert 0 <= result["val"]["balanced_accuracy"] <= 1 and result["samples"]["val"] == frames
+    tokens, y_tokens = token_features(tmp_path / "traj", tmp_path / "cache", 23)
+    assert tokens.shape == (frames, 2 * 3, 4 * gfm.config.feature_dim) and torch.equal(y_tokens, y)
+    block = first.reshape(5, 4, 6, -1)[1, 2:4, 0:2].reshape(4, -1)  # group (1, 0) of frame 1: rows 2-3, cols 0-1
+    assert torch.allclose(tokens[1, 3], block.reshape(-1))
+    result = action_probe(tmp_path / "traj", tmp_path / "cache", tmp_path / "traj", tmp_path / "cache",
+                          ProbeConfig(epochs=2, depth=23, readout="token_mean"))
+    assert 0 <= result["val"]["balanced_accuracy"] <= 1 and result["config"]["readout"] == "token_mean"
     x_one, _ = probe_features(tmp_path / "traj", tmp_path / "cache", 23, (2, 3), limit=1)
     assert torch.equal(x_one, x[: trajectories.entries[0].num_frames])
     with pytest.raises(ValueError, match="--depth"):

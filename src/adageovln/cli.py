@@ -455,7 +455,13 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--val-cache", required=True, help="its GFM feature cache")
     parser.add_argument("--depth", type=int, default=23, help="aggregator depth whose features are probed")
     parser.add_argument("--limit", type=int, help="train on the first N trajectories of --data only")
+    parser.add_argument("--readout", choices=["linear", "token_mean"], default="linear",
+                        help="linear: pooled frame + change; token_mean: per-token MLP averaged over the "
+                             "frame's grouped tokens (the policy's readout shape)")
+    parser.add_argument("--no-position", action="store_true", help="token_mean without the token position embedding")
     parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--out", help="write the result JSON here")
     parser.add_argument("--threads", type=int)
 
@@ -467,9 +473,10 @@ def _probe_run(args: argparse.Namespace) -> int:
     from adageovln.training.probe import ProbeConfig, action_probe
 
     _threads(args)
-    result = action_probe(args.data, args.cache, args.val_data, args.val_cache,
-                          ProbeConfig(depth=args.depth, epochs=args.epochs, train_limit=args.limit))
-    print(f"linear action probe on depth-{args.depth} GFM features ({result['features']} inputs, "
+    config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
+                         readout=args.readout, position=not args.no_position)
+    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config)
+    print(f"{args.readout} action probe on depth-{args.depth} GFM features ({result['features']} inputs, "
           f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per action")
     for split in ("train", "val", "majority_baseline_val"):
         print(f"  {split:22s} " + "  ".join(f"{k} {v:.3f}" for k, v in result[split].items()))
@@ -563,7 +570,7 @@ COMMANDS: list[Command] = [
      _export_run),
     ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",
      _validate_args, _validate_run),
-    ("probe-actions", "how well a linear probe reads the oracle's actions from cached GFM features (held out)",
+    ("probe-actions", "how well a small probe reads the oracle's actions from cached GFM features (held out)",
      _probe_args, _probe_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
      _rollouts_run),
