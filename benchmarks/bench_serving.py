@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from adageovln_client import PolicyClient, encode_image
+from bench_policy import observations  # the same synthetic frames; this script's folder is on sys.path
 
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.serving import PolicyServer, ServerConfig, ServerThread
-from adageovln_client import PolicyClient, encode_image
-from bench_policy import observations  # the same synthetic frames; this script's folder is on sys.path
 
 INSTRUCTIONS = (
     "Walk out of the bedroom, turn left into the hallway and stop next to the kitchen table.",

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import torch
+from conftest import require_fixture
 from safetensors.torch import load_file
 
 from adageovln.geometry import VGGT, CameraHeadConfig, DinoConfig, DPTHeadConfig, VGGTConfig
-from conftest import require_fixture
 
 
 def tiny_fixture_config(patch_embed: str = "conv") -> VGGTConfig:

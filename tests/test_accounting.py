@@ -4,10 +4,10 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from retention_support import GroupedEncoder, make_memory, run_stream
 
 from adageovln.memory import MB, KVShape, TokenLayout, build_retention, predict_layer_tokens
 from adageovln.memory.sizing import memory_table, predict_steps
-from retention_support import GroupedEncoder, make_memory, run_stream
 
 EXACT = ["full", "start_recent", "start_recent_8+24", "navigation", "navigation_wo_transition", "ghost"]
 

@@ -9,8 +9,8 @@ import pytest
 from PIL import Image
 
 from adageovln.data.annotations import Annotation, read_annotations, write_annotations
-from adageovln.data.trajectories import DEPTH_UNIT, FrameCameras, Trajectories, TrajectoryWriter
 from adageovln.data.synthetic_trajectories import write_synthetic
+from adageovln.data.trajectories import DEPTH_UNIT, FrameCameras, Trajectories, TrajectoryWriter
 
 
 def test_round_trip_keeps_every_field_and_the_leading_minus_one(tmp_path):

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from geometry_fixtures import fixture_images, fixture_outputs, load_tiny_model
 
 from adageovln.geometry import GeometryStream
-from geometry_fixtures import fixture_images, fixture_outputs, load_tiny_model
 
 TOKENS_ATOL = 2e-5
 DENSE_ATOL = 5e-5

@@ -13,7 +13,6 @@ from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS
 from adageovln.policy.tokenizer import QwenVocabTokenizer, build_compact_tokenizer
 from adageovln.policy.vlm import mrope_axis_frequencies, vlm_config
 
-
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 

@@ -5,6 +5,7 @@ import torch
 import torch.nn.functional as F
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from retention_support import GroupedEncoder, append_frame, make_evidence, make_memory, run_stream
 
 from adageovln.memory import (
     RETENTION_POLICIES,
@@ -12,7 +13,6 @@ from adageovln.memory import (
     TokenLayout,
     build_retention,
 )
-from retention_support import GroupedEncoder, append_frame, make_evidence, make_memory, run_stream
 
 BUDGETED = ["navigation", "navigation_wo_instruction", "navigation_wo_confidence", "navigation_wo_transition", "ghost"]
 U_DIM = 6

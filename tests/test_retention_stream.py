@@ -5,11 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 import torch.nn.functional as F
+from retention_support import GroupedEncoder
 
 from adageovln.geometry import VGGT, GeometryStream
 from adageovln.memory import RETENTION_POLICIES, KVShape, build_retention
 from adageovln.memory.sizing import predict_steps
-from retention_support import GroupedEncoder
 
 FRAMES, H, W = 7, 56, 84  # 4x6 patch grid, 24 patches + 5 special = 29 tokens per frame
 

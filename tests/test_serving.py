@@ -15,6 +15,8 @@ import msgpack
 import numpy as np
 import pytest
 import torch
+from adageovln_client import PolicyClient, ServerError, encode_image, pack, unpack
+from adageovln_client.protocol import ERROR_CODES
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from websockets.exceptions import ConnectionClosed
@@ -22,8 +24,6 @@ from websockets.sync.client import connect
 
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.serving import PolicyServer, ServerConfig, ServerThread
-from adageovln_client import PolicyClient, ServerError, encode_image, pack, unpack
-from adageovln_client.protocol import ERROR_CODES
 
 INSTRUCTIONS = (
     "Walk past the table, turn left at the door and stop in front of the sofa.",

@@ -11,10 +11,6 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from hypothesis.extra import numpy as hnp
-
 from adageovln_client import (
     STOP,
     ProtocolError,
@@ -27,6 +23,9 @@ from adageovln_client import (
     unpack,
 )
 from adageovln_client.protocol import ALLOWED_DTYPES
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 
 CLIENT_ROOT = Path(__file__).resolve().parents[1] / "packages" / "adageovln-client"
 CLIENT_DEPENDENCIES = {"numpy", "msgpack", "websockets", "PIL"}

@@ -13,10 +13,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.training.checkpoint import CheckpointError, CheckpointManager
 from adageovln.training.loop import LoopConfig
 from adageovln.training.sft import SFTTask, sft_preset, train_policy
-from adageovln.data.synthetic_trajectories import write_synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -58,7 +58,7 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_parameters(data, t
     log_resumed = (tmp_path / "killed" / "log.jsonl").read_text().splitlines()
     import json
 
-    losses = lambda lines: {json.loads(x)["step"]: json.loads(x)["loss"] for x in lines if "loss" in x}  # noqa: E731
+    losses = lambda lines: {json.loads(x)["step"]: json.loads(x)["loss"] for x in lines if "loss" in x}
     assert losses(log_straight) == losses(log_resumed)  # the redone step 3 equals the lost one
 
 

@@ -13,9 +13,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.training.loop import LoopConfig
 from adageovln.training.sft import sft_preset, train_policy
-from adageovln.data.synthetic_trajectories import write_synthetic
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from adageovln.data.geometry_clips import GeometryClips
+from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.training.geometry_losses import (
     camera_loss,
     confidence_regression_loss,
@@ -18,8 +19,6 @@ from adageovln.training.geometry_losses import (
 )
 from adageovln.training.loop import LoopConfig
 from adageovln.training.pretrain_geometry import GeometryTask, evaluate_depth, geometry_preset
-from adageovln.data.synthetic_trajectories import write_synthetic
-
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -9,11 +9,10 @@ import pytest
 import torch
 
 from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
+from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.training.loop import LoopConfig, OptimConfig
 from adageovln.training.sft import SFTTask, sft_preset, train_policy
-from adageovln.data.synthetic_trajectories import write_synthetic
-
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

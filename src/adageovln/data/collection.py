@@ -47,7 +47,7 @@ def world_teacher(env, episode) -> Callable[[], int]:
     return lambda: follower.act(env.position, env.heading)
 
 
-def group_by_path(episodes: Iterable) -> "OrderedDict[str, list]":
+def group_by_path(episodes: Iterable) -> OrderedDict[str, list]:
     """Episodes keyed by trajectory id `{scene}_{trajectory_id}` (one key per reference path)."""
     groups: OrderedDict[str, list] = OrderedDict()
     for ep in episodes:

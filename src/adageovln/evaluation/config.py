@@ -107,7 +107,7 @@ class EvalConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str = "EvalConfig") -> "EvalConfig":
+    def from_dict(cls, data: dict[str, Any], where: str = "EvalConfig") -> EvalConfig:
         return config_from_dict(cls, data, where)
 
     def measured_dict(self) -> dict[str, Any]:
@@ -123,5 +123,5 @@ class EvalConfig:
         save_config(self, path)
 
     @classmethod
-    def load(cls, path: str | Path) -> "EvalConfig":
+    def load(cls, path: str | Path) -> EvalConfig:
         return load_config(cls, path)

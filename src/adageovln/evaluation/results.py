@@ -184,8 +184,7 @@ def merge_run(run_dir: str | Path, header: dict[str, Any] | None = None) -> dict
         "config": config.to_dict(),
     }
     with open(run_dir / f"episodes.jsonl.tmp.{os.getpid()}", "w", encoding="utf-8") as f:
-        for r in records:
-            f.write(json.dumps(r, separators=(",", ":"), allow_nan=True) + "\n")
+        f.writelines(json.dumps(r, separators=(",", ":"), allow_nan=True) + "\n" for r in records)
     (run_dir / f"episodes.jsonl.tmp.{os.getpid()}").replace(run_dir / "episodes.jsonl")
     write_json(run_dir / "summary.json", summary)
     return summary

@@ -50,7 +50,7 @@ class Shard:
     world: int = 1
 
     @classmethod
-    def from_env(cls) -> "Shard":
+    def from_env(cls) -> Shard:
         """torchrun's RANK / WORLD_SIZE (a single process without them)."""
         rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
         if world < 1 or not 0 <= rank < world:

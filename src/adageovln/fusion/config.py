@@ -102,7 +102,7 @@ class FusionConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "FusionConfig":
+    def from_dict(cls, data: dict[str, Any]) -> FusionConfig:
         """Strict: an unknown key is an error naming the closest valid key."""
         valid = [f.name for f in dataclasses.fields(cls) if f.init]
         for key in data:

@@ -9,8 +9,8 @@ rows of the current input are image tokens, and gives the Δ rows in the same or
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
 import threading
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -37,7 +37,7 @@ class InjectionPlan:
     deltas: dict[int, torch.Tensor]
 
     @classmethod
-    def from_mask(cls, image_mask: torch.Tensor, deltas: dict[int, torch.Tensor]) -> "InjectionPlan":
+    def from_mask(cls, image_mask: torch.Tensor, deltas: dict[int, torch.Tensor]) -> InjectionPlan:
         """`image_mask: bool [B, T]` of image-token positions; `deltas[layer]: [N, D]`, N = mask.sum()."""
         b, t = image_mask.nonzero(as_tuple=True)
         for layer, delta in deltas.items():

@@ -6,11 +6,11 @@ from adageovln.geometry.stream import GeometryStream, StreamStep
 
 __all__ = [
     "PRESETS",
+    "VGGT",
     "CameraHeadConfig",
     "DPTHeadConfig",
     "DinoConfig",
     "GeometryStream",
     "StreamStep",
-    "VGGT",
     "VGGTConfig",
 ]

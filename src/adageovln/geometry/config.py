@@ -106,7 +106,7 @@ class VGGTConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "VGGTConfig":
+    def from_dict(cls, data: dict[str, Any]) -> VGGTConfig:
         """Strict: an unknown key is an error naming the closest valid key."""
         return config_from_dict(cls, data, "VGGTConfig")
 
@@ -114,11 +114,11 @@ class VGGTConfig:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path) -> "VGGTConfig":
+    def load(cls, path: str | Path) -> VGGTConfig:
         return load_config(cls, path)
 
     @classmethod
-    def preset(cls, name: str) -> "VGGTConfig":
+    def preset(cls, name: str) -> VGGTConfig:
         if name not in PRESETS:
             close = difflib.get_close_matches(name, PRESETS, n=1)
             hint = f" Did you mean {close[0]!r}?" if close else ""

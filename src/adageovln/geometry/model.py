@@ -39,13 +39,13 @@ class VGGT(nn.Module):
         self.depth_head = DPTHead(dim, config.patch_size, 2, "exp", config.dpt) if config.enable_depth else None
 
     @classmethod
-    def from_preset(cls, name: str) -> "VGGT":
+    def from_preset(cls, name: str) -> VGGT:
         return cls(VGGTConfig.preset(name))
 
     @classmethod
     def random(
         cls, config: VGGTConfig | str, dtype: torch.dtype = torch.float32, device: str = "cpu", seed: int = 0
-    ) -> "VGGT":
+    ) -> VGGT:
         """A randomly initialised model built directly in `dtype` (no float32 copy of the whole
         model): linear/conv weights N(0, 0.02²), zero biases, unit LayerNorms, LayerScale at its
         init value, special tokens N(0, 1). For benchmarks and tests of the real dimensions."""
@@ -80,7 +80,7 @@ class VGGT(nn.Module):
         return model.eval()
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, dtype: torch.dtype = torch.float32, device: str = "cpu", **kwargs) -> "VGGT":
+    def from_pretrained(cls, path: str | Path, dtype: torch.dtype = torch.float32, device: str = "cpu", **kwargs) -> VGGT:
         """Load a local official checkpoint (see `adageovln.geometry.checkpoint.load_vggt`)."""
         from adageovln.geometry.checkpoint import load_vggt
 

@@ -15,6 +15,9 @@ from adageovln.memory.budgets import (
     resolve_budgets,
     total_budget,
 )
+from adageovln.memory.ghost import GhostRetention
+from adageovln.memory.infinite import InfiniteRetention
+from adageovln.memory.navigation import NavigationRetention, SignalWeights
 from adageovln.memory.retention import (
     EVIDENCE_FIELDS,
     RETENTION_POLICIES,
@@ -23,9 +26,6 @@ from adageovln.memory.retention import (
     RetentionPolicy,
     build_retention,
 )
-from adageovln.memory.ghost import GhostRetention
-from adageovln.memory.infinite import InfiniteRetention
-from adageovln.memory.navigation import NavigationRetention, SignalWeights
 from adageovln.memory.segmentation import split_instruction
 from adageovln.memory.start_recent import StartRecentRetention
 from adageovln.memory.store import MB, KVMemory, LayerKV, TokenLayout
@@ -33,8 +33,8 @@ from adageovln.memory.store import MB, KVMemory, LayerKV, TokenLayout
 __all__ = [
     "BUDGET_PRESETS",
     "EVIDENCE_FIELDS",
-    "RETENTION_POLICIES",
     "MB",
+    "RETENTION_POLICIES",
     "BudgetProfile",
     "BudgetSpec",
     "FrameEvidence",

@@ -89,13 +89,13 @@ class BudgetProfile:
         return len(self.proportions)
 
     @classmethod
-    def uniform(cls, num_layers: int = 24) -> "BudgetProfile":
+    def uniform(cls, num_layers: int = 24) -> BudgetProfile:
         return cls("uniform", tuple(1.0 / num_layers for _ in range(num_layers)))
 
     @classmethod
     def from_cosines(
         cls, name: str, cosines: Sequence[float], cosine: str, temperature: float = GHOST_TEMPERATURE, source: str = ""
-    ) -> "BudgetProfile":
+    ) -> BudgetProfile:
         return cls(name, proportions_from_cosines(cosines, temperature), cosine, tuple(cosines), temperature, source)
 
     def layer_budgets(self, total: int) -> tuple[int, ...]:
@@ -118,7 +118,7 @@ class BudgetProfile:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path) -> "BudgetProfile":
+    def load(cls, path: str | Path) -> BudgetProfile:
         """Strict: unknown keys are an error."""
         try:
             data = json.loads(Path(path).read_text())
@@ -206,11 +206,11 @@ class LayerBudgets:
         return self.per_layer[g]
 
     @classmethod
-    def from_profile(cls, profile: BudgetProfile, total: int) -> "LayerBudgets":
+    def from_profile(cls, profile: BudgetProfile, total: int) -> LayerBudgets:
         return cls(profile.layer_budgets(total), total, profile.name)
 
     @classmethod
-    def coerce(cls, budgets: "LayerBudgets | Sequence[int]") -> "LayerBudgets":
+    def coerce(cls, budgets: LayerBudgets | Sequence[int]) -> LayerBudgets:
         if isinstance(budgets, LayerBudgets):
             return budgets
         per_layer = tuple(int(b) for b in budgets)
@@ -239,7 +239,7 @@ class BudgetSpec:
     number of layers are known (`resolve`).
     """
 
-    def __init__(self, budgets: "LayerBudgets | Sequence[int] | str | int", profile: str | Path | BudgetProfile = "ghost-vggt-1b") -> None:
+    def __init__(self, budgets: LayerBudgets | Sequence[int] | str | int, profile: str | Path | BudgetProfile = "ghost-vggt-1b") -> None:
         if isinstance(budgets, str):
             total_budget(budgets, REFERENCE_TOKENS_PER_FRAME)  # fail now on an unknown preset name
         elif not isinstance(budgets, (int, LayerBudgets)):

@@ -70,7 +70,7 @@ class RetentionPolicy:
         self.meter = MemoryMeter()
         self.segment_embeddings: torch.Tensor | None = None
 
-    def reset(self, segment_embeddings: "torch.Tensor | None | _Unchanged" = UNCHANGED) -> None:
+    def reset(self, segment_embeddings: torch.Tensor | None | _Unchanged = UNCHANGED) -> None:
         """Forget per-episode state (and the meter); called when a new episode starts.
 
         `segment_embeddings: [J, D]`, one L2-normalised embedding per instruction segment (used by

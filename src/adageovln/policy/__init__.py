@@ -1,7 +1,7 @@
 """The VLM policy: Qwen3.5 with hierarchical geometry fusion, its processor, and the streaming agent."""
 
-from adageovln.policy.config import PolicyConfig
 from adageovln.policy.agent import Agent, StepStats
+from adageovln.policy.config import PolicyConfig
 from adageovln.policy.modeling import AdaGeoVLNPolicy, Decision
 from adageovln.policy.processor import (
     ACTION_NAMES,
@@ -16,12 +16,12 @@ __all__ = [
     "ACTION_NAMES",
     "AdaGeoVLNPolicy",
     "Agent",
-    "StepStats",
     "Decision",
     "PolicyConfig",
     "Processor",
     "ProcessorConfig",
     "Prompt",
+    "StepStats",
     "parse_actions",
     "sample_history",
 ]

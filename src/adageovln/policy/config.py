@@ -49,7 +49,7 @@ class PolicyConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "PolicyConfig":
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
         valid = [f.name for f in dataclasses.fields(cls)]
         for key in data:
             if key not in valid:
@@ -60,7 +60,7 @@ class PolicyConfig:
         (Path(folder) / POLICY_CONFIG).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
-    def load(cls, folder: str | Path) -> "PolicyConfig":
+    def load(cls, folder: str | Path) -> PolicyConfig:
         path = Path(folder) / POLICY_CONFIG
         if not path.is_file():
             raise FileNotFoundError(f"{path} not found; is {folder} an AdaGeoVLN policy checkpoint?")

@@ -105,7 +105,7 @@ class AdaGeoVLNPolicy(nn.Module):
         processor: dict | None = None,
         fusion: dict | None = None,
         dtype: str = "float32",
-    ) -> "AdaGeoVLNPolicy":
+    ) -> AdaGeoVLNPolicy:
         """Build a policy of a preset (`tiny`, `small`, `full`), randomly initialised unless a
         local Qwen3.5 folder `vlm_path` is given (`full`).
 
@@ -406,7 +406,7 @@ class AdaGeoVLNPolicy(nn.Module):
     def _first_logits(self, logits: torch.Tensor) -> torch.Tensor:
         return logits[[p[0] for p in self.processor.action_pieces(0)]].float().cpu()
 
-    def _score_actions(self, logits: torch.Tensor, state: "_DecodeState") -> Decision:
+    def _score_actions(self, logits: torch.Tensor, state: _DecodeState) -> Decision:
         first = self._first_logits(logits)
         actions: list[int] = []
         pending: list[int] = []
@@ -427,7 +427,7 @@ class AdaGeoVLNPolicy(nn.Module):
             pending.extend(pieces[alive[0]][depth:])
         return Decision(actions, self.processor.actions_text(actions), state.passes, first)
 
-    def _generate(self, logits: torch.Tensor, state: "_DecodeState", max_new_tokens: int = 24) -> Decision:
+    def _generate(self, logits: torch.Tensor, state: _DecodeState, max_new_tokens: int = 24) -> Decision:
         first = self._first_logits(logits)
         tokens: list[int] = []
         for _ in range(max_new_tokens):
@@ -455,7 +455,7 @@ class AdaGeoVLNPolicy(nn.Module):
             self.gfm.save_pretrained(folder / GFM_FOLDER)
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path, gfm=None) -> "AdaGeoVLNPolicy":
+    def from_pretrained(cls, folder: str | Path, gfm=None) -> AdaGeoVLNPolicy:
         """Load a checkpoint written by `save_pretrained` (strict config and weights)."""
         from safetensors.torch import load_model
 

@@ -167,7 +167,7 @@ class ProcessorConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ProcessorConfig":
+    def from_dict(cls, data: dict[str, Any]) -> ProcessorConfig:
         valid = [f.name for f in dataclasses.fields(cls)]
         for key in data:
             if key not in valid:
@@ -338,7 +338,7 @@ class Processor:
         self.tokenizer.save(folder)
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path) -> "Processor":
+    def from_pretrained(cls, folder: str | Path) -> Processor:
         folder = Path(folder)
         path = folder / PROCESSOR_CONFIG
         if not path.is_file():

@@ -71,7 +71,7 @@ class TokenizersTokenizer(TextTokenizer):
         self.check_specials()
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "TokenizersTokenizer":
+    def from_file(cls, path: str | Path) -> TokenizersTokenizer:
         from tokenizers import Tokenizer
 
         path = Path(path)

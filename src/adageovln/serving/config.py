@@ -77,11 +77,11 @@ class ServerConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ServerConfig":
+    def from_dict(cls, data: dict[str, Any]) -> ServerConfig:
         return config_from_dict(cls, data, "ServerConfig")
 
     @classmethod
-    def load(cls, path: str | Path) -> "ServerConfig":
+    def load(cls, path: str | Path) -> ServerConfig:
         try:
             return cls.from_dict(json.loads(Path(path).read_text()))
         except json.JSONDecodeError as exc:

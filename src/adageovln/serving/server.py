@@ -260,7 +260,7 @@ class ServerThread:
     def url(self) -> str:
         return f"ws://{self.server.config.host}:{self.server.port}"
 
-    def __enter__(self) -> "ServerThread":
+    def __enter__(self) -> ServerThread:
         started = threading.Event()
 
         def run() -> None:

@@ -20,7 +20,7 @@ _OFFSETS = [(0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1),
             (1, 3), (3, 1), (1, -3), (3, -1), (2, 3), (3, 2), (2, -3), (3, -2)]  # (dz, dx); undirected
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _swept_cells(dz: int, dx: int) -> list[tuple[int, int]]:
     cells = set()
     for t in np.linspace(0.0, 1.0, 64):
