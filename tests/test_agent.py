@@ -113,7 +113,7 @@ def test_agent_input_errors(policy):
         agent.act(np.zeros((60, 80, 3), dtype=np.float32))
     with pytest.raises(ValueError, match="non-empty"):
         agent.reset("  ")
-    with pytest.raises(ValueError, match="GFM"):
+    with pytest.raises(ValueError, match="needs a GFM for a policy whose fusion reads depths"):
         Agent(AdaGeoVLNPolicy.from_preset("tiny", build_gfm=False))
 
 
@@ -160,3 +160,19 @@ def test_a_policy_without_fusion_never_runs_its_gfm():
     assert not calls
     assert all(s.kv_bytes == 0 and s.latency_gfm_s == 0 and s.latency_retention_s == 0 for s in agent.stats)
     assert all(s.latency_vlm_s > 0 for s in agent.stats) and len(actions) == 6
+
+
+def test_a_policy_without_fusion_needs_no_gfm():
+    torch.manual_seed(0)
+    with_gfm = AdaGeoVLNPolicy.from_preset("tiny", "none")
+    without = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
+    without.load_state_dict(with_gfm.state_dict())
+    observations = _observations(5)
+    results = []
+    for policy in (with_gfm, without):
+        agent = Agent(policy, "start_recent", {"start_frames": 2, "recent_frames": 4})
+        actions, _ = _episode(agent, observations)
+        results.append((actions, torch.stack([d.first_logits for d in agent.decisions])))
+    assert Agent(without).memory is None
+    assert results[0][0] == results[1][0]
+    torch.testing.assert_close(results[0][1], results[1][1], atol=0, rtol=0)

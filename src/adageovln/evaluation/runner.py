@@ -231,7 +231,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
             call_steps.append(steps)
             probe.sample(stats.step)
             if views_dir is not None:
-                held.append(frames_held(agent.stream.memory, agent.step))
+                held.append(frames_held(agent.memory, agent.step))
         action = queue.pop(0)
         if config.force_stop_at is not None and steps >= config.force_stop_at and action != STOP:
             action, forced, queue = STOP, True, []

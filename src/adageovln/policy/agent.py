@@ -74,8 +74,11 @@ class Agent:
     ) -> None:
         from adageovln.geometry import GeometryStream
 
-        if policy.gfm is None:
-            raise ValueError("the Agent needs a policy with a GFM (build it with a gfm, gfm_path or build_gfm=True)")
+        if policy.gfm is None and policy.fusion.config.depths:
+            raise ValueError(
+                f"the Agent needs a GFM for a policy whose fusion reads depths {list(policy.fusion.config.depths)}; "
+                "build it with a gfm, gfm_path or build_gfm=True"
+            )
         self.policy = policy.eval()
         self.processor = policy.processor
         self.reuse_history = reuse_history
@@ -86,13 +89,20 @@ class Agent:
             kwargs["relevance_encoder"] = policy.fusion.relevance_encoder(gh, gw)
         self.retention = build_retention(retention, **kwargs)
         depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
-        # heads=(): the stream adds the heads the retention policy reads (its `needs`)
-        self.stream = GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
         self.fusion_depths = policy.fusion.config.depths
         self.uses_geometry = bool(self.fusion_depths)
+        # heads=(): the stream adds the heads the retention policy reads (its `needs`); a policy
+        # without fusion never streams its GFM, so it needs none
+        self.stream = (GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
+                       if self.uses_geometry else None)
         self.instruction: str | None = None
         self.stats: list[StepStats] = []
         self.decisions: list = []
+
+    @property
+    def memory(self):
+        """The GFM-KV memory of the episode (`memory.store`), None for a policy without fusion."""
+        return None if self.stream is None else self.stream.memory
 
     @property
     def last_stats(self) -> StepStats | None:
@@ -125,7 +135,8 @@ class Agent:
         self.pixels: list[torch.Tensor] = []  # VLM patches per frame, kept only to re-encode
         self._image_cache: list[torch.Tensor] = []
         self._delta_cache: list[dict[int, torch.Tensor]] = []
-        self.stream.reset()
+        if self.stream is not None:
+            self.stream.reset()
         self.retention.reset(segment_embeddings=self.segment_embeddings(instruction).to(self.policy.device))
         self._prefix_cache = None
         if self.reuse_history:
