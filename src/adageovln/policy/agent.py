@@ -90,11 +90,10 @@ class Agent:
         self.retention = build_retention(retention, **kwargs)
         depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
         self.fusion_depths = policy.fusion.config.depths
-        self.uses_geometry = bool(self.fusion_depths)
         # heads=(): the stream adds the heads the retention policy reads (its `needs`); a policy
-        # without fusion never streams its GFM, so it needs none
+        # without fusion never streams its GFM (stream None), so it needs none
         self.stream = (GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
-                       if self.uses_geometry else None)
+                       if self.fusion_depths else None)
         self.instruction: str | None = None
         self.stats: list[StepStats] = []
         self.decisions: list = []
@@ -152,7 +151,7 @@ class Agent:
 
         gfm_and_retention = retention_s = 0.0
         kv_bytes = 0
-        if self.uses_geometry:
+        if self.stream is not None:
             start = time.perf_counter()
             out = self.stream.step(frame.to(device))
             _sync(device)
