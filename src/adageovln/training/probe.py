@@ -75,8 +75,8 @@ class TokenMeanReadout(nn.Module):
 
 
 def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | None):
-    """Per trajectory of `data` (its first `limit`): (features `[T, grid_h, grid_w, 2C]` float32,
-    the T action labels)."""
+    """Per trajectory of `data` (its first `limit`): (features `[T, grid_h · grid_w, 2C]` float32
+    in row-major patch order, grid_h, grid_w, the T action labels)."""
     trajectories = Trajectories(data)
     if limit is not None:
         trajectories.entries = trajectories.entries[:limit]
@@ -88,7 +88,7 @@ def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | 
     for entry in trajectories.entries:
         tokens = features.features(entry.id)[depth].float()  # [T, gh*gw, 2C]
         rows = round((tokens.shape[1] * height / width) ** 0.5)  # the patch grid has the image's aspect
-        yield tokens.reshape(tokens.shape[0], rows, tokens.shape[1] // rows, -1), entry.step_labels()[: entry.num_frames]
+        yield tokens, rows, tokens.shape[1] // rows, entry.step_labels()[: entry.num_frames]
 
 
 def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[int, int],
@@ -97,8 +97,9 @@ def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[
     every frame of the trajectories in `data` (its first `limit` only, if given), from their
     feature `cache` (see the module doc)."""
     xs, ys = [], []
-    for grid, labels in _cached_grids(data, cache, depth, limit):
-        pooled = F.adaptive_avg_pool2d(grid.permute(0, 3, 1, 2), pool).flatten(1)
+    for tokens, rows, cols, labels in _cached_grids(data, cache, depth, limit):
+        grid = tokens.reshape(tokens.shape[0], rows, cols, -1).permute(0, 3, 1, 2)
+        pooled = F.adaptive_avg_pool2d(grid, pool).flatten(1)
         previous = torch.cat([pooled[:1], pooled[:-1]])
         xs.append(torch.cat([pooled, pooled - previous], dim=1))
         ys.extend(labels)
@@ -110,9 +111,8 @@ def token_features(data: str | Path, cache: str | Path, depth: int,
     """`token_mean` inputs: (X `[samples, (grid_h/2)·(grid_w/2), 4 · 2C]`, the 2×2-grouped tokens of
     each frame, y `[samples]`), frames in the order of `probe_features`."""
     xs, ys = [], []
-    for grid, labels in _cached_grids(data, cache, depth, limit):
-        frames, rows, cols, channels = grid.shape
-        xs.append(group_2x2(grid.reshape(frames, rows * cols, channels), rows, cols))
+    for tokens, rows, cols, labels in _cached_grids(data, cache, depth, limit):
+        xs.append(group_2x2(tokens, rows, cols))
         ys.extend(labels)
     return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
 
