@@ -158,7 +158,12 @@ def test_plan_groups_by_scene_and_shards_rank_world():
         return Episode(str(i), str(i), scene, (0, 0, 0), (0, 0, 0, 1), (1, 0, 1), 3.0, [], "go")
 
     episodes = [ep(i, s) for i, s in enumerate("bababcaac")]
-    planned = plan_episodes(episodes, 8)
+    spread = plan_episodes(episodes, 3)  # indices 0, 3, 6 of the file, by scene
+    assert [e.episode_id for e in spread] == ["3", "6", "0"]
+    assert plan_episodes(episodes, None) == plan_episodes(episodes, 20) == plan_episodes(episodes, None, "first")
+    with pytest.raises(ValueError, match="selection"):
+        plan_episodes(episodes, 3, "random")
+    planned = plan_episodes(episodes, 8, "first")
     assert [e.scene_id for e in planned] == list("aaaabbbc")  # the first 8 of the file, by scene
     assert [e.episode_id for e in planned] == ["1", "3", "6", "7", "0", "2", "4", "5"]
     shards = [shard_episodes(planned, Shard(r, 3)) for r in range(3)]
@@ -203,4 +208,6 @@ def test_config_is_strict_and_the_hash_ignores_execution_fields(tmp_path):
         EvalConfig.load(path)
     with pytest.raises(ValueError, match="num_episodes"):
         EvalConfig(num_episodes=0)
+    with pytest.raises(ValueError, match="episode_selection"):
+        EvalConfig(episode_selection="last")
     assert math.isfinite(float(a.max_steps))

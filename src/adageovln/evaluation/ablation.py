@@ -140,6 +140,7 @@ def row_config(args, row: Row, out: Path):
         "checkpoint": args.checkpoint or DEFAULT_CHECKPOINT, "backend": args.backend, "dataset": args.dataset,
         "split": args.split, "data_dir": args.data_dir, "device": args.device, "threads": args.threads,
         "progress": not args.no_progress, "num_episodes": args.num_episodes or DEFAULT_EPISODES,
+        "episode_selection": args.episode_selection,
     }
     if args.max_steps is not None:
         fields["max_steps"] = args.max_steps

@@ -33,7 +33,7 @@ def _budget(text: str) -> str | int | None:
 _CONFIG_FLAGS = {
     "checkpoint": "checkpoint", "fusion": "fusion", "backend": "backend", "dataset": "dataset", "split": "split",
     "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
-    "num_episodes": "num_episodes", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
+    "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads",
 }
@@ -41,7 +41,7 @@ _UNSET = object()
 
 
 def eval_args(parser: argparse.ArgumentParser) -> None:
-    from adageovln.evaluation.config import DEFAULT_CHECKPOINT, MAIN_JOB_EPISODES
+    from adageovln.evaluation.config import DEFAULT_CHECKPOINT, EPISODE_SELECTIONS, MAIN_JOB_EPISODES
 
     d = argparse.SUPPRESS
     parser.description = (
@@ -59,7 +59,9 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retention", default=d, help="retention policy (navigation, start_recent_8+24, start_recent_8+48, ghost, infinite, full, navigation_wo_*)")
     parser.add_argument("--budget", default=d, type=_budget, help="600K, 800K, 900K, 1.2M (scaled to the GFM), a layer-token count, or 'default'")
     parser.add_argument("--budget-profile", default=d, help="per-layer budget profile (ghost-vggt-1b, uniform or a JSON file)")
-    parser.add_argument("--num-episodes", default=d, type=_episodes, help=f"first N episodes of the split, or 'all' (default {MAIN_JOB_EPISODES})")
+    parser.add_argument("--num-episodes", default=d, type=_episodes, help=f"N episodes of the split, or 'all' (default {MAIN_JOB_EPISODES})")
+    parser.add_argument("--episode-selection", default=d, choices=EPISODE_SELECTIONS,
+                        help="which N: spread evenly over the split (default) or the first N in file order")
     parser.add_argument("--max-steps", default=d, type=int, help="episode step limit (VLN-CE: 500; reaching it without STOP fails)")
     parser.add_argument("--force-stop-at", default=d, type=int,
                         help="PROTOCOL DEVIATION (JanusVLN): force STOP once this many steps were taken; off by default")
@@ -159,6 +161,7 @@ def report_run(args: argparse.Namespace) -> int:
 
 def ablate_args(parser: argparse.ArgumentParser) -> None:
     from adageovln.evaluation.ablation import SUITES
+    from adageovln.evaluation.config import EPISODE_SELECTIONS
 
     parser.add_argument("table", choices=sorted(SUITES), help="; ".join(f"{k}: {v.title}" for k, v in SUITES.items()))
     parser.add_argument("--checkpoint", default=None, help="checkpoint for table4/table5/fig3 (default: the shipped one)")
@@ -167,6 +170,8 @@ def ablate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retention", default=None,
                         help="table3/fig3(a): the retention of every fusion row (default start_recent_8+48)")
     parser.add_argument("--num-episodes", type=_episodes, default=None, help="episodes per row (default 10)")
+    parser.add_argument("--episode-selection", default="spread", choices=EPISODE_SELECTIONS,
+                        help="which episodes: spread evenly over the split (default) or the first N")
     parser.add_argument("--max-steps", type=int, default=None)
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
     parser.add_argument("--split", default="val_unseen")

@@ -24,6 +24,7 @@ DEFAULT_CHECKPOINT = "checkpoints/small"  # the shipped small policy (written by
 DATA_ENV = "ADAGEOVLN_DATA"
 DEFAULT_DATA_DIR = "data"
 WORLD_EVAL_FOLDER = "world_eval"
+EPISODE_SELECTIONS = ("spread", "first")  # how `num_episodes` of a split are chosen
 MAIN_JOB_EPISODES = 10  # episodes of the default run: a few minutes on a 2-core CPU
 BACKENDS = ("world", "habitat")
 
@@ -51,7 +52,9 @@ class EvalConfig:
     - `retention`: a name of `adageovln.memory.RETENTION_POLICIES`; `budget`: a preset (`600K`,
       `800K`, `900K`, `1.2M`, scaled to the GFM's tokens per frame) or an int layer-token total
       (None: the policy's default); `budget_profile`: per-layer split (None: the policy's default).
-    - `num_episodes`: the first N episodes of the split (file order) before sharding; None = all.
+    - `num_episodes`: how many episodes of the split are run (before sharding); None = all.
+    - `episode_selection`: which ones: `spread` (indices i·len/N, the default: a split lists a
+      path's instructions next to each other) or `first` (file order, as runs before it existed).
     - `force_stop_at`: replace the action by STOP at this step (JanusVLN's protocol deviation);
       None (default) follows VLN-CE: hitting `max_steps` without STOP is a failure.
     - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
@@ -74,6 +77,7 @@ class EvalConfig:
     budget: str | int | None = "900K"
     budget_profile: str | None = None
     num_episodes: int | None = MAIN_JOB_EPISODES
+    episode_selection: str = "spread"
     max_steps: int = 500
     force_stop_at: int | None = None
     camera_preset: str | None = None
@@ -94,6 +98,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.dataset must be 'r2r' or 'rxr', got {self.dataset!r}")
         if self.num_episodes is not None and self.num_episodes < 1:
             raise ValueError(f"EvalConfig.num_episodes must be >= 1 or None (all), got {self.num_episodes}")
+        if self.episode_selection not in EPISODE_SELECTIONS:
+            raise ValueError(f"EvalConfig.episode_selection must be one of {EPISODE_SELECTIONS}, got {self.episode_selection!r}")
         if self.max_steps < 1:
             raise ValueError(f"EvalConfig.max_steps must be >= 1, got {self.max_steps}")
         if self.force_stop_at is not None and self.force_stop_at < 1:

@@ -1,7 +1,7 @@
 """The evaluation runner: one checkpoint on one split, episode by episode, sharded and resumable.
 
 `run_eval(config)`:
-1. plans the episodes: the split's first `num_episodes` (file order), grouped by scene (scenes
+1. plans the episodes: `num_episodes` of the split (`episode_selection`), grouped by scene (scenes
    sorted), and within each scene `episodes[rank::world]` (StreamVLN's sharding); rank and world
    come from torchrun's RANK / WORLD_SIZE (1 process without them). No collective is used, so a
    slow or dead rank never blocks the others.
@@ -28,7 +28,7 @@ from typing import Any
 
 import torch
 
-from adageovln.evaluation.config import EvalConfig
+from adageovln.evaluation.config import EPISODE_SELECTIONS, EvalConfig
 from adageovln.evaluation.probes import MemoryProbe, device_description
 from adageovln.evaluation.results import (
     append_record,
@@ -58,10 +58,21 @@ class Shard:
         return cls(rank, world)
 
 
-def plan_episodes(episodes: list, num_episodes: int | None) -> list:
-    """The run's episodes in evaluation order: the first `num_episodes` of the file, grouped by
-    scene (scenes sorted, file order inside a scene)."""
-    chosen = episodes if num_episodes is None else episodes[:num_episodes]
+def spread_evenly(items: list, num: int | None) -> list:
+    """`num` items at indices i·len/num (i = 0..num-1), in order; all when `num` is None or >= len."""
+    if num is None or num >= len(items):
+        return list(items)
+    return [items[i * len(items) // num] for i in range(num)]
+
+
+def plan_episodes(episodes: list, num_episodes: int | None, selection: str = "spread") -> list:
+    """The run's episodes in evaluation order, grouped by scene (scenes sorted, file order inside a
+    scene). `selection` picks `num_episodes` of the file: `spread` evenly over it (a split lists
+    each path's instructions next to each other, so this covers the most paths and houses) or the
+    `first` ones."""
+    if selection not in EPISODE_SELECTIONS:
+        raise ValueError(f"episode selection must be one of {EPISODE_SELECTIONS}, got {selection!r}")
+    chosen = spread_evenly(episodes, num_episodes) if selection == "spread" else episodes[:num_episodes]
     by_scene: dict[str, list] = {}
     for ep in chosen:
         by_scene.setdefault(ep.scene_id, []).append(ep)
@@ -318,7 +329,7 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     policy = load_policy(config, device)
     run_dir = prepare_run_dir(config, resume)
     env, episodes, env_facts = make_env(config)
-    planned = plan_episodes(episodes, config.num_episodes)
+    planned = plan_episodes(episodes, config.num_episodes, config.episode_selection)
     if not planned:
         raise ValueError(f"split {config.dataset}/{config.split} has no episodes")
     write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})

@@ -110,9 +110,10 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
     """Summary over `num` episodes spread evenly over the split (all by default: index i·len/num);
     per-episode records are appended to `out` (jsonl) as they finish when given. `max_steps`: the
     episode step limit (500 = the VLN-CE protocol; lower only for quick periodic validation)."""
+    from adageovln.evaluation.runner import spread_evenly
+
     env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
-    if num is not None and num < len(episodes):
-        episodes = [episodes[i * len(episodes) // num] for i in range(num)]
+    episodes = spread_evenly(episodes, num)
     try:
         records = []
         for episode in episodes:
