@@ -176,3 +176,19 @@ def test_a_policy_without_fusion_needs_no_gfm():
     assert Agent(without).memory is None
     assert results[0][0] == results[1][0]
     torch.testing.assert_close(results[0][1], results[1][1], atol=0, rtol=0)
+
+
+def test_a_policy_without_fusion_runs_under_any_retention_name_with_the_same_actions():
+    """Nothing is retained without a GFM stream, so navigation retention (which needs Φ_11)
+    neither fails nor changes the answer."""
+    torch.manual_seed(0)
+    plain = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
+    observations = _observations(5)
+    runs = []
+    for name, kwargs in (("navigation", None), ("start_recent", {"start_frames": 2, "recent_frames": 4})):
+        agent = Agent(plain, name, kwargs)
+        assert agent.retention is None and agent.memory is None
+        actions, _ = _episode(agent, observations)
+        runs.append((actions, torch.stack([d.first_logits for d in agent.decisions])))
+    assert runs[0][0] == runs[1][0]
+    torch.testing.assert_close(runs[0][1], runs[1][1], atol=0, rtol=0)

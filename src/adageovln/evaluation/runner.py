@@ -153,10 +153,13 @@ def retention_kwargs(config: EvalConfig) -> dict[str, Any]:
 
 
 def budget_scaling(agent, policy) -> dict[str, Any]:
-    """How the configured budget maps onto this GFM (see `adageovln.memory.budgets`)."""
+    """How the configured budget maps onto this GFM (see `adageovln.memory.budgets`); a policy
+    without fusion keeps no GFM memory, so nothing maps (`retention` None)."""
     from adageovln.memory.budgets import REFERENCE_TOKENS_PER_FRAME
 
     retention = agent.retention
+    if retention is None:
+        return {"retention": None}
     p = tokens_per_frame(policy)
     layers = policy.gfm.config.depth
     out: dict[str, Any] = {"retention": retention.name, "tokens_per_frame": p, "layers": layers,

@@ -83,17 +83,19 @@ class Agent:
         self.processor = policy.processor
         self.reuse_history = reuse_history
         self.decoding = decoding
-        kwargs = dict(retention_kwargs or {})
-        if retention.startswith("navigation") and "relevance_encoder" not in kwargs:
-            gh, gw = self.processor.config.vlm_grid
-            kwargs["relevance_encoder"] = policy.fusion.relevance_encoder(gh, gw)
-        self.retention = build_retention(retention, **kwargs)
-        depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
         self.fusion_depths = policy.fusion.config.depths
-        # heads=(): the stream adds the heads the retention policy reads (its `needs`); a policy
-        # without fusion never streams its GFM (stream None), so it needs none
-        self.stream = (GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
-                       if self.fusion_depths else None)
+        # A policy without fusion never streams its GFM: no stream, no memory, no retention.
+        self.retention = None
+        self.stream = None
+        if self.fusion_depths:
+            kwargs = dict(retention_kwargs or {})
+            if retention.startswith("navigation") and "relevance_encoder" not in kwargs:
+                gh, gw = self.processor.config.vlm_grid
+                kwargs["relevance_encoder"] = policy.fusion.relevance_encoder(gh, gw)
+            self.retention = build_retention(retention, **kwargs)
+            depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
+            # heads=(): the stream adds the heads the retention policy reads (its `needs`)
+            self.stream = GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
         self.instruction: str | None = None
         self.stats: list[StepStats] = []
         self.decisions: list = []
@@ -136,7 +138,7 @@ class Agent:
         self._delta_cache: list[dict[int, torch.Tensor]] = []
         if self.stream is not None:
             self.stream.reset()
-        self.retention.reset(segment_embeddings=self.segment_embeddings(instruction).to(self.policy.device))
+            self.retention.reset(segment_embeddings=self.segment_embeddings(instruction).to(self.policy.device))
         self._prefix_cache = None
         if self.reuse_history:
             self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0))
