@@ -85,7 +85,7 @@ def test_cached_features_equal_streaming_and_the_cache_resumes(data, tmp_path):
     assert set(cache.index) == {e.id for e in trajectories.entries}
     assert len(set(cache.index.values())) == 2  # the first shard was kept, the rest added
     cached = SFTTask(_config(data), policy=policy)
-    cached.samples.cache = cache
+    cached.samples.parts[0].cache = cache
     for index in (4, 9):
         streamed = task.samples.example(index, 0)["geometry"]
         from_cache = cached.samples.example(index, 0)["geometry"]
@@ -94,6 +94,35 @@ def test_cached_features_equal_streaming_and_the_cache_resumes(data, tmp_path):
     other = FeatureCacheConfig(depths=(23,), image_size=config.image_size)
     with pytest.raises(ValueError, match="another GFM or config"):
         build_feature_cache(policy.gfm, trajectories, tmp_path / "cache", other, progress=False)
+
+
+def test_several_data_roots_train_as_one_sample_index_with_their_own_caches(data, tmp_path):
+    write_synthetic(tmp_path / "more", num_trajectories=2, frames=4, size=64, seed=1)
+    single = SFTTask(_config(data))
+    policy = single.policy
+    size = policy.processor.config.gfm_image_size
+    cache = build_feature_cache(policy.gfm, Trajectories(tmp_path / "more"), tmp_path / "more_cache",
+                                FeatureCacheConfig(depths=policy.fusion.config.depths, image_size=size), progress=False)
+    config = _config(data)
+    config.data, config.cache = [str(data), str(tmp_path / "more")], [None, str(cache.folder)]
+    both = SFTTask(config, policy=policy)
+    first = len(single.samples)
+    assert first == 15 and len(both.samples) == first + 8
+    more_config = _config(tmp_path / "more")
+    more_config.cache = str(cache.folder)
+    more = SFTTask(more_config, policy=policy)
+    for index in (0, first - 1, first, first + 7):
+        part, local = (single, index) if index < first else (more, index - first)
+        assert both.samples.actions(index) == part.samples.actions(local)
+        a, b = both.samples.example(index, 5), part.samples.example(local, 5)
+        assert a["instruction"] == b["instruction"] and torch.equal(a["pixel_values"], b["pixel_values"])
+        assert a["geometry"].keys() == b["geometry"].keys()
+        assert all(torch.equal(a["geometry"][d], b["geometry"][d]) for d in a["geometry"])
+    with pytest.raises(IndexError, match="outside"):
+        both.samples.actions(first + 8)
+    config.cache = [str(cache.folder)]
+    with pytest.raises(ValueError, match="one feature cache per data root"):
+        SFTTask(config, policy=policy)
 
 
 def test_streaming_retention_policies_build_the_cache(data, tmp_path):

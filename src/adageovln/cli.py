@@ -258,9 +258,11 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
 def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped policy), tiny, full (GPUs)")
     parser.add_argument("--config", help="an SFTConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
-    parser.add_argument("--data", required=True, help="trajectory root (annotations.json + images/)")
-    parser.add_argument("--max-trajectories", type=int, help="train on the first N trajectories of --data only")
-    parser.add_argument("--cache", help="GFM feature cache of --data (cache-features); without it features are streamed")
+    parser.add_argument("--data", required=True, nargs="+",
+                        help="trajectory root(s) (annotations.json + images/), trained on together, e.g. oracle + DAgger")
+    parser.add_argument("--max-trajectories", type=int, help="train on the first N trajectories of each --data root only")
+    parser.add_argument("--cache", nargs="+",
+                        help="GFM feature cache of each --data root (cache-features), in the same order; without it features are streamed")
     parser.add_argument("--gfm", help="frozen GFM folder (pretrain-geometry's final/); default: the preset's random GFM")
     parser.add_argument("--mapping", help="fusion mapping: hierarchical, none, single_deep, deep_x3")
     parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
@@ -294,7 +296,9 @@ def _train_run(args: argparse.Namespace) -> int:
 
     _threads(args)
     config = _recipe(args, sft_preset, "SFTConfig")
-    config.data, config.cache, config.init = args.data, args.cache, args.init
+    config.data = args.data[0] if len(args.data) == 1 else args.data
+    config.cache = args.cache[0] if args.cache and len(args.cache) == 1 else args.cache
+    config.init = args.init
     config.max_trajectories = args.max_trajectories
     config.gfm = args.gfm if args.gfm is not None else config.gfm
     config.vlm_path = args.vlm_path or config.vlm_path

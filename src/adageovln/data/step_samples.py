@@ -73,3 +73,31 @@ class StepSamples:
             geometry = {d: features[d][frames] for d in self.depths}
         return {"instruction": instruction, "num_history": len(history), "actions": self.actions(index),
                 "pixel_values": pixels, "geometry": geometry}
+
+
+class ConcatSamples:
+    """Several `StepSamples` (e.g. R2R, RxR and DAgger trajectories, each with its own feature
+    cache) as one index space: part 0's samples first, then part 1's, and so on."""
+
+    def __init__(self, parts: list[StepSamples]) -> None:
+        if not parts:
+            raise ValueError("ConcatSamples needs at least one StepSamples")
+        self.parts = parts
+        self.starts = np.cumsum([0] + [len(p) for p in parts])
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def _locate(self, index: int) -> tuple[StepSamples, int]:
+        if not 0 <= index < len(self):
+            raise IndexError(f"sample {index} outside [0, {len(self)})")
+        part = int(np.searchsorted(self.starts, index, side="right")) - 1
+        return self.parts[part], index - int(self.starts[part])
+
+    def actions(self, index: int) -> list[int]:
+        samples, local = self._locate(index)
+        return samples.actions(local)
+
+    def example(self, index: int, position: int) -> dict:
+        samples, local = self._locate(index)
+        return samples.example(local, position)

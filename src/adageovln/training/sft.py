@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 from adageovln.data.feature_cache import FeatureCache
-from adageovln.data.step_samples import StepSamples
+from adageovln.data.step_samples import ConcatSamples, StepSamples
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy.processor import ACTION_NAMES
 from adageovln.training.distributed import DistContext
@@ -40,8 +40,9 @@ class SFTConfig:
       `fusion`: overrides of the preset's fields; `vlm_path`: a local Qwen3.5 folder (`full`).
     - `gfm`: the frozen GFM folder (None: the preset's random GFM; tests only).
     - `init`: start from a policy checkpoint folder instead (its architecture wins).
-    - `data`: trajectory root (annotations.json); `max_trajectories`: use only its first N;
-      `cache`: its feature cache folder (optional).
+    - `data`: trajectory root (annotations.json), or a list of roots trained on together (e.g.
+      oracle and DAgger trajectories; R2R and RxR); `max_trajectories`: use only the first N of
+      each; `cache`: the feature cache folder of each root (optional; one per root when a list).
     - `freeze_vision`: keep the VLM vision tower fixed.
     - `class_balance`: exponent p of the per-sample loss weight `w_a ∝ (1 / freq_a)^p` of the sample's
       first target action a (frequencies over the training samples, weights normalised to mean 1
@@ -57,9 +58,9 @@ class SFTConfig:
     vlm_path: str | None = None
     gfm: str | None = None
     init: str | None = None
-    data: str = ""
+    data: str | list = ""
     max_trajectories: int | None = None
-    cache: str | None = None
+    cache: str | list | None = None
     freeze_vision: bool = False
     class_balance: float = 0.0
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
@@ -88,6 +89,18 @@ def sft_preset(name: str) -> SFTConfig:
         hint = f" Did you mean {close[0]!r}?" if close else ""
         raise KeyError(f"unknown train preset {name!r}; choose one of {sorted(SFT_PRESETS)}.{hint}")
     return SFT_PRESETS[name]()
+
+
+def data_sources(data: str | list, cache: str | list | None) -> list[tuple[str, str | None]]:
+    """(trajectory root, feature cache or None) pairs of `SFTConfig.data` / `cache`."""
+    roots = [data] if isinstance(data, str) else list(data)
+    if not roots or not all(roots):
+        raise ValueError(f"SFTConfig.data needs a trajectory root or a list of them, got {data!r}")
+    caches = [None] * len(roots) if cache is None else [cache] if isinstance(cache, str) else list(cache)
+    if len(caches) != len(roots):
+        raise ValueError(f"SFTConfig.cache must name one feature cache per data root: {len(roots)} roots {roots}, "
+                         f"caches {cache!r}")
+    return list(zip(roots, caches, strict=True))
 
 
 def build_policy(config: SFTConfig, instructions: list[str]):
@@ -128,16 +141,20 @@ class SFTTask:
 
     def __init__(self, config: SFTConfig, policy=None, validator: Callable | None = None) -> None:
         self.config = config
-        self.trajectories = Trajectories(config.data)
-        if config.max_trajectories is not None:
-            self.trajectories.entries = self.trajectories.entries[: config.max_trajectories]
+        sources = data_sources(config.data, config.cache)
+        datasets = [Trajectories(root) for root, _ in sources]
+        for trajectories in datasets:
+            if config.max_trajectories is not None:
+                trajectories.entries = trajectories.entries[: config.max_trajectories]
         if policy is None:
-            policy = build_policy(config, [t for e in self.trajectories.entries for t in e.instructions])
+            policy = build_policy(config, [t for d in datasets for e in d.entries for t in e.instructions])
         self.model = self.policy = policy
         if config.freeze_vision:
             policy.vlm.model.visual.requires_grad_(False)
-        cache = FeatureCache(config.cache) if config.cache else None
-        self.samples = StepSamples(self.trajectories, policy, cache, seed=config.loop.seed)
+        self.samples = ConcatSamples([
+            StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed)
+            for trajectories, (_, cache) in zip(datasets, sources, strict=True)
+        ])
         self.action_weights = action_weights([self.samples.actions(i)[0] for i in range(len(self.samples))],
                                              config.class_balance)
         self.validator = validator
