@@ -185,6 +185,28 @@ def test_recipe_json_round_trips_strictly(data, tmp_path):
         load_config(SFTConfig, tmp_path / "bad.json")
 
 
+def test_repeat_oversamples_by_first_action_before_the_class_weights(data):
+    from adageovln.training.sft import repeated_index
+
+    assert repeated_index([1, 0, 2, 0], {"STOP": 3}) == [0, 1, 1, 1, 2, 3, 3, 3]
+    with pytest.raises(KeyError, match="unknown actions"):
+        repeated_index([1], {"STOPP": 2})
+    with pytest.raises(ValueError, match=">= 1"):
+        repeated_index([1], {"STOP": 0})
+    plain = SFTTask(_config(data))
+    config = _config(data)
+    config.repeat, config.class_balance = {"STOP": 4}, 1.0
+    task = SFTTask(config, policy=plain.policy)
+    stops = [i for i in range(len(plain.samples)) if plain.samples.actions(i)[0] == 0]
+    assert len(stops) == 3 and task.num_samples() == len(plain.samples) + 3 * 3
+    assert [task.index[i] for i in range(task.num_samples())].count(stops[0]) == 4
+    firsts = torch.tensor([task.samples.actions(i)[0] for i in task.index])
+    per_class = torch.stack([task.action_weights[a] * (firsts == a).sum() for a in firsts.unique()])
+    torch.testing.assert_close(per_class, per_class.mean().expand_as(per_class))  # balanced after repetition
+    repeated = task.index.index(stops[0])
+    assert task.units([repeated], [0]) == task.units([repeated + 1], [0])  # a repeat is the same sample
+
+
 def test_action_weights_balance_the_classes_and_average_one():
     from adageovln.training.sft import action_weights
 

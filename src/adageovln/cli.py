@@ -255,6 +255,13 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _action_repeat(text: str) -> tuple[str, int]:
+    name, _, count = text.partition("=")
+    if not count.isdigit() or int(count) < 1:
+        raise argparse.ArgumentTypeError(f"--repeat takes ACTION=N with N >= 1 (e.g. STOP=8), got {text!r}")
+    return name, int(count)
+
+
 def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped policy), tiny, full (GPUs)")
     parser.add_argument("--config", help="an SFTConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
@@ -274,6 +281,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
     parser.add_argument("--class-balance", type=float,
                         help="loss weight exponent p: weight (1/freq)^p of each sample's first action (0 plain, 1 balanced)")
+    parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
+                        help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
     parser.add_argument("--max-steps", type=int)
     parser.add_argument("--batch", type=int, help="global batch (samples per optimizer step, all processes)")
@@ -311,6 +320,8 @@ def _train_run(args: argparse.Namespace) -> int:
     _override_loop(args, config)
     if args.class_balance is not None:
         config.class_balance = args.class_balance
+    if args.repeat:
+        config.repeat = dict(args.repeat)
     validators = []
     if args.val_data:
         from adageovln.training.sft import held_out_validator

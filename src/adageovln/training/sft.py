@@ -49,6 +49,10 @@ class SFTConfig:
       over them): 0 is plain cross-entropy; 1 weighs the four actions equally. Oracle data is
       mostly MOVE_FORWARD and STOP is one label per trajectory, so plain cross-entropy favours
       the majority action.
+    - `repeat`: action name -> how many times each sample whose first action it is enters an
+      epoch (e.g. `{"STOP": 8}`); 1 for the others. Oversampling puts the rare action in most
+      batches at a moderate weight instead of in few batches at a large one; `class_balance`
+      then weighs the frequencies after repetition.
     """
 
     policy_preset: str = "small"
@@ -63,6 +67,7 @@ class SFTConfig:
     cache: str | list | None = None
     freeze_vision: bool = False
     class_balance: float = 0.0
+    repeat: dict = field(default_factory=dict)
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -155,8 +160,9 @@ class SFTTask:
             StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed)
             for trajectories, (_, cache) in zip(datasets, sources, strict=True)
         ])
-        self.action_weights = action_weights([self.samples.actions(i)[0] for i in range(len(self.samples))],
-                                             config.class_balance)
+        firsts = [self.samples.actions(i)[0] for i in range(len(self.samples))]
+        self.index = repeated_index(firsts, config.repeat)
+        self.action_weights = action_weights([firsts[i] for i in self.index], config.class_balance)
         self.validator = validator
         self._capture = _FirstAnswerLogits(policy.vlm.lm_head)
         first = [p[0] for p in policy.processor.action_pieces(0)]
@@ -166,17 +172,20 @@ class SFTTask:
         return self.policy.trainable_parameters()
 
     def num_samples(self) -> int:
-        return len(self.samples)
+        """Samples per epoch, repetitions included (`index` maps them to step samples)."""
+        return len(self.index)
 
-    def _weight(self, index: int) -> float:
-        return float(self.action_weights[self.samples.actions(index)[0]])
+    def _weight(self, sample: int) -> float:
+        return float(self.action_weights[self.samples.actions(sample)[0]])
 
     def units(self, indices: list[int], positions: list[int]) -> float:
         """Answer tokens of these samples, each sample's counted with its class-balance weight."""
         encode = self.policy.processor.encode_actions
-        return float(sum(self._weight(i) * len(encode(self.samples.actions(i))) for i in indices))
+        samples = [self.index[i] for i in indices]
+        return float(sum(self._weight(i) * len(encode(self.samples.actions(i))) for i in samples))
 
     def micro_loss(self, module, indices: list[int], positions: list[int]):
+        indices = [self.index[i] for i in indices]
         examples = [self.samples.example(i, p) for i, p in zip(indices, positions)]
         batch = self.policy.make_batch(examples)
         weights = torch.tensor([self._weight(i) for i in indices])
@@ -306,6 +315,19 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         return out
 
     return validate
+
+
+def repeated_index(first_actions: list[int], repeat: dict) -> list[int]:
+    """Sample indices of an epoch: sample i appears `repeat[name of first_actions[i]]` times (1 if
+    unnamed), in sample order."""
+    unknown = sorted(set(repeat) - set(ACTION_NAMES))
+    if unknown:
+        raise KeyError(f"SFTConfig.repeat names unknown actions {unknown}; use {list(ACTION_NAMES)}")
+    bad = {k: v for k, v in repeat.items() if not isinstance(v, int) or v < 1}
+    if bad:
+        raise ValueError(f"SFTConfig.repeat counts must be integers >= 1, got {bad}")
+    counts = [repeat.get(name, 1) for name in ACTION_NAMES]
+    return [i for i, a in enumerate(first_actions) for _ in range(counts[a])]
 
 
 def action_weights(first_actions: list[int], power: float) -> torch.Tensor:
