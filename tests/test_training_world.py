@@ -82,3 +82,19 @@ def test_world_evaluation_reports_the_metrics(world):
     assert best["SPL"] > 80 and best["NE"] < 3.0 and best["nDTW"] > 50
     blind = evaluate_in_world(world, forward_until_blocked, "val_unseen", num=2)
     assert blind["episodes"] == 2 and 0 <= blind["SR"] <= 100 and blind["NE"] >= 0
+
+
+def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():
+    from adageovln.data.collection import select_paths
+    from adageovln.data.episodes import Episode
+
+    def ep(i, path):
+        return Episode(str(i), path, "world/s", (0, 0, 0), (0, 0, 0, 1), (1, 0, 1), 3.0, [], "go")
+
+    episodes = [ep(i, p) for i, p in enumerate([0, 0, 0, 1, 1, 1, 2, 2, 3, 3, 3])]
+    ids = lambda chosen: [e.episode_id for e in chosen]  # noqa: E731
+    assert ids(select_paths(episodes, one_per_path=True)) == ["0", "4", "6", "8"]  # path i: episode i mod n
+    assert ids(select_paths(episodes, (1, 3))) == ["3", "4", "5", "6", "7"]
+    whole = ids(select_paths(episodes, one_per_path=True))
+    assert ids(select_paths(episodes, (0, 2), True)) + ids(select_paths(episodes, (2, None), True)) == whole
+    assert select_paths(episodes) == episodes

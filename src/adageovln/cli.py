@@ -377,6 +377,13 @@ def _cache_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _path_range(text: str) -> tuple[int, int | None]:
+    start, colon, stop = text.partition(":")
+    if not colon or not start.isdigit() or not (stop.isdigit() or stop == "") or (stop and int(stop) <= int(start)):
+        raise argparse.ArgumentTypeError(f"--paths takes START:STOP with START < STOP (STOP may be empty), got {text!r}")
+    return int(start), int(stop) if stop else None
+
+
 def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", required=True, help="dataset root (adageovln world build output) or an episode file")
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
@@ -388,6 +395,10 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--beta", type=float, default=0.0, help="dagger: probability that the teacher drives a step")
     parser.add_argument("--geometry", action="store_true", help="also store depth and cameras (geometry pretraining)")
     parser.add_argument("--limit", type=int, help="at most this many trajectories")
+    parser.add_argument("--paths", type=_path_range, metavar="START:STOP",
+                        help="only the split's reference paths START..STOP-1 (file order; e.g. 0:160 and 160: in two processes)")
+    parser.add_argument("--one-per-path", action="store_true",
+                        help="one episode per path, its instructions taken in turn (path i: its episode i mod count)")
     parser.add_argument("--image-format", choices=("png", "jpg"), default="png")
     parser.add_argument("--camera-preset", default="vlnce_224", help="world camera preset")
     parser.add_argument("--seed", type=int, default=0)
@@ -400,7 +411,8 @@ def _collect_run(args: argparse.Namespace) -> int:
     _threads(args)
     stats = collect_in_world(args.episodes, args.dataset, args.split, args.out, mode=args.mode, policy=args.policy,
                              beta=args.beta, with_geometry=args.geometry, limit=args.limit,
-                             image_format=args.image_format, camera_preset=args.camera_preset, seed=args.seed)
+                             image_format=args.image_format, camera_preset=args.camera_preset, seed=args.seed,
+                             paths=args.paths, one_per_path=args.one_per_path)
     print(f"written {stats.written} trajectories ({stats.frames} frames), skipped {stats.skipped_existing} existing, "
           f"dropped {stats.dropped}")
     return 0

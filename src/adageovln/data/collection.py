@@ -47,6 +47,19 @@ def world_teacher(env, episode) -> Callable[[], int]:
     return lambda: follower.act(env.position, env.heading)
 
 
+def select_paths(episodes: list, paths: tuple[int, int | None] | None = None, one_per_path: bool = False) -> list:
+    """The episodes of reference paths `[start, stop)` of `episodes` (paths in first-appearance
+    order; None = all). With `one_per_path`, path i (counted over all paths, before the range) keeps
+    only its episode i mod (its episode count): one instruction per path, the instructions taken in
+    turn, so a range selects the same episodes as the whole list does."""
+    groups = list(group_by_path(episodes).values())
+    if one_per_path:
+        groups = [[group[i % len(group)]] for i, group in enumerate(groups)]
+    if paths is not None:
+        groups = groups[paths[0] : paths[1]]
+    return [ep for group in groups for ep in group]
+
+
 def group_by_path(episodes: Iterable) -> OrderedDict[str, list]:
     """Episodes keyed by trajectory id `{scene}_{trajectory_id}` (one key per reference path)."""
     groups: OrderedDict[str, list] = OrderedDict()

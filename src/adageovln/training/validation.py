@@ -139,12 +139,15 @@ def world_validator(root, split: str = "val_unseen", num: int = 4, retention: st
 
 def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", policy: str | None = None,
                      beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
-                     camera_preset: str = "vlnce_224", seed: int = 0):
-    """Collect trajectories of a world split (see `adageovln.data.collection`)."""
-    from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle
+                     camera_preset: str = "vlnce_224", seed: int = 0, paths: tuple[int, int | None] | None = None,
+                     one_per_path: bool = False):
+    """Collect trajectories of a world split (see `adageovln.data.collection`); `paths` and
+    `one_per_path` choose the episodes (`select_paths`)."""
+    from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle, select_paths
     from adageovln.data.trajectories import TrajectoryWriter
 
     env, episodes = world_env(root, dataset, split, camera_preset, render_depth=with_geometry)
+    episodes = select_paths(episodes, paths, one_per_path)
     writer = TrajectoryWriter(out, image_format=image_format, flush_every=10)
     try:
         if mode == "oracle":
