@@ -192,3 +192,25 @@ def test_a_policy_without_fusion_runs_under_any_retention_name_with_the_same_act
         runs.append((actions, torch.stack([d.first_logits for d in agent.decisions])))
     assert runs[0][0] == runs[1][0]
     torch.testing.assert_close(runs[0][1], runs[1][1], atol=0, rtol=0)
+
+
+def test_stop_threshold_answers_stop_exactly_when_its_probability_reaches_it():
+    import dataclasses
+
+    torch.manual_seed(0)
+    plain = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
+    # scores with P(STOP) = 0.1, 0.3, 0.5, 0.2 (the tiny tokenizer gives each action its own first token)
+    p_stop = [0.1, 0.3, 0.5, 0.2]
+    scripted = iter(torch.tensor([p, 1.0 - p - 0.2, 0.1, 0.1]).log() for p in p_stop)
+    decide = plain.decide
+
+    def forward_with_scripted_scores(*args, **kwargs):
+        return dataclasses.replace(decide(*args, **kwargs), actions=[1], first_logits=next(scripted))
+
+    plain.decide = forward_with_scripted_scores
+    ruled = Agent(plain, "full", stop_threshold=0.3)
+    actions, _ = _episode(ruled, _observations(4))
+    assert actions == [[1], [0], [0], [1]]  # STOP where P(STOP) >= 0.3, the argmax answer elsewhere
+    assert [s.actions for s in ruled.stats] == actions
+    with pytest.raises(ValueError, match="stop_threshold"):
+        Agent(plain, "full", stop_threshold=0.0)

@@ -427,6 +427,8 @@ def _rollouts_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
     parser.add_argument("--num", type=int, help="episodes spread evenly over the split (default: all)")
     parser.add_argument("--retention", default="full", help="Agent retention policy")
+    parser.add_argument("--stop-threshold", type=float,
+                        help="decision rule: STOP when P(STOP) >= this (default: argmax, the paper's decoding)")
     parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
     parser.add_argument("--out", help="append per-episode records (jsonl) and write the summary beside it")
     parser.add_argument("--seed", type=int, default=0)
@@ -442,7 +444,8 @@ def _rollouts_run(args: argparse.Namespace) -> int:
     if args.policy:
         from adageovln.policy import AdaGeoVLNPolicy
 
-        actor = policy_actor(AdaGeoVLNPolicy.from_pretrained(args.policy), args.retention)
+        actor = policy_actor(AdaGeoVLNPolicy.from_pretrained(args.policy), args.retention,
+                             stop_threshold=args.stop_threshold)
     else:
         actor = forward_until_blocked if args.baseline == "forward" else random_actor(args.seed)
     summary = evaluate_in_world(args.episodes, actor, args.split, args.num, args.dataset, out=args.out,

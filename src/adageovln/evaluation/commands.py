@@ -34,7 +34,7 @@ _CONFIG_FLAGS = {
     "checkpoint": "checkpoint", "fusion": "fusion", "backend": "backend", "dataset": "dataset", "split": "split",
     "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
     "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
-    "camera_preset": "camera_preset", "decoding": "decoding", "seed": "seed", "view_episodes": "view_episodes",
+    "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads",
 }
 _UNSET = object()
@@ -67,6 +67,8 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
                         help="PROTOCOL DEVIATION (JanusVLN): force STOP once this many steps were taken; off by default")
     parser.add_argument("--camera-preset", default=d, help="world: vlnce_224 or streamvln_640x480; habitat: streamvln, vlnce_224, rxr_challenge")
     parser.add_argument("--decoding", default=d, choices=("scores", "generate"))
+    parser.add_argument("--stop-threshold", default=d, type=float,
+                        help="decision rule beside argmax: STOP when P(STOP) >= this; tune it on another split (default: off)")
     parser.add_argument("--seed", default=d, type=int)
     parser.add_argument("--view-episodes", default=d, type=int, help="episodes per rank whose frames are kept for the report")
     parser.add_argument("--out", default=d, help="run folder (default runs/main for the main job, else runs/<name>-<hash>)")

@@ -57,6 +57,9 @@ class EvalConfig:
       path's instructions next to each other) or `first` (file order, as runs before it existed).
     - `force_stop_at`: replace the action by STOP at this step (JanusVLN's protocol deviation);
       None (default) follows VLN-CE: hitting `max_steps` without STOP is a failure.
+    - `stop_threshold`: a labelled decision rule beside the paper's argmax (None): STOP whenever
+      the policy's P(STOP) is at least this value (`Agent`); tune it on another split than the
+      one reported.
     - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
       habitat, a habitat preset (`streamvln` when None, `vlnce_224`, `rxr_challenge`, `navila_512`).
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the
@@ -82,6 +85,7 @@ class EvalConfig:
     force_stop_at: int | None = None
     camera_preset: str | None = None
     decoding: str = "scores"
+    stop_threshold: float | None = None
     reuse_history: bool = True
     seed: int = 0
     view_episodes: int = 3
@@ -106,6 +110,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.force_stop_at must be >= 1 or None, got {self.force_stop_at}")
         if self.memory_sample_every < 1:
             raise ValueError(f"EvalConfig.memory_sample_every must be >= 1, got {self.memory_sample_every}")
+        if self.stop_threshold is not None and not 0.0 < self.stop_threshold <= 1.0:
+            raise ValueError(f"EvalConfig.stop_threshold must be in (0, 1] or None (argmax), got {self.stop_threshold}")
         if self.decoding not in ("scores", "generate"):
             raise ValueError(f"EvalConfig.decoding must be 'scores' or 'generate', got {self.decoding!r}")
 

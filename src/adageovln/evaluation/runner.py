@@ -343,7 +343,7 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     from adageovln.policy import Agent
 
     agent = Agent(policy, config.retention, retention_kwargs(config), reuse_history=config.reuse_history,
-                  decoding=config.decoding)
+                  decoding=config.decoding, stop_threshold=config.stop_threshold)
     meta = {
         "versions": package_versions(config.backend),
         "device": device_description(device),

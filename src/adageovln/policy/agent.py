@@ -30,7 +30,7 @@ import torch
 
 from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
-from adageovln.policy.processor import sample_history
+from adageovln.policy.processor import STOP, sample_history
 
 GEOMETRY_DEPTHS = (11, 17, 23)
 
@@ -61,6 +61,10 @@ class Agent:
     `start_recent`, `infinite`, `ghost`, `navigation`, ...) with `retention_kwargs`; the
     `navigation` policy gets this policy's relevance encoder unless one is given.
     `decoding`: "scores" (action-vocabulary scoring) or "generate" (free text + parser).
+    `stop_threshold`: a decision rule beside the paper's argmax, None by default. A call answers
+    STOP alone whenever the probability of STOP's first token (softmax over the actions' distinct
+    first tokens) is at least this value. Tune it on a validation split: oracle data labels STOP at
+    one frame per path, so a policy can rank STOP high near the goal without it ever winning.
     """
 
     def __init__(
@@ -71,6 +75,7 @@ class Agent:
         *,
         reuse_history: bool = True,
         decoding: str = "scores",
+        stop_threshold: float | None = None,
     ) -> None:
         from adageovln.geometry import GeometryStream
 
@@ -79,6 +84,9 @@ class Agent:
                 f"the Agent needs a GFM for a policy whose fusion reads depths {list(policy.fusion.config.depths)}; "
                 "build it with a gfm, gfm_path or build_gfm=True"
             )
+        if stop_threshold is not None and not 0.0 < stop_threshold <= 1.0:
+            raise ValueError(f"stop_threshold must be in (0, 1] or None (argmax), got {stop_threshold}")
+        self.stop_threshold = stop_threshold
         self.policy = policy.eval()
         self.processor = policy.processor
         self.reuse_history = reuse_history
@@ -179,11 +187,14 @@ class Agent:
         _sync(device)
         vlm_s = time.perf_counter() - start
         self.decisions.append(decision)
+        actions = list(decision.actions)
+        if self.stop_threshold is not None and self._stop_probability(decision.first_logits) >= self.stop_threshold:
+            actions = [STOP]
 
         self.stats.append(
             StepStats(
                 step=self.step,
-                actions=list(decision.actions),
+                actions=actions,
                 latency_gfm_s=gfm_and_retention - retention_s,
                 latency_retention_s=retention_s,
                 latency_vlm_s=vlm_s,
@@ -194,7 +205,15 @@ class Agent:
             )
         )
         self.step += 1
-        return list(decision.actions)
+        return actions
+
+    def _stop_probability(self, first_logits: torch.Tensor) -> float:
+        """Softmax probability of STOP's first token among the actions' distinct first tokens
+        (`first_logits [4]`, by action id; actions sharing a first token count once)."""
+        firsts = [pieces[0] for pieces in self.processor.action_pieces(0)]
+        distinct = [a for a, token in enumerate(firsts) if token not in firsts[:a]]
+        probs = first_logits[distinct].softmax(0)
+        return float(probs[distinct.index(firsts.index(firsts[STOP]))])
 
     def _geometry(self, frames: list[int]) -> dict[int, torch.Tensor]:
         return {d: torch.stack([self.features[f][d] for f in frames]) for d in self.fusion_depths}

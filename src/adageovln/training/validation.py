@@ -37,11 +37,12 @@ def world_env(root: str | Path, dataset: str = "r2r", split: str = "val_unseen",
     return env, episodes
 
 
-def policy_actor(policy, retention: str = "full", retention_kwargs: dict | None = None) -> Actor:
+def policy_actor(policy, retention: str = "full", retention_kwargs: dict | None = None,
+                 stop_threshold: float | None = None) -> Actor:
     """The streaming Agent as an actor; the k actions of a call are executed before it is called again."""
     from adageovln.policy import Agent
 
-    agent = Agent(policy, retention=retention, retention_kwargs=retention_kwargs)
+    agent = Agent(policy, retention=retention, retention_kwargs=retention_kwargs, stop_threshold=stop_threshold)
 
     def make(env, episode):
         agent.reset(episode.instruction_text, {"episode_id": episode.episode_id})
