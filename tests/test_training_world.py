@@ -98,3 +98,41 @@ def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():
     whole = ids(select_paths(episodes, one_per_path=True))
     assert ids(select_paths(episodes, (0, 2), True)) + ids(select_paths(episodes, (2, None), True)) == whole
     assert select_paths(episodes) == episodes
+
+
+def test_stop_sweep_scores_a_threshold_as_the_threshold_agent_does(world):
+    import dataclasses
+
+    import torch
+
+    from adageovln.evaluation.stop_sweep import score_thresholds, stop_curves
+    from adageovln.policy import AdaGeoVLNPolicy, Agent
+
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
+    decide = policy.decide
+    # the untrained policy's scores, but it walks: argmax would answer STOP at once
+    policy.decide = lambda *a, **k: dataclasses.replace(decide(*a, **k), actions=[1])
+    env, episodes = world_env(world, "r2r", "train", render_depth=False, max_steps=12)
+    curves = stop_curves(env, episodes, Agent(policy))
+    assert all(len(c["p_stop"]) == len(c["distance"]) == 12 and not c["stopped"] for c in curves)
+    threshold = sorted(max(c["p_stop"]) for c in curves)[len(curves) // 2]  # some episodes reach it, some not
+    [row] = score_thresholds(curves, [threshold])
+    ruled = Agent(policy, stop_threshold=threshold)
+    successes, distances, calls = 0, [], 0
+    for episode in episodes:
+        obs = env.reset(episode)
+        ruled.reset(episode.instruction_text)
+        done = False
+        while not done:
+            obs, done, info = env.step(ruled.act(obs.rgb)[0])
+        successes += info["metrics"]["success"]
+        distances.append(info["metrics"]["distance_to_goal"])
+        calls += ruled.step
+    env.close()
+    assert 0 < row["stopped"] < len(episodes)
+    assert row["SR"] == pytest.approx(100.0 * successes / len(episodes))
+    assert row["NE"] == pytest.approx(sum(distances) / len(distances))
+    assert row["mean_calls"] == pytest.approx(calls / len(episodes))
+    with pytest.raises(ValueError, match="argmax agent"):
+        stop_curves(env, episodes, ruled)

@@ -459,6 +459,44 @@ def _rollouts_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stop_sweep_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", required=True, help="policy checkpoint folder")
+    parser.add_argument("--episodes", required=True, help="world dataset root (adageovln world build)")
+    parser.add_argument("--split", default="val_seen", help="the split to tune on (default val_seen; report on another)")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--num", type=int, help="episodes spread evenly over the split (default: all)")
+    parser.add_argument("--retention", default="full", help="Agent retention policy")
+    parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
+    parser.add_argument("--thresholds", type=float, nargs="+", help="P(STOP) thresholds to score (default: a grid)")
+    parser.add_argument("--out", help="write the curves and the scores (JSON)")
+    parser.add_argument("--threads", type=int)
+
+
+def _stop_sweep_run(args: argparse.Namespace) -> int:
+    import json
+
+    from adageovln.evaluation.runner import spread_evenly
+    from adageovln.evaluation.stop_sweep import DEFAULT_THRESHOLDS, markdown, score_thresholds, stop_curves
+    from adageovln.policy import AdaGeoVLNPolicy, Agent
+    from adageovln.training.validation import world_env
+
+    _threads(args)
+    agent = Agent(AdaGeoVLNPolicy.from_pretrained(args.policy), retention=args.retention)
+    env, episodes = world_env(args.episodes, args.dataset, args.split, render_depth=False, max_steps=args.max_steps)
+    try:
+        records = stop_curves(env, spread_evenly(episodes, args.num), agent)
+    finally:
+        env.close()
+    rows = score_thresholds(records, args.thresholds or DEFAULT_THRESHOLDS)
+    print(markdown(rows))
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(json.dumps({"policy": args.policy, "split": args.split, "max_steps": args.max_steps,
+                                              "retention": args.retention, "scores": rows, "curves": records}) + "\n")
+    return 0
+
+
 def _validate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", required=True, help="policy checkpoint folder (e.g. a run's checkpoints/step_N/model)")
     parser.add_argument("--data", required=True, help="held-out trajectory root")
@@ -602,6 +640,8 @@ COMMANDS: list[Command] = [
      _validate_args, _validate_run),
     ("probe-actions", "how well a small probe reads the oracle's actions from cached GFM features (held out)",
      _probe_args, _probe_run),
+    ("stop-sweep", "score P(STOP) thresholds of a policy exactly from one argmax rollout per episode", _stop_sweep_args,
+     _stop_sweep_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
      _rollouts_run),
     *EVALUATION_COMMANDS,

@@ -188,7 +188,7 @@ class Agent:
         vlm_s = time.perf_counter() - start
         self.decisions.append(decision)
         actions = list(decision.actions)
-        if self.stop_threshold is not None and self._stop_probability(decision.first_logits) >= self.stop_threshold:
+        if self.stop_threshold is not None and stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
             actions = [STOP]
 
         self.stats.append(
@@ -207,16 +207,17 @@ class Agent:
         self.step += 1
         return actions
 
-    def _stop_probability(self, first_logits: torch.Tensor) -> float:
-        """Softmax probability of STOP's first token among the actions' distinct first tokens
-        (`first_logits [4]`, by action id; actions sharing a first token count once)."""
-        firsts = [pieces[0] for pieces in self.processor.action_pieces(0)]
-        distinct = [a for a, token in enumerate(firsts) if token not in firsts[:a]]
-        probs = first_logits[distinct].softmax(0)
-        return float(probs[distinct.index(firsts.index(firsts[STOP]))])
-
     def _geometry(self, frames: list[int]) -> dict[int, torch.Tensor]:
         return {d: torch.stack([self.features[f][d] for f in frames]) for d in self.fusion_depths}
+
+
+def stop_probability(processor, first_logits: torch.Tensor) -> float:
+    """Softmax probability of STOP's first token among the actions' distinct first tokens
+    (`first_logits [4]` of a `Decision`, by action id; actions sharing a first token count once)."""
+    firsts = [pieces[0] for pieces in processor.action_pieces(0)]
+    distinct = [a for a, token in enumerate(firsts) if token not in firsts[:a]]
+    probs = first_logits[distinct].softmax(0)
+    return float(probs[distinct.index(firsts.index(firsts[STOP]))])
 
 
 def _sync(device: torch.device) -> None:

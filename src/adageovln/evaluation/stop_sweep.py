@@ -1,0 +1,83 @@
+"""Tune the Agent's `stop_threshold` from one argmax rollout per episode.
+
+An agent with a stop threshold acts exactly as the argmax agent until the first call whose
+P(STOP) reaches the threshold, where it stops. So one argmax rollout that records, per call,
+P(STOP) and the geodesic distance to the goal at the position where a STOP would be executed
+scores every threshold exactly:
+
+- `stop_curves(env, episodes, agent)` → one record per episode: `p_stop [calls]`, `distance
+  [calls]` (m, before the call's actions), `final_distance` (after the last action), `goal_radius`.
+- `score_thresholds(records, thresholds)` → per threshold: SR (the first crossing lies within the
+  goal radius, strictly), NE (distance there, else the final one), how many stopped, mean calls.
+
+Tune on one split (val_seen), report on another (val_unseen).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+DEFAULT_THRESHOLDS = (0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
+
+
+def stop_curves(env, episodes: list, agent) -> list[dict[str, Any]]:
+    """Argmax rollouts (`agent.stop_threshold` must be None) recording P(STOP) per call."""
+    from adageovln.policy.agent import stop_probability
+
+    if agent.stop_threshold is not None:
+        raise ValueError("stop_curves needs the argmax agent (stop_threshold None): a threshold would cut the curves short")
+    records = []
+    for episode in episodes:
+        obs = env.reset(episode)
+        agent.reset(episode.instruction_text, {"episode_id": episode.episode_id})
+        p_stop: list[float] = []
+        distance: list[float] = []
+        done = False
+        while not done:
+            actions = agent.act(obs.rgb)
+            p_stop.append(stop_probability(agent.processor, agent.decisions[-1].first_logits))
+            distance.append(float(env.distance_to_goal()))
+            for action in actions:
+                obs, done, _ = env.step(action)
+                if done:
+                    break
+        records.append({"episode_id": str(episode.episode_id), "p_stop": p_stop, "distance": distance,
+                        "final_distance": float(env.distance_to_goal()), "goal_radius": float(episode.goal_radius),
+                        "stopped": agent.decisions[-1].actions[-1] == 0})
+    return records
+
+
+def score_thresholds(records: list[dict[str, Any]], thresholds=DEFAULT_THRESHOLDS) -> list[dict[str, Any]]:
+    """SR / NE / stops / mean calls of each threshold (percent for SR; NE over finite distances,
+    with the count of non-finite ones)."""
+    if not records:
+        raise ValueError("score_thresholds needs at least one stop_curves record")
+    rows = []
+    for threshold in thresholds:
+        successes = stops = calls = non_finite = 0
+        distances = []
+        for r in records:
+            hit = next((i for i, p in enumerate(r["p_stop"]) if p >= threshold), None)
+            stopped = hit is not None or r.get("stopped", False)
+            d = r["distance"][hit] if hit is not None else r["final_distance"]
+            successes += stopped and d < r["goal_radius"]
+            stops += stopped
+            calls += hit + 1 if hit is not None else len(r["p_stop"])
+            if math.isfinite(d):
+                distances.append(d)
+            else:
+                non_finite += 1
+        n = len(records)
+        rows.append({"threshold": threshold, "SR": 100.0 * successes / n,
+                     "NE": sum(distances) / len(distances) if distances else None, "NE_non_finite": non_finite,
+                     "stopped": stops, "episodes": n, "mean_calls": calls / n})
+    return rows
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    lines = ["| stop threshold | SR | NE | stopped | mean calls |", "|---|---|---|---|---|"]
+    for r in rows:
+        ne = "n/a" if r["NE"] is None else f"{r['NE']:.2f}" + (f" ({r['NE_non_finite']} inf)" if r["NE_non_finite"] else "")
+        lines.append(f"| {r['threshold']:g} | {r['SR']:.1f} | {ne} | {r['stopped']}/{r['episodes']} | {r['mean_calls']:.1f} |")
+    return "\n".join(lines)
