@@ -92,7 +92,9 @@ def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():
         return Episode(str(i), path, "world/s", (0, 0, 0), (0, 0, 0, 1), (1, 0, 1), 3.0, [], "go")
 
     episodes = [ep(i, p) for i, p in enumerate([0, 0, 0, 1, 1, 1, 2, 2, 3, 3, 3])]
-    ids = lambda chosen: [e.episode_id for e in chosen]  # noqa: E731
+    def ids(chosen):
+        return [e.episode_id for e in chosen]
+
     assert ids(select_paths(episodes, one_per_path=True)) == ["0", "4", "6", "8"]  # path i: episode i mod n
     assert ids(select_paths(episodes, (1, 3))) == ["3", "4", "5", "6", "7"]
     whole = ids(select_paths(episodes, one_per_path=True))
