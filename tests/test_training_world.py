@@ -138,3 +138,25 @@ def test_stop_sweep_scores_a_threshold_as_the_threshold_agent_does(world):
     assert row["mean_calls"] == pytest.approx(calls / len(episodes))
     with pytest.raises(ValueError, match="argmax agent"):
         stop_curves(env, episodes, ruled)
+
+
+def test_a_larger_stop_radius_makes_the_oracle_stop_earlier_within_it(world, tmp_path):
+    import numpy as np
+
+    near = collect_in_world(world, "r2r", "train", tmp_path / "near")
+    far = collect_in_world(world, "r2r", "train", tmp_path / "far", stop_radius=1.0)
+    assert near.written == far.written == 2
+    near_data, far_data = Trajectories(tmp_path / "near"), Trajectories(tmp_path / "far")
+    env, episodes = world_env(world, "r2r", "train", render_depth=False)
+    by_id = {e.episode_id: e for e in episodes}
+    for a, b in zip(near_data.entries, far_data.entries, strict=True):
+        assert b.step_labels()[-1] == 0 and b.num_frames < a.num_frames
+        episode = by_id[b.extra["episode_ids"][0]]
+        env.reset(episode)
+        for action in b.step_labels()[:-1]:  # replay the far trajectory's moves
+            env.step(action)
+        offset = (np.asarray(env.position) - np.asarray(episode.goal_position))[[0, 2]]
+        assert 0.25 < float(np.linalg.norm(offset)) <= 1.0
+    env.close()
+    with pytest.raises(ValueError, match="stop_radius"):
+        collect_in_world(world, "r2r", "train", tmp_path / "bad", stop_radius=0.0)

@@ -29,10 +29,12 @@ STOP = 0
 Teacher = Callable[[object, object], Callable[[], int]]
 
 
-def world_teacher(env, episode) -> Callable[[], int]:
+def world_teacher(env, episode, stop_radius: float = 0.25) -> Callable[[], int]:
     """The built-in world's oracle for `episode`, queried at the env's current pose: the greedy
     geodesic follower (`adageovln.envs.world.oracle.PathFollower`) of the episode's gt route (the
-    build's oracle positions, when the env holds the split's gt) or else of its reference path."""
+    build's oracle positions, when the env holds the split's gt) or else of its reference path.
+    It answers STOP within `stop_radius` m of the route's end (0.25: habitat's follower; success
+    allows the goal radius, 3 m, so a larger one labels STOP where a policy may stop)."""
     from adageovln.envs.world.oracle import PathFollower
 
     agent = env.config.agent
@@ -42,7 +44,7 @@ def world_teacher(env, episode) -> Callable[[], int]:
         route = np.asarray(gt.locations, dtype=np.float64)
         keep = np.r_[True, np.linalg.norm(np.diff(route, axis=0), axis=1) > 1e-6]
         waypoints = route[keep][1:] if keep.sum() > 1 else route[-1:]
-    follower = PathFollower(env.grid, waypoints, agent.forward_step, agent.turn_angle_deg,
+    follower = PathFollower(env.grid, waypoints, agent.forward_step, agent.turn_angle_deg, goal_radius=stop_radius,
                             allow_sliding=agent.allow_sliding)
     return lambda: follower.act(env.position, env.heading)
 

@@ -141,18 +141,24 @@ def world_validator(root, split: str = "val_unseen", num: int = 4, retention: st
 def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", policy: str | None = None,
                      beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
                      camera_preset: str = "vlnce_224", seed: int = 0, paths: tuple[int, int | None] | None = None,
-                     one_per_path: bool = False):
+                     one_per_path: bool = False, stop_radius: float = 0.25):
     """Collect trajectories of a world split (see `adageovln.data.collection`); `paths` and
-    `one_per_path` choose the episodes (`select_paths`)."""
-    from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle, select_paths
+    `one_per_path` choose the episodes (`select_paths`); `stop_radius`: where the oracle teacher
+    answers STOP (`world_teacher`)."""
+    import functools
+
+    from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle, select_paths, world_teacher
     from adageovln.data.trajectories import TrajectoryWriter
 
+    if stop_radius <= 0:
+        raise ValueError(f"stop_radius must be > 0 m, got {stop_radius}")
+    teacher = functools.partial(world_teacher, stop_radius=stop_radius)
     env, episodes = world_env(root, dataset, split, camera_preset, render_depth=with_geometry)
     episodes = select_paths(episodes, paths, one_per_path)
     writer = TrajectoryWriter(out, image_format=image_format, flush_every=10)
     try:
         if mode == "oracle":
-            return collect_oracle(env, episodes, writer, with_geometry=with_geometry, limit=limit)
+            return collect_oracle(env, episodes, writer, teacher, with_geometry=with_geometry, limit=limit)
         if mode == "gt":
             return collect_gt_replay(env, episodes, env.gt, writer, with_geometry=with_geometry, limit=limit)
         if mode == "dagger":
@@ -166,8 +172,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                 act = actor(env_, episode)
                 return lambda obs: act(obs, {})
 
-            return collect_dagger(env, episodes, writer, learner, beta=beta, seed=seed, with_geometry=with_geometry,
-                                  limit=limit)
+            return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
+                                  with_geometry=with_geometry, limit=limit)
         raise ValueError(f"mode must be 'oracle', 'gt' or 'dagger', got {mode!r}")
     finally:
         env.close()
