@@ -24,28 +24,33 @@ DEFAULT_THRESHOLDS = (0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 def stop_curves(env, episodes: list, agent) -> list[dict[str, Any]]:
     """Argmax rollouts (`agent.stop_threshold` must be None) recording P(STOP) per call."""
     from adageovln.policy.agent import stop_probability
+    from adageovln.policy.processor import STOP
+    from adageovln.training.validation import agent_actor, run_episodes
 
     if agent.stop_threshold is not None:
         raise ValueError("stop_curves needs the argmax agent (stop_threshold None): a threshold would cut the curves short")
-    records = []
-    for episode in episodes:
-        obs = env.reset(episode)
-        agent.reset(episode.instruction_text, {"episode_id": episode.episode_id})
-        p_stop: list[float] = []
-        distance: list[float] = []
-        done = False
-        while not done:
-            actions = agent.act(obs.rgb)
-            p_stop.append(stop_probability(agent.processor, agent.decisions[-1].first_logits))
-            distance.append(float(env.distance_to_goal()))
-            for action in actions:
-                obs, done, _ = env.step(action)
-                if done:
-                    break
-        records.append({"episode_id": str(episode.episode_id), "p_stop": p_stop, "distance": distance,
-                        "final_distance": float(env.distance_to_goal()), "goal_radius": float(episode.goal_radius),
-                        "stopped": agent.decisions[-1].actions[-1] == 0})
-    return records
+    drive = agent_actor(agent)
+    curves: list[dict[str, Any]] = []
+
+    def recording(env_, episode):
+        act = drive(env_, episode)
+        curve = {"episode_id": str(episode.episode_id), "p_stop": [], "distance": [], "goal_radius": float(episode.goal_radius)}
+        curves.append(curve)
+
+        def step(obs, info) -> int:
+            calls = len(agent.decisions)
+            action = act(obs, info)
+            if len(agent.decisions) > calls:  # a new call: where a threshold STOP would be executed
+                curve["p_stop"].append(stop_probability(agent.processor, agent.decisions[-1].first_logits))
+                curve["distance"].append(float(env_.distance_to_goal()))
+            curve["stopped"] = action == STOP
+            return action
+
+        return step
+
+    for curve, record in zip(curves, run_episodes(env, episodes, recording), strict=True):
+        curve["final_distance"] = float(record["distance_to_goal"])
+    return curves
 
 
 def score_thresholds(records: list[dict[str, Any]], thresholds=DEFAULT_THRESHOLDS) -> list[dict[str, Any]]:

@@ -148,8 +148,8 @@ class SFTTask:
         self.config = config
         sources = data_sources(config.data, config.cache)
         datasets = [Trajectories(root) for root, _ in sources]
-        for trajectories in datasets:
-            if config.max_trajectories is not None:
+        if config.max_trajectories is not None:
+            for trajectories in datasets:
                 trajectories.entries = trajectories.entries[: config.max_trajectories]
         if policy is None:
             policy = build_policy(config, [t for d in datasets for e in d.entries for t in e.instructions])

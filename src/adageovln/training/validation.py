@@ -42,8 +42,12 @@ def policy_actor(policy, retention: str = "full", retention_kwargs: dict | None 
     """The streaming Agent as an actor; the k actions of a call are executed before it is called again."""
     from adageovln.policy import Agent
 
-    agent = Agent(policy, retention=retention, retention_kwargs=retention_kwargs, stop_threshold=stop_threshold)
+    return agent_actor(Agent(policy, retention=retention, retention_kwargs=retention_kwargs, stop_threshold=stop_threshold))
 
+
+def agent_actor(agent) -> Actor:
+    """An `Agent` as an actor: reset on each episode's instruction; the k actions of a call are
+    executed before it is called again."""
     def make(env, episode):
         agent.reset(episode.instruction_text, {"episode_id": episode.episode_id})
         queue: list[int] = []
