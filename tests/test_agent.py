@@ -203,14 +203,44 @@ def test_stop_threshold_answers_stop_exactly_when_its_probability_reaches_it():
     p_stop = [0.1, 0.3, 0.5, 0.2]
     scripted = iter(torch.tensor([p, 1.0 - p - 0.2, 0.1, 0.1]).log() for p in p_stop)
     decide = plain.decide
+    allowed = []
 
     def forward_with_scripted_scores(*args, **kwargs):
+        allowed.append(kwargs["allow_stop"])
         return dataclasses.replace(decide(*args, **kwargs), actions=[1], first_logits=next(scripted))
 
     plain.decide = forward_with_scripted_scores
     ruled = Agent(plain, "full", stop_threshold=0.3)
     actions, _ = _episode(ruled, _observations(4))
-    assert actions == [[1], [0], [0], [1]]  # STOP where P(STOP) >= 0.3, the argmax answer elsewhere
+    assert actions == [[1], [0], [0], [1]]  # STOP where P(STOP) >= 0.3, the best other action elsewhere
+    assert allowed == [False] * 4  # the rule alone answers STOP
     assert [s.actions for s in ruled.stats] == actions
     with pytest.raises(ValueError, match="stop_threshold"):
         Agent(plain, "full", stop_threshold=0.0)
+    with pytest.raises(ValueError, match="decoding='scores'"):
+        Agent(plain, "full", stop_threshold=0.3, decoding="generate")
+
+
+def test_decide_without_stop_answers_the_best_other_action():
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
+    stop_token = policy.processor.action_pieces(0)[0][0]
+    bias = torch.zeros(policy.vlm.get_output_embeddings().out_features)
+
+    def shifted(module, inputs, output):
+        return output + bias.to(output.dtype)
+
+    policy.vlm.get_output_embeddings().register_forward_hook(shifted)
+    prompt = policy.processor.encode_prompt("walk to the sofa", 0)
+    _, pixels = policy.processor.preprocess(_observations(1)[0])
+    images = policy.encode_images(pixels, 1)
+    answers = {}
+    for shift in (100.0, -100.0):  # STOP's first token far above, then far below the others
+        bias[stop_token] = shift
+        answers[shift] = (policy.decide(prompt, images, {}), policy.decide(prompt, images, {}, allow_stop=False))
+    assert answers[100.0][0].actions == [0]
+    assert answers[100.0][1].actions == answers[-100.0][0].actions == answers[-100.0][1].actions
+    assert answers[100.0][1].actions[0] != 0
+    assert float(answers[100.0][1].first_logits[0]) > float(answers[100.0][1].first_logits[1:].max())  # STOP still scored
+    with pytest.raises(ValueError, match="decoding='scores'"):
+        policy.decide(prompt, images, {}, decoding="generate", allow_stop=False)

@@ -103,7 +103,7 @@ def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():
 
 
 def test_stop_sweep_scores_a_threshold_as_the_threshold_agent_does(world):
-    import dataclasses
+    import math
 
     import torch
 
@@ -112,12 +112,9 @@ def test_stop_sweep_scores_a_threshold_as_the_threshold_agent_does(world):
 
     torch.manual_seed(0)
     policy = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
-    decide = policy.decide
-    # the untrained policy's scores, but it walks: argmax would answer STOP at once
-    policy.decide = lambda *a, **k: dataclasses.replace(decide(*a, **k), actions=[1])
     env, episodes = world_env(world, "r2r", "train", render_depth=False, max_steps=12)
-    curves = stop_curves(env, episodes, Agent(policy))
-    assert all(len(c["p_stop"]) == len(c["distance"]) == 12 and not c["stopped"] for c in curves)
+    curves = stop_curves(env, episodes, Agent(policy, stop_threshold=math.inf))
+    assert all(len(c["p_stop"]) == len(c["distance"]) == 12 for c in curves)  # never stopped
     threshold = sorted(max(c["p_stop"]) for c in curves)[len(curves) // 2]  # some episodes reach it, some not
     [row] = score_thresholds(curves, [threshold])
     ruled = Agent(policy, stop_threshold=threshold)
@@ -136,7 +133,7 @@ def test_stop_sweep_scores_a_threshold_as_the_threshold_agent_does(world):
     assert row["SR"] == pytest.approx(100.0 * successes / len(episodes))
     assert row["NE"] == pytest.approx(sum(distances) / len(distances))
     assert row["mean_calls"] == pytest.approx(calls / len(episodes))
-    with pytest.raises(ValueError, match="argmax agent"):
+    with pytest.raises(ValueError, match="never stops"):
         stop_curves(env, episodes, ruled)
 
 

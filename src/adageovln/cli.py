@@ -430,7 +430,7 @@ def _rollouts_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num", type=int, help="episodes spread evenly over the split (default: all)")
     parser.add_argument("--retention", default="full", help="Agent retention policy")
     parser.add_argument("--stop-threshold", type=float,
-                        help="decision rule: STOP when P(STOP) >= this (default: argmax, the paper's decoding)")
+                        help="decision rule: STOP exactly when P(STOP) >= this, else the best other action (default: argmax, the paper's decoding)")
     parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
     parser.add_argument("--out", help="append per-episode records (jsonl) and write the summary beside it")
     parser.add_argument("--seed", type=int, default=0)
@@ -476,6 +476,7 @@ def _stop_sweep_args(parser: argparse.ArgumentParser) -> None:
 
 def _stop_sweep_run(args: argparse.Namespace) -> int:
     import json
+    import math
 
     from adageovln.evaluation.runner import spread_evenly
     from adageovln.evaluation.stop_sweep import DEFAULT_THRESHOLDS, markdown, score_thresholds, stop_curves
@@ -483,7 +484,7 @@ def _stop_sweep_run(args: argparse.Namespace) -> int:
     from adageovln.training.validation import world_env
 
     _threads(args)
-    agent = Agent(AdaGeoVLNPolicy.from_pretrained(args.policy), retention=args.retention)
+    agent = Agent(AdaGeoVLNPolicy.from_pretrained(args.policy), retention=args.retention, stop_threshold=math.inf)
     env, episodes = world_env(args.episodes, args.dataset, args.split, render_depth=False, max_steps=args.max_steps)
     try:
         records = stop_curves(env, spread_evenly(episodes, args.num), agent)

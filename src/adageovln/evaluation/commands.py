@@ -68,7 +68,7 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--camera-preset", default=d, help="world: vlnce_224 or streamvln_640x480; habitat: streamvln, vlnce_224, rxr_challenge")
     parser.add_argument("--decoding", default=d, choices=("scores", "generate"))
     parser.add_argument("--stop-threshold", default=d, type=float,
-                        help="decision rule beside argmax: STOP when P(STOP) >= this; tune it on another split (default: off)")
+                        help="decision rule beside argmax: STOP exactly when P(STOP) >= this, else the best other action; tune it on another split (default: off)")
     parser.add_argument("--seed", default=d, type=int)
     parser.add_argument("--view-episodes", default=d, type=int, help="episodes per rank whose frames are kept for the report")
     parser.add_argument("--out", default=d, help="run folder (default runs/main for the main job, else runs/<name>-<hash>)")

@@ -57,9 +57,9 @@ class EvalConfig:
       path's instructions next to each other) or `first` (file order, as runs before it existed).
     - `force_stop_at`: replace the action by STOP at this step (JanusVLN's protocol deviation);
       None (default) follows VLN-CE: hitting `max_steps` without STOP is a failure.
-    - `stop_threshold`: a labelled decision rule beside the paper's argmax (None): STOP whenever
-      the policy's P(STOP) is at least this value (`Agent`); tune it on another split than the
-      one reported.
+    - `stop_threshold`: a labelled decision rule beside the paper's argmax (None): STOP exactly when
+      the policy's P(STOP) is at least this value, else the best other action (`Agent`); tune it
+      on another split than the one reported.
     - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
       habitat, a habitat preset (`streamvln` when None, `vlnce_224`, `rxr_challenge`, `navila_512`).
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the

@@ -1,9 +1,9 @@
-"""Tune the Agent's `stop_threshold` from one argmax rollout per episode.
+"""Tune the Agent's `stop_threshold` from one rollout per episode in which STOP is ruled out.
 
-An agent with a stop threshold acts exactly as the argmax agent until the first call whose
-P(STOP) reaches the threshold, where it stops. So one argmax rollout that records, per call,
-P(STOP) and the geodesic distance to the goal at the position where a STOP would be executed
-scores every threshold exactly:
+With a threshold t the agent answers STOP exactly at the first call whose P(STOP) reaches t, and
+before it the best of the other actions: what the agent with `stop_threshold=inf` (never STOP)
+does. So one such rollout, recording per call P(STOP) and the geodesic distance to the goal at
+the position where a STOP would be executed, scores every threshold exactly:
 
 - `stop_curves(env, episodes, agent)` → one record per episode: `p_stop [calls]`, `distance
   [calls]` (m, before the call's actions), `final_distance` (after the last action), `goal_radius`.
@@ -18,17 +18,18 @@ from __future__ import annotations
 import math
 from typing import Any
 
-DEFAULT_THRESHOLDS = (0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
+DEFAULT_THRESHOLDS = (0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
 
 def stop_curves(env, episodes: list, agent) -> list[dict[str, Any]]:
-    """Argmax rollouts (`agent.stop_threshold` must be None) recording P(STOP) per call."""
+    """Rollouts of `agent` with STOP ruled out (its `stop_threshold` must be inf) recording P(STOP)
+    per call."""
     from adageovln.policy.agent import stop_probability
-    from adageovln.policy.processor import STOP
     from adageovln.training.validation import agent_actor, run_episodes
 
-    if agent.stop_threshold is not None:
-        raise ValueError("stop_curves needs the argmax agent (stop_threshold None): a threshold would cut the curves short")
+    if agent.stop_threshold != math.inf:
+        raise ValueError("stop_curves needs an agent that never stops (Agent(..., stop_threshold=math.inf)), "
+                         f"got stop_threshold={agent.stop_threshold}")
     drive = agent_actor(agent)
     curves: list[dict[str, Any]] = []
 
@@ -43,7 +44,6 @@ def stop_curves(env, episodes: list, agent) -> list[dict[str, Any]]:
             if len(agent.decisions) > calls:  # a new call: where a threshold STOP would be executed
                 curve["p_stop"].append(stop_probability(agent.processor, agent.decisions[-1].first_logits))
                 curve["distance"].append(float(env_.distance_to_goal()))
-            curve["stopped"] = action == STOP
             return action
 
         return step
@@ -64,7 +64,7 @@ def score_thresholds(records: list[dict[str, Any]], thresholds=DEFAULT_THRESHOLD
         distances = []
         for r in records:
             hit = next((i for i, p in enumerate(r["p_stop"]) if p >= threshold), None)
-            stopped = hit is not None or r.get("stopped", False)
+            stopped = hit is not None
             d = r["distance"][hit] if hit is not None else r["final_distance"]
             successes += stopped and d < r["goal_radius"]
             stops += stopped

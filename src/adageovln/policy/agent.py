@@ -23,6 +23,7 @@ VLM, its steps report zero GFM latency and zero GFM-KV bytes.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass
 
@@ -61,10 +62,12 @@ class Agent:
     `start_recent`, `infinite`, `ghost`, `navigation`, ...) with `retention_kwargs`; the
     `navigation` policy gets this policy's relevance encoder unless one is given.
     `decoding`: "scores" (action-vocabulary scoring) or "generate" (free text + parser).
-    `stop_threshold`: a decision rule beside the paper's argmax, None by default. A call answers
-    STOP alone whenever the probability of STOP's first token (softmax over the actions' distinct
-    first tokens) is at least this value. Tune it on a validation split: oracle data labels STOP at
-    one frame per path, so a policy can rank STOP high near the goal without it ever winning.
+    `stop_threshold`: a decision rule beside the paper's argmax, None by default. With it a call
+    answers STOP alone exactly when the probability of STOP's first token (softmax over the
+    actions' distinct first tokens) is at least this value, and otherwise the best of the other
+    actions (STOP is ruled out of the scoring); `math.inf` never stops (what `stop-sweep`
+    records). Tune it on a validation split: a policy can rank STOP high near the goal without it
+    ever winning the argmax, or win it too early. Needs decoding "scores".
     """
 
     def __init__(
@@ -84,8 +87,10 @@ class Agent:
                 f"the Agent needs a GFM for a policy whose fusion reads depths {list(policy.fusion.config.depths)}; "
                 "build it with a gfm, gfm_path or build_gfm=True"
             )
-        if stop_threshold is not None and not 0.0 < stop_threshold <= 1.0:
-            raise ValueError(f"stop_threshold must be in (0, 1] or None (argmax), got {stop_threshold}")
+        if stop_threshold is not None and not (0.0 < stop_threshold <= 1.0 or stop_threshold == math.inf):
+            raise ValueError(f"stop_threshold must be in (0, 1], inf (never STOP) or None (argmax), got {stop_threshold}")
+        if stop_threshold is not None and decoding != "scores":
+            raise ValueError(f"stop_threshold needs decoding='scores', got decoding={decoding!r}")
         self.stop_threshold = stop_threshold
         self.policy = policy.eval()
         self.processor = policy.processor
@@ -183,7 +188,8 @@ class Agent:
             self.pixels.append(pixels)
             images = self.policy.encode_images(torch.cat([self.pixels[f] for f in frames]), len(frames))
             deltas = self.policy.fusion_deltas(self._geometry(frames))
-        decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding)
+        decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
+                                      allow_stop=self.stop_threshold is None)
         _sync(device)
         vlm_s = time.perf_counter() - start
         self.decisions.append(decision)

@@ -28,7 +28,7 @@ from torch import nn
 
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
 from adageovln.policy.config import PolicyConfig
-from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, Processor, ProcessorConfig, Prompt
+from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, STOP, Processor, ProcessorConfig, Prompt
 from adageovln.policy.tokenizer import QwenVocabTokenizer, TextTokenizer, build_compact_tokenizer, load_tokenizer
 from adageovln.policy.vlm import (
     build_vlm,
@@ -378,6 +378,7 @@ class AdaGeoVLNPolicy(nn.Module):
         deltas: dict[int, torch.Tensor],
         prefix_cache=None,
         decoding: str = "scores",
+        allow_stop: bool = True,
     ) -> Decision:
         """Actions for one prompt.
 
@@ -385,6 +386,8 @@ class AdaGeoVLNPolicy(nn.Module):
         prompt's images in order. With `prefix_cache` (from `prefill_prefix`, not modified) only
         the tokens after the prefix are run, at positions sliced from the whole-sequence M-RoPE.
         `decoding`: "scores" (action-vocabulary scoring, see module doc) or "generate".
+        `allow_stop=False` scores the other actions only, at every position ("scores" decoding
+        only); `first_logits` still holds STOP's score.
         """
         ids = prompt.input_ids[None].to(self.device)
         positions = self.position_ids(ids)
@@ -398,21 +401,23 @@ class AdaGeoVLNPolicy(nn.Module):
         state = _DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
         logits = out.logits[0, -1]
         if decoding == "scores":
-            return self._score_actions(logits, state)
+            return self._score_actions(logits, state, allow_stop)
         if decoding == "generate":
+            if not allow_stop:
+                raise ValueError("allow_stop=False needs decoding='scores': free generation cannot rule STOP out")
             return self._generate(logits, state)
         raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
 
     def _first_logits(self, logits: torch.Tensor) -> torch.Tensor:
         return logits[[p[0] for p in self.processor.action_pieces(0)]].float().cpu()
 
-    def _score_actions(self, logits: torch.Tensor, state: _DecodeState) -> Decision:
+    def _score_actions(self, logits: torch.Tensor, state: _DecodeState, allow_stop: bool = True) -> Decision:
         first = self._first_logits(logits)
         actions: list[int] = []
         pending: list[int] = []
         for position in range(self.processor.config.actions_per_call):
             pieces = self.processor.action_pieces(position)
-            alive = list(range(len(pieces)))
+            alive = [a for a in range(len(pieces)) if allow_stop or a != STOP]
             depth = 0
             while len(alive) > 1:
                 if pending:
