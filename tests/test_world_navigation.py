@@ -42,6 +42,24 @@ def test_unreachable_goal_is_inf_and_has_no_path():
     assert grid.shortest_path(a, b) is None
 
 
+def test_a_passage_narrower_than_a_cell_joins_the_grid_as_it_joins_the_dynamics():
+    # a wall x in [4.94, 5.06] with a gap whose navigable band z in [3.03, 3.07] (agent r = 0.1) holds no
+    # cell centre at 0.05 m resolution (3.025, 3.075): the cells split left / right, the agent walks through
+    grid = NavGrid([(4.94, 0.0, 5.06, 2.93), (4.94, 3.17, 5.06, 6.0)], BOX, radius=0.1, resolution=0.05)
+    inside = np.array([5.0, 0.0, 3.05])
+    row, col = grid.cell_of(inside)
+    assert grid.is_navigable(inside) and not grid.free[row - 1:row + 2, col - 1:col + 2].any()
+    walked, hit = grid.try_move([4.7, 0.0, 3.05], [0.6, 0.0, 0.0])
+    assert not hit and walked[0] == pytest.approx(5.3)
+    a, b = np.array([2.0, 0.0, 3.0]), np.array([8.0, 0.0, 3.0])
+    g = grid.geodesic_distance(a, b)
+    assert 6.0 <= g <= 6.0 * 1.02 + 0.05
+    path = grid.shortest_path(a, b)
+    assert path is not None and all(grid.segment_clear(p, q) for p, q in zip(path[:-1], path[1:]))
+    # in the gap every nearby cell is blocked: read through a cell in clear view
+    assert 3.0 <= grid.geodesic_distance(inside, b) <= 3.0 * 1.02 + 0.05
+
+
 def test_is_navigable_respects_radius_and_bounds():
     grid = NavGrid([(4.0, 2.0, 6.0, 4.0)], BOX, radius=0.2, resolution=0.1)
     assert grid.is_navigable([1.0, 0.0, 1.0])

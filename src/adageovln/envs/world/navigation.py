@@ -20,6 +20,9 @@ _OFFSETS = [(0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1),
             (1, 3), (3, 1), (1, -3), (3, -1), (2, 3), (3, 2), (2, -3), (3, -2)]  # (dz, dx); undirected
 
 
+BRIDGE_LENGTH = 0.6  # m: the longest straight segment that joins two grid components (`_component_bridges`)
+
+
 @functools.cache
 def _swept_cells(dz: int, dx: int) -> list[tuple[int, int]]:
     cells = set()
@@ -143,8 +146,71 @@ class NavGrid:
         c = np.concatenate(cols)
         w = np.concatenate(weights)
         n = len(flat) + 1  # the last node is the virtual source of `distance_field`
-        self._graph = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
+        local = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
         self._node = node
+        self._bridges = {}
+        bridges = self._component_bridges(local[:-1, :-1])
+        if bridges:
+            a = np.array([node[cell] for cell, _ in bridges])
+            b = np.array([node[other] for _, other in bridges])
+            w = np.array([math.hypot(cell[0] - other[0], cell[1] - other[1]) * self.resolution for cell, other in bridges])
+            local = local + sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([a, b]), np.concatenate([b, a]))), shape=(n, n))
+            for cell, other in bridges:
+                self._bridges.setdefault(cell, []).append(other)
+                self._bridges.setdefault(other, []).append(cell)
+        self._graph = local
+
+    def _component_bridges(self, graph) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+        """Edges joining the grid's connected components where the dynamics join them.
+
+        A passage narrower than a cell (its cell centres blocked, points in it navigable) splits
+        the grid while the agent still walks through it. From every boundary cell of each
+        component but the largest, the nearest cell of another component within
+        `BRIDGE_LENGTH` whose centre it sees along a clear straight segment becomes a neighbour
+        (cells (row, col), pairs as found).
+        """
+        from scipy.sparse.csgraph import connected_components
+
+        count, labels = connected_components(graph, directed=False)
+        if count < 2:
+            return []
+        label = -np.ones(self.free.shape, dtype=np.int64)
+        label[self.free] = labels
+        largest = int(np.argmax(np.bincount(labels)))
+        blocked = np.pad(~self.free, 1, constant_values=True)
+        near_blocked = np.zeros_like(self.free)
+        for dz in (0, 1, 2):
+            for dx in (0, 1, 2):
+                near_blocked |= blocked[dz:dz + self.nz, dx:dx + self.nx]
+        k = int(math.ceil(BRIDGE_LENGTH / self.resolution))
+        bridges = []
+        for row, col in np.argwhere(self.free & near_blocked & (label != largest)):
+            r0, c0 = max(row - k, 0), max(col - k, 0)
+            window = label[r0:row + k + 1, c0:col + k + 1]
+            rows, cols = np.nonzero((window >= 0) & (window != label[row, col]))
+            rows, cols = rows + r0, cols + c0
+            length = np.hypot(rows - row, cols - col) * self.resolution
+            keep = length <= BRIDGE_LENGTH
+            rows, cols, length = rows[keep], cols[keep], length[keep]
+            if not len(rows):
+                continue
+            order = np.argsort(length, kind="stable")
+            ends = np.stack([self.bounds[0] + (cols[order] + 0.5) * self.resolution,
+                             self.bounds[1] + (rows[order] + 0.5) * self.resolution], axis=1)
+            clear = self._segments_clear(self.cell_center(row, col)[[0, 2]], ends)
+            if clear.any():
+                i = order[int(np.argmax(clear))]
+                bridges.append(((int(row), int(col)), (int(rows[i]), int(cols[i]))))
+        return bridges
+
+    def _segments_clear(self, a: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """bool [K]: whether the segment from `a` (x, z) to each row of `ends` float [K, 2] is
+        navigable at every sample (spacing at most half a cell)."""
+        span = float(np.linalg.norm(ends - a, axis=1).max(initial=0.0))
+        t = np.linspace(0.0, 1.0, max(2, int(math.ceil(span / (self.resolution / 2.0))) + 1))
+        x = a[0] + (ends[:, 0, None] - a[0]) * t[None]
+        z = a[1] + (ends[:, 1, None] - a[1]) * t[None]
+        return self._navigable_xz(x.ravel(), z.ravel()).reshape(x.shape).all(axis=1)
 
     def _nearest_free_cell(self, position, max_cells: int = 10) -> tuple[int, int] | None:
         row, col = self.cell_of(position)
@@ -212,7 +278,8 @@ class NavGrid:
 
     def lookup(self, field: np.ndarray, position) -> float:
         """Distance at a continuous position from a cell field: min over the 3x3 nearby free cells c
-        of field[c] + |position - centre(c)| (falls back to the nearest free cell within 4 cells)."""
+        of field[c] + |position - centre(c)|; where none of them is finite, through the best cell
+        of `_entry_cell` (a clear straight segment away, within 1 m)."""
         x, z = float(position[0]), float(position[2])
         res, bx, bz = self.resolution, self.bounds[0], self.bounds[1]
         col = min(max(int((x - bx) // res), 0), self.nx - 1)
@@ -242,10 +309,38 @@ class NavGrid:
                 cz = self.bounds[1] + (r + 0.5) * self.resolution
                 best = np.minimum(best, field[r, c] + np.hypot(cx - p[:, 0], cz - p[:, 2]))
         for i in np.flatnonzero(~np.isfinite(best)):
-            cell = self._nearest_free_cell(p[i], max_cells=4)
-            if cell is not None and np.isfinite(field[cell]):
-                best[i] = float(field[cell] + np.hypot(*(self.cell_center(*cell) - p[i])[[0, 2]]))
+            entry = self._entry_cell(field, p[i])
+            if entry is not None:
+                best[i] = entry[1]
         return best
+
+    def _entry_cell(self, field: np.ndarray, position, max_distance: float = 1.0) -> tuple[tuple[int, int], float] | None:
+        """The cell c within `max_distance` (m) minimising field[c] + |position - centre(c)| among
+        those with a finite field whose centre the agent reaches from `position` in a clear straight
+        line, with that value; None if there is none.
+
+        A navigable position can lie off the grid's component of the goal: in a cell whose centre
+        is blocked, next to a pocket that the grid joins to the rest only through a passage
+        narrower than its cells (the dynamics, which test points exactly, still pass there).
+        """
+        p = np.asarray(position, dtype=np.float64)
+        row, col = self.cell_of(p)
+        k = int(math.ceil(max_distance / self.resolution))
+        r0, c0 = max(row - k, 0), max(col - k, 0)
+        window = field[r0:row + k + 1, c0:col + k + 1]
+        rows, cols = np.nonzero(np.isfinite(window))
+        rows, cols = rows + r0, cols + c0
+        centres_x = self.bounds[0] + (cols + 0.5) * self.resolution
+        centres_z = self.bounds[1] + (rows + 0.5) * self.resolution
+        euclid = np.hypot(centres_x - p[0], centres_z - p[2])
+        values = field[rows, cols] + euclid
+        for i in np.argsort(values, kind="stable"):
+            if euclid[i] > max_distance:
+                continue
+            cell = (int(rows[i]), int(cols[i]))
+            if self.segment_clear(p, self.cell_center(*cell)):
+                return cell, float(values[i])
+        return None
 
     def shortest_path(self, start, goal, smooth: bool = True, margin: float = 0.2) -> list[np.ndarray] | None:
         """Waypoints float64 [3] from `start` to `goal` along the geodesic; None if unreachable.
@@ -259,6 +354,9 @@ class NavGrid:
         if not np.isfinite(self.lookup(field, start)):
             return None
         cell = self._nearest_free_cell(start, max_cells=4)
+        if cell is None or not np.isfinite(field[cell]):
+            entry = self._entry_cell(field, start)
+            cell = entry[0] if entry is not None else cell
         cells = [cell]
         moves = []  # (dz, dx, mask, mask is indexed at the source (True) or at the target (False))
         for (dz, dx), ok in self._move_ok.items():
@@ -276,6 +374,9 @@ class NavGrid:
                 v = field[rr, cc]
                 if v < best_v - 1e-9:
                     best, best_v = (rr, cc), v
+            for other in self._bridges.get((r, c), ()):
+                if field[other] < best_v - 1e-9:
+                    best, best_v = other, field[other]
             if best is None:
                 break
             cells.append(best)
