@@ -64,7 +64,7 @@ def config_flags(checkpoint: Path, world: Path, out: Path) -> list[str]:
     """The CLI flags that give `eval_config(checkpoint, world, out)`."""
     return ["--checkpoint", str(checkpoint), "--data-dir", str(world), "--num-episodes", "all",
             "--max-steps", str(MAX_STEPS), "--retention", "navigation", "--budget", str(21 * 24 * 4),
-            "--out", str(out), "--threads", "1", "--view-episodes", "1", "--no-progress"]
+            "--out", str(out), "--threads", "1", "--workers", "1", "--view-episodes", "1", "--no-progress"]
 
 
 def python_cli(*args: str) -> list[str]:

@@ -116,6 +116,35 @@ def test_two_torchrun_processes_merged_equal_one_process(reference_run, tiny_che
     assert _comparable(merge_run(out)) == _comparable(reference_run[1])  # offline merge: same result
 
 
+def test_eval_workers_merged_equal_one_process(reference_run, tiny_checkpoint, tiny_world, tmp_path):
+    out = tmp_path / "workers"
+    flags = config_flags(tiny_checkpoint, tiny_world, out)
+    flags[flags.index("--workers") + 1] = "2"
+    done = run_cli("eval", *flags, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    ranks = [read_records(rank_file(out, r, 2)) for r in (0, 1)]
+    assert all(ranks) and {r["rank"] for r in ranks[1]} == {1}
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["finished_ranks"] == [0, 1]
+    assert _comparable(summary) == _comparable(reference_run[1])
+    assert "SR" in done.stdout  # the parent prints the merged table
+
+
+def test_workers_default_to_the_cores_on_cpu_and_never_exceed_the_episodes(monkeypatch):
+    from adageovln.evaluation import workers
+
+    monkeypatch.setattr(workers.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3}, raising=False)
+    assert workers.resolve_workers(EvalConfig(device="cpu"), 10) == 4
+    assert workers.resolve_workers(EvalConfig(device="cpu"), 3) == 3
+    assert workers.resolve_workers(EvalConfig(device="cpu"), None) == 4
+    assert workers.resolve_workers(EvalConfig(device="cpu", workers=2), 10) == 2
+    monkeypatch.setattr(workers, "_cuda_available", lambda: True)
+    assert workers.resolve_workers(EvalConfig(device="auto"), 10) == 1
+    with pytest.raises(ValueError, match="workers"):
+        EvalConfig(workers=0)
+    assert EvalConfig(workers=3).config_hash() == EvalConfig().config_hash()  # how it runs, not what it measures
+
+
 def test_merge_works_when_a_rank_died(reference_run, tmp_path):
     src, _ = reference_run
     out = tmp_path / "dead_rank"
@@ -184,6 +213,25 @@ def test_a_run_folder_of_another_config_is_refused(reference_run, tiny_checkpoin
         run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=MAX_STEPS + 1), resume=True, shard=Shard(0, 1))
     with pytest.raises(FileExistsError, match="--resume"):
         run_eval(eval_config(tiny_checkpoint, tiny_world, out), shard=Shard(0, 1))
+
+
+def test_a_rank_refuses_its_own_earlier_results_but_not_its_peers(tiny_checkpoint, tiny_world, tmp_path):
+    from adageovln.evaluation.runner import prepare_run_dir
+
+    out = tmp_path / "run"
+    config = eval_config(tiny_checkpoint, tiny_world, out)
+    prepare_run_dir(config, False, Shard(0, 2))
+    rank_file(out, 0, 2).write_text("")  # rank 0 of this run got there first
+    assert prepare_run_dir(config, False, Shard(1, 2)) == out
+    with pytest.raises(FileExistsError, match="--resume"):
+        prepare_run_dir(config, False)  # not a rank: any results are earlier ones
+    rank_file(out, 1, 2).write_text("")
+    with pytest.raises(FileExistsError, match="--resume"):
+        prepare_run_dir(config, False, Shard(1, 2))
+    rank_file(out, 1, 2).unlink()
+    rank_file(out, 0, 1).write_text("")  # another world size: an earlier run
+    with pytest.raises(FileExistsError, match="--resume"):
+        prepare_run_dir(config, False, Shard(1, 2))
 
 
 def test_main_job_without_checkpoint_names_the_folder_and_how_to_make_it(tmp_path):

@@ -35,7 +35,7 @@ _CONFIG_FLAGS = {
     "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
     "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold", "seed": "seed", "view_episodes": "view_episodes",
-    "out": "output_dir", "device": "device", "threads": "threads",
+    "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
 _UNSET = object()
 
@@ -74,6 +74,8 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default=d, help="run folder (default runs/main for the main job, else runs/<name>-<hash>)")
     parser.add_argument("--device", default=d, help="auto, cpu, cuda, cuda:1 ...")
     parser.add_argument("--threads", default=d, type=int, help="torch CPU threads")
+    parser.add_argument("--workers", default=d, type=int,
+                        help="local worker processes, one rank each (default: one per CPU core on CPU, 1 on a GPU)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out (skips finished episodes)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -104,13 +106,20 @@ def config_from_args(args: argparse.Namespace):
 
 
 def eval_run(args: argparse.Namespace) -> int:
-    from adageovln.evaluation.runner import run_eval
+    from adageovln.evaluation.runner import check_checkpoint, run_eval
     from adageovln.evaluation.tables import run_report
+    from adageovln.evaluation.workers import in_a_rank, planned_count, resolve_workers, run_workers
 
     config, resume = config_from_args(args)
     try:
-        summary = run_eval(config, resume=resume)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError) as exc:
+        check_checkpoint(config)
+        total = None if in_a_rank() else planned_count(config)
+        workers = 1 if in_a_rank() else resolve_workers(config, total)
+        if workers > 1:
+            summary = run_workers(config, resume, workers, total)
+        else:
+            summary = run_eval(config, resume=resume)
+    except (FileNotFoundError, FileExistsError, ValueError, KeyError, RuntimeError) as exc:
         print(f"adageovln eval: {exc}", file=sys.stderr)
         return 2
     if summary is None:

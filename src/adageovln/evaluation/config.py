@@ -30,7 +30,7 @@ BACKENDS = ("world", "habitat")
 
 # Fields that say where and how a run is executed, not what it measures: left out of the hash,
 # so a resumed or sharded run of the same evaluation has the same config hash.
-_EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "view_episodes")
+_EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "view_episodes")
 
 
 def data_root() -> Path:
@@ -68,6 +68,9 @@ class EvalConfig:
     - `threads`: torch CPU threads per process; None = 1 on CPU (the small models gain little from
       intra-op threads, and on a loaded machine two threads per process ran 10x slower than one;
       use torchrun processes to fill the cores).
+    - `workers`: local worker processes of `adageovln eval` (ranks of the same sharding as
+      torchrun, see `evaluation.workers`); None = one per CPU core on CPU, 1 on a GPU, never more
+      than the planned episodes.
     """
 
     checkpoint: str = DEFAULT_CHECKPOINT
@@ -93,6 +96,7 @@ class EvalConfig:
     output_dir: str = "runs/main"
     device: str = "auto"
     threads: int | None = None
+    workers: int | None = None
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -108,6 +112,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.max_steps must be >= 1, got {self.max_steps}")
         if self.force_stop_at is not None and self.force_stop_at < 1:
             raise ValueError(f"EvalConfig.force_stop_at must be >= 1 or None, got {self.force_stop_at}")
+        if self.workers is not None and self.workers < 1:
+            raise ValueError(f"EvalConfig.workers must be >= 1 or None (one per CPU core), got {self.workers}")
         if self.memory_sample_every < 1:
             raise ValueError(f"EvalConfig.memory_sample_every must be >= 1, got {self.memory_sample_every}")
         if self.stop_threshold is not None and not 0.0 < self.stop_threshold <= 1.0:

@@ -110,9 +110,10 @@ def package_versions(backend: str) -> dict[str, str | None]:
 
 
 # ---------------------------------------------------------------------------------------- setup
-def load_policy(config: EvalConfig, device: torch.device):
-    """The checkpoint's policy on `device`; a clear error if the folder is missing."""
-    from adageovln.policy import AdaGeoVLNPolicy
+def check_checkpoint(config: EvalConfig) -> None:
+    """A clear error if the checkpoint folder is missing or its fusion is not `config.fusion`
+    (reads its config only)."""
+    from adageovln.policy.config import PolicyConfig
 
     folder = Path(config.checkpoint)
     if not (folder / "config.json").is_file():
@@ -126,14 +127,20 @@ def load_policy(config: EvalConfig, device: torch.device):
             f"checkpoint folder {folder} not found (no {folder / 'config.json'}); {how}"
             f"pass --checkpoint PATH to a folder written by AdaGeoVLNPolicy.save_pretrained"
         )
-    policy = AdaGeoVLNPolicy.from_pretrained(folder).to(device).eval()
-    mapping = policy.config.fusion_config.mapping
+    mapping = PolicyConfig.load(folder).fusion_config.mapping
     if config.fusion is not None and mapping != config.fusion:
         raise ValueError(
             f"checkpoint {folder} was trained with fusion {mapping!r}, but --fusion {config.fusion!r} was asked; "
             f"a fusion variant is its own checkpoint: pass the checkpoint trained with {config.fusion!r}"
         )
-    return policy
+
+
+def load_policy(config: EvalConfig, device: torch.device):
+    """The checkpoint's policy on `device`, after `check_checkpoint`."""
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    check_checkpoint(config)
+    return AdaGeoVLNPolicy.from_pretrained(config.checkpoint).to(device).eval()
 
 
 def tokens_per_frame(policy) -> int:
@@ -301,8 +308,11 @@ def _save_thumbnail(rgb, path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------- run
-def prepare_run_dir(config: EvalConfig, resume: bool) -> Path:
-    """Create the run folder, or check that the existing one holds the same evaluation."""
+def prepare_run_dir(config: EvalConfig, resume: bool, shard: Shard | None = None) -> Path:
+    """Create the run folder, or check that the existing one holds the same evaluation. Without
+    `resume` any earlier results are refused; for one rank of a sharded run (`shard`) those are
+    its own rank file and rank files of another world size (the other ranks of this run may have
+    written theirs already)."""
     out = Path(config.output_dir)
     existing = out / "config.json"
     if existing.is_file():
@@ -313,7 +323,7 @@ def prepare_run_dir(config: EvalConfig, resume: bool) -> Path:
                 f"{out} holds a run of a different evaluation (fields differ: {diff}); "
                 f"pass another --out, or the same settings to resume it"
             )
-        if not resume and any(out.glob("episodes.rank*of*.jsonl")):
+        if not resume and any(_earlier_results(out, shard)):
             raise FileExistsError(f"{out} already holds results; pass --resume to continue it or --out for a new run")
     out.mkdir(parents=True, exist_ok=True)
     if not existing.is_file():
@@ -323,6 +333,14 @@ def prepare_run_dir(config: EvalConfig, resume: bool) -> Path:
     return out
 
 
+def _earlier_results(out: Path, shard: Shard | None) -> list[Path]:
+    files = sorted(out.glob("episodes.rank*of*.jsonl"))
+    if shard is None:
+        return files
+    own = rank_file(out, shard.rank, shard.world)
+    return [f for f in files if f == own or not f.name.endswith(f"of{shard.world}.jsonl")]
+
+
 def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = None) -> dict[str, Any] | None:
     """Evaluate; returns the merged summary when this process merged it, else None (other ranks
     still running; `adageovln merge RUN` gathers what exists at any time)."""
@@ -330,7 +348,7 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     device = resolve_device(config.device)
     torch.set_num_threads(config.threads or (1 if device.type == "cpu" else torch.get_num_threads()))
     policy = load_policy(config, device)
-    run_dir = prepare_run_dir(config, resume)
+    run_dir = prepare_run_dir(config, resume, shard)
     env, episodes, env_facts = make_env(config)
     planned = plan_episodes(episodes, config.num_episodes, config.episode_selection)
     if not planned:

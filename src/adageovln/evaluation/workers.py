@@ -1,0 +1,134 @@
+"""One evaluation as N local worker processes, without torchrun.
+
+Each worker is a rank of the runner's usual sharding (`RANK` / `WORLD_SIZE` in its environment,
+scene-grouped `rank::world`): it runs `adageovln eval --config RUN/workers/config.json --out RUN
+--resume` and appends to its own rank file; the last one to finish merges. The parent process
+builds the world split first (so that workers never race to build it), shows one progress bar
+with the live SR over every rank file, and returns the merged summary. Results already written
+stay whatever happens: a worker that fails leaves its finished episodes, and the error names its
+log and the command that resumes the run.
+
+`planned_count(config)` builds the world split if needed and counts the planned episodes;
+`resolve_workers(config, planned)`: `config.workers`, or with None one worker per CPU core the
+process may use (1 on a GPU), never more than the planned episodes (when counted).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from typing import Any
+
+from adageovln.evaluation.config import EvalConfig
+
+POLL_SECONDS = 1.0
+LOG_TAIL = 3000
+
+
+def resolve_workers(config: EvalConfig, planned: int | None) -> int:
+    """How many worker processes run `planned` episodes (None: not counted, no cap); >= 1."""
+    if config.workers is not None:
+        workers = config.workers
+    elif config.device == "cpu" or (config.device == "auto" and not _cuda_available()):
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    else:
+        workers = 1
+    return max(1, workers if planned is None else min(workers, planned))
+
+
+def planned_count(config: EvalConfig) -> int | None:
+    """Episodes the run plans (building the world split on first use); None for habitat, whose
+    episode files the parent does not open."""
+    if config.backend != "world":
+        return None
+    from adageovln.data.episodes import load_episodes
+    from adageovln.evaluation.runner import plan_episodes
+    from adageovln.evaluation.world_data import ensure_world_split
+
+    split = ensure_world_split(config.dataset, config.split, config.data_dir, progress=config.progress)
+    episodes = load_episodes(split.episode_file, config.dataset, config.split)
+    return len(plan_episodes(episodes, config.num_episodes, config.episode_selection))
+
+
+def run_workers(config: EvalConfig, resume: bool, workers: int, total: int | None = None) -> dict[str, Any]:
+    """Run the evaluation as `workers` processes (`total`: planned episodes, for the progress bar;
+    build the world split before, see `planned_count`); returns the merged summary."""
+    from adageovln.evaluation.results import run_records
+    from adageovln.evaluation.runner import prepare_run_dir
+
+    run_dir = prepare_run_dir(config, resume)
+    folder = run_dir / "workers"
+    folder.mkdir(exist_ok=True)
+    worker_config = folder / "config.json"
+    tmp = folder / f"config.json.tmp.{os.getpid()}"
+    config.save(tmp)
+    tmp.replace(worker_config)
+    command = [sys.executable, "-m", "adageovln.cli", "eval", "--config", str(worker_config), "--out", str(run_dir),
+               "--resume", "--no-progress"]
+    threads = str(config.threads or 1)
+    children = []
+    for rank in range(workers):
+        env = dict(os.environ, RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(workers),
+                   OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", threads))
+        log = open(folder / f"rank{rank}of{workers}.log", "w")  # noqa: SIM115 (closed after the child ends)
+        children.append((subprocess.Popen(command, env=env, stdout=log, stderr=subprocess.STDOUT), log))
+    progress = _progress(total, workers, config.progress)
+    try:
+        while any(child.poll() is None for child, _ in children):
+            if progress is not None:
+                _show(progress, run_records(run_dir))
+            time.sleep(POLL_SECONDS)
+        if progress is not None:
+            _show(progress, run_records(run_dir))
+    except BaseException:
+        for child, _ in children:
+            child.terminate()
+        raise
+    finally:
+        if progress is not None:
+            progress.close()
+        for child, log in children:
+            child.wait()
+            log.close()
+    failed = [(rank, child.returncode) for rank, (child, _) in enumerate(children) if child.returncode != 0]
+    if failed:
+        rank, code = failed[0]
+        tail = (folder / f"rank{rank}of{workers}.log").read_text()[-LOG_TAIL:]
+        raise RuntimeError(
+            f"worker rank {rank} of {workers} exited with status {code} (log: {folder}/rank{rank}of{workers}.log); "
+            f"finished episodes are kept, resume with `adageovln eval --config {run_dir}/config.json --out {run_dir} "
+            f"--resume`:\n{tail}"
+        )
+    from adageovln.evaluation.results import merge_run
+
+    return merge_run(run_dir)
+
+
+def _progress(total: int | None, workers: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=f"episodes ({workers} workers)", unit="ep", dynamic_ncols=True)
+
+
+def _show(progress, records: list[dict[str, Any]]) -> None:
+    if len(records) == progress.n:
+        return
+    progress.update(len(records) - progress.n)
+    successes = [float(r["metrics"]["success"]) for r in records]
+    progress.set_postfix(SR=f"{100 * sum(successes) / len(successes):.1f}%", refresh=True)
+
+
+def _cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def in_a_rank() -> bool:
+    """Whether this process is already one rank of a sharded run (torchrun or a worker)."""
+    return "RANK" in os.environ and "WORLD_SIZE" in os.environ
+
