@@ -198,7 +198,8 @@ def test_plan_groups_by_scene_and_shards_rank_world():
     shards = [shard_episodes(planned, Shard(r, 3)) for r in range(3)]
     ids = [e.episode_id for s in shards for e in s]
     assert sorted(ids) == sorted(e.episode_id for e in planned) and len(set(ids)) == len(ids)
-    assert [e.episode_id for e in shards[0]] == ["1", "7", "0", "5"]  # each scene's list [0::3]
+    assert [e.episode_id for e in shards[0]] == ["1", "7", "4"]  # the scene-grouped plan [0::3]
+    assert [len(s) for s in shards] == [3, 3, 2]  # balanced
     with pytest.raises(ValueError, match="RANK"):
         os.environ["RANK"], os.environ["WORLD_SIZE"] = "2", "2"
         try:

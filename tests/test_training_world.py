@@ -157,3 +157,51 @@ def test_a_larger_stop_radius_makes_the_oracle_stop_earlier_within_it(world, tmp
     env.close()
     with pytest.raises(ValueError, match="stop_radius"):
         collect_in_world(world, "r2r", "train", tmp_path / "bad", stop_radius=0.0)
+
+
+def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(world, tmp_path):
+    from adageovln.cli import main
+    from adageovln.data.relabel import goal_distances, relabel_stop
+
+    collect_in_world(world, "r2r", "train", tmp_path / "oracle")
+    assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "r10"),
+                 "--episodes", str(world), "--radius", "1.0"]) == 0
+    source, relabelled = Trajectories(tmp_path / "oracle"), Trajectories(tmp_path / "r10")
+    env, episodes = world_env(world, "r2r", "train", render_depth=False)
+    by_id = {e.episode_id: e for e in episodes}
+    changed = 0
+    for a, b in zip(source.entries, relabelled.entries, strict=True):
+        assert (a.id, a.num_frames, a.instructions) == (b.id, b.num_frames, b.instructions)
+        for x, y in zip(relabelled.rgb(b.id, [0, b.num_frames - 1]), source.rgb(a.id, [0, a.num_frames - 1]), strict=True):
+            assert (x == y).all()  # the same frames, through the links
+        env.reset(by_id[a.extra["episode_ids"][0]])
+        distances = [env.distance_to_goal()]
+        for action in a.step_labels()[:-1]:
+            env.step(action)
+            distances.append(env.distance_to_goal())
+        for old, new, d in zip(a.step_labels(), b.step_labels(), distances, strict=True):
+            assert new == (0 if d < 1.0 else old)
+            changed += new != old
+        assert b.extra["original_actions"] == a.actions and b.extra["stop_relabel_radius"] == 1.0
+    assert changed > 0
+    # DAgger data: the replay follows the executed actions, not the labels
+    entry = source.entries[0]
+    episode = by_id[entry.extra["episode_ids"][0]]
+    moves = [3, 3, 1, 1, 2]
+    dagger = type(entry)(entry.id, entry.video, entry.instructions, [-1, 1, 1, 1, 1, 1],
+                         {**entry.extra, "executed_actions": [*moves, 1]})
+    env.reset(episode)
+    expected = [env.distance_to_goal()]
+    for action in moves:
+        env.step(action)
+        expected.append(env.distance_to_goal())
+    assert goal_distances(env, episode, dagger) == expected
+    relabelled_entry, _ = relabel_stop(dagger, [5.0, 0.5, 5.0, 5.0, 5.0, 0.5], 1.0)
+    assert relabelled_entry.step_labels() == [1, 0, 1, 1, 1, 0] and "final_label" not in relabelled_entry.extra
+    env.close()
+    with pytest.raises(ValueError, match="radius"):
+        relabel_stop(dagger, expected, 0.0)
+    assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "x"),
+                 "--episodes", str(world), "--split", "val_unseen", "--radius", "1.0"]) == 2  # not its split
+    assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "oracle"),
+                 "--episodes", str(world), "--radius", "1.0"]) == 2  # never over its source

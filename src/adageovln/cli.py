@@ -420,6 +420,33 @@ def _collect_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _relabel_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="trajectory root written by collect-trajectories")
+    parser.add_argument("--out", required=True, help="new trajectory root (annotations + links to the frames)")
+    parser.add_argument("--episodes", required=True, help="the world dataset root the trajectories were collected in")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--radius", type=float, required=True, help="label STOP at every frame closer than this (m, geodesic)")
+
+
+def _relabel_run(args: argparse.Namespace) -> int:
+    from adageovln.data.relabel import relabel_root
+    from adageovln.training.validation import world_env
+
+    env, episodes = world_env(args.episodes, args.dataset, args.split, render_depth=False)
+    try:
+        stats = relabel_root(args.data, args.out, env, episodes, args.radius)
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        print(f"adageovln relabel-stop: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        env.close()
+    print(f"{args.out}: {stats.trajectories} trajectories, {stats.frames} frames, {stats.relabelled} relabelled STOP, "
+          f"{stats.stop_labels} STOP labels in all ({100 * stats.stop_labels / max(stats.frames, 1):.1f}%); "
+          f"the feature cache of {args.data} serves it unchanged")
+    return 0
+
+
 def _rollouts_args(parser: argparse.ArgumentParser) -> None:
     actor = parser.add_mutually_exclusive_group(required=True)
     actor.add_argument("--policy", help="policy checkpoint folder (runs the streaming Agent)")
@@ -643,8 +670,10 @@ COMMANDS: list[Command] = [
      _validate_args, _validate_run),
     ("probe-actions", "how well a small probe reads the oracle's actions from cached GFM features (held out)",
      _probe_args, _probe_run),
-    ("stop-sweep", "score P(STOP) thresholds of a policy exactly from one argmax rollout per episode", _stop_sweep_args,
-     _stop_sweep_run),
+    ("relabel-stop", "label STOP at every frame of collected trajectories within R m of the goal", _relabel_args,
+     _relabel_run),
+    ("stop-sweep", "score P(STOP) thresholds of a policy exactly from one rollout per episode with STOP ruled out",
+     _stop_sweep_args, _stop_sweep_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
      _rollouts_run),
     *EVALUATION_COMMANDS,

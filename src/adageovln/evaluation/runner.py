@@ -2,7 +2,7 @@
 
 `run_eval(config)`:
 1. plans the episodes: `num_episodes` of the split (`episode_selection`), grouped by scene (scenes
-   sorted), and within each scene `episodes[rank::world]` (StreamVLN's sharding); rank and world
+   sorted), and of that scene-grouped plan `episodes[rank::world]` (balanced); rank and world
    come from torchrun's RANK / WORLD_SIZE (1 process without them). No collective is used, so a
    slow or dead rank never blocks the others.
 2. skips the episodes any rank file of the run folder already holds (`resume`), after checking that
@@ -80,11 +80,11 @@ def plan_episodes(episodes: list, num_episodes: int | None, selection: str = "sp
 
 
 def shard_episodes(planned: list, shard: Shard) -> list:
-    """Within each scene (in plan order) the episodes rank::world."""
-    by_scene: dict[str, list] = {}
-    for ep in planned:
-        by_scene.setdefault(ep.scene_id, []).append(ep)
-    return [ep for scene in by_scene for ep in by_scene[scene][shard.rank :: shard.world]]
+    """The scene-grouped plan's episodes rank::world: every rank visits the scenes in plan order
+    and the ranks' counts differ by at most one. (StreamVLN takes rank::world within each scene,
+    which gives rank 0 one episode more per scene whose count the world size does not divide:
+    6 against 4 for 10 episodes in 4 houses on 2 ranks.)"""
+    return list(planned[shard.rank :: shard.world])
 
 
 def episode_seed(seed: int, episode_id: str) -> int:

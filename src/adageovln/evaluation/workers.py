@@ -117,9 +117,9 @@ def _progress(total: int | None, workers: int, enabled: bool):
 def _show(progress, records: list[dict[str, Any]]) -> None:
     if len(records) == progress.n:
         return
-    progress.update(len(records) - progress.n)
     successes = [float(r["metrics"]["success"]) for r in records]
-    progress.set_postfix(SR=f"{100 * sum(successes) / len(successes):.1f}%", refresh=True)
+    progress.set_postfix(SR=f"{100 * sum(successes) / len(successes):.1f}%", refresh=False)
+    progress.update(len(records) - progress.n)
 
 
 def _cuda_available() -> bool:
