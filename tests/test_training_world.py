@@ -72,7 +72,7 @@ def test_dagger_labels_learner_states_with_the_teacher(world, tmp_path):
     assert set(teacher_labels) != {1}  # the teacher corrects the learner somewhere
 
 
-def test_world_evaluation_reports_the_metrics(world):
+def test_world_evaluation_reports_the_metrics(world, tmp_path):
     def oracle(env, episode):
         label = world_teacher(env, episode)
         return lambda obs, info: label()
@@ -80,8 +80,10 @@ def test_world_evaluation_reports_the_metrics(world):
     best = evaluate_in_world(world, oracle, "val_unseen")
     assert best["episodes"] == 4 and best["SR"] == 100.0 and best["OS"] == 100.0
     assert best["SPL"] > 80 and best["NE"] < 3.0 and best["nDTW"] > 50
-    blind = evaluate_in_world(world, forward_until_blocked, "val_unseen", num=2)
+    out = tmp_path / "new" / "folder" / "blind.jsonl"  # its folder is made before the first episode
+    blind = evaluate_in_world(world, forward_until_blocked, "val_unseen", num=2, out=out)
     assert blind["episodes"] == 2 and 0 <= blind["SR"] <= 100 and blind["NE"] >= 0
+    assert len(out.read_text().splitlines()) == 2
 
 
 def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():

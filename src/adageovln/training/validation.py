@@ -119,6 +119,8 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
 
     env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
     episodes = spread_evenly(episodes, num)
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)  # before the first episode, not after it
     try:
         records = []
         for episode in episodes:
