@@ -261,5 +261,7 @@ def test_config_is_strict_and_the_hash_ignores_execution_fields(tmp_path):
         EvalConfig(episode_selection="last")
     with pytest.raises(ValueError, match="stop_threshold"):
         EvalConfig(stop_threshold=1.5)
+    with pytest.raises(ValueError, match="stop_threshold needs decoding"):
+        EvalConfig(stop_threshold=0.3, decoding="generate")
     assert EvalConfig(stop_threshold=0.3).config_hash() != EvalConfig().config_hash()  # a measured field
     assert math.isfinite(float(a.max_steps))

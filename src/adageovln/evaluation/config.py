@@ -120,6 +120,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.stop_threshold must be in (0, 1] or None (argmax), got {self.stop_threshold}")
         if self.decoding not in ("scores", "generate"):
             raise ValueError(f"EvalConfig.decoding must be 'scores' or 'generate', got {self.decoding!r}")
+        if self.stop_threshold is not None and self.decoding != "scores":
+            raise ValueError("EvalConfig.stop_threshold needs decoding 'scores' (it rules STOP out of the scoring)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
