@@ -70,6 +70,16 @@ def test_eval_flags_override_the_config_and_name_the_run():
         build_parser().parse_args(["eval", "--num-episodes", "0"])
 
 
+def test_the_main_job_leaves_a_runs_main_of_another_evaluation_alone(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "main").mkdir(parents=True)
+    EvalConfig(num_episodes=10, output_dir="runs/main").save(tmp_path / "runs" / "main" / "config.json")  # an older default
+    config, resume = config_from_args(build_parser().parse_args(["eval"]))
+    assert config.output_dir == f"runs/main-{EvalConfig().config_hash()[:8]}" and resume
+    EvalConfig(output_dir="runs/main").save(tmp_path / "runs" / "main" / "config.json")  # the same evaluation: resumed
+    assert config_from_args(build_parser().parse_args(["eval"]))[0].output_dir == "runs/main"
+
+
 def _record(eid, success, ne, kv):
     return {"episode_id": eid, "metrics": {"success": success, "spl": success * 0.8, "distance_to_goal": ne,
                                            "oracle_success": 1.0, "steps": 3.0},

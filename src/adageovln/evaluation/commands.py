@@ -82,7 +82,8 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """(EvalConfig, resume): the config file or the defaults, overridden by the given flags. Without
-    --out the run folder is named after the config (runs/main for the defaults) and resumed."""
+    --out the run folder is named after the config and resumed: runs/main for the defaults (or
+    runs/main-<hash> when runs/main holds another evaluation, e.g. an older default's)."""
     from adageovln.evaluation.config import EvalConfig
 
     config = EvalConfig.load(args.config) if getattr(args, "config", None) else EvalConfig()
@@ -97,7 +98,9 @@ def config_from_args(args: argparse.Namespace):
         probe = EvalConfig.from_dict(data)
         default = EvalConfig(progress=probe.progress, device=probe.device, threads=probe.threads)
         if probe.config_hash() == default.config_hash():
-            data["output_dir"] = "runs/main"
+            held = Path("runs/main/config.json")
+            other = held.is_file() and EvalConfig.load(held).config_hash() != probe.config_hash()
+            data["output_dir"] = f"runs/main-{probe.config_hash()[:8]}" if other else "runs/main"
         else:
             name = f"{probe.dataset}-{probe.split}-{probe.retention}-{Path(probe.checkpoint).name}"
             data["output_dir"] = f"runs/{name}-{probe.config_hash()[:8]}"
