@@ -192,25 +192,25 @@ class NavGrid:
             length = np.hypot(rows - row, cols - col) * self.resolution
             keep = length <= BRIDGE_LENGTH
             rows, cols, length = rows[keep], cols[keep], length[keep]
-            if not len(rows):
-                continue
-            order = np.argsort(length, kind="stable")
-            ends = np.stack([self.bounds[0] + (cols[order] + 0.5) * self.resolution,
-                             self.bounds[1] + (rows[order] + 0.5) * self.resolution], axis=1)
-            clear = self._segments_clear(self.cell_center(row, col)[[0, 2]], ends)
-            if clear.any():
-                i = order[int(np.argmax(clear))]
+            i = self._first_in_view(self.cell_center(row, col)[[0, 2]], rows, cols, length)
+            if i is not None:
                 bridges.append(((int(row), int(col)), (int(rows[i]), int(cols[i]))))
         return bridges
 
-    def _segments_clear(self, a: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """bool [K]: whether the segment from `a` (x, z) to each row of `ends` float [K, 2] is
-        navigable at every sample (spacing at most half a cell)."""
-        span = float(np.linalg.norm(ends - a, axis=1).max(initial=0.0))
+    def _first_in_view(self, origin: np.ndarray, rows: np.ndarray, cols: np.ndarray, key: np.ndarray) -> int | None:
+        """Index of the cell (rows[i], cols[i]) with the smallest `key` whose centre `origin` (x, z)
+        sees along a navigable straight segment (sampled at most half a cell apart); None if none."""
+        if not len(rows):
+            return None
+        order = np.argsort(key, kind="stable")
+        ends = np.stack([self.bounds[0] + (cols[order] + 0.5) * self.resolution,
+                         self.bounds[1] + (rows[order] + 0.5) * self.resolution], axis=1)
+        span = float(np.linalg.norm(ends - origin, axis=1).max())
         t = np.linspace(0.0, 1.0, max(2, int(math.ceil(span / (self.resolution / 2.0))) + 1))
-        x = a[0] + (ends[:, 0, None] - a[0]) * t[None]
-        z = a[1] + (ends[:, 1, None] - a[1]) * t[None]
-        return self._navigable_xz(x.ravel(), z.ravel()).reshape(x.shape).all(axis=1)
+        x = origin[0] + (ends[:, 0, None] - origin[0]) * t[None]
+        z = origin[1] + (ends[:, 1, None] - origin[1]) * t[None]
+        clear = self._navigable_xz(x.ravel(), z.ravel()).reshape(x.shape).all(axis=1)
+        return int(order[int(np.argmax(clear))]) if clear.any() else None
 
     def _nearest_free_cell(self, position, max_cells: int = 10) -> tuple[int, int] | None:
         row, col = self.cell_of(position)
@@ -333,14 +333,10 @@ class NavGrid:
         centres_x = self.bounds[0] + (cols + 0.5) * self.resolution
         centres_z = self.bounds[1] + (rows + 0.5) * self.resolution
         euclid = np.hypot(centres_x - p[0], centres_z - p[2])
-        values = field[rows, cols] + euclid
-        for i in np.argsort(values, kind="stable"):
-            if euclid[i] > max_distance:
-                continue
-            cell = (int(rows[i]), int(cols[i]))
-            if self.segment_clear(p, self.cell_center(*cell)):
-                return cell, float(values[i])
-        return None
+        near = euclid <= max_distance
+        rows, cols, values = rows[near], cols[near], field[rows[near], cols[near]] + euclid[near]
+        i = self._first_in_view(p[[0, 2]], rows, cols, values)
+        return None if i is None else ((int(rows[i]), int(cols[i])), float(values[i]))
 
     def shortest_path(self, start, goal, smooth: bool = True, margin: float = 0.2) -> list[np.ndarray] | None:
         """Waypoints float64 [3] from `start` to `goal` along the geodesic; None if unreachable.
