@@ -138,7 +138,7 @@ def test_workers_default_to_the_cores_on_cpu_and_never_exceed_the_episodes(monke
     assert workers.resolve_workers(EvalConfig(device="cpu"), 3) == 3
     assert workers.resolve_workers(EvalConfig(device="cpu"), None) == 4
     assert workers.resolve_workers(EvalConfig(device="cpu", workers=2), 10) == 2
-    monkeypatch.setattr(workers, "_cuda_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     assert workers.resolve_workers(EvalConfig(device="auto"), 10) == 1
     with pytest.raises(ValueError, match="workers"):
         EvalConfig(workers=0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
+import os
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
@@ -55,7 +56,12 @@ def closest_key_error(where: str, key: str, valid) -> KeyError:
 
 
 def save_config(config: Any, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+    """Write `config` as JSON atomically (a temporary file renamed into place), so that a process
+    reading it meanwhile never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.tmp.{os.getpid()}")
+    tmp.write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+    tmp.replace(path)
 
 
 def load_config(cls: type[T], path: str | Path) -> T:

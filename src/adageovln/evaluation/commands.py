@@ -116,12 +116,12 @@ def eval_run(args: argparse.Namespace) -> int:
     config, resume = config_from_args(args)
     try:
         check_checkpoint(config)
-        total = None if in_a_rank() else planned_count(config)
-        workers = 1 if in_a_rank() else resolve_workers(config, total)
-        if workers > 1:
-            summary = run_workers(config, resume, workers, total)
-        else:
+        if in_a_rank():  # one rank of torchrun (or of a parent's workers): it runs its own shard
             summary = run_eval(config, resume=resume)
+        else:
+            total = planned_count(config)
+            workers = resolve_workers(config, total)
+            summary = run_workers(config, resume, workers, total) if workers > 1 else run_eval(config, resume=resume)
     except (FileNotFoundError, FileExistsError, ValueError, KeyError, RuntimeError) as exc:
         print(f"adageovln eval: {exc}", file=sys.stderr)
         return 2

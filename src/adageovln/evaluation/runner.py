@@ -327,9 +327,7 @@ def prepare_run_dir(config: EvalConfig, resume: bool, shard: Shard | None = None
             raise FileExistsError(f"{out} already holds results; pass --resume to continue it or --out for a new run")
     out.mkdir(parents=True, exist_ok=True)
     if not existing.is_file():
-        tmp = out / f"config.json.tmp.{os.getpid()}"
-        config.save(tmp)
-        tmp.replace(existing)
+        config.save(existing)
     return out
 
 

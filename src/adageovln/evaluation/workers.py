@@ -29,9 +29,11 @@ LOG_TAIL = 3000
 
 def resolve_workers(config: EvalConfig, planned: int | None) -> int:
     """How many worker processes run `planned` episodes (None: not counted, no cap); >= 1."""
+    from adageovln.evaluation.runner import resolve_device
+
     if config.workers is not None:
         workers = config.workers
-    elif config.device == "cpu" or (config.device == "auto" and not _cuda_available()):
+    elif resolve_device(config.device).type == "cpu":
         workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     else:
         workers = 1
@@ -62,9 +64,7 @@ def run_workers(config: EvalConfig, resume: bool, workers: int, total: int | Non
     folder = run_dir / "workers"
     folder.mkdir(exist_ok=True)
     worker_config = folder / "config.json"
-    tmp = folder / f"config.json.tmp.{os.getpid()}"
-    config.save(tmp)
-    tmp.replace(worker_config)
+    config.save(worker_config)
     command = [sys.executable, "-m", "adageovln.cli", "eval", "--config", str(worker_config), "--out", str(run_dir),
                "--resume", "--no-progress"]
     threads = str(config.threads or 1)
@@ -120,12 +120,6 @@ def _show(progress, records: list[dict[str, Any]]) -> None:
     successes = [float(r["metrics"]["success"]) for r in records]
     progress.set_postfix(SR=f"{100 * sum(successes) / len(successes):.1f}%", refresh=False)
     progress.update(len(records) - progress.n)
-
-
-def _cuda_available() -> bool:
-    import torch
-
-    return torch.cuda.is_available()
 
 
 def in_a_rank() -> bool:
