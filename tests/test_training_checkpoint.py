@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -56,10 +57,24 @@ def test_resume_after_an_interruption_gives_the_uninterrupted_parameters(data, t
         assert torch.equal(a[key], b[key]), key
     log_straight = (tmp_path / "straight" / "log.jsonl").read_text().splitlines()
     log_resumed = (tmp_path / "killed" / "log.jsonl").read_text().splitlines()
-    import json
-
     losses = lambda lines: {json.loads(x)["step"]: json.loads(x)["loss"] for x in lines if "loss" in x}
     assert losses(log_straight) == losses(log_resumed)  # the redone step 3 equals the lost one
+
+
+def test_end_at_saves_that_step_on_the_full_schedule_and_resume_goes_on(data, tmp_path):
+    config = _config(data)
+    straight, _ = train_policy(config, tmp_path / "straight", log=_quiet)
+    _, ended = train_policy(config, tmp_path / "ended", end_at=3, log=_quiet)  # 3 is not a save_every multiple
+    assert ended.steps == 3 and (tmp_path / "ended" / "checkpoints" / "latest").read_text().strip() == "step_00000003"
+    assert not (tmp_path / "ended" / "final").exists()
+    lrs = lambda run: [json.loads(x)["lr"] for x in (tmp_path / run / "log.jsonl").read_text().splitlines()]
+    assert lrs("ended") == lrs("straight")[:3]  # the 4-step cosine, not a 3-step one
+    resumed, result = train_policy(config, tmp_path / "ended", resume=True, log=_quiet)
+    assert result.resumed_from == 3 and result.steps == 4
+    a, b = straight.policy.state_dict(), resumed.policy.state_dict()
+    assert all(torch.equal(a[key], b[key]) for key in a)
+    with pytest.raises(ValueError, match=r"end_at must be in 1\.\.max_steps \(4\), got 5"):
+        train_policy(config, tmp_path / "late", end_at=5, log=_quiet)
 
 
 def test_geometry_pretraining_killed_by_sigkill_resumes_exactly(tmp_path):

@@ -220,12 +220,20 @@ def _pretrain_geometry_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     parser.add_argument("--init", help="start from this GFM folder instead of a random init")
-    parser.add_argument("--max-steps", type=int)
-    parser.add_argument("--batch", type=int, help="global batch (clips per optimizer step)")
+    _loop_args(parser, batch_help="global batch (clips per optimizer step)", val_help="validate every N steps (with --val-data)")
+
+
+def _loop_args(parser: argparse.ArgumentParser, batch_help: str, val_help: str) -> None:
+    """The loop / optimiser flags shared by `pretrain-geometry` and `train` (applied by `_override_loop`)."""
+    parser.add_argument("--max-steps", type=int, help="steps of the run and of its cosine learning-rate schedule")
+    parser.add_argument("--end-at", type=int, metavar="STEP",
+                        help="end after this step with a checkpoint there, on the --max-steps schedule (a truncated "
+                             "cosine); the result is {out}/checkpoints/step_N/model, and --resume with a later --end-at goes on")
+    parser.add_argument("--batch", type=int, help=batch_help)
     parser.add_argument("--grad-accum", type=int)
     parser.add_argument("--lr", type=float)
     parser.add_argument("--save-every", type=int)
-    parser.add_argument("--val-every", type=int)
+    parser.add_argument("--val-every", type=int, help=val_help)
     parser.add_argument("--seed", type=int)
     parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
 
@@ -249,7 +257,8 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
     _override_loop(args, config)
     ctx = init_distributed()
     try:
-        pretrain_geometry(config, args.out, resume=args.resume, ctx=ctx, log=print if ctx.is_main else (lambda _m: None))
+        pretrain_geometry(config, args.out, resume=args.resume, ctx=ctx, end_at=args.end_at,
+                          log=print if ctx.is_main else (lambda _m: None))
     finally:
         shutdown(ctx)
     return 0
@@ -284,19 +293,13 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
                         help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
-    parser.add_argument("--max-steps", type=int)
-    parser.add_argument("--batch", type=int, help="global batch (samples per optimizer step, all processes)")
-    parser.add_argument("--grad-accum", type=int)
-    parser.add_argument("--lr", type=float)
-    parser.add_argument("--save-every", type=int)
-    parser.add_argument("--val-every", type=int, help="validate every N steps (with --val-data and/or --val-episodes)")
+    _loop_args(parser, batch_help="global batch (samples per optimizer step, all processes)",
+               val_help="validate every N steps (with --val-data and/or --val-episodes)")
     parser.add_argument("--val-episodes", help="built-in world dataset root (adageovln world build) for validation")
     parser.add_argument("--val-split", default="val_unseen")
     parser.add_argument("--val-num", type=int, default=4, help="episodes per validation")
     parser.add_argument("--val-data", help="held-out trajectory root: teacher-forced loss and accuracy every --val-every steps")
     parser.add_argument("--val-cache", help="feature cache of --val-data")
-    parser.add_argument("--seed", type=int)
-    parser.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's)")
 
 
 def _train_run(args: argparse.Namespace) -> int:
@@ -334,7 +337,7 @@ def _train_run(args: argparse.Namespace) -> int:
     validator = (lambda policy: {k: v for check in validators for k, v in check(policy).items()}) if validators else None
     ctx = init_distributed(args.sharding)
     try:
-        train_policy(config, args.out, resume=args.resume, ctx=ctx, validator=validator,
+        train_policy(config, args.out, resume=args.resume, ctx=ctx, validator=validator, end_at=args.end_at,
                      log=print if ctx.is_main else (lambda _m: None))
     finally:
         shutdown(ctx)

@@ -167,13 +167,20 @@ def train(
     resume: bool = False,
     parameters: list[nn.Parameter] | None = None,
     stop_after: int | None = None,
+    end_at: int | None = None,
     log: Callable[[str], None] = print,
 ) -> RunResult:
     """Run (or resume) `task` to `loop.max_steps` steps, checkpointing into `run_dir`.
 
     `parameters`: what the optimizer trains (default: the model's parameters that require grad).
     `stop_after`: stop (without saving) after this many steps, as if killed (tests).
+    `end_at`: end the run after this step with a checkpoint there, while the learning-rate schedule
+    stays that of `loop.max_steps` (a truncated cosine); `--resume` with a later `end_at` goes on.
     """
+    if end_at is not None and not 1 <= end_at <= loop.max_steps:
+        raise ValueError(f"end_at must be in 1..max_steps ({loop.max_steps}), got {end_at}; "
+                         "raise --max-steps or lower --end-at")
+    last_step = loop.max_steps if end_at is None else end_at
     ctx = ctx or DistContext()
     run_dir = Path(run_dir)
     manager = CheckpointManager(run_dir, run_config, keep=loop.keep)
@@ -212,7 +219,7 @@ def train(
     model.train()
     step = start_step
     autocast = (lambda: torch.autocast(ctx.device.type, dtype=torch.bfloat16)) if loop.bf16 else contextlib.nullcontext
-    while step < loop.max_steps:
+    while step < last_step:
         if stop_after is not None and step >= stop_after:
             break
         micro = rank_positions(step, loop, ctx)
@@ -251,7 +258,7 @@ def train(
         if ctx.is_main:
             with open(log_path, "a") as f:
                 f.write(json.dumps({"step": step, "time_s": round(time.perf_counter() - started, 3), **metrics}) + "\n")
-        if step % max(1, loop.log_every) == 0 or step == loop.max_steps:
+        if step % max(1, loop.log_every) == 0 or step == last_step:
             n = window.pop("_n")
             shown = " ".join(f"{k} {v / n:.4g}" for k, v in sorted(window.items()))
             log(f"step {step}/{loop.max_steps} {shown} ({time.perf_counter() - started:.0f} s)")
@@ -265,7 +272,7 @@ def train(
                 log(f"validation at step {step}: " + " ".join(f"{k} {v:.4g}" for k, v in result.items()))
                 with open(log_path, "a") as f:
                     f.write(json.dumps({"step": step, "validation": result}) + "\n")
-        if loop.save_every and (step % loop.save_every == 0 or step == loop.max_steps):
+        if loop.save_every and (step % loop.save_every == 0 or step == last_step):
             _save(manager, task, optimizer, scheduler, step, step * loop.global_batch, ctx)
     return RunResult(step, time.perf_counter() - started, last, resumed_from)
 

@@ -143,8 +143,11 @@ def evaluate_depth(model: VGGT, clips: GeometryClips, num_clips: int) -> dict[st
 
 
 def pretrain_geometry(config: GeometryPretrainConfig, out: str | Path, resume: bool = False,
-                      ctx: DistContext | None = None, stop_after: int | None = None, log=print):
-    """Pretrain (or resume) into `out`; the final GFM is written to `{out}/final` (save_pretrained)."""
+                      ctx: DistContext | None = None, stop_after: int | None = None, end_at: int | None = None,
+                      log=print):
+    """Pretrain (or resume) into `out`; the final GFM is written to `{out}/final` (save_pretrained).
+
+    `end_at`: end at this step (its checkpoint's `model/` is the result; no `final/`), see `loop.train`."""
     task = GeometryTask(config)
     out = Path(out)
     ctx = ctx or DistContext()
@@ -155,7 +158,7 @@ def pretrain_geometry(config: GeometryPretrainConfig, out: str | Path, resume: b
         out.mkdir(parents=True, exist_ok=True)
         init_file.write_text(json.dumps(evaluate_depth(task.model, task.val, config.val_clips), indent=2) + "\n")
     result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
-                   stop_after=stop_after, log=log)
+                   stop_after=stop_after, end_at=end_at, log=log)
     if ctx.is_main and result.steps >= config.loop.max_steps:
         task.model.save_pretrained(out / "final")
         summary = {"steps": result.steps, "seconds_this_session": round(result.seconds, 1),

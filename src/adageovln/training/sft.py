@@ -356,15 +356,18 @@ def _untied(state: dict) -> dict:
 
 
 def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: DistContext | None = None,
-                 validator: Callable | None = None, stop_after: int | None = None, log=print, policy=None):
-    """SFT (or resume) into `out`; the final policy is written to `{out}/final` (save_pretrained)."""
+                 validator: Callable | None = None, stop_after: int | None = None, end_at: int | None = None,
+                 log=print, policy=None):
+    """SFT (or resume) into `out`; the final policy is written to `{out}/final` (save_pretrained).
+
+    `end_at`: end at this step (its checkpoint's `model/` is the result; no `final/`), see `loop.train`."""
     task = SFTTask(config, policy=policy, validator=validator)
     out = Path(out)
     ctx = ctx or DistContext()
     save_recipe(config, out, ctx)
     run_config = {"command": "train", **config_dict(config)}
     result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
-                   parameters=task.parameters(), stop_after=stop_after, log=log)
+                   parameters=task.parameters(), stop_after=stop_after, end_at=end_at, log=log)
     done = result.steps >= config.loop.max_steps
     if done and ctx.enabled and ctx.sharding == "fsdp":
         from adageovln.training.distributed import full_state_dict
