@@ -47,3 +47,22 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tmp_path_factory) -> Path:
+    """A built world folder: 2 val_unseen houses, 3 R2R paths, 1 instruction each (3 episodes)."""
+    from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
+
+    out = tmp_path_factory.mktemp("world")
+    cfg = WorldBuildConfig(train_houses=1, val_unseen_houses=2, r2r_paths=SplitSizes(0, 0, 3),
+                           rxr_paths=SplitSizes(0, 0, 0), r2r_instructions_per_path=1)
+    build_world(out, cfg, progress=False)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    from eval_support import save_tiny_checkpoint
+
+    return save_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny")

@@ -1,6 +1,6 @@
-"""Shared pieces of the evaluation tests: a tiny built world, tiny random checkpoints, a runner.
+"""Shared pieces of the evaluation tests: tiny random checkpoints, eval configs, a CLI runner.
 
-Import the fixtures into a test module (`from eval_support import tiny_world, tiny_checkpoint`).
+The `tiny_world` and `tiny_checkpoint` fixtures that go with them live in `conftest.py`.
 """
 
 from __future__ import annotations
@@ -10,23 +10,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 MAX_STEPS = 8
-
-
-@pytest.fixture(scope="session")
-def tiny_world(tmp_path_factory) -> Path:
-    """A built world folder: 2 val_unseen houses, 3 R2R paths, 1 instruction each (3 episodes)."""
-    from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
-
-    out = tmp_path_factory.mktemp("world")
-    cfg = WorldBuildConfig(train_houses=1, val_unseen_houses=2, r2r_paths=SplitSizes(0, 0, 3),
-                           rxr_paths=SplitSizes(0, 0, 0), r2r_instructions_per_path=1)
-    build_world(out, cfg, progress=False)
-    return out
 
 
 def save_tiny_checkpoint(folder: Path, mapping: str = "hierarchical", seed: int = 0) -> Path:
@@ -35,11 +22,6 @@ def save_tiny_checkpoint(folder: Path, mapping: str = "hierarchical", seed: int 
     torch.manual_seed(seed)
     AdaGeoVLNPolicy.from_preset("tiny", mapping=mapping, fusion={"scale_init": 1.0}).save_pretrained(folder)
     return folder
-
-
-@pytest.fixture(scope="session")
-def tiny_checkpoint(tmp_path_factory) -> Path:
-    return save_tiny_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny")
 
 
 def eval_config(checkpoint: Path, world: Path, out: Path, **overrides):

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from eval_support import save_tiny_checkpoint, tiny_checkpoint, tiny_world  # noqa: F401
+from eval_support import save_tiny_checkpoint
 
 from adageovln.cli import build_parser
 from adageovln.evaluation.ablation import run_suite

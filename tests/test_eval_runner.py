@@ -13,7 +13,7 @@ import time
 
 import pytest
 import torch
-from eval_support import MAX_STEPS, cli_env, config_flags, eval_config, python_cli, run_cli, tiny_checkpoint, tiny_world  # noqa: F401
+from eval_support import MAX_STEPS, cli_env, config_flags, eval_config, python_cli, run_cli
 
 from adageovln.data.episodes import Episode
 from adageovln.evaluation.config import EvalConfig

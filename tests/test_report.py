@@ -10,7 +10,7 @@ import subprocess
 
 import numpy as np
 import pytest
-from eval_support import eval_config, tiny_checkpoint, tiny_world  # noqa: F401
+from eval_support import eval_config
 
 from adageovln.evaluation.report import format_number, write_report
 from adageovln.evaluation.results import read_records
