@@ -1,5 +1,5 @@
-"""Multi-process training: 2 gloo processes (torchrun), data parallel (DDP) and sharded (FSDP2),
-give the losses and parameters of 1 process on the same global batch."""
+"""Multi-process training: 2 gloo processes (torchrun), data parallel (DDP) and sharded (FSDP2,
+ended and resumed midway), give the losses and parameters of 1 process on the same global batch."""
 
 from __future__ import annotations
 
@@ -29,12 +29,14 @@ def _losses(run: Path) -> dict[int, float]:
 def test_two_processes_ddp_and_fsdp_match_one_process(tmp_path):
     write_synthetic(tmp_path / "data", num_trajectories=3, frames=4, size=64)
     env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}
-    for name, sharding in (("two", "none"), ("fsdp", "fsdp")):
+    # the FSDP run ends at step 2 and resumes from that checkpoint: weights and optimizer state come back
+    for name, sharding, extra in (("two", "none", []), ("fsdp", "fsdp", ["--end-at", "2"]), ("fsdp", "fsdp", ["--resume"])):
         cmd = [shutil.which("torchrun"), "--standalone", "--nproc_per_node", "2", "-m", "adageovln.cli", "train",
                "--preset", "tiny", "--data", str(tmp_path / "data"), "--out", str(tmp_path / name), "--max-steps", "3",
-               "--batch", "4", "--save-every", "2", "--threads", "1", "--sharding", sharding]
+               "--batch", "4", "--save-every", "2", "--threads", "1", "--sharding", sharding, *extra]
         done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
         assert done.returncode == 0, done.stderr[-3000:]
+        assert ("resumed from" in done.stdout) == ("--resume" in extra)
 
     previous = torch.get_num_threads()
     torch.set_num_threads(1)

@@ -7,7 +7,8 @@
 - Sharded (the `full` preset on GPUs): `shard_fsdp` applies FSDP2 (`torch.distributed.fsdp.fully_shard`)
   to every decoder layer and vision block, with bf16 parameters / fp32 gradient reduction; the
   embeddings, merger and fusion stay replicated with averaged gradients; checkpoints gather the
-  full weights on rank 0 (`torch.distributed.checkpoint.state_dict`). The paper's setting is 8 GPUs on R2R + RxR:
+  full weights and optimizer state on rank 0 (`torch.distributed.checkpoint.state_dict`), and
+  `--resume` loads them on every rank before sharding, so a killed FSDP run resumes exactly. The paper's setting is 8 GPUs on R2R + RxR:
   `torchrun --nproc_per_node 8 -m adageovln.cli train --preset full --sharding fsdp ...`.
 """
 
@@ -158,3 +159,24 @@ def full_state_dict(model: nn.Module, ctx: DistContext) -> dict[str, torch.Tenso
 
     state = get_model_state_dict(model, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
     return state if ctx.is_main else None
+
+
+def optimizer_state(model: nn.Module, optimizer: torch.optim.Optimizer, ctx: DistContext) -> dict | None:
+    """The optimizer's state to checkpoint: its `state_dict()`; under FSDP the unsharded state keyed
+    by parameter name, on rank 0 (None elsewhere; a collective)."""
+    if ctx.sharding != "fsdp" or not ctx.enabled:
+        return optimizer.state_dict()
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict
+
+    state = get_optimizer_state_dict(model, optimizer, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
+    return state if ctx.is_main else None
+
+
+def load_optimizer_state(model: nn.Module, optimizer: torch.optim.Optimizer, state: dict, ctx: DistContext) -> None:
+    """Restore what `optimizer_state` saved; under FSDP every rank keeps the shards of its parameters."""
+    if ctx.sharding != "fsdp" or not ctx.enabled:
+        optimizer.load_state_dict(state)
+        return
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+    set_optimizer_state_dict(model, optimizer, state, options=StateDictOptions(full_state_dict=True))

@@ -30,8 +30,9 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
-from adageovln.training.checkpoint import CheckpointManager, rng_state, set_rng_state
-from adageovln.training.distributed import DistContext, clip_grad_norm, sync_replicated_grads
+from adageovln.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
+from adageovln.training.distributed import (DistContext, clip_grad_norm, full_state_dict, load_optimizer_state, optimizer_state,
+                                            sync_replicated_grads)
 
 
 @dataclass
@@ -189,11 +190,8 @@ def train(
     ctx.barrier()
     model = task.model
     fsdp = ctx.enabled and ctx.sharding == "fsdp"
-    if fsdp and resume:
-        raise NotImplementedError(
-            "resuming an FSDP run is not implemented yet (its checkpoints hold the gathered full model "
-            "and no optimizer shards); restart with --init {run}/checkpoints/step_N/model"
-        )
+    # the full weights go in before FSDP shards them (every rank reads the checkpoint)
+    restored = manager.load(task.load_pretrained) if resume and manager.latest() is not None else None
     wrapped = ctx.wrap(model) if fsdp else None  # FSDP replaces the parameters: shard before the optimizer
     if fsdp or parameters is None:
         parameters = [p for p in model.parameters() if p.requires_grad]
@@ -201,9 +199,11 @@ def train(
     optimizer = build_optimizer(params, optim)
     scheduler = cosine_schedule(optimizer, optim.warmup_steps, loop.max_steps, optim.min_lr_ratio)
     start_step, resumed_from = 0, None
-    if resume and manager.latest() is not None:
-        restored = manager.load(task.load_pretrained)
-        optimizer.load_state_dict(restored.extra["optimizer"])
+    if restored is not None:
+        if "optimizer" not in restored.extra:
+            raise CheckpointError(f"{restored.folder}: no optimizer state (an FSDP checkpoint from before FSDP "
+                                  f"resume existed); start a new run with --init {restored.folder / 'model'}")
+        load_optimizer_state(model, optimizer, restored.extra["optimizer"], ctx)
         scheduler.load_state_dict(restored.extra["scheduler"])
         rngs = restored.extra["rng"]
         set_rng_state(rngs[min(ctx.rank, len(rngs) - 1)] if isinstance(rngs, list) else rngs)
@@ -298,17 +298,16 @@ def _save(manager: CheckpointManager, task: Task, optimizer, scheduler, step: in
         torch.distributed.all_gather_object(rngs, mine)
     else:
         rngs = [mine]
+    optimizer_full = optimizer_state(task.model, optimizer, ctx)  # a collective under FSDP
     if ctx.sharding == "fsdp" and ctx.enabled:
-        from adageovln.training.distributed import full_state_dict
-
         full = full_state_dict(task.model, ctx)  # a collective: every rank takes part
         if ctx.is_main:
-            state = {"scheduler": scheduler.state_dict(), "rng": rngs, "position": position, "sharded_optimizer": True}
+            state = {"optimizer": optimizer_full, "scheduler": scheduler.state_dict(), "rng": rngs, "position": position}
             manager.save(step, lambda folder: task.save_pretrained(folder, state_dict=full), state)
         ctx.barrier()
         return
     if ctx.is_main:
-        state = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+        state = {"optimizer": optimizer_full, "scheduler": scheduler.state_dict(),
                  "rng": rngs if ctx.enabled else mine, "position": position}
         manager.save(step, task.save_pretrained, state)
     ctx.barrier()
