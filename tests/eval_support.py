@@ -27,9 +27,9 @@ def save_tiny_checkpoint(folder: Path, mapping: str = "hierarchical", seed: int 
 def eval_config(checkpoint: Path, world: Path, out: Path, **overrides):
     from adageovln.evaluation.config import EvalConfig
 
-    fields = dict(checkpoint=str(checkpoint), data_dir=str(world), num_episodes=None, max_steps=MAX_STEPS,
-                  retention="navigation", budget=21 * 24 * 4, output_dir=str(out), threads=1, progress=False,
-                  view_episodes=1)
+    fields = {"checkpoint": str(checkpoint), "data_dir": str(world), "num_episodes": None, "max_steps": MAX_STEPS,
+              "retention": "navigation", "budget": 21 * 24 * 4, "output_dir": str(out), "threads": 1, "progress": False,
+              "view_episodes": 1}
     fields.update(overrides)
     return EvalConfig(**fields)
 
@@ -54,4 +54,4 @@ def python_cli(*args: str) -> list[str]:
 
 
 def run_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run(python_cli(*args), env=cli_env(), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(python_cli(*args), env=cli_env(), capture_output=True, text=True, timeout=timeout, check=False)

@@ -103,7 +103,7 @@ def test_writer_resumes_and_rejects_inconsistent_trajectories(tmp_path):
 def test_frame_count_must_match_the_actions(tmp_path):
     write_synthetic(tmp_path, num_trajectories=1, frames=4, size=16, geometry=False)
     data = Trajectories(tmp_path)
-    frame = sorted((tmp_path / "images" / "synthetic_0_000" / "rgb").iterdir())[-1]
+    frame = max((tmp_path / "images" / "synthetic_0_000" / "rgb").iterdir())
     frame.unlink()
     with pytest.raises(ValueError, match="holds 3 rgb frames but its actions imply 4"):
         data.rgb("synthetic_0_000")

@@ -104,7 +104,7 @@ def test_two_torchrun_processes_merged_equal_one_process(reference_run, tiny_che
     out = tmp_path / "sharded"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            "-m", "adageovln.cli", "eval", *config_flags(tiny_checkpoint, tiny_world, out)]
-    done = subprocess.run(cmd, env=cli_env(), capture_output=True, text=True, timeout=240)
+    done = subprocess.run(cmd, env=cli_env(), capture_output=True, text=True, timeout=240, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
     ranks = [read_records(rank_file(out, r, 2)) for r in (0, 1)]
     assert all(ranks) and {r["rank"] for r in ranks[1]} == {1}
@@ -237,7 +237,7 @@ def test_a_rank_refuses_its_own_earlier_results_but_not_its_peers(tiny_checkpoin
 
 def test_main_job_without_checkpoint_names_the_folder_and_how_to_make_it(tmp_path):
     done = subprocess.run(python_cli("eval"), env={**cli_env(), "ADAGEOVLN_DATA": str(tmp_path / "data")},
-                          cwd=tmp_path, capture_output=True, text=True, timeout=60)
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False)
     assert done.returncode == 2
     assert "checkpoints/small" in done.stderr and "adageovln train" in done.stderr
     assert not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()  # nothing half-made

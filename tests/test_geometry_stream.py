@@ -80,7 +80,7 @@ def test_memory_holds_every_token_with_metadata_and_exact_bytes(tiny, frames):
     assert [s.memory_bytes for s in steps] == [per_frame, 2 * per_frame, 3 * per_frame]
     assert stream.memory.nbytes == sum(stream.memory.layer_bytes()) == 3 * per_frame
     # new_kv of the last frame is the tail of the memory
-    k_last, v_last = steps[-1].new_kv[4]
+    k_last, _v_last = steps[-1].new_kv[4]
     torch.testing.assert_close(stream.memory.layers[4].keys[:, -p:], k_last, atol=0, rtol=0)
 
 

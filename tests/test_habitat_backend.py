@@ -36,9 +36,9 @@ def test_pure_parts_never_import_habitat(tmp_path):
             "hb.habitat_overrides(p, 'x', 'y', 'val_unseen'); print('ok')")
     env = cli_env()
     env["PYTHONPATH"] = f"{tmp_path}:{env['PYTHONPATH']}"
-    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60, check=False)
     assert done.stdout.strip() == "ok", done.stderr[-1500:]
-    broken = subprocess.run([sys.executable, "-c", "import habitat"], env=env, capture_output=True, text=True, timeout=60)
+    broken = subprocess.run([sys.executable, "-c", "import habitat"], env=env, capture_output=True, text=True, timeout=60, check=False)
     assert "habitat was imported" in broken.stderr  # the shadow package is what `import habitat` finds
 
 

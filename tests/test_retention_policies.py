@@ -222,7 +222,7 @@ def test_empty_instruction_equals_no_instruction():
 
 def test_reset_makes_a_second_episode_identical_to_the_first():
     s = small_stream()
-    policy, memory, gen = build("navigation", s)
+    policy, memory, _gen = build("navigation", s)
     segments = F.normalize(torch.randn(2, U_DIM, generator=torch.Generator().manual_seed(1)), dim=1)
     outcomes = []
     for _ in range(2):

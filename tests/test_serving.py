@@ -342,16 +342,16 @@ def test_an_idle_session_is_closed_with_a_message(policy):
 
 
 def test_the_episode_step_limit_asks_for_a_reset(policy):
-    with ServerThread(PolicyServer(policy, ServerConfig(port=0, torch_threads=1, max_episode_steps=2))) as server:
-        with PolicyClient.connect(server.url) as client:
-            client.reset(INSTRUCTIONS[0])
+    with (ServerThread(PolicyServer(policy, ServerConfig(port=0, torch_threads=1, max_episode_steps=2))) as server,
+          PolicyClient.connect(server.url) as client):
+        client.reset(INSTRUCTIONS[0])
+        client.step(_frames(1)[0])
+        client.step(_frames(1)[0])
+        with pytest.raises(ServerError) as info:
             client.step(_frames(1)[0])
-            client.step(_frames(1)[0])
-            with pytest.raises(ServerError) as info:
-                client.step(_frames(1)[0])
-            assert info.value.code == "episode_limit"
-            client.reset(INSTRUCTIONS[0])
-            assert client.step(_frames(1)[0]).step == 0
+        assert info.value.code == "episode_limit"
+        client.reset(INSTRUCTIONS[0])
+        assert client.step(_frames(1)[0]).step == 0
 
 
 # ---------------------------------------------------------------------------------------- API key
@@ -462,7 +462,7 @@ with PolicyClient.connect({running.url!r}, timeout=60) as client:
 assert "adageovln" not in sys.modules and "torch" not in [m for m in sys.modules if sys.modules[m] is not None]
 """
     env = {**os.environ, "PYTHONPATH": str(CLIENT_SRC)}
-    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(expected)
 

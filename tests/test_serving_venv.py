@@ -73,7 +73,7 @@ def test_the_client_installs_and_runs_in_a_virtualenv_without_torch(tmp_path):
         install += ["--no-index", "--find-links", wheelhouse]
     subprocess.run(install, check=True, timeout=600)
     clean_env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
-    no_torch = subprocess.run([str(python), "-c", "import torch"], env=clean_env, capture_output=True, timeout=60)
+    no_torch = subprocess.run([str(python), "-c", "import torch"], env=clean_env, capture_output=True, timeout=60, check=False)
     assert no_torch.returncode != 0 and b"No module named 'torch'" in no_torch.stderr
 
     process, url = _start_server(checkpoint, api_key="venv-key")
@@ -88,7 +88,7 @@ with PolicyClient.connect({url!r}, api_key="venv-key", timeout=60) as client:
     print([client.step(f).actions for f in frames])
 """
         out = subprocess.run([str(python), "-c", script], env=clean_env, capture_output=True, text=True, timeout=300,
-                             cwd=tmp_path)
+                             cwd=tmp_path, check=False)
         assert out.returncode == 0, out.stderr
         assert out.stdout.strip() == str(expected)
     finally:

@@ -1,5 +1,6 @@
 """Navigation geometry and agent dynamics of the built-in world."""
 
+import itertools
 import math
 
 import numpy as np
@@ -31,7 +32,7 @@ def test_geodesic_around_a_wall_matches_the_taut_string_length():
     assert expected * 0.99 <= g <= expected * 1.03
     path = grid.shortest_path(a, b)
     assert path is not None and all(grid.is_navigable(p) for p in path)
-    length = sum(np.linalg.norm(q - p) for p, q in zip(path[:-1], path[1:]))
+    length = sum(np.linalg.norm(q - p) for p, q in itertools.pairwise(path))
     assert length == pytest.approx(g, rel=0.03)
 
 
@@ -55,7 +56,7 @@ def test_a_passage_narrower_than_a_cell_joins_the_grid_as_it_joins_the_dynamics(
     g = grid.geodesic_distance(a, b)
     assert 6.0 <= g <= 6.0 * 1.02 + 0.05
     path = grid.shortest_path(a, b)
-    assert path is not None and all(grid.segment_clear(p, q) for p, q in zip(path[:-1], path[1:]))
+    assert path is not None and all(grid.segment_clear(p, q) for p, q in itertools.pairwise(path))
     # in the gap every nearby cell is blocked: read through a cell in clear view
     assert 3.0 <= grid.geodesic_distance(inside, b) <= 3.0 * 1.02 + 0.05
 

@@ -79,7 +79,7 @@ def test_depth_is_metric_z_depth(renderer):
     renderer.set_house(_box_room())
     cam = CameraConfig(width=64, height_px=48, hfov_deg=90.0, height=1.25)
     # looking along -z from z = 3: the wall face at z = 0 is 3 m away
-    rgb, depth = renderer.render(camera_to_world([3.0, 0.0, 3.0], 0.0, cam.height), cam)
+    _rgb, depth = renderer.render(camera_to_world([3.0, 0.0, 3.0], 0.0, cam.height), cam)
     assert depth[24, 32] == pytest.approx(3.0, abs=0.01)
     # z-depth (not range) is constant along the image row that sees the flat wall
     assert depth[24, 10] == pytest.approx(3.0, abs=0.01)

@@ -57,7 +57,7 @@ def _metrics_table(summary: dict[str, Any]) -> str:
     head = "".join(f"<th>{cols[k][0]}</th>" for k in keys)
     cells = []
     for k in keys:
-        title, scale, dec = cols[k]
+        _title, scale, dec = cols[k]
         mean = summary["metrics"]["mean"].get(k)
         cell = _num(None if mean is None else mean * scale, dec, f"metrics.mean.{k}")
         bad = summary["metrics"]["non_finite"].get(k, 0)

@@ -70,7 +70,7 @@ class Attention(nn.Module):
 
     def project_qkv(self, x: torch.Tensor, pos: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """q, k (normed, roped) and v, each `[B, H, N, head_dim]`."""
-        b, n, c = x.shape
+        b, n, _c = x.shape
         q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if self.rope is not None and pos is not None:

@@ -93,7 +93,7 @@ def pose_encoding(extrinsics: torch.Tensor, intrinsics: torch.Tensor, image_hw: 
 def unproject_depth(depth: torch.Tensor, extrinsics: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
     """World points `[B, S, H, W, 3]` of z-depth maps `[B, S, H, W]` seen by cameras with
     camera-from-world `extrinsics [B, S, 3, 4]` and `intrinsics [B, S, 3, 3]` (pixel centres at +0.5)."""
-    b, s, h, w = depth.shape
+    _b, _s, h, w = depth.shape
     ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype, device=depth.device) + 0.5,
                             torch.arange(w, dtype=depth.dtype, device=depth.device) + 0.5, indexing="ij")
     fx, fy = intrinsics[..., 0, 0, None, None], intrinsics[..., 1, 1, None, None]

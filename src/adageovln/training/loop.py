@@ -31,8 +31,14 @@ import torch
 from torch import nn
 
 from adageovln.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
-from adageovln.training.distributed import (DistContext, clip_grad_norm, full_state_dict, load_optimizer_state, optimizer_state,
-                                            sync_replicated_grads)
+from adageovln.training.distributed import (
+    DistContext,
+    clip_grad_norm,
+    full_state_dict,
+    load_optimizer_state,
+    optimizer_state,
+    sync_replicated_grads,
+)
 
 
 @dataclass

@@ -11,6 +11,7 @@ Splits: train and val_seen over the "train" houses (different paths), val_unseen
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import re
@@ -65,7 +66,7 @@ def tokenize(text: str) -> list[str]:
 def _resample(path: list[np.ndarray], spacing: float = 2.0) -> list[list[float]]:
     """Reference-path nodes: every polyline corner plus points at most `spacing` m apart."""
     out = [path[0]]
-    for a, b in zip(path[:-1], path[1:], strict=True):
+    for a, b in itertools.pairwise(path):
         n = max(1, int(math.ceil(np.linalg.norm((b - a)[[0, 2]]) / spacing)))
         for k in range(1, n + 1):
             out.append(a + (b - a) * k / n)
@@ -77,7 +78,7 @@ def route_keys(house, path: list[np.ndarray], step: float = 0.1) -> list[np.ndar
     goal they pin the oracle to the route the instruction describes."""
     keys = []
     prev_room, prev_point = None, None
-    for a, b in zip(path[:-1], path[1:], strict=True):
+    for a, b in itertools.pairwise(path):
         n = max(1, int(math.ceil(np.linalg.norm((b - a)[[0, 2]]) / step)))
         for k in range(n + 1):
             q = a + (b - a) * k / n
@@ -102,7 +103,7 @@ class _PathSampler:
             from scipy.ndimage import distance_transform_edt, label
 
             grid = self.store.grid(scene, self.cfg.agent.radius)
-            labels, n = label(grid.free, structure=np.ones((3, 3)))
+            labels, _n = label(grid.free, structure=np.ones((3, 3)))
             sizes = np.bincount(labels.ravel())
             sizes[0] = 0
             main = labels == sizes.argmax()
@@ -160,7 +161,7 @@ class _PathSampler:
                     second = grid.shortest_path(via, goal) if via is not None else None
                     if first is not None and second is not None:
                         combined = first + second[1:]
-                        length = sum(np.linalg.norm((b - a)[[0, 2]]) for a, b in zip(combined[:-1], combined[1:], strict=True))
+                        length = sum(np.linalg.norm((b - a)[[0, 2]]) for a, b in itertools.pairwise(combined))
                         if length <= self.cfg.rxr_max_path:
                             path, vias = combined, [(first, second)]
             if vias:

@@ -8,6 +8,7 @@ words, 2-5 sub-steps) and RxR-style (longer, more landmarks, sides and distances
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -126,7 +127,7 @@ def describe_path(house: House, path, start_heading: float) -> PathDescription:
             merged[-1][2] = r[2]
         else:
             merged.append(r)
-    for (ra, _, end_a), (rb, start_b, _) in zip(merged[:-1], merged[1:], strict=True):
+    for (ra, _, end_a), (rb, start_b, _) in itertools.pairwise(merged):
         s = (end_a + start_b) / 2
         events.append(PathEvent("exit", s, room=house.rooms[ra].type, doorway=True))
         events.append(PathEvent("enter", s + 0.01, room=house.rooms[rb].type, doorway=True))

@@ -6,6 +6,7 @@ colour (3, linear RGB in [0, 1]), texture uv (2, world-metre based) and texture 
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -64,10 +65,10 @@ def _revolved(b: _Builder, prim: Prim, profile: list[tuple[float, float]], segme
     layer = MATERIAL_INDEX[prim.material]
     rows = []
     angles = np.linspace(0.0, 2.0 * math.pi, segments + 1)
-    for (r0, f0), (r1, f1) in zip(profile[:-1], profile[1:], strict=True):
+    for (r0, f0), (r1, f1) in itertools.pairwise(profile):
         y0, y1 = cy - ry + 2 * ry * f0, cy - ry + 2 * ry * f1
         slope = (r0 - r1) * max(rx, rz) / max(y1 - y0, 1e-6)
-        for a0, a1 in zip(angles[:-1], angles[1:], strict=True):
+        for a0, a1 in itertools.pairwise(angles):
             pts = []
             for r, y, a in ((r0, y0, a0), (r0, y0, a1), (r1, y1, a1), (r1, y1, a0)):
                 am = (a0 + a1) / 2.0 if r == 0 else a
@@ -83,7 +84,7 @@ def _revolved(b: _Builder, prim: Prim, profile: list[tuple[float, float]], segme
         if r <= 0:
             continue
         y = cy - ry + 2 * ry * f
-        for a0, a1 in zip(angles[:-1], angles[1:], strict=True):
+        for a0, a1 in itertools.pairwise(angles):
             p0 = (cx, y, cz)
             p1 = (cx + r * rx * math.cos(a0), y, cz + r * rz * math.sin(a0))
             p2 = (cx + r * rx * math.cos(a1), y, cz + r * rz * math.sin(a1))

@@ -55,7 +55,7 @@ def _wood_floor(rng):
 
 
 def _wood(rng):
-    y, x = np.mgrid[0:SIZE, 0:SIZE]
+    y, _x = np.mgrid[0:SIZE, 0:SIZE]
     rings = 0.5 + 0.5 * np.sin(y * 0.18 + 9.0 * _smooth_noise(rng, 4))
     return 0.72 + 0.2 * rings + 0.08 * _fbm(rng, (16, 64))
 
