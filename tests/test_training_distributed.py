@@ -35,7 +35,7 @@ def test_two_processes_ddp_and_fsdp_match_one_process(tmp_path):
                "--preset", "tiny", "--data", str(tmp_path / "data"), "--out", str(tmp_path / name), "--max-steps", "3",
                "--batch", "4", "--save-every", "2", "--threads", "1", "--sharding", sharding, *extra]
         done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300, check=False)
-        assert done.returncode == 0, done.stderr[-3000:]
+        assert done.returncode == 0, (name, extra, done.stderr[-3000:])
         assert ("resumed from" in done.stdout) == ("--resume" in extra)
 
     previous = torch.get_num_threads()
