@@ -61,6 +61,25 @@ def test_a_passage_narrower_than_a_cell_joins_the_grid_as_it_joins_the_dynamics(
     assert 3.0 <= grid.geodesic_distance(inside, b) <= 3.0 * 1.02 + 0.05
 
 
+def test_sliding_does_not_take_the_agent_where_the_grid_cannot_read_a_distance():
+    # the obstacle leaves a band of agent centres z in [5.8984, 5.9] (1.6 mm) along the house's far
+    # wall: navigable, but no cell centre lies in it and, from inside, none is in clear view
+    grid = NavGrid([(3.0, 3.0, 7.0, 5.7984)], BOX, radius=0.1, resolution=0.1)
+    inside = np.array([5.0, 0.0, 5.899])
+    assert grid.is_navigable(inside) and not grid.on_grid(inside[None])[0]
+    assert grid.geodesic_distance(inside, [1.0, 0.0, 1.0]) == math.inf
+    p, hits = np.array([2.6, 0.0, 5.899]), 0
+    for _ in range(12):  # walk +x along the wall, into the band
+        p, hit = grid.try_move(p, [0.25, 0.0, 0.0])
+        hits += hit
+        assert grid.is_navigable(p) and math.isfinite(grid.geodesic_distance(p, [1.0, 0.0, 1.0]))
+    assert p[0] < 3.5 and hits >= 10  # stopped at the band's mouth
+    # the narrower-than-a-cell passage that the grid bridges stays open (see the test above)
+    passage = NavGrid([(4.94, 0.0, 5.06, 2.93), (4.94, 3.17, 5.06, 6.0)], BOX, radius=0.1, resolution=0.05)
+    walked, hit = passage.try_move([4.7, 0.0, 3.05], [0.6, 0.0, 0.0])
+    assert not hit and walked[0] == pytest.approx(5.3)
+
+
 def test_is_navigable_respects_radius_and_bounds():
     grid = NavGrid([(4.0, 2.0, 6.0, 4.0)], BOX, radius=0.2, resolution=0.1)
     assert grid.is_navigable([1.0, 0.0, 1.0])

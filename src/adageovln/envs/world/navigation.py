@@ -21,6 +21,7 @@ _OFFSETS = [(0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1),
 
 
 BRIDGE_LENGTH = 0.6  # m: the longest straight segment that joins two grid components (`_component_bridges`)
+ENTRY_REACH = 1.0  # m: how far a position off the grid's cells looks for a cell in clear view (`_entry_cell`)
 
 
 @functools.cache
@@ -314,29 +315,49 @@ class NavGrid:
                 best[i] = entry[1]
         return best
 
-    def _entry_cell(self, field: np.ndarray, position, max_distance: float = 1.0) -> tuple[tuple[int, int], float] | None:
-        """The cell c within `max_distance` (m) minimising field[c] + |position - centre(c)| among
-        those with a finite field whose centre the agent reaches from `position` in a clear straight
-        line, with that value; None if there is none.
+    def _entry_cell(self, field: np.ndarray, position) -> tuple[tuple[int, int], float] | None:
+        """The cell c within `ENTRY_REACH` minimising field[c] + |position - centre(c)| among those
+        with a finite field whose centre the agent reaches from `position` in a clear straight line,
+        with that value; None if there is none.
 
         A navigable position can lie off the grid's component of the goal: in a cell whose centre
         is blocked, next to a pocket that the grid joins to the rest only through a passage
         narrower than its cells (the dynamics, which test points exactly, still pass there).
         """
         p = np.asarray(position, dtype=np.float64)
-        row, col = self.cell_of(p)
-        k = int(math.ceil(max_distance / self.resolution))
-        r0, c0 = max(row - k, 0), max(col - k, 0)
-        window = field[r0:row + k + 1, c0:col + k + 1]
-        rows, cols = np.nonzero(np.isfinite(window))
-        rows, cols = rows + r0, cols + c0
-        centres_x = self.bounds[0] + (cols + 0.5) * self.resolution
-        centres_z = self.bounds[1] + (rows + 0.5) * self.resolution
-        euclid = np.hypot(centres_x - p[0], centres_z - p[2])
-        near = euclid <= max_distance
-        rows, cols, values = rows[near], cols[near], field[rows[near], cols[near]] + euclid[near]
+        rows, cols, euclid = self._cells_in_reach(p, np.isfinite(field))
+        values = field[rows, cols] + euclid
         i = self._first_in_view(p[[0, 2]], rows, cols, values)
         return None if i is None else ((int(rows[i]), int(cols[i])), float(values[i]))
+
+    def _cells_in_reach(self, p: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, euclidean distance) of the cells where bool [nz, nx] `mask` holds whose
+        centre lies within `ENTRY_REACH` of world point `p`."""
+        row, col = self.cell_of(p)
+        k = int(math.ceil(ENTRY_REACH / self.resolution))
+        r0, c0 = max(row - k, 0), max(col - k, 0)
+        rows, cols = np.nonzero(mask[r0:row + k + 1, c0:col + k + 1])
+        rows, cols = rows + r0, cols + c0
+        euclid = np.hypot(self.bounds[0] + (cols + 0.5) * self.resolution - p[0],
+                          self.bounds[1] + (rows + 0.5) * self.resolution - p[2])
+        near = euclid <= ENTRY_REACH
+        return rows[near], cols[near], euclid[near]
+
+    def on_grid(self, positions: np.ndarray) -> np.ndarray:
+        """bool [K] for float [K, 3] positions: whether the grid reaches the position, i.e. whether
+        `lookup` can read a distance there: a free cell in its 3x3 window, or a free cell within
+        `ENTRY_REACH` whose centre it sees in a clear straight line (the `_entry_cell` rule)."""
+        p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        col = np.clip((p[:, 0] - self.bounds[0]) // self.resolution, 0, self.nx - 1).astype(np.int64)
+        row = np.clip((p[:, 2] - self.bounds[1]) // self.resolution, 0, self.nz - 1).astype(np.int64)
+        ok = np.zeros(len(p), dtype=bool)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                ok |= self.free[np.clip(row + dr, 0, self.nz - 1), np.clip(col + dc, 0, self.nx - 1)]
+        for i in np.flatnonzero(~ok):
+            rows, cols, euclid = self._cells_in_reach(p[i], self.free)
+            ok[i] = self._first_in_view(p[i, [0, 2]], rows, cols, euclid) is not None
+        return ok
 
     def shortest_path(self, start, goal, smooth: bool = True, margin: float = 0.2) -> list[np.ndarray] | None:
         """Waypoints float64 [3] from `start` to `goal` along the geodesic; None if unreachable.
@@ -416,6 +437,10 @@ class NavGrid:
         Returns (new position, collided). Without sliding a blocked move leaves the agent where it
         was; with sliding the agent advances to contact (1 cm resolution) and slides the rest of the
         way along the blocking surface's axis. The result is always navigable when `position` is.
+        A move does not end where the grid cannot reach (`on_grid`), as a navmesh bounds its agent:
+        it ends at contact instead, or where it started, and counts as a collision. Without that,
+        sliding along a wall could take the agent into a band of positions narrower than a cell
+        where no distance to the goal can be read.
         """
         new, collided = self.try_move_many(position, np.asarray(displacement, dtype=np.float64)[None], allow_sliding)
         return new[0], bool(collided[0])
@@ -438,6 +463,11 @@ class NavGrid:
                 j = int(np.argmax(moved))
                 if moved[j] > np.linalg.norm((contact - p)[[0, 2]]):
                     new[i] = cands[j]
+        off = ~self.on_grid(new)
+        if off.any():
+            contact = p + d[off] * frac[off, None]
+            new[off] = np.where(self.on_grid(contact)[:, None], contact, p)
+            collided |= off
         return new, collided
 
     def _free_fractions(self, p: np.ndarray, d: np.ndarray, resolution: float = 0.01) -> np.ndarray:
