@@ -304,18 +304,14 @@ def _save(manager: CheckpointManager, task: Task, optimizer, scheduler, step: in
         torch.distributed.all_gather_object(rngs, mine)
     else:
         rngs = [mine]
-    optimizer_full = optimizer_state(task.model, optimizer, ctx)  # a collective under FSDP
-    if ctx.sharding == "fsdp" and ctx.enabled:
-        full = full_state_dict(task.model, ctx)  # a collective: every rank takes part
-        if ctx.is_main:
-            state = {"optimizer": optimizer_full, "scheduler": scheduler.state_dict(), "rng": rngs, "position": position}
-            manager.save(step, lambda folder: task.save_pretrained(folder, state_dict=full), state)
-        ctx.barrier()
-        return
+    # under FSDP both gathers are collectives: every rank takes part, rank 0 writes
+    optimizer_full = optimizer_state(task.model, optimizer, ctx)
+    full = full_state_dict(task.model, ctx) if ctx.sharding == "fsdp" and ctx.enabled else None
     if ctx.is_main:
         state = {"optimizer": optimizer_full, "scheduler": scheduler.state_dict(),
                  "rng": rngs if ctx.enabled else mine, "position": position}
-        manager.save(step, task.save_pretrained, state)
+        save_model = task.save_pretrained if full is None else (lambda folder: task.save_pretrained(folder, state_dict=full))
+        manager.save(step, save_model, state)
     ctx.barrier()
 
 

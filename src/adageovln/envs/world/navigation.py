@@ -95,9 +95,13 @@ class NavGrid:
 
     def cell_of(self, position) -> tuple[int, int]:
         """(row, col) = (z index, x index) of the cell containing [x, y, z] (clipped to the grid)."""
-        p = np.asarray(position, dtype=np.float64)
-        col = int(np.clip((p[0] - self.bounds[0]) // self.resolution, 0, self.nx - 1))
-        row = int(np.clip((p[2] - self.bounds[1]) // self.resolution, 0, self.nz - 1))
+        row, col = self._cells_of(np.asarray(position, dtype=np.float64).reshape(1, 3))
+        return int(row[0]), int(col[0])
+
+    def _cells_of(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`cell_of` for float [K, 3] positions -> (row int64 [K], col int64 [K])."""
+        col = np.clip((p[:, 0] - self.bounds[0]) // self.resolution, 0, self.nx - 1).astype(np.int64)
+        row = np.clip((p[:, 2] - self.bounds[1]) // self.resolution, 0, self.nz - 1).astype(np.int64)
         return row, col
 
     def cell_center(self, row: int, col: int) -> np.ndarray:
@@ -299,8 +303,7 @@ class NavGrid:
     def lookup_many(self, field: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """`lookup` for float [K, 3] positions -> float64 [K]."""
         p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-        col = np.clip((p[:, 0] - self.bounds[0]) // self.resolution, 0, self.nx - 1).astype(np.int64)
-        row = np.clip((p[:, 2] - self.bounds[1]) // self.resolution, 0, self.nz - 1).astype(np.int64)
+        row, col = self._cells_of(p)
         best = np.full(len(p), np.inf)
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
@@ -348,8 +351,7 @@ class NavGrid:
         `lookup` can read a distance there: a free cell in its 3x3 window, or a free cell within
         `ENTRY_REACH` whose centre it sees in a clear straight line (the `_entry_cell` rule)."""
         p = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-        col = np.clip((p[:, 0] - self.bounds[0]) // self.resolution, 0, self.nx - 1).astype(np.int64)
-        row = np.clip((p[:, 2] - self.bounds[1]) // self.resolution, 0, self.nz - 1).astype(np.int64)
+        row, col = self._cells_of(p)
         ok = np.zeros(len(p), dtype=bool)
         for dr in (-1, 0, 1):
             for dc in (-1, 0, 1):
