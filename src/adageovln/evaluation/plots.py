@@ -74,10 +74,7 @@ def retention_memory_plot(rows: list[dict[str, Any]], path: str | Path) -> Path:
                 continue
             color, marker = RETENTION_STYLE.get(r["label"], ("#555555", "x"))
             ax.scatter([r["Alloc."]], [r[metric]], color=color, marker=marker, s=40, label=r["label"])
-        ax.set_xlabel(xlabel, fontsize=8)
-        ax.set_ylabel(f"{metric} (%)", fontsize=8)
-        ax.grid(color="#E5E5E5")
-        ax.tick_params(labelsize=7)
+        _label_axes(ax, xlabel, f"{metric} (%)")
     axes[0].set_title("(b) Retention: accuracy and memory", loc="left", fontsize=10, fontweight="bold")
     axes[1].legend(fontsize=7, frameon=False, loc="best")
     fig.tight_layout()
@@ -96,9 +93,7 @@ def memory_heatmap(held: list[list[float]], path: str | Path) -> Path:
         grid[t, : len(row)] = row
     fig, ax = plt.subplots(figsize=(4.2, 3.6), dpi=110)
     image = ax.imshow(grid, origin="upper", aspect="auto", cmap="viridis", vmin=0.0, vmax=1.0, interpolation="nearest")
-    ax.set_xlabel("frame", fontsize=8)
-    ax.set_ylabel("step", fontsize=8)
-    ax.tick_params(labelsize=7)
+    _label_axes(ax, "frame", "step", grid=False)
     fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04).set_label("fraction of tokens held", fontsize=7)
     fig.tight_layout()
     return _save(fig, path)
@@ -109,10 +104,7 @@ def series_plot(values: list[float], ylabel: str, path: str | Path, steps: list[
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(4.2, 2.2), dpi=110)
     ax.plot(steps if steps is not None else range(len(values)), values, color=SR_COLOR, lw=1.3)
-    ax.set_xlabel("step", fontsize=8)
-    ax.set_ylabel(ylabel, fontsize=8)
-    ax.tick_params(labelsize=7)
-    ax.grid(color="#E5E5E5")
+    _label_axes(ax, "step", ylabel)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -127,12 +119,18 @@ def episodes_plot(series: list[tuple[list[int], list[float]]], ylabel: str, path
         ax.plot(steps, values, lw=1.0, alpha=0.7)
     if hline is not None:
         ax.axhline(hline, color=SPL_COLOR, lw=1.0, ls="--")
-    ax.set_xlabel("step", fontsize=8)
-    ax.set_ylabel(ylabel, fontsize=8)
-    ax.tick_params(labelsize=7)
-    ax.grid(color="#E5E5E5")
+    _label_axes(ax, "step", ylabel)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _label_axes(ax, xlabel: str, ylabel: str, grid: bool = True) -> None:
+    """The small-print axis labels, ticks and light grid that the report's plots share."""
+    ax.set_xlabel(xlabel, fontsize=8)
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.tick_params(labelsize=7)
+    if grid:
+        ax.grid(color="#E5E5E5")
 
 
 def _save(fig, path: str | Path) -> Path:
