@@ -211,9 +211,45 @@ def ablate_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def compare_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.evaluation.paired import DIRECTION
+
+    parser.description = (
+        "Compare two evaluations episode by episode: per metric the means, the mean difference A - B with a "
+        "bootstrap interval, on how many episodes each is better, and the exact sign test."
+    )
+    parser.add_argument("a", help="an `adageovln eval` run folder or a world-rollouts .jsonl file")
+    parser.add_argument("b", help="the same for the other policy, on the same episodes")
+    parser.add_argument("--metrics", nargs="+", default=None, choices=list(DIRECTION), help="default: all of them")
+    parser.add_argument("--resamples", type=int, default=10000, help="bootstrap resamples (default 10000)")
+    parser.add_argument("--confidence", type=float, default=0.95, help="interval level (default 0.95)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--names", nargs=2, default=("A", "B"), metavar=("A", "B"), help="column names")
+    parser.add_argument("--out", default=None, help="also write the result as JSON here")
+
+
+def compare_run(args: argparse.Namespace) -> int:
+    from adageovln.evaluation.paired import compare, format_comparison, load_episode_metrics
+    from adageovln.evaluation.results import write_json
+
+    try:
+        result = compare(load_episode_metrics(args.a), load_episode_metrics(args.b), metrics=args.metrics,
+                         resamples=args.resamples, confidence=args.confidence, seed=args.seed)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"adageovln compare: {exc}", file=sys.stderr)
+        return 2
+    result = {"a": str(args.a), "b": str(args.b), **result}
+    if args.out:
+        write_json(Path(args.out), result)
+    print(format_comparison(result, *args.names))
+    return 0
+
+
 COMMANDS = [
     ("eval", "evaluate a checkpoint (no arguments: the main job on the built-in world)", eval_args, eval_run),
     ("ablate", "run one of the paper's ablation suites (table3, table4, table5, fig3)", ablate_args, ablate_run),
     ("report", "write the static HTML report of a run or suite", report_args, report_run),
+    ("compare", "compare two evaluations episode by episode (paired differences, bootstrap interval, sign test)",
+     compare_args, compare_run),
     ("merge", "merge the per-rank results of a run (offline, works if a rank died)", merge_args, merge_run_command),
 ]
