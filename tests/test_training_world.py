@@ -4,6 +4,8 @@ world's metrics (the oracle as an actor succeeds)."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from adageovln.data.collection import collect_dagger, world_teacher
@@ -84,6 +86,24 @@ def test_world_evaluation_reports_the_metrics(world, tmp_path):
     blind = evaluate_in_world(world, forward_until_blocked, "val_unseen", num=2, out=out)
     assert blind["episodes"] == 2 and 0 <= blind["SR"] <= 100 and blind["NE"] >= 0
     assert len(out.read_text().splitlines()) == 2
+    # a rerun on the same file must say so; --resume runs only what is missing and summarises all
+    with pytest.raises(FileExistsError, match="--resume"):
+        evaluate_in_world(world, forward_until_blocked, "val_unseen", num=2, out=out)
+    first, second = out.read_text().splitlines()
+    out.write_text(first + "\n" + second[: len(second) // 2])  # killed while writing the second record
+    calls = []
+
+    def counted(env, episode):
+        calls.append(episode.episode_id)
+        return forward_until_blocked(env, episode)
+
+    resumed = evaluate_in_world(world, counted, "val_unseen", num=2, out=out, resume=True)
+    assert resumed == blind and len(calls) == 1
+    assert [json.loads(line)["episode_id"] for line in out.read_text().splitlines()] == [
+        json.loads(first)["episode_id"], json.loads(second)["episode_id"]]
+    assert evaluate_in_world(world, counted, "val_unseen", num=2, out=out, resume=True) == blind and len(calls) == 1
+    with pytest.raises(ValueError, match="does not contain"):
+        evaluate_in_world(world, counted, "val_unseen", num=1, out=out, resume=True)
 
 
 def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():

@@ -463,6 +463,7 @@ def _rollouts_args(parser: argparse.ArgumentParser) -> None:
                         help="decision rule: STOP exactly when P(STOP) >= this, else the best other action (default: argmax, the paper's decoding)")
     parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
     parser.add_argument("--out", help="append per-episode records (jsonl) and write the summary beside it")
+    parser.add_argument("--resume", action="store_true", help="go on with the records already in --out (same flags)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int)
 
@@ -480,8 +481,12 @@ def _rollouts_run(args: argparse.Namespace) -> int:
                              stop_threshold=args.stop_threshold)
     else:
         actor = forward_until_blocked if args.baseline == "forward" else random_actor(args.seed)
-    summary = evaluate_in_world(args.episodes, actor, args.split, args.num, args.dataset, out=args.out,
-                                max_steps=args.max_steps)
+    try:
+        summary = evaluate_in_world(args.episodes, actor, args.split, args.num, args.dataset, out=args.out,
+                                    max_steps=args.max_steps, resume=args.resume)
+    except (FileExistsError, ValueError) as exc:
+        print(f"adageovln world-rollouts: {exc}", file=sys.stderr)
+        return 2
     text = json.dumps(summary, indent=2)
     print(text)
     if args.out:

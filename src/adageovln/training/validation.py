@@ -111,19 +111,41 @@ def summarize(records: list[dict]) -> dict[str, float]:
 
 
 def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | None = None, dataset: str = "r2r",
-                      out: str | Path | None = None, max_steps: int = 500) -> dict:
+                      out: str | Path | None = None, max_steps: int = 500, resume: bool = False) -> dict:
     """Summary over `num` episodes spread evenly over the split (all by default: index i·len/num);
     per-episode records are appended to `out` (jsonl) as they finish when given. `max_steps`: the
-    episode step limit (500 = the VLN-CE protocol; lower only for quick periodic validation)."""
+    episode step limit (500 = the VLN-CE protocol; lower only for quick periodic validation).
+
+    An `out` that already holds records is an error unless `resume`: then its episodes are not
+    run again and the summary covers them too. Resuming is up to the caller to keep the actor and
+    `max_steps` the same; records of episodes outside this selection are an error.
+    """
+    from adageovln.evaluation.results import read_records, repair_tail
     from adageovln.evaluation.runner import spread_evenly
 
     env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
     episodes = spread_evenly(episodes, num)
+    done: dict[str, dict] = {}
     if out is not None:
-        Path(out).parent.mkdir(parents=True, exist_ok=True)  # before the first episode, not after it
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)  # before the first episode, not after it
+        done = {str(r["episode_id"]): r for r in read_records(out)}
+        if done and not resume:
+            env.close()
+            raise FileExistsError(f"{out} already holds {len(done)} episode records; pass --resume to go on "
+                                  f"with it or choose another --out")
+        stray = sorted(set(done) - {str(e.episode_id) for e in episodes})
+        if stray:
+            env.close()
+            raise ValueError(f"{out} holds episodes {stray[:5]} that this selection (--split {split}, --num {num}) "
+                             f"does not contain; resume with the flags that wrote it")
+        repair_tail(out)
     try:
         records = []
         for episode in episodes:
+            if str(episode.episode_id) in done:
+                records.append(done[str(episode.episode_id)])
+                continue
             rec = run_episodes(env, [episode], actor)[0]
             records.append(rec)
             if out is not None:
