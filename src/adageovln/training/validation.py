@@ -10,7 +10,6 @@ lazily, so the training package does not need it.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -120,27 +119,25 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
     run again and the summary covers them too. Resuming is up to the caller to keep the actor and
     `max_steps` the same; records of episodes outside this selection are an error.
     """
-    from adageovln.evaluation.results import read_records, repair_tail
+    from adageovln.evaluation.results import append_record, read_records, repair_tail
     from adageovln.evaluation.runner import spread_evenly
 
-    env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
-    episodes = spread_evenly(episodes, num)
     done: dict[str, dict] = {}
-    if out is not None:
+    if out is not None:  # checked before the env is built, so a wrong --out fails at once
         out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)  # before the first episode, not after it
+        out.parent.mkdir(parents=True, exist_ok=True)
         done = {str(r["episode_id"]): r for r in read_records(out)}
         if done and not resume:
-            env.close()
             raise FileExistsError(f"{out} already holds {len(done)} episode records; pass --resume to go on "
                                   f"with it or choose another --out")
+        repair_tail(out)
+    env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
+    try:
+        episodes = spread_evenly(episodes, num)
         stray = sorted(set(done) - {str(e.episode_id) for e in episodes})
         if stray:
-            env.close()
             raise ValueError(f"{out} holds episodes {stray[:5]} that this selection (--split {split}, --num {num}) "
                              f"does not contain; resume with the flags that wrote it")
-        repair_tail(out)
-    try:
         records = []
         for episode in episodes:
             if str(episode.episode_id) in done:
@@ -149,8 +146,7 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
             rec = run_episodes(env, [episode], actor)[0]
             records.append(rec)
             if out is not None:
-                with open(out, "a") as f:
-                    f.write(json.dumps(rec) + "\n")
+                append_record(out, rec)
     finally:
         env.close()
     return summarize(records)
