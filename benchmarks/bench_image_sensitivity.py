@@ -3,8 +3,8 @@ decoder layer, at Qwen's `initializer_range` 0.02 and at the `small` preset's 1/
 
 One prompt (one instruction, 4 history frames + the current frame) is built for each of `--frames`
 different frame sets of one trajectory; every frame set gives the same text. The number per
-decoder layer is std over the frame sets of the answer position's hidden state, averaged over
-channels, divided by its mean |h|: 0 means the layer's output at the answer position ignores the
+decoder layer is `answer_state_spread`: the mean distance of the answer position's hidden state from
+its mean over the frame sets, divided by its mean norm: 0 means the layer's output at the answer position ignores the
 images. A from-scratch policy can only learn from its images through this dependence, so a layer
 that shows almost none starts SFT blind (see docs/training.md, "SFT at small scale").
 
@@ -30,14 +30,15 @@ import torch
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy import AdaGeoVLNPolicy
+from adageovln.policy.diagnostics import answer_state_spread
 from adageovln.policy.processor import sample_history
-from adageovln.policy.vlm import VLM_PRESETS, decoder_layers
+from adageovln.policy.vlm import VLM_PRESETS
 
 PRESET_RANGE = VLM_PRESETS["small"]["text_config"]["initializer_range"]
 
 
 def sensitivity(policy: AdaGeoVLNPolicy, trajectories: Trajectories, frames: int) -> list[float]:
-    """Per decoder layer: relative std over frame sets of the answer position's hidden state."""
+    """Per decoder layer: `answer_state_spread` over `frames` frame sets of one trajectory."""
     entry = next(e for e in trajectories.entries if e.num_frames >= 5 + frames)
     j = trajectories.entries.index(entry)
     examples = []
@@ -47,23 +48,7 @@ def sensitivity(policy: AdaGeoVLNPolicy, trajectories: Trajectories, frames: int
         pixels = torch.cat([policy.processor.preprocess(np.ascontiguousarray(r))[1] for r in rgb])
         examples.append({"instruction": entry.instructions[0], "num_history": len(history), "actions": [1],
                          "pixel_values": pixels, "geometry": {}})
-    batch = policy.make_batch(examples)
-    states: dict[int, torch.Tensor] = {}
-    hooks = [layer.register_forward_hook(lambda m, i, o, k=k: states.__setitem__(k, o[0] if isinstance(o, tuple) else o))
-             for k, layer in enumerate(decoder_layers(policy.vlm))]
-    try:
-        with torch.no_grad():
-            policy(batch)
-    finally:
-        for hook in hooks:
-            hook.remove()
-    answer = (batch["labels"] != -100).int().argmax(dim=1) - 1
-    rows = torch.arange(len(examples))
-    out = []
-    for k in sorted(states):
-        h = states[k][rows, answer].float()
-        out.append(float(h.std(dim=0).mean() / h.abs().mean()))
-    return out
+    return answer_state_spread(policy, examples)
 
 
 def main() -> None:
@@ -93,7 +78,7 @@ def main() -> None:
                 text["initializer_range"] = saved
             results[str(value)] = sensitivity(policy, trajectories, args.frames)
     base, ours = results["0.02"], results[str(PRESET_RANGE)]
-    print(f"answer-position dependence on the images (relative std over {args.frames} frame sets), random small policy")
+    print(f"answer-position dependence on the images (answer_state_spread over {args.frames} frame sets), random small policy")
     print(f"{'layer':>5}  {'init 0.02':>10}  {f'init {PRESET_RANGE}':>12}  {'ratio':>8}")
     for k, (a, b) in enumerate(zip(base, ours, strict=True)):
         print(f"{k:>5}  {a:>10.2e}  {b:>12.2e}  {b / a:>7.1f}x")

@@ -258,3 +258,36 @@ def test_free_generation_goes_through_the_parser():
     assert 1 <= len(decision.actions) <= 2 and decision.forward_passes >= 1
     with pytest.raises(ValueError, match="decoding"):
         policy.decide(prompt, images, deltas, decoding="beam")
+
+
+@pytest.mark.parametrize("preset", ["tiny", "small"])
+def test_from_scratch_answer_state_reads_frames_and_instruction_after_each_fusion_layer(preset):
+    from adageovln.policy.diagnostics import answer_state_spread
+
+    torch.manual_seed(0)
+    instructions = ["Walk into the kitchen and stop by the fridge.", "Turn left, go down the hallway and wait at the sofa.",
+                    "Exit the bedroom and stop at the sink.", "Go past the table into the living room."]
+    policy = AdaGeoVLNPolicy.from_preset(preset, corpus=instructions)
+    examples = [_example(policy, instructions[i % 4], 2, [1], seed=10 + i) for i in range(8)]
+    spread = answer_state_spread(policy, examples)
+    assert len(spread) == len(policy.vlm.model.language_model.layers)
+    assert min(spread[:3]) > 1e-2, spread
+    # the same prompt twice has no spread: the measure compares prompts, not noise
+    same = answer_state_spread(policy, [examples[0], examples[0]])
+    assert max(same) < 1e-6
+
+
+def test_linear_attention_decay_starts_in_the_mamba2_range():
+    import torch.nn.functional as F
+
+    from adageovln.policy.vlm import LINEAR_ATTENTION_A_RANGE, LINEAR_ATTENTION_DT_RANGE
+
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("small", corpus=["go to the kitchen."])
+    layers = [m for m in policy.modules() if hasattr(m, "dt_bias") and hasattr(m, "A_log")]
+    assert len(layers) == 3  # Qwen3.5's hybrid pattern: layers 0-2 linear attention, layer 3 full
+    for layer in layers:
+        dt = F.softplus(layer.dt_bias.detach().double())
+        assert LINEAR_ATTENTION_DT_RANGE[0] * 0.999 <= float(dt.min()) and float(dt.max()) <= LINEAR_ATTENTION_DT_RANGE[1] * 1.001
+        a = layer.A_log.detach().double().exp()
+        assert LINEAR_ATTENTION_A_RANGE[0] <= float(a.min()) and float(a.max()) <= LINEAR_ATTENTION_A_RANGE[1]

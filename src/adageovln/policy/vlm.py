@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import math
 from pathlib import Path
 from typing import Any
 
@@ -232,8 +233,44 @@ def build_vlm(config: dict[str, Any], dtype: torch.dtype = torch.float32):
     finally:
         torch.set_default_dtype(previous)
     model.initialize_weights()
+    init_linear_attention(model)
     model.tie_weights()
     return model
+
+
+# Mamba-2's time-step range: a token's keep factor exp(-A·dt) per head then lies in
+# [exp(-16·0.1), exp(-1·1e-3)] = [0.20, 0.999], so the recurrent state carries the image and
+# instruction tokens to the answer position. transformers' from-scratch default (dt_bias = 1,
+# A ~ U(0.01, 16)) keeps exp(-1.31·A) per token: ≤ 1e-9 over a 16-token image in most heads.
+LINEAR_ATTENTION_DT_RANGE = (1e-3, 1e-1)
+LINEAR_ATTENTION_A_RANGE = (1.0, 16.0)
+
+
+def init_linear_attention(model, dt_range: tuple[float, float] = LINEAR_ATTENTION_DT_RANGE,
+                          a_range: tuple[float, float] = LINEAR_ATTENTION_A_RANGE) -> int:
+    """Re-initialise every Gated-DeltaNet layer's decay as Mamba-2 does; returns how many.
+
+    Per value head: dt ~ log-uniform(`dt_range`), `dt_bias = softplus⁻¹(dt) = dt + log(1 − e^(−dt))`
+    (so the time step is dt where the input projection `a` is 0), and `A_log = log(A)` with
+    A ~ U(`a_range`). The layer decays its state by exp(−A · softplus(a + dt_bias)) per token.
+    Only for models built from scratch: a loaded checkpoint keeps its trained values.
+    """
+    low, high = dt_range
+    if not 0 < low <= high or not 0 < a_range[0] <= a_range[1]:
+        raise ValueError(f"init_linear_attention: need 0 < dt {dt_range} and 0 < A {a_range}, low <= high")
+    count = 0
+    for module in model.modules():
+        if not (hasattr(module, "dt_bias") and hasattr(module, "A_log")):
+            continue
+        heads = module.dt_bias.shape[0]
+        with torch.no_grad():
+            u = torch.rand(heads, dtype=torch.float64)
+            dt = torch.exp(u * (math.log(high) - math.log(low)) + math.log(low))
+            module.dt_bias.copy_(dt + torch.log(-torch.expm1(-dt)))
+            a = torch.empty(heads, dtype=torch.float64).uniform_(*a_range)
+            module.A_log.copy_(a.log())
+        count += 1
+    return count
 
 
 def load_vlm(folder: str | Path, dtype: torch.dtype = torch.bfloat16):
