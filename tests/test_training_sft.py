@@ -188,11 +188,13 @@ def test_recipe_json_round_trips_strictly(data, tmp_path):
 def test_repeat_oversamples_by_first_action_before_the_class_weights(data):
     from adageovln.training.sft import repeated_index
 
-    assert repeated_index([1, 0, 2, 0], {"STOP": 3}) == [0, 1, 1, 1, 2, 3, 3, 3]
+    assert repeated_index([[1], [0], [2], [0]], {"STOP": 3}) == [0, 1, 1, 1, 2, 3, 3, 3]
+    # a window repeats as often as its most repeated turn
+    assert repeated_index([[1, 1, 0], [2, 1]], {"STOP": 3, "TURN_LEFT": 2}) == [0, 0, 0, 1, 1]
     with pytest.raises(KeyError, match="unknown actions"):
-        repeated_index([1], {"STOPP": 2})
+        repeated_index([[1]], {"STOPP": 2})
     with pytest.raises(ValueError, match=">= 1"):
-        repeated_index([1], {"STOP": 0})
+        repeated_index([[1]], {"STOP": 0})
     plain = SFTTask(_config(data))
     config = _config(data)
     config.repeat, config.class_balance = {"STOP": 4}, 1.0

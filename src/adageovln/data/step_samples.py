@@ -1,4 +1,5 @@
-"""Per-step SFT samples of trajectories (one sample per frame, JanusVLN style).
+"""SFT samples of trajectories: per step (one sample per frame, JanusVLN style) or per dialogue
+window (StreamVLN's streaming dialogue, every action of the window supervised in one pass).
 
 Sample (trajectory j, frame t): one of the trajectory's instructions (drawn from (seed, position),
 so the data a step reads depends only on its position), the history frames
@@ -6,6 +7,11 @@ so the data a step reads depends only on its position), the history frames
 end). VLM pixels come from the frames through the policy processor; GFM features at the fusion
 depths come from a `FeatureCache` or, without one, by streaming frames 0..t through the frozen GFM
 (`AdaGeoVLNPolicy.geometry_features`, full retention, as the cache's `full` setting).
+
+Window sample (trajectory j, window start s, a multiple of `window_turns`): the instruction as
+above, memory frames `sample_history(s, N)`, then one turn per frame s .. s + window_turns − 1
+(cut at the trajectory's end), each turn labelled with its frame's next k labels: exactly what
+the dialogue-mode `Agent` shows the VLM over those steps.
 """
 
 from __future__ import annotations
@@ -39,16 +45,29 @@ class StepSamples:
                     f"{self.processor.config.gfm_image_size}"
                 )
         self.labels = [e.step_labels() for e in trajectories.entries]
-        self.index = [(j, t) for j, e in enumerate(trajectories.entries) for t in range(e.num_frames)]
+        self.dialogue = self.processor.config.prompt_mode == "dialogue"
+        if self.dialogue and self.processor.config.actions_per_call != 1:
+            raise NotImplementedError(
+                "dialogue windows with actions_per_call > 1 need GFM features of every k-th frame streamed on its own; "
+                "train dialogue windows with actions_per_call = 1"
+            )
+        stride = self.processor.config.window_turns if self.dialogue else 1
+        self.index = [(j, t) for j, e in enumerate(trajectories.entries) for t in range(0, e.num_frames, stride)]
 
     def __len__(self) -> int:
         return len(self.index)
 
     def actions(self, index: int) -> list[int]:
+        """The k labels of sample `index`'s first turn (its only turn per step)."""
+        return self.turns(index)[0]
+
+    def turns(self, index: int) -> list[list[int]]:
+        """The k labels of each turn of sample `index` (one turn per step sample)."""
         j, t = self.index[index]
         k = self.processor.config.actions_per_call
         labels = self.labels[j]
-        return [labels[i] if i < len(labels) else 0 for i in range(t, t + k)]
+        end = min(t + self.processor.config.window_turns, len(labels)) if self.dialogue else t + 1
+        return [[labels[i] if i < len(labels) else 0 for i in range(f, f + k)] for f in range(t, end)]
 
     def example(self, index: int, position: int) -> dict:
         """One example for `AdaGeoVLNPolicy.make_batch`."""
@@ -59,7 +78,8 @@ class StepSamples:
         instructions = entry.instructions
         instruction = instructions[int(position_random(self.seed, position, "instruction") * len(instructions))]
         history = sample_history(t, self.processor.config.num_history)
-        frames = [*history, t]
+        turns = self.turns(index)
+        frames = [*history, *range(t, t + len(turns))]
         rgb = self.trajectories.rgb(j, frames)
         prepared = [self.processor.preprocess(np.ascontiguousarray(r)) for r in rgb]
         pixels = torch.cat([p[1] for p in prepared])
@@ -68,11 +88,16 @@ class StepSamples:
         elif self.cache is not None:
             geometry = self.cache.features(entry.id, frames)
         else:
-            stream_frames = [self.processor.preprocess(np.ascontiguousarray(r))[0] for r in self.trajectories.rgb(j, list(range(t + 1)))]
+            stream_frames = [self.processor.preprocess(np.ascontiguousarray(r))[0]
+                             for r in self.trajectories.rgb(j, list(range(frames[-1] + 1)))]
             features = self.policy.geometry_features(torch.stack(stream_frames))
             geometry = {d: features[d][frames] for d in self.depths}
-        return {"instruction": instruction, "num_history": len(history), "actions": self.actions(index),
-                "pixel_values": pixels, "geometry": geometry}
+        example = {"instruction": instruction, "num_history": len(history), "pixel_values": pixels, "geometry": geometry}
+        if self.dialogue:
+            example["turns"] = turns
+        else:
+            example["actions"] = turns[0]
+        return example
 
 
 class ConcatSamples:
@@ -97,6 +122,10 @@ class ConcatSamples:
     def actions(self, index: int) -> list[int]:
         samples, local = self._locate(index)
         return samples.actions(local)
+
+    def turns(self, index: int) -> list[list[int]]:
+        samples, local = self._locate(index)
+        return samples.turns(local)
 
     def example(self, index: int, position: int) -> dict:
         samples, local = self._locate(index)

@@ -8,13 +8,18 @@ One step (`act`):
    policy's fusion (navigation retention), the confidences and its own descriptors.
 2. Feature buffer: G at the fusion depths of frame t, on CPU, frame-aligned (index = step);
    `features[t][depth]: [grid_h · grid_w, 2C]` in the GFM's dtype.
-3. Prompt: instruction + up to N uniformly sampled history frames + the current frame.
+3. Prompt (`ProcessorConfig.prompt_mode`): `per_step`, instruction + up to N uniformly sampled
+   history frames + the current frame; or `dialogue`, one turn (the current frame, then the
+   answer) on top of the VLM KV/recurrent cache of the window so far, the window (instruction +
+   up to N memory frames) re-prefilled every `window_turns` steps. The actions chosen at a turn
+   are fed back as its answer before the next turn, exactly as training teacher-forces them.
 4. VLM with fusion: Δ of each frame's own geometry at its image tokens, then the actions.
 
 With `reuse_history=True` (default) what does not change between steps is computed once: the
 ViT embedding and the fusion Δ of each frame (cached per frame index) and the KV/recurrent cache
-of the frame-independent prompt prefix (system + task text, once per episode). With False every
-step re-encodes every prompt frame and the whole prompt, as JanusVLN does. Both give the same
+of the frame-independent prompt prefix (system + task text, once per episode; in dialogue mode
+the window's cache). With False every step re-encodes every prompt frame and the whole prompt
+(per-step) or the whole window so far (dialogue), as JanusVLN does. Both give the same
 actions (up to floating-point reordering). Step stats split latency into GFM / retention / VLM.
 
 A policy without geometry fusion (the `none` mapping) never runs its GFM: the agent is the plain
@@ -31,7 +36,7 @@ import torch
 
 from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
-from adageovln.policy.processor import STOP, sample_history
+from adageovln.policy.processor import STOP, sample_history, window_start
 
 GEOMETRY_DEPTHS = (11, 17, 23)
 
@@ -91,6 +96,8 @@ class Agent:
             raise ValueError(f"stop_threshold must be in (0, 1], inf (never STOP) or None (argmax), got {stop_threshold}")
         if stop_threshold is not None and decoding != "scores":
             raise ValueError(f"stop_threshold needs decoding='scores', got decoding={decoding!r}")
+        if policy.processor.config.prompt_mode == "dialogue" and decoding != "scores":
+            raise ValueError("a dialogue-mode policy feeds its chosen actions back as the answer; use decoding='scores'")
         self.stop_threshold = stop_threshold
         self.policy = policy.eval()
         self.processor = policy.processor
@@ -153,7 +160,8 @@ class Agent:
             self.stream.reset()
             self.retention.reset(segment_embeddings=self.segment_embeddings(instruction).to(self.policy.device))
         self._prefix_cache = None
-        if self.reuse_history:
+        self._window: _Window | None = None
+        if self.reuse_history and self.processor.config.prompt_mode == "per_step":
             self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0))
 
     @torch.no_grad()
@@ -176,20 +184,10 @@ class Agent:
             self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
 
         start = time.perf_counter()
-        history = sample_history(self.step, self.processor.config.num_history)
-        frames = [*history, self.step]
-        prompt = self.processor.encode_prompt(self.instruction, len(history))
-        if self.reuse_history:
-            self._image_cache.append(self.policy.encode_images(pixels, 1))
-            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
-            images = torch.cat([self._image_cache[f] for f in frames])
-            deltas = {k: torch.cat([self._delta_cache[f][k] for f in frames]) for k in self._delta_cache[0]}
+        if self.processor.config.prompt_mode == "dialogue":
+            decision, prompt_tokens, num_history = self._dialogue_turn(pixels)
         else:
-            self.pixels.append(pixels)
-            images = self.policy.encode_images(torch.cat([self.pixels[f] for f in frames]), len(frames))
-            deltas = self.policy.fusion_deltas(self._geometry(frames))
-        decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
-                                      allow_stop=self.stop_threshold is None)
+            decision, prompt_tokens, num_history = self._per_step_prompt(pixels)
         _sync(device)
         vlm_s = time.perf_counter() - start
         self.decisions.append(decision)
@@ -205,16 +203,82 @@ class Agent:
                 latency_retention_s=retention_s,
                 latency_vlm_s=vlm_s,
                 kv_bytes=kv_bytes,
-                prompt_tokens=len(prompt),
-                history_frames=len(history),
+                prompt_tokens=prompt_tokens,
+                history_frames=num_history,
                 vlm_forward_passes=decision.forward_passes,
             )
         )
         self.step += 1
         return actions
 
+    def _per_step_prompt(self, pixels: torch.Tensor):
+        """(decision, prompt tokens, history frames) of the per-step prompt at this step."""
+        history = sample_history(self.step, self.processor.config.num_history)
+        frames = [*history, self.step]
+        prompt = self.processor.encode_prompt(self.instruction, len(history))
+        if self.reuse_history:
+            self._image_cache.append(self.policy.encode_images(pixels, 1))
+            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
+            images = torch.cat([self._image_cache[f] for f in frames])
+            deltas = self._cached_deltas(frames)
+        else:
+            self.pixels.append(pixels)
+            images = self.policy.encode_images(torch.cat([self.pixels[f] for f in frames]), len(frames))
+            deltas = self.policy.fusion_deltas(self._geometry(frames))
+        decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
+                                      allow_stop=self.stop_threshold is None)
+        return decision, len(prompt), len(history)
+
+    def _dialogue_turn(self, pixels: torch.Tensor):
+        """(decision, window tokens, memory frames) of this step's turn in its dialogue window."""
+        c = self.processor.config
+        first = self.step == window_start(self.step, c.window_turns)
+        if first:
+            memory = sample_history(self.step, c.num_history)
+            self._window = _Window(self.processor.window_prefix(self.instruction, len(memory)), [*memory], [], 0)
+        window = self._window
+        window.frames.append(self.step)
+        ids = window.ids + window.pending + self.processor.turn_query(first)
+        if self.reuse_history:
+            self._image_cache.append(self.policy.encode_images(pixels, 1))
+            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
+            if first:
+                window.cache = self.policy.new_cache()
+                memory = window.frames[:-1]
+                images = torch.cat([self._image_cache[f] for f in memory]) if memory else None
+                self.policy.feed(window.cache, torch.tensor([window.ids]), 0, images, self._cached_deltas(memory))
+            cache, begin = window.cache, len(window.ids)
+            images, deltas = self._image_cache[self.step], self._delta_cache[self.step]
+        else:
+            self.pixels.append(pixels)
+            cache, begin = self.policy.new_cache(), 0
+            images = self.policy.encode_images(torch.cat([self.pixels[f] for f in window.frames]), len(window.frames))
+            deltas = self.policy.fusion_deltas(self._geometry(window.frames))
+        decision, fed = self.policy.decide_turn(cache, torch.tensor([ids]), begin, images, deltas, self.decoding,
+                                                allow_stop=self.stop_threshold is None)
+        answer = self.processor.encode_actions(list(decision.actions))
+        window.ids = ids + answer[:fed]
+        window.pending = answer[fed:]
+        return decision, len(ids), len(window.frames) - (self.step - window_start(self.step, c.window_turns)) - 1
+
+    def _cached_deltas(self, frames: list[int]) -> dict[int, torch.Tensor]:
+        if not frames:
+            return {}
+        return {k: torch.cat([self._delta_cache[f][k] for f in frames]) for k in self._delta_cache[frames[0]]}
+
     def _geometry(self, frames: list[int]) -> dict[int, torch.Tensor]:
         return {d: torch.stack([self.features[f][d] for f in frames]) for d in self.fusion_depths}
+
+
+@dataclass
+class _Window:
+    """The dialogue window in progress: its token ids so far (`pending`: answer tokens of the last
+    turn not yet in the cache), the frames it shows (memory, then one per turn) and its cache."""
+
+    ids: list[int]
+    frames: list[int]
+    pending: list[int]
+    cache: object
 
 
 def stop_probability(processor, first_logits: torch.Tensor) -> float:

@@ -308,38 +308,54 @@ class AdaGeoVLNPolicy(nn.Module):
     def make_batch(self, examples: list[dict]) -> dict:
         """Collate training examples (right padding).
 
-        Each example: `instruction: str`, `num_history: int`, `actions: list[int]` (k targets),
-        `pixel_values: [(num_history + 1) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
-        and `geometry: {depth: [num_history + 1, grid_h · grid_w, 2C]}` (frames oldest first).
+        An example is a dialogue window (`turns: list[list[int]]`, k actions per turn) or a
+        per-step sample (`actions: list[int]`, k targets: a window of one turn). Each has
+        `instruction: str`, `num_history: int` (memory frames before the first turn), `pixel_values:
+        [(num_history + turns) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
+        `geometry: {depth: [num_history + turns, grid_h · grid_w, 2C]}` (frames oldest first), and
+        optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens).
+        Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
+        (0 outside answers), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
+        the concatenated pixel values and geometry, and `num_images`.
         """
-        rows, labels = [], []
+        rows, owners, num_images = [], [], 0
         for ex in examples:
-            prompt = self.processor.encode_prompt(ex["instruction"], ex["num_history"])
-            answer = self.processor.encode_actions(list(ex["actions"]))
-            rows.append(torch.cat([prompt.input_ids, torch.tensor(answer)]))
-            labels.append(torch.cat([torch.full((len(prompt),), -100), torch.tensor(answer)]))
+            turns = ex["turns"] if "turns" in ex else [ex["actions"]]
+            ids, owner = self.processor.encode_dialogue(ex["instruction"], ex["num_history"], turns)
+            rows.append(ids)
+            owners.append(owner)
+            num_images += ex["num_history"] + len(turns)
         length = max(len(r) for r in rows)
         pad = self.processor.tokenizer.token_id("<|endoftext|>")
         input_ids = torch.full((len(rows), length), pad, dtype=torch.long)
         label_ids = torch.full((len(rows), length), -100, dtype=torch.long)
+        answer_turns = torch.full((len(rows), length), -1, dtype=torch.long)
+        label_weights = torch.zeros((len(rows), length))
         attention = torch.zeros((len(rows), length), dtype=torch.long)
-        for i, (r, lab) in enumerate(zip(rows, labels)):
-            input_ids[i, : len(r)] = r
-            label_ids[i, : len(r)] = lab
-            attention[i, : len(r)] = 1
+        for i, (ids, owner, ex) in enumerate(zip(rows, owners, examples)):
+            row, turn = torch.tensor(ids), torch.tensor(owner)
+            answer = turn >= 0
+            input_ids[i, : len(ids)] = row
+            label_ids[i, : len(ids)] = torch.where(answer, row, -100)
+            answer_turns[i, : len(ids)] = turn
+            weights = torch.tensor([float(w) for w in ex.get("turn_weights", [1.0] * (int(turn.max()) + 1))])
+            label_weights[i, : len(ids)] = torch.where(answer, weights[turn.clamp_min(0)], 0.0)
+            attention[i, : len(ids)] = 1
         depths = examples[0]["geometry"].keys()
         return {
             "input_ids": input_ids,
             "attention_mask": attention,
             "labels": label_ids,
+            "label_weights": label_weights,
+            "answer_turns": answer_turns,
             "pixel_values": torch.cat([ex["pixel_values"] for ex in examples]),
-            "num_images": sum(ex["num_history"] + 1 for ex in examples),
+            "num_images": num_images,
             "geometry": {d: torch.cat([ex["geometry"][d] for ex in examples]) for d in depths},
         }
 
     def forward(self, batch: dict) -> torch.Tensor:
-        """Mean next-token cross-entropy over the answer tokens of `batch` (see `make_batch`); with
-        `batch["sample_weights"]: [B]` each row's tokens count with its weight (a weighted mean)."""
+        """Weighted mean next-token cross-entropy over the answer tokens of `batch` (see
+        `make_batch`; each token counts with its `label_weights` entry, 1 when absent)."""
         input_ids = batch["input_ids"].to(self.device)
         attention = batch["attention_mask"].to(self.device)
         labels = batch["labels"].to(self.device)
@@ -353,11 +369,11 @@ class AdaGeoVLNPolicy(nn.Module):
         out = self.language_model(embeds, self.position_ids(input_ids, attention), attention_mask=attention, plan=plan)
         logits = out.logits[:, :-1].float()
         targets = labels[:, 1:]
-        weights = batch.get("sample_weights")
         token_loss = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=-100, reduction="none")
+        weights = batch.get("label_weights")
         token_weights = (targets != -100).to(token_loss)
         if weights is not None:
-            token_weights = token_weights * weights.to(token_loss)[:, None]
+            token_weights = token_weights * weights[:, 1:].to(token_loss)
         return (token_loss * token_weights).sum() / token_weights.sum()
 
     # ------------------------------------------------------------------ inference
@@ -390,9 +406,31 @@ class AdaGeoVLNPolicy(nn.Module):
         only); `first_logits` still holds STOP's score.
         """
         ids = prompt.input_ids[None].to(self.device)
-        positions = self.position_ids(ids)
         start = prompt.prefix_len if prefix_cache is not None else 0
         cache = copy.deepcopy(prefix_cache) if prefix_cache is not None else self.new_cache()
+        decision, _ = self.decide_turn(cache, ids, start, image_embeds, deltas, decoding, allow_stop)
+        return decision
+
+    @torch.no_grad()
+    def decide_turn(
+        self,
+        cache,
+        ids: torch.Tensor,
+        start: int,
+        image_embeds: torch.Tensor,
+        deltas: dict[int, torch.Tensor],
+        decoding: str = "scores",
+        allow_stop: bool = True,
+    ) -> tuple[Decision, int]:
+        """Run `ids[:, start:]` on top of `cache` (which holds `ids[:, :start]`; modified in place)
+        and choose the actions at its end.
+
+        `ids: int64 [1, T]` is the whole sequence so far (its M-RoPE positions are computed over
+        all of it and sliced); `image_embeds` / `deltas[layer]` cover the image tokens of the new
+        chunk only. Returns the decision and how many of its answer tokens the cache now holds
+        (decoding feeds chosen tokens while candidates share a prefix): the caller feeds the rest.
+        """
+        positions = self.position_ids(ids)
         chunk = ids[:, start:]
         mask = chunk == self.processor.image_token_id
         embeds = self.embed_tokens(chunk).masked_scatter(mask[..., None], image_embeds.to(self.dtype))
@@ -401,12 +439,29 @@ class AdaGeoVLNPolicy(nn.Module):
         state = _DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
         logits = out.logits[0, -1]
         if decoding == "scores":
-            return self._score_actions(logits, state, allow_stop)
-        if decoding == "generate":
+            decision = self._score_actions(logits, state, allow_stop)
+        elif decoding == "generate":
             if not allow_stop:
                 raise ValueError("allow_stop=False needs decoding='scores': free generation cannot rule STOP out")
-            return self._generate(logits, state)
-        raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
+            decision = self._generate(logits, state)
+        else:
+            raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
+        return decision, state.text_pos - ids.shape[1]
+
+    @torch.no_grad()
+    def feed(self, cache, ids: torch.Tensor, start: int, image_embeds: torch.Tensor | None = None,
+             deltas: dict[int, torch.Tensor] | None = None) -> None:
+        """Append `ids[:, start:]` (`int64 [1, T]`, the whole sequence so far) to `cache`, with
+        the images of that chunk (`image_embeds [n, D]`, fusion `deltas`) when it has any."""
+        positions = self.position_ids(ids)
+        chunk = ids[:, start:]
+        mask = chunk == self.processor.image_token_id
+        embeds = self.embed_tokens(chunk)
+        plan = None
+        if bool(mask.any()):
+            embeds = embeds.masked_scatter(mask[..., None], image_embeds.to(self.dtype))
+            plan = InjectionPlan.from_mask(mask, deltas or {})
+        self.language_model(embeds, positions[:, :, start:], cache=cache, plan=plan, logits_to_keep=1)
 
     def _first_logits(self, logits: torch.Tensor) -> torch.Tensor:
         return logits[[p[0] for p in self.processor.action_pieces(0)]].float().cpu()

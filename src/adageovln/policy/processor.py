@@ -12,6 +12,20 @@ Prompt (JanusVLN / StreamVLN style, Qwen chat format)::
 
 with an image written as `<|vision_start|>` + `<|image_pad|>` × (merged tokens) + `<|vision_end|>`.
 The answer is k actions, words (`MOVE_FORWARD TURN_LEFT`) or arrows (`↑←`), then `<|im_end|>`.
+
+Two prompt modes (`ProcessorConfig.prompt_mode`, saved with the checkpoint):
+
+- `per_step` (JanusVLN as released): the prompt above, re-encoded at every step.
+- `dialogue` (StreamVLN's streaming dialogue): a window of up to `window_turns` turns shares one
+  prefix, the system + task text and up to N memory frames (`sample_history` of the window's
+  first step, written with the history template), then one turn per step::
+
+    turn 0:  " You can see " + image + "."<|im_end|>\n<|im_start|>assistant\n{actions}<|im_end|>
+    turn i:  \n<|im_start|>user\n + " You can see " + image + "."<|im_end|>\n<|im_start|>assistant\n{actions}<|im_end|>
+
+  so prefix + turn 0 is exactly the per-step prompt of the window's first step, and every later
+  step costs one turn on top of the KV/recurrent cache of the window so far. A window starts at
+  every step that is a multiple of `window_turns` turns (`window_start`).
 """
 
 from __future__ import annotations
@@ -61,6 +75,7 @@ _TOKEN_TO_ACTION = {
 }
 
 PROCESSOR_CONFIG = "processor_config.json"
+PROMPT_MODES = ("per_step", "dialogue")
 
 
 def parse_actions(text: str, k: int | None = None) -> list[int]:
@@ -87,6 +102,8 @@ class ProcessorConfig:
     - `num_history`: N, the most history frames in a prompt (uniformly sampled).
     - `actions_per_call`: k actions answered per VLM call.
     - `action_style`: "words" (JanusVLN) or "arrows" (StreamVLN).
+    - `prompt_mode`: "per_step" (a whole prompt per step) or "dialogue" (turns of a window on one
+      cache; see the module docstring); `window_turns`: turns per dialogue window.
     """
 
     image_size: tuple[int, int] = (64, 64)
@@ -100,6 +117,8 @@ class ProcessorConfig:
     num_history: int = 8
     actions_per_call: int = 1
     action_style: str = "words"
+    prompt_mode: str = "per_step"
+    window_turns: int = 16
     system_prompt: str = "You are a helpful assistant."
     task_template: str = (
         "You are an autonomous navigation assistant. Your task is to {instruction} "
@@ -130,6 +149,10 @@ class ProcessorConfig:
             raise ValueError(self._misalignment(aligned))
         if self.action_style not in ACTION_STYLES:
             raise ValueError(f"ProcessorConfig.action_style must be one of {sorted(ACTION_STYLES)}, got {self.action_style!r}")
+        if self.prompt_mode not in PROMPT_MODES:
+            raise ValueError(f"ProcessorConfig.prompt_mode must be one of {list(PROMPT_MODES)}, got {self.prompt_mode!r}")
+        if self.window_turns < 1:
+            raise ValueError(f"ProcessorConfig.window_turns must be >= 1, got {self.window_turns}")
         if self.num_history < 0 or self.actions_per_call < 1:
             raise ValueError("ProcessorConfig: num_history must be >= 0 and actions_per_call >= 1")
 
@@ -263,7 +286,15 @@ class Processor:
         return ids + self.tokenizer.encode(after)
 
     def encode_prompt(self, instruction: str, num_history: int) -> Prompt:
-        """Prompt for `num_history` history frames plus the current frame."""
+        """Prompt for `num_history` history frames plus the current frame (= a window's prefix
+        with `num_history` memory frames followed by its first turn's query)."""
+        head = self.window_prefix(instruction, 0)
+        ids = self.window_prefix(instruction, num_history) + self.turn_query(first=True)
+        input_ids = torch.tensor(ids, dtype=torch.long)
+        return Prompt(input_ids, input_ids == self.image_token_id, len(head), num_history + 1)
+
+    def window_prefix(self, instruction: str, num_memory: int) -> list[int]:
+        """Token ids of system + task text, then `num_memory` frames with the history template."""
         instruction = instruction.strip()
         if not instruction:
             raise ValueError("encode_prompt: the instruction is empty")
@@ -273,13 +304,31 @@ class Processor:
             + c.task_template.format(instruction=instruction, actions=c.action_help[c.action_style])
         )
         ids = self.tokenizer.encode(head)
-        prefix_len = len(ids)
-        if num_history:
-            ids += self._with_images(c.history_template, "images", num_history)
-        ids += self._with_images(c.current_template, "image", 1)
-        ids += self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n")
-        input_ids = torch.tensor(ids, dtype=torch.long)
-        return Prompt(input_ids, input_ids == self.image_token_id, prefix_len, num_history + 1)
+        if num_memory:
+            ids += self._with_images(c.history_template, "images", num_memory)
+        return ids
+
+    def turn_query(self, first: bool) -> list[int]:
+        """Token ids of one turn up to the answer: (a new user message unless `first`) the current
+        frame, then the assistant header."""
+        ids = [] if first else self.tokenizer.encode(f"\n{IM_START}user\n")
+        ids += self._with_images(self.config.current_template, "image", 1)
+        return ids + self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n")
+
+    def encode_dialogue(self, instruction: str, num_memory: int, turns: list[list[int]]) -> tuple[list[int], list[int]]:
+        """A training sequence: the window prefix, then per turn its query and answer (`turns[i]`:
+        that turn's k actions). Returns (input_ids, turn_of_token): turn_of_token[i] is the turn
+        index of answer token i and -1 outside answers. One turn is the per-step sample."""
+        if not turns:
+            raise ValueError("encode_dialogue: a window needs at least one turn")
+        ids = self.window_prefix(instruction, num_memory)
+        owner = [-1] * len(ids)
+        for i, actions in enumerate(turns):
+            query = self.turn_query(first=i == 0)
+            answer = self.encode_actions(list(actions))
+            ids += query + answer
+            owner += [-1] * len(query) + [i] * len(answer)
+        return ids, owner
 
     def segment_token_ids(self, text: str) -> list[int]:
         """Tokens of an instruction segment, for its embedding (retention, paper §III-C)."""
@@ -348,6 +397,11 @@ class Processor:
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: not valid JSON ({exc})") from exc
         return cls(ProcessorConfig.from_dict(data), load_tokenizer(folder))
+
+
+def window_start(step: int, window_turns: int) -> int:
+    """The first step of the dialogue window that step `step` belongs to."""
+    return step - step % window_turns
 
 
 def sample_history(step: int, num_history: int) -> list[int]:

@@ -160,9 +160,9 @@ class SFTTask:
             StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed)
             for trajectories, (_, cache) in zip(datasets, sources, strict=True)
         ])
-        firsts = [self.samples.actions(i)[0] for i in range(len(self.samples))]
-        self.index = repeated_index(firsts, config.repeat)
-        self.action_weights = action_weights([firsts[i] for i in self.index], config.class_balance)
+        self.turn_firsts = [[turn[0] for turn in self.samples.turns(i)] for i in range(len(self.samples))]
+        self.index = repeated_index(self.turn_firsts, config.repeat)
+        self.action_weights = action_weights([a for i in self.index for a in self.turn_firsts[i]], config.class_balance)
         self.validator = validator
         self._capture = _FirstAnswerLogits(policy.vlm.lm_head)
         first = [p[0] for p in policy.processor.action_pieces(0)]
@@ -172,34 +172,38 @@ class SFTTask:
         return self.policy.trainable_parameters()
 
     def num_samples(self) -> int:
-        """Samples per epoch, repetitions included (`index` maps them to step samples)."""
+        """Samples per epoch, repetitions included (`index` maps them to step or window samples)."""
         return len(self.index)
 
-    def _weight(self, sample: int) -> float:
-        return float(self.action_weights[self.samples.actions(sample)[0]])
+    def _turn_weights(self, sample: int) -> list[float]:
+        return [float(self.action_weights[a]) for a in self.turn_firsts[sample]]
 
     def units(self, indices: list[int], positions: list[int]) -> float:
-        """Answer tokens of these samples, each sample's counted with its class-balance weight."""
+        """Answer tokens of these samples, each turn's counted with its class-balance weight."""
         encode = self.policy.processor.encode_actions
-        samples = [self.index[i] for i in indices]
-        return float(sum(self._weight(i) * len(encode(self.samples.actions(i))) for i in samples))
+        total = 0.0
+        for sample in (self.index[i] for i in indices):
+            turns = self.samples.turns(sample)
+            total += sum(w * len(encode(t)) for w, t in zip(self._turn_weights(sample), turns, strict=True))
+        return float(total)
 
     def micro_loss(self, module, indices: list[int], positions: list[int]):
         indices = [self.index[i] for i in indices]
-        examples = [self.samples.example(i, p) for i, p in zip(indices, positions)]
+        examples = []
+        for i, p in zip(indices, positions):
+            example = self.samples.example(i, p)
+            example["turn_weights"] = self._turn_weights(i)
+            examples.append(example)
         batch = self.policy.make_batch(examples)
-        weights = torch.tensor([self._weight(i) for i in indices])
-        batch["sample_weights"] = weights
-        tokens = (batch["labels"][:, 1:] != -100).sum(dim=1)
-        loss = module(batch) * float((weights * tokens).sum())
+        loss = module(batch) * float((batch["label_weights"] * (batch["labels"] != -100)).sum())
         return loss, self._accuracy(batch, examples)
 
     def _accuracy(self, batch: dict, examples: list[dict]) -> dict[str, float]:
         logits = self._capture.logits
         if logits is None:
             return {}
-        scores = first_action_scores(logits, batch["labels"], self._first_tokens)
-        return first_action_hits(scores, [ex["actions"][0] for ex in examples])
+        scores = turn_action_scores(logits, batch["answer_turns"], self._first_tokens)
+        return first_action_hits(scores, [t[0] for ex in examples for t in example_turns(ex)])
 
     def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
         if state_dict is None:
@@ -227,12 +231,20 @@ class SFTTask:
         return None if self.validator is None else self.validator(self.policy)
 
 
-def first_action_scores(logits: torch.Tensor, labels: torch.Tensor, first_tokens: torch.Tensor) -> torch.Tensor:
-    """`[B, 4]` float32: each row's logits of the four actions' first tokens at its first answer
-    position (`logits [B, T, V]` of a teacher-forced forward, `labels [B, T]`, -100 outside answers)."""
-    first = (labels != -100).int().argmax(dim=1)  # first answer position of each row
-    rows = torch.arange(labels.shape[0])
-    return logits[rows, first - 1][:, first_tokens.to(logits.device)].float()
+def example_turns(example: dict) -> list[list[int]]:
+    """The k actions of each turn of a `make_batch` example (a per-step sample has one turn)."""
+    return example["turns"] if "turns" in example else [example["actions"]]
+
+
+def turn_action_scores(logits: torch.Tensor, answer_turns: torch.Tensor, first_tokens: torch.Tensor) -> torch.Tensor:
+    """`[N, 4]` float32: for every turn of every row (rows in order, turns ascending), the logits of
+    the four actions' first tokens where the turn's first answer token is predicted (`logits
+    [B, T, V]` of a teacher-forced forward, `answer_turns [B, T]` of `make_batch`, -1 outside
+    answers). A per-step batch has one turn per row: its first answer position."""
+    turns = answer_turns.to(logits.device)
+    before = torch.nn.functional.pad(turns[:, :-1], (1, 0), value=-1)
+    rows, cols = torch.nonzero((turns >= 0) & (turns != before), as_tuple=True)  # row-major: turns ascending
+    return logits[rows, cols - 1][:, first_tokens.to(logits.device)].float()
 
 
 def one_vs_rest_auc(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
@@ -253,7 +265,7 @@ def one_vs_rest_auc(scores: torch.Tensor, target: torch.Tensor) -> dict[str, flo
 
 
 def first_action_hits(scores: torch.Tensor, targets: list[int]) -> dict[str, float]:
-    """Hit counts of the first answer token: `scores [B, 4]` (`first_action_scores`), `targets` the
+    """Hit counts of the first answer token: `scores [B, 4]` (`turn_action_scores`), `targets` the
     rows' first actions; the prediction is the argmax over the four actions. Returns `accuracy` and
     `acc_{ACTION}` sums with their `#count` companions (see `training.loop`)."""
     predicted = scores.argmax(dim=1).cpu()
@@ -300,15 +312,17 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     count = float((encoded["labels"][:, 1:] != -100).sum())
                     loss_sum += float(policy(encoded)) * count
                     tokens += count
-                    scores.append(first_action_scores(capture.logits, encoded["labels"], first_tokens).cpu())
-                    targets.extend(ex["actions"][0] for ex in examples)
+                    scores.append(turn_action_scores(capture.logits, encoded["answer_turns"], first_tokens).cpu())
+                    targets.extend(t[0] for ex in examples for t in example_turns(ex))
         finally:
             capture.close()
             policy.train(was_training)
         scores_all, target = torch.cat(scores), torch.tensor(targets)
         predicted = scores_all.argmax(dim=1)
         recall = per_action_recall(predicted, target)
-        out = {"val_loss": loss_sum / tokens, "val_accuracy": float((predicted == target).float().mean())}
+        out = {"val_loss": loss_sum / tokens, "val_accuracy": float((predicted == target).float().mean()),
+               "val_labels": float(len(target))}
+        out.update(action_cross_entropy(scores_all, target))
         out.update({f"val_acc_{name}": value for name, value in recall.items() if name != "balanced_accuracy"})
         out["val_balanced_accuracy"] = recall["balanced_accuracy"]
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
@@ -317,9 +331,20 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     return validate
 
 
-def repeated_index(first_actions: list[int], repeat: dict) -> list[int]:
-    """Sample indices of an epoch: sample i appears `repeat[name of first_actions[i]]` times (1 if
-    unnamed), in sample order."""
+def action_cross_entropy(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """The first answer token's cross-entropy over the four actions (`scores [N, 4]`, nats) and
+    its trivial baseline, the entropy of the labels' own distribution: a policy that learned only
+    the label prior scores `val_action_ce` ≈ `val_label_entropy`."""
+    ce = torch.nn.functional.cross_entropy(scores.double(), target, reduction="mean")
+    freq = torch.bincount(target, minlength=scores.shape[1]).double() / len(target)
+    entropy = -(freq[freq > 0] * freq[freq > 0].log()).sum()
+    return {"val_action_ce": float(ce), "val_label_entropy": float(entropy)}
+
+
+def repeated_index(turn_firsts: list[list[int]], repeat: dict) -> list[int]:
+    """Sample indices of an epoch: sample i (`turn_firsts[i]`: the first action of each of its
+    turns; one turn per step sample) appears as many times as the largest `repeat[name]` of those
+    actions (1 if unnamed), in sample order."""
     unknown = sorted(set(repeat) - set(ACTION_NAMES))
     if unknown:
         raise KeyError(f"SFTConfig.repeat names unknown actions {unknown}; use {list(ACTION_NAMES)}")
@@ -327,7 +352,7 @@ def repeated_index(first_actions: list[int], repeat: dict) -> list[int]:
     if bad:
         raise ValueError(f"SFTConfig.repeat counts must be integers >= 1, got {bad}")
     counts = [repeat.get(name, 1) for name in ACTION_NAMES]
-    return [i for i, a in enumerate(first_actions) for _ in range(counts[a])]
+    return [i for i, firsts in enumerate(turn_firsts) for _ in range(max(counts[a] for a in firsts))]
 
 
 def action_weights(first_actions: list[int], power: float) -> torch.Tensor:

@@ -1,0 +1,145 @@
+"""Streaming dialogue windows: the training path's per-turn logits are the streaming Agent's."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from adageovln.data.step_samples import StepSamples
+from adageovln.data.synthetic_trajectories import write_synthetic
+from adageovln.data.trajectories import Trajectories
+from adageovln.policy import AdaGeoVLNPolicy, Agent
+from adageovln.policy.processor import sample_history
+from adageovln.training.sft import SFTTask, _FirstAnswerLogits, sft_preset, turn_action_scores
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+WINDOW = 4
+MEMORY = 2
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dialogue_data")
+    write_synthetic(root, num_trajectories=2, frames=11, size=64)
+    return root
+
+
+def _policy(seed=0):
+    torch.manual_seed(seed)
+    return AdaGeoVLNPolicy.from_preset(
+        "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY},
+        fusion={"scale_init": 0.5}, corpus=["walk to the sofa and stop."],
+    ).eval()
+
+
+def _run_agent(policy, frames, retention="full", **kwargs):
+    agent = Agent(policy, retention, **kwargs)
+    agent.reset("walk to the sofa and stop.")
+    actions = [agent.act(np.ascontiguousarray(f))[0] for f in frames]
+    return agent, actions, torch.stack([d.first_logits for d in agent.decisions])
+
+
+def _teacher_forced(policy, examples):
+    capture = _FirstAnswerLogits(policy.vlm.lm_head)
+    try:
+        with torch.no_grad():
+            batch = policy.make_batch(examples)
+            policy(batch)
+        first = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
+        return turn_action_scores(capture.logits, batch["answer_turns"], first)
+    finally:
+        capture.close()
+
+
+def _windows(policy, rgb, actions, geometry):
+    """Window examples over a trajectory with the agent's own actions as the turns' answers."""
+    examples = []
+    for s in range(0, len(rgb), WINDOW):
+        memory = sample_history(s, MEMORY)
+        frames = [*memory, *range(s, min(s + WINDOW, len(rgb)))]
+        pixels = torch.cat([policy.processor.preprocess(np.ascontiguousarray(rgb[f]))[1] for f in frames])
+        examples.append({"instruction": "walk to the sofa and stop.", "num_history": len(memory),
+                         "turns": [[a] for a in actions[s : s + WINDOW]], "pixel_values": pixels,
+                         "geometry": {d: geometry[d][frames] for d in geometry}})
+    return examples
+
+
+def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(data):
+    policy = _policy()
+    trajectories = Trajectories(data)
+    rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
+    agent, actions, logits = _run_agent(policy, rgb)
+    # the training sample builder (GFM streamed with full retention) gives the same frames and features
+    samples = StepSamples(trajectories, policy)
+    assert [samples.index[i] for i in range(3)] == [(0, 0), (0, WINDOW), (0, 2 * WINDOW)]
+    built = [samples.example(i, position=0) for i in range(3)]
+    assert [len(ex["turns"]) for ex in built] == [4, 4, 3]
+    assert [ex["num_history"] for ex in built] == [0, 2, 2]
+    for ex, s in zip(built, (0, WINDOW, 2 * WINDOW), strict=True):
+        ex["turns"] = [[a] for a in actions[s : s + WINDOW]]
+        ex["instruction"] = "walk to the sofa and stop."
+    scores = _teacher_forced(policy, built)
+    assert scores.shape == logits.shape == (len(rgb), 4)
+    assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
+    # a different action fed back at turn 1 changes the later turns of that window only
+    changed = [dict(ex) for ex in built]
+    changed[0]["turns"] = [changed[0]["turns"][0], [3 if actions[1] != 3 else 2], *changed[0]["turns"][2:]]
+    other = _teacher_forced(policy, changed)
+    assert torch.allclose(other[:2], scores[:2], atol=1e-6)
+    assert not torch.allclose(other[2:4], scores[2:4], atol=1e-4)
+    assert torch.allclose(other[4:], scores[4:], atol=1e-6)
+
+
+def test_training_windows_give_the_agents_per_turn_logits_with_navigation_900k(tmp_path):
+    write_synthetic(tmp_path / "long", num_trajectories=1, frames=44, size=64)
+    rgb = Trajectories(tmp_path / "long").rgb(0, list(range(44)))
+    policy = _policy(seed=1)
+    agent, actions, logits = _run_agent(policy, rgb, "navigation", retention_kwargs={"budgets": "900K"})
+    full_agent, _, _ = _run_agent(policy, rgb)
+    last = agent.features[-1][23]
+    assert not torch.allclose(last, full_agent.features[-1][23], atol=1e-4)  # the budget evicted memory
+    geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
+    scores = _teacher_forced(policy, _windows(policy, rgb, actions, geometry))
+    assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
+
+
+def test_dialogue_agent_reusing_its_cache_equals_re_encoding_each_window(data):
+    policy = _policy(seed=2)
+    rgb = Trajectories(data).rgb(1, list(range(11)))
+    cached, actions, logits = _run_agent(policy, rgb)
+    _, again, recomputed = _run_agent(policy, rgb, reuse_history=False)
+    assert actions == again
+    assert torch.allclose(logits, recomputed, atol=1e-4)
+    turns = [s.prompt_tokens for s in cached.stats]
+    assert turns[1] > turns[0] and turns[WINDOW] < turns[WINDOW - 1]  # the window grows, then restarts
+    assert [s.history_frames for s in cached.stats[: WINDOW + 1]] == [0, 0, 0, 0, 2]
+
+
+def test_a_one_turn_window_is_the_per_step_sample():
+    policy = _policy()
+    processor = policy.processor
+    ids, owner = processor.encode_dialogue("walk to the sofa and stop.", 3, [[1]])
+    prompt = processor.encode_prompt("walk to the sofa and stop.", 3)
+    assert ids == prompt.input_ids.tolist() + processor.encode_actions([1])
+    assert owner == [-1] * len(prompt) + [0] * len(processor.encode_actions([1]))
+
+
+def test_dialogue_sft_supervises_every_turn_and_weighs_each_by_its_action(data):
+    config = sft_preset("tiny")
+    config.data = str(data)
+    config.processor = {"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY}
+    config.class_balance = 1.0
+    task = SFTTask(config)
+    assert task.num_samples() == 2 * 3  # two 11-frame trajectories, windows at 0, 4, 8
+    turns = [task.samples.turns(i) for i in range(task.num_samples())]
+    assert sum(len(t) for t in turns) == 22  # every frame's label is a turn
+    labels = Trajectories(data).entries[0].step_labels()
+    assert [t[0] for w in turns[:3] for t in w] == list(labels)
+    weights = task.action_weights
+    expected_units = sum(float(weights[t[0]]) * 2 for w in turns[:2] for t in w)  # action token + <|im_end|>
+    assert task.units([0, 1], [0, 1]) == pytest.approx(expected_units)
+    with pytest.raises(NotImplementedError, match="actions_per_call"):
+        config.processor = {**config.processor, "actions_per_call": 4}
+        SFTTask(config)
