@@ -1,5 +1,6 @@
 """Training throughput on this CPU: policy SFT with and without cached GFM features (fp32 and
-bf16 autocast), and geometry pretraining, for the small (or tiny) presets.
+bf16 autocast), per-step samples against dialogue windows (every turn's action supervised in one
+pass), and geometry pretraining, for the small (or tiny) presets.
 
 Synthetic trajectories (random frames, box-room depth) are written to a temporary folder. Every
 configuration runs `--steps` optimizer steps after one warm-up step, interleaved round-robin (one
@@ -15,6 +16,8 @@ Writes benchmarks/results/training.json.
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import platform
 import tempfile
@@ -39,12 +42,15 @@ class Runner:
         self.optimizer = build_optimizer([p for p in task.model.parameters() if p.requires_grad], sft_preset("small").optim)
         self.position = 0
         self.seconds: list[float] = []
+        self.labels = 0
 
     def step(self) -> float:
         n = self.task.num_samples()
         positions = list(range(self.position, self.position + self.batch))
         indices = [p % n for p in positions]
         self.position += self.batch
+        if hasattr(self.task, "samples") and hasattr(self.task.samples, "turns"):
+            self.labels += sum(len(self.task.samples.turns(self.task.index[i])) for i in indices)
         started = time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             loss, _ = self.task.micro_loss(self.task.model, indices, positions)
@@ -60,6 +66,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--batch", type=int, default=4, help="samples (SFT) / clips (GFM) per step")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--window-turns", type=int, default=16, help="turns per dialogue window")
     parser.add_argument("--skip-uncached", action="store_true", help="skip SFT with features streamed per sample (slow)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -79,8 +86,12 @@ def main() -> None:
         cache_s = time.perf_counter() - started
         frames = sum(e.num_frames for e in Trajectories(root).entries)
         cached_task = SFTTask(sft, policy=policy)
+        dialogue = copy.deepcopy(policy)
+        dialogue.processor.config = dataclasses.replace(policy.processor.config, prompt_mode="dialogue",
+                                                        window_turns=args.window_turns)
         runners = [Runner("sft cached fp32", cached_task, args.batch),
-                   Runner("sft cached bf16", cached_task, args.batch, bf16=True)]
+                   Runner("sft cached bf16", cached_task, args.batch, bf16=True),
+                   Runner(f"dialogue W={args.window_turns} fp32", SFTTask(sft, policy=dialogue), args.batch)]
         if not args.skip_uncached:
             sft.cache = None
             runners.append(Runner("sft streamed fp32", SFTTask(sft, policy=policy), args.batch))
@@ -89,23 +100,27 @@ def main() -> None:
         runners.append(Runner("gfm pretrain fp32", GeometryTask(geo), max(1, args.batch // 2)))
         for r in runners:
             r.step()  # warm-up
+            r.labels = 0
         for _ in range(args.steps):
             for r in runners:
                 r.seconds.append(r.step())
-    base = args.batch * args.steps / sum(runners[0].seconds)
+    base = runners[0].labels / sum(runners[0].seconds)
     rows = []
-    print(f"{args.preset} presets, {args.threads} thread(s), {args.steps} steps each (interleaved); "
-          f"feature cache built at {frames / cache_s:.1f} frames/s")
-    print(f"{'configuration':<20} {'batch':>5} {'s/step':>8} {'samples/s':>10} {'vs cached fp32':>15}")
+    capability = torch.backends.cpu.get_cpu_capability()
+    print(f"{args.preset} presets, {args.threads} thread(s), CPU capability {capability}, {args.steps} steps each "
+          f"(interleaved); feature cache built at {frames / cache_s:.1f} frames/s")
+    print(f"{'configuration':<22} {'batch':>5} {'s/step':>8} {'samples/s':>10} {'labels/s':>9} {'labels/s vs cached':>19}")
     for r in runners:
         rate = r.batch * len(r.seconds) / sum(r.seconds)
+        labels = r.labels / sum(r.seconds) if r.labels else None
         rows.append({"name": r.name, "batch": r.batch, "seconds_per_step": sum(r.seconds) / len(r.seconds),
-                     "samples_per_s": rate})
-        print(f"{r.name:<20} {r.batch:>5} {sum(r.seconds) / len(r.seconds):>8.2f} {rate:>10.2f} {rate / base:>14.2f}x")
+                     "samples_per_s": rate, "labels_per_s": labels})
+        shown = f"{labels:>9.2f} {labels / base:>18.2f}x" if labels else f"{'-':>9} {'-':>19}"
+        print(f"{r.name:<22} {r.batch:>5} {sum(r.seconds) / len(r.seconds):>8.2f} {rate:>10.2f} {shown}")
     out = Path(__file__).resolve().parent / "results"
     out.mkdir(exist_ok=True)
     (out / "training.json").write_text(json.dumps({
-        "preset": args.preset, "threads": args.threads, "steps": args.steps, "cache_frames_per_s": frames / cache_s,
+        "preset": args.preset, "threads": args.threads, "cpu_capability": capability, "window_turns": args.window_turns, "steps": args.steps, "cache_frames_per_s": frames / cache_s,
         "machine": platform.processor() or platform.machine(), "torch": torch.__version__, "rows": rows}, indent=2) + "\n")
 
 

@@ -285,7 +285,12 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     parser.add_argument("--init", help="start from this policy checkpoint folder")
     parser.add_argument("--vlm-path", help="local Qwen3.5 folder (full preset)")
-    parser.add_argument("--num-history", type=int, help="history frames per prompt (processor num_history)")
+    parser.add_argument("--num-history", type=int, help="history frames per prompt, memory frames per dialogue window "
+                        "(processor num_history)")
+    parser.add_argument("--prompt-mode", choices=["per_step", "dialogue"],
+                        help="per_step: a whole prompt per step (JanusVLN); dialogue: windows of turns, every action "
+                        "supervised (processor prompt_mode)")
+    parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
     parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
     parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
     parser.add_argument("--class-balance", type=float,
@@ -316,8 +321,10 @@ def _train_run(args: argparse.Namespace) -> int:
     config.vlm_path = args.vlm_path or config.vlm_path
     if args.mapping:
         config.mapping = args.mapping
-    if args.num_history is not None:
-        config.processor = {**config.processor, "num_history": args.num_history}
+    for flag, key in ((args.num_history, "num_history"), (args.prompt_mode, "prompt_mode"),
+                      (args.window_turns, "window_turns")):
+        if flag is not None:
+            config.processor = {**config.processor, key: flag}
     config.freeze_vision = config.freeze_vision or args.freeze_vision
     config.loop.bf16 = config.loop.bf16 or args.bf16
     _override_loop(args, config)
