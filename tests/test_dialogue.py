@@ -70,7 +70,7 @@ def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(da
     policy = _policy()
     trajectories = Trajectories(data)
     rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
-    agent, actions, logits = _run_agent(policy, rgb)
+    _, actions, logits = _run_agent(policy, rgb)
     # the training sample builder (GFM streamed with full retention) gives the same frames and features
     samples = StepSamples(trajectories, policy)
     assert [samples.index[i] for i in range(3)] == [(0, 0), (0, WINDOW), (0, 2 * WINDOW)]
