@@ -272,3 +272,12 @@ def test_one_vs_rest_auc_ranks_each_actions_probability():
     scores[:, 0] = torch.tensor([0.5, 0.0, 1.0, 0.2, 0.9, 0.1])
     assert one_vs_rest_auc(scores, target)["STOP"] == pytest.approx(3 / 5)
     assert "STOP" not in one_vs_rest_auc(scores[1:], target[1:])  # absent action: no AUC
+
+
+def test_held_out_answer_spread_compares_prompts_of_different_trajectories(data):
+    from adageovln.training.sft import held_out_answer_spread
+
+    task = SFTTask(_config(data))
+    spread = held_out_answer_spread(task.policy, data, samples=6)
+    assert len(spread) == len(task.policy.vlm.model.language_model.layers)
+    assert min(spread[:3]) > 1e-2  # a from-scratch policy's answer state reads its frames and instruction

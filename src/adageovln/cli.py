@@ -547,6 +547,8 @@ def _validate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="held-out trajectory root")
     parser.add_argument("--cache", help="its GFM feature cache (needed unless the policy has no fusion)")
     parser.add_argument("--max-samples", type=int, default=256, help="step samples, spread evenly over the set")
+    parser.add_argument("--spread", type=int, default=0, metavar="N",
+                        help="also print the answer position's spread across N held-out prompts per decoder layer")
     parser.add_argument("--threads", type=int)
 
 
@@ -558,6 +560,11 @@ def _validate_run(args: argparse.Namespace) -> int:
     policy = AdaGeoVLNPolicy.from_pretrained(args.policy)
     result = held_out_validator(args.data, args.cache, max_samples=args.max_samples)(policy)
     print(" ".join(f"{k} {v:.4g}" for k, v in result.items()))
+    if args.spread:
+        from adageovln.training.sft import held_out_answer_spread
+
+        spread = held_out_answer_spread(policy, args.data, args.cache, samples=args.spread)
+        print("answer_state_spread " + " ".join(f"L{k} {v:.3g}" for k, v in enumerate(spread)))
     return 0
 
 

@@ -331,6 +331,18 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     return validate
 
 
+def held_out_answer_spread(policy, data: str | Path, cache: str | Path | None = None, samples: int = 32,
+                           seed: int = 0) -> list[float]:
+    """`answer_state_spread` per decoder layer over `samples` held-out samples spread evenly over
+    the trajectories of `data` (different frames and instructions): can this policy's answer
+    position read its prompt? (see `adageovln.policy.diagnostics`)."""
+    from adageovln.policy.diagnostics import answer_state_spread
+
+    held_out = StepSamples(Trajectories(data), policy, FeatureCache(cache) if cache else None, seed=seed)
+    chosen = sorted({round(i * (len(held_out) - 1) / max(1, samples - 1)) for i in range(min(samples, len(held_out)))})
+    return answer_state_spread(policy, [held_out.example(i, i) for i in chosen])
+
+
 def action_cross_entropy(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
     """The first answer token's cross-entropy over the four actions (`scores [N, 4]`, nats) and
     its trivial baseline, the entropy of the labels' own distribution: a policy that learned only
