@@ -430,14 +430,8 @@ class AdaGeoVLNPolicy(nn.Module):
         chunk only. Returns the decision and how many of its answer tokens the cache now holds
         (decoding feeds chosen tokens while candidates share a prefix): the caller feeds the rest.
         """
-        positions = self.position_ids(ids)
-        chunk = ids[:, start:]
-        mask = chunk == self.processor.image_token_id
-        embeds = self.embed_tokens(chunk).masked_scatter(mask[..., None], image_embeds.to(self.dtype))
-        plan = InjectionPlan.from_mask(mask, deltas)
-        out = self.language_model(embeds, positions[:, :, start:], cache=cache, plan=plan, logits_to_keep=1)
+        logits, positions = self.feed(cache, ids, start, image_embeds, deltas)
         state = _DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
-        logits = out.logits[0, -1]
         if decoding == "scores":
             decision = self._score_actions(logits, state, allow_stop)
         elif decoding == "generate":
@@ -450,9 +444,10 @@ class AdaGeoVLNPolicy(nn.Module):
 
     @torch.no_grad()
     def feed(self, cache, ids: torch.Tensor, start: int, image_embeds: torch.Tensor | None = None,
-             deltas: dict[int, torch.Tensor] | None = None) -> None:
+             deltas: dict[int, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Append `ids[:, start:]` (`int64 [1, T]`, the whole sequence so far) to `cache`, with
-        the images of that chunk (`image_embeds [n, D]`, fusion `deltas`) when it has any."""
+        the images of that chunk (`image_embeds [n, D]`, fusion `deltas`) when it has any.
+        Returns the logits `[V]` at the chunk's last token and the sequence's positions `[4, 1, T]`."""
         positions = self.position_ids(ids)
         chunk = ids[:, start:]
         mask = chunk == self.processor.image_token_id
@@ -461,7 +456,8 @@ class AdaGeoVLNPolicy(nn.Module):
         if bool(mask.any()):
             embeds = embeds.masked_scatter(mask[..., None], image_embeds.to(self.dtype))
             plan = InjectionPlan.from_mask(mask, deltas or {})
-        self.language_model(embeds, positions[:, :, start:], cache=cache, plan=plan, logits_to_keep=1)
+        out = self.language_model(embeds, positions[:, :, start:], cache=cache, plan=plan, logits_to_keep=1)
+        return out.logits[0, -1], positions
 
     def _first_logits(self, logits: torch.Tensor) -> torch.Tensor:
         return logits[[p[0] for p in self.processor.action_pieces(0)]].float().cpu()
