@@ -216,15 +216,8 @@ class Agent:
         history = sample_history(self.step, self.processor.config.num_history)
         frames = [*history, self.step]
         prompt = self.processor.encode_prompt(self.instruction, len(history))
-        if self.reuse_history:
-            self._image_cache.append(self.policy.encode_images(pixels, 1))
-            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
-            images = torch.cat([self._image_cache[f] for f in frames])
-            deltas = self._cached_deltas(frames)
-        else:
-            self.pixels.append(pixels)
-            images = self.policy.encode_images(torch.cat([self.pixels[f] for f in frames]), len(frames))
-            deltas = self.policy.fusion_deltas(self._geometry(frames))
+        self._keep_frame(pixels)
+        images, deltas = self._frame_inputs(frames)
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
                                       allow_stop=self.stop_threshold is None)
         return decision, len(prompt), len(history)
@@ -235,36 +228,47 @@ class Agent:
         first = self.step == window_start(self.step, c.window_turns)
         if first:
             memory = sample_history(self.step, c.num_history)
-            self._window = _Window(self.processor.window_prefix(self.instruction, len(memory)), [*memory], [], 0)
+            self._window = _Window(self.processor.window_prefix(self.instruction, len(memory)), [*memory], len(memory),
+                                   [], None)
         window = self._window
         window.frames.append(self.step)
         ids = window.ids + window.pending + self.processor.turn_query(first)
+        self._keep_frame(pixels)
         if self.reuse_history:
-            self._image_cache.append(self.policy.encode_images(pixels, 1))
-            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
             if first:
                 window.cache = self.policy.new_cache()
                 memory = window.frames[:-1]
-                images = torch.cat([self._image_cache[f] for f in memory]) if memory else None
-                self.policy.feed(window.cache, torch.tensor([window.ids]), 0, images, self._cached_deltas(memory))
+                self.policy.feed(window.cache, torch.tensor([window.ids]), 0, *self._frame_inputs(memory))
             cache, begin = window.cache, len(window.ids)
-            images, deltas = self._image_cache[self.step], self._delta_cache[self.step]
+            images, deltas = self._frame_inputs([self.step])
         else:
-            self.pixels.append(pixels)
             cache, begin = self.policy.new_cache(), 0
-            images = self.policy.encode_images(torch.cat([self.pixels[f] for f in window.frames]), len(window.frames))
-            deltas = self.policy.fusion_deltas(self._geometry(window.frames))
+            images, deltas = self._frame_inputs(window.frames)
         decision, fed = self.policy.decide_turn(cache, torch.tensor([ids]), begin, images, deltas, self.decoding,
                                                 allow_stop=self.stop_threshold is None)
         answer = self.processor.encode_actions(list(decision.actions))
         window.ids = ids + answer[:fed]
         window.pending = answer[fed:]
-        return decision, len(ids), len(window.frames) - (self.step - window_start(self.step, c.window_turns)) - 1
+        return decision, len(ids), window.num_memory
 
-    def _cached_deltas(self, frames: list[int]) -> dict[int, torch.Tensor]:
+    def _keep_frame(self, pixels: torch.Tensor) -> None:
+        """Keep this step's frame: its ViT embedding and fusion Δ (`reuse_history`), else its pixels."""
+        if self.reuse_history:
+            self._image_cache.append(self.policy.encode_images(pixels, 1))
+            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
+        else:
+            self.pixels.append(pixels)
+
+    def _frame_inputs(self, frames: list[int]) -> tuple[torch.Tensor | None, dict[int, torch.Tensor]]:
+        """Image embeddings `[len(frames) · tokens_per_image, D]` (None for no frames) and fusion Δ
+        of `frames` in order: from the per-frame caches, or re-encoded without `reuse_history`."""
         if not frames:
-            return {}
-        return {k: torch.cat([self._delta_cache[f][k] for f in frames]) for k in self._delta_cache[frames[0]]}
+            return None, {}
+        if self.reuse_history:
+            images = torch.cat([self._image_cache[f] for f in frames])
+            return images, {k: torch.cat([self._delta_cache[f][k] for f in frames]) for k in self._delta_cache[frames[0]]}
+        images = self.policy.encode_images(torch.cat([self.pixels[f] for f in frames]), len(frames))
+        return images, self.policy.fusion_deltas(self._geometry(frames))
 
     def _geometry(self, frames: list[int]) -> dict[int, torch.Tensor]:
         return {d: torch.stack([self.features[f][d] for f in frames]) for d in self.fusion_depths}
@@ -273,10 +277,12 @@ class Agent:
 @dataclass
 class _Window:
     """The dialogue window in progress: its token ids so far (`pending`: answer tokens of the last
-    turn not yet in the cache), the frames it shows (memory, then one per turn) and its cache."""
+    turn not yet in the cache), the frames it shows (its `num_memory` memory frames, then one per
+    turn) and its cache."""
 
     ids: list[int]
     frames: list[int]
+    num_memory: int
     pending: list[int]
     cache: object
 
