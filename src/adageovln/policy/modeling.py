@@ -320,7 +320,7 @@ class AdaGeoVLNPolicy(nn.Module):
         """
         rows, owners, num_images = [], [], 0
         for ex in examples:
-            turns = ex["turns"] if "turns" in ex else [ex["actions"]]
+            turns = example_turns(ex)
             ids, owner = self.processor.encode_dialogue(ex["instruction"], ex["num_history"], turns)
             rows.append(ids)
             owners.append(owner)
@@ -528,6 +528,11 @@ class AdaGeoVLNPolicy(nn.Module):
         except RuntimeError as exc:
             raise ValueError(f"{folder / MODEL_FILE} does not match config.json: {exc}") from exc
         return policy
+
+
+def example_turns(example: dict) -> list[list[int]]:
+    """The k actions of each turn of a `make_batch` example (a per-step sample has one turn)."""
+    return example["turns"] if "turns" in example else [example["actions"]]
 
 
 def _load_gfm(folder: Path, config: PolicyConfig):

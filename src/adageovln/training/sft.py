@@ -27,6 +27,7 @@ import torch
 from adageovln.data.feature_cache import FeatureCache
 from adageovln.data.step_samples import ConcatSamples, StepSamples
 from adageovln.data.trajectories import Trajectories
+from adageovln.policy.modeling import example_turns
 from adageovln.policy.processor import ACTION_NAMES
 from adageovln.training.distributed import DistContext
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
@@ -195,7 +196,7 @@ class SFTTask:
             example["turn_weights"] = self._turn_weights(i)
             examples.append(example)
         batch = self.policy.make_batch(examples)
-        loss = module(batch) * float((batch["label_weights"] * (batch["labels"] != -100)).sum())
+        loss = module(batch) * float(batch["label_weights"].sum())  # the weights are 0 outside answers
         return loss, self._accuracy(batch, examples)
 
     def _accuracy(self, batch: dict, examples: list[dict]) -> dict[str, float]:
@@ -229,11 +230,6 @@ class SFTTask:
 
     def validate(self, step: int) -> dict[str, float] | None:
         return None if self.validator is None else self.validator(self.policy)
-
-
-def example_turns(example: dict) -> list[list[int]]:
-    """The k actions of each turn of a `make_batch` example (a per-step sample has one turn)."""
-    return example["turns"] if "turns" in example else [example["actions"]]
 
 
 def turn_action_scores(logits: torch.Tensor, answer_turns: torch.Tensor, first_tokens: torch.Tensor) -> torch.Tensor:
@@ -297,7 +293,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
 
     def validate(policy) -> dict[str, float]:
         samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed)
-        chosen = sorted({round(i * (len(samples) - 1) / max(1, max_samples - 1)) for i in range(min(max_samples, len(samples)))})
+        chosen = spread_evenly(len(samples), max_samples)
         capture = _FirstAnswerLogits(policy.vlm.lm_head)
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
@@ -331,6 +327,11 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     return validate
 
 
+def spread_evenly(total: int, count: int) -> list[int]:
+    """At most `count` distinct indices of [0, total) spread evenly, both ends included, ascending."""
+    return sorted({round(i * (total - 1) / max(1, count - 1)) for i in range(min(count, total))})
+
+
 def held_out_answer_spread(policy, data: str | Path, cache: str | Path | None = None, samples: int = 32,
                            seed: int = 0) -> list[float]:
     """`answer_state_spread` per decoder layer over `samples` held-out samples spread evenly over
@@ -339,7 +340,7 @@ def held_out_answer_spread(policy, data: str | Path, cache: str | Path | None = 
     from adageovln.policy.diagnostics import answer_state_spread
 
     held_out = StepSamples(Trajectories(data), policy, FeatureCache(cache) if cache else None, seed=seed)
-    chosen = sorted({round(i * (len(held_out) - 1) / max(1, samples - 1)) for i in range(min(samples, len(held_out)))})
+    chosen = spread_evenly(len(held_out), samples)
     return answer_state_spread(policy, [held_out.example(i, i) for i in chosen])
 
 
