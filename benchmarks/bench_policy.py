@@ -1,12 +1,15 @@
 """Per-step latency of the streaming AdaGeoVLN agent, split into GFM / retention / VLM, and the
 VLM-side cost of re-encoding the history frames every step versus reusing what does not change.
 
-For each preset the agent runs one stream of synthetic observations twice, on the same weights:
-`reuse` (each frame's ViT embedding and fusion Δ cached per frame, the instruction prefix's KV and
-recurrent state computed once per episode) and `re-encode` (every prompt frame through the ViT and
-the fusion, and the whole prompt through the decoder, every step, as JanusVLN does). Both must give
-the same actions; the table says whether they did. The two agents run in lockstep (step t of
-one, then step t of the other) so that the machine's noise falls on both alike.
+For each preset and prompt mode the agent runs one stream of synthetic observations twice, on the
+same weights: `reuse` (each frame's ViT embedding and fusion Δ cached per frame, the instruction
+prefix's KV and recurrent state computed once per episode; in `dialogue` mode the VLM cache of the
+window so far, so a step is one turn) and `re-encode` (every prompt frame through the ViT and the
+fusion, and the whole prompt — per-step: instruction + history + current frame, as JanusVLN does;
+dialogue: the whole window so far — through the decoder, every step). Both must give the same
+actions; the table says whether they did. The two agents run in lockstep (step t of one, then step
+t of the other) so that the machine's noise falls on both alike. The last line compares the
+per-step VLM latency of the two prompt modes, both with reuse.
 
 - `tiny`, `small`: `--steps` steps (default 100), random weights, float32.
 - `full`: Qwen3.5-4B + VGGT-1B dimensions, random weights, bf16, `--full-steps` steps (default 2),
@@ -15,6 +18,7 @@ one, then step t of the other) so that the machine's noise falls on both alike.
 
     python benchmarks/bench_policy.py
     python benchmarks/bench_policy.py --presets tiny --steps 30 --skip-full --retention start_recent
+    python benchmarks/bench_policy.py --presets small --prompt-modes dialogue --skip-full
 
 Writes benchmarks/results/policy.json (rows are appended as each run finishes).
 """
@@ -48,9 +52,10 @@ def observations(n: int, height: int = 480, width: int = 640, seed: int = 0) -> 
     return frames
 
 
-def build(preset: str, dtype: str) -> AdaGeoVLNPolicy:
+def build(preset: str, dtype: str, prompt_mode: str) -> AdaGeoVLNPolicy:
     torch.manual_seed(0)
-    return AdaGeoVLNPolicy.from_preset(preset, dtype=dtype, fusion={"scale_init": 1.0})
+    return AdaGeoVLNPolicy.from_preset(preset, dtype=dtype, fusion={"scale_init": 1.0},
+                                       processor={"prompt_mode": prompt_mode})
 
 
 def summarise(agent: Agent, reset_s: float, reuse: bool) -> dict:
@@ -62,6 +67,7 @@ def summarise(agent: Agent, reset_s: float, reuse: bool) -> dict:
     tail = stats[min(len(stats) - 1, agent.processor.config.num_history) :]  # steps with a full history
     return {
         "mode": "reuse" if reuse else "re-encode",
+        "prompt_mode": agent.processor.config.prompt_mode,
         "steps": len(stats),
         "reset_s": reset_s,
         "gfm_ms": 1e3 * statistics.mean(gfm),
@@ -170,7 +176,7 @@ def full_components(steps: int, report: dict, out: Path) -> None:
 
 def print_row(preset: str, row: dict) -> None:
     print(
-        f"{preset:6s} {row['mode']:9s} {row['steps']:5d} {row['gfm_ms']:9.1f} {row['retention_ms']:9.2f} "
+        f"{preset:6s} {row['prompt_mode']:8s} {row['mode']:9s} {row['steps']:5d} {row['gfm_ms']:9.1f} {row['retention_ms']:9.2f} "
         f"{row['vlm_ms']:9.1f} {row['vlm_full_history_ms']:11.1f} {row['step_ms']:9.1f} {row['step_p50_ms']:9.1f} "
         f"{row['kv_mb_final']:9.2f} {row['prompt_tokens_final']:7d}",
         flush=True,
@@ -180,6 +186,7 @@ def print_row(preset: str, row: dict) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="*", default=["tiny", "small"], choices=["tiny", "small"])
+    parser.add_argument("--prompt-modes", nargs="*", default=["per_step", "dialogue"], choices=["per_step", "dialogue"])
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--full-steps", type=int, default=2)
     parser.add_argument("--skip-full", action="store_true")
@@ -200,15 +207,18 @@ def main() -> int:
         "instruction": INSTRUCTION,
         "rows": [],
     }
-    print(f"retention {args.retention} {retention_kwargs}, {args.threads} threads; latencies are means per step (ms)")
+    report["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+    print(f"retention {args.retention} {retention_kwargs}, {args.threads} threads, CPU capability "
+          f"{report['cpu_capability']}; latencies are means per step (ms)")
     header = (
-        f"{'preset':6s} {'mode':9s} {'steps':>5s} {'GFM':>9s} {'retention':>9s} {'VLM':>9s} {'VLM N=full':>11s} "
+        f"{'preset':6s} {'prompt':8s} {'mode':9s} {'steps':>5s} {'GFM':>9s} {'retention':>9s} {'VLM':>9s} {'VLM N=full':>11s} "
         f"{'step':>9s} {'step p50':>9s} {'KV MB':>9s} {'tokens':>7s}"
     )
     print(header)
-    for preset, steps, dtype in [(p, args.steps, "float32") for p in args.presets]:
+    reuse_vlm_ms: dict[tuple[str, str], float] = {}
+    for preset, mode, steps, dtype in [(p, m, args.steps, "float32") for p in args.presets for m in args.prompt_modes]:
         started = time.perf_counter()
-        policy = build(preset, dtype).eval()
+        policy = build(preset, dtype, mode).eval()
         build_s = time.perf_counter() - started
         frames = observations(steps)
         pair = run_pair(policy, args.retention, retention_kwargs, frames)
@@ -223,11 +233,16 @@ def main() -> int:
         ratio = encode_row["vlm_ms"] / reuse_row["vlm_ms"]
         ratio_full = encode_row["vlm_full_history_ms"] / reuse_row["vlm_full_history_ms"]
         print(
-            f"{preset:6s} VLM re-encode / reuse: {ratio:.2f}x over all steps, {ratio_full:.2f}x at full history; "
-            f"same actions: {same}; max |Δ action logit| {diff:.2e}",
+            f"{preset:6s} {mode:8s} VLM re-encode / reuse: {ratio:.2f}x over all steps, {ratio_full:.2f}x at full "
+            f"history; same actions: {same}; max |Δ action logit| {diff:.2e}",
             flush=True,
         )
-        report.setdefault("ratios", {})[preset] = {
+        reuse_vlm_ms[preset, mode] = reuse_row["vlm_ms"]
+        if (preset, "per_step") in reuse_vlm_ms and (preset, "dialogue") in reuse_vlm_ms:
+            modes = reuse_vlm_ms[preset, "per_step"] / reuse_vlm_ms[preset, "dialogue"]
+            print(f"{preset:6s} VLM per-step / dialogue (both reuse): {modes:.2f}x", flush=True)
+            report.setdefault("prompt_mode_ratios", {})[preset] = {"vlm_per_step_over_dialogue": modes}
+        report.setdefault("ratios", {})[f"{preset}/{mode}"] = {
             "vlm_reencode_over_reuse": ratio,
             "vlm_reencode_over_reuse_full_history": ratio_full,
             "same_actions": same,

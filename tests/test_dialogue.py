@@ -143,3 +143,41 @@ def test_dialogue_sft_supervises_every_turn_and_weighs_each_by_its_action(data):
     with pytest.raises(NotImplementedError, match="actions_per_call"):
         config.processor = {**config.processor, "actions_per_call": 4}
         SFTTask(config)
+
+
+def test_a_dagger_window_shows_the_executed_actions_and_supervises_the_teachers_labels(tmp_path):
+    from dataclasses import replace
+
+    from adageovln.data.annotations import read_annotations, write_annotations
+
+    write_synthetic(tmp_path, num_trajectories=1, frames=6, size=64)
+    entry = read_annotations(tmp_path)[0]
+    labels = entry.step_labels()
+    executed = [3 if a != 3 else 2 for a in labels[:2]] + list(labels[2:])  # the learner deviated at frames 0, 1
+    write_annotations(tmp_path, [replace(entry, extra={**entry.extra, "executed_actions": executed})])
+    config = sft_preset("tiny")
+    config.data = str(tmp_path)
+    config.processor = {"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY}
+    task = SFTTask(config)
+    policy, processor = task.policy.eval(), task.policy.processor
+    example = task.samples.example(0, position=0)
+    assert example["turns"] == [[a] for a in labels[:WINDOW]]
+    assert example["answers"] == [[a] for a in executed[:WINDOW]]
+    batch = policy.make_batch([example])
+    row, targets, weights = batch["input_ids"][0], batch["labels"][0], batch["label_weights"][0]
+    # the sequence shows the executed answers; a deviating turn supervises only its first token
+    shown = processor.encode_dialogue(example["instruction"], 0, example["answers"])[0]
+    assert row[: len(shown)].tolist() == shown
+    turn = batch["answer_turns"][0]
+    for i in range(WINDOW):
+        positions = torch.nonzero(turn == i).flatten()
+        if i < 2:
+            assert targets[positions[0]] == processor.action_pieces(0)[labels[i]][0]
+            assert (targets[positions[1:]] == -100).all() and (weights[positions[1:]] == 0).all()
+        else:
+            assert torch.equal(targets[positions], row[positions])
+    assert task.units([0], [0]) == pytest.approx(float(weights.sum()))
+    # the turns' logits are those of the same sequence with the executed actions as targets (what the Agent saw)
+    as_driven = {k: v for k, v in example.items() if k != "answers"}
+    as_driven["turns"] = example["answers"]
+    assert torch.allclose(_teacher_forced(policy, [example]), _teacher_forced(policy, [as_driven]), atol=1e-6)

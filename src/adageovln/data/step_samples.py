@@ -11,7 +11,9 @@ depths come from a `FeatureCache` or, without one, by streaming frames 0..t thro
 Window sample (trajectory j, window start s, a multiple of `window_turns`): the instruction as
 above, memory frames `sample_history(s, N)`, then one turn per frame s .. s + window_turns − 1
 (cut at the trajectory's end), each turn labelled with its frame's next k labels: exactly what
-the dialogue-mode `Agent` shows the VLM over those steps.
+the dialogue-mode `Agent` shows the VLM over those steps. In a DAgger trajectory (the learner
+drove, `executed_actions` recorded) each turn's answer shows the executed action, as the Agent
+fed it back, and is supervised with the teacher's label (`Processor.answer_targets`).
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class StepSamples:
                     f"{self.processor.config.gfm_image_size}"
                 )
         self.labels = [e.step_labels() for e in trajectories.entries]
+        self.executed = [e.extra.get("executed_actions") for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
         if self.dialogue and self.processor.config.actions_per_call != 1:
             raise NotImplementedError(
@@ -68,6 +71,15 @@ class StepSamples:
         labels = self.labels[j]
         end = min(t + self.processor.config.window_turns, len(labels)) if self.dialogue else t + 1
         return [[labels[i] if i < len(labels) else 0 for i in range(f, f + k)] for f in range(t, end)]
+
+    def answers(self, index: int) -> list[list[int]]:
+        """The actions each turn of sample `index` shows as its answer: the executed ones of a
+        DAgger trajectory in dialogue mode, else the labels (`turns`)."""
+        j, t = self.index[index]
+        executed = self.executed[j]
+        if not self.dialogue or executed is None:
+            return self.turns(index)
+        return [[int(executed[f])] for f in range(t, t + len(self.turns(index)))]
 
     def example(self, index: int, position: int) -> dict:
         """One example for `AdaGeoVLNPolicy.make_batch`."""
@@ -95,6 +107,9 @@ class StepSamples:
         example = {"instruction": instruction, "num_history": len(history), "pixel_values": pixels, "geometry": geometry}
         if self.dialogue:
             example["turns"] = turns
+            answers = self.answers(index)
+            if answers != turns:
+                example["answers"] = answers
         else:
             example["actions"] = turns[0]
         return example
@@ -126,6 +141,10 @@ class ConcatSamples:
     def turns(self, index: int) -> list[list[int]]:
         samples, local = self._locate(index)
         return samples.turns(local)
+
+    def answers(self, index: int) -> list[list[int]]:
+        samples, local = self._locate(index)
+        return samples.answers(local)
 
     def example(self, index: int, position: int) -> dict:
         samples, local = self._locate(index)

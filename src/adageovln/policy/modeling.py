@@ -308,22 +308,30 @@ class AdaGeoVLNPolicy(nn.Module):
     def make_batch(self, examples: list[dict]) -> dict:
         """Collate training examples (right padding).
 
-        An example is a dialogue window (`turns: list[list[int]]`, k actions per turn) or a
-        per-step sample (`actions: list[int]`, k targets: a window of one turn). Each has
+        An example is a dialogue window (`turns: list[list[int]]`, k target actions per turn,
+        optionally `answers`: the actions the sequence shows as each turn's answer when they are not
+        the targets, see `Processor.answer_targets`) or a per-step sample (`actions: list[int]`, k
+        targets: a window of one turn). Each has
         `instruction: str`, `num_history: int` (memory frames before the first turn), `pixel_values:
         [(num_history + turns) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
         `geometry: {depth: [num_history + turns, grid_h · grid_w, 2C]}` (frames oldest first), and
         optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens).
         Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
-        (0 outside answers), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
+        (0 where a token is not supervised: outside answers, and the unsupervised rest of an answer), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
         the concatenated pixel values and geometry, and `num_images`.
         """
-        rows, owners, num_images = [], [], 0
+        rows, owners, targets, num_images = [], [], [], 0
         for ex in examples:
             turns = example_turns(ex)
-            ids, owner = self.processor.encode_dialogue(ex["instruction"], ex["num_history"], turns)
+            answers = ex.get("answers", turns)
+            ids, owner = self.processor.encode_dialogue(ex["instruction"], ex["num_history"], answers)
             rows.append(ids)
             owners.append(owner)
+            targets.append([-100] * len(ids))
+            for i, (labels, shown) in enumerate(zip(turns, answers, strict=True)):
+                positions = [p for p, turn in enumerate(owner) if turn == i]
+                for p, target in zip(positions, self.processor.answer_targets(labels, shown), strict=True):
+                    targets[-1][p] = target
             num_images += ex["num_history"] + len(turns)
         length = max(len(r) for r in rows)
         pad = self.processor.tokenizer.token_id("<|endoftext|>")
@@ -332,14 +340,14 @@ class AdaGeoVLNPolicy(nn.Module):
         answer_turns = torch.full((len(rows), length), -1, dtype=torch.long)
         label_weights = torch.zeros((len(rows), length))
         attention = torch.zeros((len(rows), length), dtype=torch.long)
-        for i, (ids, owner, ex) in enumerate(zip(rows, owners, examples)):
+        for i, (ids, owner, target, ex) in enumerate(zip(rows, owners, targets, examples)):
             row, turn = torch.tensor(ids), torch.tensor(owner)
-            answer = turn >= 0
             input_ids[i, : len(ids)] = row
-            label_ids[i, : len(ids)] = torch.where(answer, row, -100)
+            label_ids[i, : len(ids)] = torch.tensor(target)
             answer_turns[i, : len(ids)] = turn
             weights = torch.tensor([float(w) for w in ex.get("turn_weights", [1.0] * (int(turn.max()) + 1))])
-            label_weights[i, : len(ids)] = torch.where(answer, weights[turn.clamp_min(0)], 0.0)
+            supervised = label_ids[i, : len(ids)] != -100
+            label_weights[i, : len(ids)] = torch.where(supervised, weights[turn.clamp_min(0)], 0.0)
             attention[i, : len(ids)] = 1
         depths = examples[0]["geometry"].keys()
         return {

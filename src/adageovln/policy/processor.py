@@ -266,6 +266,19 @@ class Processor:
         ids.append(self.im_end_id)
         return ids
 
+    def answer_targets(self, labels: list[int], shown: list[int]) -> list[int]:
+        """Training targets of one answer whose tokens are `encode_actions(shown)`, supervised with
+        `labels` (both k actions): the answer's own tokens where they agree; where they differ
+        (DAgger: the learner executed `shown`, the teacher labels `labels`) only the first token is
+        supervised, with the label's first token (the decision `decoding="scores"` reads), and the
+        rest are -100. Same length as `encode_actions(shown)`."""
+        answer = self.encode_actions(list(shown))
+        if list(labels) == list(shown):
+            return answer
+        if len(labels) != len(shown):
+            raise ValueError(f"answer_targets: {len(labels)} labels for an answer of {len(shown)} actions")
+        return [self.action_pieces(0)[labels[0]][0]] + [-100] * (len(answer) - 1)
+
     def actions_text(self, actions: list[int]) -> str:
         return _SEPARATOR[self.config.action_style].join(self.action_texts[a] for a in actions)
 

@@ -180,12 +180,13 @@ class SFTTask:
         return [float(self.action_weights[a]) for a in self.turn_firsts[sample]]
 
     def units(self, indices: list[int], positions: list[int]) -> float:
-        """Answer tokens of these samples, each turn's counted with its class-balance weight."""
-        encode = self.policy.processor.encode_actions
+        """Supervised answer tokens of these samples, each turn's counted with its class-balance weight."""
+        targets = self.policy.processor.answer_targets
         total = 0.0
         for sample in (self.index[i] for i in indices):
-            turns = self.samples.turns(sample)
-            total += sum(w * len(encode(t)) for w, t in zip(self._turn_weights(sample), turns, strict=True))
+            turns, answers = self.samples.turns(sample), self.samples.answers(sample)
+            total += sum(w * sum(t != -100 for t in targets(labels, shown))
+                         for w, labels, shown in zip(self._turn_weights(sample), turns, answers, strict=True))
         return float(total)
 
     def micro_loss(self, module, indices: list[int], positions: list[int]):
