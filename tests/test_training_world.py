@@ -227,3 +227,30 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
                  "--episodes", str(world), "--split", "val_unseen", "--radius", "1.0"]) == 2  # not its split
     assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "oracle"),
                  "--episodes", str(world), "--radius", "1.0"]) == 2  # never over its source
+
+
+def test_dagger_saves_the_learners_features_as_cache_features_computes_them(world, tmp_path):
+    import torch
+
+    from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 0.5})
+    policy.save_pretrained(tmp_path / "learner")
+    stats = collect_in_world(world, "r2r", "train", tmp_path / "dagger", mode="dagger", policy=str(tmp_path / "learner"),
+                             features=str(tmp_path / "saved"), limit=2, max_actions=6)
+    assert stats.written == 2
+    data = Trajectories(tmp_path / "dagger")
+    saved = FeatureCache(tmp_path / "saved")
+    config = FeatureCacheConfig(depths=policy.fusion.config.depths, image_size=policy.processor.config.gfm_image_size)
+    recomputed = build_feature_cache(policy.gfm, data, tmp_path / "recomputed", config, progress=False)
+    assert saved.gfm_fingerprint == recomputed.gfm_fingerprint and saved.config == recomputed.config
+    for entry in data.entries:
+        got, want = saved.features(entry.id), recomputed.features(entry.id)
+        for d in config.depths:
+            assert got[d].shape[0] == entry.num_frames
+            assert torch.allclose(got[d], want[d], atol=2e-3), (got[d] - want[d]).abs().max()
+    with pytest.raises(ValueError, match="--beta 0"):
+        collect_in_world(world, "r2r", "train", tmp_path / "mixed", mode="dagger", policy=str(tmp_path / "learner"),
+                         features=str(tmp_path / "mixed_cache"), beta=0.5, limit=1, max_actions=3)

@@ -409,6 +409,9 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
                         help="only the split's reference paths START..STOP-1 (file order; e.g. 0:160 and 160: in two processes)")
     parser.add_argument("--stop-radius", type=float, default=0.25,
                         help="oracle/dagger: the teacher answers STOP within this many m of the goal (default 0.25, habitat's)")
+    parser.add_argument("--features", metavar="CACHE",
+                        help="dagger: save the learner's GFM features of every driven frame into this feature cache "
+                             "as they are computed (full retention; needs --beta 0), instead of a later cache-features pass")
     parser.add_argument("--one-per-path", action="store_true",
                         help="one episode per path, its instructions taken in turn (path i: its episode i mod count)")
     parser.add_argument("--image-format", choices=("png", "jpg"), default="png")
@@ -424,7 +427,8 @@ def _collect_run(args: argparse.Namespace) -> int:
     stats = collect_in_world(args.episodes, args.dataset, args.split, args.out, mode=args.mode, policy=args.policy,
                              beta=args.beta, with_geometry=args.geometry, limit=args.limit,
                              image_format=args.image_format, camera_preset=args.camera_preset, seed=args.seed,
-                             paths=args.paths, one_per_path=args.one_per_path, stop_radius=args.stop_radius)
+                             paths=args.paths, one_per_path=args.one_per_path, stop_radius=args.stop_radius,
+                             features=args.features)
     print(f"written {stats.written} trajectories ({stats.frames} frames), skipped {stats.skipped_existing} existing, "
           f"dropped {stats.dropped}")
     return 0

@@ -186,15 +186,20 @@ def collect_dagger(
     max_actions: int = 498,
     limit: int | None = None,
     progress: bool = True,
+    on_written: Callable[[str, int], None] | None = None,
 ) -> CollectionStats:
     """DAgger: the learner drives (the teacher with probability `beta` per step), the teacher labels.
 
     `learner(env, episode) -> act_fn`, `act_fn(obs) -> action id` (e.g. an `Agent` reset on the
-    episode's instruction). One trajectory per episode (each has its own instruction)."""
-    return _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress, "dagger")
+    episode's instruction). One trajectory per episode (each has its own instruction).
+    `on_written(trajectory_id, frames)` runs after each trajectory is written (e.g. to store the
+    learner's GFM features of its frames)."""
+    return _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress,
+                    "dagger", on_written)
 
 
-def _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress, kind):
+def _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress, kind,
+             on_written=None):
     stats = CollectionStats()
     if learner is None:
         groups = list(group_by_path(episodes).items())
@@ -224,6 +229,8 @@ def _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry,
         if learner is not None:
             extra.update({"executed_actions": rec.executed, "beta": beta, "success": rec.success})
         _write(writer, tid, group, rec, with_geometry, extra)
+        if on_written is not None:
+            on_written(tid, len(rec.rgb))
         stats.written += 1
         stats.frames += len(rec.rgb)
     bar.close()

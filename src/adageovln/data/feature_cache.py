@@ -135,52 +135,80 @@ class FeatureCache:
         return out
 
 
+class FeatureCacheWriter:
+    """Appends trajectories' features to a cache folder (new, or one built with the same config
+    and GFM): `add` buffers them, every `shard_size` trajectories a shard is written and the index
+    updated (so an interruption loses at most the unflushed ones); `flush` writes the rest."""
+
+    def __init__(self, folder: str | Path, config: FeatureCacheConfig, fingerprint: str) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.config = config
+        meta = {"config": config.to_dict(), "gfm_fingerprint": fingerprint}
+        meta_path = self.folder / CACHE_CONFIG
+        if meta_path.is_file():
+            saved = json.loads(meta_path.read_text())
+            if saved != meta:
+                raise ValueError(
+                    f"{self.folder} caches features of another GFM or config ({saved.get('config')} with GFM "
+                    f"{saved.get('gfm_fingerprint')}, asked {meta['config']} with GFM {meta['gfm_fingerprint']}); "
+                    "use a new cache folder"
+                )
+        else:
+            meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+        index_path = self.folder / INDEX
+        self.index: dict[str, str] = json.loads(index_path.read_text()) if index_path.is_file() else {}
+        self._shard_no = len({*self.index.values()})
+        self._pending: dict[str, dict[str, torch.Tensor]] = {}
+
+    def __contains__(self, trajectory_id: str) -> bool:
+        return trajectory_id in self.index or trajectory_id in self._pending
+
+    def add(self, trajectory_id: str, features: dict[str, torch.Tensor]) -> None:
+        """`features`: {"g{d}": [T, n, 2C]} for every cached depth d (+ confidences if stored)."""
+        missing = [f"g{d}" for d in self.config.depths if f"g{d}" not in features]
+        if missing:
+            raise ValueError(f"features of {trajectory_id} lack {missing}, which the cache {self.folder} stores")
+        dtype = DTYPES[self.config.dtype]
+        self._pending[trajectory_id] = {k: v.detach().to("cpu", dtype).contiguous() for k, v in features.items()}
+        if len(self._pending) >= self.config.shard_size:
+            self.flush()
+
+    def flush(self) -> None:
+        from safetensors.torch import save_file
+
+        if not self._pending:
+            return
+        tensors = {f"{tid}/{k}": v for tid, feats in self._pending.items() for k, v in feats.items()}
+        name = f"shard_{self._shard_no:05d}.safetensors"
+        tmp = self.folder / (name + ".tmp")
+        save_file(tensors, str(tmp), metadata={"retention": self.config.retention})
+        os.replace(tmp, self.folder / name)
+        self.index.update({tid: name for tid in self._pending})
+        index_tmp = self.folder / (INDEX + ".tmp")
+        index_tmp.write_text(json.dumps(self.index) + "\n")
+        os.replace(index_tmp, self.folder / INDEX)
+        self._shard_no += 1
+        self._pending = {}
+
+
 def build_feature_cache(gfm, trajectories: Trajectories, folder: str | Path, config: FeatureCacheConfig,
                         progress: bool = True, limit: int | None = None) -> FeatureCache:
     """Compute (or complete) the cache of the (first `limit`) trajectories of `trajectories` into `folder`."""
-    from safetensors.torch import save_file
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     gfm = gfm.eval()
-    meta = {"config": config.to_dict(), "gfm_fingerprint": gfm_fingerprint(gfm)}
-    meta_path = folder / CACHE_CONFIG
-    if meta_path.is_file():
-        saved = json.loads(meta_path.read_text())
-        if saved != meta:
-            raise ValueError(
-                f"{folder} caches features of another GFM or config ({saved.get('config')} with GFM "
-                f"{saved.get('gfm_fingerprint')}, asked {meta['config']} with GFM {meta['gfm_fingerprint']}); "
-                "use a new cache folder"
-            )
-    else:
-        meta_path.write_text(json.dumps(meta, indent=2) + "\n")
-    index: dict[str, str] = json.loads((folder / INDEX).read_text()) if (folder / INDEX).is_file() else {}
+    writer = FeatureCacheWriter(folder, config, gfm_fingerprint(gfm))
     entries = trajectories.entries[:limit] if limit is not None else trajectories.entries
-    todo = [e.id for e in entries if e.id not in index]
-    shard_no = len({*index.values()})
+    todo = [e.id for e in entries if e.id not in writer]
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="cache GFM features", unit="traj")
-    for start in range(0, len(todo), config.shard_size):
-        ids = todo[start : start + config.shard_size]
-        tensors: dict[str, torch.Tensor] = {}
-        for tid in ids:
-            feats = trajectory_features(gfm, _frames(trajectories, tid, config.image_size).to(_device(gfm)), config)
-            tensors.update({f"{tid}/{k}": v.contiguous().cpu() for k, v in feats.items()})
-            if bar is not None:
-                bar.update(1)
-        name = f"shard_{shard_no:05d}.safetensors"
-        tmp = folder / (name + ".tmp")
-        save_file(tensors, str(tmp), metadata={"retention": config.retention})
-        os.replace(tmp, folder / name)
-        index.update({tid: name for tid in ids})
-        index_tmp = folder / (INDEX + ".tmp")
-        index_tmp.write_text(json.dumps(index) + "\n")
-        os.replace(index_tmp, folder / INDEX)
-        shard_no += 1
+    for tid in todo:
+        writer.add(tid, trajectory_features(gfm, _frames(trajectories, tid, config.image_size).to(_device(gfm)), config))
+        if bar is not None:
+            bar.update(1)
+    writer.flush()
     if bar is not None:
         bar.close()
     return FeatureCache(folder)

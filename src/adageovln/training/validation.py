@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import torch
 
 Actor = Callable[[object, object], Callable[[object, dict], int]]  # (env, episode) -> act(obs, info) -> action
 
@@ -165,10 +166,14 @@ def world_validator(root, split: str = "val_unseen", num: int = 4, retention: st
 def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", policy: str | None = None,
                      beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
                      camera_preset: str = "vlnce_224", seed: int = 0, paths: tuple[int, int | None] | None = None,
-                     one_per_path: bool = False, stop_radius: float = 0.25):
+                     one_per_path: bool = False, stop_radius: float = 0.25, features: str | None = None,
+                     max_actions: int = 498):
     """Collect trajectories of a world split (see `adageovln.data.collection`); `paths` and
     `one_per_path` choose the episodes (`select_paths`); `stop_radius`: where the oracle teacher
-    answers STOP (`world_teacher`)."""
+    answers STOP (`world_teacher`). `features` (dagger): a feature cache folder that receives the
+    learner's GFM features of every driven frame as they are computed (full retention, the
+    `cache-features` default), so the trajectories need no second GFM pass. `max_actions`: the
+    per-trajectory action cap (498: StreamVLN's)."""
     import functools
 
     from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle, select_paths, world_teacher
@@ -176,28 +181,69 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
 
     if stop_radius <= 0:
         raise ValueError(f"stop_radius must be > 0 m, got {stop_radius}")
+    if features is not None and mode != "dagger":
+        raise ValueError(f"features are saved while the learner drives: --features needs --mode dagger, got {mode!r}")
     teacher = functools.partial(world_teacher, stop_radius=stop_radius)
     env, episodes = world_env(root, dataset, split, camera_preset, render_depth=with_geometry)
     episodes = select_paths(episodes, paths, one_per_path)
     writer = TrajectoryWriter(out, image_format=image_format, flush_every=10)
     try:
         if mode == "oracle":
-            return collect_oracle(env, episodes, writer, teacher, with_geometry=with_geometry, limit=limit)
+            return collect_oracle(env, episodes, writer, teacher, with_geometry=with_geometry, limit=limit,
+                                  max_actions=max_actions)
         if mode == "gt":
-            return collect_gt_replay(env, episodes, env.gt, writer, with_geometry=with_geometry, limit=limit)
+            return collect_gt_replay(env, episodes, env.gt, writer, with_geometry=with_geometry, limit=limit,
+                                     max_actions=max_actions)
         if mode == "dagger":
             if policy is None:
                 raise ValueError("--mode dagger needs --policy (the learner checkpoint)")
-            from adageovln.policy import AdaGeoVLNPolicy
+            from adageovln.policy import AdaGeoVLNPolicy, Agent
 
-            actor = policy_actor(AdaGeoVLNPolicy.from_pretrained(policy))
+            agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy))
+            actor = agent_actor(agent)
 
             def learner(env_, episode):
                 act = actor(env_, episode)
                 return lambda obs: act(obs, {})
 
-            return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
-                                  with_geometry=with_geometry, limit=limit)
+            saver = None if features is None else _feature_saver(agent, features, beta)
+            try:
+                return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
+                                      with_geometry=with_geometry, limit=limit, max_actions=max_actions,
+                                      on_written=saver)
+            finally:
+                if saver is not None:
+                    saver.writer.flush()
         raise ValueError(f"mode must be 'oracle', 'gt' or 'dagger', got {mode!r}")
     finally:
         env.close()
+
+
+class _FeatureSaver:
+    """`on_written` of DAgger collection: stores the Agent's GFM features of the trajectory it just drove."""
+
+    def __init__(self, agent, writer) -> None:
+        self.agent = agent
+        self.writer = writer
+
+    def __call__(self, trajectory_id: str, frames: int) -> None:
+        seen = self.agent.features
+        if len(seen) != frames:
+            raise RuntimeError(f"trajectory {trajectory_id}: the agent streamed {len(seen)} of its {frames} frames")
+        self.writer.add(trajectory_id, {f"g{d}": torch.stack([f[d] for f in seen]) for d in self.agent.fusion_depths})
+
+
+def _feature_saver(agent, folder: str, beta: float) -> _FeatureSaver:
+    """A `_FeatureSaver` into cache `folder`: the agent must stream every frame (`beta` 0, one
+    action per call) with full retention, so that its features are those `cache-features` computes."""
+    from adageovln.data.feature_cache import FeatureCacheConfig, FeatureCacheWriter, gfm_fingerprint
+
+    k = agent.processor.config.actions_per_call
+    if beta != 0 or k != 1:
+        raise ValueError(f"--features needs the learner to stream every frame (--beta 0 and actions_per_call 1, got "
+                         f"beta {beta} and k {k}); collect without it and run cache-features on the trajectories")
+    if not agent.fusion_depths:
+        raise ValueError("--features: this policy reads no GFM features (fusion mapping 'none'); there is nothing to save")
+    config = FeatureCacheConfig(depths=agent.fusion_depths, retention="full",
+                                image_size=agent.processor.config.gfm_image_size)
+    return _FeatureSaver(agent, FeatureCacheWriter(folder, config, gfm_fingerprint(agent.policy.gfm)))
