@@ -205,6 +205,7 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
             assert new == (0 if d < 1.0 else old)
             changed += new != old
         assert b.extra["original_actions"] == a.actions and b.extra["stop_relabel_radius"] == 1.0
+        assert b.extra["executed_actions"] == a.step_labels()  # what the agent did, shown as dialogue answers
     assert changed > 0
     # DAgger data: the replay follows the executed actions, not the labels
     entry = source.entries[0]

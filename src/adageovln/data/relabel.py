@@ -11,8 +11,10 @@ Distances come from replaying each trajectory's executed actions in the world it
 are deterministic, so the replay visits the recorded states.
 
 `relabel_root(src, dst, env, episodes, radius)` writes `dst/annotations.json` and links the frame
-folders of `src` into `dst`. Each entry keeps its original labels under `original_actions` and the
-radius under `stop_relabel_radius`.
+folders of `src` into `dst`. Each entry keeps its original labels under `original_actions`, the
+radius under `stop_relabel_radius`, and the actions that moved the agent under `executed_actions`
+(an oracle trajectory's original labels), so a dialogue window shows them as its answers and
+supervises the relabelled STOP (`adageovln.data.step_samples`).
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ def relabel_stop(entry: Annotation, distances: list[float], radius: float) -> tu
     if new[-1] != STOP:
         extra["final_label"] = new[-1]
     extra["original_actions"] = list(entry.extra.get("original_actions", entry.actions))
+    extra["executed_actions"] = list(entry.extra.get("executed_actions", labels))  # what moved the agent
     extra["stop_relabel_radius"] = radius
     return replace(entry, actions=[-1, *new[:-1]], extra=extra), changed
 
