@@ -181,6 +181,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
 
     if stop_radius <= 0:
         raise ValueError(f"stop_radius must be > 0 m, got {stop_radius}")
+    if max_actions < 1:
+        raise ValueError(f"max_actions must be >= 1, got {max_actions}")
     if features is not None and mode != "dagger":
         raise ValueError(f"features are saved while the learner drives: --features needs --mode dagger, got {mode!r}")
     teacher = functools.partial(world_teacher, stop_radius=stop_radius)
