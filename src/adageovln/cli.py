@@ -1,7 +1,9 @@
 """The `adageovln` command. Each subcommand is thin: it parses flags and calls the library.
 
 Subcommands register themselves in `COMMANDS` as (name, add_arguments, run); keep the heavy
-imports inside `run` so that `adageovln --help` stays fast.
+imports inside `run` so that `adageovln --help` stays fast. Bad input (any
+`adageovln.errors.InputError`) is one line on stderr and exit status 2 (`main`); `--debug` shows
+its traceback. Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -703,18 +705,30 @@ COMMANDS: list[Command] = [
 
 
 def build_parser() -> argparse.ArgumentParser:
+    debug = "show the traceback of a bad-input error (a bug's traceback is always shown)"
     parser = argparse.ArgumentParser(prog="adageovln", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help=debug)
     sub = parser.add_subparsers(dest="command", required=True)
     for name, help_text, add_arguments, run in COMMANDS:
         p = sub.add_parser(name, help=help_text)
         add_arguments(p)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug)
         p.set_defaults(_run=run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; bad input is one line `adageovln CMD: error: ...` on stderr and status 2."""
+    from adageovln.errors import InputError
+
     args = build_parser().parse_args(argv)
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        if args.debug:
+            raise
+        print(f"adageovln {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import difflib
 from dataclasses import dataclass, field
 from typing import Any
 
-from adageovln.config import closest_key_error
+from adageovln.config import config_from_dict
 
 MAPPINGS: dict[str, tuple[tuple[int, int], ...]] = {
     "none": (),
@@ -76,7 +76,7 @@ class FusionConfig:
     sites: tuple = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if isinstance(self.mapping, list):
+        if not isinstance(self.mapping, str):
             self.mapping = tuple(tuple(p) for p in self.mapping)
         self.sites = resolve_mapping(self.mapping)
         for name in ("feature_dim", "hidden_size", "adapter_hidden"):
@@ -102,10 +102,6 @@ class FusionConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> FusionConfig:
-        """Strict: an unknown key is an error naming the closest valid key."""
-        valid = [f.name for f in dataclasses.fields(cls) if f.init]
-        for key in data:
-            if key not in valid:
-                raise closest_key_error("FusionConfig", key, valid)
-        return cls(**data)
+    def from_dict(cls, data: dict[str, Any], where: str = "FusionConfig") -> FusionConfig:
+        """Strict and typed (`adageovln.config.config_from_dict`)."""
+        return config_from_dict(cls, data, where)

@@ -26,6 +26,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from adageovln.errors import CheckpointError, CheckpointNotFound
 from adageovln.geometry.config import VGGTConfig
 from adageovln.geometry.model import HEADS, VGGT
 
@@ -33,20 +34,16 @@ UPSTREAM_CONFIG_KEYS = {"img_size", "patch_size", "embed_dim", "enable_camera", 
 SKIPPED_PREFIXES = ("track_head.",)
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be loaded into the requested architecture."""
-
-
 def _resolve(path: Path) -> tuple[Path, Path | None]:
     """(weights file, config.json or None)."""
     if not path.exists():
-        raise FileNotFoundError(f"VGGT checkpoint {path} does not exist; pass a folder with model.safetensors or model.pt")
+        raise CheckpointNotFound(f"VGGT checkpoint {path} does not exist; pass a folder with model.safetensors or model.pt")
     if path.is_dir():
         for name in ("model.safetensors", "model.pt", "model.pth"):
             if (path / name).is_file():
                 config = path / "config.json"
                 return path / name, config if config.is_file() else None
-        raise FileNotFoundError(f"{path} holds no model.safetensors, model.pt or model.pth")
+        raise CheckpointNotFound(f"{path} holds no model.safetensors, model.pt or model.pth")
     if path.suffix not in (".safetensors", ".pt", ".pth"):
         raise CheckpointError(f"{path}: unknown checkpoint type {path.suffix!r}; use .safetensors, .pt or .pth")
     config = path.parent / "config.json"
@@ -72,7 +69,7 @@ def read_config(config_file: Path | None) -> VGGTConfig:
         for head in HEADS:
             setattr(config, f"enable_{head}", bool(data.get(f"enable_{head}", True)))
         return config
-    return VGGTConfig.from_dict(data)
+    return VGGTConfig.from_dict(data, str(config_file))
 
 
 def _iter_tensors(weights: Path) -> Iterator[tuple[str, torch.Tensor]]:

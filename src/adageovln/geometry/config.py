@@ -106,9 +106,9 @@ class VGGTConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> VGGTConfig:
-        """Strict: an unknown key is an error naming the closest valid key."""
-        return config_from_dict(cls, data, "VGGTConfig")
+    def from_dict(cls, data: dict[str, Any], where: str = "VGGTConfig") -> VGGTConfig:
+        """Strict and typed (`adageovln.config.config_from_dict`)."""
+        return config_from_dict(cls, data, where)
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")

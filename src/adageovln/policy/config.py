@@ -8,11 +8,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from adageovln.config import closest_key_error
+from adageovln.config import config_from_dict, read_json
+from adageovln.errors import CheckpointError, CheckpointNotFound
 from adageovln.fusion import FusionConfig
 
 POLICY_CONFIG = "config.json"
 DTYPES = ("float32", "bfloat16", "float16")
+# Sizes of the VLM (`vlm`, `vlm.text_config`, `vlm.vision_config`) that must be positive integers
+# where given; transformers does not check them, and a bad one fails deep inside model building.
+VLM_SIZES = ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
+             "num_key_value_heads", "head_dim", "depth", "num_heads", "out_hidden_size", "patch_size",
+             "linear_num_key_heads", "linear_num_value_heads", "linear_key_head_dim", "linear_value_head_dim")
 
 
 @dataclass
@@ -39,7 +45,13 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
             raise ValueError(f"PolicyConfig.dtype must be one of {DTYPES}, got {self.dtype!r}")
-        FusionConfig.from_dict(self.fusion)  # validate early
+        FusionConfig.from_dict(self.fusion, "fusion")  # validate early
+        for part, sizes in (("vlm", self.vlm), ("vlm.text_config", self.vlm.get("text_config")),
+                            ("vlm.vision_config", self.vlm.get("vision_config"))):
+            for key in VLM_SIZES:
+                value = sizes.get(key) if isinstance(sizes, dict) else None
+                if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                    raise ValueError(f"{part}.{key} must be a positive integer, got {value!r}")
 
     @property
     def fusion_config(self) -> FusionConfig:
@@ -49,12 +61,9 @@ class PolicyConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
-        valid = [f.name for f in dataclasses.fields(cls)]
-        for key in data:
-            if key not in valid:
-                raise closest_key_error("PolicyConfig", key, valid)
-        return cls(**data)
+    def from_dict(cls, data: dict[str, Any], where: str = "PolicyConfig") -> PolicyConfig:
+        """Strict and typed (`adageovln.config.config_from_dict`)."""
+        return config_from_dict(cls, data, where)
 
     def save(self, folder: str | Path) -> None:
         (Path(folder) / POLICY_CONFIG).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -63,9 +72,6 @@ class PolicyConfig:
     def load(cls, folder: str | Path) -> PolicyConfig:
         path = Path(folder) / POLICY_CONFIG
         if not path.is_file():
-            raise FileNotFoundError(f"{path} not found; is {folder} an AdaGeoVLN policy checkpoint?")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc}); expected a PolicyConfig dictionary") from exc
-        return cls.from_dict(data)
+            raise CheckpointNotFound(f"{path} not found; is {folder} an AdaGeoVLN policy checkpoint "
+                                     "(a folder written by AdaGeoVLNPolicy.save_pretrained)?")
+        return cls.from_dict(read_json(path, "the policy's PolicyConfig JSON object", CheckpointError), str(path))

@@ -41,7 +41,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from adageovln.config import closest_key_error
+from adageovln.config import config_from_dict, read_json
+from adageovln.errors import CheckpointError, CheckpointNotFound
 from adageovln.policy.tokenizer import (
     IM_END,
     IM_START,
@@ -190,13 +191,8 @@ class ProcessorConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in data.items()}
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ProcessorConfig:
-        valid = [f.name for f in dataclasses.fields(cls)]
-        for key in data:
-            if key not in valid:
-                raise closest_key_error("ProcessorConfig", key, valid)
-        data = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**data)
+    def from_dict(cls, data: dict[str, Any], where: str = "ProcessorConfig") -> ProcessorConfig:
+        return config_from_dict(cls, data, where)
 
 
 @dataclass
@@ -391,12 +387,9 @@ class Processor:
         folder = Path(folder)
         path = folder / PROCESSOR_CONFIG
         if not path.is_file():
-            raise FileNotFoundError(f"{path} not found; a policy checkpoint holds its processor_config.json")
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-        return cls(ProcessorConfig.from_dict(data), load_tokenizer(folder))
+            raise CheckpointNotFound(f"{path} not found; a policy checkpoint holds its processor_config.json")
+        data = read_json(path, "the ProcessorConfig JSON object", CheckpointError)
+        return cls(ProcessorConfig.from_dict(data, str(path)), load_tokenizer(folder))
 
 
 def window_start(step: int, window_turns: int) -> int:
