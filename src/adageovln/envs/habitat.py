@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from adageovln.envs.base import CameraConfig, Observation, camera_to_world, heading_to_quaternion, quaternion_to_heading
+from adageovln.errors import ConfigError, DependencyError
 
 HABITAT_CONFIG = "benchmark/nav/vln_r2r.yaml"
 ACTION_KEYS = {0: "stop", 1: "move_forward", 2: "turn_left", 3: "turn_right"}
@@ -204,14 +205,7 @@ class HabitatEnv:
 
     def __init__(self, episodes: list, scenes_dir: str | Path, work_dir: str | Path, preset: str = DEFAULT_PRESET,
                  split: str = "val_unseen", gt: dict | None = None, max_steps: int | None = None) -> None:
-        try:
-            import habitat
-        except ImportError as exc:
-            raise ImportError(
-                "the habitat backend needs habitat-sim and habitat-lab 0.2.4 (Python 3.9, conda); "
-                "see docs/habitat.md: conda install habitat-sim=0.2.4 withbullet headless -c conda-forge -c aihabitat; "
-                "pip install habitat-lab==0.2.4"
-            ) from exc
+        habitat = require_habitat()
         self.preset = habitat_preset(preset)
         self.camera = self.preset.camera()
         data_path = write_habitat_dataset(Path(work_dir) / split / f"{split}.json.gz", episodes)
@@ -263,23 +257,45 @@ class HabitatEnv:
         )
 
 
-def make_habitat_env(config) -> tuple[HabitatEnv, list, dict[str, Any]]:
-    """(env, episodes, facts) for an EvalConfig with backend 'habitat' (the runner's factory).
+def require_habitat():
+    """The `habitat` module, or a DependencyError saying how to install it."""
+    try:
+        import habitat
+    except ImportError:
+        raise DependencyError(
+            "the habitat backend needs habitat-sim and habitat-lab 0.2.4 (Python 3.9, conda), which are not installed; "
+            "see docs/habitat.md: conda install habitat-sim=0.2.4 withbullet headless -c conda-forge -c aihabitat; "
+            "pip install habitat-lab==0.2.4 (or use --backend world)"
+        ) from None
+    return habitat
+
+
+def habitat_split(config) -> tuple[Path, list, dict | None]:
+    """(episode file, episodes, gt or None) of an EvalConfig with backend 'habitat'.
 
     config.data_dir: the `data/datasets` root (StreamVLN layout r2r/{split}/, rxr/{split}/ or the
-    VLN-CE layout); scenes: `$ADAGEOVLN_SCENES` or `data/scene_datasets` beside it.
+    VLN-CE layout).
     """
-    import os
-
     from adageovln.data.episodes import find_episode_file, find_gt_file, load_episodes, load_gt
 
     if config.data_dir is None:
-        raise ValueError("the habitat backend needs --data-dir (the data/datasets root with r2r/ or rxr/ episode files)")
-    root = Path(config.data_dir)
-    episode_file = find_episode_file(root, config.dataset, config.split)
+        raise ConfigError("the habitat backend needs --data-dir (the data/datasets root with r2r/ or rxr/ episode files)")
+    episode_file = find_episode_file(Path(config.data_dir), config.dataset, config.split)
     episodes = load_episodes(episode_file, config.dataset, config.split)
     gt_file = find_gt_file(episode_file)
-    gt = load_gt(gt_file) if gt_file.is_file() else None
+    return episode_file, episodes, load_gt(gt_file) if gt_file.is_file() else None
+
+
+def make_habitat_env(config) -> tuple[HabitatEnv, list, dict[str, Any]]:
+    """(env, episodes, facts) for an EvalConfig with backend 'habitat' (the runner's factory).
+
+    Episodes as `habitat_split`; scenes: `$ADAGEOVLN_SCENES` or `data/scene_datasets` beside the
+    data root.
+    """
+    import os
+
+    episode_file, episodes, gt = habitat_split(config)
+    root = Path(config.data_dir)
     scenes = Path(os.environ.get("ADAGEOVLN_SCENES") or root.parent / "scene_datasets")
     preset_name = config.camera_preset or DEFAULT_PRESET
     habitat_preset(preset_name)  # an unknown name fails before habitat starts

@@ -58,7 +58,8 @@ class Suite:
 
 
 def _fusion_rows(args) -> list[Row]:
-    from adageovln.evaluation.config import DEFAULT_CHECKPOINT
+    from adageovln.checkpoints import resolve_checkpoint
+    from adageovln.errors import CheckpointNotFound
 
     given = dict(_pair(text) for text in (args.checkpoints or []))
     unknown = set(given) - set(FUSION_VARIANTS)
@@ -66,21 +67,25 @@ def _fusion_rows(args) -> list[Row]:
         raise ValueError(f"--checkpoints: unknown fusion variant(s) {sorted(unknown)}; use {list(FUSION_VARIANTS)}")
     rows, missing = [], []
     for variant in FUSION_VARIANTS:
-        default = DEFAULT_CHECKPOINT if variant == "hierarchical" else FUSION_CHECKPOINT_TEMPLATE.format(variant=variant)
-        path = given.get(variant, None if args.checkpoints else default)
-        if path is None:
+        if variant in given:
+            path = given[variant]
+        elif args.checkpoints:
             continue
-        if not (Path(path) / "config.json").is_file():
-            missing.append(f"{variant}: {path}")
+        else:  # hierarchical: the shipped checkpoint
+            path = None if variant == "hierarchical" else FUSION_CHECKPOINT_TEMPLATE.format(variant=variant)
+        try:
+            path = str(resolve_checkpoint(path))
+        except CheckpointNotFound:
+            missing.append(f"{variant}: {path or 'the shipped checkpoint'}")
             continue
         retention = args.retention or FUSION_RETENTION
-        rows.append(Row(FUSION_LABELS[variant], {"checkpoint": str(path), "fusion": variant, "retention": retention,
+        rows.append(Row(FUSION_LABELS[variant], {"checkpoint": path, "fusion": variant, "retention": retention,
                                                  "budget": "900K" if retention.startswith("navigation") else None}))
     if missing or not rows:
-        raise FileNotFoundError(
+        raise CheckpointNotFound(
             "table3 needs one trained checkpoint per fusion variant; missing " + (", ".join(missing) or "all")
             + f". Train each variant (a policy with that fusion mapping) and pass --checkpoints VARIANT=PATH ..., "
-              f"or place them at {FUSION_CHECKPOINT_TEMPLATE} (hierarchical: {DEFAULT_CHECKPOINT})"
+              f"or place them at {FUSION_CHECKPOINT_TEMPLATE} (hierarchical: the shipped checkpoint)"
         )
     return rows
 
@@ -134,10 +139,10 @@ def _slug(label: str) -> str:
 
 def row_config(args, row: Row, out: Path):
     """The EvalConfig of one row: the suite's shared flags, then the row's fields."""
-    from adageovln.evaluation.config import DEFAULT_CHECKPOINT, EvalConfig
+    from adageovln.evaluation.config import EvalConfig
 
     fields: dict[str, Any] = {
-        "checkpoint": args.checkpoint or DEFAULT_CHECKPOINT, "backend": args.backend, "dataset": args.dataset,
+        "checkpoint": args.checkpoint, "backend": args.backend, "dataset": args.dataset,
         "split": args.split, "data_dir": args.data_dir, "device": args.device, "threads": args.threads,
         "progress": not args.no_progress, "num_episodes": args.num_episodes or DEFAULT_EPISODES,
         "episode_selection": args.episode_selection,

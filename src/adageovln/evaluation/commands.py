@@ -41,16 +41,18 @@ _UNSET = object()
 
 
 def eval_args(parser: argparse.ArgumentParser) -> None:
-    from adageovln.evaluation.config import DEFAULT_CHECKPOINT, EPISODE_SELECTIONS, MAIN_JOB_EPISODES
+    from adageovln.checkpoints import CHECKPOINT_ENV
+    from adageovln.evaluation.config import EPISODE_SELECTIONS, MAIN_JOB_EPISODES
 
     d = argparse.SUPPRESS
     parser.description = (
         "Evaluate a checkpoint. Without arguments: the main job, the shipped small checkpoint "
-        f"({DEFAULT_CHECKPOINT}) on the built-in world's R2R-CE val_unseen split ({MAIN_JOB_EPISODES} episodes), "
-        "built on first use under $ADAGEOVLN_DATA (default ./data); results in runs/main."
+        f"(installed with the package; ${CHECKPOINT_ENV} overrides it) on the built-in world's R2R-CE val_unseen "
+        f"split ({MAIN_JOB_EPISODES} episodes), built on first use under $ADAGEOVLN_DATA (default ./data); "
+        "results in runs/main."
     )
     parser.add_argument("--config", help="an EvalConfig JSON file (strict); the flags below override it")
-    parser.add_argument("--checkpoint", default=d, help=f"policy checkpoint folder (default {DEFAULT_CHECKPOINT})")
+    parser.add_argument("--checkpoint", default=d, help="policy checkpoint folder (default: the shipped small checkpoint)")
     parser.add_argument("--fusion", default=d, help="fusion mapping the checkpoint must have (none, single_deep, deep_x3, hierarchical)")
     parser.add_argument("--backend", default=d, choices=("world", "habitat"))
     parser.add_argument("--dataset", default=d, choices=("r2r", "rxr"))
@@ -81,9 +83,14 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    """(EvalConfig, resume): the config file or the defaults, overridden by the given flags. Without
-    --out the run folder is named after the config and resumed: runs/main for the defaults (or
-    runs/main-<hash> when runs/main holds another evaluation, e.g. an older default's)."""
+    """(EvalConfig, resume): the config file or the defaults, overridden by the given flags, with
+    the checkpoint and data folder made absolute (so the run folder's config.json works from any
+    directory). Without --out the run folder is named after the config and resumed: runs/main for
+    the defaults (or runs/main-<hash> when runs/main holds another evaluation, e.g. an older
+    default's)."""
+    import dataclasses
+
+    from adageovln.checkpoints import resolve_checkpoint
     from adageovln.evaluation.config import EvalConfig
 
     config = EvalConfig.load(args.config) if getattr(args, "config", None) else EvalConfig()
@@ -93,38 +100,43 @@ def config_from_args(args: argparse.Namespace):
         if value is not _UNSET:
             data[key] = value
     data["progress"] = not getattr(args, "no_progress", False)
+    config = EvalConfig.from_dict(data, args.config if getattr(args, "config", None) else "eval flags")
+    config = dataclasses.replace(
+        config, checkpoint=None if config.checkpoint is None else str(resolve_checkpoint(config.checkpoint)),
+        data_dir=None if config.data_dir is None else str(Path(config.data_dir).expanduser().resolve()))
     resume = bool(getattr(args, "resume", False))
     if getattr(args, "out", _UNSET) is _UNSET and not getattr(args, "config", None):
-        probe = EvalConfig.from_dict(data)
-        default = EvalConfig(progress=probe.progress, device=probe.device, threads=probe.threads)
-        if probe.config_hash() == default.config_hash():
+        default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)
+        if config.config_hash() == default.config_hash():
             held = Path("runs/main/config.json")
-            other = held.is_file() and EvalConfig.load(held).config_hash() != probe.config_hash()
-            data["output_dir"] = f"runs/main-{probe.config_hash()[:8]}" if other else "runs/main"
+            other = held.is_file() and EvalConfig.load(held).config_hash() != config.config_hash()
+            output_dir = f"runs/main-{config.config_hash()[:8]}" if other else "runs/main"
         else:
-            name = f"{probe.dataset}-{probe.split}-{probe.retention}-{Path(probe.checkpoint).name}"
-            data["output_dir"] = f"runs/{name}-{probe.config_hash()[:8]}"
+            name = f"{config.dataset}-{config.split}-{config.retention}-{config.checkpoint_folder().name}"
+            output_dir = f"runs/{name}-{config.config_hash()[:8]}"
+        config = dataclasses.replace(config, output_dir=output_dir)
         resume = True
-    return EvalConfig.from_dict(data), resume
+    return config, resume
 
 
 def eval_run(args: argparse.Namespace) -> int:
-    from adageovln.evaluation.runner import check_checkpoint, run_eval
+    """Bad input is an InputError (one line, status 2, see `adageovln.cli.main`), found before the
+    run folder is written; a worker that fails is reported with its log and the resume command."""
+    from adageovln.evaluation.runner import check_inputs, run_eval
     from adageovln.evaluation.tables import run_report
-    from adageovln.evaluation.workers import in_a_rank, planned_count, resolve_workers, run_workers
+    from adageovln.evaluation.workers import WorkerFailed, in_a_rank, resolve_workers, run_workers
 
     config, resume = config_from_args(args)
-    try:
-        check_checkpoint(config)
-        if in_a_rank():  # one rank of torchrun (or of a parent's workers): it runs its own shard
-            summary = run_eval(config, resume=resume)
-        else:
-            total = planned_count(config)
-            workers = resolve_workers(config, total)
+    if in_a_rank():  # one rank of torchrun (or of a parent's workers): it runs its own shard
+        summary = run_eval(config, resume=resume)
+    else:
+        total = len(check_inputs(config))
+        workers = resolve_workers(config, total)
+        try:
             summary = run_workers(config, resume, workers, total) if workers > 1 else run_eval(config, resume=resume)
-    except (FileNotFoundError, FileExistsError, ValueError, KeyError, RuntimeError) as exc:
-        print(f"adageovln eval: {exc}", file=sys.stderr)
-        return 2
+        except WorkerFailed as exc:
+            print(f"adageovln eval: {exc}", file=sys.stderr)
+            return 2
     if summary is None:
         print(f"this rank is done; the last rank to finish writes {config.output_dir}/summary.json "
               f"(or run `adageovln merge {config.output_dir}`)")

@@ -1,6 +1,6 @@
 """What one evaluation run is: `EvalConfig` (saved as the run folder's `config.json`, loaded strictly).
 
-Defaults are the main job: the shipped small checkpoint (`DEFAULT_CHECKPOINT`) on the built-in
+Defaults are the main job: the shipped small checkpoint (`adageovln.checkpoints`) on the built-in
 world's R2R-CE val_unseen split, navigation retention at the 900K preset (scaled to the GFM's
 tokens per frame, see `adageovln.memory.budgets`), VLN-CE's 500-step limit and no forced STOP.
 
@@ -18,9 +18,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from adageovln.checkpoints import checkpoint_digest, resolve_checkpoint
 from adageovln.config import config_from_dict, load_config, save_config
 
-DEFAULT_CHECKPOINT = "checkpoints/small"  # the shipped small policy (written by `adageovln train`)
+SHIPPED_CHECKPOINT = "the shipped small checkpoint"  # what a `checkpoint` of None is, in messages
 DATA_ENV = "ADAGEOVLN_DATA"
 DEFAULT_DATA_DIR = "data"
 WORLD_EVAL_FOLDER = "world_eval"
@@ -42,7 +43,10 @@ def data_root() -> Path:
 class EvalConfig:
     """One evaluation: checkpoint × backend × dataset/split × retention/budget × fusion variant.
 
-    - `checkpoint`: a policy folder (`AdaGeoVLNPolicy.save_pretrained`).
+    - `checkpoint`: a policy folder (`AdaGeoVLNPolicy.save_pretrained`); None: the shipped small
+      checkpoint (`adageovln.checkpoints.shipped_checkpoint`). The command line stores it as an
+      absolute path, so a run folder's config.json works from any directory. What identifies the
+      checkpoint in the config hash is its content digest, not the path's spelling.
     - `fusion`: the fusion mapping the checkpoint must have (`none`, `single_deep`, `deep_x3`,
       `hierarchical`), checked on load; None accepts the checkpoint's own. A fusion variant is a
       separately trained checkpoint (paper Table III), never switched at inference.
@@ -73,7 +77,7 @@ class EvalConfig:
       than the planned episodes.
     """
 
-    checkpoint: str = DEFAULT_CHECKPOINT
+    checkpoint: str | None = None
     fusion: str | None = None
     backend: str = "world"
     dataset: str = "r2r"
@@ -130,9 +134,19 @@ class EvalConfig:
     def from_dict(cls, data: dict[str, Any], where: str = "EvalConfig") -> EvalConfig:
         return config_from_dict(cls, data, where)
 
+    def checkpoint_folder(self) -> Path:
+        """The checkpoint's absolute folder (the shipped one for None); CheckpointNotFound if absent."""
+        return resolve_checkpoint(self.checkpoint)
+
     def measured_dict(self) -> dict[str, Any]:
-        """The fields that define what is measured (the hashed part)."""
-        return {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS}
+        """The fields that define what is measured (the hashed part): the checkpoint as the digest
+        of its files and the data folder as an absolute path, so that any spelling of the same
+        inputs is the same evaluation."""
+        data = {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS}
+        data["checkpoint"] = "sha256:" + checkpoint_digest(self.checkpoint_folder())
+        if self.data_dir is not None:
+            data["data_dir"] = str(Path(self.data_dir).expanduser().resolve())
+        return data
 
     def config_hash(self) -> str:
         """sha256 (first 16 hex digits) of the canonical JSON of `measured_dict()`."""

@@ -28,6 +28,9 @@ from typing import Any
 
 import torch
 
+from adageovln.checkpoints import checkpoint_digest
+from adageovln.config import closest_key_error, read_json
+from adageovln.errors import CheckpointError, ConfigError, DatasetError, RunFolderError
 from adageovln.evaluation.config import EPISODE_SELECTIONS, EvalConfig
 from adageovln.evaluation.probes import MemoryProbe, device_description
 from adageovln.evaluation.results import (
@@ -54,7 +57,7 @@ class Shard:
         """torchrun's RANK / WORLD_SIZE (a single process without them)."""
         rank, world = int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
         if world < 1 or not 0 <= rank < world:
-            raise ValueError(f"RANK={rank} / WORLD_SIZE={world}: need 0 <= RANK < WORLD_SIZE")
+            raise ConfigError(f"RANK={rank} / WORLD_SIZE={world}: need 0 <= RANK < WORLD_SIZE")
         return cls(rank, world)
 
 
@@ -71,7 +74,7 @@ def plan_episodes(episodes: list, num_episodes: int | None, selection: str = "sp
     each path's instructions next to each other, so this covers the most paths and houses) or the
     `first` ones."""
     if selection not in EPISODE_SELECTIONS:
-        raise ValueError(f"episode selection must be one of {EPISODE_SELECTIONS}, got {selection!r}")
+        raise ConfigError(f"episode selection must be one of {EPISODE_SELECTIONS}, got {selection!r}")
     chosen = spread_evenly(episodes, num_episodes) if selection == "spread" else episodes[:num_episodes]
     by_scene: dict[str, list] = {}
     for ep in chosen:
@@ -96,7 +99,7 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(name)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} requested but CUDA is not available; use --device cpu")
+        raise ConfigError(f"device {name!r} requested but CUDA is not available; use --device cpu")
     return device
 
 
@@ -111,28 +114,74 @@ def package_versions(backend: str) -> dict[str, str | None]:
 
 # ---------------------------------------------------------------------------------------- setup
 def check_checkpoint(config: EvalConfig) -> None:
-    """A clear error if the checkpoint folder is missing or its fusion is not `config.fusion`
-    (reads its config only)."""
+    """A clear error if the checkpoint folder is missing or damaged (its configs, and the header of
+    each weights file), or its fusion is not `config.fusion`. Loads no weights."""
+    from adageovln.checkpoints import check_safetensors
     from adageovln.policy.config import PolicyConfig
+    from adageovln.policy.modeling import GFM_FOLDER, MODEL_FILE
+    from adageovln.policy.processor import PROCESSOR_CONFIG, ProcessorConfig
 
-    folder = Path(config.checkpoint)
-    if not (folder / "config.json").is_file():
-        from adageovln.evaluation.config import DEFAULT_CHECKPOINT
-
-        how = ("the shipped small checkpoint is not in this checkout; it comes from the training pipeline: "
-               "`adageovln train --preset small --data TRAJECTORIES --out RUN` writes RUN/final/, to be placed at "
-               f"{DEFAULT_CHECKPOINT} (see the README's training section); "
-               if config.checkpoint == DEFAULT_CHECKPOINT else "")
-        raise FileNotFoundError(
-            f"checkpoint folder {folder} not found (no {folder / 'config.json'}); {how}"
-            f"pass --checkpoint PATH to a folder written by AdaGeoVLNPolicy.save_pretrained"
-        )
-    mapping = PolicyConfig.load(folder).fusion_config.mapping
+    folder = config.checkpoint_folder()
+    policy = PolicyConfig.load(folder)
+    ProcessorConfig.from_dict(read_json(folder / PROCESSOR_CONFIG, "the ProcessorConfig JSON object", CheckpointError),
+                              str(folder / PROCESSOR_CONFIG))
+    check_safetensors(folder / MODEL_FILE)
+    if policy.gfm_included:
+        check_safetensors(folder / GFM_FOLDER / "model.safetensors")
+    mapping = policy.fusion_config.mapping
     if config.fusion is not None and mapping != config.fusion:
-        raise ValueError(
+        raise CheckpointError(
             f"checkpoint {folder} was trained with fusion {mapping!r}, but --fusion {config.fusion!r} was asked; "
             f"a fusion variant is its own checkpoint: pass the checkpoint trained with {config.fusion!r}"
         )
+
+
+def check_retention(config: EvalConfig) -> None:
+    """A ConfigError naming the flag if the retention name, the budget or the budget profile is
+    unknown (the policy itself, which some retentions read, is not needed)."""
+    from adageovln.memory import RETENTION_POLICIES
+    from adageovln.memory.budgets import BUILTIN_PROFILES, REFERENCE_TOKENS_PER_FRAME, BudgetProfile, total_budget
+
+    if config.retention not in RETENTION_POLICIES:
+        raise closest_key_error("--retention", config.retention, RETENTION_POLICIES, "retention policy")
+    try:
+        if config.budget is not None:
+            total_budget(config.budget, REFERENCE_TOKENS_PER_FRAME)
+    except (KeyError, ValueError) as exc:
+        raise ConfigError(f"--budget: {exc.args[0]}") from None
+    profile = config.budget_profile
+    if profile is not None and profile not in BUILTIN_PROFILES:
+        if not Path(profile).is_file():
+            raise ConfigError(f"--budget-profile: {profile!r} is neither one of {list(BUILTIN_PROFILES)} nor a file; "
+                              "pass a profile written by `adageovln calibrate-budget`")
+        try:
+            BudgetProfile.load(profile)
+        except (KeyError, ValueError) as exc:
+            raise ConfigError(f"--budget-profile: {exc.args[0]}") from None
+
+
+def check_inputs(config: EvalConfig) -> list:
+    """Validate everything a run reads before its folder is written (checkpoint, retention and
+    budget, episodes; for the world also that each planned episode's start and goal are navigable,
+    for habitat that habitat is installed) and return the planned episodes (before sharding)."""
+    check_checkpoint(config)
+    check_retention(config)
+    if config.backend == "world":
+        from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+
+        split, episodes = _world_split(config)
+        planned = plan_episodes(episodes, config.num_episodes, config.episode_selection)
+        checker = WorldEnv(WorldEnvConfig(render_rgb=False, render_depth=False), scenes_dir=split.scenes_dir)
+        for episode in planned:
+            checker.check_episode(episode)
+    else:
+        from adageovln.envs.habitat import habitat_split, require_habitat
+
+        require_habitat()
+        planned = plan_episodes(habitat_split(config)[1], config.num_episodes, config.episode_selection)
+    if not planned:
+        raise DatasetError(f"split {config.dataset}/{config.split} has no episodes; pick another --split or --data-dir")
+    return planned
 
 
 def load_policy(config: EvalConfig, device: torch.device):
@@ -140,7 +189,7 @@ def load_policy(config: EvalConfig, device: torch.device):
     from adageovln.policy import AdaGeoVLNPolicy
 
     check_checkpoint(config)
-    return AdaGeoVLNPolicy.from_pretrained(config.checkpoint).to(device).eval()
+    return AdaGeoVLNPolicy.from_pretrained(config.checkpoint_folder()).to(device).eval()
 
 
 def tokens_per_frame(policy) -> int:
@@ -183,16 +232,23 @@ def budget_scaling(agent, policy) -> dict[str, Any]:
     return out
 
 
+def _world_split(config: EvalConfig):
+    """(WorldSplit, episodes) of a world run (the split is built on first use)."""
+    from adageovln.data.episodes import load_episodes
+    from adageovln.evaluation.world_data import ensure_world_split
+
+    split = ensure_world_split(config.dataset, config.split, config.data_dir, progress=config.progress)
+    return split, load_episodes(split.episode_file, config.dataset, config.split)
+
+
 def make_env(config: EvalConfig):
     """(env, episodes, env facts) for the configured backend and split."""
-    from adageovln.data.episodes import load_episodes, load_gt
+    from adageovln.data.episodes import load_gt
 
     if config.backend == "world":
         from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
-        from adageovln.evaluation.world_data import ensure_world_split
 
-        split = ensure_world_split(config.dataset, config.split, config.data_dir, progress=config.progress)
-        episodes = load_episodes(split.episode_file, config.dataset, config.split)
+        split, episodes = _world_split(config)
         gt = load_gt(split.gt_file) if split.gt_file.is_file() else None
         camera = config.camera_preset or WORLD_CAMERA
         env = WorldEnv(WorldEnvConfig(camera_preset=camera, max_steps=config.max_steps,
@@ -309,22 +365,38 @@ def _save_thumbnail(rgb, path: Path) -> None:
 
 # ---------------------------------------------------------------------------------------- run
 def prepare_run_dir(config: EvalConfig, resume: bool, shard: Shard | None = None) -> Path:
-    """Create the run folder, or check that the existing one holds the same evaluation. Without
-    `resume` any earlier results are refused; for one rank of a sharded run (`shard`) those are
-    its own rank file and rank files of another world size (the other ranks of this run may have
-    written theirs already)."""
+    """Create the run folder, or check that the existing one holds the same evaluation; called
+    only once the inputs are validated (`check_inputs`). Without `resume` any earlier results are
+    refused; for one rank of a sharded run (`shard`) those are its own rank file and rank files of
+    another world size (the other ranks of this run may have written theirs already). A folder
+    that holds a config but no episode record (a start that failed before its first episode) is
+    taken over: its config and plan are replaced."""
     out = Path(config.output_dir)
     existing = out / "config.json"
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file, not a run folder; pass a folder path")
     if existing.is_file():
-        old = EvalConfig.load(existing)
-        if old.config_hash() != config.config_hash():
+        try:
+            old = EvalConfig.load(existing)
+            same = old.config_hash() == config.config_hash()
+        except (ConfigError, CheckpointError) as exc:  # an older or damaged config, or its checkpoint gone
+            old, same = None, False
+            reason = str(exc)
+        if not same and any(run_records(out)):
+            if old is None:
+                raise RunFolderError(f"{out} holds results of a run whose config cannot be read ({reason}); "
+                                     f"pass another --out")
             diff = sorted(k for k, v in config.measured_dict().items() if old.measured_dict().get(k) != v)
-            raise ValueError(
-                f"{out} holds a run of a different evaluation (fields differ: {diff}); "
+            raise RunFolderError(
+                f"{out} holds results of a different evaluation (fields differ: {diff}); "
                 f"pass another --out, or the same settings to resume it"
             )
-        if not resume and any(_earlier_results(out, shard)):
-            raise FileExistsError(f"{out} already holds results; pass --resume to continue it or --out for a new run")
+        if same and not resume and any(_earlier_results(out, shard)):
+            raise RunFolderError(f"{out} already holds results; pass --resume to continue it or --out for a new run")
+        if not same:  # nothing was recorded under the old config (a failed start): clear what it wrote
+            for stale in [existing, out / "plan.json", *out.glob("rank*of*.meta.json"), *out.glob("rank*of*.done"),
+                          *out.glob("episodes.rank*of*.jsonl")]:
+                stale.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     if not existing.is_file():
         config.save(existing)
@@ -345,26 +417,24 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     shard = shard or Shard.from_env()
     device = resolve_device(config.device)
     torch.set_num_threads(config.threads or (1 if device.type == "cpu" else torch.get_num_threads()))
+    planned = check_inputs(config)
     policy = load_policy(config, device)
-    run_dir = prepare_run_dir(config, resume, shard)
-    env, episodes, env_facts = make_env(config)
-    planned = plan_episodes(episodes, config.num_episodes, config.episode_selection)
-    if not planned:
-        raise ValueError(f"split {config.dataset}/{config.split} has no episodes")
-    write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})
-    mine = shard_episodes(planned, shard)
-    done_ids = {str(r["episode_id"]) for r in run_records(run_dir)} if resume else set()
-    todo = [e for e in mine if str(e.episode_id) not in done_ids]
-
     from adageovln.policy import Agent
 
     agent = Agent(policy, config.retention, retention_kwargs(config), reuse_history=config.reuse_history,
                   decoding=config.decoding, stop_threshold=config.stop_threshold)
+    run_dir = prepare_run_dir(config, resume, shard)  # nothing is written before the inputs are valid
+    env, _, env_facts = make_env(config)
+    write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})
+    mine = shard_episodes(planned, shard)
+    done_ids = {str(r["episode_id"]) for r in run_records(run_dir)} if resume else set()
+    todo = [e for e in mine if str(e.episode_id) not in done_ids]
     meta = {
         "versions": package_versions(config.backend),
         "device": device_description(device),
         "env": env_facts,
-        "checkpoint": {"path": config.checkpoint, "fusion": policy.config.fusion_config.mapping,
+        "checkpoint": {"path": str(config.checkpoint_folder()), "sha256": checkpoint_digest(config.checkpoint_folder()),
+                       "fusion": policy.config.fusion_config.mapping,
                        "vlm_preset": policy.config.vlm_preset, "gfm_preset": policy.config.gfm_preset},
         "budget_scaling": budget_scaling(agent, policy),
     }

@@ -8,7 +8,7 @@ with the live SR over every rank file, and returns the merged summary. Results a
 stay whatever happens: a worker that fails leaves its finished episodes, and the error names its
 log and the command that resumes the run.
 
-`planned_count(config)` builds the world split if needed and counts the planned episodes;
+The parent validates the inputs first (`runner.check_inputs`, which also builds the world split);
 `resolve_workers(config, planned)`: `config.workers`, or with None one worker per CPU core the
 process may use (1 on a GPU), never more than the planned episodes (when counted).
 """
@@ -40,23 +40,13 @@ def resolve_workers(config: EvalConfig, planned: int | None) -> int:
     return max(1, workers if planned is None else min(workers, planned))
 
 
-def planned_count(config: EvalConfig) -> int | None:
-    """Episodes the run plans (building the world split on first use); None for habitat, whose
-    episode files the parent does not open."""
-    if config.backend != "world":
-        return None
-    from adageovln.data.episodes import load_episodes
-    from adageovln.evaluation.runner import plan_episodes
-    from adageovln.evaluation.world_data import ensure_world_split
-
-    split = ensure_world_split(config.dataset, config.split, config.data_dir, progress=config.progress)
-    episodes = load_episodes(split.episode_file, config.dataset, config.split)
-    return len(plan_episodes(episodes, config.num_episodes, config.episode_selection))
+class WorkerFailed(RuntimeError):
+    """A worker process exited with an error (the message holds its log's tail)."""
 
 
 def run_workers(config: EvalConfig, resume: bool, workers: int, total: int | None = None) -> dict[str, Any]:
     """Run the evaluation as `workers` processes (`total`: planned episodes, for the progress bar;
-    build the world split before, see `planned_count`); returns the merged summary."""
+    validate the inputs before, see `runner.check_inputs`); returns the merged summary."""
     from adageovln.evaluation.results import run_records
     from adageovln.evaluation.runner import prepare_run_dir
 
@@ -96,7 +86,7 @@ def run_workers(config: EvalConfig, resume: bool, workers: int, total: int | Non
     if failed:
         rank, code = failed[0]
         tail = (folder / f"rank{rank}of{workers}.log").read_text()[-LOG_TAIL:]
-        raise RuntimeError(
+        raise WorkerFailed(
             f"worker rank {rank} of {workers} exited with status {code} (log: {folder}/rank{rank}of{workers}.log); "
             f"finished episodes are kept, resume with `adageovln eval --config {run_dir}/config.json --out {run_dir} "
             f"--resume`:\n{tail}"

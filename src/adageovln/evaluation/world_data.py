@@ -19,6 +19,8 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from adageovln.config import closest_key_error
+from adageovln.errors import DatasetNotFound
 from adageovln.evaluation.config import WORLD_EVAL_FOLDER, data_root
 
 
@@ -41,7 +43,7 @@ def locate_split(root: str | Path, dataset: str, split: str) -> WorldSplit:
 
     root = Path(root)
     if not (root / "scenes").is_dir():
-        raise FileNotFoundError(
+        raise DatasetNotFound(
             f"{root} is not a built-in world folder (no scenes/); build one with "
             f"`adageovln world build --out {root}` or leave --data-dir out to build the evaluation split on first use"
         )
@@ -72,6 +74,28 @@ def split_folder_name(dataset: str, split: str, cfg) -> str:
     return f"{dataset}_{split}_g{GENERATOR_VERSION}_{digest}"
 
 
+def remove_stale_builds(folder: Path) -> list[Path]:
+    """Delete the `*.building.<pid>` folders in `folder` whose process is gone (a build killed
+    early); returns what was removed. A build of a live process is left alone."""
+    removed = []
+    for path in sorted(folder.glob("*.building.*")) if folder.is_dir() else []:
+        pid = path.name.rsplit(".", 1)[-1]
+        if pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
 def ensure_world_split(dataset: str, split: str, root: str | Path | None = None, progress: bool = True) -> WorldSplit:
     """The split in `root` (a world build folder), or in the default evaluation folder, which is
     built on first use (into a temporary folder renamed into place, so concurrent ranks and a
@@ -81,9 +105,10 @@ def ensure_world_split(dataset: str, split: str, root: str | Path | None = None,
     from adageovln.envs.world.build import SPLITS, build_world
 
     if split not in SPLITS:
-        raise ValueError(f"the built-in world has splits {SPLITS}, not {split!r}")
+        raise closest_key_error("--split", split, SPLITS, "split of the built-in world")
     cfg = split_build_config(dataset, split)
     target = data_root() / WORLD_EVAL_FOLDER / split_folder_name(dataset, split, cfg)
+    remove_stale_builds(target.parent)
     if not (target / "summary.json").is_file():
         if progress:
             print(f"building the built-in world's {dataset} {split} split into {target} (first use) ...", flush=True)

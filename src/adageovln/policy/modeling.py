@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from adageovln.errors import CheckpointError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
 from adageovln.policy.config import PolicyConfig
 from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, STOP, Processor, ProcessorConfig, Prompt
@@ -515,18 +516,19 @@ class AdaGeoVLNPolicy(nn.Module):
         """Load a checkpoint written by `save_pretrained` (strict config and weights)."""
         from safetensors.torch import load_model
 
+        from adageovln.checkpoints import check_safetensors
+
         folder = Path(folder)
         config = PolicyConfig.load(folder)
         processor = Processor.from_pretrained(folder)
-        if not (folder / MODEL_FILE).is_file():
-            raise FileNotFoundError(f"{folder / MODEL_FILE} not found; the checkpoint is incomplete")
+        check_safetensors(folder / MODEL_FILE)
         if gfm is None:
             gfm = _load_gfm(folder, config)
         policy = cls(config, processor, gfm=gfm)
         try:
             load_model(policy, str(folder / MODEL_FILE), strict=True)
         except RuntimeError as exc:
-            raise ValueError(f"{folder / MODEL_FILE} does not match config.json: {exc}") from exc
+            raise CheckpointError(f"{folder / MODEL_FILE} does not match config.json: {exc}") from exc
         return policy
 
 

@@ -28,6 +28,7 @@ from adageovln.envs.base import (
     heading_to_quaternion,
     quaternion_to_heading,
 )
+from adageovln.errors import DatasetError
 from adageovln.evaluation.metrics import EpisodeMeasures, MetricsConfig
 
 
@@ -101,13 +102,28 @@ class WorldEnv:
         return self.grid.lookup(self._goal_field, self._position if position is None else position)
 
     # ------------------------------------------------------------------ protocol
+    def check_episode(self, episode) -> None:
+        """A DatasetError naming the episode unless its scene loads and its start and goal are
+        navigable for the agent (a cheap check of a whole split before a run starts)."""
+        try:
+            grid = self.store.grid(episode.scene_id, self.config.agent.radius)
+        except (ValueError, OSError) as exc:
+            raise DatasetError(f"episode {episode.episode_id}: scene {episode.scene_id!r} cannot be loaded ({exc}); "
+                               "is the episode file from this world build?") from None
+        for name, point in (("start_position", episode.start_position), ("goal position", episode.goal_position)):
+            if not grid.is_navigable(np.asarray(point, dtype=np.float64)):
+                raise DatasetError(
+                    f"episode {episode.episode_id}: {name} {list(point)} is not navigable in {episode.scene_id} for "
+                    f"agent radius {self.config.agent.radius}; fix or drop that episode"
+                )
+
     def reset(self, episode) -> Observation:
         self.episode = episode
         self.house = self.store.house(episode.scene_id)
         self.grid = self.store.grid(episode.scene_id, self.config.agent.radius)
         start = np.asarray(episode.start_position, dtype=np.float64)
         if not self.grid.is_navigable(start):
-            raise ValueError(
+            raise DatasetError(
                 f"episode {episode.episode_id}: start_position {list(start)} is not navigable in {episode.scene_id} "
                 f"for agent radius {self.config.agent.radius}"
             )
