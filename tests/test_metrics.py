@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from adageovln.data.episodes import GroundTruth, write_gt
+from adageovln.errors import DatasetError
 from adageovln.evaluation.metrics import (
     EpisodeMeasures,
     MetricsConfig,
@@ -134,5 +135,5 @@ def test_recompute_errors_name_the_problem(tmp_path):
         recompute(traj)
     traj.write_text(json.dumps({"episode_id": "9", "positions": [[0, 0, 0]], "distance_to_goal": [1.0], "stop": True}) + "\n")
     write_gt(tmp_path / "gt.json.gz", {"1": GroundTruth([(0, 0, 0)], [0], 0)})
-    with pytest.raises(KeyError, match="'9'"):
+    with pytest.raises(DatasetError, match="'9'"):
         recompute(traj, tmp_path / "gt.json.gz")

@@ -46,24 +46,49 @@ def _world_args(parser: argparse.ArgumentParser) -> None:
         for split in ("train", "val_seen", "val_unseen"):
             build.add_argument(f"--{kind}-{split.replace('_', '-')}-paths", type=int, dest=f"{kind}_{split}_paths",
                                help=f"number of {kind} {split} paths")
+    build.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out (once the build is done)")
     build.add_argument("--quiet", action="store_true")
 
 
 def _world_run(args: argparse.Namespace) -> int:
-    from adageovln.config import load_config
-    from adageovln.envs.world.build import WorldBuildConfig, build_world
+    """Validate the config and --out, build into a temporary folder beside --out, then move it in
+    place: a failed or killed build never leaves a half-written --out."""
+    import dataclasses
+    import os
+    import shutil
+    from pathlib import Path
 
-    cfg = load_config(WorldBuildConfig, args.config) if args.config else WorldBuildConfig()
+    from adageovln.config import config_from_dict, load_config
+    from adageovln.envs.world.build import WorldBuildConfig, build_world
+    from adageovln.errors import RunFolderError
+
+    data = dataclasses.asdict(load_config(WorldBuildConfig, args.config) if args.config else WorldBuildConfig())
     for name in ("seed", "train_houses", "val_unseen_houses"):
         if getattr(args, name) is not None:
-            setattr(cfg, name, getattr(args, name))
+            data[name] = getattr(args, name)
     for kind in ("r2r", "rxr"):
-        sizes = getattr(cfg, f"{kind}_paths")
         for split in ("train", "val_seen", "val_unseen"):
             value = getattr(args, f"{kind}_{split}_paths")
             if value is not None:
-                setattr(sizes, split, value)
-    summary = build_world(args.out, cfg, progress=not args.quiet)
+                data[f"{kind}_paths"] = {**data[f"{kind}_paths"], split: value}
+    cfg = config_from_dict(WorldBuildConfig, data, args.config or "world build flags")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file; pass a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
+        raise RunFolderError(f"--out {out} exists and is not empty; pass --overwrite to replace it, or another --out")
+    tmp = out.with_name(f"{out.name}.building.{os.getpid()}")
+    try:
+        summary = build_world(tmp, cfg, progress=not args.quiet)
+        if out.is_dir():
+            old = out.with_name(f"{out.name}.replaced.{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     for key, stats in summary["datasets"].items():
         print(f"{key:<16} {stats['episodes']:>6} episodes  {stats['paths']:>5} paths  "
               f"oracle SPL {stats['mean_oracle_spl'] or 0:.3f}  {stats['mean_words'] or 0:.0f} words")

@@ -7,15 +7,20 @@ Layouts understood by `find_episode_file(root, dataset, split, role)`:
   (root = data/datasets); InternNav's English-only {split}_{role}_en.json.gz is accepted as well.
 GT files sit beside them as {stem}_gt.json.gz: {episode_id: {locations, actions, forward_steps}}.
 R2R files carry `instruction_vocab` (mandatory for habitat's R2RVLN-v1), RxR files do not.
+A malformed file is one `DatasetError` naming the file, the episode and the field: positions
+(start, goal, reference path, gt locations) must be finite numbers.
 """
 
 from __future__ import annotations
 
 import gzip
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from adageovln.errors import DatasetError, DatasetNotFound
 
 DEFAULT_RXR_LANGUAGES = ("en-US", "en-IN")
 
@@ -82,13 +87,13 @@ def _maybe_int(v: str) -> int | str:
 
 def _read_json_gz(path: Path) -> Any:
     if not path.exists():
-        raise FileNotFoundError(f"{path}: file not found")
+        raise DatasetNotFound(f"{path}: file not found")
     try:
         opener = gzip.open if path.suffix == ".gz" else open
         with opener(path, "rt", encoding="utf-8") as f:
             return json.load(f)
     except (OSError, EOFError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not a readable (gzipped) JSON file ({exc})") from exc
+        raise DatasetError(f"{path}: not a readable (gzipped) JSON file ({exc})") from exc
 
 
 def _write_json_gz(path: Path, data: Any) -> None:
@@ -106,7 +111,7 @@ def _stem(dataset: str, split: str, role: str) -> str:
 def find_episode_file(root: str | Path, dataset: str, split: str, role: str = "guide") -> Path:
     """The episode file of (dataset, split, role) under `root` in any supported layout."""
     if dataset not in ("r2r", "rxr"):
-        raise ValueError(f"dataset must be 'r2r' or 'rxr', got {dataset!r}")
+        raise DatasetError(f"dataset must be 'r2r' or 'rxr', got {dataset!r}")
     root = Path(root)
     stem = _stem(dataset, split, role)
     candidates = [root / split / f"{stem}.json.gz", root / dataset / split / f"{stem}.json.gz"]
@@ -115,7 +120,7 @@ def find_episode_file(root: str | Path, dataset: str, split: str, role: str = "g
     for c in candidates:
         if c.exists():
             return c
-    raise FileNotFoundError(
+    raise DatasetNotFound(
         f"no {dataset} episode file for split {split!r} under {root}; looked for "
         + ", ".join(str(c) for c in candidates)
     )
@@ -128,41 +133,58 @@ def find_gt_file(episode_file: str | Path) -> Path:
     for suffix in (".json.gz", ".json"):
         if name.endswith(suffix):
             return p.with_name(name[: -len(suffix)] + "_gt" + suffix)
-    raise ValueError(f"{p}: episode files end with .json.gz or .json")
+    raise DatasetError(f"{p}: episode files end with .json.gz or .json")
 
 
-def _field(record: dict, key: str, path: Path, index: int, kind=None, length: int | None = None):
+def _field(record: dict, key: str, path: Path, index: int, kind=None):
     if key not in record:
-        raise ValueError(f"{path}: episode #{index} (id {record.get('episode_id', '?')}) lacks field {key!r}")
+        raise DatasetError(f"{path}: episode #{index} (id {record.get('episode_id', '?')}) lacks field {key!r}")
     value = record[key]
     if kind is not None and not isinstance(value, kind):
-        raise ValueError(f"{path}: episode #{index} field {key!r} must be {kind}, got {type(value).__name__}")
-    if length is not None and len(value) != length:
-        raise ValueError(f"{path}: episode #{index} field {key!r} must have {length} numbers, got {len(value)}")
+        raise DatasetError(f"{path}: episode #{index} field {key!r} must be {kind}, got {type(value).__name__}")
     return value
+
+
+def _numbers(value: Any, what: str, length: int) -> tuple[float, ...]:
+    """`value` as `length` finite floats; a DatasetError message tail `what ...` otherwise."""
+    if not isinstance(value, (list, tuple)) or len(value) != length:
+        raise DatasetError(f"{what} must be a list of {length} numbers, got {value!r}")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+        raise DatasetError(f"{what} must be {length} finite numbers, got {value!r}")
+    return tuple(float(v) for v in value)
 
 
 def _parse_episode(record: Any, path: Path, index: int, dataset: str, split: str) -> Episode:
     if not isinstance(record, dict):
-        raise ValueError(f"{path}: episode #{index} is a {type(record).__name__}, expected an object")
-    start = _field(record, "start_position", path, index, list, 3)
-    rot = _field(record, "start_rotation", path, index, list, 4)
+        raise DatasetError(f"{path}: episode #{index} is a {type(record).__name__}, expected an object")
+    episode_id = str(_field(record, "episode_id", path, index))
+    where = f"{path}: episode #{index} (id {episode_id})"
+    start = _field(record, "start_position", path, index)
+    rot = _field(record, "start_rotation", path, index)
     goals = _field(record, "goals", path, index, list)
     if not goals or not isinstance(goals[0], dict) or "position" not in goals[0]:
-        raise ValueError(f"{path}: episode #{index} field 'goals' needs at least one {{'position': [x, y, z]}}")
+        raise DatasetError(f"{where} field 'goals' needs at least one {{'position': [x, y, z]}}")
     instruction = _field(record, "instruction", path, index, dict)
     if "instruction_text" not in instruction:
-        raise ValueError(f"{path}: episode #{index} field 'instruction' lacks 'instruction_text'")
+        raise DatasetError(f"{where} field 'instruction' lacks 'instruction_text'")
     ref = _field(record, "reference_path", path, index, list)
+    try:
+        start = _numbers(start, "field 'start_position'", 3)
+        rot = _numbers(rot, "field 'start_rotation'", 4)
+        goal = _numbers(goals[0]["position"], "field 'goals[0].position'", 3)
+        radius = _numbers([goals[0].get("radius", 3.0)], "field 'goals[0].radius'", 1)[0]
+        reference = [_numbers(p, f"field 'reference_path[{i}]'", 3) for i, p in enumerate(ref)]
+    except DatasetError as exc:
+        raise DatasetError(f"{where} {exc}; fix or drop that episode") from None
     return Episode(
-        episode_id=str(_field(record, "episode_id", path, index)),
+        episode_id=episode_id,
         trajectory_id=str(record.get("trajectory_id", record["episode_id"])),
         scene_id=str(_field(record, "scene_id", path, index, str)),
-        start_position=tuple(float(v) for v in start),
-        start_rotation=tuple(float(v) for v in rot),
-        goal_position=tuple(float(v) for v in goals[0]["position"]),
-        goal_radius=float(goals[0].get("radius", 3.0)),
-        reference_path=[tuple(float(v) for v in p) for p in ref],
+        start_position=start,
+        start_rotation=rot,
+        goal_position=goal,
+        goal_radius=radius,
+        reference_path=reference,
         instruction_text=str(instruction["instruction_text"]),
         instruction=dict(instruction),
         info=dict(record.get("info") or {}),
@@ -188,7 +210,7 @@ def load_episodes(
     source = Path(source)
     if source.is_dir():
         if dataset is None or split is None:
-            raise ValueError(f"{source} is a folder: pass dataset ('r2r' or 'rxr') and split (e.g. 'val_unseen')")
+            raise DatasetError(f"{source} is a folder: pass dataset ('r2r' or 'rxr') and split (e.g. 'val_unseen')")
         role_list = ("guide", "follower") if "*" in roles else roles
         files = [find_episode_file(source, dataset, split, role) for role in (role_list if dataset == "rxr" else ("",))]
     else:
@@ -197,12 +219,12 @@ def load_episodes(
     for path in files:
         data = _read_json_gz(path)
         if not isinstance(data, dict) or "episodes" not in data:
-            raise ValueError(f"{path}: expected a top-level object with field 'episodes'")
+            raise DatasetError(f"{path}: expected a top-level object with field 'episodes'")
         kind = dataset or ("r2r" if "instruction_vocab" in data else "rxr")
         if kind == "r2r" and "instruction_vocab" not in data:
-            raise ValueError(f"{path}: an R2R-CE file needs field 'instruction_vocab' (habitat's R2RVLN-v1 requires it)")
+            raise DatasetError(f"{path}: an R2R-CE file needs field 'instruction_vocab' (habitat's R2RVLN-v1 requires it)")
         if not isinstance(data["episodes"], list):
-            raise ValueError(f"{path}: field 'episodes' must be a list")
+            raise DatasetError(f"{path}: field 'episodes' must be a list")
         name_split = split or path.parent.name
         for i, record in enumerate(data["episodes"]):
             ep = _parse_episode(record, path, i, kind, name_split)
@@ -220,18 +242,25 @@ def load_gt(path: str | Path) -> dict[str, GroundTruth]:
     path = Path(path)
     data = _read_json_gz(path)
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: a gt file is an object keyed by episode_id")
+        raise DatasetError(f"{path}: a gt file is an object keyed by episode_id")
     out = {}
     for key, rec in data.items():
         for name in ("locations", "actions"):
             if not isinstance(rec, dict) or name not in rec:
-                raise ValueError(f"{path}: gt of episode {key!r} lacks field {name!r}")
+                raise DatasetError(f"{path}: gt of episode {key!r} lacks field {name!r}")
         locs = rec["locations"]
-        if not locs or any(len(p) != 3 for p in locs):
-            raise ValueError(f"{path}: gt of episode {key!r} field 'locations' must be a non-empty list of [x, y, z]")
-        actions = [int(a) for a in rec["actions"]]
+        if not isinstance(locs, list) or not locs:
+            raise DatasetError(f"{path}: gt of episode {key!r} field 'locations' must be a non-empty list of [x, y, z]")
+        try:
+            points = [_numbers(p, f"field 'locations[{i}]'", 3) for i, p in enumerate(locs)]
+        except DatasetError as exc:
+            raise DatasetError(f"{path}: gt of episode {key!r} {exc}") from None
+        if not isinstance(rec["actions"], list) or not all(isinstance(a, int) and not isinstance(a, bool)
+                                                           for a in rec["actions"]):
+            raise DatasetError(f"{path}: gt of episode {key!r} field 'actions' must be a list of integer action ids")
+        actions = list(rec["actions"])
         fwd = rec.get("forward_steps", sum(1 for a in actions if a == 1))
-        out[str(key)] = GroundTruth([tuple(float(v) for v in p) for p in locs], actions, int(fwd))
+        out[str(key)] = GroundTruth(points, actions, int(fwd))
     return out
 
 

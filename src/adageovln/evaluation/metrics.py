@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.errors import DatasetError, DatasetNotFound
+
 SUCCESS_DISTANCE = 3.0
 METRIC_KEYS = ("distance_to_goal", "success", "oracle_success", "oracle_navigation_error", "spl", "path_length",
                "ndtw", "sdtw", "steps")
@@ -198,15 +200,29 @@ def metrics_from_record(record: dict[str, Any], gt_locations=None, config: Metri
     eid = record.get("episode_id", "?")
     for key in ("positions", "distance_to_goal"):
         if key not in record:
-            raise ValueError(f"trajectory record of episode {eid!r} lacks field {key!r}")
-    dist = [math.inf if v is None else float(v) for v in record["distance_to_goal"]]
+            raise DatasetError(f"trajectory record of episode {eid!r} lacks field {key!r}")
+    positions, dist = record["positions"], record["distance_to_goal"]
+    if not isinstance(positions, list) or not positions or not all(
+            isinstance(p, list) and len(p) == 3 and all(_finite_number(v) for v in p) for p in positions):
+        raise DatasetError(f"trajectory record of episode {eid!r}: 'positions' must be a non-empty list of [x, y, z] "
+                           "of finite numbers")
+    if not isinstance(dist, list) or not all(v is None or _finite_number(v) or v == math.inf for v in dist):
+        raise DatasetError(f"trajectory record of episode {eid!r}: 'distance_to_goal' must be a list of numbers "
+                           "(null or Infinity where unreachable), not NaN")
+    dist = [math.inf if v is None else float(v) for v in dist]
+    if len(dist) != len(positions):
+        raise DatasetError(f"trajectory record of episode {eid!r}: {len(positions)} positions but {len(dist)} distances")
     if "stop" in record:
         stop = bool(record["stop"])
     elif record.get("actions"):
         stop = int(record["actions"][-1]) == 0
     else:
-        raise ValueError(f"trajectory record of episode {eid!r} needs 'stop' or 'actions'")
-    return episode_metrics(record["positions"], dist, stop, gt_locations, config)
+        raise DatasetError(f"trajectory record of episode {eid!r} needs 'stop' or 'actions'")
+    return episode_metrics(positions, dist, stop, gt_locations, config)
+
+
+def _finite_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def recompute(trajectories: str | Path, gt_file: str | Path | None = None,
@@ -220,23 +236,31 @@ def recompute(trajectories: str | Path, gt_file: str | Path | None = None,
     gt = load_gt(gt_file) if gt_file is not None else None
     per_episode = []
     path = Path(trajectories)
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: trajectory file not found")
-    with open(path, encoding="utf-8") as f:
+    if not path.is_file():
+        raise DatasetNotFound(f"{path}: trajectory file not found; pass --trajectories FILE.jsonl (one record per line)")
+    with open(path, encoding="utf-8", errors="replace") as f:
         for line_no, line in enumerate(f, 1):
             if not line.strip():
                 continue
             try:
                 record = json.loads(line)
             except json.JSONDecodeError as exc:
-                raise ValueError(f"{path}:{line_no}: not a JSON object ({exc})") from exc
+                raise DatasetError(f"{path}:{line_no}: not a JSON object ({exc})") from None
+            if not isinstance(record, dict):
+                raise DatasetError(f"{path}:{line_no}: a trajectory record is a JSON object, got {type(record).__name__}")
             eid = str(record.get("episode_id"))
             gt_loc = None
             if gt is not None:
                 if eid not in gt:
-                    raise KeyError(f"{path}:{line_no}: episode {eid!r} is not in gt file {gt_file}")
+                    raise DatasetError(f"{path}:{line_no}: episode {eid!r} is not in gt file {gt_file}; "
+                                       "pass the gt file of the split the trajectories were run on")
                 gt_loc = gt[eid].locations
-            per_episode.append({"episode_id": eid, **metrics_from_record(record, gt_loc, config)})
+            try:
+                per_episode.append({"episode_id": eid, **metrics_from_record(record, gt_loc, config)})
+            except DatasetError as exc:
+                raise DatasetError(f"{path}:{line_no}: {exc}") from None
+    if not per_episode:
+        raise DatasetError(f"{path} holds no trajectory records; pass a .jsonl with one record per episode")
     summary = aggregate(per_episode)
     summary["config"] = {"success_distance": (config or MetricsConfig()).success_distance,
                          "exact_dtw": (config or MetricsConfig()).exact_dtw,

@@ -35,11 +35,16 @@ _SPLIT_CODE = {"train": 1, "val_seen": 2, "val_unseen": 3}
 
 @dataclass
 class SplitSizes:
-    """Number of distinct paths per split; each path gets `instructions_per_path` episodes."""
+    """Number of distinct paths per split (>= 0); each path gets `instructions_per_path` episodes."""
 
     train: int = 1000
     val_seen: int = 80
     val_unseen: int = 150
+
+    def __post_init__(self) -> None:
+        for split in SPLITS:
+            if getattr(self, split) < 0:
+                raise ValueError(f"the number of {split} paths must be >= 0, got {getattr(self, split)}")
 
 
 @dataclass
@@ -57,6 +62,26 @@ class WorldBuildConfig:
     agent: AgentConfig = field(default_factory=AgentConfig)
     house: HouseGenConfig = field(default_factory=HouseGenConfig)
     max_steps: int = 500
+
+    def __post_init__(self) -> None:
+        """Counts that the build can honour: houses for every split that draws paths, >= 1
+        instruction per path, geodesic ranges 0 < lo <= hi."""
+        for name in ("train_houses", "val_unseen_houses"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for kind in ("r2r", "rxr"):
+            sizes = getattr(self, f"{kind}_paths")
+            if (sizes.train or sizes.val_seen) and self.train_houses < 1:
+                raise ValueError(f"{kind} train / val_seen paths need train_houses >= 1, got {self.train_houses}")
+            if sizes.val_unseen and self.val_unseen_houses < 1:
+                raise ValueError(f"{kind} val_unseen paths need val_unseen_houses >= 1, got {self.val_unseen_houses}")
+            if getattr(self, f"{kind}_instructions_per_path") < 1:
+                raise ValueError(f"{kind}_instructions_per_path must be >= 1")
+            lo, hi = getattr(self, f"{kind}_geodesic")
+            if not 0 < lo <= hi:
+                raise ValueError(f"{kind}_geodesic must be (lo, hi) with 0 < lo <= hi metres, got {(lo, hi)}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
 
 
 def tokenize(text: str) -> list[str]:
@@ -177,6 +202,7 @@ class _PathSampler:
 def build_world(out: str | Path, config: WorldBuildConfig | None = None, progress: bool = True) -> dict:
     """Build every dataset into `out`; returns the summary (also written to summary.json)."""
     cfg = config or WorldBuildConfig()
+    cfg.__post_init__()  # the counts may have been changed since construction
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
