@@ -527,17 +527,20 @@ def test_replayed_episodes_over_the_server_equal_in_process_evaluation(running, 
     assert all(1 <= len(r["actions"]) <= 5 and r["metrics"]["steps"] == len(r["actions"]) for r in served)
 
 
-def test_the_serve_command_refuses_a_public_address_without_a_key_and_a_missing_checkpoint(tmp_path, monkeypatch):
+def test_the_serve_command_refuses_a_public_address_without_a_key_and_a_missing_checkpoint(tmp_path, monkeypatch,
+                                                                                          capsys):
     from adageovln.cli import main
 
     monkeypatch.delenv("ADAGEOVLN_API_KEY", raising=False)
-    with pytest.raises(ValueError, match="set an API key"):
-        main(["serve", "--checkpoint", str(tmp_path), "--host", "0.0.0.0"])
-    with pytest.raises(FileNotFoundError, match="policy checkpoint"):
-        main(["serve", "--checkpoint", str(tmp_path / "absent"), "--port", "0"])
-    with pytest.raises(KeyError, match="did you mean 'max_sessions'"):
-        (tmp_path / "server.json").write_text('{"max_session": 2}')
-        main(["serve", "--checkpoint", str(tmp_path), "--config", str(tmp_path / "server.json")])
+    (tmp_path / "server.json").write_text('{"max_session": 2}')
+    for argv, message in (
+        (["--host", "0.0.0.0"], "set an API key"),
+        (["--port", "0", "--checkpoint", str(tmp_path / "absent")], "policy checkpoint"),
+        (["--config", str(tmp_path / "server.json")], "did you mean 'max_sessions'"),
+    ):
+        assert main(["serve", "--checkpoint", str(tmp_path), *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("adageovln serve: error: ") and message in err and err.count("\n") == 1
 
 
 def test_built_in_world_episodes_served_equal_in_process_evaluation(running, policy):

@@ -651,7 +651,9 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs an API key)")
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument(
-        "--api-key", default=None, help="required key (default: the ADAGEOVLN_API_KEY environment variable)"
+        "--api-key", default=None,
+        help="required key; prefer the ADAGEOVLN_API_KEY environment variable: a key given here is visible to "
+             "every user of this machine in `ps`",
     )
     parser.add_argument("--config", default=None, help="a ServerConfig JSON file; flags given here override it")
     parser.add_argument("--retention", default=None, help="retention policy of every session (default: full)")
@@ -664,31 +666,47 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
                         help="inference worker threads (sessions stepping at once; default 1, more for a GPU)")
 
 
+def _json_flag(flag: str, text: str):
+    import json
+
+    from adageovln.errors import ConfigError
+
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{flag} {text!r} is not valid JSON ({exc}); e.g. '{{\"budgets\": 4096}}'") from None
+
+
 def _serve_run(args: argparse.Namespace) -> int:
     import asyncio
-    import json
     import logging
     import os
     from pathlib import Path
 
+    from adageovln.config import read_json
+    from adageovln.errors import ConfigError
     from adageovln.policy import AdaGeoVLNPolicy
     from adageovln.serving import PolicyServer, ServerConfig
+    from adageovln.serving.config import check_port_free
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    fields = json.loads(Path(args.config).read_text()) if args.config else {}
+    fields = read_json(args.config, "a JSON object of ServerConfig fields") if args.config else {}
+    if not isinstance(fields, dict):
+        raise ConfigError(f"{args.config}: expected a JSON object of ServerConfig fields, got a {type(fields).__name__}")
     overrides = {
         "host": args.host,
         "port": args.port,
         "api_key": args.api_key or os.environ.get("ADAGEOVLN_API_KEY") or fields.get("api_key"),
         "retention": args.retention,
-        "retention_kwargs": json.loads(args.retention_kwargs) if args.retention_kwargs else None,
+        "retention_kwargs": _json_flag("--retention-kwargs", args.retention_kwargs) if args.retention_kwargs else None,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,
         "torch_threads": args.threads,
         "workers": args.workers,
     }
     fields.update({k: v for k, v in overrides.items() if v is not None})
-    config = ServerConfig.from_dict(fields)
+    config = ServerConfig.from_dict(fields, args.config or "serve flags")
+    check_port_free(config.host, config.port)  # before the model load, which takes seconds
     policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint).to(args.device)
     server = PolicyServer(policy, config, name=Path(args.checkpoint).resolve().name)
     try:

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import dataclasses
 import ipaddress
-import json
+import socket
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from adageovln.config import config_from_dict
+from adageovln.config import config_from_dict, load_config
+from adageovln.errors import ConfigError
 
 
 @dataclass
@@ -25,6 +26,9 @@ class ServerConfig:
     - `max_image_pixels`: the largest image (H·W), checked before decoding.
     - `max_sessions`: concurrent connections; the next one gets a `too_many_sessions` error.
     - `idle_timeout_s`: a session with no message for this long gets `idle_timeout` and is closed.
+    - `reset_timeout_s`: the same, sooner, for a connection with no episode going (before its
+      first successful `reset`, or after a failed step): such a connection holds a session slot
+      without using it, so it cannot keep every slot for the idle timeout.
     - `max_episode_steps`: steps per episode before `episode_limit` (the KV memory of `full`
       retention grows with every step).
     - `max_instruction_chars`: the longest instruction.
@@ -42,6 +46,7 @@ class ServerConfig:
     max_image_pixels: int = 1920 * 1200
     max_sessions: int = 8
     idle_timeout_s: float = 300.0
+    reset_timeout_s: float = 10.0
     max_episode_steps: int = 2000
     max_instruction_chars: int = 4000
     retention: str = "full"
@@ -58,8 +63,9 @@ class ServerConfig:
                 raise ValueError(f"ServerConfig.{name} must be positive, got {getattr(self, name)}")
         if self.torch_threads is not None and self.torch_threads <= 0:
             raise ValueError(f"ServerConfig.torch_threads must be positive or None, got {self.torch_threads}")
-        if self.idle_timeout_s <= 0:
-            raise ValueError(f"ServerConfig.idle_timeout_s must be positive, got {self.idle_timeout_s}")
+        for name in ("idle_timeout_s", "reset_timeout_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"ServerConfig.{name} must be positive, got {getattr(self, name)}")
         if not 0 <= int(self.port) < 65536:
             raise ValueError(f"ServerConfig.port must be in 0..65535, got {self.port}")
         if self.api_key is not None and not self.api_key:
@@ -77,15 +83,31 @@ class ServerConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ServerConfig:
-        return config_from_dict(cls, data, "ServerConfig")
+    def from_dict(cls, data: dict[str, Any], where: str = "ServerConfig") -> ServerConfig:
+        """Strict and typed (`adageovln.config.config_from_dict`)."""
+        return config_from_dict(cls, data, where)
 
     @classmethod
     def load(cls, path: str | Path) -> ServerConfig:
+        return load_config(cls, path)
+
+
+def check_port_free(host: str, port: int) -> None:
+    """A ConfigError naming the address unless `host:port` can be bound now (port 0 always can)."""
+    if port == 0:
+        return
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as exc:
+        raise ConfigError(f"--host {host!r} cannot be resolved ({exc}); pass an address of this machine") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path}: not valid JSON ({exc}); expected a ServerConfig dictionary") from exc
+            probe.bind(address)
+        except OSError as exc:
+            raise ConfigError(f"cannot listen on {host}:{port} ({exc.strerror}); another process holds the port: "
+                              "stop it or pass another --port") from None
 
 
 def is_loopback(host: str) -> bool:

@@ -33,6 +33,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from adageovln import __version__
+from adageovln.errors import ConfigError
 from adageovln.serving.config import ServerConfig
 from adageovln.serving.scheduler import FairScheduler
 from adageovln.serving.session import Session, parse_reset, parse_step
@@ -54,7 +55,11 @@ class PolicyServer:
         def make_agent():
             return Agent(policy, c.retention, c.retention_kwargs, reuse_history=c.reuse_history, decoding=c.decoding)
 
-        make_agent()  # a bad retention name or kwargs fails here, at start, not in the first session
+        try:  # a bad retention name or kwargs fails here, at start, not in the first session
+            make_agent()
+        except (KeyError, TypeError, ValueError) as exc:
+            text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+            raise ConfigError(f"--retention {c.retention!r} / --retention-kwargs {c.retention_kwargs}: {text}") from None
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
         self.scheduler = FairScheduler(workers=config.workers, initializer=self._init_worker)
@@ -161,10 +166,13 @@ class PolicyServer:
         try:
             await ws.send(pack({**self.metadata, "session_id": session_id}))
             while True:
+                waiting = session.instruction is None  # no episode going: the slot is held unused
+                timeout = min(self.config.reset_timeout_s, self.config.idle_timeout_s) if waiting else self.config.idle_timeout_s
                 try:
-                    data = await asyncio.wait_for(ws.recv(), self.config.idle_timeout_s)
+                    data = await asyncio.wait_for(ws.recv(), timeout)
                 except asyncio.TimeoutError:  # TimeoutError itself from Python 3.11 on
-                    text = f"no message for {self.config.idle_timeout_s} s; the session is closed"
+                    what = "without a successful reset" if waiting else "without a message"
+                    text = f"{timeout} s {what}; the session is closed (send reset soon after connecting)"
                     await ws.send(pack(error_message("idle_timeout", text)))
                     await ws.close(1000, "idle timeout")
                     return

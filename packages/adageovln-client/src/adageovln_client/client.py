@@ -78,7 +78,9 @@ class PolicyClient:
         max_message_bytes: int = 16 * 2**20,
     ) -> "PolicyClient":
         """Open a session: connect (with `retries` more attempts, `retry_delay` doubling each
-        time) and read the server's metadata message. An API-key rejection is not retried."""
+        time) and read the server's metadata message. An API-key rejection is not retried; a
+        server that refuses the session answers an error instead of metadata, raised as
+        `ServerError` with its code (`too_many_sessions` when it is full)."""
         headers = {API_KEY_HEADER: api_key} if api_key else {}
         delay = retry_delay
         for attempt in range(retries + 1):
@@ -104,6 +106,9 @@ class PolicyClient:
             time.sleep(delay)
             delay *= 2
         metadata = _receive(ws, timeout)
+        if metadata.get("type") == "error":  # e.g. too_many_sessions: the server refused this connection
+            ws.close()
+            raise ServerError(str(metadata.get("code")), str(metadata.get("message")))
         if metadata.get("type") != "metadata":
             ws.close()
             raise ConnectionError(f"{url} did not send metadata first (got {metadata.get('type')!r})")

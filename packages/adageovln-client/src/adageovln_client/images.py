@@ -12,9 +12,9 @@ from __future__ import annotations
 import io
 
 import numpy as np
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
-from adageovln_client.protocol import ProtocolError
+from adageovln_client.protocol import ProtocolError, describe_error
 
 IMAGE_FORMATS = ("raw", "png", "jpeg")
 
@@ -86,8 +86,11 @@ def decode_image(value, max_pixels: int) -> np.ndarray:
             rgb = np.array(image.convert("RGB"))
     except ProtocolError:
         raise
+    except UnidentifiedImageError:  # its message shows the BytesIO object, which says nothing
+        raise ProtocolError("bad_image", f"the {len(data)} bytes of \"data\" are not a {fmt} image "
+                            "(send the encoded file, see adageovln_client.encode_image)") from None
     except Exception as exc:  # Pillow raises many types for corrupt data
-        raise ProtocolError("bad_image", f"cannot decode the {fmt} image ({type(exc).__name__}: {exc})") from None
+        raise ProtocolError("bad_image", f"cannot decode the {fmt} image ({describe_error(exc)})") from None
     return rgb
 
 

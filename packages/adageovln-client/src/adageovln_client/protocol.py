@@ -129,12 +129,20 @@ def unpack(data: bytes, max_bytes: int | None = None) -> dict:
     except ProtocolError:
         raise
     except Exception as exc:  # msgpack raises several unrelated types for corrupt input
-        raise ProtocolError("bad_message", f"message is not valid msgpack ({type(exc).__name__}: {exc})") from None
+        raise ProtocolError("bad_message", f"message is not valid msgpack ({describe_error(exc)})") from None
     if not isinstance(message, dict):
         raise ProtocolError("bad_message", f"a message must be a msgpack map, got {type(message).__name__}")
     if not isinstance(message.get("type"), str):
         raise ProtocolError("bad_message", 'a message must have a string "type" field')
     return message
+
+
+def describe_error(exc: Exception) -> str:
+    """`Type: message`, or what the type means where the library gives no message (msgpack's
+    FormatError for a byte that starts no msgpack value)."""
+    text = str(exc) or {"FormatError": "a byte that starts no msgpack value",
+                        "StackError": "nesting too deep"}.get(type(exc).__name__, "no detail given")
+    return f"{type(exc).__name__}: {text}"
 
 
 def error_message(code: str, message: str, request: str | None = None) -> dict:
