@@ -6,20 +6,25 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 import torch
 from eval_support import MAX_STEPS, cli_env, config_flags, eval_config, python_cli, run_cli
 
 from adageovln.data.episodes import Episode
+from adageovln.errors import RunFolderError
 from adageovln.evaluation.config import EvalConfig
 from adageovln.evaluation.metrics import aggregate
 from adageovln.evaluation.results import merge_run, rank_file, read_records, repair_tail
-from adageovln.evaluation.runner import Shard, plan_episodes, run_eval, shard_episodes
+from adageovln.evaluation.runner import Shard, plan_episodes, prepare_run_dir, run_eval, shard_episodes
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True)
@@ -235,12 +240,68 @@ def test_a_rank_refuses_its_own_earlier_results_but_not_its_peers(tiny_checkpoin
         prepare_run_dir(config, False, Shard(1, 2))
 
 
-def test_main_job_without_checkpoint_names_the_folder_and_how_to_make_it(tmp_path):
-    done = subprocess.run(python_cli("eval"), env={**cli_env(), "ADAGEOVLN_DATA": str(tmp_path / "data")},
-                          cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False)
-    assert done.returncode == 2
-    assert "checkpoints/small" in done.stderr and "adageovln train" in done.stderr
-    assert not (tmp_path / "runs").exists() and not (tmp_path / "data").exists()  # nothing half-made
+def test_the_main_job_runs_from_any_folder_and_its_run_resumes_from_another(tiny_world, tmp_path):
+    """The shipped checkpoint comes with the package, and the run's config.json works from any folder."""
+    first, second = tmp_path / "a", tmp_path / "b"
+    first.mkdir()
+    second.mkdir()
+    flags = ["--data-dir", str(tiny_world), "--num-episodes", "1", "--max-steps", "3", "--workers", "1", "--no-progress"]
+    done = subprocess.run(python_cli("eval", *flags, "--out", "runs/m"), env=cli_env(), cwd=first,
+                          capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    run = first / "runs" / "m"
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["checkpoint"]["path"] == str(REPO_ROOT / "checkpoints" / "small") and summary["episodes"] == 1
+    assert EvalConfig.load(run / "config.json").checkpoint is None  # the shipped one, wherever it is installed
+    records = read_records(rank_file(run, 0, 1))
+    again = subprocess.run(python_cli("eval", "--config", str(run / "config.json"), "--out", str(run), "--resume",
+                                      "--no-progress"), env=cli_env(), cwd=second, capture_output=True, text=True,
+                           timeout=300, check=False)
+    assert again.returncode == 0, again.stderr
+    assert read_records(rank_file(run, 0, 1)) == records and len(records) == 1  # resumed: nothing ran again
+
+
+def test_the_run_identity_is_the_checkpoint_not_how_its_path_is_spelled(tiny_checkpoint, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(tiny_checkpoint, tmp_path / "ck")
+    shutil.copytree(tiny_checkpoint, tmp_path / "copy")
+    spellings = ["ck", "./ck/", str(tmp_path / "ck"), str(tmp_path / "copy")]
+    assert len({EvalConfig(checkpoint=c).config_hash() for c in spellings}) == 1
+    started = EvalConfig(checkpoint="ck", output_dir="run", progress=False)
+    prepare_run_dir(started, False)
+    rank_file(tmp_path / "run", 0, 1).write_text(json.dumps({"episode_id": "1"}) + "\n")
+    assert prepare_run_dir(EvalConfig(checkpoint="./ck/", output_dir="run"), True).resolve() == tmp_path / "run"
+    weights = tmp_path / "copy" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-4] + bytes(4))  # other weights: another evaluation
+    with pytest.raises(RunFolderError, match=r"fields differ: \['checkpoint'\]"):
+        prepare_run_dir(EvalConfig(checkpoint="copy", output_dir="run"), True)
+
+
+def test_a_failed_start_is_taken_over_but_recorded_results_never(tiny_checkpoint, tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({"checkpoint": str(tiny_checkpoint), "retention": "full"}))
+    (out / "plan.json").write_text(json.dumps({"episodes": ["7"], "world_size": 1}))
+    corrected = EvalConfig(checkpoint=str(tiny_checkpoint), retention="ghost", output_dir=str(out))
+    assert prepare_run_dir(corrected, False) == out
+    assert EvalConfig.load(out / "config.json").retention == "ghost" and not (out / "plan.json").exists()
+    rank_file(out, 0, 1).write_text(json.dumps({"episode_id": "1"}) + "\n")
+    with pytest.raises(RunFolderError, match="different evaluation"):
+        prepare_run_dir(EvalConfig(checkpoint=str(tiny_checkpoint), retention="full", output_dir=str(out)), False)
+    assert rank_file(out, 0, 1).read_text() == json.dumps({"episode_id": "1"}) + "\n"
+
+
+def test_build_folders_of_dead_processes_are_removed(tmp_path):
+    from adageovln.evaluation.world_data import remove_stale_builds
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    dead = tmp_path / f"r2r_val_unseen_g1_abc.building.{gone.stdout.strip()}"
+    live = tmp_path / f"r2r_val_unseen_g1_abc.building.{os.getpid()}"
+    for folder in (dead, live):
+        (folder / "scenes").mkdir(parents=True)
+    assert remove_stale_builds(tmp_path) == [dead]
+    assert not dead.exists() and live.exists()
 
 
 def test_fusion_variant_must_match_the_checkpoint(tiny_checkpoint, tiny_world, tmp_path):

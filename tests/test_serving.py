@@ -572,3 +572,47 @@ def test_built_in_world_episodes_served_equal_in_process_evaluation(running, pol
     assert [r["metrics"] for r in served] == [r["metrics"] for r in local]
     assert result["success_rate"]["served"] == result["success_rate"]["in_process"] is not None
     assert all(r["metrics"]["steps"] == len(r["actions"]) >= 1 for r in served)
+
+
+def test_the_client_names_a_full_server_by_its_error_code(policy):
+    with ServerThread(PolicyServer(policy, ServerConfig(port=0, torch_threads=1, max_sessions=1))) as server:
+        first = PolicyClient.connect(server.url)
+        with pytest.raises(ServerError) as info:
+            PolicyClient.connect(server.url)
+        assert info.value.code == "too_many_sessions" and "1 sessions" in str(info.value)
+        first.close()
+
+
+def test_a_connection_without_an_episode_is_closed_soon_and_frees_its_slot(policy):
+    config = ServerConfig(port=0, torch_threads=1, max_sessions=1, reset_timeout_s=0.3, idle_timeout_s=300)
+    with ServerThread(PolicyServer(policy, config)) as server:
+        started = time.monotonic()
+        ws = _raw(server.url)  # connects, never resets
+        answer = unpack(ws.recv(timeout=10))
+        assert answer["code"] == "idle_timeout" and "reset" in answer["message"] and time.monotonic() - started < 5
+        assert _wait_for_sessions(server, 0) == 0
+        with PolicyClient.connect(server.url) as client:  # the slot is free again; an episode going is not cut short
+            client.reset(INSTRUCTIONS[0])
+            time.sleep(0.6)
+            assert client.step(_frames(1)[0]).step == 0
+
+
+def test_image_and_msgpack_errors_say_what_is_wrong():
+    from adageovln_client.images import decode_image
+    from adageovln_client.protocol import ProtocolError
+
+    with pytest.raises(ProtocolError) as info:
+        decode_image({"format": "png", "data": b"\x89PNG garbage"}, 10**6)
+    assert "BytesIO" not in str(info.value) and "not a png image" in str(info.value)
+    with pytest.raises(ProtocolError) as info:
+        unpack(b"\xc1")
+    assert str(info.value).startswith("message is not valid msgpack (FormatError: ") and not str(info.value).endswith(": )")
+
+
+def test_serve_help_says_a_command_line_key_shows_in_ps(capsys):
+    from adageovln.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["serve", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "visible" in text and "`ps`" in text and "ADAGEOVLN_API_KEY" in text

@@ -61,13 +61,14 @@ def _check(hint: Any, value: Any, where: str, name: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
+        options = [a for a in args if a is not type(None)]
         errors = []
-        for option in (a for a in args if a is not type(None)):
+        for option in options:
             try:
                 return _check(option, value, where, name)
             except ConfigError as exc:
                 errors.append(exc)
-        if len(errors) == 1:
+        if len(options) == 1 and options[0] not in _NAMES:  # a container or dataclass: its own, deeper error
             raise errors[0]
         raise ConfigError(f"{where}: {name}: expected {_expected(hint)}, got {_describe(value)}")
     if dataclasses.is_dataclass(hint):
