@@ -120,3 +120,22 @@ def test_random_walks_never_enter_obstacles(sliding):
         assert grid.is_navigable(p)
         assert grid.clearance(p) >= grid.radius - 1e-9
     assert collisions > 10  # the walk did push against walls and furniture
+
+
+def test_the_world_grid_reaches_the_cells_behind_passages_narrower_than_its_old_cells():
+    """Issue 19: in house val_unseen_0006_s0 the agent slides through a band whose 0.1 m cell centres
+    are all blocked, into cells from which the 0.1 m grid reads no distance to the goal. WorldEnv's
+    grid has the generator's connectivity resolution (0.05 m), which reaches them."""
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+    from adageovln.envs.world.generator import CONNECTIVITY_RESOLUTION
+
+    env = WorldEnv(WorldEnvConfig(render_rgb=False, render_depth=False))
+    scene, goal = "world/val_unseen_0006_s0", [1.15, 0.0, 4.35]
+    positions = np.array([[7.751, 0.0, 1.615], [5.608, 0.0, 0.962]])
+    grid = env.store.grid(scene, env.config.agent.radius)
+    house = env.store.house(scene)
+    coarse = NavGrid(house.obstacle_footprints(), (0.0, 0.0, house.width, house.depth), radius=0.1, resolution=0.1)
+    assert grid.resolution == CONNECTIVITY_RESOLUTION and all(grid.is_navigable(p) for p in positions)
+    assert np.isinf(coarse.lookup_many(coarse.distance_field(goal), positions)).all()
+    distances = grid.lookup_many(grid.distance_field(goal), positions)
+    assert np.isfinite(distances).all() and (distances >= np.hypot(*(positions - goal)[:, [0, 2]].T)).all()

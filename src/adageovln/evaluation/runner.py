@@ -254,7 +254,7 @@ def make_env(config: EvalConfig):
         env = WorldEnv(WorldEnvConfig(camera_preset=camera, max_steps=config.max_steps,
                                       render_depth=False), scenes_dir=split.scenes_dir, gt=gt)
         facts = {"backend": "world", "episode_file": str(split.episode_file), "scenes_dir": str(split.scenes_dir),
-                 "camera_preset": camera}
+                 "camera_preset": camera, "grid_resolution": env.config.grid_resolution}
         return env, episodes, facts
     from adageovln.envs.habitat import make_habitat_env
 

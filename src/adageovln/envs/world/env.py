@@ -28,6 +28,7 @@ from adageovln.envs.base import (
     heading_to_quaternion,
     quaternion_to_heading,
 )
+from adageovln.envs.world.generator import CONNECTIVITY_RESOLUTION
 from adageovln.errors import DatasetError
 from adageovln.evaluation.metrics import EpisodeMeasures, MetricsConfig
 
@@ -55,7 +56,7 @@ class WorldEnvConfig:
     render_rgb: bool = True
     render_depth: bool = True
     exact_dtw: bool = False
-    grid_resolution: float = 0.1
+    grid_resolution: float = CONNECTIVITY_RESOLUTION  # 0.05 m, the generator's connectivity check
 
     def resolved_camera(self) -> CameraConfig:
         return self.camera if self.camera is not None else camera_preset(self.camera_preset)

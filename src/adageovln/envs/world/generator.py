@@ -22,6 +22,9 @@ from adageovln.envs.world.house import Doorway, House, Prim, Room, WorldObject
 
 GENERATOR_VERSION = 1
 _Q = 0.05  # layout coordinates are multiples of 5 cm
+# m: the grid on which every house is checked connected; WorldEnv's geodesic grid uses the same, so
+# that whatever the check let through (a passage narrower than a coarser cell) the grid reaches too
+CONNECTIVITY_RESOLUTION = 0.05
 
 
 @dataclass
@@ -126,7 +129,8 @@ def generate_house(group: str, index: int, seed: int = 0, config: HouseGenConfig
         if attempt < 5:
             objects += _furnish(frng, rooms, doorways, objects, width, depth, config)
         house = House(name, width, depth, config.wall_height, rooms, doorways, walls, objects, GENERATOR_VERSION)
-        grid = NavGrid(house.obstacle_footprints(), (0.0, 0.0, width, depth), radius=config.validation_radius, resolution=0.05)
+        grid = NavGrid(house.obstacle_footprints(), (0.0, 0.0, width, depth), radius=config.validation_radius,
+                       resolution=CONNECTIVITY_RESOLUTION)
         if _connected(house, grid):
             return house
     raise RuntimeError(f"house {name}: the layout itself is not connected for radius {config.validation_radius}")
