@@ -2,7 +2,7 @@
 
 The shipped small checkpoint (the main job's policy) is found, in order, at:
 1. `$ADAGEOVLN_CHECKPOINT` (a policy folder), if set;
-2. `adageovln/checkpoints/small` inside the installed package (a wheel ships it there);
+2. `adageovln/shipped_checkpoints/small` inside the installed package (a wheel ships it there);
 3. `checkpoints/small` of the checkout the package is imported from (an editable install or
    `PYTHONPATH=src`),
 so `adageovln eval` finds it from any working directory.
@@ -30,7 +30,7 @@ def shipped_candidates() -> list[Path]:
     """Where the shipped checkpoint is looked for, in order (see the module docstring)."""
     if os.environ.get(CHECKPOINT_ENV):
         return [Path(os.environ[CHECKPOINT_ENV]).expanduser()]
-    return [_PACKAGE / "checkpoints" / SHIPPED_NAME, _PACKAGE.parent.parent / "checkpoints" / SHIPPED_NAME]
+    return [_PACKAGE / "shipped_checkpoints" / SHIPPED_NAME, _PACKAGE.parent.parent / "checkpoints" / SHIPPED_NAME]
 
 
 def shipped_checkpoint() -> Path:

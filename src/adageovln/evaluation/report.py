@@ -86,7 +86,7 @@ def _memory_table(summary: dict[str, Any]) -> str:
 def _facts(summary: dict[str, Any]) -> str:
     cfg = summary["config"]
     parts = [
-        f"checkpoint <code>{html.escape(cfg['checkpoint'])}</code> (fusion {html.escape(str(summary.get('checkpoint', {}).get('fusion')))})",
+        f"checkpoint <code>{html.escape(str(summary.get('checkpoint', {}).get('path') or cfg['checkpoint']))}</code> (fusion {html.escape(str(summary.get('checkpoint', {}).get('fusion')))})",
         f"backend {html.escape(cfg['backend'])}, {html.escape(cfg['dataset'])} {html.escape(cfg['split'])}, "
         f"camera preset {html.escape(str(summary.get('env', {}).get('camera_preset', cfg['camera_preset'])))}",
         f"retention {html.escape(cfg['retention'])}, budget {html.escape(str(cfg['budget']))}; max steps {cfg['max_steps']}",

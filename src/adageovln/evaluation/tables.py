@@ -86,7 +86,7 @@ def run_report(summary: dict[str, Any]) -> str:
         f"{cfg['dataset']} {cfg['split']} ({summary['env']['backend'] if 'env' in summary else cfg['backend']}): "
         f"{summary['episodes']}/{summary['planned']} episodes"
         + ("" if summary["complete"] else f", INCOMPLETE: {len(summary['missing'])} missing"),
-        f"checkpoint {cfg['checkpoint']} (fusion {summary.get('checkpoint', {}).get('fusion', '?')}), "
+        f"checkpoint {summary.get('checkpoint', {}).get('path') or cfg['checkpoint']} (fusion {summary.get('checkpoint', {}).get('fusion', '?')}), "
         f"retention {cfg['retention']}" + (f" {cfg['budget']}" if cfg.get("budget") is not None else "")
         + (f", forced STOP at step {cfg['force_stop_at']} (labelled protocol deviation)" if cfg.get("force_stop_at") else ""),
         "",
