@@ -275,6 +275,9 @@ def test_the_run_identity_is_the_checkpoint_not_how_its_path_is_spelled(tiny_che
     weights.write_bytes(weights.read_bytes()[:-4] + bytes(4))  # other weights: another evaluation
     with pytest.raises(RunFolderError, match=r"fields differ: \['checkpoint'\]"):
         prepare_run_dir(EvalConfig(checkpoint="copy", output_dir="run"), True)
+    expected, saved = started.config_hash(), EvalConfig.load(tmp_path / "run" / "config.json")
+    shutil.rmtree(tmp_path / "ck")  # the run's config still says what it measured (merge, compare)
+    assert saved.config_hash() == expected
 
 
 def test_a_failed_start_is_taken_over_but_recorded_results_never(tiny_checkpoint, tmp_path):

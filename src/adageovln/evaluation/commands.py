@@ -103,7 +103,8 @@ def config_from_args(args: argparse.Namespace):
     config = EvalConfig.from_dict(data, args.config if getattr(args, "config", None) else "eval flags")
     config = dataclasses.replace(
         config, checkpoint=None if config.checkpoint is None else str(resolve_checkpoint(config.checkpoint)),
-        data_dir=None if config.data_dir is None else str(Path(config.data_dir).expanduser().resolve()))
+        data_dir=None if config.data_dir is None else str(Path(config.data_dir).expanduser().resolve()),
+    ).with_checkpoint_digest()  # afresh: a --config file's digest may be of an older checkpoint
     resume = bool(getattr(args, "resume", False))
     if getattr(args, "out", _UNSET) is _UNSET and not getattr(args, "config", None):
         default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)

@@ -46,7 +46,9 @@ class EvalConfig:
     - `checkpoint`: a policy folder (`AdaGeoVLNPolicy.save_pretrained`); None: the shipped small
       checkpoint (`adageovln.checkpoints.shipped_checkpoint`). The command line stores it as an
       absolute path, so a run folder's config.json works from any directory. What identifies the
-      checkpoint in the config hash is its content digest, not the path's spelling.
+      checkpoint in the config hash is its content digest, not the path's spelling:
+      `checkpoint_sha256`, which the command line and the run folder's config.json hold (so that a
+      run can be merged and compared after its checkpoint moved), or else the digest of the folder.
     - `fusion`: the fusion mapping the checkpoint must have (`none`, `single_deep`, `deep_x3`,
       `hierarchical`), checked on load; None accepts the checkpoint's own. A fusion variant is a
       separately trained checkpoint (paper Table III), never switched at inference.
@@ -78,6 +80,7 @@ class EvalConfig:
     """
 
     checkpoint: str | None = None
+    checkpoint_sha256: str | None = None
     fusion: str | None = None
     backend: str = "world"
     dataset: str = "r2r"
@@ -138,12 +141,20 @@ class EvalConfig:
         """The checkpoint's absolute folder (the shipped one for None); CheckpointNotFound if absent."""
         return resolve_checkpoint(self.checkpoint)
 
+    def checkpoint_digest(self) -> str:
+        """`checkpoint_sha256`, or the digest of the checkpoint folder's files when it is None."""
+        return self.checkpoint_sha256 or checkpoint_digest(self.checkpoint_folder())
+
+    def with_checkpoint_digest(self) -> EvalConfig:
+        """This config with `checkpoint_sha256` computed afresh from the checkpoint folder."""
+        return dataclasses.replace(self, checkpoint_sha256=checkpoint_digest(self.checkpoint_folder()))
+
     def measured_dict(self) -> dict[str, Any]:
         """The fields that define what is measured (the hashed part): the checkpoint as the digest
         of its files and the data folder as an absolute path, so that any spelling of the same
         inputs is the same evaluation."""
-        data = {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS}
-        data["checkpoint"] = "sha256:" + checkpoint_digest(self.checkpoint_folder())
+        data = {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS and k != "checkpoint_sha256"}
+        data["checkpoint"] = "sha256:" + self.checkpoint_digest()
         if self.data_dir is not None:
             data["data_dir"] = str(Path(self.data_dir).expanduser().resolve())
         return data

@@ -399,7 +399,7 @@ def prepare_run_dir(config: EvalConfig, resume: bool, shard: Shard | None = None
                 stale.unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     if not existing.is_file():
-        config.save(existing)
+        config.with_checkpoint_digest().save(existing)
     return out
 
 
