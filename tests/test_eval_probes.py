@@ -78,6 +78,8 @@ def test_the_main_job_leaves_a_runs_main_of_another_evaluation_alone(tmp_path, m
     assert config.output_dir == f"runs/main-{EvalConfig().config_hash()[:8]}" and resume
     EvalConfig(output_dir="runs/main").save(tmp_path / "runs" / "main" / "config.json")  # the same evaluation: resumed
     assert config_from_args(build_parser().parse_args(["eval"]))[0].output_dir == "runs/main"
+    (tmp_path / "runs" / "main" / "config.json").write_text('{"checkpoint": "moved/away"}')  # its checkpoint is gone
+    assert config_from_args(build_parser().parse_args(["eval"]))[0].output_dir.startswith("runs/main-")
 
 
 def _record(eid, success, ne, kv):

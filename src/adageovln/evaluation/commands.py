@@ -91,6 +91,7 @@ def config_from_args(args: argparse.Namespace):
     import dataclasses
 
     from adageovln.checkpoints import resolve_checkpoint
+    from adageovln.errors import CheckpointError, ConfigError
     from adageovln.evaluation.config import EvalConfig
 
     config = EvalConfig.load(args.config) if getattr(args, "config", None) else EvalConfig()
@@ -110,7 +111,10 @@ def config_from_args(args: argparse.Namespace):
         default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)
         if config.config_hash() == default.config_hash():
             held = Path("runs/main/config.json")
-            other = held.is_file() and EvalConfig.load(held).config_hash() != config.config_hash()
+            try:
+                other = held.is_file() and EvalConfig.load(held).config_hash() != config.config_hash()
+            except (ConfigError, CheckpointError):  # unreadable, or its checkpoint is gone: another evaluation
+                other = True
             output_dir = f"runs/main-{config.config_hash()[:8]}" if other else "runs/main"
         else:
             name = f"{config.dataset}-{config.split}-{config.retention}-{config.checkpoint_folder().name}"
