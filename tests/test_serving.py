@@ -590,6 +590,7 @@ def test_a_connection_without_an_episode_is_closed_soon_and_frees_its_slot(polic
         ws = _raw(server.url)  # connects, never resets
         answer = unpack(ws.recv(timeout=10))
         assert answer["code"] == "idle_timeout" and "reset" in answer["message"] and time.monotonic() - started < 5
+        assert server.server.metadata["limits"]["reset_timeout_s"] == 0.3
         assert _wait_for_sessions(server, 0) == 0
         with PolicyClient.connect(server.url) as client:  # the slot is free again; an episode going is not cut short
             client.reset(INSTRUCTIONS[0])

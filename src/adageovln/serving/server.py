@@ -92,6 +92,7 @@ class PolicyServer:
                 "max_image_pixels": c.max_image_pixels,
                 "max_sessions": c.max_sessions,
                 "idle_timeout_s": c.idle_timeout_s,
+                "reset_timeout_s": c.reset_timeout_s,
                 "max_episode_steps": c.max_episode_steps,
                 "max_instruction_chars": c.max_instruction_chars,
             },
