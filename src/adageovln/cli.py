@@ -1,7 +1,9 @@
 """The `adageovln` command. Each subcommand is thin: it parses flags and calls the library.
 
 Subcommands register themselves in `COMMANDS` as (name, add_arguments, run); keep the heavy
-imports inside `run` so that `adageovln --help` stays fast.
+imports inside `run` so that `adageovln --help` stays fast. Bad input (any
+`adageovln.errors.InputError`) is one line on stderr and exit status 2 (`main`); `--debug` shows
+its traceback. Any other exception is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -44,24 +46,49 @@ def _world_args(parser: argparse.ArgumentParser) -> None:
         for split in ("train", "val_seen", "val_unseen"):
             build.add_argument(f"--{kind}-{split.replace('_', '-')}-paths", type=int, dest=f"{kind}_{split}_paths",
                                help=f"number of {kind} {split} paths")
+    build.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out (once the build is done)")
     build.add_argument("--quiet", action="store_true")
 
 
 def _world_run(args: argparse.Namespace) -> int:
-    from adageovln.config import load_config
-    from adageovln.envs.world.build import WorldBuildConfig, build_world
+    """Validate the config and --out, build into a temporary folder beside --out, then move it in
+    place: a failed or killed build never leaves a half-written --out."""
+    import dataclasses
+    import os
+    import shutil
+    from pathlib import Path
 
-    cfg = load_config(WorldBuildConfig, args.config) if args.config else WorldBuildConfig()
+    from adageovln.config import config_from_dict, load_config
+    from adageovln.envs.world.build import WorldBuildConfig, build_world
+    from adageovln.errors import RunFolderError
+
+    data = dataclasses.asdict(load_config(WorldBuildConfig, args.config) if args.config else WorldBuildConfig())
     for name in ("seed", "train_houses", "val_unseen_houses"):
         if getattr(args, name) is not None:
-            setattr(cfg, name, getattr(args, name))
+            data[name] = getattr(args, name)
     for kind in ("r2r", "rxr"):
-        sizes = getattr(cfg, f"{kind}_paths")
         for split in ("train", "val_seen", "val_unseen"):
             value = getattr(args, f"{kind}_{split}_paths")
             if value is not None:
-                setattr(sizes, split, value)
-    summary = build_world(args.out, cfg, progress=not args.quiet)
+                data[f"{kind}_paths"] = {**data[f"{kind}_paths"], split: value}
+    cfg = config_from_dict(WorldBuildConfig, data, args.config or "world build flags")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file; pass a folder")
+    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
+        raise RunFolderError(f"--out {out} exists and is not empty; pass --overwrite to replace it, or another --out")
+    tmp = out.with_name(f"{out.name}.building.{os.getpid()}")
+    try:
+        summary = build_world(tmp, cfg, progress=not args.quiet)
+        if out.is_dir():
+            old = out.with_name(f"{out.name}.replaced.{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     for key, stats in summary["datasets"].items():
         print(f"{key:<16} {stats['episodes']:>6} episodes  {stats['paths']:>5} paths  "
               f"oracle SPL {stats['mean_oracle_spl'] or 0:.3f}  {stats['mean_words'] or 0:.0f} words")
@@ -631,7 +658,9 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs an API key)")
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument(
-        "--api-key", default=None, help="required key (default: the ADAGEOVLN_API_KEY environment variable)"
+        "--api-key", default=None,
+        help="required key; prefer the ADAGEOVLN_API_KEY environment variable: a key given here is visible to "
+             "every user of this machine in `ps`",
     )
     parser.add_argument("--config", default=None, help="a ServerConfig JSON file; flags given here override it")
     parser.add_argument("--retention", default=None, help="retention policy of every session (default: full)")
@@ -644,31 +673,47 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
                         help="inference worker threads (sessions stepping at once; default 1, more for a GPU)")
 
 
+def _json_flag(flag: str, text: str):
+    import json
+
+    from adageovln.errors import ConfigError
+
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{flag} {text!r} is not valid JSON ({exc}); e.g. '{{\"budgets\": 4096}}'") from None
+
+
 def _serve_run(args: argparse.Namespace) -> int:
     import asyncio
-    import json
     import logging
     import os
     from pathlib import Path
 
+    from adageovln.config import read_json
+    from adageovln.errors import ConfigError
     from adageovln.policy import AdaGeoVLNPolicy
     from adageovln.serving import PolicyServer, ServerConfig
+    from adageovln.serving.config import check_port_free
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    fields = json.loads(Path(args.config).read_text()) if args.config else {}
+    fields = read_json(args.config, "a JSON object of ServerConfig fields") if args.config else {}
+    if not isinstance(fields, dict):
+        raise ConfigError(f"{args.config}: expected a JSON object of ServerConfig fields, got a {type(fields).__name__}")
     overrides = {
         "host": args.host,
         "port": args.port,
         "api_key": args.api_key or os.environ.get("ADAGEOVLN_API_KEY") or fields.get("api_key"),
         "retention": args.retention,
-        "retention_kwargs": json.loads(args.retention_kwargs) if args.retention_kwargs else None,
+        "retention_kwargs": _json_flag("--retention-kwargs", args.retention_kwargs) if args.retention_kwargs else None,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,
         "torch_threads": args.threads,
         "workers": args.workers,
     }
     fields.update({k: v for k, v in overrides.items() if v is not None})
-    config = ServerConfig.from_dict(fields)
+    config = ServerConfig.from_dict(fields, args.config or "serve flags")
+    check_port_free(config.host, config.port)  # before the model load, which takes seconds
     policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint).to(args.device)
     server = PolicyServer(policy, config, name=Path(args.checkpoint).resolve().name)
     try:
@@ -710,18 +755,30 @@ COMMANDS: list[Command] = [
 
 
 def build_parser() -> argparse.ArgumentParser:
+    debug = "show the traceback of a bad-input error (a bug's traceback is always shown)"
     parser = argparse.ArgumentParser(prog="adageovln", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help=debug)
     sub = parser.add_subparsers(dest="command", required=True)
     for name, help_text, add_arguments, run in COMMANDS:
         p = sub.add_parser(name, help=help_text)
         add_arguments(p)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug)
         p.set_defaults(_run=run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; bad input is one line `adageovln CMD: error: ...` on stderr and status 2."""
+    from adageovln.errors import InputError
+
     args = build_parser().parse_args(argv)
-    return int(args._run(args) or 0)
+    try:
+        return int(args._run(args) or 0)
+    except InputError as exc:
+        if args.debug:
+            raise
+        print(f"adageovln {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
