@@ -328,11 +328,9 @@ class AdaGeoVLNPolicy(nn.Module):
             ids, owner = self.processor.encode_dialogue(ex["instruction"], ex["num_history"], answers)
             rows.append(ids)
             owners.append(owner)
-            targets.append([-100] * len(ids))
-            for i, (labels, shown) in enumerate(zip(turns, answers, strict=True)):
-                positions = [p for p, turn in enumerate(owner) if turn == i]
-                for p, target in zip(positions, self.processor.answer_targets(labels, shown), strict=True):
-                    targets[-1][p] = target
+            # the answer tokens' targets, turn after turn, as they stand in the row
+            targets.append([t for labels, shown in zip(turns, answers, strict=True)
+                            for t in self.processor.answer_targets(labels, shown)])
             num_images += ex["num_history"] + len(turns)
         length = max(len(r) for r in rows)
         pad = self.processor.tokenizer.token_id("<|endoftext|>")
@@ -344,7 +342,7 @@ class AdaGeoVLNPolicy(nn.Module):
         for i, (ids, owner, target, ex) in enumerate(zip(rows, owners, targets, examples)):
             row, turn = torch.tensor(ids), torch.tensor(owner)
             input_ids[i, : len(ids)] = row
-            label_ids[i, : len(ids)] = torch.tensor(target)
+            label_ids[i, : len(ids)][turn >= 0] = torch.tensor(target)
             answer_turns[i, : len(ids)] = turn
             weights = torch.tensor([float(w) for w in ex.get("turn_weights", [1.0] * (int(turn.max()) + 1))])
             supervised = label_ids[i, : len(ids)] != -100
