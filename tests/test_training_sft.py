@@ -258,6 +258,16 @@ def test_held_out_validator_scores_teacher_forced_predictions(data):
         sum(hits[f"acc_{n}"] / hits[f"acc_{n}#count"] for n in present) / len(present))
     assert math.isfinite(result["val_loss"]) and result["val_loss"] > 0
     assert all(0 <= result[f"val_auc_{n}"] <= 1 for n in present if f"val_auc_{n}" in result)
+    assert 0 <= result["val_false_stop_rate"] <= 1
+
+
+def test_false_stop_rate_counts_stop_answers_to_moving_labels_only():
+    from adageovln.training.sft import false_stop_rate
+
+    target = torch.tensor([0, 0, 1, 1, 2, 3])  # STOP, STOP, FWD, FWD, LEFT, RIGHT
+    predicted = torch.tensor([0, 1, 0, 1, 0, 3])
+    assert false_stop_rate(predicted, target) == pytest.approx(2 / 4)  # a STOP answered to FWD and to LEFT
+    assert false_stop_rate(torch.tensor([1, 2]), torch.tensor([0, 0])) == 0.0  # no moving labels
 
 
 def test_one_vs_rest_auc_ranks_each_actions_probability():

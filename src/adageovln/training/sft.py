@@ -283,13 +283,23 @@ def per_action_recall(predicted: torch.Tensor, target: torch.Tensor) -> dict[str
     return out
 
 
+def false_stop_rate(predicted: torch.Tensor, target: torch.Tensor) -> float:
+    """The share of the labels other than STOP (`target [N]`) that the argmax (`predicted [N]`)
+    answers with STOP: the per-decision chance of ending an episode early. Over d decisions a rate r
+    ends an episode before its goal with probability 1 - (1 - r)^d (≈ 0.63 for r = 0.028, d = 35)."""
+    moving = target != ACTION_NAMES.index("STOP")
+    if not bool(moving.any()):
+        return 0.0
+    return float((predicted[moving] == ACTION_NAMES.index("STOP")).float().mean())
+
+
 def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,
                        batch: int = 16, seed: int = 0) -> Callable:
     """Periodic SFT validation without an environment: teacher-forced loss and first-action accuracy
     on the step samples of held-out trajectories (`data`, with its feature `cache`), at most
     `max_samples` of them spread evenly over the set. Adds per-action recall `val_acc_{ACTION}`,
     `val_balanced_accuracy`, their mean over the actions present (the majority action alone scores
-    1/4), and `val_auc_{ACTION}` (`one_vs_rest_auc`)."""
+    1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`) and `val_false_stop_rate` (`false_stop_rate`)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
@@ -322,6 +332,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         out.update(action_cross_entropy(scores_all, target))
         out.update({f"val_acc_{name}": value for name, value in recall.items() if name != "balanced_accuracy"})
         out["val_balanced_accuracy"] = recall["balanced_accuracy"]
+        out["val_false_stop_rate"] = false_stop_rate(predicted, target)
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
         return out
 
