@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from adageovln.data.collection import collect_dagger, world_teacher
+from adageovln.data.collection import STOP, collect_dagger, world_teacher
 from adageovln.data.episodes import find_episode_file, find_gt_file, load_gt
 from adageovln.data.trajectories import Trajectories, TrajectoryWriter
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
@@ -255,3 +255,23 @@ def test_dagger_saves_the_learners_features_as_cache_features_computes_them(worl
     with pytest.raises(ValueError, match="--beta 0"):
         collect_in_world(world, "r2r", "train", tmp_path / "mixed", mode="dagger", policy=str(tmp_path / "learner"),
                          features=str(tmp_path / "mixed_cache"), beta=0.5, limit=1, max_actions=3)
+
+
+def test_a_dagger_learner_that_never_stops_drives_to_the_action_cap(world, tmp_path):
+    import math
+
+    import torch
+
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 0.5})
+    policy.save_pretrained(tmp_path / "learner")  # under the argmax this learner answers STOP at its first step
+    stats = collect_in_world(world, "r2r", "train", tmp_path / "dagger", mode="dagger", policy=str(tmp_path / "learner"),
+                             limit=2, max_actions=7, learner_stop_threshold=math.inf)
+    assert stats.written == 2
+    for entry in Trajectories(tmp_path / "dagger").entries:
+        executed = entry.extra["executed_actions"]
+        assert len(executed) == entry.num_frames == 7 and STOP not in executed
+    with pytest.raises(ValueError, match="--mode dagger"):
+        collect_in_world(world, "r2r", "train", tmp_path / "oracle", learner_stop_threshold=math.inf, limit=1)

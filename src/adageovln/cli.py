@@ -442,6 +442,9 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-actions", type=int, default=498,
                         help="cut a trajectory after this many actions (default 498, StreamVLN's; oracle paths that "
                              "do not STOP by then are dropped, DAgger ones kept with the teacher's last label)")
+    parser.add_argument("--learner-stop-threshold", type=float, metavar="T",
+                        help="dagger: the learner's STOP rule (the Agent's stop_threshold; default argmax). inf: it never "
+                             "stops, so a trajectory runs to --max-actions and also visits the states after a false STOP")
     parser.add_argument("--one-per-path", action="store_true",
                         help="one episode per path, its instructions taken in turn (path i: its episode i mod count)")
     parser.add_argument("--image-format", choices=("png", "jpg"), default="png")
@@ -458,7 +461,8 @@ def _collect_run(args: argparse.Namespace) -> int:
                              beta=args.beta, with_geometry=args.geometry, limit=args.limit,
                              image_format=args.image_format, camera_preset=args.camera_preset, seed=args.seed,
                              paths=args.paths, one_per_path=args.one_per_path, stop_radius=args.stop_radius,
-                             features=args.features, max_actions=args.max_actions)
+                             features=args.features, max_actions=args.max_actions,
+                             learner_stop_threshold=args.learner_stop_threshold)
     print(f"written {stats.written} trajectories ({stats.frames} frames), skipped {stats.skipped_existing} existing, "
           f"dropped {stats.dropped}")
     return 0

@@ -167,13 +167,15 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                      beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
                      camera_preset: str = "vlnce_224", seed: int = 0, paths: tuple[int, int | None] | None = None,
                      one_per_path: bool = False, stop_radius: float = 0.25, features: str | None = None,
-                     max_actions: int = 498):
+                     max_actions: int = 498, learner_stop_threshold: float | None = None):
     """Collect trajectories of a world split (see `adageovln.data.collection`); `paths` and
     `one_per_path` choose the episodes (`select_paths`); `stop_radius`: where the oracle teacher
     answers STOP (`world_teacher`). `features` (dagger): a feature cache folder that receives the
     learner's GFM features of every driven frame as they are computed (full retention, the
     `cache-features` default), so the trajectories need no second GFM pass. `max_actions`: the
-    per-trajectory action cap (498: StreamVLN's)."""
+    per-trajectory action cap (498: StreamVLN's). `learner_stop_threshold` (dagger): the learner
+    Agent's `stop_threshold` (None: the argmax; `math.inf`: it never stops, so its trajectories run to
+    `max_actions` and the teacher also labels the states after what would have been a false STOP)."""
     import functools
 
     from adageovln.data.collection import collect_dagger, collect_gt_replay, collect_oracle, select_paths, world_teacher
@@ -183,6 +185,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
         raise ValueError(f"stop_radius must be > 0 m, got {stop_radius}")
     if max_actions < 1:
         raise ValueError(f"max_actions must be >= 1, got {max_actions}")
+    if learner_stop_threshold is not None and mode != "dagger":
+        raise ValueError(f"learner_stop_threshold is the DAgger learner's STOP rule: it needs --mode dagger, got {mode!r}")
     if features is not None and mode != "dagger":
         raise ValueError(f"features are saved while the learner drives: --features needs --mode dagger, got {mode!r}")
     teacher = functools.partial(world_teacher, stop_radius=stop_radius)
@@ -201,7 +205,7 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                 raise ValueError("--mode dagger needs --policy (the learner checkpoint)")
             from adageovln.policy import AdaGeoVLNPolicy, Agent
 
-            agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy))
+            agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy), stop_threshold=learner_stop_threshold)
             actor = agent_actor(agent)
 
             def learner(env_, episode):
