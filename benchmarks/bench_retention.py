@@ -215,7 +215,7 @@ def main() -> None:
     started = time.time()
     print(f"part 1: VGGT-1B bf16 step at {width}x{height} with navigation's 900K memory ...", flush=True)
     step = time_vggt_step(config, width, height, args.step_reps)
-    print(f"  step {step['step_s']:.2f} s (reps {['%.2f' % s for s in step['step_s_all']]}), "
+    print(f"  step {step['step_s']:.2f} s (reps {[f'{s:.2f}' for s in step['step_s_all']]}), "
           f"{step['cached_frame_equivalents']:.1f} frame-equivalents cached per layer", flush=True)
 
     torch.manual_seed(0)

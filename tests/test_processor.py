@@ -10,8 +10,9 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from adageovln.constants import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.policy import Processor, ProcessorConfig, parse_actions, sample_history
-from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS
 from adageovln.policy.tokenizer import QwenVocabTokenizer, build_compact_tokenizer
 from adageovln.policy.vlm import check_token_ids, vlm_config
 

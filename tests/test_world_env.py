@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from adageovln.constants import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.data.episodes import Episode
-from adageovln.envs.base import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, NavEnv, heading_to_quaternion
+from adageovln.envs.base import NavEnv, heading_to_quaternion
 from adageovln.envs.world.env import AgentConfig, WorldEnv, WorldEnvConfig
 from adageovln.envs.world.generator import house_name
 from adageovln.envs.world.scenes import SceneStore

@@ -12,6 +12,7 @@ import argparse
 import sys
 from collections.abc import Callable
 
+from adageovln.constants import DEFAULT_CAMERA_PRESET, FUSION_DEPTHS, MAX_STEPS, SUCCESS_DISTANCE
 from adageovln.evaluation.commands import COMMANDS as EVALUATION_COMMANDS
 
 Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
@@ -100,7 +101,7 @@ def _metrics_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trajectories", required=True, help="a .jsonl of per-episode trajectory records")
     parser.add_argument("--gt", help="the {split}_gt.json.gz file (enables nDTW / SDTW)")
     parser.add_argument("--exact-dtw", action="store_true", help="exact DTW instead of fastdtw (radius 1)")
-    parser.add_argument("--success-distance", type=float, default=3.0)
+    parser.add_argument("--success-distance", type=float, default=SUCCESS_DISTANCE)
     parser.add_argument("--out", help="write {summary, episodes} JSON here")
 
 
@@ -184,7 +185,7 @@ def _calibrate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="r2r", help="with --world: r2r or rxr")
     parser.add_argument("--split", default="train", help="with --world: episode split")
     parser.add_argument("--episodes", type=int, default=13, help="with --world: number of episodes (GHOST: 13 sequences)")
-    parser.add_argument("--camera-preset", default="vlnce_224", help="with --world: camera preset rendered before resizing")
+    parser.add_argument("--camera-preset", default=DEFAULT_CAMERA_PRESET, help="with --world: camera preset rendered before resizing")
     parser.add_argument("--size", type=_parse_size, default=(518, 392), help="frame WIDTHxHEIGHT the frames are resized to")
     parser.add_argument("--max-frames", type=int, default=60, help="frames per sequence (GHOST: 60)")
     parser.add_argument("--cosine", choices=("per_channel", "per_token"), default="per_channel",
@@ -384,7 +385,7 @@ def _cache_args(parser: argparse.ArgumentParser) -> None:
     source.add_argument("--policy", help="policy checkpoint whose GFM to use")
     parser.add_argument("--data", required=True, help="trajectory root")
     parser.add_argument("--out", required=True, help="cache folder (resumable)")
-    parser.add_argument("--depths", type=int, nargs="+", default=[11, 17, 23])
+    parser.add_argument("--depths", type=int, nargs="+", default=list(FUSION_DEPTHS))
     parser.add_argument("--image-size", type=_parse_size, default=(112, 112), help="GFM input WIDTHxHEIGHT (processor gfm_image_size)")
     parser.add_argument("--retention", default="full", help="retention policy the stream runs with (build_retention name)")
     parser.add_argument("--confidences", action="store_true", help="also store depth / point confidence maps")
@@ -448,7 +449,7 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--one-per-path", action="store_true",
                         help="one episode per path, its instructions taken in turn (path i: its episode i mod count)")
     parser.add_argument("--image-format", choices=("png", "jpg"), default="png")
-    parser.add_argument("--camera-preset", default="vlnce_224", help="world camera preset")
+    parser.add_argument("--camera-preset", default=DEFAULT_CAMERA_PRESET, help="world camera preset")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int)
 
@@ -506,7 +507,7 @@ def _rollouts_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retention", default="full", help="Agent retention policy")
     parser.add_argument("--stop-threshold", type=float,
                         help="decision rule: STOP exactly when P(STOP) >= this, else the best other action (default: argmax, the paper's decoding)")
-    parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="episode step limit (VLN-CE: 500)")
     parser.add_argument("--out", help="append per-episode records (jsonl) and write the summary beside it")
     parser.add_argument("--resume", action="store_true", help="go on with the records already in --out (same flags)")
     parser.add_argument("--seed", type=int, default=0)
@@ -548,7 +549,7 @@ def _stop_sweep_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
     parser.add_argument("--num", type=int, help="episodes spread evenly over the split (default: all)")
     parser.add_argument("--retention", default="full", help="Agent retention policy")
-    parser.add_argument("--max-steps", type=int, default=500, help="episode step limit (VLN-CE: 500)")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="episode step limit (VLN-CE: 500)")
     parser.add_argument("--thresholds", type=float, nargs="+", help="P(STOP) thresholds to score (default: a grid)")
     parser.add_argument("--out", help="write the curves and the scores (JSON)")
     parser.add_argument("--threads", type=int)

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from adageovln.constants import SUCCESS_DISTANCE
 from adageovln.errors import DatasetError, DatasetNotFound
 
 DEFAULT_RXR_LANGUAGES = ("en-US", "en-IN")
@@ -172,7 +173,7 @@ def _parse_episode(record: Any, path: Path, index: int, dataset: str, split: str
         start = _numbers(start, "field 'start_position'", 3)
         rot = _numbers(rot, "field 'start_rotation'", 4)
         goal = _numbers(goals[0]["position"], "field 'goals[0].position'", 3)
-        radius = _numbers([goals[0].get("radius", 3.0)], "field 'goals[0].radius'", 1)[0]
+        radius = _numbers([goals[0].get("radius", SUCCESS_DISTANCE)], "field 'goals[0].radius'", 1)[0]
         reference = [_numbers(p, f"field 'reference_path[{i}]'", 3) for i, p in enumerate(ref)]
     except DatasetError as exc:
         raise DatasetError(f"{where} {exc}; fix or drop that episode") from None

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from adageovln.constants import FUSION_DEPTHS
 from adageovln.data.trajectories import Trajectories
 
 CACHE_CONFIG = "cache_config.json"
@@ -44,7 +45,7 @@ class FeatureCacheConfig:
     - `dtype`: storage dtype; `shard_size`: trajectories per shard.
     """
 
-    depths: tuple[int, ...] = (11, 17, 23)
+    depths: tuple[int, ...] = FUSION_DEPTHS
     retention: str = "full"
     retention_kwargs: dict = dataclasses.field(default_factory=dict)
     image_size: tuple[int, int] = (112, 112)

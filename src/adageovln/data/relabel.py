@@ -23,8 +23,8 @@ import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from adageovln.constants import STOP
 from adageovln.data.annotations import Annotation, read_annotations, write_annotations
-from adageovln.data.collection import STOP
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 Conventions (Habitat's): Y-up world, metres, quaternions [x, y, z, w]; an agent with identity
 rotation looks along -Z; TURN_LEFT is a positive rotation about +Y. Action ids are
-HabitatSimActions': STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3.
+HabitatSimActions' (`adageovln.constants`).
 """
 
 from __future__ import annotations
@@ -13,9 +13,6 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-
-STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
-ACTION_NAMES = {STOP: "STOP", MOVE_FORWARD: "MOVE_FORWARD", TURN_LEFT: "TURN_LEFT", TURN_RIGHT: "TURN_RIGHT"}
 
 
 @dataclass

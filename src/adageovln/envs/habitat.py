@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.constants import MAX_STEPS, SUCCESS_DISTANCE
 from adageovln.envs.base import CameraConfig, Observation, camera_to_world, heading_to_quaternion, quaternion_to_heading
 from adageovln.errors import ConfigError, DependencyError
 
@@ -54,8 +55,8 @@ class HabitatPreset:
     forward_step: float = 0.25
     turn_angle: float = 15.0
     allow_sliding: bool = True
-    max_steps: int = 500
-    success_distance: float = 3.0
+    max_steps: int = MAX_STEPS
+    success_distance: float = SUCCESS_DISTANCE
     source: str = ""
 
     def camera(self) -> CameraConfig:
@@ -162,7 +163,7 @@ class MeasureBridge:
 
     HABITAT_KEYS = ("distance_to_goal", "success", "spl", "oracle_success", "path_length", "ndtw", "sdtw")
 
-    def __init__(self, episode, start_position, start_distance: float, gt=None, success_distance: float = 3.0):
+    def __init__(self, episode, start_position, start_distance: float, gt=None, success_distance: float = SUCCESS_DISTANCE):
         from adageovln.evaluation.metrics import EpisodeMeasures, MetricsConfig
 
         self.episode_id = str(episode.episode_id)
@@ -302,5 +303,6 @@ def make_habitat_env(config) -> tuple[HabitatEnv, list, dict[str, Any]]:
     work = Path(config.output_dir) / "habitat_dataset"
     env = HabitatEnv(episodes, scenes, work, preset_name, config.split, gt, config.max_steps)
     facts = {"backend": "habitat", "episode_file": str(episode_file), "scenes_dir": str(scenes),
-             "preset": env.preset.to_dict(), "camera_preset": preset_name}
+             "preset": env.preset.to_dict(), "camera_preset": preset_name,
+             "success_distance": env.preset.success_distance}
     return env, episodes, facts

@@ -20,6 +20,7 @@ from typing import Any
 
 from adageovln.checkpoints import checkpoint_digest, resolve_checkpoint
 from adageovln.config import config_from_dict, load_config, save_config
+from adageovln.constants import MAX_STEPS
 
 SHIPPED_CHECKPOINT = "the shipped small checkpoint"  # what a `checkpoint` of None is, in messages
 DATA_ENV = "ADAGEOVLN_DATA"
@@ -91,7 +92,7 @@ class EvalConfig:
     budget_profile: str | None = None
     num_episodes: int | None = MAIN_JOB_EPISODES
     episode_selection: str = "spread"
-    max_steps: int = 500
+    max_steps: int = MAX_STEPS
     force_stop_at: int | None = None
     camera_preset: str | None = None
     decoding: str = "scores"

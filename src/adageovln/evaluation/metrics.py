@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.constants import SUCCESS_DISTANCE
 from adageovln.errors import DatasetError, DatasetNotFound
 
-SUCCESS_DISTANCE = 3.0
 METRIC_KEYS = ("distance_to_goal", "success", "oracle_success", "oracle_navigation_error", "spl", "path_length",
                "ndtw", "sdtw", "steps")
 

@@ -19,7 +19,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from adageovln.envs.base import ACTION_NAMES
+from adageovln.constants import ACTION_NAMES, SUCCESS_DISTANCE
 from adageovln.evaluation.results import load_summary, read_records
 from adageovln.evaluation.tables import MEMORY_LABELS, METRIC_COLUMNS, budget_line, metric_columns
 
@@ -121,6 +121,11 @@ def _episode_table(records: list[dict[str, Any]], max_rows: int) -> str:
     return f"<table>{head}{''.join(rows)}</table>{more}"
 
 
+def success_distance(summary: dict[str, Any]) -> float:
+    """The run's success distance (m): its env facts' (runs before they recorded it: the protocol's)."""
+    return float(summary.get("env", {}).get("success_distance", SUCCESS_DISTANCE))
+
+
 def _topdown(record: dict[str, Any], summary: dict[str, Any], path: Path) -> bool:
     scenes = summary.get("env", {}).get("scenes_dir")
     if summary.get("env", {}).get("backend") != "world" or not scenes or not Path(scenes).is_dir():
@@ -131,7 +136,7 @@ def _topdown(record: dict[str, Any], summary: dict[str, Any], path: Path) -> boo
     store = SceneStore(scenes)
     house = store.house(record["scene_id"])
     image = topdown_map(house, reference_path=record["reference_path"], trajectory=record["positions"],
-                        goal=record["goal"], success_distance=3.0, pixels_per_metre=24)
+                        goal=record["goal"], success_distance=success_distance(summary), pixels_per_metre=24)
     image.save(path)
     return True
 
@@ -162,7 +167,7 @@ def _episode_view(record: dict[str, Any], summary: dict[str, Any], run_dir: Path
     if _topdown(record, summary, assets / "topdown.png"):
         parts.append(f"<figure><img src='episodes/{safe}/topdown.png' alt='top-down map' style='max-width:420px'>"
                      "<figcaption>top-down map: reference path (green), trajectory (blue), start (white), goal and "
-                     "3 m success circle (red)</figcaption></figure>")
+                     f"{success_distance(summary):g} m success circle (red)</figcaption></figure>")
     else:
         parts.append("<p class='facts'>no top-down map (built-in world runs only)</p>")
     if record["view"]["held"]:
@@ -177,7 +182,7 @@ def _episode_view(record: dict[str, Any], summary: dict[str, Any], run_dir: Path
     return "".join(parts)
 
 
-def _summary_plots(records: list[dict[str, Any]], out: Path) -> str:
+def _summary_plots(records: list[dict[str, Any]], out: Path, radius: float) -> str:
     """Distance to goal and GFM-KV over the steps of every episode (one line each)."""
     from adageovln.evaluation.plots import episodes_plot
 
@@ -186,10 +191,10 @@ def _summary_plots(records: list[dict[str, Any]], out: Path) -> str:
     distance = [(list(range(len(r["distance_to_goal"]))), [float("nan") if d is None else d for d in r["distance_to_goal"]])
                 for r in records]
     kv = [(r["agent_call_steps"], [b / 1e6 for b in r["kv_bytes"]]) for r in records]
-    episodes_plot(distance, "distance to goal (m)", out / "distance.png", hline=3.0)
+    episodes_plot(distance, "distance to goal (m)", out / "distance.png", hline=radius)
     episodes_plot(kv, "GFM-KV (MB)", out / "kv.png")
     return ("<div class='row'><figure><img src='distance.png' alt='distance to goal per step'><figcaption>geodesic "
-            "distance to goal per step, every episode (dashed: 3 m success distance)</figcaption></figure>"
+            f"distance to goal per step, every episode (dashed: {radius:g} m success distance)</figcaption></figure>"
             "<figure><img src='kv.png' alt='GFM-KV per step'><figcaption>retained GFM-KV per step, every episode"
             "</figcaption></figure></div>")
 
@@ -202,7 +207,7 @@ def write_run_report(run_dir: Path, out: Path, max_episodes: int = 50) -> Path:
     title = f"AdaGeoVLN evaluation: {summary['run']}"
     views = [r for r in records if "view" in r]
     body = [f"<h1>{html.escape(title)}</h1>", _facts(summary), "<h2>Metrics</h2>", _metrics_table(summary),
-            "<h2>Memory and speed</h2>", _memory_table(summary), _summary_plots(records, out),
+            "<h2>Memory and speed</h2>", _memory_table(summary), _summary_plots(records, out, success_distance(summary)),
             "<h2>Episodes</h2>", _episode_table(records, max_episodes),
             "<h2>Episode views</h2>", *(_episode_view(r, summary, run_dir, out) for r in views)]
     if not views:

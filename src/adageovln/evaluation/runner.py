@@ -30,6 +30,7 @@ import torch
 
 from adageovln.checkpoints import checkpoint_digest
 from adageovln.config import closest_key_error, read_json
+from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
 from adageovln.errors import CheckpointError, ConfigError, DatasetError, RunFolderError
 from adageovln.evaluation.config import EPISODE_SELECTIONS, EvalConfig
 from adageovln.evaluation.probes import MemoryProbe, device_description
@@ -44,7 +45,6 @@ from adageovln.evaluation.results import (
 )
 
 THUMBNAIL_WIDTH = 112
-WORLD_CAMERA = "vlnce_224"  # the built-in world's camera when the config names none
 
 
 @dataclass(frozen=True)
@@ -250,11 +250,12 @@ def make_env(config: EvalConfig):
 
         split, episodes = _world_split(config)
         gt = load_gt(split.gt_file) if split.gt_file.is_file() else None
-        camera = config.camera_preset or WORLD_CAMERA
+        camera = config.camera_preset or DEFAULT_CAMERA_PRESET
         env = WorldEnv(WorldEnvConfig(camera_preset=camera, max_steps=config.max_steps,
                                       render_depth=False), scenes_dir=split.scenes_dir, gt=gt)
         facts = {"backend": "world", "episode_file": str(split.episode_file), "scenes_dir": str(split.scenes_dir),
-                 "camera_preset": camera, "grid_resolution": env.config.grid_resolution}
+                 "camera_preset": camera, "grid_resolution": env.config.grid_resolution,
+                 "success_distance": env.config.success_distance}
         return env, episodes, facts
     from adageovln.envs.habitat import make_habitat_env
 
@@ -281,7 +282,7 @@ def frames_held(memory, frames: int) -> list[float]:
 def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, views_dir: Path | None,
                 rank: int) -> dict[str, Any]:
     """Run one episode to its end and return its record (see `results`)."""
-    from adageovln.envs.base import STOP, quaternion_to_heading
+    from adageovln.envs.base import quaternion_to_heading
 
     torch.manual_seed(episode_seed(config.seed, episode.episode_id))
     start = time.perf_counter()

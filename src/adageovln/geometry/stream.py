@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from adageovln.constants import FUSION_DEPTHS
 from adageovln.geometry.heads import CameraTrunkCache
 from adageovln.geometry.model import VGGT
 from adageovln.memory import FrameEvidence, FullRetention, KVMemory, LayerKV, RetentionPolicy, TokenLayout
@@ -84,7 +85,7 @@ class GeometryStream:
         self,
         model: VGGT,
         retention: RetentionPolicy | None = None,
-        depths: Iterable[int] = (11, 17, 23),
+        depths: Iterable[int] = FUSION_DEPTHS,
         heads: Iterable[str] = ("depth", "point"),
         camera_mode: str = "causal",
     ) -> None:

@@ -1,10 +1,10 @@
 """The VLM policy: Qwen3.5 with hierarchical geometry fusion, its processor, and the streaming agent."""
 
+from adageovln.constants import ACTION_NAMES
 from adageovln.policy.agent import Agent, StepStats
 from adageovln.policy.config import PolicyConfig
 from adageovln.policy.modeling import AdaGeoVLNPolicy, Decision
 from adageovln.policy.processor import (
-    ACTION_NAMES,
     Processor,
     ProcessorConfig,
     Prompt,

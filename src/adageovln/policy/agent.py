@@ -34,11 +34,10 @@ from dataclasses import asdict, dataclass
 
 import torch
 
+from adageovln.constants import FUSION_DEPTHS, STOP
 from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
-from adageovln.policy.processor import STOP, sample_history, window_start
-
-GEOMETRY_DEPTHS = (11, 17, 23)
+from adageovln.policy.processor import sample_history, window_start
 
 
 @dataclass
@@ -113,7 +112,7 @@ class Agent:
                 gh, gw = self.processor.config.vlm_grid
                 kwargs["relevance_encoder"] = policy.fusion.relevance_encoder(gh, gw)
             self.retention = build_retention(retention, **kwargs)
-            depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
+            depths = tuple(sorted(set(FUSION_DEPTHS) | set(self.retention.needs_depths)))
             # heads=(): the stream adds the heads the retention policy reads (its `needs`)
             self.stream = GeometryStream(policy.gfm, retention=self.retention, depths=depths, heads=())
         self.instruction: str | None = None

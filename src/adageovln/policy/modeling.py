@@ -26,10 +26,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from adageovln.constants import STOP
 from adageovln.errors import CheckpointError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
 from adageovln.policy.config import PolicyConfig
-from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, STOP, Processor, ProcessorConfig, Prompt
+from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, Processor, ProcessorConfig, Prompt
 from adageovln.policy.tokenizer import QwenVocabTokenizer, TextTokenizer, build_compact_tokenizer, load_tokenizer
 from adageovln.policy.vlm import (
     build_vlm,

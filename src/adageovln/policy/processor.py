@@ -42,6 +42,7 @@ import torch
 import torch.nn.functional as F
 
 from adageovln.config import config_from_dict, read_json
+from adageovln.constants import ACTION_NAMES, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.errors import CheckpointError, CheckpointNotFound
 from adageovln.policy.tokenizer import (
     IM_END,
@@ -53,9 +54,6 @@ from adageovln.policy.tokenizer import (
     load_tokenizer,
 )
 
-# Habitat action ids (VLN-CE): 0 STOP, 1 MOVE_FORWARD 0.25 m, 2 TURN_LEFT 15°, 3 TURN_RIGHT 15°.
-STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
-ACTION_NAMES = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
 ACTION_WORDS = ACTION_NAMES  # JanusVLN
 ACTION_ARROWS = ("STOP", "↑", "←", "→")  # StreamVLN
 ACTION_STYLES = {"words": ACTION_WORDS, "arrows": ACTION_ARROWS}

@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS
+
 
 def camera_intrinsics(matrix, height: int, width: int) -> dict:
     """float [3, 3] pinhole matrix (pixels) and the frame size → the `reset` message's intrinsics."""
@@ -114,8 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", default="r2r", choices=["r2r", "rxr"])
     parser.add_argument("--split", default="val_unseen")
     parser.add_argument("--limit", type=int, default=10, help="first N episodes of the split")
-    parser.add_argument("--camera", default="vlnce_224", help="WorldEnv camera preset")
-    parser.add_argument("--max-steps", type=int, default=500, help="actions before an episode times out")
+    parser.add_argument("--camera", default=DEFAULT_CAMERA_PRESET, help="WorldEnv camera preset")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="actions before an episode times out")
     parser.add_argument("--url", default=None, help="a running `adageovln serve`; default: start one here")
     parser.add_argument("--api-key", default=None)
     parser.add_argument("--format", default="png", choices=["png", "raw", "jpeg"])

@@ -33,6 +33,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from adageovln import __version__
+from adageovln.constants import ACTION_NAMES
 from adageovln.errors import ConfigError
 from adageovln.serving.config import ServerConfig
 from adageovln.serving.scheduler import FairScheduler
@@ -46,7 +47,7 @@ class PolicyServer:
     checkpoint folder's name)."""
 
     def __init__(self, policy, config: ServerConfig | None = None, name: str = "adageovln") -> None:
-        from adageovln.policy import ACTION_NAMES, Agent
+        from adageovln.policy import Agent
 
         self.policy = policy.eval()
         self.config = config or ServerConfig()

@@ -29,10 +29,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from adageovln.constants import ACTION_NAMES
 from adageovln.data.feature_cache import FeatureCache
 from adageovln.data.trajectories import Trajectories
 from adageovln.fusion.branch import group_2x2
-from adageovln.policy.processor import ACTION_NAMES
 from adageovln.training.sft import action_weights, per_action_recall
 
 

@@ -17,11 +17,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS
+
 Actor = Callable[[object, object], Callable[[object, dict], int]]  # (env, episode) -> act(obs, info) -> action
 
 
-def world_env(root: str | Path, dataset: str = "r2r", split: str = "val_unseen", camera_preset: str = "vlnce_224",
-              with_gt: bool = True, render_depth: bool = True, max_steps: int = 500):
+def world_env(root: str | Path, dataset: str = "r2r", split: str = "val_unseen", camera_preset: str = DEFAULT_CAMERA_PRESET,
+              with_gt: bool = True, render_depth: bool = True, max_steps: int = MAX_STEPS):
     """(WorldEnv over the saved houses of `root`, episodes of (dataset, split))."""
     from adageovln.data.episodes import find_episode_file, find_gt_file, load_episodes, load_gt
     from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
@@ -111,7 +113,7 @@ def summarize(records: list[dict]) -> dict[str, float]:
 
 
 def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | None = None, dataset: str = "r2r",
-                      out: str | Path | None = None, max_steps: int = 500, resume: bool = False) -> dict:
+                      out: str | Path | None = None, max_steps: int = MAX_STEPS, resume: bool = False) -> dict:
     """Summary over `num` episodes spread evenly over the split (all by default: index i·len/num);
     per-episode records are appended to `out` (jsonl) as they finish when given. `max_steps`: the
     episode step limit (500 = the VLN-CE protocol; lower only for quick periodic validation).
@@ -165,7 +167,7 @@ def world_validator(root, split: str = "val_unseen", num: int = 4, retention: st
 
 def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", policy: str | None = None,
                      beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
-                     camera_preset: str = "vlnce_224", seed: int = 0, paths: tuple[int, int | None] | None = None,
+                     camera_preset: str = DEFAULT_CAMERA_PRESET, seed: int = 0, paths: tuple[int, int | None] | None = None,
                      one_per_path: bool = False, stop_radius: float = 0.25, features: str | None = None,
                      max_actions: int = 498, learner_stop_threshold: float | None = None):
     """Collect trajectories of a world split (see `adageovln.data.collection`); `paths` and

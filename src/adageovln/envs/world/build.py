@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from adageovln.constants import MAX_STEPS, SUCCESS_DISTANCE
 from adageovln.data.episodes import Episode, GroundTruth, write_episodes, write_gt
 from adageovln.envs.base import heading_to_quaternion
 from adageovln.envs.world.env import AgentConfig, WorldEnv, WorldEnvConfig
@@ -61,7 +62,7 @@ class WorldBuildConfig:
     rxr_max_path: float = 32.0
     agent: AgentConfig = field(default_factory=AgentConfig)
     house: HouseGenConfig = field(default_factory=HouseGenConfig)
-    max_steps: int = 500
+    max_steps: int = MAX_STEPS
 
     def __post_init__(self) -> None:
         """Counts that the build can honour: houses for every split that draws paths, >= 1
@@ -240,7 +241,7 @@ def build_world(out: str | Path, config: WorldBuildConfig | None = None, progres
                 start, heading, path, geo, keys = sample
                 ref = _resample(path)
                 probe = Episode("probe", str(k), scene, tuple(start), tuple(heading_to_quaternion(heading)),
-                                tuple(path[-1]), 3.0, [tuple(p) for p in ref], "", dataset=kind, split=split)
+                                tuple(path[-1]), SUCCESS_DISTANCE, [tuple(p) for p in ref], "", dataset=kind, split=split)
                 g, _, info = rollout(env, probe, waypoints=keys)
                 m = info["metrics"]
                 if m["success"] != 1.0:
@@ -263,7 +264,7 @@ def build_world(out: str | Path, config: WorldBuildConfig | None = None, progres
                         info_field["role"] = "guide"
                     episodes.append(Episode(eid, str(k), scene, tuple(round(float(v), 4) for v in start),
                                             tuple(float(v) for v in heading_to_quaternion(heading)),
-                                            tuple(round(float(v), 4) for v in path[-1]), 3.0,
+                                            tuple(round(float(v), 4) for v in path[-1]), SUCCESS_DISTANCE,
                                             [tuple(p) for p in ref], text, instruction, info_field, kind, split))
                     gt[eid] = GroundTruth([tuple(p) for p in g["locations"]], g["actions"], g["forward_steps"])
                 if progress and (k + 1) % 100 == 0:

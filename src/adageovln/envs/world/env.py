@@ -15,11 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS, MOVE_FORWARD, STOP, SUCCESS_DISTANCE, TURN_LEFT, TURN_RIGHT
 from adageovln.envs.base import (
-    MOVE_FORWARD,
-    STOP,
-    TURN_LEFT,
-    TURN_RIGHT,
     CameraConfig,
     Observation,
     camera_preset,
@@ -48,11 +45,11 @@ class AgentConfig:
 class WorldEnvConfig:
     """camera_preset names a preset (`vlnce_224`, `streamvln_640x480`); `camera` overrides it."""
 
-    camera_preset: str = "vlnce_224"
+    camera_preset: str = DEFAULT_CAMERA_PRESET
     camera: CameraConfig | None = None
     agent: AgentConfig = field(default_factory=AgentConfig)
-    max_steps: int = 500
-    success_distance: float = 3.0
+    max_steps: int = MAX_STEPS
+    success_distance: float = SUCCESS_DISTANCE
     render_rgb: bool = True
     render_depth: bool = True
     exact_dtw: bool = False

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from adageovln.envs.base import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from adageovln.constants import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.envs.world.navigation import NavGrid
 
 

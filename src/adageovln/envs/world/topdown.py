@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from adageovln.constants import SUCCESS_DISTANCE
 from adageovln.envs.world.house import House
 
 
-def topdown_map(house: House, reference_path=None, trajectory=None, goal=None, success_distance: float = 3.0,
+def topdown_map(house: House, reference_path=None, trajectory=None, goal=None, success_distance: float = SUCCESS_DISTANCE,
                 grid=None, pixels_per_metre: int = 40):
     """A PIL RGB image: rooms (floor colour), walls, furniture, the navigable area of `grid` (a
     NavGrid) shaded, the reference path in green, the trajectory in blue, start (white dot), goal

@@ -1,0 +1,14 @@
+"""The VLN-CE protocol and the paper's fusion depths: the one home of these numbers.
+
+Action ids are HabitatSimActions': STOP=0, MOVE_FORWARD=1 (0.25 m), TURN_LEFT=2, TURN_RIGHT=3
+(15° each). An episode succeeds when the agent calls STOP strictly closer than
+`SUCCESS_DISTANCE` metres (geodesic) to the goal; it fails after `MAX_STEPS` actions without STOP.
+"""
+
+STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
+ACTION_NAMES = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")  # indexed by action id
+
+SUCCESS_DISTANCE = 3.0  # metres, strict (VLN-CE)
+MAX_STEPS = 500  # the VLN-CE episode step limit
+DEFAULT_CAMERA_PRESET = "vlnce_224"  # the VLN-CE R2R camera: RGB 224x224, HFOV 90
+FUSION_DEPTHS = (11, 17, 23)  # the GFM aggregator depths fused into the VLM (paper §III-B)
