@@ -26,9 +26,9 @@ from pathlib import Path
 
 import torch
 
-from adageovln.data.feature_cache import FeatureCacheConfig, build_feature_cache
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
+from adageovln.training.feature_cache import FeatureCacheConfig, build_feature_cache
 from adageovln.training.loop import build_optimizer
 from adageovln.training.pretrain_geometry import GeometryTask, geometry_preset
 from adageovln.training.sft import SFTTask, sft_preset

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from adageovln.data.step_samples import StepSamples
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.policy.processor import sample_history
 from adageovln.training.sft import SFTTask, _FirstAnswerLogits, sft_preset, turn_action_scores
+from adageovln.training.step_samples import StepSamples
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

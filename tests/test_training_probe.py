@@ -7,10 +7,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.geometry import VGGT, VGGTConfig
+from adageovln.training.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
 from adageovln.training.probe import (
     ProbeConfig,
     action_probe,

@@ -8,9 +8,9 @@ import math
 import pytest
 import torch
 
-from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
+from adageovln.training.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
 from adageovln.training.loop import LoopConfig, OptimConfig
 from adageovln.training.sft import SFTTask, sft_preset, train_policy
 

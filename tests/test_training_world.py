@@ -233,8 +233,8 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
 def test_dagger_saves_the_learners_features_as_cache_features_computes_them(world, tmp_path):
     import torch
 
-    from adageovln.data.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
     from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.training.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
 
     torch.manual_seed(0)
     policy = AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 0.5})

@@ -395,8 +395,8 @@ def _cache_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _cache_run(args: argparse.Namespace) -> int:
-    from adageovln.data.feature_cache import FeatureCacheConfig, build_feature_cache
     from adageovln.data.trajectories import Trajectories
+    from adageovln.training.feature_cache import FeatureCacheConfig, build_feature_cache
 
     _threads(args)
     if args.gfm:

@@ -14,7 +14,7 @@ are deterministic, so the replay visits the recorded states.
 folders of `src` into `dst`. Each entry keeps its original labels under `original_actions`, the
 radius under `stop_relabel_radius`, and the actions that moved the agent under `executed_actions`
 (an oracle trajectory's original labels), so a dialogue window shows them as its answers and
-supervises the relabelled STOP (`adageovln.data.step_samples`).
+supervises the relabelled STOP (`adageovln.training.step_samples`).
 """
 
 from __future__ import annotations

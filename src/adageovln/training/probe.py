@@ -30,9 +30,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from adageovln.constants import ACTION_NAMES
-from adageovln.data.feature_cache import FeatureCache
 from adageovln.data.trajectories import Trajectories
 from adageovln.fusion.branch import group_2x2
+from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.sft import action_weights, per_action_recall
 
 

@@ -25,12 +25,12 @@ from pathlib import Path
 import torch
 
 from adageovln.constants import ACTION_NAMES
-from adageovln.data.feature_cache import FeatureCache
-from adageovln.data.step_samples import ConcatSamples, StepSamples
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy.modeling import example_turns
 from adageovln.training.distributed import DistContext
+from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
+from adageovln.training.step_samples import ConcatSamples, StepSamples
 
 
 @dataclass

@@ -244,7 +244,7 @@ class _FeatureSaver:
 def _feature_saver(agent, folder: str, beta: float) -> _FeatureSaver:
     """A `_FeatureSaver` into cache `folder`: the agent must stream every frame (`beta` 0, one
     action per call) with full retention, so that its features are those `cache-features` computes."""
-    from adageovln.data.feature_cache import FeatureCacheConfig, FeatureCacheWriter, gfm_fingerprint
+    from adageovln.training.feature_cache import FeatureCacheConfig, FeatureCacheWriter, gfm_fingerprint
 
     k = agent.processor.config.actions_per_call
     if beta != 0 or k != 1:
