@@ -8,11 +8,13 @@ import json
 
 import pytest
 
-from adageovln.data.collection import STOP, collect_dagger, world_teacher
+from adageovln.constants import STOP
 from adageovln.data.episodes import find_episode_file, find_gt_file, load_gt
 from adageovln.data.trajectories import Trajectories, TrajectoryWriter
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
-from adageovln.training.validation import collect_in_world, evaluate_in_world, forward_until_blocked, world_env
+from adageovln.evaluation.rollouts import forward_until_blocked
+from adageovln.evaluation.world_eval import evaluate_in_world, world_env
+from adageovln.training.collection import collect_dagger, collect_in_world, world_teacher
 
 
 @pytest.fixture(scope="module")
@@ -107,8 +109,8 @@ def test_world_evaluation_reports_the_metrics(world, tmp_path):
 
 
 def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():
-    from adageovln.data.collection import select_paths
     from adageovln.data.episodes import Episode
+    from adageovln.training.collection import select_paths
 
     def ep(i, path):
         return Episode(str(i), path, "world/s", (0, 0, 0), (0, 0, 0, 1), (1, 0, 1), 3.0, [], "go")

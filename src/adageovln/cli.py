@@ -455,7 +455,7 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _collect_run(args: argparse.Namespace) -> int:
-    from adageovln.training.validation import collect_in_world
+    from adageovln.training.collection import collect_in_world
 
     _threads(args)
     stats = collect_in_world(args.episodes, args.dataset, args.split, args.out, mode=args.mode, policy=args.policy,
@@ -480,7 +480,7 @@ def _relabel_args(parser: argparse.ArgumentParser) -> None:
 
 def _relabel_run(args: argparse.Namespace) -> int:
     from adageovln.data.relabel import relabel_root
-    from adageovln.training.validation import world_env
+    from adageovln.evaluation.world_eval import world_env
 
     env, episodes = world_env(args.episodes, args.dataset, args.split, render_depth=False)
     try:
@@ -517,7 +517,8 @@ def _rollouts_args(parser: argparse.ArgumentParser) -> None:
 def _rollouts_run(args: argparse.Namespace) -> int:
     import json
 
-    from adageovln.training.validation import evaluate_in_world, forward_until_blocked, policy_actor, random_actor
+    from adageovln.evaluation.rollouts import forward_until_blocked, policy_actor, random_actor
+    from adageovln.evaluation.world_eval import evaluate_in_world
 
     _threads(args)
     if args.policy:
@@ -561,8 +562,8 @@ def _stop_sweep_run(args: argparse.Namespace) -> int:
 
     from adageovln.evaluation.runner import spread_evenly
     from adageovln.evaluation.stop_sweep import DEFAULT_THRESHOLDS, markdown, score_thresholds, stop_curves
+    from adageovln.evaluation.world_eval import world_env
     from adageovln.policy import AdaGeoVLNPolicy, Agent
-    from adageovln.training.validation import world_env
 
     _threads(args)
     agent = Agent(AdaGeoVLNPolicy.from_pretrained(args.policy), retention=args.retention, stop_threshold=math.inf)

@@ -24,8 +24,8 @@ DEFAULT_THRESHOLDS = (0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7,
 def stop_curves(env, episodes: list, agent) -> list[dict[str, Any]]:
     """Rollouts of `agent` with STOP ruled out (its `stop_threshold` must be inf) recording P(STOP)
     per call."""
+    from adageovln.evaluation.rollouts import agent_actor, run_episodes
     from adageovln.policy.agent import stop_probability
-    from adageovln.training.validation import agent_actor, run_episodes
 
     if agent.stop_threshold != math.inf:
         raise ValueError("stop_curves needs an agent that never stops (Agent(..., stop_threshold=math.inf)), "

@@ -1,6 +1,6 @@
 """Collecting training trajectories in an environment: oracle demonstrations, gt replays and DAgger.
 
-Every collector drives a `NavEnv` (`reset(episode) -> obs`, `step(action) -> (obs, done, info)`)
+Every collector drives a `NavEnv` through the one episode loop (`adageovln.evaluation.rollouts`)
 and writes through a `TrajectoryWriter`, one trajectory per reference path: episodes that share
 (scene, trajectory_id), i.e. the same path with different instructions, become one trajectory
 whose `instructions` lists all of them (StreamVLN's layout), so each path is rendered once.
@@ -17,15 +17,19 @@ env's current state; `world_teacher` is the built-in world's reference-path foll
 
 from __future__ import annotations
 
+import functools
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
+from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
 from adageovln.data.trajectories import FrameCameras, TrajectoryWriter
+from adageovln.evaluation.rollouts import agent_actor, rollout
+from adageovln.evaluation.world_eval import world_env
 
-STOP = 0
 Teacher = Callable[[object, object], Callable[[], int]]
 
 
@@ -103,22 +107,26 @@ def _observe(rec: _Recording, obs, with_geometry: bool) -> None:
 
 
 def _run(env, episode, teacher: Teacher, make_driver, max_actions: int, with_geometry: bool) -> _Recording:
-    """Step one episode: at each state record the frame and the teacher's label, execute
-    `drive_fn(label, obs)` (`make_driver(env, episode)`, built after the reset); stops when the env
-    ends the episode (STOP executed, step limit) or after `max_actions` actions."""
+    """Step one episode (`rollout`): at each state record the frame and the teacher's label,
+    execute `drive_fn(label, obs)` (`make_driver(env, episode)`, built after the reset); stops when
+    the env ends the episode (STOP executed, step limit) or after `max_actions` actions."""
     rec = _Recording([], [], [], [], [], [])
-    obs = env.reset(episode)
-    label_fn = teacher(env, episode)
-    drive_fn = make_driver(env, episode)
-    done, info = False, {}
-    while not done and len(rec.executed) < max_actions:
-        _observe(rec, obs, with_geometry)
-        label = int(label_fn())
-        action = int(drive_fn(label, obs))
-        rec.labels.append(label)
-        rec.executed.append(action)
-        obs, done, info = env.step(action)
-    metrics = info.get("metrics") if done else None
+
+    def actor(env_, ep):
+        label_fn = teacher(env_, ep)
+        drive_fn = make_driver(env_, ep)
+
+        def act(obs, info) -> int:
+            _observe(rec, obs, with_geometry)
+            label = int(label_fn())
+            rec.labels.append(label)
+            return int(drive_fn(label, obs))
+
+        return act
+
+    done = rollout(env, episode, actor, max_actions=max_actions)
+    rec.executed = done.actions
+    metrics = done.metrics
     rec.success = bool(metrics.get("success")) if metrics else None
     return rec
 
@@ -252,3 +260,90 @@ def _progress(total: int, enabled: bool, desc: str):
     from tqdm import tqdm
 
     return tqdm(total=total, desc=f"collect {desc}", unit="traj")
+
+
+def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", policy: str | None = None,
+                     beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
+                     camera_preset: str = DEFAULT_CAMERA_PRESET, seed: int = 0, paths: tuple[int, int | None] | None = None,
+                     one_per_path: bool = False, stop_radius: float = 0.25, features: str | None = None,
+                     max_actions: int = 498, learner_stop_threshold: float | None = None):
+    """Collect trajectories of a world split (see the collectors above); `paths` and
+    `one_per_path` choose the episodes (`select_paths`); `stop_radius`: where the oracle teacher
+    answers STOP (`world_teacher`). `features` (dagger): a feature cache folder that receives the
+    learner's GFM features of every driven frame as they are computed (full retention, the
+    `cache-features` default), so the trajectories need no second GFM pass. `max_actions`: the
+    per-trajectory action cap (498: StreamVLN's). `learner_stop_threshold` (dagger): the learner
+    Agent's `stop_threshold` (None: the argmax; `math.inf`: it never stops, so its trajectories run to
+    `max_actions` and the teacher also labels the states after what would have been a false STOP)."""
+    if stop_radius <= 0:
+        raise ValueError(f"stop_radius must be > 0 m, got {stop_radius}")
+    if max_actions < 1:
+        raise ValueError(f"max_actions must be >= 1, got {max_actions}")
+    if learner_stop_threshold is not None and mode != "dagger":
+        raise ValueError(f"learner_stop_threshold is the DAgger learner's STOP rule: it needs --mode dagger, got {mode!r}")
+    if features is not None and mode != "dagger":
+        raise ValueError(f"features are saved while the learner drives: --features needs --mode dagger, got {mode!r}")
+    teacher = functools.partial(world_teacher, stop_radius=stop_radius)
+    env, episodes = world_env(root, dataset, split, camera_preset, render_depth=with_geometry)
+    episodes = select_paths(episodes, paths, one_per_path)
+    writer = TrajectoryWriter(out, image_format=image_format, flush_every=10)
+    try:
+        if mode == "oracle":
+            return collect_oracle(env, episodes, writer, teacher, with_geometry=with_geometry, limit=limit,
+                                  max_actions=max_actions)
+        if mode == "gt":
+            return collect_gt_replay(env, episodes, env.gt, writer, with_geometry=with_geometry, limit=limit,
+                                     max_actions=max_actions)
+        if mode == "dagger":
+            if policy is None:
+                raise ValueError("--mode dagger needs --policy (the learner checkpoint)")
+            from adageovln.policy import AdaGeoVLNPolicy, Agent
+
+            agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy), stop_threshold=learner_stop_threshold)
+            actor = agent_actor(agent)
+
+            def learner(env_, episode):
+                act = actor(env_, episode)
+                return lambda obs: act(obs, {})
+
+            saver = None if features is None else _feature_saver(agent, features, beta)
+            try:
+                return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
+                                      with_geometry=with_geometry, limit=limit, max_actions=max_actions,
+                                      on_written=saver)
+            finally:
+                if saver is not None:
+                    saver.writer.flush()
+        raise ValueError(f"mode must be 'oracle', 'gt' or 'dagger', got {mode!r}")
+    finally:
+        env.close()
+
+
+class _FeatureSaver:
+    """`on_written` of DAgger collection: stores the Agent's GFM features of the trajectory it just drove."""
+
+    def __init__(self, agent, writer) -> None:
+        self.agent = agent
+        self.writer = writer
+
+    def __call__(self, trajectory_id: str, frames: int) -> None:
+        seen = self.agent.features
+        if len(seen) != frames:
+            raise RuntimeError(f"trajectory {trajectory_id}: the agent streamed {len(seen)} of its {frames} frames")
+        self.writer.add(trajectory_id, {f"g{d}": torch.stack([f[d] for f in seen]) for d in self.agent.fusion_depths})
+
+
+def _feature_saver(agent, folder: str, beta: float) -> _FeatureSaver:
+    """A `_FeatureSaver` into cache `folder`: the agent must stream every frame (`beta` 0, one
+    action per call) with full retention, so that its features are those `cache-features` computes."""
+    from adageovln.training.feature_cache import FeatureCacheConfig, FeatureCacheWriter, gfm_fingerprint
+
+    k = agent.processor.config.actions_per_call
+    if beta != 0 or k != 1:
+        raise ValueError(f"--features needs the learner to stream every frame (--beta 0 and actions_per_call 1, got "
+                         f"beta {beta} and k {k}); collect without it and run cache-features on the trajectories")
+    if not agent.fusion_depths:
+        raise ValueError("--features: this policy reads no GFM features (fusion mapping 'none'); there is nothing to save")
+    config = FeatureCacheConfig(depths=agent.fusion_depths, retention="full",
+                                image_size=agent.processor.config.gfm_image_size)
+    return _FeatureSaver(agent, FeatureCacheWriter(folder, config, gfm_fingerprint(agent.policy.gfm)))
