@@ -512,7 +512,7 @@ class _StandInWorld:
 
 
 def test_replayed_episodes_over_the_server_equal_in_process_evaluation(running, policy):
-    from adageovln.serving.replay import AgentDriver, ClientDriver, run_episode
+    from adageovln.evaluation.replay import AgentDriver, ClientDriver, run_episode
 
     episodes = [
         {"episode_id": "a", "start": [0.0, 0.0], "goal": [0.0, -1.0], "instruction": INSTRUCTIONS[0]},
@@ -550,7 +550,7 @@ def test_built_in_world_episodes_served_equal_in_process_evaluation(running, pol
     from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
     from adageovln.envs.world.generator import house_name
     from adageovln.envs.world.scenes import SceneStore
-    from adageovln.serving.replay import AgentDriver, ClientDriver, compare
+    from adageovln.evaluation.replay import AgentDriver, ClientDriver, compare
 
     store = SceneStore()
     scene = house_name("train", 0)

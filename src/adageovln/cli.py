@@ -731,11 +731,69 @@ def _serve_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_replay_args(parser: argparse.ArgumentParser) -> None:
+    from pathlib import Path
+
+    parser.add_argument("--checkpoint", type=Path, required=True, help="the policy the server serves")
+    parser.add_argument("--world", type=Path, required=True, help="a folder written by `adageovln world build`")
+    parser.add_argument("--dataset", default="r2r", choices=["r2r", "rxr"])
+    parser.add_argument("--split", default="val_unseen")
+    parser.add_argument("--limit", type=int, default=10, help="first N episodes of the split")
+    parser.add_argument("--camera", default=DEFAULT_CAMERA_PRESET, help="WorldEnv camera preset")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="actions before an episode times out")
+    parser.add_argument("--url", default=None, help="a running `adageovln serve`; default: start one here")
+    parser.add_argument("--api-key", default=None)
+    parser.add_argument("--format", default="png", choices=["png", "raw", "jpeg"])
+    parser.add_argument("--threads", type=int, default=1, help="torch threads in-process (match `serve --threads`)")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/serving_replay.json"))
+
+
+def _serve_replay_run(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+    from adageovln_client import PolicyClient
+
+    from adageovln.data import load_episodes
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+    from adageovln.evaluation.replay import AgentDriver, ClientDriver, compare
+    from adageovln.policy import AdaGeoVLNPolicy, Agent
+    from adageovln.serving.config import ServerConfig
+    from adageovln.serving.server import PolicyServer, ServerThread
+
+    torch.set_num_threads(args.threads)
+    episodes = load_episodes(args.world, args.dataset, args.split)[: args.limit]
+    env = WorldEnv(WorldEnvConfig(camera_preset=args.camera, max_steps=args.max_steps), scenes_dir=args.world / "scenes")
+    policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint)
+    running = None
+    url = args.url
+    if url is None:
+        server = PolicyServer(policy, ServerConfig(port=0, torch_threads=args.threads), name=args.checkpoint.name)
+        running = ServerThread(server).__enter__()
+        url = running.url
+    try:
+        with PolicyClient.connect(url, api_key=args.api_key, timeout=120) as client:
+            result = compare(env, episodes, AgentDriver(Agent(policy)), ClientDriver(client, args.format))
+    finally:
+        env.close()
+        if running is not None:
+            running.__exit__(None, None, None)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "split": args.split, **result}, indent=1) + "\n")
+    sr = result["success_rate"]
+    print(f"{result['episodes']} episodes of {args.dataset} {args.split}: SR in-process {sr['in_process']}, "
+          f"served {sr['served']}; every action equal: {result['all_actions_equal']}")
+    print(f"wrote {args.out}")
+    return 0 if result["all_actions_equal"] and sr["in_process"] == sr["served"] else 1
+
+
 COMMANDS: list[Command] = [
     ("info", "print versions, devices and what is available", _info_args, _info_run),
     ("world", "the built-in navigation world (`world build --out DIR`)", _world_args, _world_run),
     ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
     ("serve", "serve a policy checkpoint to robots over WebSocket (msgpack)", _serve_args, _serve_run),
+    ("serve-replay", "replay world episodes through a policy server and check served = in-process", _serve_replay_args,
+     _serve_replay_run),
     ("memory", "predicted GFM-KV bytes of each retention strategy (size your GPU)", _memory_args, _memory_run),
     ("calibrate-budget", "derive per-layer budget proportions from a GFM (GHOST's cosine rule)", _calibrate_args, _calibrate_run),
     ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,

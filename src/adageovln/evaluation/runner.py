@@ -43,6 +43,7 @@ from adageovln.evaluation.results import (
     run_records,
     write_json,
 )
+from adageovln.evaluation.rollouts import chunked, rollout
 
 THUMBNAIL_WIDTH = 112
 
@@ -281,47 +282,54 @@ def frames_held(memory, frames: int) -> list[float]:
 
 def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, views_dir: Path | None,
                 rank: int) -> dict[str, Any]:
-    """Run one episode to its end and return its record (see `results`)."""
+    """Run one episode to its end (`rollout`) and return its record (see `results`)."""
     from adageovln.envs.base import quaternion_to_heading
 
     torch.manual_seed(episode_seed(config.seed, episode.episode_id))
     start = time.perf_counter()
-    obs = env.reset(episode)
-    agent.reset(episode.instruction_text, {"episode_id": episode.episode_id, "scene_id": episode.scene_id})
-    probe.start_episode()
-    headings = [quaternion_to_heading(obs.rotation)]
+    headings: list[float] = []
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
     held, call_steps = [], []
-    queue: list[int] = []
-    forced = False
-    done, info, steps = False, {}, 0
+    taken, forced = 0, False
+
+    def call(obs) -> list[int]:
+        actions = agent.act(obs.rgb)
+        stats = agent.last_stats
+        kv_bytes.append(stats.kv_bytes)
+        lat["gfm"].append(stats.latency_gfm_s)
+        lat["retention"].append(stats.latency_retention_s)
+        lat["vlm"].append(stats.latency_vlm_s)
+        call_steps.append(taken)
+        probe.sample(stats.step)
+        if views_dir is not None:
+            held.append(frames_held(agent.memory, agent.step))
+        return actions
+
+    def actor(env_, episode_):
+        agent.reset(episode.instruction_text, {"episode_id": episode.episode_id, "scene_id": episode.scene_id})
+        probe.start_episode()
+        chunks = chunked(call, f"the agent (episode {episode.episode_id})")
+
+        def act(obs, info) -> int:
+            nonlocal taken, forced
+            action = chunks(obs, info)
+            if config.force_stop_at is not None and taken >= config.force_stop_at and action != STOP:
+                action, forced = STOP, True
+            taken += 1
+            return action
+
+        return act
+
+    def observe(obs, done: bool) -> None:
+        headings.append(quaternion_to_heading(obs.rotation))
+        if views_dir is not None and not done:
+            _save_thumbnail(obs.rgb, views_dir / f"frame_{len(headings) - 1:04d}.jpg")
+
     if views_dir is not None:
         views_dir.mkdir(parents=True, exist_ok=True)
-        _save_thumbnail(obs.rgb, views_dir / "frame_0000.jpg")
-    while not done:
-        if not queue:
-            queue = list(agent.act(obs.rgb))
-            stats = agent.last_stats
-            kv_bytes.append(stats.kv_bytes)
-            lat["gfm"].append(stats.latency_gfm_s)
-            lat["retention"].append(stats.latency_retention_s)
-            lat["vlm"].append(stats.latency_vlm_s)
-            call_steps.append(steps)
-            probe.sample(stats.step)
-            if views_dir is not None:
-                held.append(frames_held(agent.memory, agent.step))
-        action = queue.pop(0)
-        if config.force_stop_at is not None and steps >= config.force_stop_at and action != STOP:
-            action, forced, queue = STOP, True, []
-        t0 = time.perf_counter()
-        obs, done, info = env.step(action)
-        lat["env"].append(time.perf_counter() - t0)
-        steps += 1
-        headings.append(quaternion_to_heading(obs.rotation))
-        if done:
-            break
-        if views_dir is not None:
-            _save_thumbnail(obs.rgb, views_dir / f"frame_{steps:04d}.jpg")
+    done = rollout(env, episode, actor, observe=observe)
+    info, steps = done.info, len(done.actions)
+    lat["env"] = done.env_seconds
     probe.sample(agent.step, last=True)
     trajectory = info["trajectory"]
     record = {
