@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from adageovln.cli import main
-from adageovln.geometry import VGGT
+from adageovln.geometry import VGGT, GeometryStream
 from adageovln.memory import load_profile
 from adageovln.memory.calibration import (
     calibrate_profile,
@@ -31,6 +31,11 @@ def tiny():
     return VGGT.from_preset("tiny").eval()
 
 
+def streamed(model):
+    """(global blocks, stream factory) of `model`, what `memory.calibration` measures through."""
+    return model.aggregator.global_blocks, lambda: GeometryStream(model, depths=(), heads=())
+
+
 def frames(n, seed):
     return list(torch.rand(n, 3, 28, 42, generator=torch.Generator().manual_seed(seed)))
 
@@ -41,7 +46,7 @@ def test_identity_blocks_give_cosine_one_and_uniform_budgets(tiny):
             block.ls1.gamma.zero_()
             block.ls2.gamma.zero_()
         tiny.aggregator.global_blocks[5].ls2.gamma.fill_(50.0)  # only block 5 changes its input
-    profile, cosines = calibrate_profile(tiny, [frames(3, 0), frames(2, 1)], "t", max_frames=2)
+    profile, cosines = calibrate_profile(*streamed(tiny), [frames(3, 0), frames(2, 1)], "t", max_frames=2)
     assert cosines.frames == 4
     for g in range(24):
         if g != 5:
@@ -56,11 +61,11 @@ def test_identity_blocks_give_cosine_one_and_uniform_budgets(tiny):
 
 def test_no_frames_is_an_error(tiny):
     with pytest.raises(ValueError, match="no calibration frames"):
-        measure_layer_cosines(tiny, [[]])
+        measure_layer_cosines(*streamed(tiny), [[]])
 
 
 def test_hooks_are_removed(tiny):
-    measure_layer_cosines(tiny, [frames(1, 0)])
+    measure_layer_cosines(*streamed(tiny), [frames(1, 0)])
     assert all(not b._forward_hooks and not b._forward_pre_hooks for b in tiny.aggregator.global_blocks)
 
 

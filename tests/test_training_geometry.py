@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from adageovln.data.geometry_clips import GeometryClips
 from adageovln.data.synthetic_trajectories import write_synthetic
+from adageovln.training.geometry_clips import GeometryClips
 from adageovln.training.geometry_losses import (
     camera_loss,
     confidence_regression_loss,

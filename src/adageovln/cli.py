@@ -198,22 +198,23 @@ def _calibrate_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from adageovln.geometry import VGGT
-    from adageovln.memory.calibration import calibrate_profile, image_sequences, load_frames, world_sequences
+    from adageovln.geometry.calibration import calibrate_gfm, image_sequences, load_rgb
 
     model = VGGT.from_pretrained(args.checkpoint) if args.checkpoint else VGGT.from_preset(args.preset)
     model.eval()
     width, height = args.size
     weights = args.checkpoint or "random " + args.preset
     if args.world:
-        sequences = world_sequences(args.world, width, height, args.dataset, args.split, args.episodes,
-                                    args.max_frames, args.camera_preset)
+        from adageovln.envs.world.oracle import oracle_frames
+
+        sequences = oracle_frames(args.world, args.dataset, args.split, args.episodes, args.max_frames, args.camera_preset)
         source = f"{weights} on {args.episodes} oracle rollouts of {args.world} {args.dataset}/{args.split} at {width}x{height}"
     else:
-        listed = image_sequences(args.images, width, height)
-        sequences = (load_frames(s) for s in listed)
+        listed = image_sequences(args.images)
+        sequences = (load_rgb(s) for s in listed)
         source = f"{weights} on {len(listed)} sequences from {args.images} at {width}x{height}"
     name = args.name or Path(args.out).stem
-    profile, cosines = calibrate_profile(model, sequences, name, args.cosine, args.max_frames, source=source)
+    profile, cosines = calibrate_gfm(model, sequences, (height, width), name, args.cosine, args.max_frames, source=source)
     profile.save(args.out)
     print(f"{'layer':>5} {'per_token':>10} {'per_channel':>12} {'rho':>8}")
     for g, rho in enumerate(profile.proportions):

@@ -39,11 +39,11 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from adageovln.config import config_from_dict, read_json
 from adageovln.constants import ACTION_NAMES, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.errors import CheckpointError, CheckpointNotFound
+from adageovln.geometry.frames import resize_frames, rgb_to_float
 from adageovln.policy.tokenizer import (
     IM_END,
     IM_START,
@@ -342,26 +342,21 @@ class Processor:
         return self.tokenizer.encode(text.strip())
 
     # ------------------------------------------------------------------ images
-    def _to_float_image(self, rgb) -> torch.Tensor:
+    @staticmethod
+    def _to_float_image(rgb) -> torch.Tensor:
         if isinstance(rgb, np.ndarray):
             rgb = torch.from_numpy(np.ascontiguousarray(rgb))
         if not isinstance(rgb, torch.Tensor) or rgb.dim() != 3 or rgb.shape[-1] != 3 or rgb.dtype != torch.uint8:
             shape = tuple(rgb.shape) if hasattr(rgb, "shape") else type(rgb).__name__
             raise ValueError(f"expected an RGB image uint8 [H, W, 3], got {shape} {getattr(rgb, 'dtype', '')}")
-        return rgb.permute(2, 0, 1).float().div_(255.0)
-
-    @staticmethod
-    def _resize(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-        if tuple(image.shape[-2:]) == tuple(size):
-            return image
-        return F.interpolate(image[None], size=size, mode="bilinear", antialias=True, align_corners=False)[0].clamp_(0, 1)
+        return rgb_to_float(rgb)
 
     def preprocess(self, rgb) -> tuple[torch.Tensor, torch.Tensor]:
         """`rgb: uint8 [H, W, 3]` → (GFM frame `float [3, Hg, Wg] in [0, 1]`, VLM patches
         `float [grid_h * grid_w, 3 · temporal · p · p]` in Qwen's merge order, normalised)."""
         image = self._to_float_image(rgb)
-        gfm = self._resize(image, self.config.gfm_image_size)
-        vlm = self._resize(image, self.config.image_size)
+        gfm = resize_frames(image, self.config.gfm_image_size)
+        vlm = resize_frames(image, self.config.image_size)
         return gfm, self.patchify(vlm)
 
     def patchify(self, image: torch.Tensor) -> torch.Tensor:

@@ -74,9 +74,9 @@ def gfm_fingerprint(gfm) -> str:
 
 
 def _frames(trajectories: Trajectories, key, size: tuple[int, int]) -> torch.Tensor:
-    from adageovln.data.geometry_clips import resize_images
+    from adageovln.geometry.frames import gfm_frames
 
-    return resize_images(np.stack(trajectories.rgb(key)), size)
+    return gfm_frames(np.stack(trajectories.rgb(key)), size)
 
 
 @torch.no_grad()

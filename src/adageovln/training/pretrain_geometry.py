@@ -19,9 +19,9 @@ from pathlib import Path
 
 import torch
 
-from adageovln.data.geometry_clips import GeometryClips
 from adageovln.geometry import VGGT, VGGTConfig
 from adageovln.training.distributed import DistContext
+from adageovln.training.geometry_clips import GeometryClips
 from adageovln.training.geometry_losses import GeometryLossConfig, depth_metrics, geometry_loss, make_targets
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
 

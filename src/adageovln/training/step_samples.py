@@ -21,9 +21,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from adageovln.data.geometry_clips import position_random
 from adageovln.data.trajectories import Trajectories
 from adageovln.training.feature_cache import FeatureCache
+from adageovln.training.geometry_clips import position_random
 
 
 class StepSamples:

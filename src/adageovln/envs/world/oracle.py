@@ -8,16 +8,17 @@ towards the best heading otherwise. A waypoint counts as reached within `waypoin
 the last one within `goal_radius` (0.25 m, habitat-style), where the follower calls STOP.
 `PathFollower(grid, [goal])` is the shortest-path-to-goal oracle from any state (DAgger labels).
 `rollout` runs one episode in a `WorldEnv` and returns the gt record and, optionally, the
-(observation, action) pairs.
+(observation, action) pairs; `oracle_frames` gives its observations of a built world's episodes.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 
-from adageovln.constants import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from adageovln.constants import DEFAULT_CAMERA_PRESET, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.envs.world.navigation import NavGrid
 
 
@@ -104,3 +105,27 @@ def rollout(env, episode, waypoints=None, collect_observations: bool = False):
         locations.append(env.position.tolist())
     gt = {"locations": locations, "actions": actions, "forward_steps": sum(1 for a in actions if a == MOVE_FORWARD)}
     return gt, pairs, info
+
+
+def oracle_frames(world_dir, dataset: str = "r2r", split: str = "train", episodes: int = 13, max_frames: int = 60,
+                  camera_preset: str = DEFAULT_CAMERA_PRESET) -> Iterator[list[np.ndarray]]:
+    """The oracle's RGB observations (uint8 `[H, W, 3]`, at most `max_frames` per episode) on each
+    of the first `episodes` episodes of (dataset, split) of a built world (`adageovln world build
+    --out DIR`), one list per episode (budget calibration's frames)."""
+    from pathlib import Path
+
+    from adageovln.data import load_episodes
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+
+    world_dir = Path(world_dir)
+    chosen = load_episodes(world_dir, dataset, split)[:episodes]
+    if not chosen:
+        raise ValueError(f"calibration world: no {dataset}/{split} episodes under {world_dir}")
+    env = WorldEnv(WorldEnvConfig(camera_preset=camera_preset, render_depth=False, max_steps=max_frames),
+                   scenes_dir=world_dir / "scenes")
+    try:
+        for episode in chosen:
+            _, steps, _ = rollout(env, episode, collect_observations=True)
+            yield [obs.rgb.copy() for obs, _ in steps[:max_frames]]
+    finally:
+        env.close()

@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from adageovln.data.trajectories import Trajectories
+from adageovln.geometry.frames import gfm_frames
 
 
 @dataclass
@@ -35,20 +36,11 @@ def position_random(seed: int, position: int, salt: str = "") -> float:
     return int.from_bytes(digest, "little") / 2**64
 
 
-def resize_images(images: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
-    """uint8 [S, H, W, 3] → float [S, 3, h, w] in [0, 1] at `size` (h, w): bilinear with
-    antialiasing, as the policy processor resizes its GFM input."""
-    img = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
-    if tuple(img.shape[-2:]) != tuple(size):
-        img = F.interpolate(img, size=size, mode="bilinear", antialias=True, align_corners=False).clamp_(0, 1)
-    return img
-
-
 def resize_clip(images: np.ndarray, depth: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]):
-    """uint8 [S, H, W, 3], float [S, H, W], [S, 3, 3] → tensors at `size` (h, w): images as
-    `resize_images`, depth nearest (no mixed depths at edges), intrinsics scaled."""
+    """uint8 [S, H, W, 3], float [S, H, W], [S, 3, 3] → tensors at `size` (h, w): images by the
+    models' rule (`gfm_frames`), depth nearest (no mixed depths at edges), intrinsics scaled."""
     h, w = images.shape[1:3]
-    img = resize_images(images, size)
+    img = gfm_frames(images, size)
     dep = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32))
     k = torch.from_numpy(np.asarray(intrinsics, dtype=np.float64)).clone()
     if (h, w) != tuple(size):
