@@ -13,7 +13,7 @@ import pytest
 
 from adageovln.data.episodes import Episode, GroundTruth, load_episodes
 from adageovln.envs import habitat as hb
-from adageovln.evaluation.metrics import episode_metrics
+from adageovln.envs.measures import episode_metrics
 
 
 def _episode(dataset="rxr"):

@@ -7,19 +7,17 @@ import numpy as np
 import pytest
 
 from adageovln.data.episodes import GroundTruth, write_gt
-from adageovln.errors import DatasetError
-from adageovln.evaluation.metrics import (
+from adageovln.envs.measures import (
     EpisodeMeasures,
     MetricsConfig,
-    aggregate,
     deduplicate_locations,
     dtw_distance,
     episode_metrics,
     exact_dtw,
-    metrics_from_record,
     ndtw,
-    recompute,
 )
+from adageovln.errors import DatasetError
+from adageovln.evaluation.metrics import aggregate, metrics_from_record, recompute
 
 LINE = [[0, 0, 0], [1, 0, 0], [2, 0, 0]]
 

@@ -108,7 +108,8 @@ def _metrics_args(parser: argparse.ArgumentParser) -> None:
 def _metrics_run(args: argparse.Namespace) -> int:
     import json
 
-    from adageovln.evaluation.metrics import MetricsConfig, recompute
+    from adageovln.envs.measures import MetricsConfig
+    from adageovln.evaluation.metrics import recompute
 
     config = MetricsConfig(success_distance=args.success_distance, exact_dtw=args.exact_dtw)
     episodes, summary = recompute(args.trajectories, args.gt, config)

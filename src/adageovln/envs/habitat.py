@@ -15,7 +15,7 @@ Install and troubleshooting: docs/habitat.md. Nothing here imports habitat at mo
   does not take; the conversion writes an empty vocabulary and keeps only instruction_text (and
   instruction_tokens where present), so RxR-CE loads through the same task.
 - `MeasureBridge`: per step, habitat's agent position and DistanceToGoal go into
-  `adageovln.evaluation.metrics.EpisodeMeasures`, so SR / SPL / OS / NE / nDTW / SDTW / TL follow
+  `adageovln.envs.measures.EpisodeMeasures`, so SR / SPL / OS / NE / nDTW / SDTW / TL follow
   the VLN-CE definitions (nDTW needs the gt file) whatever habitat-lab version computes its own;
   habitat's own measures are kept beside them (`info["habitat_metrics"]`), non-finite values as
   they are (counted by the summary, never averaged).
@@ -164,7 +164,7 @@ class MeasureBridge:
     HABITAT_KEYS = ("distance_to_goal", "success", "spl", "oracle_success", "path_length", "ndtw", "sdtw")
 
     def __init__(self, episode, start_position, start_distance: float, gt=None, success_distance: float = SUCCESS_DISTANCE):
-        from adageovln.evaluation.metrics import EpisodeMeasures, MetricsConfig
+        from adageovln.envs.measures import EpisodeMeasures, MetricsConfig
 
         self.episode_id = str(episode.episode_id)
         self.scene_id = episode.scene_id

@@ -8,7 +8,7 @@ Run folder:
   views/{episode_id}/            frame thumbnails of the episodes kept for the report
   episodes.jsonl, summary.json   written by `merge_run` (records in plan order, and the summary)
 
-An episode record: episode_id, scene_id, instruction, rank, metrics (adageovln.evaluation.metrics
+An episode record: episode_id, scene_id, instruction, rank, metrics (adageovln.envs.measures
 keys), steps, stop, forced_stop, positions [[x, y, z]] (T + 1), headings (T + 1), actions (T),
 distance_to_goal (T + 1, None = unreachable), per agent call kv_bytes and latency_s {gfm,
 retention, vlm}, per env step latency_s.env, memory {gfm_kv | probe: {mean, peak, samples}} in bytes,

@@ -25,9 +25,9 @@ from adageovln.envs.base import (
     heading_to_quaternion,
     quaternion_to_heading,
 )
+from adageovln.envs.measures import EpisodeMeasures, MetricsConfig
 from adageovln.envs.world.generator import CONNECTIVITY_RESOLUTION
 from adageovln.errors import DatasetError
-from adageovln.evaluation.metrics import EpisodeMeasures, MetricsConfig
 
 
 @dataclass
