@@ -18,7 +18,7 @@ OPTIONAL_PACKAGES = {
 }
 
 
-def _version(name: str) -> str | None:
+def package_version(name: str) -> str | None:
     try:
         return importlib.metadata.version(name)
     except importlib.metadata.PackageNotFoundError:
@@ -49,7 +49,7 @@ def collect_info() -> dict:
         },
         "cpu_capability": getattr(torch.backends.cpu, "get_cpu_capability", lambda: "unknown")(),
         "geometry_presets": sorted(PRESETS),
-        "optional": {name: {"for": what, "version": _version(name)} for name, what in OPTIONAL_PACKAGES.items()},
+        "optional": {name: {"for": what, "version": package_version(name)} for name, what in OPTIONAL_PACKAGES.items()},
     }
 
 

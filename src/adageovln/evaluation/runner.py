@@ -105,12 +105,12 @@ def resolve_device(name: str) -> torch.device:
 
 
 def package_versions(backend: str) -> dict[str, str | None]:
-    from adageovln.info import _version
+    from adageovln.info import package_version
 
     names = ["adageovln", "torch", "transformers", "numpy", "safetensors", "moderngl", "fastdtw"]
     if backend == "habitat":
         names += ["habitat-sim", "habitat-lab"]
-    return {"python": platform.python_version(), **{n: _version(n) for n in names}}
+    return {"python": platform.python_version(), **{n: package_version(n) for n in names}}
 
 
 # ---------------------------------------------------------------------------------------- setup
