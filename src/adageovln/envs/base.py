@@ -37,11 +37,6 @@ class CameraConfig:
         fx = (self.width / 2.0) / math.tan(math.radians(self.hfov_deg) / 2.0)
         return np.array([[fx, 0.0, self.width / 2.0], [0.0, fx, self.height_px / 2.0], [0.0, 0.0, 1.0]])
 
-    @property
-    def vfov_deg(self) -> float:
-        fx = self.intrinsics()[0, 0]
-        return math.degrees(2.0 * math.atan((self.height_px / 2.0) / fx))
-
 
 CAMERA_PRESETS: dict[str, CameraConfig] = {
     # VLN-CE R2R task config: RGB 224x224, HFOV 90; sensor at habitat's default 1.25 m.

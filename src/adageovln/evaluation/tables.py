@@ -38,11 +38,6 @@ def format_metric(summary: dict[str, Any], key: str) -> str:
     return f"{text} ({bad} non-finite)" if bad else text
 
 
-def memory_value(summary: dict[str, Any], name: str, stat: str = "mean") -> float | None:
-    block = summary.get("memory", {}).get(name)
-    return None if block is None else block[stat]
-
-
 def allocated_key(summary: dict[str, Any]) -> str | None:
     """The allocated-memory probe of the run: GPU allocated if on CUDA, else live CPU tensors."""
     for name in ("cuda_allocated_mb", "cpu_live_tensors_mb"):

@@ -176,11 +176,6 @@ class WorldEnv:
             self._renderer = None
 
     # ------------------------------------------------------------------ rendering
-    def render_at(self, position, heading: float) -> tuple[np.ndarray, np.ndarray | None]:
-        """RGB uint8 [H, W, 3] and depth float32 [H, W] from an arbitrary agent pose in the current house."""
-        c2w = camera_to_world(position, heading, self.camera.height)
-        return self.renderer.render(c2w, self.camera, with_depth=self.config.render_depth)
-
     def _observe(self) -> Observation:
         c2w = camera_to_world(self._position, self._heading, self.camera.height)
         rgb, depth = None, None
