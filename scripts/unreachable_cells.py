@@ -23,7 +23,7 @@ import numpy as np
 
 from adageovln.envs.world.build import SPLITS, WorldBuildConfig, _PathSampler
 from adageovln.envs.world.generator import house_name
-from adageovln.envs.world.navigation import NavGrid
+from adageovln.envs.world.navgrid import NavGrid
 from adageovln.envs.world.scenes import SceneStore
 
 _SPLIT_SEED = {"train": 1, "val_seen": 2, "val_unseen": 3}

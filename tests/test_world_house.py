@@ -5,7 +5,7 @@ import pytest
 from adageovln.envs.world.generator import generate_house, house_name, parse_house_name
 from adageovln.envs.world.house import ROOM_TYPES, House
 from adageovln.envs.world.mesh import house_mesh
-from adageovln.envs.world.navigation import NavGrid
+from adageovln.envs.world.navgrid import NavGrid
 
 
 def test_same_arguments_give_the_same_house_and_others_differ():

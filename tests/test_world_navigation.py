@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from adageovln.envs.world.generator import generate_house
-from adageovln.envs.world.navigation import NavGrid
+from adageovln.envs.world.navgrid import NavGrid
 
 BOX = (0.0, 0.0, 10.0, 6.0)
 

@@ -632,7 +632,7 @@ def _probe_run(args: argparse.Namespace) -> int:
     import json
     from pathlib import Path
 
-    from adageovln.training.probe import ProbeConfig, action_probe
+    from adageovln.training.action_probe import ProbeConfig, action_probe
 
     _threads(args)
     config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,

@@ -33,7 +33,7 @@ from adageovln.config import closest_key_error, read_json
 from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
 from adageovln.errors import CheckpointError, ConfigError, DatasetError, RunFolderError
 from adageovln.evaluation.config import EPISODE_SELECTIONS, EvalConfig
-from adageovln.evaluation.probes import MemoryProbe, device_description
+from adageovln.evaluation.memory_probes import MemoryProbe, device_description
 from adageovln.evaluation.results import (
     append_record,
     done_file,

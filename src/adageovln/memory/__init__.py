@@ -17,7 +17,7 @@ from adageovln.memory.budgets import (
 )
 from adageovln.memory.ghost import GhostRetention
 from adageovln.memory.infinite import InfiniteRetention
-from adageovln.memory.navigation import NavigationRetention, SignalWeights
+from adageovln.memory.navigation_retention import NavigationRetention, SignalWeights
 from adageovln.memory.retention import (
     EVIDENCE_FIELDS,
     RETENTION_POLICIES,

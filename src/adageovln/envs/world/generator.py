@@ -116,7 +116,7 @@ def _partition(rng: np.random.Generator, length: float, lo: float, hi: float) ->
 
 def generate_house(group: str, index: int, seed: int = 0, config: HouseGenConfig | None = None) -> House:
     """Generate house (group, index, seed); the same arguments always give the same house."""
-    from adageovln.envs.world.navigation import NavGrid
+    from adageovln.envs.world.navgrid import NavGrid
 
     config = config or HouseGenConfig()
     name = house_name(group, index, seed)

@@ -19,7 +19,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from adageovln.constants import DEFAULT_CAMERA_PRESET, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
-from adageovln.envs.world.navigation import NavGrid
+from adageovln.envs.world.navgrid import NavGrid
 
 
 class PathFollower:

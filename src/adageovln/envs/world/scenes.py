@@ -11,7 +11,7 @@ from pathlib import Path
 
 from adageovln.envs.world.generator import HouseGenConfig, generate_house, parse_house_name
 from adageovln.envs.world.house import House
-from adageovln.envs.world.navigation import NavGrid
+from adageovln.envs.world.navgrid import NavGrid
 
 
 def scene_file(scenes_dir: str | Path, scene_id: str) -> Path:

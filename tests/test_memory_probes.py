@@ -8,7 +8,7 @@ import torch
 from adageovln.cli import build_parser
 from adageovln.evaluation.commands import config_from_args
 from adageovln.evaluation.config import EvalConfig
-from adageovln.evaluation.probes import MemoryProbe, live_tensor_bytes
+from adageovln.evaluation.memory_probes import MemoryProbe, live_tensor_bytes
 from adageovln.evaluation.results import summarize
 from adageovln.evaluation.runner import frames_held
 from adageovln.evaluation.tables import format_metric, run_report

@@ -10,8 +10,7 @@ import torch
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.geometry import VGGT, VGGTConfig
-from adageovln.training.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
-from adageovln.training.probe import (
+from adageovln.training.action_probe import (
     ProbeConfig,
     action_probe,
     fit_probe,
@@ -19,6 +18,7 @@ from adageovln.training.probe import (
     probe_features,
     token_features,
 )
+from adageovln.training.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
