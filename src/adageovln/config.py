@@ -20,6 +20,7 @@ import json
 import os
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -141,6 +142,16 @@ def closest_key_error(where: str, key: str, valid, what: str = "key") -> ConfigE
     close = difflib.get_close_matches(key, valid, n=1)
     hint = f" (did you mean {close[0]!r}?)" if close else f" (valid: {sorted(valid)})"
     return ConfigError(f"{where}: unknown {what} {key!r}{hint}")
+
+
+def preset_lookup(table: Mapping[str, T], name: str, what: str, otherwise: str = "") -> T:
+    """`table[name]`, or a KeyError `unknown {what} 'x'; choose one of [...]{otherwise}. Did you
+    mean 'y'?` naming the closest preset (the one lookup of every preset table)."""
+    if name in table:
+        return table[name]
+    close = difflib.get_close_matches(name, table, n=1)
+    hint = f" Did you mean {close[0]!r}?" if close else ""
+    raise KeyError(f"unknown {what} {name!r}; choose one of {sorted(table)}{otherwise}.{hint}")
 
 
 def save_config(config: Any, path: str | Path) -> None:

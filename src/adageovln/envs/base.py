@@ -7,12 +7,13 @@ HabitatSimActions' (`adageovln.constants`).
 
 from __future__ import annotations
 
-import difflib
 import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+
+from adageovln.config import preset_lookup
 
 
 @dataclass
@@ -53,11 +54,7 @@ CAMERA_PRESETS: dict[str, CameraConfig] = {
 
 def camera_preset(name: str) -> CameraConfig:
     """A copy of the named preset (`vlnce_224`, `streamvln_640x480`)."""
-    if name not in CAMERA_PRESETS:
-        close = difflib.get_close_matches(name, CAMERA_PRESETS, n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown camera preset {name!r}; choose one of {sorted(CAMERA_PRESETS)} or pass a CameraConfig.{hint}")
-    p = CAMERA_PRESETS[name]
+    p = preset_lookup(CAMERA_PRESETS, name, "camera preset", " or pass a CameraConfig")
     return CameraConfig(p.width, p.height_px, p.hfov_deg, p.height, p.near, p.far)
 
 

@@ -23,7 +23,6 @@ Install and troubleshooting: docs/habitat.md. Nothing here imports habitat at mo
 
 from __future__ import annotations
 
-import difflib
 import gzip
 import json
 import math
@@ -33,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.config import preset_lookup
 from adageovln.constants import MAX_STEPS, SUCCESS_DISTANCE
 from adageovln.envs.base import CameraConfig, Observation, camera_to_world, heading_to_quaternion, quaternion_to_heading
 from adageovln.errors import ConfigError, DependencyError
@@ -79,11 +79,7 @@ DEFAULT_PRESET = "streamvln"
 
 
 def habitat_preset(name: str) -> HabitatPreset:
-    if name not in HABITAT_PRESETS:
-        close = difflib.get_close_matches(name, HABITAT_PRESETS, n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown habitat preset {name!r}; choose one of {sorted(HABITAT_PRESETS)}.{hint}")
-    return HABITAT_PRESETS[name]
+    return preset_lookup(HABITAT_PRESETS, name, "habitat preset")
 
 
 def habitat_overrides(preset: HabitatPreset, data_path: str | Path, scenes_dir: str | Path, split: str,

@@ -16,11 +16,10 @@ parameters as `hierarchical` and differs only in which representation feeds each
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from dataclasses import dataclass, field
 from typing import Any
 
-from adageovln.config import config_from_dict
+from adageovln.config import config_from_dict, preset_lookup
 
 MAPPINGS: dict[str, tuple[tuple[int, int], ...]] = {
     "none": (),
@@ -33,14 +32,7 @@ MAPPINGS: dict[str, tuple[tuple[int, int], ...]] = {
 def resolve_mapping(mapping: str | list | tuple) -> tuple[tuple[int, int], ...]:
     """Fusion sites of a named mapping or of an explicit list of `(depth, layer)` pairs."""
     if isinstance(mapping, str):
-        if mapping not in MAPPINGS:
-            close = difflib.get_close_matches(mapping, MAPPINGS, n=1)
-            hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise KeyError(
-                f"unknown fusion mapping {mapping!r}; choose one of {sorted(MAPPINGS)} or give "
-                f"explicit (depth, layer) pairs.{hint}"
-            )
-        return MAPPINGS[mapping]
+        return preset_lookup(MAPPINGS, mapping, "fusion mapping", " or give explicit (depth, layer) pairs")
     sites = []
     for pair in mapping:
         if len(pair) != 2 or not all(isinstance(v, int) and v >= 0 for v in pair):

@@ -9,13 +9,12 @@ budgets apply unchanged, with small widths.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from adageovln.config import config_from_dict, load_config
+from adageovln.config import config_from_dict, load_config, preset_lookup
 
 
 @dataclass
@@ -119,11 +118,7 @@ class VGGTConfig:
 
     @classmethod
     def preset(cls, name: str) -> VGGTConfig:
-        if name not in PRESETS:
-            close = difflib.get_close_matches(name, PRESETS, n=1)
-            hint = f" Did you mean {close[0]!r}?" if close else ""
-            raise KeyError(f"unknown geometry preset {name!r}; choose one of {sorted(PRESETS)}.{hint}")
-        return PRESETS[name]()
+        return preset_lookup(PRESETS, name, "geometry preset")()
 
 
 def _vggt_1b() -> VGGTConfig:

@@ -14,13 +14,13 @@ Presets (the token ids of `tiny`/`small` come from the compact tokenizer and are
 from __future__ import annotations
 
 import copy
-import difflib
 import math
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from adageovln.config import preset_lookup
 from adageovln.policy.tokenizer import IMAGE_PAD, VIDEO_PAD, VISION_END, VISION_START, TextTokenizer
 
 _QWEN35_4B_TEXT = {
@@ -153,11 +153,7 @@ def vlm_config(preset: str, tokenizer: TextTokenizer | None = None) -> dict[str,
     For `tiny`/`small` the vocabulary size and the vision token ids come from `tokenizer` (the
     compact vocabulary); for `full` they are Qwen3.5's own and the tokenizer must agree.
     """
-    if preset not in VLM_PRESETS:
-        close = difflib.get_close_matches(preset, VLM_PRESETS, n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown VLM preset {preset!r}; choose one of {sorted(VLM_PRESETS)}.{hint}")
-    config = copy.deepcopy(VLM_PRESETS[preset])
+    config = copy.deepcopy(preset_lookup(VLM_PRESETS, preset, "VLM preset"))
     if preset != "full":
         if tokenizer is None:
             raise ValueError(f"VLM preset {preset!r} needs its compact tokenizer for the vocabulary size and token ids")

@@ -12,13 +12,13 @@ Presets: `small` (the shipped GFM: 112×112 clips of 4 frames, the small policy'
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 
+from adageovln.config import preset_lookup
 from adageovln.geometry import VGGT, VGGTConfig
 from adageovln.training.distributed import DistContext
 from adageovln.training.geometry_clips import GeometryClips
@@ -59,11 +59,7 @@ GEOMETRY_PRESETS = {
 
 
 def geometry_preset(name: str) -> GeometryPretrainConfig:
-    if name not in GEOMETRY_PRESETS:
-        close = difflib.get_close_matches(name, GEOMETRY_PRESETS, n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown pretrain-geometry preset {name!r}; choose one of {sorted(GEOMETRY_PRESETS)}.{hint}")
-    return GEOMETRY_PRESETS[name]()
+    return preset_lookup(GEOMETRY_PRESETS, name, "pretrain-geometry preset")()
 
 
 class GeometryTask:

@@ -16,7 +16,6 @@ paper's R2R + RxR setting; see `adageovln.training.distributed` for the 8-GPU FS
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from adageovln.config import preset_lookup
 from adageovln.constants import ACTION_NAMES
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy.modeling import example_turns
@@ -90,11 +90,7 @@ SFT_PRESETS = {
 
 
 def sft_preset(name: str) -> SFTConfig:
-    if name not in SFT_PRESETS:
-        close = difflib.get_close_matches(name, SFT_PRESETS, n=1)
-        hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise KeyError(f"unknown train preset {name!r}; choose one of {sorted(SFT_PRESETS)}.{hint}")
-    return SFT_PRESETS[name]()
+    return preset_lookup(SFT_PRESETS, name, "train preset")()
 
 
 def data_sources(data: str | list, cache: str | list | None) -> list[tuple[str, str | None]]:
