@@ -8,7 +8,6 @@ separately by `aggregate`, never averaged in.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Iterable
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.data.jsonl import read_jsonl
 from adageovln.envs.measures import METRIC_KEYS, MetricsConfig, episode_metrics
 from adageovln.errors import DatasetError, DatasetNotFound
 
@@ -81,27 +81,18 @@ def recompute(trajectories: str | Path, gt_file: str | Path | None = None,
     path = Path(trajectories)
     if not path.is_file():
         raise DatasetNotFound(f"{path}: trajectory file not found; pass --trajectories FILE.jsonl (one record per line)")
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for line_no, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise DatasetError(f"{path}:{line_no}: not a JSON object ({exc})") from None
-            if not isinstance(record, dict):
-                raise DatasetError(f"{path}:{line_no}: a trajectory record is a JSON object, got {type(record).__name__}")
-            eid = str(record.get("episode_id"))
-            gt_loc = None
-            if gt is not None:
-                if eid not in gt:
-                    raise DatasetError(f"{path}:{line_no}: episode {eid!r} is not in gt file {gt_file}; "
-                                       "pass the gt file of the split the trajectories were run on")
-                gt_loc = gt[eid].locations
-            try:
-                per_episode.append({"episode_id": eid, **metrics_from_record(record, gt_loc, config)})
-            except DatasetError as exc:
-                raise DatasetError(f"{path}:{line_no}: {exc}") from None
+    for line_no, record in read_jsonl(path, DatasetError):
+        eid = str(record.get("episode_id"))
+        gt_loc = None
+        if gt is not None:
+            if eid not in gt:
+                raise DatasetError(f"{path}:{line_no}: episode {eid!r} is not in gt file {gt_file}; "
+                                   "pass the gt file of the split the trajectories were run on")
+            gt_loc = gt[eid].locations
+        try:
+            per_episode.append({"episode_id": eid, **metrics_from_record(record, gt_loc, config)})
+        except DatasetError as exc:
+            raise DatasetError(f"{path}:{line_no}: {exc}") from None
     if not per_episode:
         raise DatasetError(f"{path} holds no trajectory records; pass a .jsonl with one record per episode")
     summary = aggregate(per_episode)

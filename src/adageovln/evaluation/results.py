@@ -22,6 +22,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from adageovln.data.jsonl import read_jsonl
 from adageovln.evaluation.metrics import aggregate
 
 MB = 10**6
@@ -46,22 +47,9 @@ def append_record(path: Path, record: dict[str, Any]) -> None:
 
 
 def read_records(path: Path) -> list[dict[str, Any]]:
-    """Records of one JSON-lines file. A truncated last line (a process killed mid-write) is
-    dropped; a broken line anywhere else is an error naming the file and line."""
-    if not path.exists():
-        return []
-    lines = path.read_text(encoding="utf-8").split("\n")
-    records = []
-    for number, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError as exc:
-            if number == len(lines):  # no newline after it: the write was cut off
-                continue
-            raise ValueError(f"{path}:{number}: not a JSON record ({exc}); the file is corrupt") from exc
-    return records
+    """Records of one JSON-lines file (`read_jsonl`: a truncated last line is dropped, a broken
+    line anywhere else is an error naming the file and line)."""
+    return [record for _, record in read_jsonl(path)]
 
 
 def repair_tail(path: Path) -> None:
