@@ -504,14 +504,19 @@ class AdaGeoVLNPolicy(nn.Module):
         return Decision(self.processor.parse(text), text, state.passes, first)
 
     # ------------------------------------------------------------------ io
-    def save_pretrained(self, folder: str | Path) -> None:
-        """`config.json` + `model.safetensors` (VLM + fusion) + processor files (+ `gfm/`)."""
-        from safetensors.torch import save_model
+    def save_pretrained(self, folder: str | Path, state_dict: dict[str, torch.Tensor] | None = None) -> None:
+        """`config.json` + `model.safetensors` (VLM + fusion) + processor files (+ `gfm/`): the one
+        checkpoint layout. `state_dict`: the weights to write instead of this module's own (FSDP's
+        gathered full state; tied entries are written once)."""
+        from safetensors.torch import save_file, save_model
 
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         self.config.save(folder)
-        save_model(self, str(folder / MODEL_FILE))
+        if state_dict is None:
+            save_model(self, str(folder / MODEL_FILE))
+        else:
+            save_file({k: v.contiguous() for k, v in _untied(state_dict).items()}, str(folder / MODEL_FILE))
         self.processor.save_pretrained(folder)
         if self.config.gfm_included:
             if self.gfm is None:
@@ -576,3 +581,15 @@ class _DecodeState:
         self.rope_pos += n
         self.passes += 1
         return out.logits[0, -1]
+
+
+def _untied(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Drop entries that share storage with an earlier one (tied embeddings), as save_model does."""
+    seen, out = set(), {}
+    for key, tensor in state.items():
+        ptr = (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
+        if ptr in seen:
+            continue
+        seen.add(ptr)
+        out[key] = tensor
+    return out

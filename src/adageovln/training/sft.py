@@ -204,26 +204,14 @@ class SFTTask:
         return first_action_hits(scores, [t[0] for ex in examples for t in example_turns(ex)])
 
     def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
-        if state_dict is None:
-            self.policy.save_pretrained(folder)
-            return
-        # FSDP: the parameters are shards; write the gathered weights beside the policy's other files
-        from safetensors.torch import save_file
-
-        from adageovln.policy.modeling import GFM_FOLDER, MODEL_FILE
-
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        self.policy.config.save(folder)
-        self.policy.processor.save_pretrained(folder)
-        if self.policy.config.gfm_included:
-            self.policy.gfm.save_pretrained(folder / GFM_FOLDER)
-        save_file({k: v.contiguous() for k, v in _untied(state_dict).items()}, str(folder / MODEL_FILE))
+        self.policy.save_pretrained(folder, state_dict)
 
     def load_pretrained(self, folder: Path) -> None:
         from safetensors.torch import load_model
 
-        load_model(self.policy, str(Path(folder) / "model.safetensors"), strict=True)
+        from adageovln.policy.modeling import MODEL_FILE
+
+        load_model(self.policy, str(Path(folder) / MODEL_FILE), strict=True)
 
     def validate(self, step: int) -> dict[str, float] | None:
         return None if self.validator is None else self.validator(self.policy)
@@ -387,18 +375,6 @@ def action_weights(first_actions: list[int], power: float) -> torch.Tensor:
     weights[present] = (counts.sum() / counts[present]) ** power
     weights *= counts.sum() / (weights * counts).sum()
     return weights.float()
-
-
-def _untied(state: dict) -> dict:
-    """Drop entries that share storage with an earlier one (tied embeddings), as save_model does."""
-    seen, out = set(), {}
-    for key, tensor in state.items():
-        ptr = (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
-        if ptr in seen:
-            continue
-        seen.add(ptr)
-        out[key] = tensor
-    return out
 
 
 def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: DistContext | None = None,
