@@ -204,83 +204,111 @@ def train(
     params = parameters
     optimizer = build_optimizer(params, optim)
     scheduler = cosine_schedule(optimizer, optim.warmup_steps, loop.max_steps, optim.min_lr_ratio)
-    start_step, resumed_from = 0, None
-    if restored is not None:
-        if "optimizer" not in restored.extra:
-            raise CheckpointError(f"{restored.folder}: no optimizer state (an FSDP checkpoint from before FSDP "
-                                  f"resume existed); start a new run with --init {restored.folder / 'model'}")
-        load_optimizer_state(model, optimizer, restored.extra["optimizer"], ctx)
-        scheduler.load_state_dict(restored.extra["scheduler"])
-        rngs = restored.extra["rng"]
-        set_rng_state(rngs[min(ctx.rank, len(rngs) - 1)] if isinstance(rngs, list) else rngs)
-        start_step = resumed_from = restored.step
-        log(f"resumed from {restored.folder} (step {restored.step})")
+    resumed_from = _restore(restored, model, optimizer, scheduler, ctx, log)
     if wrapped is None:
         wrapped = ctx.wrap(model)
     order = _Order(task.num_samples(), loop.seed)
-    log_path = run_dir / "log.jsonl"
-    started = time.perf_counter()
-    window: dict[str, float] = {}
+    logger = _StepLog(run_dir / "log.jsonl", loop, ctx, log)
     last: dict[str, float] = {}
     model.train()
-    step = start_step
+    step = resumed_from or 0
     autocast = (lambda: torch.autocast(ctx.device.type, dtype=torch.bfloat16)) if loop.bf16 else contextlib.nullcontext
     while step < last_step:
         if stop_after is not None and step >= stop_after:
             break
-        micro = rank_positions(step, loop, ctx)
-        indices = [[order(p) for p in m] for m in micro]
-        local_units = sum(task.units(ix, pos) for ix, pos in zip(indices, micro))
-        total_units = float(ctx.all_reduce_sum(torch.tensor([local_units], dtype=torch.float64))[0])
-        sums: dict[str, float] = {}
-        loss_sum = 0.0
-        for i, (ix, pos) in enumerate(zip(indices, micro)):
-            sync = contextlib.nullcontext() if i == len(micro) - 1 else ctx.no_sync(wrapped)
-            with sync:
-                with autocast():
-                    loss, metrics = task.micro_loss(wrapped, ix, pos)
-                (loss * (ctx.world_size / total_units)).backward()
-            loss_sum += float(loss.detach())
-            for k, v in metrics.items():
-                sums[k] = sums.get(k, 0.0) + float(v)
-        if fsdp:
-            sync_replicated_grads(params, ctx)
-        grad_norm = clip_grad_norm(params, optim.grad_clip, ctx) if optim.grad_clip else None
-        optimizer.step()
-        scheduler.step()
-        optimizer.zero_grad(set_to_none=True)
+        last = _step(task, wrapped, params, optimizer, scheduler, rank_positions(step, loop, ctx), order, optim, ctx,
+                     autocast, fsdp)
         step += 1
-        keys = sorted(sums)
-        reduced = ctx.all_reduce_sum(torch.tensor([loss_sum, *[sums[k] for k in keys]], dtype=torch.float64))
-        metrics = {"loss": float(reduced[0]) / total_units}
-        metrics.update(_normalise(dict(zip(keys, (float(v) for v in reduced[1:]))), total_units))
-        if grad_norm is not None:
-            metrics["grad_norm"] = float(grad_norm)
-        metrics["lr"] = scheduler.get_last_lr()[0]
-        for k, v in metrics.items():
-            window[k] = window.get(k, 0.0) + v
-        window["_n"] = window.get("_n", 0.0) + 1
-        last = metrics
-        if ctx.is_main:
-            with open(log_path, "a") as f:
-                f.write(json.dumps({"step": step, "time_s": round(time.perf_counter() - started, 3), **metrics}) + "\n")
-        if step % max(1, loop.log_every) == 0 or step == last_step:
-            n = window.pop("_n")
-            shown = " ".join(f"{k} {v / n:.4g}" for k, v in sorted(window.items()))
-            log(f"step {step}/{loop.max_steps} {shown} ({time.perf_counter() - started:.0f} s)")
-            window = {}
+        logger.step(step, last, last_step)
         if loop.val_every and step % loop.val_every == 0 and ctx.is_main:
-            with torch.random.fork_rng(devices=[]):
-                model.eval()
-                result = task.validate(step)
-                model.train()
-            if result:
-                log(f"validation at step {step}: " + " ".join(f"{k} {v:.4g}" for k, v in result.items()))
-                with open(log_path, "a") as f:
-                    f.write(json.dumps({"step": step, "validation": result}) + "\n")
+            logger.validation(step, task)
         if loop.save_every and (step % loop.save_every == 0 or step == last_step):
             _save(manager, task, optimizer, scheduler, step, step * loop.global_batch, ctx)
-    return RunResult(step, time.perf_counter() - started, last, resumed_from)
+    return RunResult(step, time.perf_counter() - logger.started, last, resumed_from)
+
+
+def _restore(restored, model: nn.Module, optimizer, scheduler, ctx: DistContext, log: Callable[[str], None]) -> int | None:
+    """Load the optimizer, schedule and RNG state of checkpoint `restored` (its weights are in
+    already); its step, or None without a checkpoint."""
+    if restored is None:
+        return None
+    if "optimizer" not in restored.extra:
+        raise CheckpointError(f"{restored.folder}: no optimizer state (an FSDP checkpoint from before FSDP "
+                              f"resume existed); start a new run with --init {restored.folder / 'model'}")
+    load_optimizer_state(model, optimizer, restored.extra["optimizer"], ctx)
+    scheduler.load_state_dict(restored.extra["scheduler"])
+    rngs = restored.extra["rng"]
+    set_rng_state(rngs[min(ctx.rank, len(rngs) - 1)] if isinstance(rngs, list) else rngs)
+    log(f"resumed from {restored.folder} (step {restored.step})")
+    return restored.step
+
+
+def _step(task: Task, wrapped: nn.Module, params: list[nn.Parameter], optimizer, scheduler, micro: list[list[int]],
+          order: _Order, optim: OptimConfig, ctx: DistContext, autocast, fsdp: bool) -> dict[str, float]:
+    """One optimizer step over this rank's micro-batches of sample positions `micro` (gradients
+    accumulated, the loss normalised by the global loss units); its metrics, reduced over ranks."""
+    indices = [[order(p) for p in m] for m in micro]
+    local_units = sum(task.units(ix, pos) for ix, pos in zip(indices, micro))
+    total_units = float(ctx.all_reduce_sum(torch.tensor([local_units], dtype=torch.float64))[0])
+    sums: dict[str, float] = {}
+    loss_sum = 0.0
+    for i, (ix, pos) in enumerate(zip(indices, micro)):
+        sync = contextlib.nullcontext() if i == len(micro) - 1 else ctx.no_sync(wrapped)
+        with sync:
+            with autocast():
+                loss, metrics = task.micro_loss(wrapped, ix, pos)
+            (loss * (ctx.world_size / total_units)).backward()
+        loss_sum += float(loss.detach())
+        for k, v in metrics.items():
+            sums[k] = sums.get(k, 0.0) + float(v)
+    if fsdp:
+        sync_replicated_grads(params, ctx)
+    grad_norm = clip_grad_norm(params, optim.grad_clip, ctx) if optim.grad_clip else None
+    optimizer.step()
+    scheduler.step()
+    optimizer.zero_grad(set_to_none=True)
+    keys = sorted(sums)
+    reduced = ctx.all_reduce_sum(torch.tensor([loss_sum, *[sums[k] for k in keys]], dtype=torch.float64))
+    metrics = {"loss": float(reduced[0]) / total_units}
+    metrics.update(_normalise(dict(zip(keys, (float(v) for v in reduced[1:]))), total_units))
+    if grad_norm is not None:
+        metrics["grad_norm"] = float(grad_norm)
+    metrics["lr"] = scheduler.get_last_lr()[0]
+    return metrics
+
+
+class _StepLog:
+    """The run's log: one `log.jsonl` line per step and per validation (main rank), and a console
+    line of the window's mean metrics every `log_every` steps and at the last one."""
+
+    def __init__(self, path: Path, loop: LoopConfig, ctx: DistContext, log: Callable[[str], None]) -> None:
+        self.path, self.loop, self.ctx, self.log = path, loop, ctx, log
+        self.started = time.perf_counter()
+        self.window: dict[str, float] = {}
+
+    def step(self, step: int, metrics: dict[str, float], last_step: int) -> None:
+        for k, v in metrics.items():
+            self.window[k] = self.window.get(k, 0.0) + v
+        self.window["_n"] = self.window.get("_n", 0.0) + 1
+        if self.ctx.is_main:
+            with open(self.path, "a") as f:
+                f.write(json.dumps({"step": step, "time_s": round(time.perf_counter() - self.started, 3), **metrics}) + "\n")
+        if step % max(1, self.loop.log_every) == 0 or step == last_step:
+            n = self.window.pop("_n")
+            shown = " ".join(f"{k} {v / n:.4g}" for k, v in sorted(self.window.items()))
+            self.log(f"step {step}/{self.loop.max_steps} {shown} ({time.perf_counter() - self.started:.0f} s)")
+            self.window = {}
+
+    def validation(self, step: int, task: Task) -> None:
+        """`task.validate(step)` with the model in eval mode and the RNG state left as it was."""
+        with torch.random.fork_rng(devices=[]):
+            task.model.eval()
+            result = task.validate(step)
+            task.model.train()
+        if result:
+            self.log(f"validation at step {step}: " + " ".join(f"{k} {v:.4g}" for k, v in result.items()))
+            with open(self.path, "a") as f:
+                f.write(json.dumps({"step": step, "validation": result}) + "\n")
 
 
 def _normalise(sums: dict[str, float], units: float) -> dict[str, float]:
