@@ -32,18 +32,17 @@ def world_env(root: str | Path, dataset: str = "r2r", split: str = "val_unseen",
 
 
 def summarize(records: list[dict]) -> dict[str, float]:
-    """SR, SPL, NE, OS, nDTW (paper's reporting: NE in metres, the rest ×100) over finite values."""
+    """SR, SPL, NE, OS, nDTW (paper's reporting, `tables.METRIC_COLUMNS`: NE in metres, the rest
+    ×100) over finite values."""
     from adageovln.evaluation.metrics import aggregate
+    from adageovln.evaluation.tables import metric_value
 
     agg = aggregate(records)
-    mean = agg["mean"]
-
-    def pct(key):
-        return None if mean.get(key) is None else 100.0 * mean[key]
-
-    return {"episodes": agg["episodes"], "SR": pct("success"), "SPL": pct("spl"), "NE": mean.get("distance_to_goal"),
-            "OS": pct("oracle_success"), "nDTW": pct("ndtw"), "steps": mean.get("steps"),
-            "non_finite": {k: v for k, v in agg["non_finite"].items() if v}}
+    summary = {"metrics": agg}
+    shown = {name: metric_value(summary, key) for name, key in
+             (("SR", "success"), ("SPL", "spl"), ("NE", "distance_to_goal"), ("OS", "oracle_success"), ("nDTW", "ndtw"),
+              ("steps", "steps"))}
+    return {"episodes": agg["episodes"], **shown, "non_finite": {k: v for k, v in agg["non_finite"].items() if v}}
 
 
 def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | None = None, dataset: str = "r2r",
