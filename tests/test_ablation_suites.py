@@ -11,6 +11,7 @@ import torch
 from eval_support import save_tiny_checkpoint
 
 from adageovln.cli import build_parser
+from adageovln.cli.evaluation import ablation_config
 from adageovln.evaluation.ablation import run_suite
 from adageovln.evaluation.tables import metric_value
 
@@ -23,8 +24,9 @@ def _keep_threads():
 
 
 def _args(table, world, out, *extra):
-    return build_parser().parse_args(["ablate", table, "--data-dir", str(world), "--num-episodes", "1",
-                                      "--max-steps", "6", "--threads", "1", "--out", str(out), "--no-progress", *extra])
+    return ablation_config(build_parser().parse_args(["ablate", table, "--data-dir", str(world), "--num-episodes", "1",
+                                                      "--max-steps", "6", "--threads", "1", "--out", str(out),
+                                                      "--no-progress", *extra]))
 
 
 @pytest.fixture(scope="module")

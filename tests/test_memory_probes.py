@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from adageovln.cli import build_parser
-from adageovln.evaluation.commands import config_from_args
+from adageovln.cli.evaluation import config_from_args
 from adageovln.evaluation.config import EvalConfig
 from adageovln.evaluation.memory_probes import MemoryProbe, live_tensor_bytes
 from adageovln.evaluation.results import summarize

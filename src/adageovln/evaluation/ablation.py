@@ -42,6 +42,34 @@ DEFAULT_OUT = "runs/ablate"
 
 
 @dataclass(frozen=True)
+class AblationConfig:
+    """What `adageovln ablate` runs: the suite (`table`) and the evaluation settings its rows share.
+
+    `checkpoints`: `VARIANT=PATH` pairs, one checkpoint per fusion variant (table3 / fig3);
+    `retention`: the fusion rows' retention (default `FUSION_RETENTION`); `num_episodes` per row
+    (default `DEFAULT_EPISODES`); `out`: the suite folder (default `DEFAULT_OUT`); `rows`: run only
+    the rows with these labels. The other fields are `EvalConfig`'s (None: its default)."""
+
+    table: str
+    checkpoint: str | None = None
+    checkpoints: tuple[str, ...] | None = None
+    retention: str | None = None
+    num_episodes: int | None = None
+    episode_selection: str = "spread"
+    max_steps: int | None = None
+    dataset: str = "r2r"
+    split: str = "val_unseen"
+    data_dir: str | None = None
+    backend: str = "world"
+    camera_preset: str | None = None
+    device: str = "auto"
+    threads: int | None = None
+    out: str | None = None
+    rows: tuple[str, ...] | None = None
+    progress: bool = True
+
+
+@dataclass(frozen=True)
 class Row:
     """One line of a table: its label and the EvalConfig fields it sets."""
 
@@ -53,15 +81,15 @@ class Row:
 class Suite:
     name: str
     title: str
-    rows: Callable[[Any], list[Row]]
+    rows: Callable[[AblationConfig], list[Row]]
     columns: tuple[str, ...]
 
 
-def _fusion_rows(args) -> list[Row]:
+def _fusion_rows(config: AblationConfig) -> list[Row]:
     from adageovln.checkpoints import resolve_checkpoint
     from adageovln.errors import CheckpointNotFound
 
-    given = dict(_pair(text) for text in (args.checkpoints or []))
+    given = dict(_pair(text) for text in (config.checkpoints or []))
     unknown = set(given) - set(FUSION_VARIANTS)
     if unknown:
         raise ValueError(f"--checkpoints: unknown fusion variant(s) {sorted(unknown)}; use {list(FUSION_VARIANTS)}")
@@ -69,7 +97,7 @@ def _fusion_rows(args) -> list[Row]:
     for variant in FUSION_VARIANTS:
         if variant in given:
             path = given[variant]
-        elif args.checkpoints:
+        elif config.checkpoints:
             continue
         else:  # hierarchical: the shipped checkpoint
             path = None if variant == "hierarchical" else FUSION_CHECKPOINT_TEMPLATE.format(variant=variant)
@@ -78,7 +106,7 @@ def _fusion_rows(args) -> list[Row]:
         except CheckpointNotFound:
             missing.append(f"{variant}: {path or 'the shipped checkpoint'}")
             continue
-        retention = args.retention or FUSION_RETENTION
+        retention = config.retention or FUSION_RETENTION
         rows.append(Row(FUSION_LABELS[variant], {"checkpoint": path, "fusion": variant, "retention": retention,
                                                  "budget": "900K" if retention.startswith("navigation") else None}))
     if missing or not rows:
@@ -97,7 +125,7 @@ def _pair(text: str) -> tuple[str, str]:
     return key, value
 
 
-def _retention_rows(args) -> list[Row]:
+def _retention_rows(config: AblationConfig) -> list[Row]:
     return [
         Row("Hybrid Inc. (8+24)", {"retention": "start_recent_8+24", "budget": None}),
         Row("Hybrid Inc. (8+48)", {"retention": "start_recent_8+48", "budget": None}),
@@ -109,7 +137,7 @@ def _retention_rows(args) -> list[Row]:
     ]
 
 
-def _signal_rows(args) -> list[Row]:
+def _signal_rows(config: AblationConfig) -> list[Row]:
     return [
         Row("All signals", {"retention": "navigation", "budget": "900K"}),
         Row("w/o Transition", {"retention": "navigation_wo_transition", "budget": "900K"}),
@@ -118,8 +146,8 @@ def _signal_rows(args) -> list[Row]:
     ]
 
 
-def _figure_rows(args) -> list[Row]:
-    return _fusion_rows(args) + _retention_rows(args)
+def _figure_rows(config: AblationConfig) -> list[Row]:
+    return _fusion_rows(config) + _retention_rows(config)
 
 
 SUITES: dict[str, Suite] = {
@@ -137,20 +165,20 @@ def _slug(label: str) -> str:
     return re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
 
 
-def row_config(args, row: Row, out: Path):
+def row_config(config: AblationConfig, row: Row, out: Path):
     """The EvalConfig of one row: the suite's shared flags, then the row's fields."""
     from adageovln.evaluation.config import EvalConfig
 
     fields: dict[str, Any] = {
-        "checkpoint": args.checkpoint, "backend": args.backend, "dataset": args.dataset,
-        "split": args.split, "data_dir": args.data_dir, "device": args.device, "threads": args.threads,
-        "progress": not args.no_progress, "num_episodes": args.num_episodes or DEFAULT_EPISODES,
-        "episode_selection": args.episode_selection,
+        "checkpoint": config.checkpoint, "backend": config.backend, "dataset": config.dataset,
+        "split": config.split, "data_dir": config.data_dir, "device": config.device, "threads": config.threads,
+        "progress": config.progress, "num_episodes": config.num_episodes or DEFAULT_EPISODES,
+        "episode_selection": config.episode_selection,
     }
-    if args.max_steps is not None:
-        fields["max_steps"] = args.max_steps
-    if args.camera_preset is not None:
-        fields["camera_preset"] = args.camera_preset
+    if config.max_steps is not None:
+        fields["max_steps"] = config.max_steps
+    if config.camera_preset is not None:
+        fields["camera_preset"] = config.camera_preset
     fields.update(row.fields)
     probe = EvalConfig(**fields)
     fields["output_dir"] = str(out / "rows" / f"{_slug(row.label)}-{probe.config_hash()[:8]}")
@@ -207,15 +235,15 @@ def _notes(suite: Suite, rows: list[dict[str, Any]], summaries: list[dict[str, A
     return notes
 
 
-def run_suite(args) -> str:
+def run_suite(ablation: AblationConfig) -> str:
     """Run (or resume) every row of the suite, write its tables (and plots), return what to print."""
     from adageovln.evaluation.runner import run_eval
 
-    suite = SUITES[args.table]
-    out = Path(args.out or DEFAULT_OUT)
-    rows = suite.rows(args)
-    if args.rows:
-        wanted = set(args.rows)
+    suite = SUITES[ablation.table]
+    out = Path(ablation.out or DEFAULT_OUT)
+    rows = suite.rows(ablation)
+    if ablation.rows:
+        wanted = set(ablation.rows)
         unknown = wanted - {r.label for r in rows}
         if unknown:
             raise ValueError(f"--rows: {sorted(unknown)} are not rows of {suite.name}; rows: {[r.label for r in rows]}")
@@ -224,8 +252,8 @@ def run_suite(args) -> str:
     start = time.perf_counter()
     summaries, pending = [], []
     for row in rows:
-        config = row_config(args, row, out)
-        if not args.no_progress:
+        config = row_config(ablation, row, out)
+        if ablation.progress:
             print(f"[{suite.name}] {row.label}: {config.output_dir}", flush=True)
         summary = run_eval(config, resume=True)
         if summary is None:
@@ -238,7 +266,7 @@ def run_suite(args) -> str:
     notes = _notes(suite, values, summaries)
     wall = time.perf_counter() - start
     result = {"suite": suite.name, "title": suite.title, "columns": list(suite.columns), "rows": values,
-              "notes": notes, "wall_s": wall, "runs": [str(row_config(args, r, out).output_dir) for r in rows],
+              "notes": notes, "wall_s": wall, "runs": [str(row_config(ablation, r, out).output_dir) for r in rows],
               "device": summaries[0].get("device"), "checkpoints": sorted({s["config"]["checkpoint"] for s in summaries})}
     text = [f"{suite.title}", "", format_table(suite, values, markdown=False), "", *notes]
     figures = []

@@ -171,3 +171,35 @@ class EvalConfig:
     @classmethod
     def load(cls, path: str | Path) -> EvalConfig:
         return load_config(cls, path)
+
+
+def resolve_eval_config(config_file: str | Path | None, overrides: dict[str, Any], resume: bool) -> tuple[EvalConfig, bool]:
+    """(EvalConfig, resume): the config file or the defaults, overridden by `overrides` (EvalConfig
+    fields, e.g. the `eval` flags given), with the checkpoint and data folder made absolute (so the
+    run folder's config.json works from any directory). Without a file and an `output_dir` the run
+    folder is named after the config and resumed: runs/main for the defaults (or runs/main-<hash>
+    when runs/main holds another evaluation, e.g. an older default's)."""
+    from adageovln.errors import CheckpointError, ConfigError
+
+    config = EvalConfig.load(config_file) if config_file else EvalConfig()
+    data = {**config.to_dict(), **overrides}
+    config = EvalConfig.from_dict(data, str(config_file) if config_file else "eval flags")
+    config = dataclasses.replace(
+        config, checkpoint=None if config.checkpoint is None else str(resolve_checkpoint(config.checkpoint)),
+        data_dir=None if config.data_dir is None else str(Path(config.data_dir).expanduser().resolve()),
+    ).with_checkpoint_digest()  # afresh: a --config file's digest may be of an older checkpoint
+    if "output_dir" not in overrides and not config_file:
+        default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)
+        if config.config_hash() == default.config_hash():
+            held = Path("runs/main/config.json")
+            try:
+                other = held.is_file() and EvalConfig.load(held).config_hash() != config.config_hash()
+            except (ConfigError, CheckpointError):  # unreadable, or its checkpoint is gone: another evaluation
+                other = True
+            output_dir = f"runs/main-{config.config_hash()[:8]}" if other else "runs/main"
+        else:
+            name = f"{config.dataset}-{config.split}-{config.retention}-{config.checkpoint_folder().name}"
+            output_dir = f"runs/{name}-{config.config_hash()[:8]}"
+        config = dataclasses.replace(config, output_dir=output_dir)
+        resume = True
+    return config, resume

@@ -7,6 +7,7 @@ the position where a STOP would be executed, scores every threshold exactly:
 
 - `stop_curves(env, episodes, agent)` → one record per episode: `p_stop [calls]`, `distance
   [calls]` (m, before the call's actions), `final_distance` (after the last action), `goal_radius`.
+  `world_stop_curves` runs them on a built-in world split.
 - `score_thresholds(records, thresholds)` → per threshold: SR (the first crossing lies within the
   goal radius, strictly), NE (distance there, else the final one), how many stopped, mean calls.
 
@@ -17,6 +18,8 @@ from __future__ import annotations
 
 import math
 from typing import Any
+
+from adageovln.constants import MAX_STEPS
 
 DEFAULT_THRESHOLDS = (0.02, 0.05, 0.08, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
@@ -51,6 +54,22 @@ def stop_curves(env, episodes: list, agent) -> list[dict[str, Any]]:
     for curve, record in zip(curves, run_episodes(env, episodes, recording), strict=True):
         curve["final_distance"] = float(record["distance_to_goal"])
     return curves
+
+
+def world_stop_curves(policy, root, dataset: str = "r2r", split: str = "val_seen", num: int | None = None,
+                      retention: str = "full", max_steps: int = MAX_STEPS) -> list[dict[str, Any]]:
+    """`stop_curves` of `policy`'s never-stopping Agent on `num` episodes spread evenly over a
+    world split (`adageovln world build` output at `root`)."""
+    from adageovln.evaluation.runner import spread_evenly
+    from adageovln.evaluation.world_eval import world_env
+    from adageovln.policy import Agent
+
+    agent = Agent(policy, retention=retention, stop_threshold=math.inf)
+    env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
+    try:
+        return stop_curves(env, spread_evenly(episodes, num), agent)
+    finally:
+        env.close()
 
 
 def score_thresholds(records: list[dict[str, Any]], thresholds=DEFAULT_THRESHOLDS) -> list[dict[str, Any]]:

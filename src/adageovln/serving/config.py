@@ -92,6 +92,21 @@ class ServerConfig:
         return load_config(cls, path)
 
 
+def server_config(path: str | Path | None, flags: dict[str, Any]) -> ServerConfig:
+    """The server's config: the fields of the JSON file at `path` (when given), overridden by the
+    `flags` that are not None; the API key is the flag's, else `$ADAGEOVLN_API_KEY`, else the file's."""
+    import os
+
+    from adageovln.config import read_json
+
+    fields = read_json(path, "a JSON object of ServerConfig fields") if path else {}
+    if not isinstance(fields, dict):
+        raise ConfigError(f"{path}: expected a JSON object of ServerConfig fields, got a {type(fields).__name__}")
+    flags = {**flags, "api_key": flags.get("api_key") or os.environ.get("ADAGEOVLN_API_KEY") or fields.get("api_key")}
+    fields.update({k: v for k, v in flags.items() if v is not None})
+    return ServerConfig.from_dict(fields, str(path) if path else "serve flags")
+
+
 def check_port_free(host: str, port: int) -> None:
     """A ConfigError naming the address unless `host:port` can be bound now (port 0 always can)."""
     if port == 0:

@@ -1,4 +1,5 @@
-"""Agent-loop validation during SFT: the current policy's rollouts in the built-in world."""
+"""Validation during SFT: the current policy's rollouts in the built-in world, and the validator
+that combines them with the held-out teacher-forced one (`sft.held_out_validator`)."""
 
 from __future__ import annotations
 
@@ -16,3 +17,20 @@ def world_validator(root, split: str = "val_unseen", num: int = 4, retention: st
         return {k: v for k, v in summary.items() if isinstance(v, (int, float)) and v is not None}
 
     return validate
+
+
+def sft_validator(val_data=None, val_cache=None, val_episodes=None, val_split: str = "val_unseen",
+                  val_num: int = 4) -> Callable | None:
+    """`validate(policy) -> metrics` of `train --val-every`: the held-out trajectories' teacher-forced
+    metrics (`val_data`, its feature cache `val_cache`) and/or the world rollouts on `val_num`
+    episodes of `val_episodes`' `val_split`, merged into one dict; None when neither is given."""
+    validators = []
+    if val_data:
+        from adageovln.training.sft import held_out_validator
+
+        validators.append(held_out_validator(val_data, val_cache))
+    if val_episodes:
+        validators.append(world_validator(val_episodes, val_split, val_num))
+    if not validators:
+        return None
+    return lambda policy: {k: v for check in validators for k, v in check(policy).items()}

@@ -200,6 +200,35 @@ class _PathSampler:
         return None
 
 
+def build_world_in_place(out: str | Path, config: WorldBuildConfig, overwrite: bool = False, progress: bool = True) -> dict:
+    """`build_world` into a temporary folder beside `out`, then moved in place: a failed or killed
+    build never leaves a half-written `out`. A non-empty `out` is refused unless `overwrite` (it
+    is then replaced once the build is done); returns the summary."""
+    import os
+    import shutil
+
+    from adageovln.errors import RunFolderError
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunFolderError(f"--out {out} is a file; pass a folder")
+    if out.is_dir() and any(out.iterdir()) and not overwrite:
+        raise RunFolderError(f"--out {out} exists and is not empty; pass --overwrite to replace it, or another --out")
+    tmp = out.with_name(f"{out.name}.building.{os.getpid()}")
+    try:
+        summary = build_world(tmp, config, progress=progress)
+        if out.is_dir():
+            old = out.with_name(f"{out.name}.replaced.{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return summary
+
+
 def build_world(out: str | Path, config: WorldBuildConfig | None = None, progress: bool = True) -> dict:
     """Build every dataset into `out`; returns the summary (also written to summary.json)."""
     cfg = config or WorldBuildConfig()

@@ -1,4 +1,5 @@
-"""The evaluation subcommands of `adageovln` (`eval`, `merge`, `ablate`, `report`): flag parsing only.
+"""The evaluation subcommands of `adageovln` (`eval`, `ablate`, `report`, `compare`, `merge`,
+`metrics`): flag parsing only.
 
 Kept import-light: everything heavy is imported inside the `run` functions.
 """
@@ -9,6 +10,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from adageovln.cli.common import Command, add_device, add_threads
+from adageovln.constants import SUCCESS_DISTANCE
 
 
 def _episodes(text: str) -> int | None:
@@ -74,8 +78,8 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", default=d, type=int)
     parser.add_argument("--view-episodes", default=d, type=int, help="episodes per rank whose frames are kept for the report")
     parser.add_argument("--out", default=d, help="run folder (default runs/main for the main job, else runs/<name>-<hash>)")
-    parser.add_argument("--device", default=d, help="auto, cpu, cuda, cuda:1 ...")
-    parser.add_argument("--threads", default=d, type=int, help="torch CPU threads")
+    add_device(parser, default=d, help="auto, cpu, cuda, cuda:1 ...")
+    add_threads(parser, default=d, help="torch CPU threads")
     parser.add_argument("--workers", default=d, type=int,
                         help="local worker processes, one rank each (default: one per CPU core on CPU, 1 on a GPU)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out (skips finished episodes)")
@@ -83,45 +87,12 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    """(EvalConfig, resume): the config file or the defaults, overridden by the given flags, with
-    the checkpoint and data folder made absolute (so the run folder's config.json works from any
-    directory). Without --out the run folder is named after the config and resumed: runs/main for
-    the defaults (or runs/main-<hash> when runs/main holds another evaluation, e.g. an older
-    default's)."""
-    import dataclasses
+    """(EvalConfig, resume) of the `eval` flags (`evaluation.config.resolve_eval_config`)."""
+    from adageovln.evaluation.config import resolve_eval_config
 
-    from adageovln.checkpoints import resolve_checkpoint
-    from adageovln.errors import CheckpointError, ConfigError
-    from adageovln.evaluation.config import EvalConfig
-
-    config = EvalConfig.load(args.config) if getattr(args, "config", None) else EvalConfig()
-    data = config.to_dict()
-    for flag, key in _CONFIG_FLAGS.items():
-        value = getattr(args, flag, _UNSET)
-        if value is not _UNSET:
-            data[key] = value
-    data["progress"] = not getattr(args, "no_progress", False)
-    config = EvalConfig.from_dict(data, args.config if getattr(args, "config", None) else "eval flags")
-    config = dataclasses.replace(
-        config, checkpoint=None if config.checkpoint is None else str(resolve_checkpoint(config.checkpoint)),
-        data_dir=None if config.data_dir is None else str(Path(config.data_dir).expanduser().resolve()),
-    ).with_checkpoint_digest()  # afresh: a --config file's digest may be of an older checkpoint
-    resume = bool(getattr(args, "resume", False))
-    if getattr(args, "out", _UNSET) is _UNSET and not getattr(args, "config", None):
-        default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)
-        if config.config_hash() == default.config_hash():
-            held = Path("runs/main/config.json")
-            try:
-                other = held.is_file() and EvalConfig.load(held).config_hash() != config.config_hash()
-            except (ConfigError, CheckpointError):  # unreadable, or its checkpoint is gone: another evaluation
-                other = True
-            output_dir = f"runs/main-{config.config_hash()[:8]}" if other else "runs/main"
-        else:
-            name = f"{config.dataset}-{config.split}-{config.retention}-{config.checkpoint_folder().name}"
-            output_dir = f"runs/{name}-{config.config_hash()[:8]}"
-        config = dataclasses.replace(config, output_dir=output_dir)
-        resume = True
-    return config, resume
+    overrides = {key: getattr(args, flag) for flag, key in _CONFIG_FLAGS.items() if getattr(args, flag, _UNSET) is not _UNSET}
+    overrides["progress"] = not getattr(args, "no_progress", False)
+    return resolve_eval_config(getattr(args, "config", None), overrides, bool(getattr(args, "resume", False)))
 
 
 def eval_run(args: argparse.Namespace) -> int:
@@ -209,18 +180,30 @@ def ablate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", default=None)
     parser.add_argument("--backend", default="world", choices=("world", "habitat"))
     parser.add_argument("--camera-preset", default=None)
-    parser.add_argument("--device", default="auto")
-    parser.add_argument("--threads", type=int, default=None)
+    add_device(parser, default="auto")
+    add_threads(parser, default=None)
     parser.add_argument("--out", default=None, help="suite folder (default runs/ablate-<table>)")
     parser.add_argument("--rows", nargs="+", default=None, help="run only these rows (names as in the table)")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def ablation_config(args: argparse.Namespace):
+    """The `AblationConfig` of the `ablate` flags."""
+    from adageovln.evaluation.ablation import AblationConfig
+
+    return AblationConfig(
+        table=args.table, checkpoint=args.checkpoint, checkpoints=tuple(args.checkpoints) if args.checkpoints else None,
+        retention=args.retention, num_episodes=args.num_episodes, episode_selection=args.episode_selection,
+        max_steps=args.max_steps, dataset=args.dataset, split=args.split, data_dir=args.data_dir, backend=args.backend,
+        camera_preset=args.camera_preset, device=args.device, threads=args.threads, out=args.out,
+        rows=tuple(args.rows) if args.rows else None, progress=not args.no_progress)
 
 
 def ablate_run(args: argparse.Namespace) -> int:
     from adageovln.evaluation.ablation import run_suite
 
     try:
-        result = run_suite(args)
+        result = run_suite(ablation_config(args))
     except (FileNotFoundError, ValueError, KeyError) as exc:
         print(f"adageovln ablate: {exc}", file=sys.stderr)
         return 2
@@ -262,11 +245,40 @@ def compare_run(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = [
+def _metrics_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trajectories", required=True, help="a .jsonl of per-episode trajectory records")
+    parser.add_argument("--gt", help="the {split}_gt.json.gz file (enables nDTW / SDTW)")
+    parser.add_argument("--exact-dtw", action="store_true", help="exact DTW instead of fastdtw (radius 1)")
+    parser.add_argument("--success-distance", type=float, default=SUCCESS_DISTANCE)
+    parser.add_argument("--out", help="write {summary, episodes} JSON here")
+
+
+def _metrics_run(args: argparse.Namespace) -> int:
+    import json
+
+    from adageovln.envs.measures import MetricsConfig
+    from adageovln.evaluation.metrics import recompute
+
+    config = MetricsConfig(success_distance=args.success_distance, exact_dtw=args.exact_dtw)
+    episodes, summary = recompute(args.trajectories, args.gt, config)
+    print(f"{summary['episodes']} episodes")
+    for key, mean in summary["mean"].items():
+        bad = summary["non_finite"][key]
+        shown = "n/a" if mean is None else f"{mean:.4f}"
+        print(f"  {key:<24} {shown:>10}" + (f"   ({bad} non-finite, excluded)" if bad else ""))
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(json.dumps({"summary": summary, "episodes": episodes}, indent=2) + "\n")
+    return 0
+
+
+COMMANDS: list[Command] = [
     ("eval", "evaluate a checkpoint (no arguments: the main job on the built-in world)", eval_args, eval_run),
     ("ablate", "run one of the paper's ablation suites (table3, table4, table5, fig3)", ablate_args, ablate_run),
     ("report", "write the static HTML report of a run or suite", report_args, report_run),
     ("compare", "compare two evaluations episode by episode (paired differences, bootstrap interval, sign test)",
      compare_args, compare_run),
     ("merge", "merge the per-rank results of a run (offline, works if a rank died)", merge_args, merge_run_command),
+    ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
 ]

@@ -1,0 +1,124 @@
+"""Serving commands: the policy server and the served-vs-in-process replay."""
+
+from __future__ import annotations
+
+import argparse
+
+from adageovln.cli.common import Command, add_device, add_threads, json_flag
+from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS
+
+
+def _serve_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a policy folder written by save_pretrained")
+    parser.add_argument("--host", default="127.0.0.1", help="bind address (non-loopback needs an API key)")
+    parser.add_argument("--port", type=int, default=8765)
+    parser.add_argument(
+        "--api-key", default=None,
+        help="required key; prefer the ADAGEOVLN_API_KEY environment variable: a key given here is visible to "
+             "every user of this machine in `ps`",
+    )
+    parser.add_argument("--config", default=None, help="a ServerConfig JSON file; flags given here override it")
+    parser.add_argument("--retention", default=None, help="retention policy of every session (default: full)")
+    parser.add_argument("--retention-kwargs", default=None, help='JSON, e.g. \'{"budgets": 4096}\'')
+    parser.add_argument("--max-sessions", type=int, default=None)
+    parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
+    add_device(parser, default="cpu", help="torch device of the policy, e.g. cuda:0")
+    add_threads(parser, default=None, help="torch CPU threads of each inference worker")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="inference worker threads (sessions stepping at once; default 1, more for a GPU)")
+
+
+def _serve_run(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+    from pathlib import Path
+
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.serving import PolicyServer
+    from adageovln.serving.config import check_port_free, server_config
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    config = server_config(args.config, {
+        "host": args.host,
+        "port": args.port,
+        "api_key": args.api_key,
+        "retention": args.retention,
+        "retention_kwargs": json_flag("--retention-kwargs", args.retention_kwargs) if args.retention_kwargs else None,
+        "max_sessions": args.max_sessions,
+        "idle_timeout_s": args.idle_timeout,
+        "torch_threads": args.threads,
+        "workers": args.workers,
+    })
+    check_port_free(config.host, config.port)  # before the model load, which takes seconds
+    policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint).to(args.device)
+    server = PolicyServer(policy, config, name=Path(args.checkpoint).resolve().name)
+    try:
+        asyncio.run(server.serve_forever())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+    return 0
+
+
+def _serve_replay_args(parser: argparse.ArgumentParser) -> None:
+    from pathlib import Path
+
+    parser.add_argument("--checkpoint", type=Path, required=True, help="the policy the server serves")
+    parser.add_argument("--world", type=Path, required=True, help="a folder written by `adageovln world build`")
+    parser.add_argument("--dataset", default="r2r", choices=["r2r", "rxr"])
+    parser.add_argument("--split", default="val_unseen")
+    parser.add_argument("--limit", type=int, default=10, help="first N episodes of the split")
+    parser.add_argument("--camera", default=DEFAULT_CAMERA_PRESET, help="WorldEnv camera preset")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="actions before an episode times out")
+    parser.add_argument("--url", default=None, help="a running `adageovln serve`; default: start one here")
+    parser.add_argument("--api-key", default=None)
+    parser.add_argument("--format", default="png", choices=["png", "raw", "jpeg"])
+    add_threads(parser, default=1, help="torch threads in-process (match `serve --threads`)")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/serving_replay.json"))
+
+
+def _serve_replay_run(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+    from adageovln_client import PolicyClient
+
+    from adageovln.data import load_episodes
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+    from adageovln.evaluation.replay import AgentDriver, ClientDriver, compare
+    from adageovln.policy import AdaGeoVLNPolicy, Agent
+    from adageovln.serving.config import ServerConfig
+    from adageovln.serving.server import PolicyServer, ServerThread
+
+    torch.set_num_threads(args.threads)
+    episodes = load_episodes(args.world, args.dataset, args.split)[: args.limit]
+    env = WorldEnv(WorldEnvConfig(camera_preset=args.camera, max_steps=args.max_steps), scenes_dir=args.world / "scenes")
+    policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint)
+    running = None
+    url = args.url
+    if url is None:
+        server = PolicyServer(policy, ServerConfig(port=0, torch_threads=args.threads), name=args.checkpoint.name)
+        running = ServerThread(server).__enter__()
+        url = running.url
+    try:
+        with PolicyClient.connect(url, api_key=args.api_key, timeout=120) as client:
+            result = compare(env, episodes, AgentDriver(Agent(policy)), ClientDriver(client, args.format))
+    finally:
+        env.close()
+        if running is not None:
+            running.__exit__(None, None, None)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"checkpoint": str(args.checkpoint), "split": args.split, **result}, indent=1) + "\n")
+    sr = result["success_rate"]
+    print(f"{result['episodes']} episodes of {args.dataset} {args.split}: SR in-process {sr['in_process']}, "
+          f"served {sr['served']}; every action equal: {result['all_actions_equal']}")
+    print(f"wrote {args.out}")
+    return 0 if result["all_actions_equal"] and sr["in_process"] == sr["served"] else 1
+
+
+COMMANDS: list[Command] = [
+    ("serve", "serve a policy checkpoint to robots over WebSocket (msgpack)", _serve_args, _serve_run),
+    ("serve-replay", "replay world episodes through a policy server and check served = in-process", _serve_replay_args,
+     _serve_replay_run),
+]

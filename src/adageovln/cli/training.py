@@ -1,0 +1,277 @@
+"""Training commands: geometry pretraining, SFT, the feature cache, held-out validation, the action probe, export."""
+
+from __future__ import annotations
+
+import argparse
+
+from adageovln.cli.common import Command, add_threads, parse_size, set_threads
+from adageovln.constants import FUSION_DEPTHS
+
+
+def _recipe(args: argparse.Namespace, preset, name: str):
+    """The run's config: `--config` (strict JSON of the dataclass) or the named `--preset`."""
+    if not args.config:
+        return preset(args.preset)
+    from adageovln.config import load_config
+    from adageovln.training.pretrain_geometry import GeometryPretrainConfig
+    from adageovln.training.sft import SFTConfig
+
+    return load_config({"GeometryPretrainConfig": GeometryPretrainConfig, "SFTConfig": SFTConfig}[name], args.config)
+
+
+def _pretrain_geometry_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped GFM) or tiny")
+    parser.add_argument("--config", help="a GeometryPretrainConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
+    parser.add_argument("--data", required=True, help="trajectory root with depth + cameras (collect-trajectories --geometry)")
+    parser.add_argument("--val-data", help="held-out trajectory root for AbsRel / delta<1.25 (e.g. world val_unseen)")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--init", help="start from this GFM folder instead of a random init")
+    _loop_args(parser, batch_help="global batch (clips per optimizer step)", val_help="validate every N steps (with --val-data)")
+
+
+def _loop_args(parser: argparse.ArgumentParser, batch_help: str, val_help: str) -> None:
+    """The loop / optimiser flags shared by `pretrain-geometry` and `train` (applied by `_override_loop`)."""
+    parser.add_argument("--max-steps", type=int, help="steps of the run and of its cosine learning-rate schedule")
+    parser.add_argument("--end-at", type=int, metavar="STEP",
+                        help="end after this step with a checkpoint there, on the --max-steps schedule (a truncated "
+                             "cosine); the result is {out}/checkpoints/step_N/model, and --resume with a later --end-at goes on")
+    parser.add_argument("--batch", type=int, help=batch_help)
+    parser.add_argument("--grad-accum", type=int)
+    parser.add_argument("--lr", type=float)
+    parser.add_argument("--save-every", type=int)
+    parser.add_argument("--val-every", type=int, help=val_help)
+    parser.add_argument("--seed", type=int)
+    add_threads(parser, help="torch intra-op threads (default: torch's)")
+
+
+def _override_loop(args: argparse.Namespace, config) -> None:
+    """Apply the loop / optimiser flags shared by `pretrain-geometry` and `train` to a recipe."""
+    for flag, target, name in (("max_steps", config.loop, "max_steps"), ("batch", config.loop, "global_batch"),
+                               ("grad_accum", config.loop, "grad_accum"), ("save_every", config.loop, "save_every"),
+                               ("val_every", config.loop, "val_every"), ("seed", config.loop, "seed"), ("lr", config.optim, "lr")):
+        if getattr(args, flag) is not None:
+            setattr(target, name, getattr(args, flag))
+
+
+def _pretrain_geometry_run(args: argparse.Namespace) -> int:
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.pretrain_geometry import geometry_preset, pretrain_geometry
+
+    set_threads(args)
+    config = _recipe(args, geometry_preset, "GeometryPretrainConfig")
+    config.data, config.val_data, config.init = args.data, args.val_data, args.init
+    _override_loop(args, config)
+    ctx = init_distributed()
+    try:
+        pretrain_geometry(config, args.out, resume=args.resume, ctx=ctx, end_at=args.end_at,
+                          log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    return 0
+
+
+def _action_repeat(text: str) -> tuple[str, int]:
+    name, _, count = text.partition("=")
+    if not count.isdigit() or int(count) < 1:
+        raise argparse.ArgumentTypeError(f"--repeat takes ACTION=N with N >= 1 (e.g. STOP=8), got {text!r}")
+    return name, int(count)
+
+
+def _train_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="small", help="recipe preset: small (the shipped policy), tiny, full (GPUs)")
+    parser.add_argument("--config", help="an SFTConfig JSON (strict; e.g. a run's recipe.json) instead of --preset")
+    parser.add_argument("--data", required=True, nargs="+",
+                        help="trajectory root(s) (annotations.json + images/), trained on together, e.g. oracle + DAgger")
+    parser.add_argument("--max-trajectories", type=int, help="train on the first N trajectories of each --data root only")
+    parser.add_argument("--cache", nargs="+",
+                        help="GFM feature cache of each --data root (cache-features), in the same order; without it features are streamed")
+    parser.add_argument("--gfm", help="frozen GFM folder (pretrain-geometry's final/); default: the preset's random GFM")
+    parser.add_argument("--mapping", help="fusion mapping: hierarchical, none, single_deep, deep_x3")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    parser.add_argument("--init", help="start from this policy checkpoint folder")
+    parser.add_argument("--vlm-path", help="local Qwen3.5 folder (full preset)")
+    parser.add_argument("--num-history", type=int, help="history frames per prompt, memory frames per dialogue window "
+                        "(processor num_history)")
+    parser.add_argument("--prompt-mode", choices=["per_step", "dialogue"],
+                        help="per_step: a whole prompt per step (JanusVLN); dialogue: windows of turns, every action "
+                        "supervised (processor prompt_mode)")
+    parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
+    parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
+    parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    parser.add_argument("--class-balance", type=float,
+                        help="loss weight exponent p: weight (1/freq)^p of each sample's first action (0 plain, 1 balanced)")
+    parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
+                        help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
+    parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
+    _loop_args(parser, batch_help="global batch (samples per optimizer step, all processes)",
+               val_help="validate every N steps (with --val-data and/or --val-episodes)")
+    parser.add_argument("--val-episodes", help="built-in world dataset root (adageovln world build) for validation")
+    parser.add_argument("--val-split", default="val_unseen")
+    parser.add_argument("--val-num", type=int, default=4, help="episodes per validation")
+    parser.add_argument("--val-data", help="held-out trajectory root: teacher-forced loss and accuracy every --val-every steps")
+    parser.add_argument("--val-cache", help="feature cache of --val-data")
+
+
+def _train_run(args: argparse.Namespace) -> int:
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.sft import sft_preset, train_policy
+    from adageovln.training.validation import sft_validator
+
+    set_threads(args)
+    config = _recipe(args, sft_preset, "SFTConfig")
+    config.data = args.data[0] if len(args.data) == 1 else args.data
+    config.cache = args.cache[0] if args.cache and len(args.cache) == 1 else args.cache
+    config.init = args.init
+    config.max_trajectories = args.max_trajectories
+    config.gfm = args.gfm if args.gfm is not None else config.gfm
+    config.vlm_path = args.vlm_path or config.vlm_path
+    if args.mapping:
+        config.mapping = args.mapping
+    for flag, key in ((args.num_history, "num_history"), (args.prompt_mode, "prompt_mode"),
+                      (args.window_turns, "window_turns")):
+        if flag is not None:
+            config.processor = {**config.processor, key: flag}
+    config.freeze_vision = config.freeze_vision or args.freeze_vision
+    config.loop.bf16 = config.loop.bf16 or args.bf16
+    _override_loop(args, config)
+    if args.class_balance is not None:
+        config.class_balance = args.class_balance
+    if args.repeat:
+        config.repeat = dict(args.repeat)
+    validator = sft_validator(args.val_data, args.val_cache, args.val_episodes, args.val_split, args.val_num)
+    ctx = init_distributed(args.sharding)
+    try:
+        train_policy(config, args.out, resume=args.resume, ctx=ctx, validator=validator, end_at=args.end_at,
+                     log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    return 0
+
+
+def _cache_args(parser: argparse.ArgumentParser) -> None:
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--gfm", help="GFM folder (pretrain-geometry's final/)")
+    source.add_argument("--policy", help="policy checkpoint whose GFM to use")
+    parser.add_argument("--data", required=True, help="trajectory root")
+    parser.add_argument("--out", required=True, help="cache folder (resumable)")
+    parser.add_argument("--depths", type=int, nargs="+", default=list(FUSION_DEPTHS))
+    parser.add_argument("--image-size", type=parse_size, default=(112, 112), help="GFM input WIDTHxHEIGHT (processor gfm_image_size)")
+    parser.add_argument("--retention", default="full", help="retention policy the stream runs with (build_retention name)")
+    parser.add_argument("--confidences", action="store_true", help="also store depth / point confidence maps")
+    parser.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default="float16")
+    parser.add_argument("--limit", type=int, help="cache the first N trajectories only")
+    add_threads(parser)
+
+
+def _cache_run(args: argparse.Namespace) -> int:
+    from adageovln.data.trajectories import Trajectories
+    from adageovln.training.feature_cache import FeatureCacheConfig, build_feature_cache
+
+    set_threads(args)
+    if args.gfm:
+        from adageovln.geometry import VGGT
+
+        gfm = VGGT.from_pretrained(args.gfm)
+    else:
+        from adageovln.policy import AdaGeoVLNPolicy
+
+        gfm = AdaGeoVLNPolicy.from_pretrained(args.policy).gfm
+    width, height = args.image_size
+    config = FeatureCacheConfig(depths=tuple(args.depths), retention=args.retention, image_size=(height, width),
+                                store_confidences=args.confidences, dtype=args.dtype)
+    cache = build_feature_cache(gfm, Trajectories(args.data), args.out, config, limit=args.limit)
+    print(f"{len(cache.index)} trajectories cached in {args.out} ({config.retention} retention)")
+    return 0
+
+
+def _validate_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--policy", required=True, help="policy checkpoint folder (e.g. a run's checkpoints/step_N/model)")
+    parser.add_argument("--data", required=True, help="held-out trajectory root")
+    parser.add_argument("--cache", help="its GFM feature cache (needed unless the policy has no fusion)")
+    parser.add_argument("--max-samples", type=int, default=256, help="step samples, spread evenly over the set")
+    parser.add_argument("--spread", type=int, default=0, metavar="N",
+                        help="also print the answer position's spread across N held-out prompts per decoder layer")
+    add_threads(parser)
+
+
+def _validate_run(args: argparse.Namespace) -> int:
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.training.sft import held_out_validator
+
+    set_threads(args)
+    policy = AdaGeoVLNPolicy.from_pretrained(args.policy)
+    result = held_out_validator(args.data, args.cache, max_samples=args.max_samples)(policy)
+    print(" ".join(f"{k} {v:.4g}" for k, v in result.items()))
+    if args.spread:
+        from adageovln.training.sft import held_out_answer_spread
+
+        spread = held_out_answer_spread(policy, args.data, args.cache, samples=args.spread)
+        print("answer_state_spread " + " ".join(f"L{k} {v:.3g}" for k, v in enumerate(spread)))
+    return 0
+
+
+def _probe_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="training trajectory root")
+    parser.add_argument("--cache", required=True, help="its GFM feature cache (cache-features)")
+    parser.add_argument("--val-data", required=True, help="held-out trajectory root (e.g. val_unseen houses)")
+    parser.add_argument("--val-cache", required=True, help="its GFM feature cache")
+    parser.add_argument("--depth", type=int, default=23, help="aggregator depth whose features are probed")
+    parser.add_argument("--limit", type=int, help="train on the first N trajectories of --data only")
+    parser.add_argument("--readout", choices=["linear", "token_mean"], default="linear",
+                        help="linear: pooled frame + change; token_mean: per-token MLP averaged over the "
+                             "frame's grouped tokens (the policy's readout shape)")
+    parser.add_argument("--no-position", action="store_true", help="token_mean without the token position embedding")
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--out", help="write the result JSON here")
+    add_threads(parser)
+
+
+def _probe_run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from adageovln.training.action_probe import ProbeConfig, action_probe
+
+    set_threads(args)
+    config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
+                         readout=args.readout, position=not args.no_position)
+    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config)
+    print(f"{args.readout} action probe on depth-{args.depth} GFM features ({result['features']} inputs, "
+          f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per action")
+    for split in ("train", "val", "majority_baseline_val"):
+        print(f"  {split:22s} " + "  ".join(f"{k} {v:.3f}" for k, v in result[split].items()))
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def _export_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", help="policy checkpoint folder (e.g. a run's final/)")
+    parser.add_argument("target", help="new folder for the compact copy")
+    parser.add_argument("--dtype", choices=("float16", "bfloat16"), default="float16")
+
+
+def _export_run(args: argparse.Namespace) -> int:
+    from adageovln.training.export import export_checkpoint
+
+    sizes = export_checkpoint(args.source, args.target, args.dtype)
+    print(f"{args.target}: weights {sizes['weights_bytes_before'] / 1e6:.1f} MB -> {sizes['weights_bytes_after'] / 1e6:.1f} MB")
+    return 0
+
+
+COMMANDS: list[Command] = [
+    ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,
+     _pretrain_geometry_run),
+    ("train", "policy SFT with the GFM frozen (teacher forcing on action tokens)", _train_args, _train_run),
+    ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
+    ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
+     _export_run),
+    ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",
+     _validate_args, _validate_run),
+    ("probe-actions", "how well a small probe reads the oracle's actions from cached GFM features (held out)",
+     _probe_args, _probe_run),
+]
