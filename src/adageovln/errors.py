@@ -42,6 +42,10 @@ class DatasetNotFound(DatasetError, FileNotFoundError):
     """An episode, ground-truth or trajectory file that does not exist."""
 
 
+class RunNotFound(InputError, FileNotFoundError):
+    """A run or suite folder (or the summary in it) that does not exist or is not one."""
+
+
 class RunFolderError(InputError, FileExistsError):
     """An output folder that holds another run, results that would be overwritten, or other files."""
 

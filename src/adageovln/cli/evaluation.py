@@ -131,11 +131,7 @@ def merge_run_command(args: argparse.Namespace) -> int:
     from adageovln.evaluation.results import merge_run
     from adageovln.evaluation.tables import run_report
 
-    try:
-        summary = merge_run(args.run)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"adageovln merge: {exc}", file=sys.stderr)
-        return 2
+    summary = merge_run(args.run)
     print(json.dumps(summary, indent=2) if args.json else run_report(summary))
     if not summary["complete"]:
         print(f"{len(summary['missing'])} planned episodes have no record (a rank died or is still running); "
@@ -152,11 +148,7 @@ def report_args(parser: argparse.ArgumentParser) -> None:
 def report_run(args: argparse.Namespace) -> int:
     from adageovln.evaluation.report import write_report
 
-    try:
-        index = write_report(args.run, args.out, max_episodes=args.max_episodes)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"adageovln report: {exc}", file=sys.stderr)
-        return 2
+    index = write_report(args.run, args.out, max_episodes=args.max_episodes)
     print(f"wrote {index} (static files; open it in a browser)")
     return 0
 
@@ -202,12 +194,7 @@ def ablation_config(args: argparse.Namespace):
 def ablate_run(args: argparse.Namespace) -> int:
     from adageovln.evaluation.ablation import run_suite
 
-    try:
-        result = run_suite(ablation_config(args))
-    except (FileNotFoundError, ValueError, KeyError) as exc:
-        print(f"adageovln ablate: {exc}", file=sys.stderr)
-        return 2
-    print(result)
+    print(run_suite(ablation_config(args)))
     return 0
 
 
@@ -232,12 +219,8 @@ def compare_run(args: argparse.Namespace) -> int:
     from adageovln.evaluation.paired import compare, format_comparison, load_episode_metrics
     from adageovln.evaluation.results import write_json
 
-    try:
-        result = compare(load_episode_metrics(args.a), load_episode_metrics(args.b), metrics=args.metrics,
-                         resamples=args.resamples, confidence=args.confidence, seed=args.seed)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"adageovln compare: {exc}", file=sys.stderr)
-        return 2
+    result = compare(load_episode_metrics(args.a), load_episode_metrics(args.b), metrics=args.metrics,
+                     resamples=args.resamples, confidence=args.confidence, seed=args.seed)
     result = {"a": str(args.a), "b": str(args.b), **result}
     if args.out:
         write_json(Path(args.out), result)

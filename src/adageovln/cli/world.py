@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from adageovln.cli.common import Command, add_threads, set_threads
 from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS
@@ -119,9 +118,6 @@ def _relabel_run(args: argparse.Namespace) -> int:
     env, episodes = world_env(args.episodes, args.dataset, args.split, render_depth=False)
     try:
         stats = relabel_root(args.data, args.out, env, episodes, args.radius)
-    except (FileNotFoundError, FileExistsError, ValueError) as exc:
-        print(f"adageovln relabel-stop: {exc}", file=sys.stderr)
-        return 2
     finally:
         env.close()
     print(f"{args.out}: {stats.trajectories} trajectories, {stats.frames} frames, {stats.relabelled} relabelled STOP, "
@@ -162,12 +158,8 @@ def _rollouts_run(args: argparse.Namespace) -> int:
                              stop_threshold=args.stop_threshold)
     else:
         actor = forward_until_blocked if args.baseline == "forward" else random_actor(args.seed)
-    try:
-        summary = evaluate_in_world(args.episodes, actor, args.split, args.num, args.dataset, out=args.out,
-                                    max_steps=args.max_steps, resume=args.resume)
-    except (FileExistsError, ValueError) as exc:
-        print(f"adageovln world-rollouts: {exc}", file=sys.stderr)
-        return 2
+    summary = evaluate_in_world(args.episodes, actor, args.split, args.num, args.dataset, out=args.out,
+                                max_steps=args.max_steps, resume=args.resume)
     text = json.dumps(summary, indent=2)
     print(text)
     if args.out:

@@ -22,6 +22,8 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from adageovln.errors import DatasetError, DatasetNotFound
+
 ANNOTATIONS_FILE = "annotations.json"
 FRAME_SUFFIXES = (".jpg", ".jpeg", ".png")
 VALID_ACTIONS = (0, 1, 2, 3)
@@ -54,21 +56,21 @@ class Annotation:
 def _check(record, path: Path, index: int) -> Annotation:
     where = f"{path}: entry #{index}"
     if not isinstance(record, dict):
-        raise ValueError(f"{where} is a {type(record).__name__}; expected an object with id, video, instructions, actions")
+        raise DatasetError(f"{where} is a {type(record).__name__}; expected an object with id, video, instructions, actions")
     for key in ("id", "video", "instructions", "actions"):
         if key not in record:
-            raise ValueError(f"{where} (id {record.get('id', '?')}) lacks {key!r}; StreamVLN entries have id, video, instructions, actions")
+            raise DatasetError(f"{where} (id {record.get('id', '?')}) lacks {key!r}; StreamVLN entries have id, video, instructions, actions")
     instructions = record["instructions"]
     if isinstance(instructions, str):
         instructions = [instructions]
     if not isinstance(instructions, list) or not instructions or not all(isinstance(t, str) and t.strip() for t in instructions):
-        raise ValueError(f"{where} (id {record['id']}): 'instructions' must be a non-empty list of non-empty strings")
+        raise DatasetError(f"{where} (id {record['id']}): 'instructions' must be a non-empty list of non-empty strings")
     actions = record["actions"]
     if not isinstance(actions, list) or not actions or actions[0] != -1:
-        raise ValueError(f"{where} (id {record['id']}): 'actions' must be a list starting with -1 (aligned with frame 0)")
+        raise DatasetError(f"{where} (id {record['id']}): 'actions' must be a list starting with -1 (aligned with frame 0)")
     bad = [a for a in actions[1:] if a not in VALID_ACTIONS]
     if bad:
-        raise ValueError(f"{where} (id {record['id']}): actions {bad[:5]} are not Habitat ids 0..3")
+        raise DatasetError(f"{where} (id {record['id']}): actions {bad[:5]} are not Habitat ids 0..3")
     extra = {k: v for k, v in record.items() if k not in ("id", "video", "instructions", "actions")}
     return Annotation(str(record["id"]), str(record["video"]), list(instructions), [int(a) for a in actions], extra)
 
@@ -79,18 +81,18 @@ def read_annotations(root_or_file: str | Path) -> list[Annotation]:
     if path.is_dir():
         path = path / ANNOTATIONS_FILE
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found; a trajectory dataset root holds {ANNOTATIONS_FILE}")
+        raise DatasetNotFound(f"{path} not found; a trajectory dataset root holds {ANNOTATIONS_FILE}")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        raise DatasetError(f"{path}: not valid JSON ({exc})") from exc
     if not isinstance(data, list):
-        raise ValueError(f"{path}: expected a JSON list of trajectories (StreamVLN annotations.json), got {type(data).__name__}")
+        raise DatasetError(f"{path}: expected a JSON list of trajectories (StreamVLN annotations.json), got {type(data).__name__}")
     entries = [_check(r, path, i) for i, r in enumerate(data)]
     ids = [e.id for e in entries]
     if len(set(ids)) != len(ids):
         dup = sorted({i for i in ids if ids.count(i) > 1})[:5]
-        raise ValueError(f"{path}: duplicate trajectory ids {dup}")
+        raise DatasetError(f"{path}: duplicate trajectory ids {dup}")
     return entries
 
 
@@ -111,11 +113,11 @@ def frame_paths(root: str | Path, entry: Annotation, kind: str = "rgb") -> list[
     the number of frames (len(actions))."""
     folder = Path(root) / entry.video / kind
     if not folder.is_dir():
-        raise FileNotFoundError(f"trajectory {entry.id}: frame folder {folder} not found")
+        raise DatasetNotFound(f"trajectory {entry.id}: frame folder {folder} not found")
     suffixes = FRAME_SUFFIXES if kind == "rgb" else (".png",)
     files = sorted((p for p in folder.iterdir() if p.suffix.lower() in suffixes), key=lambda p: (len(p.stem), p.stem))
     if len(files) != entry.num_frames:
-        raise ValueError(
+        raise DatasetError(
             f"trajectory {entry.id}: {folder} holds {len(files)} {kind} frames but its actions imply "
             f"{entry.num_frames} (one per action plus the start frame)"
         )

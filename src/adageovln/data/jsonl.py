@@ -6,8 +6,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+from adageovln.errors import DatasetError
 
-def read_jsonl(path: str | Path, error: type[Exception] = ValueError) -> list[tuple[int, dict[str, Any]]]:
+
+def read_jsonl(path: str | Path, error: type[Exception] = DatasetError) -> list[tuple[int, dict[str, Any]]]:
     """(line number, record) of every non-empty line of `path`; [] when the file does not exist.
 
     A truncated last line (a process killed mid-write: no newline after it) is dropped; a broken

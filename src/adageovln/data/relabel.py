@@ -25,6 +25,7 @@ from pathlib import Path
 
 from adageovln.constants import STOP
 from adageovln.data.annotations import Annotation, read_annotations, write_annotations
+from adageovln.errors import ConfigError, DatasetError, RunFolderError
 
 
 @dataclass
@@ -41,12 +42,12 @@ def goal_distances(env, episode, entry: Annotation) -> list[float]:
     executed = entry.extra.get("executed_actions")
     moves = list(executed[:-1]) if executed is not None else list(entry.actions[1:])
     if len(moves) != entry.num_frames - 1:
-        raise ValueError(f"trajectory {entry.id}: {len(moves)} executed moves for {entry.num_frames} frames")
+        raise DatasetError(f"trajectory {entry.id}: {len(moves)} executed moves for {entry.num_frames} frames")
     env.reset(episode)
     distances = [float(env.distance_to_goal())]
     for i, action in enumerate(moves):
         if env.done:
-            raise ValueError(f"trajectory {entry.id}: the replay ended after {i} of {len(moves)} moves; "
+            raise DatasetError(f"trajectory {entry.id}: the replay ended after {i} of {len(moves)} moves; "
                              "was it collected in another world or split?")
         env.step(int(action))
         distances.append(float(env.distance_to_goal()))
@@ -57,10 +58,10 @@ def relabel_stop(entry: Annotation, distances: list[float], radius: float) -> tu
     """`entry` with STOP labelled at every frame whose distance is below `radius` (m), and the
     number of frames whose label changed to STOP."""
     if radius <= 0:
-        raise ValueError(f"radius must be > 0 m, got {radius}")
+        raise ConfigError(f"radius must be > 0 m, got {radius}")
     labels = entry.step_labels()
     if len(distances) != len(labels):
-        raise ValueError(f"trajectory {entry.id}: {len(distances)} distances for {len(labels)} frames")
+        raise DatasetError(f"trajectory {entry.id}: {len(distances)} distances for {len(labels)} frames")
     new = [STOP if d < radius else label for label, d in zip(labels, distances, strict=True)]
     changed = sum(a != b for a, b in zip(labels, new, strict=True))
     extra = {k: v for k, v in entry.extra.items() if k != "final_label"}
@@ -76,7 +77,7 @@ def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: 
     """Relabel every trajectory of root `src` into root `dst` (see module doc)."""
     src, dst = Path(src), Path(dst)
     if src.resolve() == dst.resolve():
-        raise ValueError(f"relabel_stop writes a new root: --out {dst} is the source itself")
+        raise RunFolderError(f"relabel_stop writes a new root: --out {dst} is the source itself")
     by_id = {str(ep.episode_id): ep for ep in episodes}
     stats = RelabelStats()
     out = []
@@ -85,7 +86,7 @@ def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: 
         episode = by_id.get(str(ids[0])) if ids else None
         scene = entry.extra.get("scene_id")
         if episode is None or (scene is not None and episode.scene_id != scene):
-            raise ValueError(
+            raise DatasetError(
                 f"trajectory {entry.id} of {src}: its episode {ids[:1]} (scene {scene}) is not in the given split; "
                 "pass the world dataset and split it was collected from (collect-trajectories writes episode_ids "
                 "and scene_id)"
@@ -107,5 +108,5 @@ def _link(target: Path, link: Path) -> None:
     if link.is_symlink() and Path(os.readlink(link)) == target.resolve():
         return
     if link.exists() or link.is_symlink():
-        raise FileExistsError(f"{link} exists and is not a link to {target.resolve()}; pick a new --out")
+        raise RunFolderError(f"{link} exists and is not a link to {target.resolve()}; pick a new --out")
     link.symlink_to(target.resolve(), target_is_directory=True)

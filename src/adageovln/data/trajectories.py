@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from adageovln.data.annotations import Annotation, frame_paths, read_annotations, write_annotations
+from adageovln.errors import ConfigError, DatasetError, DatasetNotFound
 
 CAMERA_FILE = "camera.json"
 DEPTH_UNIT = 0.001  # metres per uint16 step of the depth PNGs
@@ -85,11 +86,11 @@ class Trajectories:
         entry = self.entry(key)
         path = self.root / entry.video / CAMERA_FILE
         if not path.is_file():
-            raise FileNotFoundError(f"trajectory {entry.id}: {path} not found (collected without geometry)")
+            raise DatasetNotFound(f"trajectory {entry.id}: {path} not found (collected without geometry)")
         data = json.loads(path.read_text())
         cams = FrameCameras(np.asarray(data["intrinsics"], dtype=np.float64), np.asarray(data["extrinsics"], dtype=np.float64))
         if cams.intrinsics.shape != (entry.num_frames, 3, 3) or cams.extrinsics.shape != (entry.num_frames, 3, 4):
-            raise ValueError(
+            raise DatasetError(
                 f"{path}: intrinsics {cams.intrinsics.shape} / extrinsics {cams.extrinsics.shape} do not match "
                 f"{entry.num_frames} frames ([T, 3, 3] and [T, 3, 4] expected)"
             )
@@ -106,7 +107,7 @@ class TrajectoryWriter:
 
     def __init__(self, root: str | Path, image_format: str = "png", flush_every: int = 1) -> None:
         if image_format not in ("png", "jpg"):
-            raise ValueError(f"image_format must be 'png' or 'jpg', got {image_format!r}")
+            raise ConfigError(f"image_format must be 'png' or 'jpg', got {image_format!r}")
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.image_format = image_format
@@ -136,9 +137,9 @@ class TrajectoryWriter:
         Image = _pil()
         trajectory_id = str(trajectory_id)
         if self.has(trajectory_id):
-            raise ValueError(f"trajectory {trajectory_id!r} is already in {self.root}")
+            raise DatasetError(f"trajectory {trajectory_id!r} is already in {self.root}")
         if len(rgb) != len(actions):
-            raise ValueError(f"trajectory {trajectory_id}: {len(rgb)} frames for {len(actions)} actions (incl. the leading -1)")
+            raise DatasetError(f"trajectory {trajectory_id}: {len(rgb)} frames for {len(actions)} actions (incl. the leading -1)")
         video = f"{VIDEO_DIR}/{trajectory_id}"
         final = self.root / video
         tmp = self.root / VIDEO_DIR / f".{trajectory_id}.tmp"

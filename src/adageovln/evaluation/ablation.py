@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from adageovln.errors import ConfigError
+
 FUSION_VARIANTS = ("none", "single_deep", "deep_x3", "hierarchical")
 FUSION_LABELS = {"none": "None", "single_deep": "Single deep G23->L2", "deep_x3": "Deep x3 G23",
                  "hierarchical": "Hier. G11/17/23"}
@@ -92,7 +94,7 @@ def _fusion_rows(config: AblationConfig) -> list[Row]:
     given = dict(_pair(text) for text in (config.checkpoints or []))
     unknown = set(given) - set(FUSION_VARIANTS)
     if unknown:
-        raise ValueError(f"--checkpoints: unknown fusion variant(s) {sorted(unknown)}; use {list(FUSION_VARIANTS)}")
+        raise ConfigError(f"--checkpoints: unknown fusion variant(s) {sorted(unknown)}; use {list(FUSION_VARIANTS)}")
     rows, missing = [], []
     for variant in FUSION_VARIANTS:
         if variant in given:
@@ -120,7 +122,7 @@ def _fusion_rows(config: AblationConfig) -> list[Row]:
 
 def _pair(text: str) -> tuple[str, str]:
     if "=" not in text:
-        raise ValueError(f"--checkpoints takes VARIANT=PATH pairs, got {text!r}")
+        raise ConfigError(f"--checkpoints takes VARIANT=PATH pairs, got {text!r}")
     key, value = text.split("=", 1)
     return key, value
 
@@ -246,7 +248,7 @@ def run_suite(ablation: AblationConfig) -> str:
         wanted = set(ablation.rows)
         unknown = wanted - {r.label for r in rows}
         if unknown:
-            raise ValueError(f"--rows: {sorted(unknown)} are not rows of {suite.name}; rows: {[r.label for r in rows]}")
+            raise ConfigError(f"--rows: {sorted(unknown)} are not rows of {suite.name}; rows: {[r.label for r in rows]}")
         rows = [r for r in rows if r.label in wanted]
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()

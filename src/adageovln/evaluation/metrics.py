@@ -81,7 +81,7 @@ def recompute(trajectories: str | Path, gt_file: str | Path | None = None,
     path = Path(trajectories)
     if not path.is_file():
         raise DatasetNotFound(f"{path}: trajectory file not found; pass --trajectories FILE.jsonl (one record per line)")
-    for line_no, record in read_jsonl(path, DatasetError):
+    for line_no, record in read_jsonl(path):
         eid = str(record.get("episode_id"))
         gt_loc = None
         if gt is not None:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.errors import ConfigError, DatasetError, DatasetNotFound
 from adageovln.evaluation.results import read_records, run_records
 
 # metric -> +1 where higher is better, -1 where lower is better
@@ -36,20 +37,20 @@ def load_episode_metrics(source: str | Path) -> dict[str, dict[str, float]]:
     if path.is_dir():
         records = run_records(path)
         if not records:
-            raise FileNotFoundError(f"{path}: no episodes.rank*of*.jsonl records; pass the folder of an "
+            raise DatasetNotFound(f"{path}: no episodes.rank*of*.jsonl records; pass the folder of an "
                                     f"`adageovln eval` run or a world-rollouts .jsonl file")
     elif path.is_file():
         records = read_records(path)
     else:
-        raise FileNotFoundError(f"{path} does not exist; pass the folder of an `adageovln eval` run or a "
+        raise DatasetNotFound(f"{path} does not exist; pass the folder of an `adageovln eval` run or a "
                                 f"world-rollouts .jsonl file")
     out: dict[str, dict[str, float]] = {}
     for number, record in enumerate(records, 1):
         if "episode_id" not in record:
-            raise ValueError(f"{path}: record {number} has no episode_id; is this an episode record file?")
+            raise DatasetError(f"{path}: record {number} has no episode_id; is this an episode record file?")
         episode = str(record["episode_id"])
         if episode in out:
-            raise ValueError(f"{path}: episode {episode!r} appears twice; compare one run per source")
+            raise DatasetError(f"{path}: episode {episode!r} appears twice; compare one run per source")
         values = record.get("metrics", record)
         out[episode] = {k: float(values[k]) for k in DIRECTION if isinstance(values.get(k), (int, float))}
     return out
@@ -83,12 +84,12 @@ def compare(a: dict[str, dict[str, float]], b: dict[str, dict[str, float]], metr
     metrics = tuple(metrics or DIRECTION)
     unknown = [m for m in metrics if m not in DIRECTION]
     if unknown:
-        raise ValueError(f"--metrics: {unknown} cannot be compared; choose from {list(DIRECTION)}")
+        raise ConfigError(f"--metrics: {unknown} cannot be compared; choose from {list(DIRECTION)}")
     if resamples < 1 or not 0.0 < confidence < 1.0:
-        raise ValueError(f"need resamples >= 1 and 0 < confidence < 1, got {resamples} and {confidence}")
+        raise ConfigError(f"need resamples >= 1 and 0 < confidence < 1, got {resamples} and {confidence}")
     common = sorted(set(a) & set(b))
     if not common:
-        raise ValueError("the two sources share no episode id; compare runs of the same split and episodes "
+        raise DatasetError("the two sources share no episode id; compare runs of the same split and episodes "
                          "(the same --num-episodes and --episode-selection)")
     rows = []
     for metric in metrics:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from adageovln.constants import ACTION_NAMES, SUCCESS_DISTANCE
+from adageovln.errors import RunNotFound
 from adageovln.evaluation.results import load_summary, read_records
 from adageovln.evaluation.tables import MEMORY_LABELS, METRIC_COLUMNS, budget_line, metric_columns
 
@@ -218,7 +219,7 @@ def write_run_report(run_dir: Path, out: Path, max_episodes: int = 50) -> Path:
 def write_suite_report(suite_dir: Path, out: Path) -> Path:
     tables = sorted(p for p in suite_dir.glob("*.json") if p.stem in ("table3", "table4", "table5", "fig3"))
     if not tables:
-        raise FileNotFoundError(f"{suite_dir} holds no suite table (table3/4/5.json or fig3.json) nor summary.json")
+        raise RunNotFound(f"{suite_dir} holds no suite table (table3/4/5.json or fig3.json) nor summary.json")
     out.mkdir(parents=True, exist_ok=True)
     body = [f"<h1>AdaGeoVLN ablations: {html.escape(suite_dir.name)}</h1>"]
     for path in tables:
@@ -261,7 +262,7 @@ def write_report(run: str | Path, out: str | Path | None = None, max_episodes: i
     """The report of a run folder (summary.json) or of an ablation suite folder; returns index.html."""
     run = Path(run)
     if not run.is_dir():
-        raise FileNotFoundError(f"{run}: no such run folder")
+        raise RunNotFound(f"{run}: no such run folder")
     target = Path(out) if out is not None else run / "report"
     if (run / "summary.json").is_file():
         return write_run_report(run, target, max_episodes)

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from adageovln.data.jsonl import read_jsonl
+from adageovln.errors import RunNotFound
 from adageovln.evaluation.metrics import aggregate
 
 MB = 10**6
@@ -131,7 +132,7 @@ def write_json(path: Path, data: Any) -> None:
 def load_summary(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / "summary.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found; run `adageovln merge {run_dir}` first (or the run has not started)")
+        raise RunNotFound(f"{path} not found; run `adageovln merge {run_dir}` first (or the run has not started)")
     return json.loads(path.read_text())
 
 
@@ -146,7 +147,7 @@ def merge_run(run_dir: str | Path, header: dict[str, Any] | None = None) -> dict
     config_path = run_dir / "config.json"
     plan_path = run_dir / "plan.json"
     if not config_path.is_file() or not plan_path.is_file():
-        raise FileNotFoundError(f"{run_dir} is not an evaluation run folder (needs config.json and plan.json)")
+        raise RunNotFound(f"{run_dir} is not an evaluation run folder (needs config.json and plan.json)")
     from adageovln.evaluation.config import EvalConfig
 
     config = EvalConfig.load(config_path)

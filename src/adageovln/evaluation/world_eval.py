@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS
+from adageovln.errors import RunFolderError
 from adageovln.evaluation.rollouts import Actor, run_episodes
 
 
@@ -64,7 +65,7 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
         out.parent.mkdir(parents=True, exist_ok=True)
         done = {str(r["episode_id"]): r for r in read_records(out)}
         if done and not resume:
-            raise FileExistsError(f"{out} already holds {len(done)} episode records; pass --resume to go on "
+            raise RunFolderError(f"{out} already holds {len(done)} episode records; pass --resume to go on "
                                   f"with it or choose another --out")
         repair_tail(out)
     env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
@@ -72,7 +73,7 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
         episodes = spread_evenly(episodes, num)
         stray = sorted(set(done) - {str(e.episode_id) for e in episodes})
         if stray:
-            raise ValueError(f"{out} holds episodes {stray[:5]} that this selection (--split {split}, --num {num}) "
+            raise RunFolderError(f"{out} holds episodes {stray[:5]} that this selection (--split {split}, --num {num}) "
                              f"does not contain; resume with the flags that wrote it")
         records = []
         for episode in episodes:
