@@ -1,0 +1,35 @@
+"""The `adageovln` command: its subcommands live by area in `adageovln.cli`, and bad input of any
+of them reaches the one handler of `main` (one line on stderr, status 2)."""
+
+from __future__ import annotations
+
+import pytest
+
+from adageovln.cli import COMMANDS, build_parser, main
+
+
+def test_every_command_is_listed_once():
+    names = [name for name, *_ in COMMANDS]
+    assert len(names) == len(set(names))
+    text = build_parser().format_help()
+    assert all(name in text for name in names)
+
+
+@pytest.mark.parametrize(("argv", "names"), [
+    (["merge", "{tmp}/absent"], "absent is not an evaluation run folder"),
+    (["report", "{tmp}/absent"], "no such run folder"),
+    (["compare", "{tmp}/a.jsonl", "{tmp}/b.jsonl"], "does not exist"),
+    (["world-rollouts", "--baseline", "forward", "--episodes", "{tmp}/absent"], "absent"),
+])
+def test_bad_input_of_a_command_is_one_line_and_status_2(argv, names, tmp_path, capsys):
+    argv = [a.format(tmp=tmp_path) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"adageovln {argv[0]}: error: ") and err.count("\n") == 1 and names in err, err
+
+
+def test_debug_raises_the_input_error_itself(tmp_path):
+    from adageovln.errors import RunNotFound
+
+    with pytest.raises(RunNotFound):
+        main(["--debug", "merge", str(tmp_path / "absent")])
