@@ -163,6 +163,11 @@ class RunResult:
     last_metrics: dict[str, float]
     resumed_from: int | None
 
+    def summary(self) -> dict:
+        """The run's `training_summary.json` fields: steps, this session's seconds, last metrics, resumed step."""
+        return {"steps": self.steps, "seconds_this_session": round(self.seconds, 1), "last": self.last_metrics,
+                "resumed_from": self.resumed_from}
+
 
 def train(
     task: Task,

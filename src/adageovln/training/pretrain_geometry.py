@@ -157,8 +157,7 @@ def pretrain_geometry(config: GeometryPretrainConfig, out: str | Path, resume: b
                    stop_after=stop_after, end_at=end_at, log=log)
     if ctx.is_main and result.steps >= config.loop.max_steps:
         task.model.save_pretrained(out / "final")
-        summary = {"steps": result.steps, "seconds_this_session": round(result.seconds, 1),
-                   "last": result.last_metrics, "resumed_from": result.resumed_from}
+        summary = result.summary()
         if task.val is not None:
             summary["validation"] = evaluate_depth(task.model, task.val, config.val_clips)
         (out / "final" / "training_summary.json").write_text(json.dumps(summary, indent=2) + "\n")

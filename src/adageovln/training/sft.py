@@ -400,8 +400,6 @@ def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: 
     elif done and ctx.is_main:
         task.policy.save_pretrained(out / "final")
     if ctx.is_main and done:
-        summary = {"steps": result.steps, "seconds_this_session": round(result.seconds, 1),
-                   "last": result.last_metrics, "resumed_from": result.resumed_from,
-                   "config": dataclasses.asdict(config)}
+        summary = {**result.summary(), "config": dataclasses.asdict(config)}
         (out / "final" / "training_summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     return task, result
