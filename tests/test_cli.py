@@ -3,6 +3,8 @@ of them reaches the one handler of `main` (one line on stderr, status 2)."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from adageovln.cli import COMMANDS, build_parser, main
@@ -33,3 +35,13 @@ def test_debug_raises_the_input_error_itself(tmp_path):
 
     with pytest.raises(RunNotFound):
         main(["--debug", "merge", str(tmp_path / "absent")])
+
+
+def test_serve_replay_runs_world_episodes_through_a_server_it_starts(tiny_checkpoint, tiny_world, tmp_path, capsys):
+    pytest.importorskip("websockets")
+    out = tmp_path / "replay.json"
+    assert main(["serve-replay", "--checkpoint", str(tiny_checkpoint), "--world", str(tiny_world), "--limit", "1",
+                 "--max-steps", "3", "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["episodes"] == 1 and result["all_actions_equal"]
+    assert "every action equal: True" in capsys.readouterr().out

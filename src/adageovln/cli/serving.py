@@ -84,16 +84,12 @@ def _serve_replay_run(args: argparse.Namespace) -> int:
     import torch
     from adageovln_client import PolicyClient
 
-    from adageovln.data import load_episodes
-    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
-    from adageovln.evaluation.replay import AgentDriver, ClientDriver, compare
-    from adageovln.policy import AdaGeoVLNPolicy, Agent
+    from adageovln.evaluation.replay import replay_world
+    from adageovln.policy import AdaGeoVLNPolicy
     from adageovln.serving.config import ServerConfig
     from adageovln.serving.server import PolicyServer, ServerThread
 
     torch.set_num_threads(args.threads)
-    episodes = load_episodes(args.world, args.dataset, args.split)[: args.limit]
-    env = WorldEnv(WorldEnvConfig(camera_preset=args.camera, max_steps=args.max_steps), scenes_dir=args.world / "scenes")
     policy = AdaGeoVLNPolicy.from_pretrained(args.checkpoint)
     running = None
     url = args.url
@@ -103,9 +99,9 @@ def _serve_replay_run(args: argparse.Namespace) -> int:
         url = running.url
     try:
         with PolicyClient.connect(url, api_key=args.api_key, timeout=120) as client:
-            result = compare(env, episodes, AgentDriver(Agent(policy)), ClientDriver(client, args.format))
+            result = replay_world(args.world, policy, client, args.dataset, args.split, args.limit, args.camera,
+                                  args.max_steps, args.format)
     finally:
-        env.close()
         if running is not None:
             running.__exit__(None, None, None)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS
 from adageovln.evaluation.rollouts import chunked, rollout
 
 
@@ -106,3 +107,22 @@ def compare(env, episodes, in_process, served) -> dict[str, Any]:
         "summary": summary,
         "records": records,
     }
+
+
+def replay_world(world, policy, client, dataset: str = "r2r", split: str = "val_unseen", limit: int = 10,
+                 camera: str = DEFAULT_CAMERA_PRESET, max_steps: int = MAX_STEPS, image_format: str = "png") -> dict[str, Any]:
+    """`compare` on the first `limit` episodes of (dataset, split) of a built world (`adageovln
+    world build` output at `world`): `policy`'s in-process Agent against `client`, a `PolicyClient`
+    connected to a server of the same policy."""
+    from pathlib import Path
+
+    from adageovln.data import load_episodes
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+    from adageovln.policy import Agent
+
+    episodes = load_episodes(world, dataset, split)[:limit]
+    env = WorldEnv(WorldEnvConfig(camera_preset=camera, max_steps=max_steps), scenes_dir=Path(world) / "scenes")
+    try:
+        return compare(env, episodes, AgentDriver(Agent(policy)), ClientDriver(client, image_format))
+    finally:
+        env.close()
