@@ -97,3 +97,16 @@ def check_safetensors(path: str | os.PathLike) -> None:
     except SafetensorError as exc:
         raise CheckpointError(f"{path} is not a complete safetensors file ({exc}); the checkpoint is damaged: "
                               "copy it again or retrain it") from None
+
+
+def untied(state: dict) -> dict:
+    """A state dict (`{name: torch.Tensor}`) without the entries that share storage with an earlier
+    one (tied embeddings), as safetensors' save_model drops them."""
+    seen, out = set(), {}
+    for key, tensor in state.items():
+        ptr = (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
+        if ptr in seen:
+            continue
+        seen.add(ptr)
+        out[key] = tensor
+    return out

@@ -3,14 +3,7 @@
 Training: `forward(batch) -> loss`, next-token cross-entropy on the answer (action) tokens only.
 Inference: `prefill_prefix` / `decide`, the pieces the streaming `Agent` glues together.
 
-Action decoding: by default the policy *scores the action vocabulary* instead of generating
-free text: greedy decoding restricted to the action trie of the processor (each of the k answer
-positions chooses among the four actions' token sequences). With single-token actions (the
-compact vocabulary; Qwen3.5 arrows and STOP) each action costs one forward pass, the first one
-being the prompt pass itself; multi-token words (Qwen3.5 `TURN_LEFT` = `TURN`+`_LEFT`) need one
-extra single-token step where candidates share a prefix. This equals free greedy generation
-followed by `parse_actions` whenever the model's greedy output is a valid action sequence, and
-never produces unparseable text. `decoding="generate"` (free greedy text + parser) is available.
+Action decoding (scoring the action vocabulary by default): `adageovln.policy.decoding`.
 
 The GFM is held outside the module tree: it is in no `parameters()`, `state_dict()` or optimizer,
 always in eval mode, and it follows `.to()` / `.cuda()` of the policy.
@@ -19,17 +12,19 @@ always in eval mode, and it follows `.to()` / `.cuda()` of the policy.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from adageovln.constants import STOP
+from adageovln.checkpoints import untied
+from adageovln.config import preset_lookup
 from adageovln.errors import CheckpointError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
+from adageovln.policy.batching import make_batch
 from adageovln.policy.config import PolicyConfig
+from adageovln.policy.decoding import Decision, DecodeState, generate, score_actions
 from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, Processor, ProcessorConfig, Prompt
 from adageovln.policy.tokenizer import QwenVocabTokenizer, TextTokenizer, build_compact_tokenizer, load_tokenizer
 from adageovln.policy.vlm import (
@@ -57,16 +52,6 @@ class _FrozenReference:
 
     def __init__(self, module: nn.Module | None) -> None:
         self.module = module
-
-
-@dataclass
-class Decision:
-    """Actions of one VLM call and how they were obtained."""
-
-    actions: list[int]
-    text: str
-    forward_passes: int
-    first_logits: torch.Tensor  # [4] float32: logit of each action's first token at the first answer position
 
 
 class AdaGeoVLNPolicy(nn.Module):
@@ -119,8 +104,7 @@ class AdaGeoVLNPolicy(nn.Module):
         """
         from adageovln.geometry import VGGTConfig
 
-        if preset not in PRESET_GFM:
-            raise KeyError(f"unknown policy preset {preset!r}; choose one of {sorted(PRESET_GFM)}")
+        preset_lookup(PRESET_GFM, preset, "policy preset")
         torch_dtype = _DTYPES[dtype]
         processor_fields = {"image_size": PRESET_IMAGE_SIZE[preset], **(processor or {})}
         processor_config = ProcessorConfig(**processor_fields)
@@ -308,58 +292,8 @@ class AdaGeoVLNPolicy(nn.Module):
 
     # ------------------------------------------------------------------ training
     def make_batch(self, examples: list[dict]) -> dict:
-        """Collate training examples (right padding).
-
-        An example is a dialogue window (`turns: list[list[int]]`, k target actions per turn,
-        optionally `answers`: the actions the sequence shows as each turn's answer when they are not
-        the targets, see `Processor.answer_targets`) or a per-step sample (`actions: list[int]`, k
-        targets: a window of one turn). Each has
-        `instruction: str`, `num_history: int` (memory frames before the first turn), `pixel_values:
-        [(num_history + turns) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
-        `geometry: {depth: [num_history + turns, grid_h · grid_w, 2C]}` (frames oldest first), and
-        optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens).
-        Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
-        (0 where a token is not supervised: outside answers, and the unsupervised rest of an answer), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
-        the concatenated pixel values and geometry, and `num_images`.
-        """
-        rows, owners, targets, num_images = [], [], [], 0
-        for ex in examples:
-            turns = example_turns(ex)
-            answers = ex.get("answers", turns)
-            ids, owner = self.processor.encode_dialogue(ex["instruction"], ex["num_history"], answers)
-            rows.append(ids)
-            owners.append(owner)
-            # the answer tokens' targets, turn after turn, as they stand in the row
-            targets.append([t for labels, shown in zip(turns, answers, strict=True)
-                            for t in self.processor.answer_targets(labels, shown)])
-            num_images += ex["num_history"] + len(turns)
-        length = max(len(r) for r in rows)
-        pad = self.processor.tokenizer.token_id("<|endoftext|>")
-        input_ids = torch.full((len(rows), length), pad, dtype=torch.long)
-        label_ids = torch.full((len(rows), length), -100, dtype=torch.long)
-        answer_turns = torch.full((len(rows), length), -1, dtype=torch.long)
-        label_weights = torch.zeros((len(rows), length))
-        attention = torch.zeros((len(rows), length), dtype=torch.long)
-        for i, (ids, owner, target, ex) in enumerate(zip(rows, owners, targets, examples)):
-            row, turn = torch.tensor(ids), torch.tensor(owner)
-            input_ids[i, : len(ids)] = row
-            label_ids[i, : len(ids)][turn >= 0] = torch.tensor(target)
-            answer_turns[i, : len(ids)] = turn
-            weights = torch.tensor([float(w) for w in ex.get("turn_weights", [1.0] * (int(turn.max()) + 1))])
-            supervised = label_ids[i, : len(ids)] != -100
-            label_weights[i, : len(ids)] = torch.where(supervised, weights[turn.clamp_min(0)], 0.0)
-            attention[i, : len(ids)] = 1
-        depths = examples[0]["geometry"].keys()
-        return {
-            "input_ids": input_ids,
-            "attention_mask": attention,
-            "labels": label_ids,
-            "label_weights": label_weights,
-            "answer_turns": answer_turns,
-            "pixel_values": torch.cat([ex["pixel_values"] for ex in examples]),
-            "num_images": num_images,
-            "geometry": {d: torch.cat([ex["geometry"][d] for ex in examples]) for d in depths},
-        }
+        """Collate training examples for `forward` (`adageovln.policy.batching.make_batch`)."""
+        return make_batch(self.processor, examples)
 
     def forward(self, batch: dict) -> torch.Tensor:
         """Weighted mean next-token cross-entropy over the answer tokens of `batch` (see
@@ -439,13 +373,13 @@ class AdaGeoVLNPolicy(nn.Module):
         (decoding feeds chosen tokens while candidates share a prefix): the caller feeds the rest.
         """
         logits, positions = self.feed(cache, ids, start, image_embeds, deltas)
-        state = _DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
+        state = DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
         if decoding == "scores":
-            decision = self._score_actions(logits, state, allow_stop)
+            decision = score_actions(self.processor, logits, state, allow_stop)
         elif decoding == "generate":
             if not allow_stop:
                 raise ValueError("allow_stop=False needs decoding='scores': free generation cannot rule STOP out")
-            decision = self._generate(logits, state)
+            decision = generate(self.processor, logits, state)
         else:
             raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
         return decision, state.text_pos - ids.shape[1]
@@ -467,42 +401,6 @@ class AdaGeoVLNPolicy(nn.Module):
         out = self.language_model(embeds, positions[:, :, start:], cache=cache, plan=plan, logits_to_keep=1)
         return out.logits[0, -1], positions
 
-    def _first_logits(self, logits: torch.Tensor) -> torch.Tensor:
-        return logits[[p[0] for p in self.processor.action_pieces(0)]].float().cpu()
-
-    def _score_actions(self, logits: torch.Tensor, state: _DecodeState, allow_stop: bool = True) -> Decision:
-        first = self._first_logits(logits)
-        actions: list[int] = []
-        pending: list[int] = []
-        for position in range(self.processor.config.actions_per_call):
-            pieces = self.processor.action_pieces(position)
-            alive = [a for a in range(len(pieces)) if allow_stop or a != STOP]
-            depth = 0
-            while len(alive) > 1:
-                if pending:
-                    logits = state.feed(pending)
-                    pending = []
-                options = sorted({pieces[a][depth] for a in alive})
-                best = max(options, key=lambda token: float(logits[token]))
-                alive = [a for a in alive if pieces[a][depth] == best]
-                pending.append(best)
-                depth += 1
-            actions.append(alive[0])
-            pending.extend(pieces[alive[0]][depth:])
-        return Decision(actions, self.processor.actions_text(actions), state.passes, first)
-
-    def _generate(self, logits: torch.Tensor, state: _DecodeState, max_new_tokens: int = 24) -> Decision:
-        first = self._first_logits(logits)
-        tokens: list[int] = []
-        for _ in range(max_new_tokens):
-            token = int(logits.argmax())
-            if token == self.processor.im_end_id:
-                break
-            tokens.append(token)
-            logits = state.feed([token])
-        text = self.processor.tokenizer.decode(tokens)
-        return Decision(self.processor.parse(text), text, state.passes, first)
-
     # ------------------------------------------------------------------ io
     def save_pretrained(self, folder: str | Path, state_dict: dict[str, torch.Tensor] | None = None) -> None:
         """`config.json` + `model.safetensors` (VLM + fusion) + processor files (+ `gfm/`): the one
@@ -516,7 +414,7 @@ class AdaGeoVLNPolicy(nn.Module):
         if state_dict is None:
             save_model(self, str(folder / MODEL_FILE))
         else:
-            save_file({k: v.contiguous() for k, v in _untied(state_dict).items()}, str(folder / MODEL_FILE))
+            save_file({k: v.contiguous() for k, v in untied(state_dict).items()}, str(folder / MODEL_FILE))
         self.processor.save_pretrained(folder)
         if self.config.gfm_included:
             if self.gfm is None:
@@ -544,11 +442,6 @@ class AdaGeoVLNPolicy(nn.Module):
         return policy
 
 
-def example_turns(example: dict) -> list[list[int]]:
-    """The k actions of each turn of a `make_batch` example (a per-step sample has one turn)."""
-    return example["turns"] if "turns" in example else [example["actions"]]
-
-
 def _load_gfm(folder: Path, config: PolicyConfig):
     from adageovln.geometry import VGGT
 
@@ -557,39 +450,3 @@ def _load_gfm(folder: Path, config: PolicyConfig):
     if config.gfm_path is not None:
         return VGGT.from_pretrained(config.gfm_path)
     return None
-
-
-class _DecodeState:
-    """Feeds chosen tokens after the prompt, continuing its text and M-RoPE positions."""
-
-    def __init__(self, policy: AdaGeoVLNPolicy, cache, text_pos: int, rope_pos: int) -> None:
-        self.policy = policy
-        self.cache = cache
-        self.text_pos = text_pos
-        self.rope_pos = rope_pos
-        self.passes = 1
-
-    def feed(self, tokens: list[int]) -> torch.Tensor:
-        n = len(tokens)
-        device = self.policy.device
-        ids = torch.tensor([tokens], device=device)
-        text = torch.arange(self.text_pos, self.text_pos + n, device=device)
-        rope = torch.arange(self.rope_pos, self.rope_pos + n, device=device)
-        positions = torch.stack([text, rope, rope, rope])[:, None]
-        out = self.policy.language_model(self.policy.embed_tokens(ids), positions, cache=self.cache, logits_to_keep=1)
-        self.text_pos += n
-        self.rope_pos += n
-        self.passes += 1
-        return out.logits[0, -1]
-
-
-def _untied(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Drop entries that share storage with an earlier one (tied embeddings), as save_model does."""
-    seen, out = set(), {}
-    for key, tensor in state.items():
-        ptr = (tensor.untyped_storage().data_ptr(), tensor.storage_offset(), tuple(tensor.shape))
-        if ptr in seen:
-            continue
-        seen.add(ptr)
-        out[key] = tensor
-    return out

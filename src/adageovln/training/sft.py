@@ -26,7 +26,7 @@ import torch
 from adageovln.config import preset_lookup
 from adageovln.constants import ACTION_NAMES
 from adageovln.data.trajectories import Trajectories
-from adageovln.policy.modeling import example_turns
+from adageovln.policy.batching import example_turns
 from adageovln.training.distributed import DistContext
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train

@@ -1,0 +1,68 @@
+"""Training batches of the policy: examples (per-step samples or dialogue windows) collated into
+token rows with their supervised answer targets (`AdaGeoVLNPolicy.forward`'s input)."""
+
+from __future__ import annotations
+
+import torch
+
+from adageovln.policy.processor import Processor
+
+
+def example_turns(example: dict) -> list[list[int]]:
+    """The k actions of each turn of a `make_batch` example (a per-step sample has one turn)."""
+    return example["turns"] if "turns" in example else [example["actions"]]
+
+
+def make_batch(processor: Processor, examples: list[dict]) -> dict:
+    """Collate training examples (right padding).
+
+    An example is a dialogue window (`turns: list[list[int]]`, k target actions per turn,
+    optionally `answers`: the actions the sequence shows as each turn's answer when they are not
+    the targets, see `Processor.answer_targets`) or a per-step sample (`actions: list[int]`, k
+    targets: a window of one turn). Each has
+    `instruction: str`, `num_history: int` (memory frames before the first turn), `pixel_values:
+    [(num_history + turns) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
+    `geometry: {depth: [num_history + turns, grid_h · grid_w, 2C]}` (frames oldest first), and
+    optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens).
+    Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
+    (0 where a token is not supervised: outside answers, and the unsupervised rest of an answer), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
+    the concatenated pixel values and geometry, and `num_images`.
+    """
+    rows, owners, targets, num_images = [], [], [], 0
+    for ex in examples:
+        turns = example_turns(ex)
+        answers = ex.get("answers", turns)
+        ids, owner = processor.encode_dialogue(ex["instruction"], ex["num_history"], answers)
+        rows.append(ids)
+        owners.append(owner)
+        # the answer tokens' targets, turn after turn, as they stand in the row
+        targets.append([t for labels, shown in zip(turns, answers, strict=True)
+                        for t in processor.answer_targets(labels, shown)])
+        num_images += ex["num_history"] + len(turns)
+    length = max(len(r) for r in rows)
+    pad = processor.tokenizer.token_id("<|endoftext|>")
+    input_ids = torch.full((len(rows), length), pad, dtype=torch.long)
+    label_ids = torch.full((len(rows), length), -100, dtype=torch.long)
+    answer_turns = torch.full((len(rows), length), -1, dtype=torch.long)
+    label_weights = torch.zeros((len(rows), length))
+    attention = torch.zeros((len(rows), length), dtype=torch.long)
+    for i, (ids, owner, target, ex) in enumerate(zip(rows, owners, targets, examples)):
+        row, turn = torch.tensor(ids), torch.tensor(owner)
+        input_ids[i, : len(ids)] = row
+        label_ids[i, : len(ids)][turn >= 0] = torch.tensor(target)
+        answer_turns[i, : len(ids)] = turn
+        weights = torch.tensor([float(w) for w in ex.get("turn_weights", [1.0] * (int(turn.max()) + 1))])
+        supervised = label_ids[i, : len(ids)] != -100
+        label_weights[i, : len(ids)] = torch.where(supervised, weights[turn.clamp_min(0)], 0.0)
+        attention[i, : len(ids)] = 1
+    depths = examples[0]["geometry"].keys()
+    return {
+        "input_ids": input_ids,
+        "attention_mask": attention,
+        "labels": label_ids,
+        "label_weights": label_weights,
+        "answer_turns": answer_turns,
+        "pixel_values": torch.cat([ex["pixel_values"] for ex in examples]),
+        "num_images": num_images,
+        "geometry": {d: torch.cat([ex["geometry"][d] for ex in examples]) for d in depths},
+    }
