@@ -21,15 +21,15 @@ def _memory_args(parser: argparse.ArgumentParser) -> None:
 
 def _memory_run(args: argparse.Namespace) -> int:
     from adageovln.geometry import VGGTConfig
-    from adageovln.memory import MB, KVShape, TokenLayout
+    from adageovln.memory import MB
     from adageovln.memory.sizing import DEFAULT_STRATEGIES, memory_table
 
     config = VGGTConfig.preset(args.preset)
     width, height = args.size
     if width % config.patch_size or height % config.patch_size:
         raise SystemExit(f"--size {width}x{height}: both sides must be multiples of the patch size {config.patch_size}")
-    layout = TokenLayout(config.num_special_tokens, height // config.patch_size, width // config.patch_size)
-    shape = KVShape(config.depth, config.num_heads, config.head_dim, {"bf16": 2, "fp16": 2, "fp32": 4}[args.dtype])
+    layout = config.token_layout(width, height)
+    shape = config.kv_shape({"bf16": 2, "fp16": 2, "fp32": 4}[args.dtype])
     rows = memory_table(args.strategies or DEFAULT_STRATEGIES, layout, shape, args.steps, args.budget, args.profile)
     if args.json:
         import dataclasses

@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from adageovln.config import config_from_dict, load_config, preset_lookup
+from adageovln.memory.accounting import KVShape
+from adageovln.memory.store import TokenLayout
 
 
 @dataclass
@@ -100,6 +102,14 @@ class VGGTConfig:
     def feature_dim(self) -> int:
         """Channels of one aggregator layer output (frame ‖ global) = 2 · embed_dim."""
         return 2 * self.embed_dim
+
+    def token_layout(self, width: int, height: int) -> TokenLayout:
+        """The tokens of one `width`×`height` frame (both multiples of `patch_size`): special tokens + patch grid."""
+        return TokenLayout(self.num_special_tokens, height // self.patch_size, width // self.patch_size)
+
+    def kv_shape(self, bytes_per_value: int) -> KVShape:
+        """The global layers' K+V shape (for memory accounting) at `bytes_per_value` (2: bf16 / fp16)."""
+        return KVShape(self.depth, self.num_heads, self.head_dim, bytes_per_value)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
