@@ -185,7 +185,7 @@ def test_a_larger_stop_radius_makes_the_oracle_stop_earlier_within_it(world, tmp
 
 def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(world, tmp_path):
     from adageovln.cli import main
-    from adageovln.data.relabel import goal_distances, relabel_stop
+    from adageovln.training.relabel import goal_distances, relabel_stop
 
     collect_in_world(world, "r2r", "train", tmp_path / "oracle")
     assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "r10"),

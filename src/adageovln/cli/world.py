@@ -112,8 +112,8 @@ def _relabel_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _relabel_run(args: argparse.Namespace) -> int:
-    from adageovln.data.relabel import relabel_root
     from adageovln.evaluation.world_eval import world_env
+    from adageovln.training.relabel import relabel_root
 
     env, episodes = world_env(args.episodes, args.dataset, args.split, render_depth=False)
     try:

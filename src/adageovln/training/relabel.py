@@ -26,6 +26,7 @@ from pathlib import Path
 from adageovln.constants import STOP
 from adageovln.data.annotations import Annotation, read_annotations, write_annotations
 from adageovln.errors import ConfigError, DatasetError, RunFolderError
+from adageovln.evaluation.rollouts import rollout
 
 
 @dataclass
@@ -38,19 +39,18 @@ class RelabelStats:
 
 def goal_distances(env, episode, entry: Annotation) -> list[float]:
     """Geodesic distance to the goal at each frame 0..T of `entry`, by replaying its moves from
-    `episode`'s start (`env` a `WorldEnv` of the split it was collected in)."""
+    `episode`'s start through the episode loop (`env` a `WorldEnv` of the split it was collected in)."""
     executed = entry.extra.get("executed_actions")
     moves = list(executed[:-1]) if executed is not None else list(entry.actions[1:])
     if len(moves) != entry.num_frames - 1:
         raise DatasetError(f"trajectory {entry.id}: {len(moves)} executed moves for {entry.num_frames} frames")
-    env.reset(episode)
-    distances = [float(env.distance_to_goal())]
-    for i, action in enumerate(moves):
-        if env.done:
-            raise DatasetError(f"trajectory {entry.id}: the replay ended after {i} of {len(moves)} moves; "
-                             "was it collected in another world or split?")
-        env.step(int(action))
-        distances.append(float(env.distance_to_goal()))
+    distances: list[float] = []
+    replay = iter(moves)
+    done = rollout(env, episode, lambda env_, episode_: lambda obs, info: next(replay),
+                   observe=lambda obs, finished: distances.append(float(env.distance_to_goal())), max_actions=len(moves))
+    if len(done.actions) < len(moves):
+        raise DatasetError(f"trajectory {entry.id}: the replay ended after {len(done.actions)} of {len(moves)} moves; "
+                           "was it collected in another world or split?")
     return distances
 
 
