@@ -38,12 +38,12 @@ def load_episode_metrics(source: str | Path) -> dict[str, dict[str, float]]:
         records = run_records(path)
         if not records:
             raise DatasetNotFound(f"{path}: no episodes.rank*of*.jsonl records; pass the folder of an "
-                                    f"`adageovln eval` run or a world-rollouts .jsonl file")
+                                  f"`adageovln eval` run or a world-rollouts .jsonl file")
     elif path.is_file():
         records = read_records(path)
     else:
         raise DatasetNotFound(f"{path} does not exist; pass the folder of an `adageovln eval` run or a "
-                                f"world-rollouts .jsonl file")
+                              f"world-rollouts .jsonl file")
     out: dict[str, dict[str, float]] = {}
     for number, record in enumerate(records, 1):
         if "episode_id" not in record:
@@ -90,7 +90,7 @@ def compare(a: dict[str, dict[str, float]], b: dict[str, dict[str, float]], metr
     common = sorted(set(a) & set(b))
     if not common:
         raise DatasetError("the two sources share no episode id; compare runs of the same split and episodes "
-                         "(the same --num-episodes and --episode-selection)")
+                           "(the same --num-episodes and --episode-selection)")
     rows = []
     for metric in metrics:
         pairs = [(a[e].get(metric, math.nan), b[e].get(metric, math.nan)) for e in common]

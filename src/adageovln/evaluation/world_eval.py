@@ -66,7 +66,7 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
         done = {str(r["episode_id"]): r for r in read_records(out)}
         if done and not resume:
             raise RunFolderError(f"{out} already holds {len(done)} episode records; pass --resume to go on "
-                                  f"with it or choose another --out")
+                                 f"with it or choose another --out")
         repair_tail(out)
     env, episodes = world_env(root, dataset, split, render_depth=False, max_steps=max_steps)
     try:
@@ -74,7 +74,7 @@ def evaluate_in_world(root, actor: Actor, split: str = "val_unseen", num: int | 
         stray = sorted(set(done) - {str(e.episode_id) for e in episodes})
         if stray:
             raise RunFolderError(f"{out} holds episodes {stray[:5]} that this selection (--split {split}, --num {num}) "
-                             f"does not contain; resume with the flags that wrote it")
+                                 f"does not contain; resume with the flags that wrote it")
         records = []
         for episode in episodes:
             if str(episode.episode_id) in done:
