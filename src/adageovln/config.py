@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import json
 import os
 import types
@@ -38,7 +39,7 @@ def _build(cls: type[T], data: Any, where: str, prefix: str) -> T:
     if not isinstance(data, dict):
         place = f"{where}: {prefix[:-1]}" if prefix else where
         raise ConfigError(f"{place}: expected a JSON object of {cls.__name__} fields, got {_describe(data)}")
-    hints = typing.get_type_hints(cls)
+    hints = _type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     kwargs: dict[str, Any] = {}
     for key, value in data.items():
@@ -54,6 +55,11 @@ def _build(cls: type[T], data: Any, where: str, prefix: str) -> T:
     except (ValueError, KeyError) as exc:  # the dataclass's own checks (ranges, names)
         text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
         raise ConfigError(f"{where}: {text}") from exc
+
+
+@functools.cache
+def _type_hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
 
 
 def _check(hint: Any, value: Any, where: str, name: str) -> Any:

@@ -12,6 +12,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from adageovln.config import config_from_dict
+
 ROOM_TYPES = ("bedroom", "kitchen", "living room", "bathroom", "hallway", "office", "dining room")
 
 
@@ -113,25 +115,10 @@ class House:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict) -> House:
-        try:
-            return cls(
-                name=data["name"],
-                width=data["width"],
-                depth=data["depth"],
-                wall_height=data["wall_height"],
-                rooms=[Room(**_tuples(r)) for r in data["rooms"]],
-                doorways=[Doorway(**_tuples(d)) for d in data["doorways"]],
-                walls=[Prim(**_tuples(p)) for p in data["walls"]],
-                objects=[
-                    WorldObject(**{**_tuples(o), "prims": [Prim(**_tuples(p)) for p in o["prims"]]})
-                    for o in data["objects"]
-                ],
-                generator_version=data.get("generator_version", 1),
-                ceiling_rgb=tuple(data.get("ceiling_rgb", (0.93, 0.93, 0.9))),
-            )
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"house {data.get('name', '?')!r}: malformed house description ({exc!r})") from exc
+    def from_dict(cls, data: dict, where: str | None = None) -> House:
+        """Strict and typed (`adageovln.config.config_from_dict`); `where` names the source in errors."""
+        name = data.get("name", "?") if isinstance(data, dict) else "?"
+        return config_from_dict(cls, data, where or f"house {name!r}")
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict()))
@@ -139,14 +126,10 @@ class House:
     @classmethod
     def load(cls, path: str | Path) -> House:
         try:
-            return cls.from_dict(json.loads(Path(path).read_text()))
+            return cls.from_dict(json.loads(Path(path).read_text()), str(path))
         except json.JSONDecodeError as exc:
             raise ValueError(f"{path}: not valid JSON ({exc}); expected a house description") from exc
 
 
 def _prim_footprint(p: Prim) -> tuple[float, float, float, float]:
     return (p.center[0] - p.size[0] / 2.0, p.center[2] - p.size[2] / 2.0, p.center[0] + p.size[0] / 2.0, p.center[2] + p.size[2] / 2.0)
-
-
-def _tuples(d: dict) -> dict:
-    return {k: tuple(v) if isinstance(v, list) and k != "prims" else v for k, v in d.items()}
