@@ -288,7 +288,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
 
     def validate(policy) -> dict[str, float]:
         samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed)
-        chosen = spread_evenly(len(samples), max_samples)
+        chosen = evenly_spaced_indices(len(samples), max_samples)
         capture = _FirstAnswerLogits(policy.vlm.lm_head)
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
@@ -323,7 +323,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     return validate
 
 
-def spread_evenly(total: int, count: int) -> list[int]:
+def evenly_spaced_indices(total: int, count: int) -> list[int]:
     """At most `count` distinct indices of [0, total) spread evenly, both ends included, ascending."""
     return sorted({round(i * (total - 1) / max(1, count - 1)) for i in range(min(count, total))})
 
@@ -336,7 +336,7 @@ def held_out_answer_spread(policy, data: str | Path, cache: str | Path | None = 
     from adageovln.policy.diagnostics import answer_state_spread
 
     held_out = StepSamples(Trajectories(data), policy, FeatureCache(cache) if cache else None, seed=seed)
-    chosen = spread_evenly(len(held_out), samples)
+    chosen = evenly_spaced_indices(len(held_out), samples)
     return answer_state_spread(policy, [held_out.example(i, i) for i in chosen])
 
 
