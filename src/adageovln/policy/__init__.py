@@ -3,7 +3,8 @@
 from adageovln.constants import ACTION_NAMES
 from adageovln.policy.agent import Agent, StepStats
 from adageovln.policy.config import PolicyConfig
-from adageovln.policy.modeling import AdaGeoVLNPolicy, Decision
+from adageovln.policy.decoding import Decision
+from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.processor import (
     Processor,
     ProcessorConfig,
