@@ -19,6 +19,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from adageovln.compute import format_machine, machine_report
+
 CHILD = r"""
 import json, sys, threading, time
 from pathlib import Path
@@ -70,6 +72,8 @@ def main() -> None:
     parser.add_argument("--keep", action="store_true")
     parser.add_argument("--out", default="benchmarks/results/checkpoint_load.json")
     args = parser.parse_args()
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
     scratch = Path(args.scratch)
     if not (scratch / "pt" / "model.pt").exists():
         write_checkpoints(scratch)
@@ -86,7 +90,7 @@ def main() -> None:
         )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(rows, indent=2))
+    out.write_text(json.dumps({"machine": machine, **rows}, indent=2))
     print(f"wrote {out}")
     if not args.keep:
         for kind, name in (("safetensors", "model.safetensors"), ("pt", "model.pt")):

@@ -2,9 +2,10 @@
 
 For each frame size and each history of N cached frames, the memory is filled with N frames of
 random K/V (latency does not depend on the values) and `GeometryStream.step` is timed with the
-policy's outputs (depths 11/17/23 + depth and point heads), and the aggregator alone. The measured
-bf16 matmul rate (4096³, interleaved before and after each size) gives the achieved fraction of
-peak for the aggregator, whose FLOPs are counted analytically (matmul/conv work only, as in the
+policy's outputs (depths 11/17/23 + depth and point heads), and the aggregator alone, in the
+compute dtype of this machine (`--dtype auto`: bf16 only with AMX / AVX512-BF16, else fp32; see
+`adageovln.compute`). The measured matmul rate of that dtype (4096³, interleaved before and after
+each size) gives the achieved fraction of peak for the aggregator, whose FLOPs are counted analytically (matmul/conv work only, as in the
 team's anchor-timing note). Upstream's anchor timings are printed alongside for reference.
 
     python benchmarks/bench_geometry.py                    # 518×392 and 224×168, N = 0, 8, 24, 48
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from adageovln.compute import DTYPE_CHOICES, compute_dtype, dtype_name, format_machine, machine_report
 from adageovln.geometry import VGGT, GeometryStream, VGGTConfig
 from adageovln.memory import MB
 
@@ -34,9 +36,9 @@ ANCHORS = {  # notes/anchor_timings.md: upstream on this machine kind, random we
 }
 
 
-def matmul_gflops(reps: int = 4, n: int = 4096) -> float:
-    a = torch.randn(n, n, dtype=torch.bfloat16)
-    b = torch.randn(n, n, dtype=torch.bfloat16)
+def matmul_gflops(dtype: torch.dtype, reps: int = 4, n: int = 4096) -> float:
+    a = torch.randn(n, n, dtype=dtype)
+    b = torch.randn(n, n, dtype=dtype)
     a @ b
     times = []
     for _ in range(reps):
@@ -120,22 +122,26 @@ def main() -> None:
     parser.add_argument("--history", nargs="+", type=int, default=[0, 8, 24, 48])
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--dtype", choices=DTYPE_CHOICES, default="auto")
     parser.add_argument("--out", default="benchmarks/results/geometry.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
+    dtype = compute_dtype("cpu", args.dtype)
 
     config = VGGTConfig.preset(args.preset)
     rss_before = rss_now()
-    model = VGGT.random(config, torch.bfloat16)
+    model = VGGT.random(config, dtype)
     weights_rss = rss_now() - rss_before
-    bytes_per_el = 2
+    bytes_per_el = dtype.itemsize
     rows = []
     for size in args.sizes:
         width, height = (int(v) for v in size.lower().split("x"))
         frame = torch.rand(3, height, width, generator=torch.Generator().manual_seed(0))
         grid_h, grid_w = height // config.patch_size, width // config.patch_size
         tokens = config.num_special_tokens + grid_h * grid_w
-        peak_before = matmul_gflops()
+        peak_before = matmul_gflops(dtype)
         policy_stream = GeometryStream(model, depths=(11, 17, 23), heads=("depth", "point"))
         bare_stream = GeometryStream(model, depths=(), heads=())
         policy_stream.step(frame)
@@ -168,12 +174,12 @@ def main() -> None:
                 }
             )
             print(f"  {size} N={history}: step {rows[-1]['step_s']:.3f}s aggregator {rows[-1]['aggregator_s']:.3f}s", flush=True)
-        peak_after = matmul_gflops()
+        peak_after = matmul_gflops(dtype)
         peak = statistics.median([peak_before, peak_after])
         for row in rows:
             if row["size"] == f"{width}x{height}":
-                row["matmul_bf16_gflops"] = peak
-                row["matmul_bf16_gflops_before_after"] = [peak_before, peak_after]
+                row["matmul_gflops"] = peak
+                row["matmul_gflops_before_after"] = [peak_before, peak_after]
                 row["aggregator_gflops_achieved"] = row["aggregator_gflop"] / row["aggregator_s"]
                 row["aggregator_peak_fraction"] = row["aggregator_gflops_achieved"] / peak
         del policy_stream, bare_stream
@@ -183,6 +189,7 @@ def main() -> None:
         f"{'size':>8} {'N':>3} {'step s':>7} {'agg s':>7} {'agg GF/s':>8} {'% peak':>6} "
         f"{'upstream step s':>15} {'KV B/frame':>11} {'formula':>11} {'KV MB hist':>10} {'peak RSS GB':>11}"
     )
+    print(f"{args.preset} in {dtype_name(dtype)}; % peak = aggregator GFLOP/s over the {dtype_name(dtype)} matmul rate of this run")
     print(header)
     print("-" * len(header))
     for row in rows:
@@ -201,7 +208,8 @@ def main() -> None:
     )
     result = {
         "preset": args.preset,
-        "dtype": "bfloat16",
+        "dtype": dtype_name(dtype),
+        "machine": machine,
         "threads": args.threads,
         "torch": torch.__version__,
         "platform": platform.platform(),

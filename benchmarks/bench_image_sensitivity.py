@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from adageovln.compute import format_machine, machine_report
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy import AdaGeoVLNPolicy
@@ -59,6 +60,8 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/image_sensitivity.json")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
     with tempfile.TemporaryDirectory() as tmp:
         root = args.data
         if root is None:
@@ -85,7 +88,7 @@ def main() -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"data": args.data or "synthetic", "frames": args.frames, "seed": args.seed,
-                               "per_layer": results, "machine": platform.processor() or platform.machine(),
+                               "per_layer": results, "machine": platform.processor() or platform.machine(), "compute": machine,
                                "torch": torch.__version__}, indent=2) + "\n")
     print(f"wrote {out}")
 

@@ -12,7 +12,8 @@ t of the other) so that the machine's noise falls on both alike. The last line c
 per-step VLM latency of the two prompt modes, both with reuse.
 
 - `tiny`, `small`: `--steps` steps (default 100), random weights, float32.
-- `full`: Qwen3.5-4B + VGGT-1B dimensions, random weights, bf16, `--full-steps` steps (default 2),
+- `full`: Qwen3.5-4B + VGGT-1B dimensions, random weights, in this machine's compute dtype (`--dtype
+  auto`: bf16 only with AMX / AVX512-BF16, else fp32), `--full-steps` steps (default 2),
   GFM and VLM timed one after the other (see `full_components`; peak about 10 GB). Skip with
   `--skip-full`.
 
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from adageovln.compute import DTYPE_CHOICES, DTYPE_NAMES, compute_dtype, dtype_name, format_machine, machine_report
 from adageovln.memory import MB
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 
@@ -97,8 +99,8 @@ def run_pair(policy, retention: str, retention_kwargs: dict, frames) -> list[dic
     return [summarise(agent, r, reuse) for agent, r, reuse in zip(agents, resets, (True, False))]
 
 
-def full_components(steps: int, report: dict, out: Path) -> None:
-    """Qwen3.5-4B + VGGT-1B dimensions (random, bf16), one component per process phase.
+def full_components(steps: int, report: dict, out: Path, dtype: torch.dtype) -> None:
+    """Qwen3.5-4B + VGGT-1B dimensions (random, in `dtype`), one component per process phase.
 
     Both models together need about 12 GB, more than this shared machine reliably has free, so
     the GFM is timed first (VGGT-1B `GeometryStream.step` at the full preset's GFM size, full
@@ -114,7 +116,7 @@ def full_components(steps: int, report: dict, out: Path) -> None:
     pc = ProcessorConfig(image_size=(448, 576))
     frames = [torch.rand(3, *pc.gfm_image_size, generator=torch.Generator().manual_seed(t)) for t in range(steps)]
     started = time.perf_counter()
-    gfm = VGGT.random("vggt-1b", torch.bfloat16)
+    gfm = VGGT.random("vggt-1b", dtype)
     gfm_build_s = time.perf_counter() - started
     stream = GeometryStream(gfm, depths=(11, 17, 23), heads=())
     gfm_rows = []
@@ -129,11 +131,12 @@ def full_components(steps: int, report: dict, out: Path) -> None:
     gc.collect()
 
     started = time.perf_counter()
-    policy = AdaGeoVLNPolicy.from_preset("full", build_gfm=False, dtype="bfloat16", fusion={"scale_init": 1.0}).eval()
+    policy = AdaGeoVLNPolicy.from_preset("full", build_gfm=False, dtype=DTYPE_NAMES[dtype_name(dtype)],
+                                         fusion={"scale_init": 1.0}).eval()
     report["full"]["vlm_build_s"] = time.perf_counter() - started
     gh, gw = pc.vlm_grid
     g = torch.Generator().manual_seed(0)
-    geometry = [{d: torch.randn(1, gh * gw, 2048, generator=g).to(torch.bfloat16) for d in (11, 17, 23)} for _ in range(steps)]
+    geometry = [{d: torch.randn(1, gh * gw, 2048, generator=g).to(dtype) for d in (11, 17, 23)} for _ in range(steps)]
     rgbs = observations(steps)
     pixels = [policy.processor.preprocess(rgb)[1] for rgb in rgbs]
     prefix = policy.processor.encode_prompt(INSTRUCTION, 0)
@@ -193,9 +196,12 @@ def main() -> int:
     parser.add_argument("--retention", default="full")
     parser.add_argument("--retention-kwargs", default="{}", help="JSON dict passed to build_retention")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--dtype", choices=DTYPE_CHOICES, default="auto", help="compute dtype of the full preset")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/policy.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
     retention_kwargs = json.loads(args.retention_kwargs)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     report = {
@@ -207,7 +213,8 @@ def main() -> int:
         "instruction": INSTRUCTION,
         "rows": [],
     }
-    report["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+    report["cpu_capability"] = machine["cpu_capability"]
+    report["compute"] = machine
     print(f"retention {args.retention} {retention_kwargs}, {args.threads} threads, CPU capability "
           f"{report['cpu_capability']}; latencies are means per step (ms)")
     header = (
@@ -251,7 +258,7 @@ def main() -> int:
         args.out.write_text(json.dumps(report, indent=1) + "\n")
         del policy
     if not args.skip_full:
-        full_components(args.full_steps, report, args.out)
+        full_components(args.full_steps, report, args.out, compute_dtype("cpu", args.dtype))
     print(f"wrote {args.out}")
     return 0
 

@@ -1,15 +1,16 @@
 """Selection cost next to the VGGT step, and retained GFM-KV bytes, for every retention strategy.
 
-The `vggt-1b` architecture in bf16 at 518×392 (1041 tokens per frame), navigation at 900K. A full
+The `vggt-1b` architecture at 518×392 (1041 tokens per frame), navigation at 900K. A full
 VGGT-1B step takes seconds on a CPU, so the run has two parts, measured in one process:
 
-1. VGGT step: `GeometryStream.step` of `VGGT.random("vggt-1b", bf16)` with what the policy reads
+1. VGGT step: `GeometryStream.step` of `VGGT.random("vggt-1b")` in this machine's compute dtype
+   (`--dtype auto`: bf16 only with AMX / AVX512-BF16, else fp32) with what the policy reads
    (aggregator depths 11/17/23, depth and point heads), its memory pre-filled with random K/V to
    navigation's steady state at 900K (B_g tokens in layer g), timed over `--step-reps` frames after
    one warm-up; the new frame is dropped again after each rep (a prefix keep, no copy), and
    selection is not part of this time.
 2. Selection: each strategy streams `--frames` frames of synthetic full-size K/V (24 layers × 16
-   heads × 64 dims, bf16; 1041 tokens per frame, values from a pool of 4 random frames) with
+   heads × 64 dims, bf16 as in the paper's byte counts, whatever the compute dtype; 1041 tokens per frame, values from a pool of 4 random frames) with
    synthetic evidence of the real shapes. The navigation policies get a real-size relevance encoder
    (RMSNorm(2048) → 2×2 groups → Linear(8192, 4096) → GELU → Linear(4096, 2560), bf16, random
    weights); its time is part of their selection time and is also reported alone. Per step: the
@@ -38,6 +39,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from adageovln.compute import DTYPE_CHOICES, compute_dtype, dtype_name, format_machine, machine_report
 from adageovln.geometry import VGGT, GeometryStream, VGGTConfig
 from adageovln.memory import MB, FrameEvidence, FullRetention, KVMemory, KVShape, TokenLayout, build_retention
 from adageovln.memory.sizing import predict_steps
@@ -74,9 +76,9 @@ def navigation_budgets(layout: TokenLayout, num_layers: int) -> tuple[int, ...]:
     return build_retention("navigation", relevance_encoder=abs).budget_spec.resolve(layout.tokens_per_frame, num_layers).per_layer
 
 
-def time_vggt_step(config: VGGTConfig, width: int, height: int, reps: int) -> dict:
-    """Part 1: the VGGT step at navigation's 900K steady-state memory."""
-    model = VGGT.random(config, torch.bfloat16)
+def time_vggt_step(config: VGGTConfig, width: int, height: int, reps: int, dtype: torch.dtype) -> dict:
+    """Part 1: the VGGT step in `dtype` at navigation's 900K steady-state memory."""
+    model = VGGT.random(config, dtype)
     frame = torch.rand(3, height, width, generator=torch.Generator().manual_seed(0))
     stream = GeometryStream(model, retention=FullRetention(), depths=(11, 17, 23), heads=("depth", "point"))
     stream.step(frame)
@@ -85,7 +87,7 @@ def time_vggt_step(config: VGGTConfig, width: int, height: int, reps: int) -> di
     p = layout.tokens_per_frame
     budgets = navigation_budgets(layout, config.depth)
     gen = torch.Generator().manual_seed(1)
-    k = torch.randn(config.num_heads, p, config.head_dim, generator=gen).to(torch.bfloat16)
+    k = torch.randn(config.num_heads, p, config.head_dim, generator=gen).to(dtype)
     frames_needed = 0
     for layer, budget in zip(memory.layers, budgets):
         layer.keep(torch.zeros(0, dtype=torch.int64))
@@ -205,17 +207,21 @@ def main() -> None:
     parser.add_argument("--predict-only", nargs="*", default=["full"],
                         help="strategies whose bytes come from the exact accounting prediction instead of a materialised stream")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--dtype", choices=DTYPE_CHOICES, default="auto", help="compute dtype of the VGGT step (part 1)")
     parser.add_argument("--out", default="benchmarks/results/retention.json")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
+    dtype = compute_dtype("cpu", args.dtype)
     width, height = (int(v) for v in args.size.lower().split("x"))
     config = VGGTConfig.preset("vggt-1b")
     layout = TokenLayout(config.num_special_tokens, height // config.patch_size, width // config.patch_size)
 
     started = time.time()
-    print(f"part 1: VGGT-1B bf16 step at {width}x{height} with navigation's 900K memory ...", flush=True)
-    step = time_vggt_step(config, width, height, args.step_reps)
-    print(f"  step {step['step_s']:.2f} s (reps {['%.2f' % s for s in step['step_s_all']]}), "
+    print(f"part 1: VGGT-1B {dtype_name(dtype)} step at {width}x{height} with navigation's 900K memory ...", flush=True)
+    step = time_vggt_step(config, width, height, args.step_reps, dtype)
+    print(f"  step {step['step_s']:.2f} s (reps {[f'{s:.2f}' for s in step['step_s_all']]}), "
           f"{step['cached_frame_equivalents']:.1f} frame-equivalents cached per layer", flush=True)
 
     torch.manual_seed(0)
@@ -224,8 +230,9 @@ def main() -> None:
     rows = []
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"preset": "vggt-1b", "dtype": "bfloat16", "size": [width, height], "frames": args.frames,
-            "threads": args.threads, "machine": platform.processor() or platform.machine(), "vggt_step": step}
+    meta = {"preset": "vggt-1b", "step_dtype": dtype_name(dtype), "kv_dtype": "bf16", "size": [width, height],
+            "frames": args.frames, "threads": args.threads, "machine": machine,
+            "processor": platform.processor() or platform.machine(), "vggt_step": step}
     for name in args.strategies:
         print(f"part 2: {name} over {args.frames} frames ...", flush=True)
         rows.append(predicted_only(name, config, layout, args.frames) if name in args.predict_only
@@ -236,7 +243,7 @@ def main() -> None:
 
     print("select ms: median over all steps (mean in brackets); evict ms: mean over the steps that evicted, "
           "and % step = evict ms / VGGT step")
-    print(f"\nvggt-1b bf16 {width}x{height}, {layout.tokens_per_frame} tokens/frame, {args.frames}-frame stream, "
+    print(f"\nvggt-1b ({dtype_name(dtype)} step, bf16 KV) {width}x{height}, {layout.tokens_per_frame} tokens/frame, {args.frames}-frame stream, "
           f"{args.threads} threads; VGGT step (900K memory) {step['step_s']:.2f} s")
     header = (f"{'strategy':<26} {'budget':>9} {'mean MB':>9} {'peak MB':>9} {'final MB':>9} "
               f"{'select ms':>9} {'(mean)':>7} {'evict ms':>8} {'% step':>7} {'enc ms':>7} {'pred.':>6} {'paper MB':>9}")

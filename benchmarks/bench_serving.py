@@ -34,6 +34,7 @@ import torch
 from adageovln_client import PolicyClient, encode_image
 from bench_policy import observations  # the same synthetic frames; this script's folder is on sys.path
 
+from adageovln.compute import format_machine, machine_report
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.serving import PolicyServer, ServerConfig, ServerThread
 
@@ -134,6 +135,8 @@ def main() -> int:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/serving.json"))
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
     height, width = (int(v) for v in args.frame_size.lower().split("x"))
     torch.manual_seed(0)
     if args.checkpoint is not None:
@@ -146,6 +149,7 @@ def main() -> int:
     report = {
         "machine": platform.processor() or platform.machine(),
         "torch": torch.__version__,
+        "compute": machine,
         "threads": args.threads,
         "model": model,
         "format": args.format,

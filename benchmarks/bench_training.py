@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from adageovln.compute import format_machine, machine_report
 from adageovln.data.feature_cache import FeatureCacheConfig, build_feature_cache
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
@@ -70,6 +71,8 @@ def main() -> None:
     parser.add_argument("--skip-uncached", action="store_true", help="skip SFT with features streamed per sample (slow)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
     torch.manual_seed(0)
     size = 128 if args.preset == "small" else 64
     with tempfile.TemporaryDirectory() as tmp:
@@ -106,7 +109,7 @@ def main() -> None:
                 r.seconds.append(r.step())
     base = runners[0].labels / sum(runners[0].seconds)
     rows = []
-    capability = torch.backends.cpu.get_cpu_capability()
+    capability = machine["cpu_capability"]
     print(f"{args.preset} presets, {args.threads} thread(s), CPU capability {capability}, {args.steps} steps each "
           f"(interleaved); feature cache built at {frames / cache_s:.1f} frames/s")
     print(f"{'configuration':<22} {'batch':>5} {'s/step':>8} {'samples/s':>10} {'labels/s':>9} {'labels/s vs cached':>19}")
@@ -120,7 +123,7 @@ def main() -> None:
     out = Path(__file__).resolve().parent / "results"
     out.mkdir(exist_ok=True)
     (out / "training.json").write_text(json.dumps({
-        "preset": args.preset, "threads": args.threads, "cpu_capability": capability, "window_turns": args.window_turns, "steps": args.steps, "cache_frames_per_s": frames / cache_s,
+        "preset": args.preset, "threads": args.threads, "cpu_capability": capability, "compute": machine, "window_turns": args.window_turns, "steps": args.steps, "cache_frames_per_s": frames / cache_s,
         "machine": platform.processor() or platform.machine(), "torch": torch.__version__, "rows": rows}, indent=2) + "\n")
 
 

@@ -19,6 +19,8 @@ import sys
 import time
 from pathlib import Path
 
+from adageovln.compute import format_machine, machine_report
+
 
 def measure(steps: int) -> dict:
     import numpy as np
@@ -92,6 +94,8 @@ def main() -> None:
     if args.child:
         print(json.dumps(measure(args.steps)))
         return
+    machine = machine_report()
+    print("cpu:", format_machine(machine), flush=True)
     results = {}
     for threads in args.threads:
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -124,7 +128,7 @@ def main() -> None:
     out = Path(__file__).resolve().parent / "results" / "bench_world.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": platform.platform(), "cpus": os.cpu_count(), "steps": args.steps,
-                               "load_average": load, "results": results}, indent=2) + "\n")
+                               "load_average": load, "compute": machine, "results": results}, indent=2) + "\n")
     print(f"wrote {out}")
 
 

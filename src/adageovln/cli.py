@@ -12,6 +12,7 @@ import argparse
 import sys
 from collections.abc import Callable
 
+from adageovln.compute import DTYPE_CHOICES
 from adageovln.evaluation.commands import COMMANDS as EVALUATION_COMMANDS
 
 Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
@@ -19,12 +20,13 @@ Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[a
 
 def _info_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON")
+    parser.add_argument("--no-rates", action="store_true", help="skip measuring the fp32 / bf16 matmul rates")
 
 
 def _info_run(args: argparse.Namespace) -> int:
     from adageovln.info import collect_info, format_info
 
-    info = collect_info()
+    info = collect_info(rates=not args.no_rates)
     if args.json:
         import json
 
@@ -319,7 +321,10 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         "supervised (processor prompt_mode)")
     parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
     parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
-    parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    parser.add_argument("--dtype", choices=DTYPE_CHOICES,
+                        help="compute dtype: fp32, bf16 (autocast) or auto (bf16 only where the device computes it "
+                        "natively: CUDA with bf16, a CPU with AMX / AVX512-BF16); default: the preset's (loop.dtype)")
+    parser.add_argument("--bf16", action="store_const", const="bf16", dest="dtype", help="deprecated alias of --dtype bf16")
     parser.add_argument("--class-balance", type=float,
                         help="loss weight exponent p: weight (1/freq)^p of each sample's first action (0 plain, 1 balanced)")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
@@ -353,7 +358,8 @@ def _train_run(args: argparse.Namespace) -> int:
         if flag is not None:
             config.processor = {**config.processor, key: flag}
     config.freeze_vision = config.freeze_vision or args.freeze_vision
-    config.loop.bf16 = config.loop.bf16 or args.bf16
+    if args.dtype is not None:
+        config.loop.dtype = args.dtype
     _override_loop(args, config)
     if args.class_balance is not None:
         config.class_balance = args.class_balance

@@ -1,4 +1,5 @@
-"""`adageovln info`: versions, compute devices and which optional parts are importable."""
+"""`adageovln info`: versions, compute devices, the CPU's bf16 capability with the measured matmul
+rate of each dtype (`adageovln.compute`), and which optional parts are importable."""
 
 from __future__ import annotations
 
@@ -29,11 +30,13 @@ def _version(name: str) -> str | None:
         return getattr(module, "__version__", "unknown")
 
 
-def collect_info() -> dict:
-    """Return a JSON-serialisable description of the installation and the machine."""
+def collect_info(rates: bool = True) -> dict:
+    """Return a JSON-serialisable description of the installation and the machine; `rates`
+    measures the fp32 / bf16 matmul GFLOP/s (about a second)."""
     import torch
 
     import adageovln
+    from adageovln.compute import machine_report
     from adageovln.geometry.config import PRESETS
 
     cuda = torch.cuda.is_available()
@@ -42,22 +45,23 @@ def collect_info() -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "torch": torch.__version__,
-        "torch_threads": torch.get_num_threads(),
         "cuda": {
             "available": cuda,
             "devices": [torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())] if cuda else [],
         },
-        "cpu_capability": getattr(torch.backends.cpu, "get_cpu_capability", lambda: "unknown")(),
+        "machine": machine_report(rates=rates),
         "geometry_presets": sorted(PRESETS),
         "optional": {name: {"for": what, "version": _version(name)} for name, what in OPTIONAL_PACKAGES.items()},
     }
 
 
 def format_info(info: dict) -> str:
+    from adageovln.compute import format_machine
+
     lines = [
         f"adageovln {info['adageovln']}  python {info['python']}  torch {info['torch']}",
         f"platform: {info['platform']}",
-        f"cpu: capability {info['cpu_capability']}, {info['torch_threads']} torch threads",
+        "cpu: " + format_machine(info["machine"]),
         "cuda: " + (", ".join(info["cuda"]["devices"]) if info["cuda"]["available"] else "not available"),
         "geometry presets: " + ", ".join(info["geometry_presets"]),
         "optional parts:",

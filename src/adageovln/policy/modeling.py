@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from adageovln.compute import DTYPE_NAMES, compute_dtype, dtype_name
 from adageovln.errors import CheckpointError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
 from adageovln.policy.config import PolicyConfig
@@ -115,11 +116,15 @@ class AdaGeoVLNPolicy(nn.Module):
         models include their GFM weights in the checkpoint; a `gfm_path` is referenced.
         `corpus`: texts for the compact vocabulary of tiny/small (e.g. training instructions).
         `processor` / `fusion`: overrides of the preset's ProcessorConfig / FusionConfig fields.
+        `dtype`: "float32", "bfloat16", "float16" or "auto" (`adageovln.compute.compute_dtype`: bf16
+        where the default device computes it natively, else float32).
         """
         from adageovln.geometry import VGGTConfig
 
         if preset not in PRESET_GFM:
             raise KeyError(f"unknown policy preset {preset!r}; choose one of {sorted(PRESET_GFM)}")
+        if dtype == "auto":
+            dtype = DTYPE_NAMES[dtype_name(compute_dtype())]
         torch_dtype = _DTYPES[dtype]
         processor_fields = {"image_size": PRESET_IMAGE_SIZE[preset], **(processor or {})}
         processor_config = ProcessorConfig(**processor_fields)

@@ -273,13 +273,18 @@ def init_linear_attention(model, dt_range: tuple[float, float] = LINEAR_ATTENTIO
     return count
 
 
-def load_vlm(folder: str | Path, dtype: torch.dtype = torch.bfloat16):
-    """A Qwen3.5 checkpoint from a local Hugging Face folder (config.json + safetensors), offline."""
+def load_vlm(folder: str | Path, dtype: torch.dtype | None = None):
+    """A Qwen3.5 checkpoint from a local Hugging Face folder (config.json + safetensors), offline,
+    in `dtype` (default: `adageovln.compute.compute_dtype()`, bf16 only where it runs natively)."""
     from transformers import Qwen3_5ForConditionalGeneration
 
     folder = Path(folder)
     if not (folder / "config.json").is_file():
         raise FileNotFoundError(f"{folder} is not a Hugging Face model folder (no config.json); give a local Qwen3.5 folder")
+    if dtype is None:
+        from adageovln.compute import compute_dtype
+
+        dtype = compute_dtype()
     return Qwen3_5ForConditionalGeneration.from_pretrained(str(folder), dtype=dtype, local_files_only=True)
 
 

@@ -30,6 +30,7 @@ from typing import Any, Protocol
 import torch
 from torch import nn
 
+from adageovln.compute import DTYPE_CHOICES, compute_dtype
 from adageovln.training.checkpoint import CheckpointError, CheckpointManager, rng_state, set_rng_state
 from adageovln.training.distributed import (
     DistContext,
@@ -61,7 +62,8 @@ class LoopConfig:
     - `max_steps`: optimizer steps of the run; `global_batch`: samples per step (all ranks);
       `grad_accum`: micro-batches per rank and step (global_batch must divide by W · grad_accum).
     - `log_every` / `save_every` / `val_every`: in steps (0 disables saving / validation).
-    - `keep`: complete checkpoints kept. `bf16`: autocast the forward in bfloat16.
+    - `keep`: complete checkpoints kept. `dtype`: "fp32" (no autocast), "bf16" (autocast the forward
+      in bfloat16) or "auto" (bf16 where the device computes it natively, `adageovln.compute`).
     - `seed`: data order and model init.
     """
 
@@ -73,7 +75,11 @@ class LoopConfig:
     save_every: int = 50
     val_every: int = 0
     keep: int = 2
-    bf16: bool = False
+    dtype: str = "fp32"
+
+    def __post_init__(self) -> None:
+        if self.dtype not in DTYPE_CHOICES:
+            raise ValueError(f"LoopConfig.dtype must be one of {DTYPE_CHOICES}, got {self.dtype!r}")
 
 
 class Task(Protocol):
@@ -224,7 +230,8 @@ def train(
     last: dict[str, float] = {}
     model.train()
     step = start_step
-    autocast = (lambda: torch.autocast(ctx.device.type, dtype=torch.bfloat16)) if loop.bf16 else contextlib.nullcontext
+    bf16 = compute_dtype(ctx.device, loop.dtype) == torch.bfloat16
+    autocast = (lambda: torch.autocast(ctx.device.type, dtype=torch.bfloat16)) if bf16 else contextlib.nullcontext
     while step < last_step:
         if stop_after is not None and step >= stop_after:
             break

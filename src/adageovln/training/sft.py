@@ -85,7 +85,7 @@ SFT_PRESETS = {
     # paper §IV-A: all Qwen3.5-4B parameters + fusion, VGGT-1B frozen, R2R + RxR, 8 GPUs (FSDP), bf16
     "full": lambda: SFTConfig(policy_preset="full", processor={"num_history": 8},
                               optim=OptimConfig(lr=2e-5, warmup_steps=500, weight_decay=0.0),
-                              loop=LoopConfig(max_steps=20000, global_batch=64, grad_accum=2, save_every=500, bf16=True)),
+                              loop=LoopConfig(max_steps=20000, global_batch=64, grad_accum=2, save_every=500, dtype="auto")),
 }
 
 
