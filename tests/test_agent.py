@@ -244,3 +244,43 @@ def test_decide_without_stop_answers_the_best_other_action():
     assert float(answers[100.0][1].first_logits[0]) > float(answers[100.0][1].first_logits[1:].max())  # STOP still scored
     with pytest.raises(ValueError, match="decoding='scores'"):
         policy.decide(prompt, images, {}, decoding="generate", allow_stop=False)
+
+
+@pytest.mark.parametrize("prompt_mode", ["per_step", "dialogue"])
+def test_phi11_runs_once_per_step_and_gives_todays_results(prompt_mode):
+    """The fusion Δ of a frame reuses the Φ₁₁ output that navigation retention computed for it:
+    one Φ₁₁ call per step instead of two, with bit-identical Δ, retained memory and logits."""
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 1.0}, processor={"prompt_mode": prompt_mode})
+    gh, gw = policy.processor.config.vlm_grid
+    site = policy.fusion.relevance_encoder(gh, gw).site
+    calls = []
+    hook = policy.fusion.branches[site].adapter.register_forward_hook(lambda *_: calls.append(1))
+    try:
+        shared = Agent(policy, "navigation", {"budgets": BUDGET})
+        # today's path: a relevance encoder of its own, so the fusion computes Φ₁₁ again
+        separate = Agent(policy, "navigation", {"budgets": BUDGET, "relevance_encoder": policy.fusion.relevance_encoder(gh, gw)})
+        steps = 12
+        runs = {}
+        for name, agent in (("shared", shared), ("separate", separate)):
+            calls.clear()
+            runs[name] = _episode(agent, _observations(steps))
+            runs[name] += (len(calls),)
+    finally:
+        hook.remove()
+    assert runs["shared"][2] == steps and runs["separate"][2] == 2 * steps
+    assert runs["shared"][0] == runs["separate"][0] and torch.equal(runs["shared"][1], runs["separate"][1])
+    for a, b in zip(shared._delta_cache, separate._delta_cache, strict=True):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    for a, b in zip(shared.memory.layers, separate.memory.layers, strict=True):
+        assert torch.equal(a.ids, b.ids) and torch.equal(a.keys, b.keys)
+
+
+def test_fusion_projection_of_the_wrong_shape_is_refused(policy):
+    gh, gw = policy.processor.config.vlm_grid
+    encoder = policy.fusion.relevance_encoder(gh, gw)
+    features = {d: torch.randn(1, gh * gw, policy.fusion.config.feature_dim) for d in policy.fusion.config.depths}
+    with pytest.raises(ValueError, match="projection"):
+        policy.fusion_deltas(features, {encoder.site: torch.zeros(1, 3, 5)})
+    with pytest.raises(KeyError, match="projections for"):
+        policy.fusion_deltas(features, {"g99_l0": torch.zeros(1, 3, 5)})

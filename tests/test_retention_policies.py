@@ -291,3 +291,44 @@ def test_infinite_key_scores_are_cosines_to_the_mean_normalised_key():
     mean = unit[:, 3:].mean(dim=1)
     expected = torch.einsum("hnd,hd->hn", unit, mean)
     assert torch.allclose(InfiniteRetention.key_scores(keys, anchor), expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_infinite_with_incremental_key_norms_selects_exactly_as_renormalising_every_step(dtype):
+    """The memory keeps ‖k‖ per entry (computed once, moved with it); the selections equal those of
+    re-normalising every key at every step, token for token, over a stream that prunes every step."""
+    from adageovln.memory.infinite import InfiniteRetention
+
+    class Renormalising(InfiniteRetention):  # the policy as it was: every key's norm recomputed each step
+        @staticmethod
+        def key_scores(keys, anchor, norms=None):
+            return InfiniteRetention.key_scores(keys, anchor)
+
+    layout = TokenLayout(2, 3, 4)
+    memories, policies = [], [InfiniteRetention(budgets=[60, 45, 45]), Renormalising(budgets=[60, 45, 45])]
+    for _ in policies:
+        memories.append(make_memory(layout, num_layers=3, num_heads=2, head_dim=8, dtype=dtype))
+    gens = [torch.Generator().manual_seed(7) for _ in policies]
+    for t in range(25):
+        for policy, memory, gen in zip(policies, memories, gens):
+            append_frame(memory, gen)
+            policy.select(memory, make_evidence(layout, t, gen))
+        for a, b in zip(memories[0].layers, memories[1].layers, strict=True):
+            assert torch.equal(a.ids, b.ids), f"step {t}: selections differ"
+            assert torch.equal(a.key_norms(), b.keys.float().norm(dim=-1))
+    assert torch.equal(policies[0].last_scores, policies[1].last_scores)
+    assert all(memory.frames_held(0).numel() < 25 for memory in memories)  # it did prune
+
+
+def test_layer_key_norms_follow_appends_keeps_and_retains():
+    layout = TokenLayout(1, 2, 2)
+    memory = make_memory(layout, num_layers=1, num_heads=2, head_dim=4)
+    gen = torch.Generator().manual_seed(0)
+    layer = memory.layers[0]
+    append_frame(memory, gen)
+    assert torch.equal(layer.key_norms(), layer.keys.norm(dim=-1))  # first call: computed for what is held
+    for step in range(6):
+        append_frame(memory, gen)  # grows the buffer (capacity doubles) with norms kept
+        mask = torch.rand(2, layer.length, generator=gen).argsort(dim=1) < layer.length - 3
+        layer.retain(mask) if step % 2 else layer.keep(torch.arange(layer.length - 2, -1, -1))
+        assert torch.equal(layer.key_norms(), layer.keys.norm(dim=-1))

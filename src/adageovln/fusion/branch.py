@@ -62,7 +62,20 @@ class FusionBranch(nn.Module):
         """Φ(Z) before gating and scaling: `[..., grid_h * grid_w / 4, D]`."""
         return self.adapter(self.group(features, grid_h, grid_w))
 
-    def forward(self, features: torch.Tensor, grid_h: int, grid_w: int) -> torch.Tensor:
-        """Δ: `features [..., grid_h * grid_w, F]` → `[..., grid_h * grid_w / 4, D]` (eq. 5)."""
+    def forward(
+        self, features: torch.Tensor, grid_h: int, grid_w: int, projection: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Δ: `features [..., grid_h * grid_w, F]` → `[..., grid_h * grid_w / 4, D]` (eq. 5).
+
+        `projection`: Φ(Z) of these same features, already computed (`project`, e.g. by the
+        relevance encoder for retention), `[..., grid_h * grid_w / 4, D]`; Φ then does not run again.
+        """
         z = self.group(features, grid_h, grid_w)
-        return self.scale * torch.sigmoid(self.gate(z)) * self.adapter(z)
+        if projection is None:
+            projection = self.adapter(z)
+        elif projection.shape[:-1] != z.shape[:-1] or projection.shape[-1] != self.adapter[-1].out_features:
+            raise ValueError(
+                f"fusion branch: projection {tuple(projection.shape)} does not match the features' groups "
+                f"{tuple(z.shape[:-1])} × D={self.adapter[-1].out_features}"
+            )
+        return self.scale * torch.sigmoid(self.gate(z)) * projection.to(z.dtype)

@@ -10,7 +10,7 @@ rows of the current input are image tokens, and gives the Δ rows in the same or
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 
@@ -74,48 +74,47 @@ class HierarchicalFusion(nn.Module):
     def sites(self) -> tuple[tuple[int, int], ...]:
         return self.config.sites
 
-    def deltas(self, features: dict[int, torch.Tensor], grid_h: int, grid_w: int) -> dict[int, torch.Tensor]:
+    def deltas(
+        self,
+        features: dict[int, torch.Tensor],
+        grid_h: int,
+        grid_w: int,
+        projections: dict[str, torch.Tensor] | None = None,
+    ) -> dict[int, torch.Tensor]:
         """Δ per decoder layer, summed over the sites that target it.
 
         `features[depth]: [F, grid_h * grid_w, 2C]` for F frames → `{layer: [F * grid_h * grid_w / 4, D]}`
         with frame-major rows (frame 0's merged tokens first), i.e. the order of those frames'
-        image tokens in the prompt.
+        image tokens in the prompt. `projections[site_key]: [F, grid_h * grid_w / 4, D]`: Φ of that
+        site's branch on these features, already computed (the relevance encoder's output), reused.
         """
+        projections = projections or {}
+        unknown = set(projections) - {site_key(d, k) for d, k in self.sites}
+        if unknown:
+            raise KeyError(f"fusion: projections for {sorted(unknown)}, but the sites are {[site_key(*s) for s in self.sites]}")
         out: dict[int, torch.Tensor] = {}
         for depth, layer in self.sites:
             if depth not in features:
                 raise KeyError(
                     f"fusion site G{depth}→L{layer} needs GFM depth {depth}; got depths {sorted(features)}"
                 )
-            delta = self.branches[site_key(depth, layer)](features[depth], grid_h, grid_w)
+            key = site_key(depth, layer)
+            delta = self.branches[key](features[depth], grid_h, grid_w, projections.get(key))
             delta = delta.reshape(-1, delta.shape[-1])
             out[layer] = delta if layer not in out else out[layer] + delta
         return out
 
-    def relevance_encoder(self, grid_h: int, grid_w: int, depth: int = 11) -> Callable[[torch.Tensor], torch.Tensor]:
-        """u = Φ_depth(Group2x2(RMSNorm(G^depth))) before gating and scaling, for retention.
-
-        The returned callable maps patch tokens `[grid_h * grid_w, 2C]` (row-major) to
-        `[(grid_h // 2) * (grid_w // 2), D]` float32 in row-major group order (see `group_2x2`),
-        without gradient.
-        """
+    def relevance_encoder(self, grid_h: int, grid_w: int, depth: int = 11, keep_last: bool = False) -> RelevanceEncoder:
+        """u = Φ_depth(Group2x2(RMSNorm(G^depth))) before gating and scaling, for retention, from the
+        first branch reading `depth` (see `RelevanceEncoder`)."""
         branches = [k for d, k in self.sites if d == depth]
         if not branches:
             raise ValueError(
                 f"the relevance encoder needs a fusion branch reading depth {depth} (Φ_{depth}); "
                 f"this mapping has sites {list(self.sites)}. Use a mapping such as 'hierarchical'."
             )
-        branch = self.branches[site_key(depth, branches[0])]
-
-        def encode(patch_tokens: torch.Tensor) -> torch.Tensor:
-            if patch_tokens.dim() != 2:
-                raise ValueError(f"relevance encoder: expected [grid_h * grid_w, 2C], got {tuple(patch_tokens.shape)}")
-            with torch.no_grad():
-                weight = branch.norm.weight
-                u = branch.project(patch_tokens.to(weight.device), grid_h, grid_w)
-            return u.float()
-
-        return encode
+        key = site_key(depth, branches[0])
+        return RelevanceEncoder(self.branches[key], key, grid_h, grid_w, keep_last)
 
     @contextmanager
     def inject(self, decoder_layers: nn.ModuleList, plan: InjectionPlan | None) -> Iterator[None]:
@@ -138,6 +137,36 @@ class HierarchicalFusion(nn.Module):
             yield
         finally:
             _ACTIVE.plan = previous
+
+
+class RelevanceEncoder:
+    """u = Φ(Group2x2(RMSNorm(G))) of one fusion branch (`site`), before gating and scaling.
+
+    Called with patch tokens `[grid_h * grid_w, 2C]` (row-major) it returns
+    `[(grid_h // 2) * (grid_w // 2), D]` float32 in row-major group order (see `group_2x2`), without
+    gradient. With `keep_last`, the last output is also kept in the branch's dtype until `take()`,
+    so that the fusion Δ of the same frame reuses it instead of running Φ a second time
+    (`HierarchicalFusion.deltas(..., projections={encoder.site: ...})`).
+    """
+
+    def __init__(self, branch: FusionBranch, site: str, grid_h: int, grid_w: int, keep_last: bool = False) -> None:
+        self.branch, self.site, self.grid_h, self.grid_w = branch, site, grid_h, grid_w
+        self.keep_last = keep_last
+        self._last: torch.Tensor | None = None
+
+    def __call__(self, patch_tokens: torch.Tensor) -> torch.Tensor:
+        if patch_tokens.dim() != 2:
+            raise ValueError(f"relevance encoder: expected [grid_h * grid_w, 2C], got {tuple(patch_tokens.shape)}")
+        with torch.no_grad():
+            u = self.branch.project(patch_tokens.to(self.branch.norm.weight.device), self.grid_h, self.grid_w)
+        if self.keep_last:
+            self._last = u
+        return u.float()
+
+    def take(self) -> torch.Tensor | None:
+        """The output of the last call in the branch's dtype (None if none since the last take), then forget it."""
+        u, self._last = self._last, None
+        return u
 
 
 _ACTIVE = threading.local()  # the injection plan of the forward pass running in this thread

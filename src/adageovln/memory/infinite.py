@@ -3,7 +3,8 @@
 - Anchor: every token of frame 0 (camera and registers included) is never evicted; it counts
   toward the layer budget.
 - Per layer g, when it holds more than B_g(t) entries: the keys of the non-anchor entries are
-  L2-normalised (per head), scored by their dot product with the head's mean normalised key, and
+  L2-normalised (per head; their norms are kept by the memory, computed once per entry,
+  `LayerKV.key_norms`), scored by their dot product with the head's mean normalised key, and
   the B_g(t) − anchor entries with the **lowest** score (the most distinctive keys) are kept,
   independently per head. The layer's mean score is remembered in `last_scores[g]`.
 - Budgets: B_g(t) = int(softmax((1 − last_scores) / 0.5)_g · B_total), recomputed before every
@@ -46,14 +47,16 @@ class InfiniteRetention(RetentionPolicy):
         return [int(p * total) for p in proportions.tolist()]
 
     @staticmethod
-    def key_scores(keys: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
+    def key_scores(keys: torch.Tensor, anchor: torch.Tensor, norms: torch.Tensor | None = None) -> torch.Tensor:
         """⟨k̂_n, mean of the non-anchor k̂⟩ per head, `[H, N]` float32, with k̂ = k / max(‖k‖, 1e-12).
 
-        `keys: [H, N, hd]`, `anchor: [H, N]` bool. Computed as (k · m) / ‖k‖ with m = Σ k/‖k‖ / count,
-        so the normalised keys are never materialised.
+        `keys: [H, N, hd]`, `anchor: [H, N]` bool, `norms: [H, N]` float32 ‖k‖ if already known
+        (`LayerKV.key_norms`, kept incrementally), else computed here. Computed as (k · m) / ‖k‖
+        with m = Σ k/‖k‖ / count, so the normalised keys are never materialised.
         """
         k = keys.float()
-        inv_norm = k.norm(dim=-1).clamp_min(1e-12).reciprocal()  # [H, N]
+        norms = k.norm(dim=-1) if norms is None else norms
+        inv_norm = norms.clamp_min(1e-12).reciprocal()  # [H, N]
         weight = inv_norm.masked_fill(anchor, 0.0)
         count = (~anchor).sum(dim=1, keepdim=True).clamp(min=1)
         mean_key = torch.einsum("hn,hnd->hd", weight, k) / count
@@ -75,7 +78,7 @@ class InfiniteRetention(RetentionPolicy):
                     f"raise the total budget (now {total})"
                 )
             anchor = memory.layout.frame_of(layer.ids) == 0  # [H, N]
-            scores = self.key_scores(layer.keys, anchor)
+            scores = self.key_scores(layer.keys, anchor, layer.key_norms())
             self.last_scores[g] = float(scores[~anchor].mean())
             # Keeping the budget − anchor lowest scores = evicting the N − budget highest ones; the
             # latter is a small top-k (about one frame per step).

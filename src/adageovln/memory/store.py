@@ -89,6 +89,12 @@ class LayerKV:
         self._k = torch.empty(num_heads, initial_capacity, head_dim, dtype=dtype, device=self.device)
         self._v = torch.empty_like(self._k)
         self._ids = torch.empty(num_heads, initial_capacity, dtype=torch.int64, device=self.device)
+        self._norms: torch.Tensor | None = None  # [H, capacity] float32 ‖k‖, once `key_norms` was asked for
+
+    @property
+    def _buffers(self) -> list[str]:
+        """Names of the per-entry buffers that move together."""
+        return ["_k", "_v", "_ids"] + (["_norms"] if self._norms is not None else [])
 
     @property
     def capacity(self) -> int:
@@ -109,6 +115,19 @@ class LayerKV:
         """`[H, N]` int64 token ids (see `TokenLayout`)."""
         return self._ids[:, : self.length]
 
+    def key_norms(self) -> torch.Tensor:
+        """`[H, N]` float32 L2 norm of every retained key, kept incrementally.
+
+        The first call computes them for the entries held and from then on the layer keeps them:
+        each appended frame's norms are computed once on `append`, and `keep` / `retain` move
+        them with their entries, so a policy that reads them every step (`infinite`) never
+        re-normalises the whole memory. Equal to `keys.float().norm(dim=-1)`.
+        """
+        if self._norms is None:
+            self._norms = torch.empty(self.num_heads, self.capacity, dtype=torch.float32, device=self.device)
+            self._norms[:, : self.length] = self.keys.float().norm(dim=-1)
+        return self._norms[:, : self.length]
+
     @property
     def nbytes(self) -> int:
         """Exact bytes of the retained K and V (ids and spare capacity are not counted)."""
@@ -123,7 +142,7 @@ class LayerKV:
         if needed <= self.capacity:
             return
         capacity = needed if exact else max(needed, 2 * self.capacity, 16)
-        for name in ("_k", "_v", "_ids"):
+        for name in self._buffers:
             old = getattr(self, name)
             new = old.new_empty((old.shape[0], capacity, *old.shape[2:]))
             new[:, : self.length] = old[:, : self.length]
@@ -144,6 +163,8 @@ class LayerKV:
         self._k[:, self.length : end] = k
         self._v[:, self.length : end] = v
         self._ids[:, self.length : end] = ids
+        if self._norms is not None:
+            self._norms[:, self.length : end] = self._k[:, self.length : end].float().norm(dim=-1)
         self.length = end
 
     def keep(self, index: torch.Tensor) -> None:
@@ -168,6 +189,8 @@ class LayerKV:
             k = torch.gather(self.keys, 1, gather)
             v = torch.gather(self.values, 1, gather)
             ids = torch.gather(self.ids, 1, tail)
+            if self._norms is not None:
+                self._norms[:, start:m] = torch.gather(self._norms[:, : self.length], 1, tail)
             self._k[:, start:m] = k
             self._v[:, start:m] = v
             self._ids[:, start:m] = ids
@@ -215,7 +238,8 @@ class LayerKV:
     def _move_rows(self, holes: torch.Tensor, movers: torch.Tensor) -> None:
         """Copy the entries at flat rows `movers` to flat rows `holes` (row = head · capacity + position)."""
         rows = self.num_heads * self.capacity
-        for buffer in (self._k, self._v, self._ids):
+        for name in self._buffers:
+            buffer = getattr(self, name)
             flat = buffer.view(rows, *buffer.shape[2:])
             flat.index_copy_(0, holes, flat.index_select(0, movers))
 

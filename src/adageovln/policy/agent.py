@@ -5,7 +5,8 @@ One step (`act`):
 1. GFM: `GeometryStream.step(frame)` runs the aggregator on the new frame with global attention
    over the retained GFM-KV memory, then the retention policy selects what frame t+1 will see.
    The retention policy reads the relevance encoder u = Φ_11(Group2x2(RMSNorm(G¹¹))) of this
-   policy's fusion (navigation retention), the confidences and its own descriptors.
+   policy's fusion (navigation retention), the confidences and its own descriptors. Φ_11 runs
+   once per step: the fusion Δ of the frame reuses the u computed for retention.
 2. Feature buffer: G at the fusion depths of frame t, on CPU, frame-aligned (index = step);
    `features[t][depth]: [grid_h · grid_w, 2C]` in the GFM's dtype.
 3. Prompt (`ProcessorConfig.prompt_mode`): `per_step`, instruction + up to N uniformly sampled
@@ -107,11 +108,13 @@ class Agent:
         # A policy without fusion never streams its GFM: no stream, no memory, no retention.
         self.retention = None
         self.stream = None
+        self._shared_phi = None  # the relevance encoder whose Φ output the fusion Δ reuses
         if self.fusion_depths:
             kwargs = dict(retention_kwargs or {})
             if retention.startswith("navigation") and "relevance_encoder" not in kwargs:
                 gh, gw = self.processor.config.vlm_grid
-                kwargs["relevance_encoder"] = policy.fusion.relevance_encoder(gh, gw)
+                self._shared_phi = policy.fusion.relevance_encoder(gh, gw, keep_last=True)
+                kwargs["relevance_encoder"] = self._shared_phi
             self.retention = build_retention(retention, **kwargs)
             depths = tuple(sorted(set(GEOMETRY_DEPTHS) | set(self.retention.needs_depths)))
             # heads=(): the stream adds the heads the retention policy reads (its `needs`)
@@ -182,12 +185,15 @@ class Agent:
             retention_s = out.seconds["retention"]
             kv_bytes = int(out.memory_bytes)
             self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
+        # Φ₁₁ ran once for retention this step (navigation); the fusion Δ of this frame reuses it
+        phi = self._shared_phi.take() if self._shared_phi is not None else None
+        projections = {self._shared_phi.site: phi[None]} if phi is not None else None
 
         start = time.perf_counter()
         if self.processor.config.prompt_mode == "dialogue":
-            decision, prompt_tokens, num_history = self._dialogue_turn(pixels)
+            decision, prompt_tokens, num_history = self._dialogue_turn(pixels, projections)
         else:
-            decision, prompt_tokens, num_history = self._per_step_prompt(pixels)
+            decision, prompt_tokens, num_history = self._per_step_prompt(pixels, projections)
         _sync(device)
         vlm_s = time.perf_counter() - start
         self.decisions.append(decision)
@@ -211,18 +217,18 @@ class Agent:
         self.step += 1
         return actions
 
-    def _per_step_prompt(self, pixels: torch.Tensor):
+    def _per_step_prompt(self, pixels: torch.Tensor, projections):
         """(decision, prompt tokens, history frames) of the per-step prompt at this step."""
         history = sample_history(self.step, self.processor.config.num_history)
         frames = [*history, self.step]
         prompt = self.processor.encode_prompt(self.instruction, len(history))
-        self._keep_frame(pixels)
+        self._keep_frame(pixels, projections)
         images, deltas = self._frame_inputs(frames)
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
                                       allow_stop=self.stop_threshold is None)
         return decision, len(prompt), len(history)
 
-    def _dialogue_turn(self, pixels: torch.Tensor):
+    def _dialogue_turn(self, pixels: torch.Tensor, projections):
         """(decision, window tokens, memory frames) of this step's turn in its dialogue window."""
         c = self.processor.config
         first = self.step == window_start(self.step, c.window_turns)
@@ -233,7 +239,7 @@ class Agent:
         window = self._window
         window.frames.append(self.step)
         ids = window.ids + window.pending + self.processor.turn_query(first)
-        self._keep_frame(pixels)
+        self._keep_frame(pixels, projections)
         if self.reuse_history:
             if first:
                 window.cache = self.policy.new_cache()
@@ -251,11 +257,12 @@ class Agent:
         window.pending = answer[fed:]
         return decision, len(ids), window.num_memory
 
-    def _keep_frame(self, pixels: torch.Tensor) -> None:
-        """Keep this step's frame: its ViT embedding and fusion Δ (`reuse_history`), else its pixels."""
+    def _keep_frame(self, pixels: torch.Tensor, projections: dict[str, torch.Tensor] | None) -> None:
+        """Keep this step's frame: its ViT embedding and fusion Δ (`reuse_history`; `projections`:
+        this frame's Φ outputs already computed for retention), else its pixels."""
         if self.reuse_history:
             self._image_cache.append(self.policy.encode_images(pixels, 1))
-            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step])))
+            self._delta_cache.append(self.policy.fusion_deltas(self._geometry([self.step]), projections))
         else:
             self.pixels.append(pixels)
 

@@ -240,8 +240,11 @@ class AdaGeoVLNPolicy(nn.Module):
         out = self.vlm.model.get_image_features(pixel_values.to(self.device, self.dtype), grid)
         return torch.cat(out.pooler_output, dim=0)
 
-    def fusion_deltas(self, geometry: dict[int, torch.Tensor]) -> dict[int, torch.Tensor]:
-        """`geometry[depth]: [F, grid_h * grid_w, 2C]` for F frames → Δ per decoder layer `[F · n, D]`."""
+    def fusion_deltas(
+        self, geometry: dict[int, torch.Tensor], projections: dict[str, torch.Tensor] | None = None
+    ) -> dict[int, torch.Tensor]:
+        """`geometry[depth]: [F, grid_h * grid_w, 2C]` for F frames → Δ per decoder layer `[F · n, D]`.
+        `projections`: Φ outputs already computed for these frames, by fusion site (`HierarchicalFusion.deltas`)."""
         gh, gw = self.processor.config.vlm_grid
         needed = {d: geometry[d].to(self.device, self.dtype) for d in self.fusion.config.depths if d in geometry}
         for depth, tokens in needed.items():
@@ -251,7 +254,7 @@ class AdaGeoVLNPolicy(nn.Module):
                     f"[frames, {gh * gw}, {self.fusion.config.feature_dim}] for the {gh}x{gw} patch grid of "
                     f"VLM images {self.processor.config.image_size} (GFM input {self.processor.config.gfm_image_size})"
                 )
-        return self.fusion.deltas(needed, gh, gw)
+        return self.fusion.deltas(needed, gh, gw, projections)
 
     @torch.no_grad()
     def geometry_features(self, frames: torch.Tensor) -> dict[int, torch.Tensor]:
