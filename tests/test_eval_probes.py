@@ -101,3 +101,14 @@ def test_summary_counts_non_finite_and_weights_memory_by_step():
                "missing": ["3"], "config_hash": "abc"}
     text = run_report(summary)
     assert "INCOMPLETE: 1 missing" in text and "1.00 (1 non-finite)" in text and "GFM-KV" in text
+
+
+def test_summary_and_report_give_episodes_per_minute_and_steps_per_second():
+    records = [_record("1", 1.0, 1.0, [1] * 3), _record("2", 0.0, 2.0, [1] * 3)]
+    records[1]["wall_s"], records[1]["steps"] = 3.0, 9  # 2 episodes, 12 steps in 4 s of episode time
+    s = summarize(records)
+    assert s["throughput"] == {"episodes_per_min": pytest.approx(30.0), "steps_per_s": pytest.approx(3.0)}
+    summary = {**s, "config": EvalConfig().to_dict(), "episodes": 2, "planned": 2, "complete": True, "missing": [],
+               "config_hash": "abc", "device": {"type": "cpu", "cpu_capability": "AVX512"}}
+    assert "30.00 episodes/min, 3.00 steps/s (CPU capability AVX512)" in run_report(summary)
+    assert summarize([{**records[0], "wall_s": 0.0}])["throughput"] is None  # no time measured: no rate

@@ -78,12 +78,17 @@ class MemoryProbe:
 
 
 def device_description(device: torch.device) -> dict:
-    """What ran the evaluation: the device name (GPU model or CPU) and the torch threads."""
+    """What ran the evaluation: the device name (GPU model or CPU), the torch threads and, on a
+    CPU, its capability and bf16 flags (`adageovln.compute`)."""
     import platform
 
     if device.type == "cuda":
         return {"type": "cuda", "name": torch.cuda.get_device_name(device), "index": device.index or 0}
-    return {"type": "cpu", "name": _cpu_name() or platform.machine(), "torch_threads": torch.get_num_threads()}
+    from adageovln.compute import machine_report
+
+    compute = machine_report(rates=False)
+    return {"type": "cpu", "name": _cpu_name() or platform.machine(), "torch_threads": torch.get_num_threads(),
+            "cpu_capability": compute["cpu_capability"], "cpu_bf16_flags": compute["cpu_bf16_flags"]}
 
 
 def _cpu_name() -> str | None:

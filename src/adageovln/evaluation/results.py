@@ -115,6 +115,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     calls = sum(len(r["kv_bytes"]) for r in records)
     agent_seconds = sum(sum(r["latency_s"][p]) for r in records for p in ("gfm", "retention", "vlm"))
     steps = sum(int(r["steps"]) for r in records)
+    wall = sum(float(r.get("wall_s", 0.0)) for r in records)
     return {
         "metrics": metrics,
         "memory": memory,
@@ -123,7 +124,9 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "env_steps": steps,
         "agent_ms_per_call": 1000.0 * agent_seconds / calls if calls else None,
         "forced_stops": sum(1 for r in records if r.get("forced_stop")),
-        "wall_s": sum(float(r.get("wall_s", 0.0)) for r in records),
+        "wall_s": wall,
+        # per process: episode time summed over ranks, so W ranks together run W× this
+        "throughput": {"episodes_per_min": 60.0 * len(records) / wall, "steps_per_s": steps / wall} if wall > 0 else None,
     }
 
 

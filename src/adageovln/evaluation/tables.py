@@ -103,6 +103,11 @@ def run_report(summary: dict[str, Any]) -> str:
         parts = ", ".join(f"{k} {v:.1f}" for k, v in lat.items())
         lines += ["", f"latency per step (ms): {parts}; agent {summary['agent_ms_per_call']:.1f} ms per call, "
                       f"{summary['env_steps']} env steps in {summary['wall_s']:.1f} s of episode time"]
+    rate = summary.get("throughput")
+    if rate:
+        cpu = summary.get("device", {}).get("cpu_capability")
+        lines.append(f"throughput per process: {rate['episodes_per_min']:.2f} episodes/min, {rate['steps_per_s']:.2f} steps/s"
+                     + (f" (CPU capability {cpu})" if cpu else ""))
     scaling = summary.get("budget_scaling", {})
     if "total_layer_tokens" in scaling:
         lines.append(budget_line(scaling))
