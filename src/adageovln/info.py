@@ -16,6 +16,8 @@ OPTIONAL_PACKAGES = {
     "websockets": "serve (policy server)",
     "msgpack": "serve (policy server)",
     "habitat": "habitat backend (optional extra)",
+    "flash-linear-attention": "gpu (fast Qwen3.5 Gated-DeltaNet kernels)",
+    "causal-conv1d": "gpu (fast Qwen3.5 short convolutions)",
 }
 
 
@@ -68,5 +70,5 @@ def format_info(info: dict) -> str:
     ]
     for name, entry in info["optional"].items():
         state = entry["version"] or "missing"
-        lines.append(f"  {name:<13} {state:<12} {entry['for']}")
+        lines.append(f"  {name:<22} {state:<12} {entry['for']}")
     return "\n".join(lines)

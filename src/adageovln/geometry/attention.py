@@ -7,10 +7,12 @@ to bf16 would cost ~0.1 absolute at |S| ~ 30), the running row maximum, the resc
 exponentials are fp32, and `exp(S − m)·V` is a second matmul in the inputs' dtype (the
 probabilities rounded to it, as SDPA's CPU kernel does); only `[B, H, Nq, block]` scores are held.
 
-Where it is used: nowhere by default. `benchmarks/bench_attention.py` compares it with PyTorch's
-SDPA on the streaming step's shapes in the same run; on the CPUs measured so far SDPA's fused
-kernel was faster (see docs/performance.md), so the geometry model keeps SDPA. The kernel is the
-exact reference for a fused one and the fallback where SDPA materialises the whole score matrix.
+Where it is used: nowhere by default, by measurement. `benchmarks/bench_attention.py` times it
+next to PyTorch's SDPA (whose CPU kernel is a fused flash-attention loop of the same algorithm) on
+the streaming step's shapes in one run; on the CPU measured (docs/performance.md) SDPA was 2–5×
+faster in fp32 and bf16 at every memory length, so the geometry model keeps SDPA. The kernel stays
+as the exact, readable statement of what the fused kernels compute, and as the benchmark's
+reference for a faster implementation on another machine.
 """
 
 from __future__ import annotations
