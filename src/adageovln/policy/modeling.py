@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from adageovln.compute import DTYPE_NAMES, compute_dtype, dtype_name
 from adageovln.errors import CheckpointError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
 from adageovln.policy.config import PolicyConfig
@@ -115,11 +116,15 @@ class AdaGeoVLNPolicy(nn.Module):
         models include their GFM weights in the checkpoint; a `gfm_path` is referenced.
         `corpus`: texts for the compact vocabulary of tiny/small (e.g. training instructions).
         `processor` / `fusion`: overrides of the preset's ProcessorConfig / FusionConfig fields.
+        `dtype`: "float32", "bfloat16", "float16" or "auto" (`adageovln.compute.compute_dtype`: bf16
+        where the default device computes it natively, else float32).
         """
         from adageovln.geometry import VGGTConfig
 
         if preset not in PRESET_GFM:
             raise KeyError(f"unknown policy preset {preset!r}; choose one of {sorted(PRESET_GFM)}")
+        if dtype == "auto":
+            dtype = DTYPE_NAMES[dtype_name(compute_dtype())]
         torch_dtype = _DTYPES[dtype]
         processor_fields = {"image_size": PRESET_IMAGE_SIZE[preset], **(processor or {})}
         processor_config = ProcessorConfig(**processor_fields)
@@ -235,8 +240,11 @@ class AdaGeoVLNPolicy(nn.Module):
         out = self.vlm.model.get_image_features(pixel_values.to(self.device, self.dtype), grid)
         return torch.cat(out.pooler_output, dim=0)
 
-    def fusion_deltas(self, geometry: dict[int, torch.Tensor]) -> dict[int, torch.Tensor]:
-        """`geometry[depth]: [F, grid_h * grid_w, 2C]` for F frames → Δ per decoder layer `[F · n, D]`."""
+    def fusion_deltas(
+        self, geometry: dict[int, torch.Tensor], projections: dict[str, torch.Tensor] | None = None
+    ) -> dict[int, torch.Tensor]:
+        """`geometry[depth]: [F, grid_h * grid_w, 2C]` for F frames → Δ per decoder layer `[F · n, D]`.
+        `projections`: Φ outputs already computed for these frames, by fusion site (`HierarchicalFusion.deltas`)."""
         gh, gw = self.processor.config.vlm_grid
         needed = {d: geometry[d].to(self.device, self.dtype) for d in self.fusion.config.depths if d in geometry}
         for depth, tokens in needed.items():
@@ -246,7 +254,7 @@ class AdaGeoVLNPolicy(nn.Module):
                     f"[frames, {gh * gw}, {self.fusion.config.feature_dim}] for the {gh}x{gw} patch grid of "
                     f"VLM images {self.processor.config.image_size} (GFM input {self.processor.config.gfm_image_size})"
                 )
-        return self.fusion.deltas(needed, gh, gw)
+        return self.fusion.deltas(needed, gh, gw, projections)
 
     @torch.no_grad()
     def geometry_features(self, frames: torch.Tensor) -> dict[int, torch.Tensor]:
