@@ -173,3 +173,21 @@ def test_exported_float16_checkpoint_loads_with_rounded_weights(data, tmp_path):
         assert torch.equal(loaded.gfm.state_dict()[key], value.half().float()), key
     with pytest.raises(FileExistsError, match="exists"):
         export_checkpoint(tmp_path / "src", tmp_path / "small")
+
+
+def test_a_run_saved_with_the_boolean_bf16_flag_resumes_under_loop_dtype(tmp_path):
+    from adageovln.training.checkpoint import fingerprint
+
+    new = {"loop": {"max_steps": 4, "global_batch": 2, "dtype": "fp32", "save_every": 2}, "optim": {"lr": 1e-3}}
+    old = {"loop": {"max_steps": 4, "global_batch": 2, "bf16": False, "save_every": 5}, "optim": {"lr": 1e-3}}
+    assert fingerprint(new) == fingerprint(old)
+    assert fingerprint({**new, "loop": {**new["loop"], "dtype": "bf16"}}) == fingerprint({**old, "loop": {**old["loop"], "bf16": True}})
+    assert fingerprint({**new, "loop": {**new["loop"], "dtype": "auto"}}) != fingerprint(old)
+    # a run folder and a checkpoint written before the rename are accepted by the new config
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "run_config.json").write_text(json.dumps(old))
+    before = CheckpointManager(tmp_path / "run", old)
+    before.save(2, lambda folder: folder.mkdir(), {})
+    after = CheckpointManager(tmp_path / "run", new)
+    after.start(resume=True)
+    assert after.verify(after.latest())["step"] == 2

@@ -61,9 +61,17 @@ def _fsync_tree(folder: Path) -> None:
 VOLATILE_KEYS = frozenset({"log_every", "save_every", "val_every", "keep"})
 
 
+# LoopConfig.dtype ("fp32" / "bf16" / "auto") replaced the boolean LoopConfig.bf16: a loop config
+# is fingerprinted in the old form where one exists, so runs started before the rename still resume
+LEGACY_LOOP_DTYPE = {"fp32": False, "bf16": True}
+
+
 def _stable(config):
     if isinstance(config, dict):
-        return {k: _stable(v) for k, v in config.items() if k not in VOLATILE_KEYS}
+        out = {k: _stable(v) for k, v in config.items() if k not in VOLATILE_KEYS}
+        if "max_steps" in out and out.get("dtype") in LEGACY_LOOP_DTYPE:  # a LoopConfig
+            out["bf16"] = LEGACY_LOOP_DTYPE[out.pop("dtype")]
+        return out
     return config
 
 
