@@ -19,16 +19,18 @@ ALLOWED: dict[str, set[str]] = {
     "constants": set(),
     "config": {"errors"},
     "checkpoints": {"errors"},
+    "compute": {"errors"},
     "memory": BASE,
     "fusion": BASE,
     "data": BASE,
     "geometry": BASE | {"memory"},
     "envs": BASE | {"data"},
-    "policy": BASE | {"checkpoints", "memory", "geometry", "fusion"},
-    "info": BASE | {"geometry"},
+    "policy": BASE | {"checkpoints", "compute", "memory", "geometry", "fusion"},
+    "info": BASE | {"compute", "geometry"},
     "serving": BASE | {"checkpoints", "memory", "geometry", "fusion", "policy"},
-    "evaluation": BASE | {"checkpoints", "memory", "geometry", "fusion", "policy", "data", "envs", "info"},
-    "training": BASE | {"checkpoints", "memory", "geometry", "fusion", "policy", "data", "envs", "info", "evaluation"},
+    "evaluation": BASE | {"checkpoints", "compute", "memory", "geometry", "fusion", "policy", "data", "envs", "info"},
+    "training": BASE | {"checkpoints", "compute", "memory", "geometry", "fusion", "policy", "data", "envs", "info",
+                        "evaluation"},
 }
 ALLOWED["cli"] = set(ALLOWED)  # the command may call every library
 

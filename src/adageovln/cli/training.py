@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from adageovln.cli.common import Command, add_threads, parse_size, set_threads
+from adageovln.compute import DTYPE_CHOICES
 from adageovln.constants import FUSION_DEPTHS
 
 
@@ -99,7 +100,10 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         "supervised (processor prompt_mode)")
     parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
     parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
-    parser.add_argument("--bf16", action="store_true", help="bf16 autocast")
+    parser.add_argument("--dtype", choices=DTYPE_CHOICES,
+                        help="compute dtype: fp32, bf16 (autocast) or auto (bf16 only where the device computes it "
+                        "natively: CUDA with bf16, a CPU with AMX / AVX512-BF16); default: the preset's (loop.dtype)")
+    parser.add_argument("--bf16", action="store_const", const="bf16", dest="dtype", help="deprecated alias of --dtype bf16")
     parser.add_argument("--class-balance", type=float,
                         help="loss weight exponent p: weight (1/freq)^p of each sample's first action (0 plain, 1 balanced)")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
@@ -134,7 +138,8 @@ def _train_run(args: argparse.Namespace) -> int:
         if flag is not None:
             config.processor = {**config.processor, key: flag}
     config.freeze_vision = config.freeze_vision or args.freeze_vision
-    config.loop.bf16 = config.loop.bf16 or args.bf16
+    if args.dtype is not None:
+        config.loop.dtype = args.dtype
     _override_loop(args, config)
     if args.class_balance is not None:
         config.class_balance = args.class_balance
