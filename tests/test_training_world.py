@@ -64,7 +64,7 @@ def test_dagger_labels_learner_states_with_the_teacher(world, tmp_path):
         return record
 
     def learner(env_, episode):
-        return lambda obs: 1  # always MOVE_FORWARD: leaves the oracle's path
+        return lambda obs, info: 1  # always MOVE_FORWARD: leaves the oracle's path
 
     writer = TrajectoryWriter(tmp_path / "dagger")
     stats = collect_dagger(env, episodes[:1], writer, learner, teacher=teacher, beta=0.0, max_actions=12)

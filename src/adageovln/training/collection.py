@@ -27,7 +27,7 @@ import torch
 
 from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
 from adageovln.data.trajectories import FrameCameras, TrajectoryWriter
-from adageovln.evaluation.rollouts import agent_actor, rollout
+from adageovln.evaluation.rollouts import Actor, agent_actor, rollout
 from adageovln.evaluation.world_eval import world_env
 
 Teacher = Callable[[object, object], Callable[[], int]]
@@ -108,7 +108,7 @@ def _observe(rec: _Recording, obs, with_geometry: bool) -> None:
 
 def _run(env, episode, teacher: Teacher, make_driver, max_actions: int, with_geometry: bool) -> _Recording:
     """Step one episode (`rollout`): at each state record the frame and the teacher's label,
-    execute `drive_fn(label, obs)` (`make_driver(env, episode)`, built after the reset); stops when
+    execute `drive_fn(label, obs, info)` (`make_driver(env, episode)`, built after the reset); stops when
     the env ends the episode (STOP executed, step limit) or after `max_actions` actions."""
     rec = _Recording([], [], [], [], [], [])
 
@@ -120,7 +120,7 @@ def _run(env, episode, teacher: Teacher, make_driver, max_actions: int, with_geo
             _observe(rec, obs, with_geometry)
             label = int(label_fn())
             rec.labels.append(label)
-            return int(drive_fn(label, obs))
+            return int(drive_fn(label, obs, info))
 
         return act
 
@@ -185,7 +185,7 @@ def collect_dagger(
     env,
     episodes: Iterable,
     writer: TrajectoryWriter,
-    learner: Callable[[object, object], Callable[[object], int]],
+    learner: Actor,
     teacher: Teacher = world_teacher,
     *,
     beta: float = 0.0,
@@ -198,8 +198,8 @@ def collect_dagger(
 ) -> CollectionStats:
     """DAgger: the learner drives (the teacher with probability `beta` per step), the teacher labels.
 
-    `learner(env, episode) -> act_fn`, `act_fn(obs) -> action id` (e.g. an `Agent` reset on the
-    episode's instruction). One trajectory per episode (each has its own instruction).
+    `learner`: an actor of the episode loop (`adageovln.evaluation.rollouts`), e.g. `agent_actor`
+    of an `Agent`. One trajectory per episode (each has its own instruction).
     `on_written(trajectory_id, frames)` runs after each trajectory is written (e.g. to store the
     learner's GFM features of its frames)."""
     return _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress,
@@ -223,11 +223,12 @@ def _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry,
             stats.skipped_existing += 1
             continue
         if learner is None:
-            rec = _run(env, group[0], teacher, lambda env_, ep: lambda label, obs: label, max_actions, with_geometry)
+            rec = _run(env, group[0], teacher, lambda env_, ep: lambda label, obs, info: label, max_actions,
+                       with_geometry)
         else:
             def make_driver(env_, ep):
                 act = learner(env_, ep)
-                return lambda label, obs: label if rng.random() < beta else act(obs)
+                return lambda label, obs, info: label if rng.random() < beta else act(obs, info)
 
             rec = _run(env, group[0], teacher, make_driver, max_actions, with_geometry)
         if learner is None and (not rec.executed or rec.executed[-1] != STOP):
@@ -300,12 +301,7 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
             from adageovln.policy import AdaGeoVLNPolicy, Agent
 
             agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy), stop_threshold=learner_stop_threshold)
-            actor = agent_actor(agent)
-
-            def learner(env_, episode):
-                act = actor(env_, episode)
-                return lambda obs: act(obs, {})
-
+            learner = agent_actor(agent)
             saver = None if features is None else _feature_saver(agent, features, beta)
             try:
                 return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
