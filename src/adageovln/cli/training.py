@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from adageovln.cli.common import Command, add_threads, parse_size, set_threads
 from adageovln.compute import DTYPE_CHOICES
@@ -237,7 +238,6 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
 
 def _probe_run(args: argparse.Namespace) -> int:
     import json
-    from pathlib import Path
 
     from adageovln.training.action_probe import ProbeConfig, action_probe
 
@@ -268,6 +268,32 @@ def _export_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _grow_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("source", help="policy checkpoint folder (e.g. a run's final/)")
+    parser.add_argument("target", help="new folder for the grown policy")
+    parser.add_argument("--add-layers", type=int, default=4,
+                        help="decoder layers to append, a multiple of 4 (Qwen3.5's linear x3 + full pattern)")
+
+
+def _grow_run(args: argparse.Namespace) -> int:
+    from adageovln.errors import InputError
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.policy.growth import grow_text_layers
+
+    target = Path(args.target)
+    if target.exists():
+        raise InputError(f"{target} exists; remove it or choose another folder for the grown policy")
+    policy = AdaGeoVLNPolicy.from_pretrained(args.source)
+    try:
+        grown = grow_text_layers(policy, args.add_layers)
+    except ValueError as exc:
+        raise InputError(f"--add-layers: {exc}") from exc
+    grown.save_pretrained(target)
+    before = policy.config.vlm["text_config"]["num_hidden_layers"]
+    print(f"{target}: {before} -> {before + args.add_layers} decoder layers (the new ones start as the identity)")
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,
      _pretrain_geometry_run),
@@ -275,6 +301,8 @@ COMMANDS: list[Command] = [
     ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
     ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
      _export_run),
+    ("grow-policy", "append decoder layers to a trained policy, starting as the identity (same logits)", _grow_args,
+     _grow_run),
     ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",
      _validate_args, _validate_run),
     ("probe-actions", "how well a small probe reads the oracle's actions from cached GFM features (held out)",
