@@ -10,7 +10,7 @@ from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.policy.processor import sample_history
-from adageovln.training.sft import SFTTask, _FirstAnswerLogits, sft_preset, turn_action_scores
+from adageovln.training.sft import LogitsCapture, SFTTask, sft_preset, turn_action_scores
 from adageovln.training.step_samples import StepSamples
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -42,7 +42,7 @@ def _run_agent(policy, frames, retention="full", **kwargs):
 
 
 def _teacher_forced(policy, examples):
-    capture = _FirstAnswerLogits(policy.vlm.lm_head)
+    capture = LogitsCapture(policy.vlm.lm_head)
     try:
         with torch.no_grad():
             batch = policy.make_batch(examples)

@@ -199,6 +199,10 @@ def _validate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-samples", type=int, default=256, help="step samples, spread evenly over the set")
     parser.add_argument("--spread", type=int, default=0, metavar="N",
                         help="also print the answer position's spread across N held-out prompts per decoder layer")
+    parser.add_argument("--instruction-swap", type=int, default=0, metavar="N",
+                        help="also score N samples per window (first 4 windows) with another trajectory's "
+                             "instruction: how much the actions depend on the instruction, window by window")
+    parser.add_argument("--out", help="write the results as JSON here")
     add_threads(parser)
 
 
@@ -214,7 +218,21 @@ def _validate_run(args: argparse.Namespace) -> int:
         from adageovln.training.sft import held_out_answer_spread
 
         spread = held_out_answer_spread(policy, args.data, args.cache, samples=args.spread)
+        result["answer_state_spread"] = spread
         print("answer_state_spread " + " ".join(f"L{k} {v:.3g}" for k, v in enumerate(spread)))
+    if args.instruction_swap:
+        from adageovln.training.instruction_reliance import instruction_reliance
+
+        groups = instruction_reliance(policy, args.data, args.cache, samples=args.instruction_swap)
+        result["instruction_swap"] = groups
+        print("window  turns  l1     agree  acc (swapped)   action CE (swapped)")
+        for g in groups:
+            print(f"{g['group']:<7} {int(g['turns']):<6} {g['l1']:.3f}  {g['agree']:.3f}  {g['accuracy']:.3f} "
+                  f"({g['accuracy_swapped']:.3f})   {g['action_ce']:.3f} ({g['action_ce_swapped']:.3f})")
+    if args.out:
+        import json
+
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 

@@ -124,8 +124,8 @@ def build_policy(config: SFTConfig, instructions: list[str]):
     )
 
 
-class _FirstAnswerLogits:
-    """Captures the VLM's output logits of a training forward (a forward hook on lm_head)."""
+class LogitsCapture:
+    """Captures the VLM's output logits of each forward (a forward hook on `lm_head`), detached."""
 
     def __init__(self, head: torch.nn.Module) -> None:
         self.logits: torch.Tensor | None = None
@@ -161,7 +161,7 @@ class SFTTask:
         self.index = repeated_index(self.turn_firsts, config.repeat)
         self.action_weights = action_weights([a for i in self.index for a in self.turn_firsts[i]], config.class_balance)
         self.validator = validator
-        self._capture = _FirstAnswerLogits(policy.vlm.lm_head)
+        self._capture = LogitsCapture(policy.vlm.lm_head)
         first = [p[0] for p in policy.processor.action_pieces(0)]
         self._first_tokens = torch.tensor(first)
 
@@ -289,7 +289,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     def validate(policy) -> dict[str, float]:
         samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed)
         chosen = evenly_spaced_indices(len(samples), max_samples)
-        capture = _FirstAnswerLogits(policy.vlm.lm_head)
+        capture = LogitsCapture(policy.vlm.lm_head)
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
         policy.eval()

@@ -1,0 +1,90 @@
+"""Does a policy read its instruction, and where along a trajectory? (teacher-forced, held out)
+
+For held-out samples at a given trajectory position, the policy is scored twice on the same
+frames, geometry features and turn history: once with the sample's own instruction and once with
+the instruction of another trajectory (the sample half the list away). A policy that follows the
+instruction changes its action distribution and loses accuracy when the instruction is swapped;
+one that has learned a route-independent habit ("walk through the next door") does neither.
+
+Positions are grouped by window (dialogue mode: window w covers steps w·W .. (w+1)·W − 1, W =
+`window_turns`; per-step mode: groups of 16 steps). Per group, over every turn of the samples:
+
+- `l1`: the mean L1 distance between the two action distributions (0 = the instruction is
+  ignored, 2 = disjoint);
+- `agree`: how often the two argmax actions agree;
+- `accuracy` / `accuracy_swapped`, `action_ce` / `action_ce_swapped`: against the teacher's labels.
+
+Measured on the session-10 policy (`docs/training.md`): l1 0.49 in the first window (0.82 on its
+first two turns, falling to 0.11 by turns 14-15) and 0.05-0.10 in every later window, where
+swapping the instruction costs no accuracy at all.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from adageovln.data.trajectories import Trajectories
+from adageovln.policy.batching import example_turns
+from adageovln.training.feature_cache import FeatureCache
+from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
+from adageovln.training.step_samples import StepSamples
+
+STEP_GROUP = 16  # steps per group in per-step prompt mode
+
+
+def instruction_reliance(policy, data: str | Path, cache: str | Path | None = None, groups: int = 4,
+                         samples: int = 48, seed: int = 0) -> list[dict[str, float]]:
+    """One dict per window group 0 .. `groups` − 1 that has samples (`samples` at most, spread
+    evenly over the trajectories of `data` that reach it): `group`, `first_step`, `turns`, `l1`,
+    `agree`, `accuracy`, `accuracy_swapped`, `action_ce`, `action_ce_swapped` (see the module doc).
+    Needs at least two trajectories per group (the swapped instruction comes from another one)."""
+    if groups < 1 or samples < 2:
+        raise ValueError(f"instruction_reliance needs groups >= 1 and samples >= 2, got {groups} and {samples}")
+    held_out = StepSamples(Trajectories(data), policy, FeatureCache(cache) if cache else None, seed=seed)
+    dialogue = policy.processor.config.prompt_mode == "dialogue"
+    width = policy.processor.config.window_turns if dialogue else STEP_GROUP
+    first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
+    capture = LogitsCapture(policy.vlm.lm_head)
+    was_training = policy.training
+    policy.eval()
+    results = []
+    try:
+        with torch.no_grad():
+            for group in range(groups):
+                first_step = group * width
+                members = [i for i, (_, t) in enumerate(held_out.index) if t == first_step]
+                members = [members[k] for k in evenly_spaced_indices(len(members), samples)]
+                if len(members) < 2:
+                    continue
+                own, swapped, targets = [], [], []
+                for k, index in enumerate(members):
+                    example = held_out.example(index, index)
+                    donor = held_out.example(members[(k + len(members) // 2) % len(members)], index)
+                    for scores, instruction in ((own, example["instruction"]), (swapped, donor["instruction"])):
+                        batch = policy.make_batch([{**example, "instruction": instruction}])
+                        policy(batch)
+                        scores.append(turn_action_scores(capture.logits, batch["answer_turns"], first_tokens).cpu())
+                    targets.extend(t[0] for t in example_turns(example))
+                results.append({"group": group, "first_step": first_step,
+                                **_compare(torch.cat(own), torch.cat(swapped), torch.tensor(targets))})
+    finally:
+        capture.close()
+        policy.train(was_training)
+    return results
+
+
+def _compare(own: torch.Tensor, swapped: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """`own` / `swapped` `[N, 4]` action scores of the same turns, `target [N]` their labels."""
+    p, q = own.softmax(dim=1), swapped.softmax(dim=1)
+    ce = torch.nn.functional.cross_entropy
+    return {
+        "turns": float(len(target)),
+        "l1": float((p - q).abs().sum(dim=1).mean()),
+        "agree": float((own.argmax(dim=1) == swapped.argmax(dim=1)).float().mean()),
+        "accuracy": float((own.argmax(dim=1) == target).float().mean()),
+        "accuracy_swapped": float((swapped.argmax(dim=1) == target).float().mean()),
+        "action_ce": float(ce(own.double(), target)),
+        "action_ce_swapped": float(ce(swapped.double(), target)),
+    }

@@ -1,0 +1,59 @@
+"""The instruction-swap diagnostic: does a policy's action depend on its instruction, window by window?"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from adageovln.data.synthetic_trajectories import write_synthetic
+from adageovln.policy import AdaGeoVLNPolicy
+from adageovln.training.instruction_reliance import instruction_reliance
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def _policy(corpus):
+    torch.manual_seed(0)
+    return AdaGeoVLNPolicy.from_preset(
+        "tiny", processor={"prompt_mode": "dialogue", "window_turns": 4, "num_history": 1},
+        fusion={"scale_init": 0.5}, corpus=corpus,
+    )
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reliance")
+    write_synthetic(root, num_trajectories=4, frames=9, size=64)
+    return root
+
+
+def test_swapping_instructions_moves_a_policy_that_reads_them(data):
+    from adageovln.data.synthetic_trajectories import INSTRUCTIONS
+
+    groups = instruction_reliance(_policy(list(INSTRUCTIONS)), data, groups=3, samples=4)
+    assert [g["group"] for g in groups] == [0, 1, 2] and [g["first_step"] for g in groups] == [0, 4, 8]
+    assert [g["turns"] for g in groups] == [16.0, 16.0, 4.0]  # 4 trajectories × (4, 4, 1) turns
+    assert all(0 < g["l1"] <= 2 for g in groups)
+    assert all(0 <= g["agree"] <= 1 and 0 <= g["accuracy"] <= 1 for g in groups)
+
+
+def test_identical_instructions_give_no_effect(data, tmp_path):
+    # every trajectory with the same instruction: the swap changes nothing, exactly
+    annotations = json.loads((data / "annotations.json").read_text())
+    for entry in annotations:
+        entry["instructions"] = ["Walk past the sofa and stop at the door."]
+    same = tmp_path / "same"
+    same.mkdir()
+    (same / "annotations.json").write_text(json.dumps(annotations))
+    (same / "images").symlink_to(data / "images")
+    groups = instruction_reliance(_policy(["Walk past the sofa and stop at the door."]), same, groups=2, samples=4)
+    for g in groups:
+        assert g["l1"] == 0.0 and g["agree"] == 1.0
+        assert g["accuracy"] == g["accuracy_swapped"] and g["action_ce"] == g["action_ce_swapped"]
+
+
+def test_needs_two_samples_and_a_group():
+    with pytest.raises(ValueError, match="groups >= 1 and samples >= 2"):
+        instruction_reliance(None, "unused", groups=0)
