@@ -26,10 +26,11 @@ def data(tmp_path_factory):
     return root
 
 
-def _policy(seed=0):
+def _policy(seed=0, answer_history="shown"):
     torch.manual_seed(seed)
     return AdaGeoVLNPolicy.from_preset(
-        "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY},
+        "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY,
+                           "answer_history": answer_history},
         fusion={"scale_init": 0.5}, corpus=["walk to the sofa and stop."],
     ).eval()
 
@@ -181,3 +182,52 @@ def test_a_dagger_window_shows_the_executed_actions_and_supervises_the_teachers_
     as_driven = {k: v for k, v in example.items() if k != "answers"}
     as_driven["turns"] = example["answers"]
     assert torch.allclose(_teacher_forced(policy, [example]), _teacher_forced(policy, [as_driven]), atol=1e-6)
+
+
+def test_hidden_answers_give_the_agents_per_turn_logits_whatever_actions_were_taken(data):
+    policy = _policy(seed=3, answer_history="hidden")
+    trajectories = Trajectories(data)
+    rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
+    _, actions, logits = _run_agent(policy, rgb)
+    samples = StepSamples(trajectories, policy)
+    built = [samples.example(i, position=0) for i in range(3)]
+    for ex, s in zip(built, (0, WINDOW, 2 * WINDOW), strict=True):
+        ex["turns"] = [[a] for a in actions[s : s + WINDOW]]
+        ex["instruction"] = "walk to the sofa and stop."
+    scores = _teacher_forced(policy, built)
+    assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
+    # every turn's answer is <|im_end|> alone, supervised with the label's first token
+    processor = policy.processor
+    ids, owner = processor.encode_dialogue("walk to the sofa and stop.", 0, [[1], [3], [0]])
+    assert [ids[i] for i, o in enumerate(owner) if o >= 0] == [processor.im_end_id] * 3
+    assert processor.answer_targets([3], [1]) == [processor.action_pieces(0)[3][0]]
+    # so another action fed back changes no later turn (with the actions shown it does, see above)
+    changed = [dict(ex) for ex in built]
+    changed[0]["turns"] = [changed[0]["turns"][0], [3 if actions[1] != 3 else 2], *changed[0]["turns"][2:]]
+    assert torch.allclose(_teacher_forced(policy, changed), scores, atol=1e-6)
+
+
+def test_hidden_answers_need_dialogue_windows_of_one_action():
+    from adageovln.policy.processor import ProcessorConfig
+
+    with pytest.raises(ValueError, match="answer_history='hidden' needs prompt_mode='dialogue'"):
+        ProcessorConfig(answer_history="hidden")
+    with pytest.raises(ValueError, match="actions_per_call=1"):
+        ProcessorConfig(prompt_mode="dialogue", actions_per_call=4, answer_history="hidden")
+    with pytest.raises(ValueError, match="answer_history must be one of"):
+        ProcessorConfig(prompt_mode="dialogue", answer_history="masked")
+
+
+def test_sft_from_a_checkpoint_can_switch_its_answers_to_hidden(tmp_path, data):
+    from adageovln.training.sft import build_policy
+
+    source = _policy(seed=4)
+    source.save_pretrained(tmp_path / "shown")
+    config = sft_preset("tiny")
+    config.init, config.init_processor = str(tmp_path / "shown"), {"answer_history": "hidden"}
+    policy = build_policy(config, [])
+    assert policy.processor.config.answer_history == "hidden"
+    assert policy.processor.config.window_turns == WINDOW  # the checkpoint's other fields stay
+    assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(), source.state_dict().values()))
+    policy.save_pretrained(tmp_path / "hidden")
+    assert AdaGeoVLNPolicy.from_pretrained(tmp_path / "hidden").processor.config.answer_history == "hidden"

@@ -191,3 +191,11 @@ def test_a_run_saved_with_the_boolean_bf16_flag_resumes_under_loop_dtype(tmp_pat
     after = CheckpointManager(tmp_path / "run", new)
     after.start(resume=True)
     assert after.verify(after.latest())["step"] == 2
+
+
+def test_a_run_saved_before_init_processor_existed_still_resumes():
+    from adageovln.training.checkpoint import fingerprint
+
+    old = {"command": "train", "init": "runs/a", "processor": {"num_history": 4}, "loop": {"max_steps": 4}}
+    assert fingerprint({**old, "init_processor": {}}) == fingerprint(old)
+    assert fingerprint({**old, "init_processor": {"answer_history": "hidden"}}) != fingerprint(old)

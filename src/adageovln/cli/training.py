@@ -100,6 +100,9 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="per_step: a whole prompt per step (JanusVLN); dialogue: windows of turns, every action "
                         "supervised (processor prompt_mode)")
     parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
+    parser.add_argument("--answer-history", choices=["shown", "hidden"],
+                        help="what earlier turns of a dialogue window show as their answer: the actions chosen, or "
+                        "<|im_end|> alone (processor answer_history; also applied to an --init policy)")
     parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
     parser.add_argument("--dtype", choices=DTYPE_CHOICES,
                         help="compute dtype: fp32, bf16 (autocast) or auto (bf16 only where the device computes it "
@@ -138,6 +141,9 @@ def _train_run(args: argparse.Namespace) -> int:
                       (args.window_turns, "window_turns")):
         if flag is not None:
             config.processor = {**config.processor, key: flag}
+    if args.answer_history is not None:
+        config.processor = {**config.processor, "answer_history": args.answer_history}
+        config.init_processor = {"answer_history": args.answer_history}
     config.freeze_vision = config.freeze_vision or args.freeze_vision
     if args.dtype is not None:
         config.loop.dtype = args.dtype

@@ -26,6 +26,14 @@ Two prompt modes (`ProcessorConfig.prompt_mode`, saved with the checkpoint):
   so prefix + turn 0 is exactly the per-step prompt of the window's first step, and every later
   step costs one turn on top of the KV/recurrent cache of the window so far. A window starts at
   every step that is a multiple of `window_turns` turns (`window_start`).
+
+  `answer_history` (dialogue only) says what an earlier turn shows as its answer: `shown` (the
+  actions chosen, StreamVLN) or `hidden` (`<|im_end|>` alone, every turn alike): the VLM then sees
+  its frames but not which actions it took, as the per-step prompt never shows them. Measured on
+  the session-10 policy (`docs/training.md`): with the actions shown, its prediction repeats the
+  previous action on 50% of the turns of learner-driven trajectories whose teacher labels repeat it
+  on 26%, and in the world it spins in place. Hidden answers need k = 1 (the decision is the first
+  answer token, nothing of it is fed back).
 """
 
 from __future__ import annotations
@@ -75,6 +83,7 @@ _TOKEN_TO_ACTION = {
 
 PROCESSOR_CONFIG = "processor_config.json"
 PROMPT_MODES = ("per_step", "dialogue")
+ANSWER_HISTORIES = ("shown", "hidden")
 
 
 def parse_actions(text: str, k: int | None = None) -> list[int]:
@@ -102,7 +111,8 @@ class ProcessorConfig:
     - `actions_per_call`: k actions answered per VLM call.
     - `action_style`: "words" (JanusVLN) or "arrows" (StreamVLN).
     - `prompt_mode`: "per_step" (a whole prompt per step) or "dialogue" (turns of a window on one
-      cache; see the module docstring); `window_turns`: turns per dialogue window.
+      cache; see the module docstring); `window_turns`: turns per dialogue window;
+      `answer_history`: "shown" or "hidden", what earlier turns of a window show as their answer.
     """
 
     image_size: tuple[int, int] = (64, 64)
@@ -118,6 +128,7 @@ class ProcessorConfig:
     action_style: str = "words"
     prompt_mode: str = "per_step"
     window_turns: int = 16
+    answer_history: str = "shown"
     system_prompt: str = "You are a helpful assistant."
     task_template: str = (
         "You are an autonomous navigation assistant. Your task is to {instruction} "
@@ -150,6 +161,12 @@ class ProcessorConfig:
             raise ValueError(f"ProcessorConfig.action_style must be one of {sorted(ACTION_STYLES)}, got {self.action_style!r}")
         if self.prompt_mode not in PROMPT_MODES:
             raise ValueError(f"ProcessorConfig.prompt_mode must be one of {list(PROMPT_MODES)}, got {self.prompt_mode!r}")
+        if self.answer_history not in ANSWER_HISTORIES:
+            raise ValueError(f"ProcessorConfig.answer_history must be one of {list(ANSWER_HISTORIES)}, "
+                             f"got {self.answer_history!r}")
+        if self.answer_history == "hidden" and (self.prompt_mode != "dialogue" or self.actions_per_call != 1):
+            raise ValueError("ProcessorConfig.answer_history='hidden' needs prompt_mode='dialogue' and actions_per_call=1 "
+                             f"(got {self.prompt_mode!r}, k={self.actions_per_call}); use answer_history='shown'")
         if self.window_turns < 1:
             raise ValueError(f"ProcessorConfig.window_turns must be >= 1, got {self.window_turns}")
         if self.num_history < 0 or self.actions_per_call < 1:
@@ -260,13 +277,21 @@ class Processor:
         ids.append(self.im_end_id)
         return ids
 
+    def shown_answer(self, actions: list[int]) -> list[int]:
+        """The tokens a turn's answer leaves in the sequence: `encode_actions(actions)`, or with
+        `answer_history="hidden"` `<|im_end|>` alone, whatever the actions."""
+        answer = self.encode_actions(list(actions))
+        return [self.im_end_id] if self.config.answer_history == "hidden" else answer
+
     def answer_targets(self, labels: list[int], shown: list[int]) -> list[int]:
-        """Training targets of one answer whose tokens are `encode_actions(shown)`, supervised with
+        """Training targets of one answer whose tokens are `shown_answer(shown)`, supervised with
         `labels` (both k actions): the answer's own tokens where they agree; where they differ
-        (DAgger: the learner executed `shown`, the teacher labels `labels`) only the first token is
-        supervised, with the label's first token (the decision `decoding="scores"` reads), and the
-        rest are -100. Same length as `encode_actions(shown)`."""
-        answer = self.encode_actions(list(shown))
+        (DAgger: the learner executed `shown`, the teacher labels `labels`), or where the answer
+        is hidden, only the first token is supervised, with the label's first token (the decision
+        `decoding="scores"` reads), and the rest are -100. Same length as `shown_answer(shown)`."""
+        answer = self.shown_answer(list(shown))
+        if self.config.answer_history == "hidden":
+            return [self.action_pieces(0)[labels[0]][0]]
         if list(labels) == list(shown):
             return answer
         if len(labels) != len(shown):
@@ -332,7 +357,7 @@ class Processor:
         owner = [-1] * len(ids)
         for i, actions in enumerate(turns):
             query = self.turn_query(first=i == 0)
-            answer = self.encode_actions(list(actions))
+            answer = self.shown_answer(list(actions))
             ids += query + answer
             owner += [-1] * len(query) + [i] * len(answer)
         return ids, owner

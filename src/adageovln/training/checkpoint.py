@@ -66,9 +66,15 @@ VOLATILE_KEYS = frozenset({"log_every", "save_every", "val_every", "keep"})
 LEGACY_LOOP_DTYPE = {"fp32": False, "bf16": True}
 
 
+# fields added to run configs after runs were started, with the default that leaves a run as it
+# was: fingerprinted only when set otherwise, so those runs still resume
+LATER_FIELD_DEFAULTS = {"init_processor": {}}
+
+
 def _stable(config):
     if isinstance(config, dict):
-        out = {k: _stable(v) for k, v in config.items() if k not in VOLATILE_KEYS}
+        out = {k: _stable(v) for k, v in config.items()
+               if k not in VOLATILE_KEYS and not (k in LATER_FIELD_DEFAULTS and v == LATER_FIELD_DEFAULTS[k])}
         if "max_steps" in out and out.get("dtype") in LEGACY_LOOP_DTYPE:  # a LoopConfig
             out["bf16"] = LEGACY_LOOP_DTYPE[out.pop("dtype")]
         return out

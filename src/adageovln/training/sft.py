@@ -40,7 +40,9 @@ class SFTConfig:
     - `policy_preset` / `mapping`: `AdaGeoVLNPolicy.from_preset` arguments; `processor` and
       `fusion`: overrides of the preset's fields; `vlm_path`: a local Qwen3.5 folder (`full`).
     - `gfm`: the frozen GFM folder (None: the preset's random GFM; tests only).
-    - `init`: start from a policy checkpoint folder instead (its architecture wins).
+    - `init`: start from a policy checkpoint folder instead (its architecture and processor win);
+      `init_processor`: processor fields replaced on that policy, for a prompt format the weights
+      can be fine-tuned into (e.g. `{"answer_history": "hidden"}`); unused without `init`.
     - `data`: trajectory root (annotations.json), or a list of roots trained on together (e.g.
       oracle and DAgger trajectories; R2R and RxR); `max_trajectories`: use only the first N of
       each; `cache`: the feature cache folder of each root (optional; one per root when a list).
@@ -63,6 +65,7 @@ class SFTConfig:
     vlm_path: str | None = None
     gfm: str | None = None
     init: str | None = None
+    init_processor: dict = field(default_factory=dict)
     data: str | list = ""
     max_trajectories: int | None = None
     cache: str | list | None = None
@@ -110,7 +113,13 @@ def build_policy(config: SFTConfig, instructions: list[str]):
     from adageovln.policy import AdaGeoVLNPolicy
 
     if config.init:
-        return AdaGeoVLNPolicy.from_pretrained(config.init)
+        policy = AdaGeoVLNPolicy.from_pretrained(config.init)
+        if config.init_processor:
+            from adageovln.policy.processor import Processor
+
+            fields = {**dataclasses.asdict(policy.processor.config), **config.init_processor}
+            policy.processor = Processor(type(policy.processor.config)(**fields), policy.processor.tokenizer)
+        return policy
     gfm = None
     if config.gfm:
         from adageovln.geometry import VGGT
