@@ -13,7 +13,8 @@ Why: a 4-layer hybrid has one full-attention layer, the last one. Its answer pos
 the instruction and the image tokens, but no token can first combine the two and then be read:
 an instruction-dependent choice of where to go needs two full-attention hops. Measured on the
 session-10 policy (`docs/training.md`): swapping the instruction for another path's changes the
-first turns' action distribution by an L1 of 0.82, but after the first window only by ≈ 0.05.
+first two turns' action distribution by an L1 of 0.82, but after the first window only by
+0.065-0.095 (`training.instruction_reliance`).
 The fusion sites (layers 0-2) stay where they are.
 """
 

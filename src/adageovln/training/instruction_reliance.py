@@ -14,9 +14,9 @@ Positions are grouped by window (dialogue mode: window w covers steps w·W .. (w
 - `agree`: how often the two argmax actions agree;
 - `accuracy` / `accuracy_swapped`, `action_ce` / `action_ce_swapped`: against the teacher's labels.
 
-Measured on the session-10 policy (`docs/training.md`): l1 0.49 in the first window (0.82 on its
-first two turns, falling to 0.11 by turns 14-15) and 0.05-0.10 in every later window, where
-swapping the instruction costs no accuracy at all.
+Measured on the session-10 policy (`docs/training.md`, 48 samples per window): l1 0.34 in the
+first window (0.82 on its first two turns, falling to 0.11 by turns 14-15) and 0.065-0.095 in
+windows 1-3, where swapping the instruction costs almost no accuracy.
 """
 
 from __future__ import annotations
