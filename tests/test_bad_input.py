@@ -177,6 +177,11 @@ CASES = [
          lambda s: ["metrics", "--trajectories", str(s.write("t.jsonl", _traj([[0, 0, 0], [float("nan"), 0, 0]], [1, 1])))],
          "'positions'"),
     Case("metrics: an empty file", lambda s: ["metrics", "--trajectories", str(s.write("t.jsonl", ""))], "no trajectory records"),
+    # 8. grow-policy keeps Qwen3.5's layer pattern and never overwrites a folder
+    Case("grow-policy --add-layers 3",
+         lambda s: ["grow-policy", str(s.checkpoint), str(s.root / "grown"), "--add-layers", "3"], "--add-layers"),
+    Case("grow-policy into an earlier run",
+         lambda s: ["grow-policy", str(s.checkpoint), str(s.root / "runs" / "earlier")], "exists"),
 ]
 
 
