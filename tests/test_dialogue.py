@@ -231,3 +231,13 @@ def test_sft_from_a_checkpoint_can_switch_its_answers_to_hidden(tmp_path, data):
     assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(), source.state_dict().values()))
     policy.save_pretrained(tmp_path / "hidden")
     assert AdaGeoVLNPolicy.from_pretrained(tmp_path / "hidden").processor.config.answer_history == "hidden"
+
+
+def test_held_out_validation_reports_how_often_labels_repeat_within_windows(data):
+    from adageovln.training.sft import held_out_validator
+
+    result = held_out_validator(data, max_samples=64)(_policy(seed=5))
+    labels = [e.step_labels() for e in Trajectories(data).entries]
+    repeats = [lab[t] == lab[t - 1] for lab in labels for t in range(len(lab)) if t % WINDOW]
+    assert result["val_label_repeat_rate"] == pytest.approx(sum(repeats) / len(repeats))
+    assert 0 <= result["val_repeat_rate"] <= 1

@@ -291,3 +291,21 @@ def test_held_out_answer_spread_compares_prompts_of_different_trajectories(data)
     spread = held_out_answer_spread(task.policy, data, samples=6)
     assert len(spread) == len(task.policy.vlm.model.language_model.layers)
     assert min(spread[:3]) > 1e-2  # a from-scratch policy's answer state reads its frames and instruction
+
+
+def test_repeat_rates_compare_the_policys_repeats_with_the_labels():
+    from adageovln.training.sft import repeat_rates
+
+    previous = torch.tensor([-1, 1, 1, 2, -1, 3])
+    predicted = torch.tensor([0, 1, 1, 2, 1, 3])  # repeats on all 4 turns with a previous one
+    target = torch.tensor([0, 1, 2, 3, 1, 0])  # repeats on 1 of them
+    assert repeat_rates(predicted, target, previous) == {"val_repeat_rate": 1.0, "val_label_repeat_rate": 0.25}
+    assert repeat_rates(predicted, target, torch.full((6,), -1)) == {}  # per-step samples: no previous turn
+
+
+def test_evenly_spaced_indices_take_every_sample_when_asked_for_more():
+    from adageovln.training.sft import evenly_spaced_indices
+
+    assert evenly_spaced_indices(6, 64) == [0, 1, 2, 3, 4, 5]  # was [0]: the spacing used 64, not 6
+    assert evenly_spaced_indices(11, 3) == [0, 5, 10]
+    assert evenly_spaced_indices(5, 1) == [0]

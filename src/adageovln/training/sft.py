@@ -286,13 +286,27 @@ def false_stop_rate(predicted: torch.Tensor, target: torch.Tensor) -> float:
     return float((predicted[moving] == ACTION_NAMES.index("STOP")).float().mean())
 
 
+def repeat_rates(predicted: torch.Tensor, target: torch.Tensor, previous: torch.Tensor) -> dict[str, float]:
+    """How often the argmax (`predicted [N]`) and the label (`target [N]`) repeat the action the
+    turn before showed as its answer (`previous [N]`; -1 for a window's first turn, left out):
+    `val_repeat_rate` far above `val_label_repeat_rate` is a policy copying its own last action.
+    Empty when no turn has a previous one (per-step samples)."""
+    has = previous >= 0
+    if not bool(has.any()):
+        return {}
+    return {"val_repeat_rate": float((predicted[has] == previous[has]).float().mean()),
+            "val_label_repeat_rate": float((target[has] == previous[has]).float().mean())}
+
+
 def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,
                        batch: int = 16, seed: int = 0) -> Callable:
     """Periodic SFT validation without an environment: teacher-forced loss and first-action accuracy
     on the step samples of held-out trajectories (`data`, with its feature `cache`), at most
     `max_samples` of them spread evenly over the set. Adds per-action recall `val_acc_{ACTION}`,
     `val_balanced_accuracy`, their mean over the actions present (the majority action alone scores
-    1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`) and `val_false_stop_rate` (`false_stop_rate`)."""
+    1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`), `val_false_stop_rate` (`false_stop_rate`) and, for
+    dialogue windows, `val_repeat_rate` / `val_label_repeat_rate` (`repeat_rates`; a learner-driven
+    set such as a DAgger root shows how much the policy copies the actions it took)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
@@ -302,7 +316,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
         policy.eval()
-        scores, targets = [], []
+        scores, targets, previous = [], [], []
         loss_sum = tokens = 0.0
         try:
             with torch.no_grad():
@@ -314,6 +328,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     tokens += count
                     scores.append(turn_action_scores(capture.logits, encoded["answer_turns"], first_tokens).cpu())
                     targets.extend(t[0] for ex in examples for t in example_turns(ex))
+                    previous.extend(p for ex in examples for p in _previous_answers(ex))
         finally:
             capture.close()
             policy.train(was_training)
@@ -326,15 +341,24 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         out.update({f"val_acc_{name}": value for name, value in recall.items() if name != "balanced_accuracy"})
         out["val_balanced_accuracy"] = recall["balanced_accuracy"]
         out["val_false_stop_rate"] = false_stop_rate(predicted, target)
+        out.update(repeat_rates(predicted, target, torch.tensor(previous)))
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
         return out
 
     return validate
 
 
+def _previous_answers(example: dict) -> list[int]:
+    """Per turn of an example (`example_turns` order), the first action the turn before showed as
+    its answer (the executed one of a DAgger window), -1 for the first turn."""
+    shown = [a[0] for a in example.get("answers", example_turns(example))]
+    return [-1, *shown[:-1]]
+
+
 def evenly_spaced_indices(total: int, count: int) -> list[int]:
     """At most `count` distinct indices of [0, total) spread evenly, both ends included, ascending."""
-    return sorted({round(i * (total - 1) / max(1, count - 1)) for i in range(min(count, total))})
+    count = min(count, total)
+    return sorted({round(i * (total - 1) / max(1, count - 1)) for i in range(count)})
 
 
 def held_out_answer_spread(policy, data: str | Path, cache: str | Path | None = None, samples: int = 32,
