@@ -98,10 +98,6 @@ class Agent:
             raise ValueError(f"stop_threshold needs decoding='scores', got decoding={decoding!r}")
         if policy.processor.config.prompt_mode == "dialogue" and decoding != "scores":
             raise ValueError("a dialogue-mode policy feeds its chosen actions back as the answer; use decoding='scores'")
-        pieces = policy.processor.action_pieces(0)
-        if policy.processor.config.answer_history == "hidden" and any(len(p) != 1 for p in pieces):
-            raise ValueError(f"hidden answers feed nothing of the chosen action back, so each action must be one token; "
-                             f"this tokenizer gives {pieces}: use answer_history='shown'")
         self.stop_threshold = stop_threshold
         self.policy = policy.eval()
         self.processor = policy.processor

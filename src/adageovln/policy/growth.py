@@ -59,7 +59,6 @@ def grow_text_layers(policy, extra: int):
             for name, parameter in layer.named_parameters():
                 if name in RESIDUAL_WRITERS:
                     parameter.zero_()
-    grown_vlm.tie_weights()
     config = PolicyConfig(**{**policy.config.to_dict(), "vlm": vlm_dict})
     grown = AdaGeoVLNPolicy(config, copy.deepcopy(policy.processor), vlm=grown_vlm, gfm=policy.gfm)
     grown.fusion.load_state_dict(policy.fusion.state_dict())

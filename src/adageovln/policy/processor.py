@@ -259,6 +259,9 @@ class Processor:
                             f"the tokenizer encodes action {self.action_texts[a]!r} as a prefix of "
                             f"{self.action_texts[b]!r} ({pa} vs {pb}); actions must be prefix-free to be scored"
                         )
+        if self.config.answer_history == "hidden" and any(len(p) != 1 for p in first):
+            raise ValueError(f"hidden answers feed nothing of the chosen action back, so each action must be one token; "
+                             f"this tokenizer gives {first}: use answer_history='shown'")
         return first, later
 
     def action_pieces(self, position: int) -> tuple[tuple[int, ...], ...]:
@@ -289,9 +292,9 @@ class Processor:
         (DAgger: the learner executed `shown`, the teacher labels `labels`), or where the answer
         is hidden, only the first token is supervised, with the label's first token (the decision
         `decoding="scores"` reads), and the rest are -100. Same length as `shown_answer(shown)`."""
-        answer = self.shown_answer(list(shown))
         if self.config.answer_history == "hidden":
             return [self.action_pieces(0)[labels[0]][0]]
+        answer = self.encode_actions(list(shown))
         if list(labels) == list(shown):
             return answer
         if len(labels) != len(shown):

@@ -61,8 +61,8 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
                 own, swapped, targets = [], [], []
                 for k, index in enumerate(members):
                     example = held_out.example(index, index)
-                    donor = held_out.example(members[(k + len(members) // 2) % len(members)], index)
-                    for scores, instruction in ((own, example["instruction"]), (swapped, donor["instruction"])):
+                    donor = held_out.instruction(members[(k + len(members) // 2) % len(members)], index)
+                    for scores, instruction in ((own, example["instruction"]), (swapped, donor)):
                         batch = policy.make_batch([{**example, "instruction": instruction}])
                         policy(batch)
                         scores.append(turn_action_scores(capture.logits, batch["answer_turns"], first_tokens).cpu())

@@ -117,8 +117,8 @@ def build_policy(config: SFTConfig, instructions: list[str]):
         if config.init_processor:
             from adageovln.policy.processor import Processor
 
-            fields = {**dataclasses.asdict(policy.processor.config), **config.init_processor}
-            policy.processor = Processor(type(policy.processor.config)(**fields), policy.processor.tokenizer)
+            processor_config = dataclasses.replace(policy.processor.config, **config.init_processor)
+            policy.processor = Processor(processor_config, policy.processor.tokenizer)
         return policy
     gfm = None
     if config.gfm:

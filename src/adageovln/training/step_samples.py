@@ -81,14 +81,18 @@ class StepSamples:
             return self.turns(index)
         return [[int(executed[f])] for f in range(t, t + len(self.turns(index)))]
 
+    def instruction(self, index: int, position: int) -> str:
+        """The instruction sample `index` shows at data `position` (one of its trajectory's, drawn from (seed, position))."""
+        instructions = self.trajectories.entry(self.index[index][0]).instructions
+        return instructions[int(position_random(self.seed, position, "instruction") * len(instructions))]
+
     def example(self, index: int, position: int) -> dict:
         """One example for `AdaGeoVLNPolicy.make_batch`."""
         from adageovln.policy.processor import sample_history
 
         j, t = self.index[index]
         entry = self.trajectories.entry(j)
-        instructions = entry.instructions
-        instruction = instructions[int(position_random(self.seed, position, "instruction") * len(instructions))]
+        instruction = self.instruction(index, position)
         history = sample_history(t, self.processor.config.num_history)
         turns = self.turns(index)
         frames = [*history, *range(t, t + len(turns))]
