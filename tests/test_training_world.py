@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from adageovln.constants import STOP
 from adageovln.data.episodes import find_episode_file, find_gt_file, load_gt
 from adageovln.data.trajectories import Trajectories, TrajectoryWriter
+from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
 from adageovln.evaluation.rollouts import forward_until_blocked
 from adageovln.evaluation.world_eval import evaluate_in_world, world_env
@@ -42,6 +44,17 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
         assert labels[-1] == 0 and abs(len(labels) - len(first.actions)) <= 0.2 * len(first.actions)
         assert data.has_geometry(entry.id) and data.cameras(entry.id).extrinsics.shape == (entry.num_frames, 3, 4)
         assert data.rgb(entry.id, [0])[0].shape == (224, 224, 3)
+        # per frame: the pose [x, y, z, heading] and the room the route enters next (the goal room at the end)
+        poses, subgoals = np.array(entry.extra["poses"]), entry.extra["subgoal_rooms"]
+        assert poses.shape == (entry.num_frames, 4) and len(subgoals) == entry.num_frames
+        cameras = data.cameras(entry.id)
+        centres = -np.einsum("tji,tj->ti", cameras.extrinsics[:, :, :3], cameras.extrinsics[:, :, 3])
+        assert np.abs(centres[:, [0, 2]] - poses[:, [0, 2]]).max() < 1e-3  # the camera stands above the pose
+        env, _ = world_env(world, "r2r", "train", render_depth=False)
+        house = env.store.house(entry.extra["scene_id"])
+        env.close()
+        goal_room = house.rooms[house.room_at(poses[-1, 0], poses[-1, 2])].type
+        assert subgoals[-1] == ROOM_TYPES.index(goal_room) and all(0 <= s < len(ROOM_TYPES) for s in subgoals)
     replay = collect_in_world(world, "r2r", "train", tmp_path / "gt", mode="gt")
     assert replay.written == 2
     for entry in Trajectories(tmp_path / "gt").entries:

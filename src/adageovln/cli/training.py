@@ -110,6 +110,9 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bf16", action="store_const", const="bf16", dest="dtype", help="deprecated alias of --dtype bf16")
     parser.add_argument("--class-balance", type=float,
                         help="loss weight exponent p: weight (1/freq)^p of each sample's first action (0 plain, 1 balanced)")
+    parser.add_argument("--subgoal-weight", type=float,
+                        help="weight of the auxiliary sub-goal loss: a head predicts, at every turn, the room the route "
+                        "enters next (needs trajectories with per-frame subgoal_rooms; default 0: none)")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
                         help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
@@ -152,6 +155,8 @@ def _train_run(args: argparse.Namespace) -> int:
         config.class_balance = args.class_balance
     if args.repeat:
         config.repeat = dict(args.repeat)
+    if args.subgoal_weight is not None:
+        config.subgoal_weight = args.subgoal_weight
     validator = sft_validator(args.val_data, args.val_cache, args.val_episodes, args.val_split, args.val_num)
     ctx = init_distributed(args.sharding)
     try:

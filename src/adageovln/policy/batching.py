@@ -13,6 +13,15 @@ def example_turns(example: dict) -> list[list[int]]:
     return example["turns"] if "turns" in example else [example["actions"]]
 
 
+def turn_decision_positions(answer_turns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(rows, cols) `[N]` of the position whose next-token prediction is each turn's first answer
+    token, for every turn of every row (rows in order, turns ascending); `answer_turns [B, T]` of
+    `make_batch` (-1 outside answers). A per-step batch has one turn per row."""
+    before = torch.nn.functional.pad(answer_turns[:, :-1], (1, 0), value=-1)
+    rows, cols = torch.nonzero((answer_turns >= 0) & (answer_turns != before), as_tuple=True)  # row-major
+    return rows, cols - 1
+
+
 def make_batch(processor: Processor, examples: list[dict]) -> dict:
     """Collate training examples (right padding).
 
@@ -23,7 +32,8 @@ def make_batch(processor: Processor, examples: list[dict]) -> dict:
     `instruction: str`, `num_history: int` (memory frames before the first turn), `pixel_values:
     [(num_history + turns) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
     `geometry: {depth: [num_history + turns, grid_h · grid_w, 2C]}` (frames oldest first), and
-    optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens).
+    optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens) and
+    `subgoals: list[int]` (each turn's sub-goal class, -100 = none; given by every example or by none).
     Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
     (0 where a token is not supervised: outside answers, and the unsupervised rest of an answer), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
     the concatenated pixel values and geometry, and `num_images`.
@@ -56,7 +66,13 @@ def make_batch(processor: Processor, examples: list[dict]) -> dict:
         label_weights[i, : len(ids)] = torch.where(supervised, weights[turn.clamp_min(0)], 0.0)
         attention[i, : len(ids)] = 1
     depths = examples[0]["geometry"].keys()
+    with_subgoals = ["subgoals" in ex for ex in examples]
+    if any(with_subgoals) and not all(with_subgoals):
+        raise ValueError("make_batch: some examples carry subgoals and some do not; give every example its subgoals or none")
+    extra = {"subgoal_targets": torch.tensor([s for ex in examples for s in ex["subgoals"]], dtype=torch.long)} \
+        if all(with_subgoals) else {}
     return {
+        **extra,
         "input_ids": input_ids,
         "attention_mask": attention,
         "labels": label_ids,

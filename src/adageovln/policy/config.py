@@ -32,6 +32,9 @@ class PolicyConfig:
       for small models), `gfm_path` (a GFM checkpoint folder referenced by path, e.g. VGGT-1B),
       or `gfm_preset` alone (a randomly initialised GFM of that preset; tests and benchmarks).
     - `dtype`: parameter dtype of VLM and fusion.
+    - `subgoal_classes`: size of the auxiliary sub-goal head (a linear map of each turn's decision
+      state to the room the route enters next, `adageovln.envs.world.subgoals`; 0 = none). It is a
+      training signal only: the actions stay the argmax of the language-model head.
     """
 
     vlm_preset: str
@@ -41,10 +44,14 @@ class PolicyConfig:
     gfm_path: str | None = None
     gfm_included: bool = False
     dtype: str = "float32"
+    subgoal_classes: int = 0
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
             raise ValueError(f"PolicyConfig.dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if isinstance(self.subgoal_classes, bool) or not isinstance(self.subgoal_classes, int) or self.subgoal_classes < 0:
+            raise ValueError(f"PolicyConfig.subgoal_classes must be an integer >= 0 (0 = no sub-goal head), "
+                             f"got {self.subgoal_classes!r}")
         FusionConfig.from_dict(self.fusion, "fusion")  # validate early
         for part, sizes in (("vlm", self.vlm), ("vlm.text_config", self.vlm.get("text_config")),
                             ("vlm.vision_config", self.vlm.get("vision_config"))):

@@ -12,6 +12,7 @@ always in eval mode, and it follows `.to()` / `.cuda()` of the policy.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -23,7 +24,7 @@ from adageovln.compute import DTYPE_NAMES, compute_dtype, dtype_name
 from adageovln.config import preset_lookup
 from adageovln.errors import CheckpointError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
-from adageovln.policy.batching import make_batch
+from adageovln.policy.batching import make_batch, turn_decision_positions
 from adageovln.policy.config import PolicyConfig
 from adageovln.policy.decoding import Decision, DecodeState, generate, score_actions
 from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, Processor, ProcessorConfig, Prompt
@@ -73,6 +74,8 @@ class AdaGeoVLNPolicy(nn.Module):
         if fusion_config.layers and max(fusion_config.layers) >= num_layers:
             raise ValueError(f"fusion mapping {fusion_config.sites} targets layers beyond the VLM's {num_layers}")
         self.fusion = HierarchicalFusion(fusion_config).to(dtype)
+        self.subgoal_head = nn.Linear(fusion_config.hidden_size, config.subgoal_classes).to(dtype) \
+            if config.subgoal_classes else None
         self._gfm = _FrozenReference(None)
         if gfm is not None:
             self.attach_gfm(gfm)
@@ -168,6 +171,16 @@ class AdaGeoVLNPolicy(nn.Module):
             value = vision.get(theirs, default)
             if getattr(pc, ours) != value:
                 raise ValueError(f"processor {ours}={getattr(pc, ours)} but the VLM vision tower has {theirs}={value}")
+
+    def add_subgoal_head(self, classes: int) -> None:
+        """Give this policy a freshly initialised sub-goal head of `classes` outputs (see
+        `PolicyConfig.subgoal_classes`); a policy that already has one of that size keeps it."""
+        if self.subgoal_head is not None:
+            if self.config.subgoal_classes != classes:
+                raise ValueError(f"this policy's sub-goal head has {self.config.subgoal_classes} classes, not {classes}")
+            return
+        self.config = dataclasses.replace(self.config, subgoal_classes=classes)
+        self.subgoal_head = nn.Linear(self.config.fusion_config.hidden_size, classes).to(self.device, self.dtype)
 
     def attach_gfm(self, gfm) -> None:
         """Use `gfm` (frozen, eval) as the policy's geometry model."""
@@ -305,7 +318,9 @@ class AdaGeoVLNPolicy(nn.Module):
 
     def forward(self, batch: dict) -> torch.Tensor:
         """Weighted mean next-token cross-entropy over the answer tokens of `batch` (see
-        `make_batch`; each token counts with its `label_weights` entry, 1 when absent)."""
+        `make_batch`; each token counts with its `label_weights` entry, 1 when absent), plus
+        `subgoal_weight` (a batch entry, 0 when absent) times the sub-goal head's mean
+        cross-entropy at each turn's decision position, where `subgoal_targets` give one."""
         input_ids = batch["input_ids"].to(self.device)
         attention = batch["attention_mask"].to(self.device)
         labels = batch["labels"].to(self.device)
@@ -316,7 +331,17 @@ class AdaGeoVLNPolicy(nn.Module):
             raise ValueError(f"batch has {int(image_mask.sum())} image tokens but {images.shape[0]} image embeddings")
         embeds = embeds.masked_scatter(image_mask[..., None], images.to(embeds.dtype))
         plan = InjectionPlan.from_mask(image_mask, self.fusion_deltas(batch["geometry"]))
-        out = self.language_model(embeds, self.position_ids(input_ids, attention), attention_mask=attention, plan=plan)
+        subgoal_weight = float(batch.get("subgoal_weight", 0.0))
+        wants_subgoals = self.subgoal_head is not None and "subgoal_targets" in batch
+        captured: list[torch.Tensor] = []
+        hook = self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0])) \
+            if wants_subgoals else None
+        try:
+            out = self.language_model(embeds, self.position_ids(input_ids, attention), attention_mask=attention,
+                                      plan=plan)
+        finally:
+            if hook is not None:
+                hook.remove()
         logits = out.logits[:, :-1].float()
         targets = labels[:, 1:]
         token_loss = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=-100, reduction="none")
@@ -324,7 +349,17 @@ class AdaGeoVLNPolicy(nn.Module):
         token_weights = (targets != -100).to(token_loss)
         if weights is not None:
             token_weights = token_weights * weights[:, 1:].to(token_loss)
-        return (token_loss * token_weights).sum() / token_weights.sum()
+        loss = (token_loss * token_weights).sum() / token_weights.sum()
+        if not wants_subgoals:
+            return loss
+        rows, cols = turn_decision_positions(batch["answer_turns"].to(self.device))
+        subgoal_logits = self.subgoal_head(captured[0][rows, cols]).float()
+        subgoal_targets = batch["subgoal_targets"].to(self.device)
+        if subgoal_logits.shape[0] != subgoal_targets.shape[0]:
+            raise ValueError(f"batch has {subgoal_logits.shape[0]} turns but {subgoal_targets.shape[0]} subgoal_targets")
+        if subgoal_weight == 0 or not bool((subgoal_targets >= 0).any()):
+            return loss + 0.0 * subgoal_logits.sum()  # the head takes part (DDP) without a gradient
+        return loss + subgoal_weight * F.cross_entropy(subgoal_logits, subgoal_targets, ignore_index=-100)
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

@@ -27,6 +27,7 @@ import torch
 
 from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
 from adageovln.data.trajectories import FrameCameras, TrajectoryWriter
+from adageovln.envs.base import quaternion_to_heading
 from adageovln.evaluation.rollouts import Actor, agent_actor, rollout
 from adageovln.evaluation.world_eval import world_env
 
@@ -41,14 +42,11 @@ def world_teacher(env, episode, stop_radius: float = 0.25) -> Callable[[], int]:
     allows the goal radius, 3 m, so a larger one labels STOP where a policy may stop)."""
     from adageovln.envs.world.oracle import PathFollower
 
+    from adageovln.envs.world.subgoals import route_waypoints
+
     agent = env.config.agent
-    gt = (getattr(env, "gt", None) or {}).get(str(episode.episode_id))
-    waypoints = episode.reference_path
-    if gt is not None:
-        route = np.asarray(gt.locations, dtype=np.float64)
-        keep = np.r_[True, np.linalg.norm(np.diff(route, axis=0), axis=1) > 1e-6]
-        waypoints = route[keep][1:] if keep.sum() > 1 else route[-1:]
-    follower = PathFollower(env.grid, waypoints, agent.forward_step, agent.turn_angle_deg, goal_radius=stop_radius,
+    follower = PathFollower(env.grid, route_waypoints(env, episode), agent.forward_step, agent.turn_angle_deg,
+                            goal_radius=stop_radius,
                             allow_sliding=agent.allow_sliding)
     return lambda: follower.act(env.position, env.heading)
 
@@ -95,11 +93,14 @@ class _Recording:
     extrinsics: list
     labels: list
     executed: list
+    poses: list = field(default_factory=list)
+    subgoals: list | None = None
     success: bool | None = None
 
 
 def _observe(rec: _Recording, obs, with_geometry: bool) -> None:
     rec.rgb.append(obs.rgb)
+    rec.poses.append([*(round(float(v), 4) for v in obs.position), round(quaternion_to_heading(obs.rotation), 5)])
     if with_geometry:
         rec.depth.append(obs.depth)
         rec.intrinsics.append(obs.intrinsics)
@@ -126,6 +127,10 @@ def _run(env, episode, teacher: Teacher, make_driver, max_actions: int, with_geo
 
     done = rollout(env, episode, actor, max_actions=max_actions)
     rec.executed = done.actions
+    if getattr(env, "house", None) is not None:  # the built-in world: where the route goes next, per frame
+        from adageovln.envs.world.subgoals import route_waypoints, subgoal_rooms
+
+        rec.subgoals = subgoal_rooms(env.house, route_waypoints(env, episode), [p[:3] for p in rec.poses])
     metrics = done.metrics
     rec.success = bool(metrics.get("success")) if metrics else None
     return rec
@@ -138,6 +143,9 @@ def _write(writer: TrajectoryWriter, tid: str, group: list, rec: _Recording, wit
     if rec.labels[-1] != STOP:
         extra = {**extra, "final_label": rec.labels[-1]}
     cameras = FrameCameras(np.stack(rec.intrinsics), np.stack(rec.extrinsics)) if with_geometry else None
+    extra = {**extra, "poses": rec.poses}
+    if rec.subgoals is not None:
+        extra["subgoal_rooms"] = rec.subgoals
     writer.add(tid, [ep.instruction_text for ep in group], actions, rec.rgb, rec.depth if with_geometry else None,
                cameras, extra={"episode_ids": [str(ep.episode_id) for ep in group], "scene_id": group[0].scene_id, **extra})
 

@@ -26,7 +26,8 @@ import torch
 from adageovln.config import preset_lookup
 from adageovln.constants import ACTION_NAMES
 from adageovln.data.trajectories import Trajectories
-from adageovln.policy.batching import example_turns
+from adageovln.envs.world.house import ROOM_TYPES
+from adageovln.policy.batching import example_turns, turn_decision_positions
 from adageovln.training.distributed import DistContext
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
@@ -56,6 +57,10 @@ class SFTConfig:
       epoch (e.g. `{"STOP": 8}`); 1 for the others. Oversampling puts the rare action in most
       batches at a moderate weight instead of in few batches at a large one; `class_balance`
       then weighs the frequencies after repetition.
+    - `subgoal_weight`: weight of the auxiliary sub-goal loss (the room the route enters next, at
+      every turn; `adageovln.envs.world.subgoals`), added to the action loss; > 0 gives the policy
+      a sub-goal head (`PolicyConfig.subgoal_classes`) and needs per-frame `subgoal_rooms` in every
+      trajectory. 0: no auxiliary loss.
     """
 
     policy_preset: str = "small"
@@ -72,6 +77,7 @@ class SFTConfig:
     freeze_vision: bool = False
     class_balance: float = 0.0
     repeat: dict = field(default_factory=dict)
+    subgoal_weight: float = 0.0
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -159,11 +165,16 @@ class SFTTask:
                 trajectories.entries = trajectories.entries[: config.max_trajectories]
         if policy is None:
             policy = build_policy(config, [t for d in datasets for e in d.entries for t in e.instructions])
+        if config.subgoal_weight < 0:
+            raise ValueError(f"subgoal_weight must be >= 0 (0 = no sub-goal loss), got {config.subgoal_weight}")
+        if config.subgoal_weight > 0:
+            policy.add_subgoal_head(len(ROOM_TYPES))
         self.model = self.policy = policy
         if config.freeze_vision:
             policy.vlm.model.visual.requires_grad_(False)
         self.samples = ConcatSamples([
-            StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed)
+            StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed,
+                        subgoals=config.subgoal_weight > 0)
             for trajectories, (_, cache) in zip(datasets, sources, strict=True)
         ])
         self.turn_firsts = [[turn[0] for turn in self.samples.turns(i)] for i in range(len(self.samples))]
@@ -202,6 +213,7 @@ class SFTTask:
             example["turn_weights"] = self._turn_weights(i)
             examples.append(example)
         batch = self.policy.make_batch(examples)
+        batch["subgoal_weight"] = self.config.subgoal_weight
         loss = module(batch) * float(batch["label_weights"].sum())  # the weights are 0 outside answers
         return loss, self._accuracy(batch, examples)
 
@@ -231,10 +243,8 @@ def turn_action_scores(logits: torch.Tensor, answer_turns: torch.Tensor, first_t
     the four actions' first tokens where the turn's first answer token is predicted (`logits
     [B, T, V]` of a teacher-forced forward, `answer_turns [B, T]` of `make_batch`, -1 outside
     answers). A per-step batch has one turn per row: its first answer position."""
-    turns = answer_turns.to(logits.device)
-    before = torch.nn.functional.pad(turns[:, :-1], (1, 0), value=-1)
-    rows, cols = torch.nonzero((turns >= 0) & (turns != before), as_tuple=True)  # row-major: turns ascending
-    return logits[rows, cols - 1][:, first_tokens.to(logits.device)].float()
+    rows, cols = turn_decision_positions(answer_turns.to(logits.device))
+    return logits[rows, cols][:, first_tokens.to(logits.device)].float()
 
 
 def one_vs_rest_auc(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
@@ -306,13 +316,19 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     `val_balanced_accuracy`, their mean over the actions present (the majority action alone scores
     1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`), `val_false_stop_rate` (`false_stop_rate`) and, for
     dialogue windows, `val_repeat_rate` / `val_label_repeat_rate` (`repeat_rates`; a learner-driven
-    set such as a DAgger root shows how much the policy copies the actions it took)."""
+    set such as a DAgger root shows how much the policy copies the actions it took). A policy with a
+    sub-goal head, on trajectories with `subgoal_rooms`, adds `subgoal_metrics` (`val_loss` then
+    includes the head's loss at weight 0, i.e. not at all)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
-        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed)
+        with_subgoals = policy.subgoal_head is not None and all("subgoal_rooms" in e.extra for e in trajectories.entries)
+        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed,
+                              subgoals=with_subgoals)
         chosen = evenly_spaced_indices(len(samples), max_samples)
         capture = LogitsCapture(policy.vlm.lm_head)
+        subgoal_capture = LogitsCapture(policy.subgoal_head) if with_subgoals else None
+        subgoal_scores, subgoal_targets = [], []
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
         policy.eval()
@@ -329,8 +345,13 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     scores.append(turn_action_scores(capture.logits, encoded["answer_turns"], first_tokens).cpu())
                     targets.extend(t[0] for ex in examples for t in example_turns(ex))
                     previous.extend(p for ex in examples for p in _previous_answers(ex))
+                    if subgoal_capture is not None:
+                        subgoal_scores.append(subgoal_capture.logits.float().cpu())
+                        subgoal_targets.append(encoded["subgoal_targets"])
         finally:
             capture.close()
+            if subgoal_capture is not None:
+                subgoal_capture.close()
             policy.train(was_training)
         scores_all, target = torch.cat(scores), torch.tensor(targets)
         predicted = scores_all.argmax(dim=1)
@@ -343,9 +364,27 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         out["val_false_stop_rate"] = false_stop_rate(predicted, target)
         out.update(repeat_rates(predicted, target, torch.tensor(previous)))
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
+        if subgoal_scores:
+            out.update(subgoal_metrics(torch.cat(subgoal_scores), torch.cat(subgoal_targets)))
         return out
 
     return validate
+
+
+def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """The sub-goal head's `val_subgoal_accuracy` and `val_subgoal_ce` (nats) on the turns with a
+    target (`scores [N, C]`, `target [N]`, -100 = none), beside its trivial baselines: the share of
+    the commonest class (`val_subgoal_majority`) and the entropy of the targets' distribution
+    (`val_subgoal_entropy`). Empty when no turn has a target."""
+    has = target >= 0
+    if not bool(has.any()):
+        return {}
+    scores, target = scores[has].double(), target[has]
+    freq = torch.bincount(target, minlength=scores.shape[1]).double() / len(target)
+    return {"val_subgoal_accuracy": float((scores.argmax(dim=1) == target).double().mean()),
+            "val_subgoal_ce": float(torch.nn.functional.cross_entropy(scores, target)),
+            "val_subgoal_majority": float(freq.max()),
+            "val_subgoal_entropy": float(-(freq[freq > 0] * freq[freq > 0].log()).sum())}
 
 
 def _previous_answers(example: dict) -> list[int]:

@@ -14,6 +14,9 @@ above, memory frames `sample_history(s, N)`, then one turn per frame s .. s + wi
 the dialogue-mode `Agent` shows the VLM over those steps. In a DAgger trajectory (the learner
 drove, `executed_actions` recorded) each turn's answer shows the executed action, as the Agent
 fed it back, and is supervised with the teacher's label (`Processor.answer_targets`).
+
+With `subgoals`, each example also carries its turns' sub-goal rooms (the trajectories'
+per-frame `subgoal_rooms`, `adageovln.envs.world.subgoals`) for the policy's sub-goal head.
 """
 
 from __future__ import annotations
@@ -27,7 +30,8 @@ from adageovln.training.geometry_clips import position_random
 
 
 class StepSamples:
-    def __init__(self, trajectories: Trajectories, policy, cache: FeatureCache | None = None, seed: int = 0) -> None:
+    def __init__(self, trajectories: Trajectories, policy, cache: FeatureCache | None = None, seed: int = 0,
+                 subgoals: bool = False) -> None:
         self.trajectories = trajectories
         self.policy = policy
         self.processor = policy.processor
@@ -47,6 +51,14 @@ class StepSamples:
                     f"{self.processor.config.gfm_image_size}"
                 )
         self.labels = [e.step_labels() for e in trajectories.entries]
+        self.subgoals = None
+        if subgoals:
+            lacking = [e.id for e in trajectories.entries if len(e.extra.get("subgoal_rooms", ())) != e.num_frames]
+            if lacking:
+                raise ValueError(f"{trajectories.root}: {len(lacking)} trajectories (e.g. {lacking[0]}) have no per-frame "
+                                 "subgoal_rooms; collect them again with this version (collect-trajectories writes them "
+                                 "in the built-in world) or train without --subgoal-weight")
+            self.subgoals = [[int(r) for r in e.extra["subgoal_rooms"]] for e in trajectories.entries]
         self.executed = [e.extra.get("executed_actions") for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
         if self.dialogue and self.processor.config.actions_per_call != 1:
@@ -109,6 +121,8 @@ class StepSamples:
             features = self.policy.geometry_features(torch.stack(stream_frames))
             geometry = {d: features[d][frames] for d in self.depths}
         example = {"instruction": instruction, "num_history": len(history), "pixel_values": pixels, "geometry": geometry}
+        if self.subgoals is not None:  # -1 (a frame in no room) is no target
+            example["subgoals"] = [r if r >= 0 else -100 for r in self.subgoals[j][t : t + len(turns)]]
         if self.dialogue:
             example["turns"] = turns
             answers = self.answers(index)
