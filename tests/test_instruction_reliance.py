@@ -44,14 +44,19 @@ def test_identical_instructions_give_no_effect(data, tmp_path):
     annotations = json.loads((data / "annotations.json").read_text())
     for entry in annotations:
         entry["instructions"] = ["Walk past the sofa and stop at the door."]
+        entry["subgoal_rooms"] = [i % 3 for i in range(len(entry["actions"]))]
     same = tmp_path / "same"
     same.mkdir()
     (same / "annotations.json").write_text(json.dumps(annotations))
     (same / "images").symlink_to(data / "images")
-    groups = instruction_reliance(_policy(["Walk past the sofa and stop at the door."]), same, groups=2, samples=4)
+    policy = _policy(["Walk past the sofa and stop at the door."])
+    policy.add_subgoal_head(3)  # the sub-goal head is scored both ways too
+    groups = instruction_reliance(policy, same, groups=2, samples=4)
     for g in groups:
         assert g["l1"] == 0.0 and g["agree"] == 1.0
         assert g["accuracy"] == g["accuracy_swapped"] and g["action_ce"] == g["action_ce_swapped"]
+        assert 0 <= g["subgoal_accuracy"] == g["subgoal_accuracy_swapped"] <= 1
+    assert "subgoal_accuracy" not in instruction_reliance(_policy(["x"]), data, groups=1, samples=4)[0]
 
 
 def test_needs_two_samples_and_a_group():

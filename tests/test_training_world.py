@@ -12,8 +12,8 @@ import pytest
 from adageovln.constants import STOP
 from adageovln.data.episodes import find_episode_file, find_gt_file, load_gt
 from adageovln.data.trajectories import Trajectories, TrajectoryWriter
-from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
+from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.evaluation.rollouts import forward_until_blocked
 from adageovln.evaluation.world_eval import evaluate_in_world, world_env
 from adageovln.training.collection import collect_dagger, collect_in_world, world_teacher

@@ -41,7 +41,6 @@ def world_teacher(env, episode, stop_radius: float = 0.25) -> Callable[[], int]:
     It answers STOP within `stop_radius` m of the route's end (0.25: habitat's follower; success
     allows the goal radius, 3 m, so a larger one labels STOP where a policy may stop)."""
     from adageovln.envs.world.oracle import PathFollower
-
     from adageovln.envs.world.subgoals import route_waypoints
 
     agent = env.config.agent

@@ -12,7 +12,11 @@ Positions are grouped by window (dialogue mode: window w covers steps w·W .. (w
 - `l1`: the mean L1 distance between the two action distributions (0 = the instruction is
   ignored, 2 = disjoint);
 - `agree`: how often the two argmax actions agree;
-- `accuracy` / `accuracy_swapped`, `action_ce` / `action_ce_swapped`: against the teacher's labels.
+- `accuracy` / `accuracy_swapped`, `action_ce` / `action_ce_swapped`: against the teacher's labels;
+- with a sub-goal head, on trajectories with `subgoal_rooms`: `subgoal_accuracy` /
+  `subgoal_accuracy_swapped` (the room the route enters next depends on the instruction, so a head
+  that reads it loses accuracy when the instruction is swapped; one that guesses from the frames
+  does not).
 
 Measured on the session-10 policy (`docs/training.md`, 48 samples per window): l1 0.34 in the
 first window (0.82 on its first two turns, falling to 0.11 by turns 14-15) and 0.065-0.095 in
@@ -42,11 +46,15 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
     Needs at least two trajectories per group (the swapped instruction comes from another one)."""
     if groups < 1 or samples < 2:
         raise ValueError(f"instruction_reliance needs groups >= 1 and samples >= 2, got {groups} and {samples}")
-    held_out = StepSamples(Trajectories(data), policy, FeatureCache(cache) if cache else None, seed=seed)
+    trajectories = Trajectories(data)
+    with_subgoals = policy.subgoal_head is not None and all("subgoal_rooms" in e.extra for e in trajectories.entries)
+    held_out = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed,
+                           subgoals=with_subgoals)
     dialogue = policy.processor.config.prompt_mode == "dialogue"
     width = policy.processor.config.window_turns if dialogue else STEP_GROUP
     first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
     capture = LogitsCapture(policy.vlm.lm_head)
+    subgoal_capture = LogitsCapture(policy.subgoal_head) if with_subgoals else None
     was_training = policy.training
     policy.eval()
     results = []
@@ -59,20 +67,40 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
                 if len(members) < 2:
                     continue
                 own, swapped, targets = [], [], []
+                subgoals: dict[str, list] = {"own": [], "swapped": [], "target": []}
                 for k, index in enumerate(members):
                     example = held_out.example(index, index)
                     donor = held_out.instruction(members[(k + len(members) // 2) % len(members)], index)
-                    for scores, instruction in ((own, example["instruction"]), (swapped, donor)):
+                    for scores, name, instruction in ((own, "own", example["instruction"]), (swapped, "swapped", donor)):
                         batch = policy.make_batch([{**example, "instruction": instruction}])
                         policy(batch)
                         scores.append(turn_action_scores(capture.logits, batch["answer_turns"], first_tokens).cpu())
+                        if subgoal_capture is not None:
+                            subgoals[name].append(subgoal_capture.logits.argmax(dim=1).cpu())
                     targets.extend(t[0] for t in example_turns(example))
-                results.append({"group": group, "first_step": first_step,
-                                **_compare(torch.cat(own), torch.cat(swapped), torch.tensor(targets))})
+                    subgoals["target"].extend(example.get("subgoals", []))
+                row = {"group": group, "first_step": first_step,
+                       **_compare(torch.cat(own), torch.cat(swapped), torch.tensor(targets))}
+                if subgoal_capture is not None:
+                    row.update(_subgoal_hits(torch.cat(subgoals["own"]), torch.cat(subgoals["swapped"]),
+                                             torch.tensor(subgoals["target"])))
+                results.append(row)
     finally:
         capture.close()
+        if subgoal_capture is not None:
+            subgoal_capture.close()
         policy.train(was_training)
     return results
+
+
+def _subgoal_hits(own: torch.Tensor, swapped: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+    """Sub-goal accuracy with the own and the swapped instruction (`[N]` argmax classes, `target
+    [N]`, -100 = no target); empty when no turn has a target."""
+    has = target >= 0
+    if not bool(has.any()):
+        return {}
+    return {"subgoal_accuracy": float((own[has] == target[has]).float().mean()),
+            "subgoal_accuracy_swapped": float((swapped[has] == target[has]).float().mean())}
 
 
 def _compare(own: torch.Tensor, swapped: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
