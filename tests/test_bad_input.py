@@ -103,6 +103,13 @@ def _list_config(s: Setup) -> Path:
     return folder
 
 
+def _synthetic(s: Setup) -> Path:
+    from adageovln.data.synthetic_trajectories import write_synthetic
+
+    write_synthetic(s.root / "traj", num_trajectories=1, frames=4, size=64)
+    return s.root / "traj"
+
+
 def _busy_port(s: Setup) -> list[str]:
     holder = socket.socket()
     holder.bind(("127.0.0.1", 0))
@@ -182,6 +189,10 @@ CASES = [
          lambda s: ["grow-policy", str(s.checkpoint), str(s.root / "grown"), "--add-layers", "3"], "--add-layers"),
     Case("grow-policy into an earlier run",
          lambda s: ["grow-policy", str(s.checkpoint), str(s.root / "runs" / "earlier")], "exists"),
+    # 9. the sub-goal loss needs trajectories that carry its targets
+    Case("train --subgoal-weight on trajectories without subgoal_rooms",
+         lambda s: ["train", "--preset", "tiny", "--data", str(_synthetic(s)), "--out", str(s.root / "runs" / "new"),
+                    "--subgoal-weight", "1"], "subgoal_rooms"),
 ]
 
 

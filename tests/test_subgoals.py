@@ -13,6 +13,7 @@ import torch
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.envs.world.house import ROOM_TYPES, House, Room
 from adageovln.envs.world.subgoals import subgoal_rooms
+from adageovln.errors import DatasetError
 from adageovln.policy import AdaGeoVLNPolicy
 from adageovln.training.loop import LoopConfig
 from adageovln.training.sft import SFTTask, held_out_validator, sft_preset, subgoal_metrics
@@ -126,5 +127,5 @@ def test_validation_reports_the_subgoal_accuracy_beside_its_baselines(data):
 
 def test_trajectories_without_subgoal_rooms_are_one_clear_error(tmp_path):
     write_synthetic(tmp_path, num_trajectories=1, frames=4, size=64)
-    with pytest.raises(ValueError, match="no per-frame subgoal_rooms"):
+    with pytest.raises(DatasetError, match="no per-frame subgoal_rooms"):
         SFTTask(_config(tmp_path, weight=1.0))

@@ -27,6 +27,7 @@ from adageovln.config import preset_lookup
 from adageovln.constants import ACTION_NAMES
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.house import ROOM_TYPES
+from adageovln.errors import ConfigError
 from adageovln.policy.batching import example_turns, turn_decision_positions
 from adageovln.training.distributed import DistContext
 from adageovln.training.feature_cache import FeatureCache
@@ -166,7 +167,7 @@ class SFTTask:
         if policy is None:
             policy = build_policy(config, [t for d in datasets for e in d.entries for t in e.instructions])
         if config.subgoal_weight < 0:
-            raise ValueError(f"subgoal_weight must be >= 0 (0 = no sub-goal loss), got {config.subgoal_weight}")
+            raise ConfigError(f"subgoal_weight must be >= 0 (0 = no sub-goal loss), got {config.subgoal_weight}")
         if config.subgoal_weight > 0:
             policy.add_subgoal_head(len(ROOM_TYPES))
         self.model = self.policy = policy

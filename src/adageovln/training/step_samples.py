@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from adageovln.data.trajectories import Trajectories
+from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.geometry_clips import position_random
 
@@ -55,7 +56,7 @@ class StepSamples:
         if subgoals:
             lacking = [e.id for e in trajectories.entries if len(e.extra.get("subgoal_rooms", ())) != e.num_frames]
             if lacking:
-                raise ValueError(f"{trajectories.root}: {len(lacking)} trajectories (e.g. {lacking[0]}) have no per-frame "
+                raise DatasetError(f"{trajectories.root}: {len(lacking)} trajectories (e.g. {lacking[0]}) have no per-frame "
                                  "subgoal_rooms; collect them again with this version (collect-trajectories writes them "
                                  "in the built-in world) or train without --subgoal-weight")
             self.subgoals = [[int(r) for r in e.extra["subgoal_rooms"]] for e in trajectories.entries]
