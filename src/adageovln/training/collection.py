@@ -45,8 +45,7 @@ def world_teacher(env, episode, stop_radius: float = 0.25) -> Callable[[], int]:
 
     agent = env.config.agent
     follower = PathFollower(env.grid, route_waypoints(env, episode), agent.forward_step, agent.turn_angle_deg,
-                            goal_radius=stop_radius,
-                            allow_sliding=agent.allow_sliding)
+                            goal_radius=stop_radius, allow_sliding=agent.allow_sliding)
     return lambda: follower.act(env.position, env.heading)
 
 
