@@ -63,6 +63,7 @@ def test_machine_report_has_capability_and_rates():
     assert report["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert report["auto_dtype"] == compute.dtype_name(compute.compute_dtype("cpu"))
     assert set(report["matmul_gflops"]) == {"fp32", "bf16"} and all(v > 0 for v in report["matmul_gflops"].values())
+    assert report["matmul_n"] == {"fp32": 128, "bf16": 128}  # at most n
     line = compute.format_machine(report)
     assert report["cpu_capability"] in line and "fp32" in line and "bf16" in line
 
@@ -88,3 +89,11 @@ def test_train_command_dtype_flags():
     assert parser.parse_args([*base, "--bf16"]).dtype == "bf16"  # deprecated alias
     with pytest.raises(SystemExit):
         parser.parse_args([*base, "--dtype", "fp64"])
+
+
+def test_matmul_rate_shrinks_the_size_to_its_time_cap():
+    torch.set_num_threads(1)
+    rate, size = compute.matmul_rate(torch.float32, n=1024, max_seconds=1e-6)  # nothing fits: the 128³ floor
+    assert size == 128 and rate > 0
+    rate, size = compute.matmul_rate(torch.float32, n=256, max_seconds=60.0)  # all of n fits
+    assert size == 256 and rate > 0

@@ -109,27 +109,49 @@ def dtype_name(dtype) -> str:
     raise ValueError(f"no short name for {dtype}")
 
 
-def matmul_gflops(dtype, n: int = 2048, reps: int = 3, device="cpu") -> float:
-    """Measured rate of an `n`³ matmul in `dtype` on `device` (median of `reps`), GFLOP/s."""
+def matmul_gflops(dtype, n: int = 2048, reps: int = 3, device="cpu", max_seconds: float = 2.0) -> float:
+    """Measured rate of an `n`³ matmul in `dtype` on `device` (median of `reps`), GFLOP/s; see
+    `matmul_rate` for the size actually timed."""
+    return matmul_rate(dtype, n, reps, device, max_seconds)[0]
+
+
+def matmul_rate(dtype, n: int = 2048, reps: int = 3, device="cpu", max_seconds: float = 2.0) -> tuple[float, int]:
+    """(GFLOP/s, size): the median rate of `reps` square matmuls in `dtype` on `device`, at size `n`
+    or, where `reps` + 1 of them would take longer than `max_seconds` (bf16 without native support
+    runs at ≈ 1 GFLOP/s on an AVX2 CPU: two minutes at n = 2048), at the largest multiple of 128
+    that fits, as a 128³ probe estimates (≥ 128)."""
     import torch
 
-    a = torch.randn(n, n, device=device).to(dtype)
-    b = torch.randn(n, n, device=device).to(dtype)
     sync = torch.cuda.synchronize if torch.device(device).type == "cuda" else (lambda: None)
-    a @ b
-    sync()
+
+    def timed(size: int) -> tuple[torch.Tensor, torch.Tensor, float]:
+        a = torch.randn(size, size, device=device).to(dtype)
+        b = torch.randn(size, size, device=device).to(dtype)
+        sync()
+        start = time.perf_counter()
+        a @ b
+        sync()
+        return a, b, time.perf_counter() - start
+
+    probe = min(n, 128)
+    _, _, seconds = timed(probe)
+    _, _, seconds = timed(probe)  # the first call also pays one-time setup
+    fits = probe * (max_seconds / ((reps + 1) * max(seconds, 1e-9))) ** (1 / 3)
+    size = max(probe, min(n, int(fits) // 128 * 128))
+    a, b, _ = timed(size)  # warm-up at the timed size
     times = []
     for _ in range(reps):
         start = time.perf_counter()
         a @ b
         sync()
         times.append(time.perf_counter() - start)
-    return 2 * n**3 / statistics.median(times) / 1e9
+    return 2 * size**3 / statistics.median(times) / 1e9, size
 
 
 def machine_report(rates: bool = True, n: int = 2048, device="cpu") -> dict:
     """CPU capability, bf16 flags, the auto dtype and (with `rates`) the fp32 / bf16 matmul GFLOP/s
-    on `device` at `torch.get_num_threads()` threads. JSON-serialisable."""
+    on `device` at `torch.get_num_threads()` threads, with the size each was timed at
+    (`matmul_rate`: at most `n`, less where a dtype is slow). JSON-serialisable."""
     import torch
 
     flags = cpu_flags()
@@ -141,9 +163,9 @@ def machine_report(rates: bool = True, n: int = 2048, device="cpu") -> dict:
         "threads": torch.get_num_threads(),
     }
     if rates:
-        report["matmul_n"] = n
-        report["matmul_gflops"] = {name: round(matmul_gflops(torch_dtype(name), n, device=device), 1)
-                                   for name in ("fp32", "bf16")}
+        measured = {name: matmul_rate(torch_dtype(name), n, device=device) for name in ("fp32", "bf16")}
+        report["matmul_n"] = {name: size for name, (_, size) in measured.items()}
+        report["matmul_gflops"] = {name: round(rate, 1) for name, (rate, _) in measured.items()}
     return report
 
 
@@ -152,6 +174,6 @@ def format_machine(report: dict) -> str:
     flags = ", ".join(report["cpu_bf16_flags"]) or "no amx_bf16/avx512_bf16"
     line = f"capability {report['cpu_capability']} ({flags}), auto dtype {report['auto_dtype']}, {report['threads']} threads"
     if "matmul_gflops" in report:
-        rates = ", ".join(f"{k} {v:.0f}" for k, v in report["matmul_gflops"].items())
-        line += f"; matmul {report['matmul_n']}³ GFLOP/s: {rates}"
+        rates = ", ".join(f"{k} {v:.1f} at {report['matmul_n'][k]}³" for k, v in report["matmul_gflops"].items())
+        line += f"; matmul GFLOP/s: {rates}"
     return line
