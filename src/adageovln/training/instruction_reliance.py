@@ -33,7 +33,7 @@ from adageovln.data.trajectories import Trajectories
 from adageovln.policy.batching import example_turns
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
-from adageovln.training.step_samples import StepSamples
+from adageovln.training.step_samples import StepSamples, has_subgoal_targets
 
 STEP_GROUP = 16  # steps per group in per-step prompt mode
 
@@ -47,7 +47,7 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
     if groups < 1 or samples < 2:
         raise ValueError(f"instruction_reliance needs groups >= 1 and samples >= 2, got {groups} and {samples}")
     trajectories = Trajectories(data)
-    with_subgoals = policy.subgoal_head is not None and all("subgoal_rooms" in e.extra for e in trajectories.entries)
+    with_subgoals = has_subgoal_targets(policy, trajectories)
     held_out = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed,
                            subgoals=with_subgoals)
     dialogue = policy.processor.config.prompt_mode == "dialogue"

@@ -32,7 +32,7 @@ from adageovln.policy.batching import example_turns, turn_decision_positions
 from adageovln.training.distributed import DistContext
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
-from adageovln.training.step_samples import ConcatSamples, StepSamples
+from adageovln.training.step_samples import ConcatSamples, StepSamples, has_subgoal_targets
 
 
 @dataclass
@@ -323,7 +323,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
-        with_subgoals = policy.subgoal_head is not None and all("subgoal_rooms" in e.extra for e in trajectories.entries)
+        with_subgoals = has_subgoal_targets(policy, trajectories)
         samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed,
                               subgoals=with_subgoals)
         chosen = evenly_spaced_indices(len(samples), max_samples)
@@ -381,11 +381,22 @@ def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor) -> dict[str, flo
     if not bool(has.any()):
         return {}
     scores, target = scores[has].double(), target[has]
-    freq = torch.bincount(target, minlength=scores.shape[1]).double() / len(target)
+    freq = class_frequencies(target, scores.shape[1])
     return {"val_subgoal_accuracy": float((scores.argmax(dim=1) == target).double().mean()),
             "val_subgoal_ce": float(torch.nn.functional.cross_entropy(scores, target)),
             "val_subgoal_majority": float(freq.max()),
-            "val_subgoal_entropy": float(-(freq[freq > 0] * freq[freq > 0].log()).sum())}
+            "val_subgoal_entropy": entropy(freq)}
+
+
+def class_frequencies(target: torch.Tensor, classes: int) -> torch.Tensor:
+    """float64 `[classes]`: the share of each class among `target [N]` (ids in [0, classes))."""
+    return torch.bincount(target, minlength=classes).double() / len(target)
+
+
+def entropy(freq: torch.Tensor) -> float:
+    """Entropy (nats) of a distribution `freq [C]`; empty classes add nothing."""
+    present = freq[freq > 0]
+    return float(-(present * present.log()).sum())
 
 
 def _previous_answers(example: dict) -> list[int]:
@@ -418,9 +429,7 @@ def action_cross_entropy(scores: torch.Tensor, target: torch.Tensor) -> dict[str
     its trivial baseline, the entropy of the labels' own distribution: a policy that learned only
     the label prior scores `val_action_ce` ≈ `val_label_entropy`."""
     ce = torch.nn.functional.cross_entropy(scores.double(), target, reduction="mean")
-    freq = torch.bincount(target, minlength=scores.shape[1]).double() / len(target)
-    entropy = -(freq[freq > 0] * freq[freq > 0].log()).sum()
-    return {"val_action_ce": float(ce), "val_label_entropy": float(entropy)}
+    return {"val_action_ce": float(ce), "val_label_entropy": entropy(class_frequencies(target, scores.shape[1]))}
 
 
 def repeated_index(turn_firsts: list[list[int]], repeat: dict) -> list[int]:

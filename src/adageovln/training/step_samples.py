@@ -134,6 +134,12 @@ class StepSamples:
         return example
 
 
+def has_subgoal_targets(policy, trajectories: Trajectories) -> bool:
+    """Whether `policy` has a sub-goal head and every trajectory of `trajectories` carries
+    `subgoal_rooms`: the held-out scorers then score the head too."""
+    return policy.subgoal_head is not None and all("subgoal_rooms" in e.extra for e in trajectories.entries)
+
+
 class ConcatSamples:
     """Several `StepSamples` (e.g. R2R, RxR and DAgger trajectories, each with its own feature
     cache) as one index space: part 0's samples first, then part 1's, and so on."""
