@@ -1,5 +1,5 @@
-"""The sub-goal target and head (issue 17): per-frame rooms the route enters next, their collection
-in the world, and the policy's auxiliary loss, its validation metrics and its checkpoint."""
+"""The sub-goal targets and head (issue 17): per-frame rooms the route enters next and turns still
+needed to face the route, and the policy's auxiliary loss, its validation metrics and its checkpoint."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import torch
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.envs.world.house import ROOM_TYPES, House, Room
-from adageovln.envs.world.subgoals import subgoal_rooms
-from adageovln.errors import DatasetError
+from adageovln.envs.world.subgoals import route_turns, subgoal_classes, subgoal_rooms
+from adageovln.errors import ConfigError, DatasetError
 from adageovln.policy import AdaGeoVLNPolicy
 from adageovln.training.loop import LoopConfig
 from adageovln.training.sft import SFTTask, held_out_validator, sft_preset, subgoal_metrics
@@ -52,15 +52,34 @@ def test_a_lost_agent_aims_at_the_routes_next_room():
         subgoal_rooms(_house(), np.zeros((0, 3)), lost)
 
 
+def test_route_turns_count_the_turns_to_face_the_route_ahead():
+    route = _points(np.arange(0.25, 5.8, 0.25))  # along +x
+    east = -math.pi / 2  # heading h looks along (-sin h, 0, -cos h): -pi/2 faces +x
+    turn = math.radians(15)
+    poses = [[0.3, 0.0, 1.0, h] for h in (east, east + 2 * turn, east - 3 * turn, 0.0, math.pi / 2, east + 8 * math.pi)]
+    # straight on; 2 turns left of the route -> 2 right turns (class 22); 3 right of it -> 3 left turns;
+    # facing -z the route is 6 right turns away; facing -x it is behind (12); headings wrap
+    assert route_turns(route, poses) == [0, 22, 3, 18, 12, 0]
+    # 0.5 m beside the route it aims at the first waypoint 1 m away (x = 2), 26.6° to the right: 2 right turns
+    assert route_turns(route, [[1.0, 0.0, 0.5, east]]) == [22]
+    # walking it: progress follows, and at the end of the route the direction is undefined (no target)
+    assert route_turns(route, [[x, 0.0, 1.0, east] for x in (0.3, 1.5, 3.0, 4.5, 5.6)]) == [0, 0, 0, 0, -1]
+    assert subgoal_classes("turns") == 24 and subgoal_classes("turns", 30.0) == 12 and subgoal_classes("rooms") == 7
+    with pytest.raises(ValueError, match="must be one of"):
+        subgoal_classes("doors")
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    """Synthetic dialogue-ready trajectories with per-frame sub-goal rooms (class = frame index mod 7)."""
+    """Synthetic dialogue-ready trajectories with per-frame sub-goal rooms (class = frame index mod 7)
+    and route turns (5, none, 23, repeating)."""
     root = tmp_path_factory.mktemp("subgoal_data")
     write_synthetic(root, num_trajectories=3, frames=5, size=64)
     path = root / "annotations.json"
     entries = json.loads(path.read_text())
     for e in entries:
         e["subgoal_rooms"] = [i % len(ROOM_TYPES) for i in range(len(e["actions"]))]
+        e["route_turns"] = [[5, -1, 23][i % 3] for i in range(len(e["actions"]))]
     path.write_text(json.dumps(entries))
     return root
 
@@ -107,7 +126,7 @@ def test_the_subgoal_head_round_trips_and_old_policies_load_without_it(data, tmp
     assert torch.equal(loaded.subgoal_head.weight, task.policy.subgoal_head.weight)
     plain = SFTTask(_config(data, weight=0.0)).policy
     assert plain.subgoal_head is None and plain.config.subgoal_classes == 0
-    with pytest.raises(ValueError, match="has 7 classes, not 3"):
+    with pytest.raises(ValueError, match="predicts 'rooms' with 7 classes, not 'rooms' with 3"):
         loaded.add_subgoal_head(3)
 
 
@@ -129,3 +148,24 @@ def test_trajectories_without_subgoal_rooms_are_one_clear_error(tmp_path):
     write_synthetic(tmp_path, num_trajectories=1, frames=4, size=64)
     with pytest.raises(DatasetError, match="no per-frame subgoal_rooms"):
         SFTTask(_config(tmp_path, weight=1.0))
+    config = _config(tmp_path, weight=1.0)
+    config.subgoal_target = "turns"
+    with pytest.raises(DatasetError, match="no per-frame route_turns.*relabel-stop"):
+        SFTTask(config)
+    config.subgoal_target = "doors"
+    with pytest.raises(ConfigError, match="subgoal_target must be one of"):
+        SFTTask(config)
+
+
+def test_a_turns_head_trains_on_route_turns_and_is_saved_with_its_target(data, tmp_path):
+    config = _config(data, weight=1.0)
+    config.subgoal_target = "turns"
+    task = SFTTask(config)
+    assert (task.policy.config.subgoal_classes, task.policy.config.subgoal_target) == (24, "turns")
+    example = task.samples.example(0, 0)
+    assert example["subgoals"] == [5, -100, 23]  # route_turns of frames 0..2, -1 = no target
+    task.policy.save_pretrained(tmp_path / "turns")
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "turns")
+    assert (loaded.config.subgoal_classes, loaded.config.subgoal_target) == (24, "turns")
+    result = held_out_validator(data, max_samples=6, batch=3)(loaded)  # scored on its own target:
+    assert result["val_subgoal_majority"] == pytest.approx(2 / 3)  # 5, 23, 5 per trajectory (the rooms: 1/5)

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from adageovln.constants import STOP
+from adageovln.constants import STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.data.episodes import find_episode_file, find_gt_file, load_gt
 from adageovln.data.trajectories import Trajectories, TrajectoryWriter
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
@@ -55,6 +55,12 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
         env.close()
         goal_room = house.rooms[house.room_at(poses[-1, 0], poses[-1, 2])].type
         assert subgoals[-1] == ROOM_TYPES.index(goal_room) and all(0 <= s < len(ROOM_TYPES) for s in subgoals)
+        # the turns still needed to face the route agree with the oracle's own turns
+        turns, labels = entry.extra["route_turns"], entry.step_labels()
+        assert len(turns) == entry.num_frames and all(-1 <= k < 24 for k in turns)
+        sides = [(a == TURN_LEFT) == (0 < k <= 12) for k, a in zip(turns, labels, strict=True)
+                 if a in (TURN_LEFT, TURN_RIGHT) and k > 0]  # class 0 (straight on) is no side
+        assert len(sides) >= 3 and sum(sides) >= 0.8 * len(sides)
     replay = collect_in_world(world, "r2r", "train", tmp_path / "gt", mode="gt")
     assert replay.written == 2
     for entry in Trajectories(tmp_path / "gt").entries:
@@ -201,9 +207,14 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
     from adageovln.training.relabel import goal_distances, relabel_stop
 
     collect_in_world(world, "r2r", "train", tmp_path / "oracle")
+    collected = json.loads((tmp_path / "oracle" / "annotations.json").read_text())
+    targets = [{k: e.pop(k) for k in ("subgoal_rooms", "route_turns")} for e in collected]
+    (tmp_path / "oracle" / "annotations.json").write_text(json.dumps(collected))  # as collected before the targets
     assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "r10"),
                  "--episodes", str(world), "--radius", "1.0"]) == 0
     source, relabelled = Trajectories(tmp_path / "oracle"), Trajectories(tmp_path / "r10")
+    # relabelling writes the sub-goal targets from the recorded poses, as collection does
+    assert [{k: e.extra[k] for k in ("subgoal_rooms", "route_turns")} for e in relabelled.entries] == targets
     env, episodes = world_env(world, "r2r", "train", render_depth=False)
     by_id = {e.episode_id: e for e in episodes}
     changed = 0

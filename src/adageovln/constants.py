@@ -12,3 +12,5 @@ SUCCESS_DISTANCE = 3.0  # metres, strict (VLN-CE)
 MAX_STEPS = 500  # the VLN-CE episode step limit
 DEFAULT_CAMERA_PRESET = "vlnce_224"  # the VLN-CE R2R camera: RGB 224x224, HFOV 90
 FUSION_DEPTHS = (11, 17, 23)  # the GFM aggregator depths fused into the VLM (paper §III-B)
+# what a sub-goal head can predict → the per-frame trajectory field holding it (adageovln.envs.world.subgoals)
+SUBGOAL_FIELDS = {"rooms": "subgoal_rooms", "turns": "route_turns"}

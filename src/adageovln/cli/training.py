@@ -7,7 +7,7 @@ from pathlib import Path
 
 from adageovln.cli.common import Command, add_threads, parse_size, set_threads
 from adageovln.compute import DTYPE_CHOICES
-from adageovln.constants import FUSION_DEPTHS
+from adageovln.constants import FUSION_DEPTHS, SUBGOAL_FIELDS
 
 
 def _recipe(args: argparse.Namespace, preset, name: str):
@@ -111,8 +111,11 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--class-balance", type=float,
                         help="loss weight exponent p: weight (1/freq)^p of each sample's first action (0 plain, 1 balanced)")
     parser.add_argument("--subgoal-weight", type=float,
-                        help="weight of the auxiliary sub-goal loss: a head predicts, at every turn, the room the route "
-                        "enters next (needs trajectories with per-frame subgoal_rooms; default 0: none)")
+                        help="weight of the auxiliary sub-goal loss: a head predicts, at every turn, where the route goes "
+                        "next (--subgoal-target; needs trajectories with its per-frame field; default 0: none)")
+    parser.add_argument("--subgoal-target", choices=sorted(SUBGOAL_FIELDS),
+                        help="what the sub-goal head predicts: rooms (the room the route enters next, subgoal_rooms) or "
+                        "turns (the turns still needed to face the route 1 m ahead, route_turns); default rooms")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
                         help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
@@ -157,6 +160,8 @@ def _train_run(args: argparse.Namespace) -> int:
         config.repeat = dict(args.repeat)
     if args.subgoal_weight is not None:
         config.subgoal_weight = args.subgoal_weight
+    if args.subgoal_target is not None:
+        config.subgoal_target = args.subgoal_target
     validator = sft_validator(args.val_data, args.val_cache, args.val_episodes, args.val_split, args.val_num)
     ctx = init_distributed(args.sharding)
     try:

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from adageovln.config import config_from_dict, read_json
+from adageovln.constants import SUBGOAL_FIELDS
 from adageovln.errors import CheckpointError, CheckpointNotFound
 from adageovln.fusion import FusionConfig
 
@@ -33,8 +34,10 @@ class PolicyConfig:
       or `gfm_preset` alone (a randomly initialised GFM of that preset; tests and benchmarks).
     - `dtype`: parameter dtype of VLM and fusion.
     - `subgoal_classes`: size of the auxiliary sub-goal head (a linear map of each turn's decision
-      state to the room the route enters next, `adageovln.envs.world.subgoals`; 0 = none). It is a
+      state to a per-frame route target, `adageovln.envs.world.subgoals`; 0 = none). It is a
       training signal only: the actions stay the argmax of the language-model head.
+    - `subgoal_target`: what that head predicts, a key of `SUBGOAL_FIELDS`: "rooms" (the room the
+      route enters next) or "turns" (the turns still needed to face the route ahead).
     """
 
     vlm_preset: str
@@ -45,6 +48,7 @@ class PolicyConfig:
     gfm_included: bool = False
     dtype: str = "float32"
     subgoal_classes: int = 0
+    subgoal_target: str = "rooms"
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
@@ -52,6 +56,9 @@ class PolicyConfig:
         if isinstance(self.subgoal_classes, bool) or not isinstance(self.subgoal_classes, int) or self.subgoal_classes < 0:
             raise ValueError(f"PolicyConfig.subgoal_classes must be an integer >= 0 (0 = no sub-goal head), "
                              f"got {self.subgoal_classes!r}")
+        if self.subgoal_target not in SUBGOAL_FIELDS:
+            raise ValueError(f"PolicyConfig.subgoal_target must be one of {sorted(SUBGOAL_FIELDS)}, "
+                             f"got {self.subgoal_target!r}")
         FusionConfig.from_dict(self.fusion, "fusion")  # validate early
         for part, sizes in (("vlm", self.vlm), ("vlm.text_config", self.vlm.get("text_config")),
                             ("vlm.vision_config", self.vlm.get("vision_config"))):

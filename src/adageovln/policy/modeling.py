@@ -172,14 +172,17 @@ class AdaGeoVLNPolicy(nn.Module):
             if getattr(pc, ours) != value:
                 raise ValueError(f"processor {ours}={getattr(pc, ours)} but the VLM vision tower has {theirs}={value}")
 
-    def add_subgoal_head(self, classes: int) -> None:
-        """Give this policy a freshly initialised sub-goal head of `classes` outputs (see
-        `PolicyConfig.subgoal_classes`); a policy that already has one of that size keeps it."""
+    def add_subgoal_head(self, classes: int, target: str = "rooms") -> None:
+        """Give this policy a freshly initialised sub-goal head of `classes` outputs predicting
+        `target` (see `PolicyConfig.subgoal_classes` / `subgoal_target`); a policy that already has
+        one of that size and target keeps it."""
         if self.subgoal_head is not None:
-            if self.config.subgoal_classes != classes:
-                raise ValueError(f"this policy's sub-goal head has {self.config.subgoal_classes} classes, not {classes}")
+            have = (self.config.subgoal_classes, self.config.subgoal_target)
+            if have != (classes, target):
+                raise ValueError(f"this policy's sub-goal head predicts {have[1]!r} with {have[0]} classes, "
+                                 f"not {target!r} with {classes}")
             return
-        self.config = dataclasses.replace(self.config, subgoal_classes=classes)
+        self.config = dataclasses.replace(self.config, subgoal_classes=classes, subgoal_target=target)
         self.subgoal_head = nn.Linear(self.config.fusion_config.hidden_size, classes).to(self.device, self.dtype)
 
     def attach_gfm(self, gfm) -> None:

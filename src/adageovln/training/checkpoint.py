@@ -68,7 +68,7 @@ LEGACY_LOOP_DTYPE = {"fp32": False, "bf16": True}
 
 # fields added to run configs after runs were started, with the default that leaves a run as it
 # was: fingerprinted only when set otherwise, so those runs still resume
-LATER_FIELD_DEFAULTS = {"init_processor": {}, "subgoal_weight": 0.0}
+LATER_FIELD_DEFAULTS = {"init_processor": {}, "subgoal_weight": 0.0, "subgoal_target": "rooms"}
 
 
 def _stable(config):

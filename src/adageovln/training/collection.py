@@ -92,7 +92,7 @@ class _Recording:
     labels: list
     executed: list
     poses: list = field(default_factory=list)
-    subgoals: list | None = None
+    route: dict | None = None  # the built-in world's per-frame sub-goal targets (`route_targets`)
     success: bool | None = None
 
 
@@ -126,9 +126,9 @@ def _run(env, episode, teacher: Teacher, make_driver, max_actions: int, with_geo
     done = rollout(env, episode, actor, max_actions=max_actions)
     rec.executed = done.actions
     if getattr(env, "house", None) is not None:  # the built-in world: where the route goes next, per frame
-        from adageovln.envs.world.subgoals import route_waypoints, subgoal_rooms
+        from adageovln.envs.world.subgoals import route_targets
 
-        rec.subgoals = subgoal_rooms(env.house, route_waypoints(env, episode), [p[:3] for p in rec.poses])
+        rec.route = route_targets(env, episode, rec.poses)
     metrics = done.metrics
     rec.success = bool(metrics.get("success")) if metrics else None
     return rec
@@ -142,8 +142,8 @@ def _write(writer: TrajectoryWriter, tid: str, group: list, rec: _Recording, wit
         extra = {**extra, "final_label": rec.labels[-1]}
     cameras = FrameCameras(np.stack(rec.intrinsics), np.stack(rec.extrinsics)) if with_geometry else None
     extra = {**extra, "poses": rec.poses}
-    if rec.subgoals is not None:
-        extra["subgoal_rooms"] = rec.subgoals
+    if rec.route is not None:
+        extra.update(rec.route)
     writer.add(tid, [ep.instruction_text for ep in group], actions, rec.rgb, rec.depth if with_geometry else None,
                cameras, extra={"episode_ids": [str(ep.episode_id) for ep in group], "scene_id": group[0].scene_id, **extra})
 

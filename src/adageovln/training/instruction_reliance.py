@@ -13,8 +13,8 @@ Positions are grouped by window (dialogue mode: window w covers steps w·W .. (w
   ignored, 2 = disjoint);
 - `agree`: how often the two argmax actions agree;
 - `accuracy` / `accuracy_swapped`, `action_ce` / `action_ce_swapped`: against the teacher's labels;
-- with a sub-goal head, on trajectories with `subgoal_rooms`: `subgoal_accuracy` /
-  `subgoal_accuracy_swapped` (the room the route enters next depends on the instruction, so a head
+- with a sub-goal head, on trajectories with its target: `subgoal_accuracy` /
+  `subgoal_accuracy_swapped` (where the route goes next depends on the instruction, so a head
   that reads it loses accuracy when the instruction is swapped; one that guesses from the frames
   does not).
 
@@ -33,7 +33,7 @@ from adageovln.data.trajectories import Trajectories
 from adageovln.policy.batching import example_turns
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
-from adageovln.training.step_samples import StepSamples, has_subgoal_targets
+from adageovln.training.step_samples import StepSamples, subgoal_target_of
 
 STEP_GROUP = 16  # steps per group in per-step prompt mode
 
@@ -47,14 +47,13 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
     if groups < 1 or samples < 2:
         raise ValueError(f"instruction_reliance needs groups >= 1 and samples >= 2, got {groups} and {samples}")
     trajectories = Trajectories(data)
-    with_subgoals = has_subgoal_targets(policy, trajectories)
-    held_out = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed,
-                           subgoals=with_subgoals)
+    target = subgoal_target_of(policy, trajectories)
+    held_out = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed, subgoals=target)
     dialogue = policy.processor.config.prompt_mode == "dialogue"
     width = policy.processor.config.window_turns if dialogue else STEP_GROUP
     first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
     capture = LogitsCapture(policy.vlm.lm_head)
-    subgoal_capture = LogitsCapture(policy.subgoal_head) if with_subgoals else None
+    subgoal_capture = LogitsCapture(policy.subgoal_head) if target is not None else None
     was_training = policy.training
     policy.eval()
     results = []

@@ -15,6 +15,10 @@ folders of `src` into `dst`. Each entry keeps its original labels under `origina
 radius under `stop_relabel_radius`, and the actions that moved the agent under `executed_actions`
 (an oracle trajectory's original labels), so a dialogue window shows them as its answers and
 supervises the relabelled STOP (`adageovln.training.step_samples`).
+
+In the built-in world, an entry with recorded `poses` also gets its per-frame sub-goal targets
+(`subgoal_rooms`, `route_turns`: `adageovln.envs.world.subgoals.route_targets`) written anew, so
+trajectories collected before a target existed gain it here.
 """
 
 from __future__ import annotations
@@ -92,6 +96,10 @@ def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: 
                 "and scene_id)"
             )
         relabelled, changed = relabel_stop(entry, goal_distances(env, episode, entry), radius)
+        if getattr(env, "house", None) is not None and len(entry.extra.get("poses", ())) == entry.num_frames:
+            from adageovln.envs.world.subgoals import route_targets
+
+            relabelled = replace(relabelled, extra={**relabelled.extra, **route_targets(env, episode, entry.extra["poses"])})
         out.append(relabelled)
         stats.trajectories += 1
         stats.frames += entry.num_frames

@@ -24,15 +24,15 @@ from pathlib import Path
 import torch
 
 from adageovln.config import preset_lookup
-from adageovln.constants import ACTION_NAMES
+from adageovln.constants import ACTION_NAMES, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
-from adageovln.envs.world.house import ROOM_TYPES
+from adageovln.envs.world.subgoals import subgoal_classes
 from adageovln.errors import ConfigError
 from adageovln.policy.batching import example_turns, turn_decision_positions
 from adageovln.training.distributed import DistContext
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
-from adageovln.training.step_samples import ConcatSamples, StepSamples, has_subgoal_targets
+from adageovln.training.step_samples import ConcatSamples, StepSamples, subgoal_target_of
 
 
 @dataclass
@@ -58,10 +58,12 @@ class SFTConfig:
       epoch (e.g. `{"STOP": 8}`); 1 for the others. Oversampling puts the rare action in most
       batches at a moderate weight instead of in few batches at a large one; `class_balance`
       then weighs the frequencies after repetition.
-    - `subgoal_weight`: weight of the auxiliary sub-goal loss (the room the route enters next, at
-      every turn; `adageovln.envs.world.subgoals`), added to the action loss; > 0 gives the policy
-      a sub-goal head (`PolicyConfig.subgoal_classes`) and needs per-frame `subgoal_rooms` in every
-      trajectory. 0: no auxiliary loss.
+    - `subgoal_weight`: weight of the auxiliary sub-goal loss (a per-frame route target at every
+      turn; `adageovln.envs.world.subgoals`), added to the action loss; > 0 gives the policy a
+      sub-goal head (`PolicyConfig.subgoal_classes`) and needs the target's per-frame field in
+      every trajectory. 0: no auxiliary loss.
+    - `subgoal_target`: which target ("rooms": the room the route enters next, `subgoal_rooms`;
+      "turns": the turns still needed to face the route 1 m ahead, `route_turns`).
     """
 
     policy_preset: str = "small"
@@ -79,6 +81,7 @@ class SFTConfig:
     class_balance: float = 0.0
     repeat: dict = field(default_factory=dict)
     subgoal_weight: float = 0.0
+    subgoal_target: str = "rooms"
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -168,14 +171,16 @@ class SFTTask:
             policy = build_policy(config, [t for d in datasets for e in d.entries for t in e.instructions])
         if config.subgoal_weight < 0:
             raise ConfigError(f"subgoal_weight must be >= 0 (0 = no sub-goal loss), got {config.subgoal_weight}")
+        if config.subgoal_target not in SUBGOAL_FIELDS:
+            raise ConfigError(f"subgoal_target must be one of {sorted(SUBGOAL_FIELDS)}, got {config.subgoal_target!r}")
         if config.subgoal_weight > 0:
-            policy.add_subgoal_head(len(ROOM_TYPES))
+            policy.add_subgoal_head(subgoal_classes(config.subgoal_target), config.subgoal_target)
         self.model = self.policy = policy
         if config.freeze_vision:
             policy.vlm.model.visual.requires_grad_(False)
         self.samples = ConcatSamples([
             StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed,
-                        subgoals=config.subgoal_weight > 0)
+                        subgoals=config.subgoal_target if config.subgoal_weight > 0 else None)
             for trajectories, (_, cache) in zip(datasets, sources, strict=True)
         ])
         self.turn_firsts = [[turn[0] for turn in self.samples.turns(i)] for i in range(len(self.samples))]
@@ -318,17 +323,16 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`), `val_false_stop_rate` (`false_stop_rate`) and, for
     dialogue windows, `val_repeat_rate` / `val_label_repeat_rate` (`repeat_rates`; a learner-driven
     set such as a DAgger root shows how much the policy copies the actions it took). A policy with a
-    sub-goal head, on trajectories with `subgoal_rooms`, adds `subgoal_metrics` (`val_loss` then
+    sub-goal head, on trajectories with its target (`subgoal_rooms` or `route_turns`), adds `subgoal_metrics` (`val_loss` then
     includes the head's loss at weight 0, i.e. not at all)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
-        with_subgoals = has_subgoal_targets(policy, trajectories)
-        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed,
-                              subgoals=with_subgoals)
+        target = subgoal_target_of(policy, trajectories)
+        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed, subgoals=target)
         chosen = evenly_spaced_indices(len(samples), max_samples)
         capture = LogitsCapture(policy.vlm.lm_head)
-        subgoal_capture = LogitsCapture(policy.subgoal_head) if with_subgoals else None
+        subgoal_capture = LogitsCapture(policy.subgoal_head) if target is not None else None
         subgoal_scores, subgoal_targets = [], []
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training

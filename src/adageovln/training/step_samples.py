@@ -15,8 +15,9 @@ the dialogue-mode `Agent` shows the VLM over those steps. In a DAgger trajectory
 drove, `executed_actions` recorded) each turn's answer shows the executed action, as the Agent
 fed it back, and is supervised with the teacher's label (`Processor.answer_targets`).
 
-With `subgoals`, each example also carries its turns' sub-goal rooms (the trajectories'
-per-frame `subgoal_rooms`, `adageovln.envs.world.subgoals`) for the policy's sub-goal head.
+With `subgoals` (a sub-goal target, "rooms" or "turns"), each example also carries its turns'
+sub-goal classes (the trajectories' per-frame `subgoal_rooms` or `route_turns`,
+`adageovln.envs.world.subgoals`) for the policy's sub-goal head.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from adageovln.constants import SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
@@ -32,7 +34,7 @@ from adageovln.training.geometry_clips import position_random
 
 class StepSamples:
     def __init__(self, trajectories: Trajectories, policy, cache: FeatureCache | None = None, seed: int = 0,
-                 subgoals: bool = False) -> None:
+                 subgoals: str | None = None) -> None:
         self.trajectories = trajectories
         self.policy = policy
         self.processor = policy.processor
@@ -53,13 +55,14 @@ class StepSamples:
                 )
         self.labels = [e.step_labels() for e in trajectories.entries]
         self.subgoals = None
-        if subgoals:
-            lacking = [e.id for e in trajectories.entries if len(e.extra.get("subgoal_rooms", ())) != e.num_frames]
+        if subgoals is not None:
+            field = SUBGOAL_FIELDS[subgoals]
+            lacking = [e.id for e in trajectories.entries if len(e.extra.get(field, ())) != e.num_frames]
             if lacking:
                 raise DatasetError(f"{trajectories.root}: {len(lacking)} trajectories (e.g. {lacking[0]}) have no per-frame "
-                                 "subgoal_rooms; collect them again with this version (collect-trajectories writes them "
-                                 "in the built-in world) or train without --subgoal-weight")
-            self.subgoals = [[int(r) for r in e.extra["subgoal_rooms"]] for e in trajectories.entries]
+                                   f"{field}; collect them again with this version (collect-trajectories writes them in "
+                                   "the built-in world), add them with relabel-stop, or train without --subgoal-weight")
+            self.subgoals = [[int(r) for r in e.extra[field]] for e in trajectories.entries]
         self.executed = [e.extra.get("executed_actions") for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
         if self.dialogue and self.processor.config.actions_per_call != 1:
@@ -122,7 +125,7 @@ class StepSamples:
             features = self.policy.geometry_features(torch.stack(stream_frames))
             geometry = {d: features[d][frames] for d in self.depths}
         example = {"instruction": instruction, "num_history": len(history), "pixel_values": pixels, "geometry": geometry}
-        if self.subgoals is not None:  # -1 (a frame in no room) is no target
+        if self.subgoals is not None:  # -1 (no room, no direction) is no target
             example["subgoals"] = [r if r >= 0 else -100 for r in self.subgoals[j][t : t + len(turns)]]
         if self.dialogue:
             example["turns"] = turns
@@ -134,10 +137,13 @@ class StepSamples:
         return example
 
 
-def has_subgoal_targets(policy, trajectories: Trajectories) -> bool:
-    """Whether `policy` has a sub-goal head and every trajectory of `trajectories` carries
-    `subgoal_rooms`: the held-out scorers then score the head too."""
-    return policy.subgoal_head is not None and all("subgoal_rooms" in e.extra for e in trajectories.entries)
+def subgoal_target_of(policy, trajectories: Trajectories) -> str | None:
+    """The target of `policy`'s sub-goal head when every trajectory of `trajectories` carries it
+    (the held-out scorers then score the head too, `StepSamples(..., subgoals=...)`), else None."""
+    if policy.subgoal_head is None:
+        return None
+    target = policy.config.subgoal_target
+    return target if all(SUBGOAL_FIELDS[target] in e.extra for e in trajectories.entries) else None
 
 
 class ConcatSamples:

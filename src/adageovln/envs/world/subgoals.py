@@ -12,15 +12,30 @@ Definition, for an agent at position p_t (frames in order) on a route of waypoin
 - the sub-goal: the room type of the first waypoint at or after j_t whose room differs from the
   room the agent stands in, else (the rest of the route is in this room) the route's last room.
 Room types index `ROOM_TYPES`; a point in no room (a wall crossing) takes the next waypoint's room.
+
+`route_turns` is the second target, the direction the route goes on from here: at frame t, the
+bearing of the route point `TURN_AHEAD_M` ahead of the progress waypoint (the first waypoint at or
+after j_t at least that far from p_t, else the route's end), relative to the agent's heading, in
+turns of the agent's turn angle: class k = round(bearing / turn) mod (360° / turn), so 0 is straight
+ahead, 1, 2, ... that many left turns, the last classes right turns, and the middle one (12 at 15°)
+behind. It says at every frame how far the agent has still to turn (the opening turn of an episode
+included, which the action label, one turn at a time, does not), and it needs the instruction where
+the route could go more than one way. A frame within `TURN_MIN_M` of that point has no target (-1).
+`route_targets` gives both targets of one trajectory, as collection and STOP relabelling store them.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+from adageovln.constants import SUBGOAL_FIELDS
 from adageovln.envs.world.house import ROOM_TYPES, House
 
 LOOKAHEAD = 12  # waypoints progress may advance per frame (the gt routes' waypoints are ~0.25 m apart)
+TURN_AHEAD_M = 1.0  # how far along the route `route_turns` aims
+TURN_MIN_M = 0.3  # closer than this to the aim point the direction is undefined: no target
 
 
 def route_waypoints(env, episode) -> np.ndarray:
@@ -48,21 +63,70 @@ def _room_types(house: House, points: np.ndarray) -> np.ndarray:
     return np.array([ROOM_TYPES.index(house.rooms[r].type) if r >= 0 else -1 for r in rooms], dtype=np.int64)
 
 
-def subgoal_rooms(house: House, waypoints, positions) -> list[int]:
-    """Per position (`positions` [T, 3] world points, frames in order) the ROOM_TYPES index of the
-    room the route enters next (see the module docstring); -1 where the house has no room at all."""
-    route = np.asarray(waypoints, dtype=np.float64).reshape(-1, 3)
-    where = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    if len(route) == 0:
-        raise ValueError("subgoal_rooms needs at least one waypoint")
-    route_rooms = _room_types(house, route)
-    here_rooms = _room_types(house, where)
+def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
+    """How many classes the sub-goal head has for `target` ("rooms" or "turns", `SUBGOAL_FIELDS`)."""
+    if target not in SUBGOAL_FIELDS:
+        raise ValueError(f"sub-goal target must be one of {sorted(SUBGOAL_FIELDS)}, got {target!r}")
+    return len(ROOM_TYPES) if target == "rooms" else int(round(360.0 / turn_angle_deg))
+
+
+def _progress(route: np.ndarray, where: np.ndarray) -> list[int]:
+    """Per position (frames in order) the index of its progress waypoint (see the module docstring)."""
     out, progress = [], 0
-    for p, here in zip(where, here_rooms, strict=True):
+    for p in where:
         stop = min(len(route), progress + LOOKAHEAD + 1)
         d = np.linalg.norm((route[progress:stop] - p)[:, [0, 2]], axis=1)
         progress += int(d.argmin())
+        out.append(progress)
+    return out
+
+
+def _route_and_positions(waypoints, positions) -> tuple[np.ndarray, np.ndarray]:
+    route = np.asarray(waypoints, dtype=np.float64).reshape(-1, 3)
+    if len(route) == 0:
+        raise ValueError("a sub-goal target needs at least one waypoint")
+    return route, np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+
+
+def subgoal_rooms(house: House, waypoints, positions) -> list[int]:
+    """Per position (`positions` [T, 3] world points, frames in order) the ROOM_TYPES index of the
+    room the route enters next (see the module docstring); -1 where the house has no room at all."""
+    route, where = _route_and_positions(waypoints, positions)
+    route_rooms = _room_types(house, route)
+    out = []
+    for progress, here in zip(_progress(route, where), _room_types(house, where), strict=True):
         ahead = route_rooms[progress:]
         other = ahead[ahead != here]
         out.append(int(other[0]) if len(other) else int(route_rooms[-1]))
     return out
+
+
+def route_turns(waypoints, poses, turn_angle_deg: float = 15.0) -> list[int]:
+    """Per pose (`poses` [T, 4] rows [x, y, z, heading], heading in radians, frames in order) the
+    class of the turns still needed to face the route `TURN_AHEAD_M` ahead (module docstring):
+    0 straight on, k < classes/2 k left turns, k > classes/2 classes − k right turns; -1 = none."""
+    rows = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
+    route, where = _route_and_positions(waypoints, rows[:, :3])
+    turn = math.radians(turn_angle_deg)
+    classes = subgoal_classes("turns", turn_angle_deg)
+    out = []
+    for progress, p, heading in zip(_progress(route, where), where, rows[:, 3], strict=True):
+        offsets = (route[progress:] - p)[:, [0, 2]]
+        far = np.linalg.norm(offsets, axis=1) >= TURN_AHEAD_M
+        dx, dz = offsets[int(np.argmax(far))] if far.any() else offsets[-1]
+        if math.hypot(dx, dz) < TURN_MIN_M:
+            out.append(-1)
+            continue
+        # heading h looks along (-sin h, 0, -cos h); a left turn adds to it
+        bearing = math.atan2(-dx, -dz) - heading
+        out.append(int(round(bearing / turn)) % classes)
+    return out
+
+
+def route_targets(env, episode, poses) -> dict[str, list[int]]:
+    """Both sub-goal targets of one trajectory of `episode` in the world env `env` (its house
+    loaded), keyed by their trajectory extra field (`SUBGOAL_FIELDS`); `poses` [T, 4] as recorded."""
+    waypoints = route_waypoints(env, episode)
+    rows = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
+    return {SUBGOAL_FIELDS["rooms"]: subgoal_rooms(env.house, waypoints, rows[:, :3]),
+            SUBGOAL_FIELDS["turns"]: route_turns(waypoints, rows, env.config.agent.turn_angle_deg)}
