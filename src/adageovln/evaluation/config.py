@@ -27,7 +27,7 @@ DATA_ENV = "ADAGEOVLN_DATA"
 DEFAULT_DATA_DIR = "data"
 WORLD_EVAL_FOLDER = "world_eval"
 EPISODE_SELECTIONS = ("spread", "first")  # how `num_episodes` of a split are chosen
-MAIN_JOB_EPISODES = 4  # the default run: a few minutes on a 2-core CPU (2 workers) even when every episode runs 500 steps
+MAIN_JOB_EPISODES = 20  # the default run: about 3 minutes on a 2-core CPU (2 workers) with the shipped checkpoint
 BACKENDS = ("world", "habitat")
 
 # Fields that say where and how a run is executed, not what it measures: left out of the hash,
