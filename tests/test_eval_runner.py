@@ -200,6 +200,16 @@ def test_plan_groups_by_scene_and_shards_rank_world():
     planned = plan_episodes(episodes, 8, "first")
     assert [e.scene_id for e in planned] == list("aaaabbbc")  # the first 8 of the file, by scene
     assert [e.episode_id for e in planned] == ["1", "3", "6", "7", "0", "2", "4", "5"]
+    # houses: every scene's share as equal as can be, spread inside the scene
+    by_house = plan_episodes(episodes, 5, "houses")
+    assert [e.scene_id for e in by_house] == list("aabbc")
+    assert [e.episode_id for e in by_house] == ["1", "6", "0", "2", "5"]  # a: 1 3 6 7; b: 0 2 4; c: 5 8
+    assert [e.scene_id for e in plan_episodes(episodes, 8, "houses")] == list("aaabbbcc")  # c has only 2
+    assert plan_episodes(episodes, 9, "houses") == plan_episodes(episodes, None)
+    # an interleaved file (path p in scene p mod 4, one episode each): spread misses scenes, houses does not
+    interleaved = [ep(i, "abcd"[(i // 2) % 4]) for i in range(40)]
+    assert len({e.scene_id for e in plan_episodes(interleaved, 5)}) < 4
+    assert sorted(e.scene_id for e in plan_episodes(interleaved, 5, "houses")) == list("aabcd")
     shards = [shard_episodes(planned, Shard(r, 3)) for r in range(3)]
     ids = [e.episode_id for s in shards for e in s]
     assert sorted(ids) == sorted(e.episode_id for e in planned) and len(set(ids)) == len(ids)

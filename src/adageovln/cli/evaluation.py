@@ -67,7 +67,8 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--budget-profile", default=d, help="per-layer budget profile (ghost-vggt-1b, uniform or a JSON file)")
     parser.add_argument("--num-episodes", default=d, type=_episodes, help=f"N episodes of the split, or 'all' (default {MAIN_JOB_EPISODES})")
     parser.add_argument("--episode-selection", default=d, choices=EPISODE_SELECTIONS,
-                        help="which N: spread evenly over the split (default) or the first N in file order")
+                        help="which N: spread evenly over the split (default), evenly over its houses and then "
+                        "inside each (houses), or the first N in file order")
     parser.add_argument("--max-steps", default=d, type=int, help="episode step limit (VLN-CE: 500; reaching it without STOP fails)")
     parser.add_argument("--force-stop-at", default=d, type=int,
                         help="PROTOCOL DEVIATION (JanusVLN): force STOP once this many steps were taken; off by default")

@@ -26,7 +26,7 @@ SHIPPED_CHECKPOINT = "the shipped small checkpoint"  # what a `checkpoint` of No
 DATA_ENV = "ADAGEOVLN_DATA"
 DEFAULT_DATA_DIR = "data"
 WORLD_EVAL_FOLDER = "world_eval"
-EPISODE_SELECTIONS = ("spread", "first")  # how `num_episodes` of a split are chosen
+EPISODE_SELECTIONS = ("spread", "first", "houses")  # how `num_episodes` of a split are chosen
 MAIN_JOB_EPISODES = 20  # the default run: about 3 minutes on a 2-core CPU (2 workers) with the shipped checkpoint
 BACKENDS = ("world", "habitat")
 
@@ -61,7 +61,10 @@ class EvalConfig:
       (None: the policy's default); `budget_profile`: per-layer split (None: the policy's default).
     - `num_episodes`: how many episodes of the split are run (before sharding); None = all.
     - `episode_selection`: which ones: `spread` (indices i·len/N, the default: a split lists a
-      path's instructions next to each other) or `first` (file order, as runs before it existed).
+      path's instructions next to each other), `first` (file order, as runs before it existed) or
+      `houses` (every scene's share of N as equal as can be, spread evenly inside each scene).
+      `spread` can miss scenes where the file interleaves them: world_v2's val_unseen lists path
+      p in house p mod 16, and 100 of its 480 episodes by `spread` come from 10 of the 16 houses.
     - `force_stop_at`: replace the action by STOP at this step (JanusVLN's protocol deviation);
       None (default) follows VLN-CE: hitting `max_steps` without STOP is a failure.
     - `stop_threshold`: a labelled decision rule beside the paper's argmax (None): STOP exactly when

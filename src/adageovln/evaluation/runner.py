@@ -69,17 +69,46 @@ def spread_evenly(items: list, num: int | None) -> list:
     return [items[i * len(items) // num] for i in range(num)]
 
 
+def _by_scene(episodes: list) -> dict[str, list]:
+    by_scene: dict[str, list] = {}
+    for ep in episodes:
+        by_scene.setdefault(ep.scene_id, []).append(ep)
+    return by_scene
+
+
+def spread_over_scenes(episodes: list, num: int | None) -> list:
+    """`num` episodes with every scene's share as equal as can be (the first `num mod scenes`
+    scenes, sorted, take one more; a scene with fewer gives all it has and the rest go to the
+    others), each share spread evenly over its scene's episodes in file order."""
+    if num is None or num >= len(episodes):
+        return list(episodes)
+    scenes = _by_scene(episodes)
+    names = sorted(scenes)
+    quota = dict.fromkeys(names, 0)
+    left = num
+    while left > 0:
+        open_scenes = [n for n in names if quota[n] < len(scenes[n])]
+        for n in open_scenes[:left]:
+            quota[n] += 1
+        left -= min(left, len(open_scenes))
+    chosen = {id(ep) for n in names for ep in spread_evenly(scenes[n], quota[n])}
+    return [ep for ep in episodes if id(ep) in chosen]
+
+
 def plan_episodes(episodes: list, num_episodes: int | None, selection: str = "spread") -> list:
     """The run's episodes in evaluation order, grouped by scene (scenes sorted, file order inside a
     scene). `selection` picks `num_episodes` of the file: `spread` evenly over it (a split lists
-    each path's instructions next to each other, so this covers the most paths and houses) or the
-    `first` ones."""
+    each path's instructions next to each other, so this covers the most paths), `houses` evenly
+    over its scenes and then over each scene (`spread_over_scenes`), or the `first` ones."""
     if selection not in EPISODE_SELECTIONS:
         raise ConfigError(f"episode selection must be one of {EPISODE_SELECTIONS}, got {selection!r}")
-    chosen = spread_evenly(episodes, num_episodes) if selection == "spread" else episodes[:num_episodes]
-    by_scene: dict[str, list] = {}
-    for ep in chosen:
-        by_scene.setdefault(ep.scene_id, []).append(ep)
+    if selection == "spread":
+        chosen = spread_evenly(episodes, num_episodes)
+    elif selection == "houses":
+        chosen = spread_over_scenes(episodes, num_episodes)
+    else:
+        chosen = episodes[:num_episodes]
+    by_scene = _by_scene(chosen)
     return [ep for scene in sorted(by_scene) for ep in by_scene[scene]]
 
 
