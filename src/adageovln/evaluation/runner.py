@@ -79,7 +79,7 @@ def _by_scene(episodes: list) -> dict[str, list]:
 def spread_over_scenes(episodes: list, num: int | None) -> list:
     """`num` episodes with every scene's share as equal as can be (the first `num mod scenes`
     scenes, sorted, take one more; a scene with fewer gives all it has and the rest go to the
-    others), each share spread evenly over its scene's episodes in file order."""
+    others), each share spread evenly over its scene's episodes in file order; scenes sorted."""
     if num is None or num >= len(episodes):
         return list(episodes)
     scenes = _by_scene(episodes)
@@ -91,8 +91,7 @@ def spread_over_scenes(episodes: list, num: int | None) -> list:
         for n in open_scenes[:left]:
             quota[n] += 1
         left -= min(left, len(open_scenes))
-    chosen = {id(ep) for n in names for ep in spread_evenly(scenes[n], quota[n])}
-    return [ep for ep in episodes if id(ep) in chosen]
+    return [ep for n in names for ep in spread_evenly(scenes[n], quota[n])]
 
 
 def plan_episodes(episodes: list, num_episodes: int | None, selection: str = "spread") -> list:

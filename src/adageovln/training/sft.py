@@ -323,8 +323,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`), `val_false_stop_rate` (`false_stop_rate`) and, for
     dialogue windows, `val_repeat_rate` / `val_label_repeat_rate` (`repeat_rates`; a learner-driven
     set such as a DAgger root shows how much the policy copies the actions it took). A policy with a
-    sub-goal head, on trajectories with its target (`subgoal_rooms` or `route_turns`), adds `subgoal_metrics` (`val_loss` then
-    includes the head's loss at weight 0, i.e. not at all)."""
+    sub-goal head, on trajectories with its target (`subgoal_rooms` or `route_turns`), adds
+    `subgoal_metrics` (`val_loss` then includes the head's loss at weight 0, i.e. not at all)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
