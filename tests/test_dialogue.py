@@ -241,3 +241,48 @@ def test_held_out_validation_reports_how_often_labels_repeat_within_windows(data
     repeats = [lab[t] == lab[t - 1] for lab in labels for t in range(len(lab)) if t % WINDOW]
     assert result["val_label_repeat_rate"] == pytest.approx(sum(repeats) / len(repeats))
     assert 0 <= result["val_repeat_rate"] <= 1
+
+
+def _act_with_teacher_steps(agent, rgb, forced: dict[int, int]) -> list[int]:
+    """Run `agent` over `rgb`, the actions of `forced` (step -> action) executed instead of its own."""
+    agent.reset("walk to the sofa and stop.")
+    return [agent.act(np.ascontiguousarray(f), executed=[forced[t]] if t in forced else None)[0]
+            for t, f in enumerate(rgb)]
+
+
+@pytest.mark.parametrize("reuse_history", [True, False])
+def test_an_agent_told_what_ran_shows_it_to_later_turns_as_a_dagger_window_does(data, reuse_history):
+    policy = _policy(seed=3)
+    rgb = Trajectories(data).rgb(0, list(range(11)))
+    _, own, own_logits = _run_agent(policy, rgb)
+    # a teacher drove steps 1, 2, 5 and 8 with an action the agent would not have chosen
+    forced = {t: next(a for a in (1, 2, 3) if a != own[t]) for t in (1, 2, 5, 8)}
+    agent = Agent(policy, reuse_history=reuse_history)
+    executed = _act_with_teacher_steps(agent, rgb, forced)
+    assert [executed[t] for t in forced] == list(forced.values())
+    assert len(agent.features) == len(rgb) and len(agent.decisions) == len(rgb) - len(forced)
+    assert [s.actions[0] for s in agent.stats] == executed
+    decided = [t for t in range(len(rgb)) if t not in forced]
+    logits = torch.stack([d.first_logits for d in agent.decisions])
+    geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
+    scores = _teacher_forced(policy, _windows(policy, rgb, executed, geometry))
+    assert torch.allclose(scores[decided], logits, atol=1e-4), (scores[decided] - logits).abs().max()
+    # the shown answers matter: turn 3 follows two forced turns in its window
+    assert not torch.allclose(logits[decided.index(3)], own_logits[3], atol=1e-4)
+    assert torch.allclose(logits[0], own_logits[0], atol=1e-6)
+
+
+def test_a_per_step_agent_told_what_ran_keeps_the_frame_and_decides_as_before(data):
+    torch.manual_seed(4)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", corpus=["walk to the sofa and stop."]).eval()
+    assert policy.processor.config.prompt_mode == "per_step"
+    rgb = Trajectories(data).rgb(1, list(range(7)))
+    _, _, own_logits = _run_agent(policy, rgb)
+    agent = Agent(policy)
+    executed = _act_with_teacher_steps(agent, rgb, {2: 3, 3: 3})
+    assert executed[2:4] == [3, 3] and len(agent.features) == len(rgb)
+    logits = torch.stack([d.first_logits for d in agent.decisions])
+    assert torch.allclose(logits, own_logits[[0, 1, 4, 5, 6]], atol=1e-5)  # its prompt shows frames, not actions
+    assert [s.vlm_forward_passes for s in agent.stats][2:4] == [0, 0]
+    with pytest.raises(ValueError, match="executed must hold"):
+        agent.act(np.ascontiguousarray(rgb[0]), executed=[1, 1])

@@ -256,7 +256,8 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
                  "--episodes", str(world), "--radius", "1.0"]) == 2  # never over its source
 
 
-def test_dagger_saves_the_learners_features_as_cache_features_computes_them(world, tmp_path):
+@pytest.mark.parametrize("beta", [0.0, 0.5])
+def test_dagger_saves_the_learners_features_as_cache_features_computes_them(world, tmp_path, beta):
     import torch
 
     from adageovln.policy import AdaGeoVLNPolicy
@@ -265,8 +266,9 @@ def test_dagger_saves_the_learners_features_as_cache_features_computes_them(worl
     torch.manual_seed(0)
     policy = AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 0.5})
     policy.save_pretrained(tmp_path / "learner")
+    # with beta > 0 the learner is told the teacher's steps and streams their frames too
     stats = collect_in_world(world, "r2r", "train", tmp_path / "dagger", mode="dagger", policy=str(tmp_path / "learner"),
-                             features=str(tmp_path / "saved"), limit=2, max_actions=6)
+                             features=str(tmp_path / "saved"), limit=2, max_actions=6, beta=beta, seed=3)
     assert stats.written == 2
     data = Trajectories(tmp_path / "dagger")
     saved = FeatureCache(tmp_path / "saved")
@@ -278,9 +280,11 @@ def test_dagger_saves_the_learners_features_as_cache_features_computes_them(worl
         for d in config.depths:
             assert got[d].shape[0] == entry.num_frames
             assert torch.allclose(got[d], want[d], atol=2e-3), (got[d] - want[d]).abs().max()
-    with pytest.raises(ValueError, match="--beta 0"):
-        collect_in_world(world, "r2r", "train", tmp_path / "mixed", mode="dagger", policy=str(tmp_path / "learner"),
-                         features=str(tmp_path / "mixed_cache"), beta=0.5, limit=1, max_actions=3)
+    if beta > 0:  # a learner of k actions per call cannot be told single teacher steps
+        AdaGeoVLNPolicy.from_preset("tiny", processor={"actions_per_call": 4}).save_pretrained(tmp_path / "chunked")
+        with pytest.raises(ValueError, match="--beta 0.5"):
+            collect_in_world(world, "r2r", "train", tmp_path / "mixed", mode="dagger", policy=str(tmp_path / "chunked"),
+                             beta=beta, limit=1, max_actions=3)
 
 
 def test_a_dagger_learner_that_never_stops_drives_to_the_action_cap(world, tmp_path):

@@ -72,7 +72,8 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
                         help="oracle/dagger: the teacher answers STOP within this many m of the goal (default 0.25, habitat's)")
     parser.add_argument("--features", metavar="CACHE",
                         help="dagger: save the learner's GFM features of every driven frame into this feature cache "
-                             "as they are computed (full retention; needs --beta 0), instead of a later cache-features pass")
+                             "as they are computed (full retention; with --beta > 0 it streams the teacher's steps too), instead "
+                             "of a later cache-features pass")
     parser.add_argument("--max-actions", type=int, default=498,
                         help="cut a trajectory after this many actions (default 498, StreamVLN's; oracle paths that "
                              "do not STOP by then are dropped, DAgger ones kept with the teacher's last label)")

@@ -167,10 +167,18 @@ class Agent:
             self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0))
 
     @torch.no_grad()
-    def act(self, rgb) -> list[int]:
-        """`rgb: uint8 [H, W, 3]` → the k actions of this step (Habitat ids); see `last_stats`."""
+    def act(self, rgb, executed: list[int] | None = None) -> list[int]:
+        """`rgb: uint8 [H, W, 3]` → the k actions of this step (Habitat ids); see `last_stats`.
+
+        `executed`: the k actions that run at this step instead of the policy's (a DAgger
+        teacher's step). The frame is streamed and kept as at any step, nothing is chosen (no
+        decision is recorded), and in dialogue mode the turn shows `executed` as its answer, so
+        the later turns see what the agent did, as a DAgger window trains them."""
         if self.instruction is None:
             raise RuntimeError("Agent.act called before Agent.reset(instruction)")
+        k = self.processor.config.actions_per_call
+        if executed is not None and len(executed) != k:
+            raise ValueError(f"Agent.act: executed must hold this policy's {k} actions per call, got {list(executed)}")
         device = self.policy.device
         frame, pixels = self.processor.preprocess(rgb)
 
@@ -190,15 +198,19 @@ class Agent:
 
         start = time.perf_counter()
         if self.processor.config.prompt_mode == "dialogue":
-            decision, prompt_tokens, num_history = self._dialogue_turn(pixels, projections)
+            decision, prompt_tokens, num_history = self._dialogue_turn(pixels, projections, executed)
         else:
-            decision, prompt_tokens, num_history = self._per_step_prompt(pixels, projections)
+            decision, prompt_tokens, num_history = self._per_step_prompt(pixels, projections, executed)
         _sync(device)
         vlm_s = time.perf_counter() - start
-        self.decisions.append(decision)
-        actions = list(decision.actions)
-        if self.stop_threshold is not None and stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
-            actions = [STOP]
+        if decision is None:
+            actions, passes = [int(a) for a in executed], int(prompt_tokens > 0)
+        else:
+            self.decisions.append(decision)
+            actions, passes = list(decision.actions), decision.forward_passes
+            if self.stop_threshold is not None and \
+                    stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
+                actions = [STOP]
 
         self.stats.append(
             StepStats(
@@ -210,25 +222,29 @@ class Agent:
                 kv_bytes=kv_bytes,
                 prompt_tokens=prompt_tokens,
                 history_frames=num_history,
-                vlm_forward_passes=decision.forward_passes,
+                vlm_forward_passes=passes,
             )
         )
         self.step += 1
         return actions
 
-    def _per_step_prompt(self, pixels: torch.Tensor, projections):
-        """(decision, prompt tokens, history frames) of the per-step prompt at this step."""
+    def _per_step_prompt(self, pixels: torch.Tensor, projections, executed: list[int] | None):
+        """(decision, prompt tokens, history frames) of the per-step prompt at this step; with
+        `executed` the frame is only kept (no prompt runs: (None, 0, 0))."""
+        self._keep_frame(pixels, projections)
+        if executed is not None:
+            return None, 0, 0
         history = sample_history(self.step, self.processor.config.num_history)
         frames = [*history, self.step]
         prompt = self.processor.encode_prompt(self.instruction, len(history))
-        self._keep_frame(pixels, projections)
         images, deltas = self._frame_inputs(frames)
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
                                       allow_stop=self.stop_threshold is None)
         return decision, len(prompt), len(history)
 
-    def _dialogue_turn(self, pixels: torch.Tensor, projections):
-        """(decision, window tokens, memory frames) of this step's turn in its dialogue window."""
+    def _dialogue_turn(self, pixels: torch.Tensor, projections, executed: list[int] | None):
+        """(decision, window tokens, memory frames) of this step's turn in its dialogue window;
+        with `executed` the turn is fed with it as the answer and nothing is chosen (decision None)."""
         c = self.processor.config
         first = self.step == window_start(self.step, c.window_turns)
         if first:
@@ -246,9 +262,14 @@ class Agent:
                 self.policy.feed(window.cache, torch.tensor([window.ids]), 0, *self._frame_inputs(memory))
             cache, begin = window.cache, len(window.ids)
             images, deltas = self._frame_inputs([self.step])
-        else:
+        elif executed is None:
             cache, begin = self.policy.new_cache(), 0
             images, deltas = self._frame_inputs(window.frames)
+        if executed is not None:  # the cache takes the turn; its answer is fed with the next turn's tokens
+            if self.reuse_history:
+                self.policy.feed(cache, torch.tensor([ids]), begin, images, deltas)
+            window.ids, window.pending = ids, self.processor.shown_answer(list(executed))
+            return None, len(ids), window.num_memory
         decision, fed = self.policy.decide_turn(cache, torch.tensor([ids]), begin, images, deltas, self.decoding,
                                                 allow_stop=self.stop_threshold is None)
         answer = self.processor.shown_answer(list(decision.actions))

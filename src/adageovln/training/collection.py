@@ -9,7 +9,9 @@ whose `instructions` lists all of them (StreamVLN's layout), so each path is ren
 - `collect_gt_replay`: the gt file's actions are replayed (R2R-CE / RxR-CE gt on any simulator).
 - `collect_dagger`: the learner drives (with probability 1 − β at each step, the teacher with β),
   the teacher labels every visited state (DAgger). `actions` then holds the teacher's labels (as
-  StreamVLN's DAgger data does), the executed actions are kept under `executed_actions`.
+  StreamVLN's DAgger data does), the executed actions are kept under `executed_actions`. A
+  streaming learner (`AgentLearner`) is told the teacher's steps: it sees every frame, and its
+  dialogue shows the action that ran, as a DAgger window trains it.
 
 A teacher is a callable `teacher(env, episode) -> label_fn`, `label_fn() -> action id` for the
 env's current state; `world_teacher` is the built-in world's reference-path follower.
@@ -204,8 +206,9 @@ def collect_dagger(
 ) -> CollectionStats:
     """DAgger: the learner drives (the teacher with probability `beta` per step), the teacher labels.
 
-    `learner`: an actor of the episode loop (`adageovln.evaluation.rollouts`), e.g. `agent_actor`
-    of an `Agent`. One trajectory per episode (each has its own instruction).
+    `learner`: an `AgentLearner` (a streaming `Agent`, told each step the teacher drove), or any
+    actor of the episode loop (`adageovln.evaluation.rollouts`), which then skips those steps.
+    One trajectory per episode (each has its own instruction).
     `on_written(trajectory_id, frames)` runs after each trajectory is written (e.g. to store the
     learner's GFM features of its frames)."""
     return _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry, max_actions, limit, progress,
@@ -234,7 +237,9 @@ def _collect(env, episodes, writer, teacher, learner, beta, seed, with_geometry,
         else:
             def make_driver(env_, ep):
                 act = learner(env_, ep)
-                return lambda label, obs, info: label if rng.random() < beta else act(obs, info)
+                if not isinstance(learner, AgentLearner):  # a plain actor does not see the teacher's steps
+                    return lambda label, obs, info: label if rng.random() < beta else act(obs, info)
+                return lambda label, obs, info: act(obs, info, label if rng.random() < beta else None)
 
             rec = _run(env, group[0], teacher, make_driver, max_actions, with_geometry)
         if learner is None and (not rec.executed or rec.executed[-1] != STOP):
@@ -307,8 +312,12 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
             from adageovln.policy import AdaGeoVLNPolicy, Agent
 
             agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy), stop_threshold=learner_stop_threshold)
-            learner = agent_actor(agent)
-            saver = None if features is None else _feature_saver(agent, features, beta)
+            k = agent.processor.config.actions_per_call
+            if beta > 0 and k != 1:
+                raise ValueError(f"--beta {beta}: a learner answering {k} actions per call cannot be told the teacher's "
+                                 "single steps; collect with --beta 0, or with a policy of one action per call")
+            learner = AgentLearner(agent) if k == 1 else agent_actor(agent)
+            saver = None if features is None else _feature_saver(agent, features)
             try:
                 return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
                                       with_geometry=with_geometry, limit=limit, max_actions=max_actions,
@@ -319,6 +328,26 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
         raise ValueError(f"mode must be 'oracle', 'gt' or 'dagger', got {mode!r}")
     finally:
         env.close()
+
+
+class AgentLearner:
+    """A streaming `Agent` (one action per call) as DAgger's learner: per episode it is reset on
+    the instruction and gives `act(obs, info, executed)`, its own action when `executed` is None,
+    else it streams the frame and shows `executed` (the teacher's label that runs) as its answer
+    (`Agent.act(rgb, executed=...)`)."""
+
+    def __init__(self, agent) -> None:
+        if agent.processor.config.actions_per_call != 1:
+            raise ValueError("AgentLearner needs a policy of one action per call; use agent_actor for k > 1")
+        self.agent = agent
+
+    def __call__(self, env, episode):
+        self.agent.reset(episode.instruction_text, {"episode_id": episode.episode_id})
+
+        def act(obs, info, executed: int | None = None) -> int:
+            return self.agent.act(obs.rgb, None if executed is None else [int(executed)])[0]
+
+        return act
 
 
 class _FeatureSaver:
@@ -335,15 +364,16 @@ class _FeatureSaver:
         self.writer.add(trajectory_id, {f"g{d}": torch.stack([f[d] for f in seen]) for d in self.agent.fusion_depths})
 
 
-def _feature_saver(agent, folder: str, beta: float) -> _FeatureSaver:
-    """A `_FeatureSaver` into cache `folder`: the agent must stream every frame (`beta` 0, one
-    action per call) with full retention, so that its features are those `cache-features` computes."""
+def _feature_saver(agent, folder: str) -> _FeatureSaver:
+    """A `_FeatureSaver` into cache `folder`: the agent must stream every frame (one action per
+    call, so it is told the teacher's steps) with full retention, so that its features are those
+    `cache-features` computes."""
     from adageovln.training.feature_cache import FeatureCacheConfig, FeatureCacheWriter, gfm_fingerprint
 
     k = agent.processor.config.actions_per_call
-    if beta != 0 or k != 1:
-        raise ValueError(f"--features needs the learner to stream every frame (--beta 0 and actions_per_call 1, got "
-                         f"beta {beta} and k {k}); collect without it and run cache-features on the trajectories")
+    if k != 1:
+        raise ValueError(f"--features needs the learner to stream every frame (actions_per_call 1, got {k}); "
+                         "collect without it and run cache-features on the trajectories")
     if not agent.fusion_depths:
         raise ValueError("--features: this policy reads no GFM features (fusion mapping 'none'); there is nothing to save")
     config = FeatureCacheConfig(depths=agent.fusion_depths, retention="full",
