@@ -139,3 +139,19 @@ def test_the_world_grid_reaches_the_cells_behind_passages_narrower_than_its_old_
     assert np.isinf(coarse.lookup_many(coarse.distance_field(goal), positions)).all()
     distances = grid.lookup_many(grid.distance_field(goal), positions)
     assert np.isfinite(distances).all() and (distances >= np.hypot(*(positions - goal)[:, [0, 2]].T)).all()
+
+
+def test_the_follower_passes_over_a_waypoint_the_grid_does_not_join_to_the_agent():
+    import warnings
+
+    from adageovln.constants import STOP
+    from adageovln.envs.world.oracle import PathFollower
+
+    grid = NavGrid([(4.9, 0.0, 5.1, 6.0)], BOX, radius=0.1, resolution=0.1)  # a wall splits the house
+    start, beyond, near = [2.0, 0.0, 3.0], [8.0, 0.0, 3.0], [2.0, 0.0, 1.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # inf - inf distances once warned here and read as NaN
+        assert PathFollower(grid, [beyond]).act(start, 0.0) == STOP
+        follower = PathFollower(grid, [beyond, near])
+        action = follower.act(start, 0.0)  # heading 0 faces -z, away from `near`
+    assert follower.index == 1 and action != STOP

@@ -47,6 +47,21 @@ class PathFollower:
             self._fields[self.index] = self.grid.distance_field(self.points[self.index])
         return self._fields[self.index]
 
+    def _gains(self, field: np.ndarray, p: np.ndarray, heading: float, here: float) -> np.ndarray | None:
+        """How much one MOVE_FORWARD from each heading offset (`[n_headings]`, k left turns)
+        reduces the distance `here` (finite) in `field`; -inf where the move stays put or leaves
+        the field's reach. None when the current heading already gains a full step."""
+        ahead, _ = self.grid.try_move(p, self.forward_step * np.array([-math.sin(heading), 0.0, -math.cos(heading)]),
+                                      self.allow_sliding)
+        if here - self.grid.lookup(field, ahead) >= self.forward_step - 0.02:
+            return None
+        h = heading + self._offsets
+        moves = self.forward_step * np.stack([-np.sin(h), np.zeros_like(h), -np.cos(h)], axis=1)
+        new, _ = self.grid.try_move_many(p, moves, self.allow_sliding)
+        gains = here - self.grid.lookup_many(field, new)  # inf distance -> -inf gain
+        gains[np.linalg.norm(new - p, axis=1) <= 1e-4] = -np.inf
+        return gains
+
     def act(self, position, heading: float) -> int:
         """The next action id for an agent at `position` (world [3]) with `heading` (radians)."""
         p = np.asarray(position, dtype=np.float64)
@@ -57,17 +72,14 @@ class PathFollower:
             return STOP
         field = self._field()
         here = self.grid.lookup(field, p)
-        ahead, _ = self.grid.try_move(p, self.forward_step * np.array([-math.sin(heading), 0.0, -math.cos(heading)]),
-                                      self.allow_sliding)
-        if here - self.grid.lookup(field, ahead) >= self.forward_step - 0.02:
-            return MOVE_FORWARD  # no heading can gain more than one step (the geodesic is 1-Lipschitz)
-        h = heading + self._offsets
-        moves = self.forward_step * np.stack([-np.sin(h), np.zeros_like(h), -np.cos(h)], axis=1)
-        new, _ = self.grid.try_move_many(p, moves, self.allow_sliding)
-        gains = here - self.grid.lookup_many(field, new)
-        gains[np.linalg.norm(new - p, axis=1) <= 1e-4] = -np.inf
+        if math.isfinite(here):
+            gains = self._gains(field, p, heading, here)
+            if gains is None:
+                return MOVE_FORWARD  # no heading can gain more than one step (the geodesic is 1-Lipschitz)
+        else:  # the grid does not join the agent to this waypoint
+            gains = np.full(self.n_headings, -np.inf)
         best = float(gains.max())
-        if not np.isfinite(best) or best <= 1e-6:
+        if best <= 1e-6:
             if self.index < last:
                 self.index += 1
                 return self.act(p, heading)
