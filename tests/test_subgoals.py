@@ -12,7 +12,13 @@ import torch
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.envs.world.house import ROOM_TYPES, House, Room
-from adageovln.envs.world.subgoals import route_turns, subgoal_classes, subgoal_rooms
+from adageovln.envs.world.subgoals import (
+    GOAL_DISTANCE_EDGES_M,
+    goal_distance_bins,
+    route_turns,
+    subgoal_classes,
+    subgoal_rooms,
+)
 from adageovln.errors import ConfigError, DatasetError
 from adageovln.policy import AdaGeoVLNPolicy
 from adageovln.training.loop import LoopConfig
@@ -52,6 +58,12 @@ def test_a_lost_agent_aims_at_the_routes_next_room():
         subgoal_rooms(_house(), np.zeros((0, 3)), lost)
 
 
+def test_goal_distance_bins_are_the_edges_at_or_below_the_distance_and_none_when_unreachable():
+    assert GOAL_DISTANCE_EDGES_M[:6] == (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)  # fine up to the 3 m success radius
+    assert goal_distance_bins([0.0, 0.49, 0.5, 2.9, 3.0, 7.0, 10.0, 42.0, math.inf, math.nan]) == \
+        [0, 0, 1, 5, 6, 9, 11, 11, -1, -1]
+
+
 def test_route_turns_count_the_turns_to_face_the_route_ahead():
     route = _points(np.arange(0.25, 5.8, 0.25))  # along +x
     east = -math.pi / 2  # heading h looks along (-sin h, 0, -cos h): -pi/2 faces +x
@@ -65,6 +77,7 @@ def test_route_turns_count_the_turns_to_face_the_route_ahead():
     # walking it: progress follows, and at the end of the route the direction is undefined (no target)
     assert route_turns(route, [[x, 0.0, 1.0, east] for x in (0.3, 1.5, 3.0, 4.5, 5.6)]) == [0, 0, 0, 0, -1]
     assert subgoal_classes("turns") == 24 and subgoal_classes("turns", 30.0) == 12 and subgoal_classes("rooms") == 7
+    assert subgoal_classes("distance") == len(GOAL_DISTANCE_EDGES_M) + 1
     with pytest.raises(ValueError, match="must be one of"):
         subgoal_classes("doors")
 
@@ -72,7 +85,7 @@ def test_route_turns_count_the_turns_to_face_the_route_ahead():
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """Synthetic dialogue-ready trajectories with per-frame sub-goal rooms (class = frame index mod 7)
-    and route turns (5, none, 23, repeating)."""
+    route turns (5, none, 23, repeating) and goal-distance bins (11 down to 0)."""
     root = tmp_path_factory.mktemp("subgoal_data")
     write_synthetic(root, num_trajectories=3, frames=5, size=64)
     path = root / "annotations.json"
@@ -80,6 +93,7 @@ def data(tmp_path_factory):
     for e in entries:
         e["subgoal_rooms"] = [i % len(ROOM_TYPES) for i in range(len(e["actions"]))]
         e["route_turns"] = [[5, -1, 23][i % 3] for i in range(len(e["actions"]))]
+        e["goal_distance_bins"] = [max(11 - 3 * i, 0) for i in range(len(e["actions"]))]
     path.write_text(json.dumps(entries))
     return root
 
@@ -169,3 +183,14 @@ def test_a_turns_head_trains_on_route_turns_and_is_saved_with_its_target(data, t
     assert (loaded.config.subgoal_classes, loaded.config.subgoal_target) == (24, "turns")
     result = held_out_validator(data, max_samples=6, batch=3)(loaded)  # scored on its own target:
     assert result["val_subgoal_majority"] == pytest.approx(2 / 3)  # 5, 23, 5 per trajectory (the rooms: 1/5)
+
+
+def test_a_distance_head_trains_on_the_goal_distance_bins(data):
+    config = _config(data, weight=1.0)
+    config.subgoal_target = "distance"
+    task = SFTTask(config)
+    assert (task.policy.config.subgoal_classes, task.policy.config.subgoal_target) == (12, "distance")
+    assert task.samples.example(0, 0)["subgoals"] == [11, 8, 5]
+    batch = task.policy.make_batch([task.samples.example(0, 0)])
+    loss = task.policy({**batch, "subgoal_weight": 1.0}) - task.policy({**batch, "subgoal_weight": 0.0})
+    assert float(loss) > 0  # the head's cross-entropy on the bins enters the loss

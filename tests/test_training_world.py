@@ -61,6 +61,10 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
         sides = [(a == TURN_LEFT) == (0 < k <= 12) for k, a in zip(turns, labels, strict=True)
                  if a in (TURN_LEFT, TURN_RIGHT) and k > 0]  # class 0 (straight on) is no side
         assert len(sides) >= 3 and sum(sides) >= 0.8 * len(sides)
+        # the goal distance falls at most one bin per 0.25 m step, to the first (< 0.5 m) where the oracle stops
+        bins = entry.extra["goal_distance_bins"]
+        assert len(bins) == entry.num_frames and bins[-1] == 0 and bins[0] >= 3
+        assert all(a - b <= 1 for a, b in zip(bins, bins[1:])) and sum(a > b for a, b in zip(bins, bins[1:])) >= 3
     replay = collect_in_world(world, "r2r", "train", tmp_path / "gt", mode="gt")
     assert replay.written == 2
     for entry in Trajectories(tmp_path / "gt").entries:
@@ -208,13 +212,14 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
 
     collect_in_world(world, "r2r", "train", tmp_path / "oracle")
     collected = json.loads((tmp_path / "oracle" / "annotations.json").read_text())
-    targets = [{k: e.pop(k) for k in ("subgoal_rooms", "route_turns")} for e in collected]
+    fields = ("subgoal_rooms", "route_turns", "goal_distance_bins")
+    targets = [{k: e.pop(k) for k in fields} for e in collected]
     (tmp_path / "oracle" / "annotations.json").write_text(json.dumps(collected))  # as collected before the targets
     assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "r10"),
                  "--episodes", str(world), "--radius", "1.0"]) == 0
     source, relabelled = Trajectories(tmp_path / "oracle"), Trajectories(tmp_path / "r10")
     # relabelling writes the sub-goal targets from the recorded poses, as collection does
-    assert [{k: e.extra[k] for k in ("subgoal_rooms", "route_turns")} for e in relabelled.entries] == targets
+    assert [{k: e.extra[k] for k in fields} for e in relabelled.entries] == targets
     env, episodes = world_env(world, "r2r", "train", render_depth=False)
     by_id = {e.episode_id: e for e in episodes}
     changed = 0

@@ -115,7 +115,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         "next (--subgoal-target; needs trajectories with its per-frame field; default 0: none)")
     parser.add_argument("--subgoal-target", choices=sorted(SUBGOAL_FIELDS),
                         help="what the sub-goal head predicts: rooms (the room the route enters next, subgoal_rooms) or "
-                        "turns (the turns still needed to face the route 1 m ahead, route_turns); default rooms")
+                        "turns (the turns still needed to face the route 1 m ahead, route_turns) or distance (the "
+                        "geodesic distance to the goal in bins, goal_distance_bins); default rooms")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
                         help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")

@@ -37,7 +37,8 @@ class PolicyConfig:
       state to a per-frame route target, `adageovln.envs.world.subgoals`; 0 = none). It is a
       training signal only: the actions stay the argmax of the language-model head.
     - `subgoal_target`: what that head predicts, a key of `SUBGOAL_FIELDS`: "rooms" (the room the
-      route enters next) or "turns" (the turns still needed to face the route ahead).
+      route enters next), "turns" (the turns still needed to face the route ahead) or "distance"
+      (the geodesic distance to the goal, binned).
     """
 
     vlm_preset: str

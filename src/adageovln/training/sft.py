@@ -63,7 +63,8 @@ class SFTConfig:
       sub-goal head (`PolicyConfig.subgoal_classes`) and needs the target's per-frame field in
       every trajectory. 0: no auxiliary loss.
     - `subgoal_target`: which target ("rooms": the room the route enters next, `subgoal_rooms`;
-      "turns": the turns still needed to face the route 1 m ahead, `route_turns`).
+      "turns": the turns still needed to face the route 1 m ahead, `route_turns`; "distance": the
+      geodesic distance to the goal in bins, `goal_distance_bins`).
     """
 
     policy_preset: str = "small"

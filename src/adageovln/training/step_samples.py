@@ -15,9 +15,10 @@ the dialogue-mode `Agent` shows the VLM over those steps. In a DAgger trajectory
 drove, `executed_actions` recorded) each turn's answer shows the executed action, as the Agent
 fed it back, and is supervised with the teacher's label (`Processor.answer_targets`).
 
-With `subgoals` (a sub-goal target, "rooms" or "turns"), each example also carries its turns'
-sub-goal classes (the trajectories' per-frame `subgoal_rooms` or `route_turns`,
-`adageovln.envs.world.subgoals`) for the policy's sub-goal head.
+With `subgoals` (a sub-goal target, a key of `SUBGOAL_FIELDS`: "rooms", "turns" or "distance"),
+each example also carries its turns' sub-goal classes (the trajectories' per-frame `subgoal_rooms`,
+`route_turns` or `goal_distance_bins`, `adageovln.envs.world.subgoals`) for the policy's sub-goal
+head.
 """
 
 from __future__ import annotations

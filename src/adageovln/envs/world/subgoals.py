@@ -1,4 +1,4 @@
-"""Where the route goes next: per-frame sub-goal rooms of a trajectory in the built-in world.
+"""Where the route goes next: per-frame sub-goal targets of a trajectory in the built-in world.
 
 A dense auxiliary target for the policy (issue 17): at every frame, the room type the agent must
 reach next along its route. It depends on both the instruction (which rooms the route passes, in
@@ -21,7 +21,13 @@ ahead, 1, 2, ... that many left turns, the last classes right turns, and the mid
 behind. It says at every frame how far the agent has still to turn (the opening turn of an episode
 included, which the action label, one turn at a time, does not), and it needs the instruction where
 the route could go more than one way. A frame within `TURN_MIN_M` of that point has no target (-1).
-`route_targets` gives both targets of one trajectory, as collection and STOP relabelling store them.
+`goal_distance_bins` is the third, a dense progress target (the goal-distance supervision issue 17
+allows): the geodesic distance from the frame's position to the goal, in the bins of
+`GOAL_DISTANCE_EDGES_M` (class i: edges[i-1] <= d < edges[i]; finer near the 3 m success radius,
+where STOP is decided), -1 where the goal is unreachable. It needs no instruction to define, but
+the policy must read the goal from the instruction and the frames to predict it.
+`route_targets` gives the three targets of one trajectory, as collection and STOP relabelling
+store them.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from adageovln.envs.world.house import ROOM_TYPES, House
 LOOKAHEAD = 12  # waypoints progress may advance per frame (the gt routes' waypoints are ~0.25 m apart)
 TURN_AHEAD_M = 1.0  # how far along the route `route_turns` aims
 TURN_MIN_M = 0.3  # closer than this to the aim point the direction is undefined: no target
+GOAL_DISTANCE_EDGES_M = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0)  # `goal_distance_bins`
 
 
 def route_waypoints(env, episode) -> np.ndarray:
@@ -64,9 +71,11 @@ def _room_types(house: House, points: np.ndarray) -> np.ndarray:
 
 
 def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
-    """How many classes the sub-goal head has for `target` ("rooms" or "turns", `SUBGOAL_FIELDS`)."""
+    """How many classes the sub-goal head has for `target` (a key of `SUBGOAL_FIELDS`)."""
     if target not in SUBGOAL_FIELDS:
         raise ValueError(f"sub-goal target must be one of {sorted(SUBGOAL_FIELDS)}, got {target!r}")
+    if target == "distance":
+        return len(GOAL_DISTANCE_EDGES_M) + 1
     return len(ROOM_TYPES) if target == "rooms" else int(round(360.0 / turn_angle_deg))
 
 
@@ -123,10 +132,20 @@ def route_turns(waypoints, poses, turn_angle_deg: float = 15.0) -> list[int]:
     return out
 
 
+def goal_distance_bins(distances) -> list[int]:
+    """Per geodesic distance to the goal (m, frames in order) its class: the number of
+    `GOAL_DISTANCE_EDGES_M` at or below it; -1 for an unreachable goal (inf or NaN)."""
+    d = np.asarray(distances, dtype=np.float64).reshape(-1)
+    bins = np.searchsorted(np.asarray(GOAL_DISTANCE_EDGES_M), d, side="right")
+    return [int(b) if math.isfinite(x) else -1 for b, x in zip(bins, d, strict=True)]
+
+
 def route_targets(env, episode, poses) -> dict[str, list[int]]:
-    """Both sub-goal targets of one trajectory of `episode` in the world env `env` (its house
-    loaded), keyed by their trajectory extra field (`SUBGOAL_FIELDS`); `poses` [T, 4] as recorded."""
+    """The three sub-goal targets of one trajectory of `episode` in the world env `env` (reset to
+    `episode`, so its goal is loaded), keyed by their trajectory extra field (`SUBGOAL_FIELDS`);
+    `poses` [T, 4] as recorded."""
     waypoints = route_waypoints(env, episode)
     rows = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
     return {SUBGOAL_FIELDS["rooms"]: subgoal_rooms(env.house, waypoints, rows[:, :3]),
-            SUBGOAL_FIELDS["turns"]: route_turns(waypoints, rows, env.config.agent.turn_angle_deg)}
+            SUBGOAL_FIELDS["turns"]: route_turns(waypoints, rows, env.config.agent.turn_angle_deg),
+            SUBGOAL_FIELDS["distance"]: goal_distance_bins([env.distance_to_goal(p) for p in rows[:, :3]])}
