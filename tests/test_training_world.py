@@ -4,6 +4,7 @@ world's metrics (the oracle as an actor succeeds)."""
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import numpy as np
@@ -64,7 +65,8 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
         # the goal distance falls at most one bin per 0.25 m step, to the first (< 0.5 m) where the oracle stops
         bins = entry.extra["goal_distance_bins"]
         assert len(bins) == entry.num_frames and bins[-1] == 0 and bins[0] >= 3
-        assert all(a - b <= 1 for a, b in zip(bins, bins[1:])) and sum(a > b for a, b in zip(bins, bins[1:])) >= 3
+        steps = list(itertools.pairwise(bins))
+        assert all(a - b <= 1 for a, b in steps) and sum(a > b for a, b in steps) >= 3
     replay = collect_in_world(world, "r2r", "train", tmp_path / "gt", mode="gt")
     assert replay.written == 2
     for entry in Trajectories(tmp_path / "gt").entries:
