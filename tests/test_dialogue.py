@@ -262,6 +262,7 @@ def test_an_agent_told_what_ran_shows_it_to_later_turns_as_a_dagger_window_does(
     assert [executed[t] for t in forced] == list(forced.values())
     assert len(agent.features) == len(rgb) and len(agent.decisions) == len(rgb) - len(forced)
     assert [s.actions[0] for s in agent.stats] == executed
+    assert [agent.stats[t].vlm_forward_passes for t in forced] == [int(reuse_history)] * len(forced)
     decided = [t for t in range(len(rgb)) if t not in forced]
     logits = torch.stack([d.first_logits for d in agent.decisions])
     geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}

@@ -204,7 +204,8 @@ class Agent:
         _sync(device)
         vlm_s = time.perf_counter() - start
         if decision is None:
-            actions, passes = [int(a) for a in executed], int(prompt_tokens > 0)
+            # a forced dialogue turn is fed once when the window's cache is kept, else nothing runs
+            actions, passes = [int(a) for a in executed], int(prompt_tokens > 0 and self.reuse_history)
         else:
             self.decisions.append(decision)
             actions, passes = list(decision.actions), decision.forward_passes
