@@ -66,6 +66,7 @@ def test_page_shows_the_summary_numbers(report, tmp_path):
     for part, value in summary["latency_ms"].items():
         assert shown[f"latency_ms.{part}"] == format_number(value, 1)
     assert shown["episodes"] == str(summary["episodes"]) == "2"
+    assert {k: int(shown[f"outcomes.{k}"]) for k in summary["outcomes"]} == summary["outcomes"]
     assert f"data-key=\"config_hash\">{summary['config_hash']}<" in page.replace("'", '"')
     assert checked >= 12
     viewed = [r for r in read_records(index.parent.parent / "episodes.jsonl") if "view" in r]

@@ -1,6 +1,7 @@
 """`adageovln report RUN`: a static HTML page (no server, no script) per run or ablation suite.
 
-A run report (`RUN/report/index.html`) shows the metric table, memory and speed, the run's facts
+A run report (`RUN/report/index.html`) shows the metric table, how the episodes ended
+(`evaluation.outcomes`), memory and speed, the run's facts
 (config hash, versions, device, budget scaling), a table of episodes, and for each episode kept
 with views: the instruction, the top-down map with the reference path (green) and the trajectory
 (blue), the frame strip with the action taken after each frame, the GFM-KV bytes per step, and a
@@ -21,6 +22,7 @@ from typing import Any
 
 from adageovln.constants import ACTION_NAMES, SUCCESS_DISTANCE
 from adageovln.errors import RunNotFound
+from adageovln.evaluation.outcomes import OUTCOME_LABELS, OUTCOMES, outcome_counts
 from adageovln.evaluation.results import load_summary, read_records
 from adageovln.evaluation.tables import MEMORY_LABELS, METRIC_COLUMNS, budget_line, metric_columns
 
@@ -102,6 +104,18 @@ def _facts(summary: dict[str, Any]) -> str:
     status = (f"<span data-key='episodes'>{summary['episodes']}</span> / {summary['planned']} episodes"
               + ("" if summary["complete"] else f" <span class='warn'>incomplete: {len(summary['missing'])} missing</span>"))
     return f"<p>{status}</p><ul class='facts'>" + "".join(f"<li>{p}</li>" for p in parts) + "</ul>"
+
+
+def _outcome_table(summary: dict[str, Any], records: list[dict[str, Any]]) -> str:
+    """Episodes per outcome class (`evaluation.outcomes`); older summaries lack them: from the records."""
+    counts = summary.get("outcomes") or outcome_counts(records)
+    total = sum(counts.values()) or 1
+    rows = "".join(f"<tr><td class='l'>{html.escape(OUTCOME_LABELS[name])}</td>"
+                   f"<td><span data-key='outcomes.{name}'>{counts[name]}</span></td>"
+                   f"<td>{100.0 * counts[name] / total:.0f}</td></tr>" for name in OUTCOMES)
+    return (f"<table><tr><th class='l'>how the episode ended</th><th>episodes</th><th>%</th></tr>{rows}</table>"
+            "<p class='facts'>\"within it\": within the success distance at some step (OS); a forced STOP is "
+            "not the policy's, so it counts as never stopped.</p>")
 
 
 def _episode_table(records: list[dict[str, Any]], max_rows: int) -> str:
@@ -208,6 +222,7 @@ def write_run_report(run_dir: Path, out: Path, max_episodes: int = 50) -> Path:
     title = f"AdaGeoVLN evaluation: {summary['run']}"
     views = [r for r in records if "view" in r]
     body = [f"<h1>{html.escape(title)}</h1>", _facts(summary), "<h2>Metrics</h2>", _metrics_table(summary),
+            "<h2>How the episodes ended</h2>", _outcome_table(summary, records),
             "<h2>Memory and speed</h2>", _memory_table(summary), _summary_plots(records, out, success_distance(summary)),
             "<h2>Episodes</h2>", _episode_table(records, max_episodes),
             "<h2>Episode views</h2>", *(_episode_view(r, summary, run_dir, out) for r in views)]

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from adageovln.evaluation.outcomes import outcome_line
+
 # (key in the summary's metrics, column title, scale, decimals)
 METRIC_COLUMNS = (
     ("success", "SR", 100.0, 1),
@@ -86,6 +88,10 @@ def run_report(summary: dict[str, Any]) -> str:
         + (f", forced STOP at step {cfg['force_stop_at']} (labelled protocol deviation)" if cfg.get("force_stop_at") else ""),
         "",
         text_table([titles[k] for k in keys], [[format_metric(summary, k) for k in keys]]),
+    ]
+    if "outcomes" in summary:  # runs summarised before session 15 lack it
+        lines.append(outcome_line(summary["outcomes"]))
+    lines += [
         "",
         "memory (MB = 10^6 bytes)                 mean       peak",
     ]

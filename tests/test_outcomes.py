@@ -1,0 +1,62 @@
+"""Episode outcome classes: each record falls in exactly one, and the counts agree with SR and OS."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from adageovln.evaluation.outcomes import OUTCOMES, episode_outcome, outcome_counts, outcome_line
+from adageovln.evaluation.results import summarize
+
+
+def _record(success: float, oracle: float, stop: bool, forced: bool = False) -> dict:
+    return {"metrics": {"success": success, "oracle_success": oracle}, "stop": stop, "forced_stop": forced}
+
+
+@pytest.mark.parametrize(("success", "oracle", "stop", "forced", "expected"), [
+    (1.0, 1.0, True, False, "success"),
+    (1.0, 1.0, False, True, "success"),  # a forced STOP inside the radius is a success, as in SR
+    (0.0, 1.0, True, False, "stopped_after_passing"),
+    (0.0, 1.0, False, False, "passed_never_stopped"),
+    (0.0, 1.0, False, True, "passed_never_stopped"),  # the runner's STOP is not the policy's
+    (0.0, 0.0, True, False, "stopped_short"),
+    (0.0, 0.0, False, False, "never_near"),
+    (math.nan, math.nan, True, False, "stopped_short"),  # no geodesic: not reached
+])
+def test_each_record_has_its_class(success, oracle, stop, forced, expected):
+    assert episode_outcome(_record(success, oracle, stop, forced)) == expected
+
+
+def test_counts_cover_every_class_and_agree_with_sr_and_os():
+    records = [_record(1, 1, True), _record(0, 1, True), _record(0, 1, False), _record(0, 1, False),
+               _record(0, 0, True), _record(0, 0, True), _record(0, 0, True), _record(0, 0, False)]
+    counts = outcome_counts(records)
+    assert list(counts) == list(OUTCOMES)
+    assert counts == {"success": 1, "stopped_after_passing": 1, "passed_never_stopped": 2, "stopped_short": 3,
+                      "never_near": 1}
+    n = len(records)
+    sr = sum(r["metrics"]["success"] for r in records) / n
+    os_ = sum(r["metrics"]["oracle_success"] for r in records) / n
+    assert counts["success"] / n == sr
+    assert (counts["success"] + counts["stopped_after_passing"] + counts["passed_never_stopped"]) / n == os_
+    assert outcome_counts([]) == dict.fromkeys(OUTCOMES, 0)
+    line = outcome_line(counts)
+    assert "never stopped 2 (25%)" in line and "stopped, never came within it 3 (38%)" in line
+    assert outcome_line(outcome_counts([])) == "episode outcomes: no episodes"
+
+
+def test_summary_carries_the_counts(tiny_checkpoint, tiny_world, tmp_path):
+    from eval_support import eval_config
+
+    from adageovln.evaluation.results import read_records
+    from adageovln.evaluation.runner import Shard, run_eval
+    from adageovln.evaluation.tables import run_report
+
+    summary = run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "run", num_episodes=3, max_steps=5),
+                       shard=Shard(0, 1))
+    records = read_records(tmp_path / "run" / "episodes.jsonl")
+    assert summary["outcomes"] == outcome_counts(records) == summarize(records)["outcomes"]
+    assert sum(summary["outcomes"].values()) == summary["episodes"] == 3
+    assert summary["outcomes"]["success"] == round(3 * summary["metrics"]["mean"]["success"])
+    assert outcome_line(summary["outcomes"]) in run_report(summary)
