@@ -38,7 +38,8 @@ _CONFIG_FLAGS = {
     "checkpoint": "checkpoint", "fusion": "fusion", "backend": "backend", "dataset": "dataset", "split": "split",
     "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
     "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
-    "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold", "seed": "seed", "view_episodes": "view_episodes",
+    "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
+    "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
 _UNSET = object()
@@ -47,6 +48,7 @@ _UNSET = object()
 def eval_args(parser: argparse.ArgumentParser) -> None:
     from adageovln.checkpoints import CHECKPOINT_ENV
     from adageovln.evaluation.config import EPISODE_SELECTIONS, MAIN_JOB_EPISODES
+    from adageovln.evaluation.instructions import INSTRUCTION_SOURCES
 
     d = argparse.SUPPRESS
     parser.description = (
@@ -76,6 +78,9 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decoding", default=d, choices=("scores", "generate"))
     parser.add_argument("--stop-threshold", default=d, type=float,
                         help="decision rule beside argmax: STOP exactly when P(STOP) >= this, else the best other action; tune it on another split (default: off)")
+    parser.add_argument("--instruction", default=d, choices=INSTRUCTION_SOURCES,
+                        help="own (default), or other_path: each episode reads another path's instruction in the "
+                        "same house, a language control to `compare` with the own run")
     parser.add_argument("--seed", default=d, type=int)
     parser.add_argument("--view-episodes", default=d, type=int, help="episodes per rank whose frames are kept for the report")
     parser.add_argument("--out", default=d, help="run folder (default runs/main for the main job, else runs/<name>-<hash>)")

@@ -21,6 +21,7 @@ from typing import Any
 from adageovln.checkpoints import checkpoint_digest, resolve_checkpoint
 from adageovln.config import config_from_dict, load_config, save_config
 from adageovln.constants import MAX_STEPS
+from adageovln.evaluation.instructions import INSTRUCTION_SOURCES
 
 SHIPPED_CHECKPOINT = "the shipped small checkpoint"  # what a `checkpoint` of None is, in messages
 DATA_ENV = "ADAGEOVLN_DATA"
@@ -70,6 +71,9 @@ class EvalConfig:
     - `stop_threshold`: a labelled decision rule beside the paper's argmax (None): STOP exactly when
       the policy's P(STOP) is at least this value, else the best other action (`Agent`); tune it
       on another split than the one reported.
+    - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
+      (the instruction of another path in the same house, `evaluation.instructions`): a language
+      control, compared with the `own` run by `adageovln compare`.
     - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
       habitat, a habitat preset (`streamvln` when None, `vlnce_224`, `rxr_challenge`, `navila_512`).
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the
@@ -100,6 +104,7 @@ class EvalConfig:
     camera_preset: str | None = None
     decoding: str = "scores"
     stop_threshold: float | None = None
+    instruction: str = "own"
     reuse_history: bool = True
     seed: int = 0
     view_episodes: int = 3
@@ -129,6 +134,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.memory_sample_every must be >= 1, got {self.memory_sample_every}")
         if self.stop_threshold is not None and not 0.0 < self.stop_threshold <= 1.0:
             raise ValueError(f"EvalConfig.stop_threshold must be in (0, 1] or None (argmax), got {self.stop_threshold}")
+        if self.instruction not in INSTRUCTION_SOURCES:
+            raise ValueError(f"EvalConfig.instruction must be one of {INSTRUCTION_SOURCES}, got {self.instruction!r}")
         if self.decoding not in ("scores", "generate"):
             raise ValueError(f"EvalConfig.decoding must be 'scores' or 'generate', got {self.decoding!r}")
         if self.stop_threshold is not None and self.decoding != "scores":

@@ -7,6 +7,8 @@
    slow or dead rank never blocks the others.
 2. skips the episodes any rank file of the run folder already holds (`resume`), after checking that
    the folder's config has the same hash.
+   With `instruction` = `other_path` each episode reads another path's instruction (a language
+   control, `evaluation.instructions`); its record names the donor (`instruction_from`).
 3. runs each episode: env.reset → agent.reset(instruction) → agent.act(rgb) gives k actions which
    are executed one per env.step until the env reports done (STOP, or `max_steps` = failure). A
    STOP is forced only with `force_stop_at`, and the record says so. Each episode is seeded from
@@ -33,6 +35,7 @@ from adageovln.config import closest_key_error, read_json
 from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
 from adageovln.errors import CheckpointError, ConfigError, DatasetError, RunFolderError
 from adageovln.evaluation.config import EPISODE_SELECTIONS, EvalConfig
+from adageovln.evaluation.instructions import with_instructions
 from adageovln.evaluation.memory_probes import MemoryProbe, device_description
 from adageovln.evaluation.results import (
     append_record,
@@ -199,7 +202,8 @@ def check_inputs(config: EvalConfig) -> list:
         from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
 
         split, episodes = _world_split(config)
-        planned = plan_episodes(episodes, config.num_episodes, config.episode_selection)
+        planned = with_instructions(plan_episodes(episodes, config.num_episodes, config.episode_selection), episodes,
+                                    config.instruction)
         checker = WorldEnv(WorldEnvConfig(render_rgb=False, render_depth=False), scenes_dir=split.scenes_dir)
         for episode in planned:
             checker.check_episode(episode)
@@ -207,7 +211,9 @@ def check_inputs(config: EvalConfig) -> list:
         from adageovln.envs.habitat import habitat_split, require_habitat
 
         require_habitat()
-        planned = plan_episodes(habitat_split(config)[1], config.num_episodes, config.episode_selection)
+        episodes = habitat_split(config)[1]
+        planned = with_instructions(plan_episodes(episodes, config.num_episodes, config.episode_selection), episodes,
+                                    config.instruction)
     if not planned:
         raise DatasetError(f"split {config.dataset}/{config.split} has no episodes; pick another --split or --data-dir")
     return planned
@@ -381,6 +387,8 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
         "wall_s": time.perf_counter() - start,
     }
+    if "instruction_from" in episode.info:  # a language control: another path's instruction
+        record["instruction_from"] = episode.info["instruction_from"]
     if "habitat_metrics" in info:
         record["habitat_metrics"] = info["habitat_metrics"]
     if views_dir is not None:
