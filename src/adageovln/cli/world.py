@@ -22,9 +22,20 @@ def _world_args(parser: argparse.ArgumentParser) -> None:
                                help=f"number of {kind} {split} paths")
     build.add_argument("--overwrite", action="store_true", help="replace an existing non-empty --out (once the build is done)")
     build.add_argument("--quiet", action="store_true")
+    siblings = sub.add_parser("siblings", help="new R2R paths from the start poses of a split's paths to goals in "
+                              "other rooms, written as a new split of the same build (language-grounding data)")
+    siblings.add_argument("--root", required=True, help="the build folder (`world build --out`)")
+    siblings.add_argument("--split", default="train", help="the split whose paths give the start poses (default train)")
+    siblings.add_argument("--out-split", help="name of the new split (default {split}_siblings)")
+    siblings.add_argument("--paths", type=_path_range, metavar="START:STOP", help="only these source paths (file order)")
+    siblings.add_argument("--instructions-per-path", type=int, help="default: the build's")
+    siblings.add_argument("--seed", type=int, default=0)
+    siblings.add_argument("--quiet", action="store_true")
 
 
 def _world_run(args: argparse.Namespace) -> int:
+    if args.world_command == "siblings":
+        return _siblings_run(args)
     import dataclasses
 
     from adageovln.config import config_from_dict, load_config
@@ -45,6 +56,17 @@ def _world_run(args: argparse.Namespace) -> int:
         print(f"{key:<16} {stats['episodes']:>6} episodes  {stats['paths']:>5} paths  "
               f"oracle SPL {stats['mean_oracle_spl'] or 0:.3f}  {stats['mean_words'] or 0:.0f} words")
     print(f"built in {summary['build_seconds']} s -> {args.out}")
+    return 0
+
+
+def _siblings_run(args: argparse.Namespace) -> int:
+    from adageovln.envs.world.siblings import build_siblings
+
+    summary = build_siblings(args.root, args.split, args.out_split, args.paths, args.instructions_per_path, args.seed,
+                             progress=not args.quiet)
+    print(f"{summary['split']}: {summary['episodes']} episodes over {summary['paths']} sibling paths of "
+          f"{summary['source_paths']} {summary['source_split']} paths ({summary['dropped_paths']} had none) "
+          f"-> {args.root}/r2r/{summary['split']}")
     return 0
 
 

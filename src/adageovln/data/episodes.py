@@ -16,6 +16,8 @@ from __future__ import annotations
 import gzip
 import json
 import math
+from collections import OrderedDict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -279,3 +281,13 @@ def write_gt(path: str | Path, gt: dict[str, GroundTruth]) -> None:
         {k: {"locations": [list(p) for p in g.locations], "actions": list(g.actions), "forward_steps": g.forward_steps}
          for k, g in gt.items()},
     )
+
+
+def group_by_path(episodes: Iterable) -> OrderedDict[str, list]:
+    """Episodes keyed by trajectory id `{scene}_{trajectory_id}` (one key per reference path)."""
+    groups: OrderedDict[str, list] = OrderedDict()
+    for ep in episodes:
+        scene = str(ep.scene_id).split("/")[-1].split(".")[0]
+        groups.setdefault(f"{scene}_{ep.dataset}_{int(ep.trajectory_id):06d}" if str(ep.trajectory_id).isdigit()
+                          else f"{scene}_{ep.dataset}_{ep.trajectory_id}", []).append(ep)
+    return groups

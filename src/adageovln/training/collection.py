@@ -20,7 +20,6 @@ env's current state; `world_teacher` is the built-in world's reference-path foll
 from __future__ import annotations
 
 import functools
-from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -28,6 +27,7 @@ import numpy as np
 import torch
 
 from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
+from adageovln.data.episodes import group_by_path
 from adageovln.data.trajectories import FrameCameras, TrajectoryWriter
 from adageovln.envs.base import quaternion_to_heading
 from adageovln.evaluation.rollouts import Actor, agent_actor, rollout
@@ -62,16 +62,6 @@ def select_paths(episodes: list, paths: tuple[int, int | None] | None = None, on
     if paths is not None:
         groups = groups[paths[0] : paths[1]]
     return [ep for group in groups for ep in group]
-
-
-def group_by_path(episodes: Iterable) -> OrderedDict[str, list]:
-    """Episodes keyed by trajectory id `{scene}_{trajectory_id}` (one key per reference path)."""
-    groups: OrderedDict[str, list] = OrderedDict()
-    for ep in episodes:
-        scene = str(ep.scene_id).split("/")[-1].split(".")[0]
-        groups.setdefault(f"{scene}_{ep.dataset}_{int(ep.trajectory_id):06d}" if str(ep.trajectory_id).isdigit()
-                          else f"{scene}_{ep.dataset}_{ep.trajectory_id}", []).append(ep)
-    return groups
 
 
 @dataclass

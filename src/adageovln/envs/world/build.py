@@ -117,7 +117,16 @@ def route_keys(house, path: list[np.ndarray], step: float = 0.1) -> list[np.ndar
     return keys
 
 
-class _PathSampler:
+def _route(grid, start: np.ndarray, goal: np.ndarray, lo: float, hi: float):
+    """(shortest path, geodesic) from `start` to `goal` when the geodesic lies in [lo, hi], else None."""
+    geo = grid.geodesic_distance(start, goal)
+    if not (lo <= geo <= hi):
+        return None
+    path = grid.shortest_path(start, goal)
+    return None if path is None else (path, geo)
+
+
+class PathSampler:
     def __init__(self, store: SceneStore, cfg: WorldBuildConfig):
         self.store = store
         self.cfg = cfg
@@ -158,6 +167,21 @@ class _PathSampler:
                     return band[int(rng.integers(len(band)))].copy()
         return inside[int(rng.integers(len(inside)))].copy()
 
+    def sample_from(self, rng, scene: str, start: np.ndarray, heading: float, exclude_rooms: set[int]):
+        """An R2R path as `sample` gives it, but from a given start pose to a goal in a room that is
+        neither a hallway nor in `exclude_rooms`; None after 30 tries."""
+        house = self.store.house(scene)
+        grid = self.store.grid(scene, self.cfg.agent.radius)
+        rooms = [r.index for r in house.rooms if r.index not in exclude_rooms and r.type != "hallway"]
+        lo, hi = self.cfg.r2r_geodesic
+        for _ in range(30 if rooms else 0):
+            goal = self.point_in_room(rng, scene, int(rng.choice(rooms)), near_object=rng.random() < 0.8)
+            route = None if goal is None else _route(grid, start, goal, lo, hi)
+            if route is not None:
+                path, geo = route
+                return start, heading, path, geo, route_keys(house, path) + [path[-1]]
+        return None
+
     def sample(self, rng, scene: str, kind: str):
         """(start, heading, path polyline, geodesic, key waypoints) for one path of `kind` ("r2r" /
         "rxr"), or None. Key waypoints are what the oracle visits: the goal, or a via point and the goal."""
@@ -173,12 +197,10 @@ class _PathSampler:
             start = self.point_in_room(rng, scene, start_room, near_object=False)
             if goal is None or start is None:
                 continue
-            geo = grid.geodesic_distance(start, goal)
-            if not (lo <= geo <= hi):
+            route = _route(grid, start, goal, lo, hi)
+            if route is None:
                 continue
-            path = grid.shortest_path(start, goal)
-            if path is None:
-                continue
+            path, geo = route
             if kind == "rxr":
                 others = [r for r in rooms if r not in (goal_room, start_room)]
                 if others and rng.random() < 0.8:
@@ -198,6 +220,40 @@ class _PathSampler:
             heading = float(rng.uniform(-math.pi, math.pi))
             return start, heading, path, geo, keys
         return None
+
+
+def path_episodes(env, house, sample, kind: str, split: str, trajectory_id: str, per_path: int, rng,
+                  first_id: int, info: dict | None = None):
+    """The episodes of one sampled path (`PathSampler.sample`): `per_path` instructions of it,
+    episode ids from `first_id`, each with the oracle's ground truth. None when the oracle does not
+    reach the goal along the path's key waypoints. Returns (episodes, {id: GroundTruth}, the
+    oracle's {"spl", "steps"}); `info` joins each episode's info field."""
+    start, heading, path, geo, keys = sample
+    scene = house.name
+    ref = _resample(path)
+    probe = Episode("probe", trajectory_id, scene, tuple(start), tuple(heading_to_quaternion(heading)),
+                    tuple(path[-1]), SUCCESS_DISTANCE, [tuple(p) for p in ref], "", dataset=kind, split=split)
+    g, _, result = rollout(env, probe, waypoints=keys)
+    m = result["metrics"]
+    if m["success"] != 1.0:
+        return None
+    desc = describe_path(house, path, heading)
+    episodes, gt = [], {}
+    for j in range(per_path):
+        eid = str(first_id + j)
+        text = r2r_instruction(desc, rng) if kind == "r2r" else rxr_instruction(desc, rng)
+        instruction = {"instruction_text": text}
+        info_field = {"geodesic_distance": round(float(geo), 4), **(info or {})}
+        if kind == "rxr":
+            instruction.update({"instruction_id": eid, "language": "en-US", "annotator_id": "world",
+                                "edit_distance": 0.0})
+            info_field["role"] = "guide"
+        episodes.append(Episode(eid, trajectory_id, scene, tuple(round(float(v), 4) for v in start),
+                                tuple(float(v) for v in heading_to_quaternion(heading)),
+                                tuple(round(float(v), 4) for v in path[-1]), SUCCESS_DISTANCE,
+                                [tuple(p) for p in ref], text, instruction, info_field, kind, split))
+        gt[eid] = GroundTruth([tuple(p) for p in g["locations"]], g["actions"], g["forward_steps"])
+    return episodes, gt, {"spl": m["spl"], "steps": len(g["actions"])}
 
 
 def build_world_in_place(out: str | Path, config: WorldBuildConfig, overwrite: bool = False, progress: bool = True) -> dict:
@@ -249,7 +305,7 @@ def build_world(out: str | Path, config: WorldBuildConfig | None = None, progres
             store.house(name).save(scene_file(scenes_dir, name))
     env = WorldEnv(WorldEnvConfig(agent=cfg.agent, max_steps=cfg.max_steps, render_rgb=False, render_depth=False),
                    store=store)
-    sampler = _PathSampler(store, cfg)
+    sampler = PathSampler(store, cfg)
     summary: dict = {"houses": {k: len(v) for k, v in houses.items()}, "datasets": {}}
     for kind in ("r2r", "rxr"):
         sizes = cfg.r2r_paths if kind == "r2r" else cfg.rxr_paths
@@ -264,38 +320,19 @@ def build_world(out: str | Path, config: WorldBuildConfig | None = None, progres
             for k in range(n_paths):
                 scene = pool[k % len(pool)]
                 sample = sampler.sample(rng, scene, kind)
-                if sample is None:
+                made = None if sample is None else path_episodes(env, store.house(scene), sample, kind, split, str(k),
+                                                                per_path, rng, len(episodes) + 1)
+                if made is None:
                     stats["dropped_paths"] += 1
                     continue
-                start, heading, path, geo, keys = sample
-                ref = _resample(path)
-                probe = Episode("probe", str(k), scene, tuple(start), tuple(heading_to_quaternion(heading)),
-                                tuple(path[-1]), SUCCESS_DISTANCE, [tuple(p) for p in ref], "", dataset=kind, split=split)
-                g, _, info = rollout(env, probe, waypoints=keys)
-                m = info["metrics"]
-                if m["success"] != 1.0:
-                    stats["dropped_paths"] += 1
-                    continue
-                desc = describe_path(store.house(scene), path, heading)
+                new, new_gt, oracle = made
                 stats["paths"] += 1
-                stats["oracle_spl"].append(m["spl"])
-                stats["geodesic"].append(geo)
-                stats["steps"].append(len(g["actions"]))
-                for j in range(per_path):
-                    eid = str(len(episodes) + 1)
-                    text = r2r_instruction(desc, rng) if kind == "r2r" else rxr_instruction(desc, rng)
-                    stats["words"].append(len(text.split()))
-                    instruction = {"instruction_text": text}
-                    info_field = {"geodesic_distance": round(float(geo), 4)}
-                    if kind == "rxr":
-                        instruction.update({"instruction_id": eid, "language": "en-US", "annotator_id": "world",
-                                            "edit_distance": 0.0})
-                        info_field["role"] = "guide"
-                    episodes.append(Episode(eid, str(k), scene, tuple(round(float(v), 4) for v in start),
-                                            tuple(float(v) for v in heading_to_quaternion(heading)),
-                                            tuple(round(float(v), 4) for v in path[-1]), SUCCESS_DISTANCE,
-                                            [tuple(p) for p in ref], text, instruction, info_field, kind, split))
-                    gt[eid] = GroundTruth([tuple(p) for p in g["locations"]], g["actions"], g["forward_steps"])
+                stats["oracle_spl"].append(oracle["spl"])
+                stats["geodesic"].append(sample[3])
+                stats["steps"].append(oracle["steps"])
+                stats["words"] += [len(e.instruction_text.split()) for e in new]
+                episodes += new
+                gt.update(new_gt)
                 if progress and (k + 1) % 100 == 0:
                     print(f"  {kind} {split}: {k + 1}/{n_paths} paths ({time.perf_counter() - t0:.0f} s)", flush=True)
             split_records[split] = (episodes, gt)
