@@ -127,6 +127,10 @@ def _route(grid, start: np.ndarray, goal: np.ndarray, lo: float, hi: float):
 
 
 class PathSampler:
+    """Draws the build's paths over a scene store: free start and goal points in rooms, a geodesic
+    in the build's range, the shortest path and the doorways the oracle must pass (`sample`), or the
+    same from a given start pose (`sample_from`, `world siblings`)."""
+
     def __init__(self, store: SceneStore, cfg: WorldBuildConfig):
         self.store = store
         self.cfg = cfg
