@@ -87,7 +87,8 @@ def _record(eid, success, ne, kv):
                                            "oracle_success": 1.0, "steps": 3.0},
             "kv_bytes": kv, "latency_s": {"gfm": [0.01] * len(kv), "retention": [0.0] * len(kv), "vlm": [0.02] * len(kv),
                                           "env": [0.001] * 3},
-            "memory": {"cpu_rss": {"mean": 2e6, "peak": 3e6, "samples": len(kv)}}, "steps": 3, "wall_s": 1.0}
+            "memory": {"cpu_rss": {"mean": 2e6, "peak": 3e6, "samples": len(kv)}}, "steps": 3, "wall_s": 1.0,
+            "stop": success > 0, "forced_stop": False}
 
 
 def test_summary_counts_non_finite_and_weights_memory_by_step():
@@ -97,6 +98,7 @@ def test_summary_counts_non_finite_and_weights_memory_by_step():
     assert s["memory"]["gfm_kv_mb"] == {"mean": pytest.approx(2.0), "peak": 3.0}
     assert s["latency_ms"]["vlm"] == pytest.approx(20.0) and s["agent_calls"] == 6 and s["env_steps"] == 6
     assert format_metric(s, "success") == "50.0" and format_metric(s, "distance_to_goal") == "1.00 (1 non-finite)"
+    assert s["outcomes"]["success"] == 1 and s["outcomes"]["passed_never_stopped"] == 1
     summary = {**s, "config": EvalConfig().to_dict(), "episodes": 2, "planned": 3, "complete": False,
                "missing": ["3"], "config_hash": "abc"}
     text = run_report(summary)
