@@ -267,6 +267,14 @@ def load_gt(path: str | Path) -> dict[str, GroundTruth]:
     return out
 
 
+def load_instruction_vocab(path: str | Path) -> dict[str, Any]:
+    """The `instruction_vocab` of an R2R-CE episode file (word_list, word2idx_dict, UNK_INDEX, ...)."""
+    data = _read_json_gz(Path(path))
+    if not isinstance(data, dict) or "instruction_vocab" not in data:
+        raise DatasetError(f"{path}: an R2R-CE file needs field 'instruction_vocab'")
+    return data["instruction_vocab"]
+
+
 def write_episodes(path: str | Path, episodes: list[Episode], vocab: dict[str, Any] | None = None) -> None:
     """Write a VLN-CE episode file; `vocab` (R2R only) becomes `instruction_vocab`."""
     data: dict[str, Any] = {"episodes": [e.to_json() for e in episodes]}

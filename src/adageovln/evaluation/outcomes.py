@@ -1,8 +1,9 @@
 """How each episode ended: the split of failures that SR, OS and NE only show together.
 
-An episode record (`evaluation.rollouts`) carries its metrics (`success`, `oracle_success`: the
+An episode record (`evaluation.results`) carries its metrics (`success`, `oracle_success`: the
 run's success distance was reached at some step), whether the policy answered STOP (`stop`) and
-whether the runner forced it (`forced_stop`; `stop` is then False). From those every episode falls in exactly one class:
+whether the runner forced it (`forced_stop`; `stop` is then False). From those every episode
+falls in exactly one class:
 
 - `success`: it stopped within the success distance;
 - `stopped_after_passing`: it came within the success distance, then stopped outside it

@@ -199,21 +199,20 @@ def check_inputs(config: EvalConfig) -> list:
     check_checkpoint(config)
     check_retention(config)
     if config.backend == "world":
-        from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
-
         split, episodes = _world_split(config)
-        planned = with_instructions(plan_episodes(episodes, config.num_episodes, config.episode_selection), episodes,
-                                    config.instruction)
-        checker = WorldEnv(WorldEnvConfig(render_rgb=False, render_depth=False), scenes_dir=split.scenes_dir)
-        for episode in planned:
-            checker.check_episode(episode)
     else:
         from adageovln.envs.habitat import habitat_split, require_habitat
 
         require_habitat()
         episodes = habitat_split(config)[1]
-        planned = with_instructions(plan_episodes(episodes, config.num_episodes, config.episode_selection), episodes,
-                                    config.instruction)
+    planned = with_instructions(plan_episodes(episodes, config.num_episodes, config.episode_selection), episodes,
+                                config.instruction)
+    if config.backend == "world":
+        from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+
+        checker = WorldEnv(WorldEnvConfig(render_rgb=False, render_depth=False), scenes_dir=split.scenes_dir)
+        for episode in planned:
+            checker.check_episode(episode)
     if not planned:
         raise DatasetError(f"split {config.dataset}/{config.split} has no episodes; pick another --split or --data-dir")
     return planned

@@ -15,12 +15,12 @@ along the route's doorways, as in `world build`. A source whose start admits no 
 30 draws gets none (counted). The siblings are written as a new split of the same build, in its
 R2R layout (`{root}/r2r/{out_split}/{out_split}.json.gz` and `_gt.json.gz`), so every command
 that takes `--episodes ROOT --split NAME` reads them. Each episode's info names its source path
-(`sibling_of`); its trajectory id is the source's plus 1,000,000 (the build's ids are numbers). Words missing from the build's R2R vocabulary map to its UNK index.
+(`sibling_of`); its trajectory id is the source's plus 1,000,000 (the build's ids are numbers).
+Words missing from the build's R2R vocabulary map to its UNK index.
 """
 
 from __future__ import annotations
 
-import gzip
 import json
 from pathlib import Path
 
@@ -40,7 +40,14 @@ def build_siblings(root: str | Path, split: str = "train", out_split: str | None
     (also written as `{out_split}_summary.json` beside the episodes). `instructions_per_path`:
     default the build's."""
     from adageovln.config import config_from_dict
-    from adageovln.data.episodes import find_episode_file, group_by_path, load_episodes, write_episodes, write_gt
+    from adageovln.data.episodes import (
+        find_episode_file,
+        group_by_path,
+        load_episodes,
+        load_instruction_vocab,
+        write_episodes,
+        write_gt,
+    )
     from adageovln.envs.base import quaternion_to_heading
     from adageovln.envs.world.build import PathSampler, WorldBuildConfig, path_episodes, tokenize
     from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
@@ -80,8 +87,7 @@ def build_siblings(root: str | Path, split: str = "train", out_split: str | None
         sample = sampler.sample_from(rng, source.scene_id, start, heading, excluded)
         made = None if sample is None else path_episodes(
             env, house, sample, "r2r", out_split, str(SIBLING_ID_OFFSET + int(source.trajectory_id)), per_path, rng,
-            len(episodes) + 1,
-            info={"sibling_of": str(source.trajectory_id)})
+            len(episodes) + 1, info={"sibling_of": str(source.trajectory_id)})
         if made is None:
             dropped += 1
             continue
@@ -92,8 +98,7 @@ def build_siblings(root: str | Path, split: str = "train", out_split: str | None
     env.close()
     if not episodes:
         raise DatasetError(f"no source path of {source_file} admitted a sibling; the houses may have too few rooms")
-    with gzip.open(source_file, "rt") as f:
-        vocab = json.load(f)["instruction_vocab"]
+    vocab = load_instruction_vocab(source_file)
     for e in episodes:
         e.instruction["instruction_tokens"] = [vocab["word2idx_dict"].get(w, vocab["UNK_INDEX"])
                                                for w in tokenize(e.instruction_text)]
