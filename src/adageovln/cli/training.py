@@ -219,6 +219,10 @@ def _validate_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instruction-swap", type=int, default=0, metavar="N",
                         help="also score N samples per window (first 4 windows) with another trajectory's "
                              "instruction: how much the actions depend on the instruction, window by window")
+    parser.add_argument("--sibling-pairs", metavar="ROOT",
+                        help="also score the policy where --data's paths and their siblings (this trajectory root, "
+                             "collected from a `world siblings` split) part: only the instruction tells the two apart")
+    parser.add_argument("--max-pairs", type=int, default=256, help="sibling pairs to score, spread evenly")
     parser.add_argument("--out", help="write the results as JSON here")
     add_threads(parser)
 
@@ -246,6 +250,12 @@ def _validate_run(args: argparse.Namespace) -> int:
         for g in groups:
             print(f"{g['group']:<7} {int(g['turns']):<6} {g['l1']:.3f}  {g['agree']:.3f}  {g['accuracy']:.3f} "
                   f"({g['accuracy_swapped']:.3f})   {g['action_ce']:.3f} ({g['action_ce_swapped']:.3f})")
+    if args.sibling_pairs:
+        from adageovln.training.sibling_pairs import sibling_pair_scores
+
+        pairs = sibling_pair_scores(policy, args.data, args.sibling_pairs, args.cache, max_pairs=args.max_pairs)
+        result["sibling_pairs"] = pairs
+        print("sibling pairs (blind: pair accuracy 0, log ratio 0): " + " ".join(f"{k} {v:.4g}" for k, v in pairs.items()))
     if args.out:
         import json
 

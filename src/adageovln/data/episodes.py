@@ -291,11 +291,17 @@ def write_gt(path: str | Path, gt: dict[str, GroundTruth]) -> None:
     )
 
 
+def path_key(scene: str, dataset: str, trajectory_id) -> str:
+    """The trajectory id a reference path gets in collected data: `{scene}_{dataset}_{trajectory_id}`,
+    the path's id zero-padded to 6 digits when it is a number (`scene`: the scene file's stem)."""
+    text = str(trajectory_id)
+    return f"{scene}_{dataset}_{int(text):06d}" if text.isdigit() else f"{scene}_{dataset}_{text}"
+
+
 def group_by_path(episodes: Iterable) -> OrderedDict[str, list]:
-    """Episodes keyed by trajectory id `{scene}_{trajectory_id}` (one key per reference path)."""
+    """Episodes keyed by trajectory id (`path_key`: one key per reference path)."""
     groups: OrderedDict[str, list] = OrderedDict()
     for ep in episodes:
         scene = str(ep.scene_id).split("/")[-1].split(".")[0]
-        groups.setdefault(f"{scene}_{ep.dataset}_{int(ep.trajectory_id):06d}" if str(ep.trajectory_id).isdigit()
-                          else f"{scene}_{ep.dataset}_{ep.trajectory_id}", []).append(ep)
+        groups.setdefault(path_key(scene, ep.dataset, ep.trajectory_id), []).append(ep)
     return groups

@@ -1,0 +1,133 @@
+"""Does the action read the instruction where nothing else can tell? (teacher-forced, held out)
+
+A path and its sibling (`adageovln world siblings`) start from the same pose and go to goals in
+different rooms (the sibling's trajectory id is the source's plus `SIBLING_ID_OFFSET`). Their oracle trajectories show the same frames with the same labels up to the
+first step p where the labels part; at p both trajectories have shown the same frames and the
+same earlier answers, and only the instruction differs. So at p a policy that ignores its
+instruction gives the same action distribution for both trajectories, and it can be right on at
+most one of the two: its **pair accuracy** (both labels the argmax under their own instruction)
+is exactly 0, whatever it learned from the frames.
+
+Scored on the source trajectory's own sample (its frames, GFM features and answers up to p, which
+equal the sibling's), once with each of the two trajectories' instructions of the same rank (the
+r-th instruction of each, for every rank both have). With a = the source's label at p, b = the
+sibling's, p_s / p_b the action distributions under the source's / the sibling's instruction:
+
+- `pair_accuracy`: argmax p_s = a and argmax p_b = b (0 for a policy blind to the words);
+- `accuracy`: the mean of those two hits (at most 0.5 when blind);
+- `log_ratio`: ½[(log p_s(a) − log p_b(a)) + (log p_b(b) − log p_s(b))] in nats, averaged: how far
+  the words pull each label towards their own trajectory (0 when blind);
+- `l1`: the mean L1 distance between p_s and p_b (0 when blind, 2 when disjoint).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from adageovln.data.episodes import path_key
+from adageovln.data.trajectories import Trajectories
+from adageovln.envs.world.siblings import SIBLING_ID_OFFSET
+from adageovln.errors import DatasetError
+from adageovln.training.feature_cache import FeatureCache
+from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
+from adageovln.training.step_samples import StepSamples
+
+
+def parting_step(source: list[int], sibling: list[int]) -> int | None:
+    """The first frame whose labels differ (`source`, `sibling`: per-frame labels), None when the
+    shorter list is a prefix of the longer one (the two never disagree on a shared frame)."""
+    for t, (a, b) in enumerate(zip(source, sibling)):
+        if a != b:
+            return t
+    return None
+
+
+def sibling_key(source_id: str) -> str | None:
+    """The trajectory id of the sibling of a collected path (`data.episodes.path_key`, the path's
+    id + `SIBLING_ID_OFFSET`); None for an id with no `{scene}_{dataset}_` prefix and number."""
+    prefix, _, number = source_id.rpartition("_")
+    scene, _, dataset = prefix.rpartition("_")
+    if not (scene and number.isdigit()):
+        return None
+    return path_key(scene, dataset, int(number) + SIBLING_ID_OFFSET)
+
+
+def sibling_pairs(sources: Trajectories, siblings: Trajectories) -> list[tuple[int, int, int]]:
+    """`(source entry index, sibling entry index, parting step)` for every trajectory of `sources`
+    whose sibling (`sibling_key`) is in `siblings` and whose labels part from it."""
+    by_id = {e.id: k for k, e in enumerate(siblings.entries)}
+    pairs = []
+    for j, source in enumerate(sources.entries):
+        k = by_id.get(sibling_key(source.id))
+        if k is None:
+            continue
+        step = parting_step(source.step_labels(), siblings.entry(k).step_labels())
+        if step is not None:
+            pairs.append((j, k, step))
+    return pairs
+
+
+def sibling_pair_scores(policy, data: str | Path, siblings: str | Path, cache: str | Path | None = None,
+                        max_pairs: int = 256) -> dict[str, float]:
+    """The module doc's scores over at most `max_pairs` pairs (spread evenly over the pairs found):
+    `data` holds the source trajectories (with `cache`, their GFM features), `siblings` the
+    siblings' trajectories (labels and instructions only: no features are read)."""
+    sources, sibling_root = Trajectories(data), Trajectories(siblings)
+    pairs = sibling_pairs(sources, sibling_root)
+    if not pairs:
+        raise DatasetError(f"{siblings}: no trajectory is the sibling of one in {data} with labels that part from it; "
+                           "collect the siblings of the same split (world siblings, then collect-trajectories)")
+    pairs = [pairs[i] for i in evenly_spaced_indices(len(pairs), max_pairs)]
+    samples = StepSamples(sources, policy, FeatureCache(cache) if cache else None)
+    dialogue = policy.processor.config.prompt_mode == "dialogue"
+    width = policy.processor.config.window_turns if dialogue else 1
+    index_of = {key: i for i, key in enumerate(samples.index)}
+    first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
+    capture = LogitsCapture(policy.vlm.lm_head)
+    was_training = policy.training
+    policy.eval()
+    own, other, labels = [], [], []
+    try:
+        with torch.no_grad():
+            for j, k, step in pairs:
+                start = step - step % width
+                index = index_of[(j, start)]
+                example = samples.example(index, index)
+                source_label = sources.entry(j).step_labels()[step]
+                sibling_label = sibling_root.entry(k).step_labels()[step]
+                texts = zip(sources.entry(j).instructions, sibling_root.entry(k).instructions)
+                for source_text, sibling_text in texts:
+                    rows = []
+                    for text in (source_text, sibling_text):
+                        batch = policy.make_batch([{**example, "instruction": text}])
+                        policy(batch)
+                        rows.append(turn_action_scores(capture.logits, batch["answer_turns"], first_tokens)[step - start])
+                    own.append(rows[0])
+                    other.append(rows[1])
+                    labels.append((source_label, sibling_label))
+    finally:
+        capture.close()
+        policy.train(was_training)
+    return {"pairs": float(len(pairs)), **pair_metrics(torch.stack(own), torch.stack(other), torch.tensor(labels))}
+
+
+def pair_metrics(source_scores: torch.Tensor, sibling_scores: torch.Tensor, labels: torch.Tensor) -> dict[str, float]:
+    """`source_scores` / `sibling_scores` `[N, 4]`: action scores of the same input under the
+    source's / the sibling's instruction; `labels [N, 2]`: (source label, sibling label), never
+    equal. Returns `samples`, `pair_accuracy`, `accuracy`, `log_ratio`, `l1` (module doc)."""
+    if labels.shape[0] == 0 or bool((labels[:, 0] == labels[:, 1]).any()):
+        raise ValueError("pair_metrics needs at least one sample and two different labels per sample")
+    log_s, log_b = source_scores.double().log_softmax(dim=1), sibling_scores.double().log_softmax(dim=1)
+    a, b = labels[:, :1], labels[:, 1:]
+    hit_s = source_scores.argmax(dim=1) == labels[:, 0]
+    hit_b = sibling_scores.argmax(dim=1) == labels[:, 1]
+    ratio = 0.5 * ((log_s.gather(1, a) - log_b.gather(1, a)) + (log_b.gather(1, b) - log_s.gather(1, b)))
+    return {
+        "samples": float(labels.shape[0]),
+        "pair_accuracy": float((hit_s & hit_b).double().mean()),
+        "accuracy": float(0.5 * (hit_s.double().mean() + hit_b.double().mean())),
+        "log_ratio": float(ratio.mean()),
+        "l1": float((log_s.exp() - log_b.exp()).abs().sum(dim=1).mean()),
+    }
