@@ -287,3 +287,26 @@ def test_a_per_step_agent_told_what_ran_keeps_the_frame_and_decides_as_before(da
     assert [s.vlm_forward_passes for s in agent.stats][2:4] == [0, 0]
     with pytest.raises(ValueError, match="executed must hold"):
         agent.act(np.ascontiguousarray(rgb[0]), executed=[1, 1])
+
+
+def test_frame_weights_multiply_each_turns_weight_and_bad_ones_are_refused(tmp_path):
+    from dataclasses import replace
+
+    from adageovln.data.annotations import read_annotations, write_annotations
+    from adageovln.errors import DatasetError
+
+    write_synthetic(tmp_path, num_trajectories=1, frames=6, size=64)
+    config = sft_preset("tiny")
+    config.data = str(tmp_path)
+    config.processor = {"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY}
+    plain = SFTTask(config).units([0, 1], [0, 1])
+    entry = read_annotations(tmp_path)[0]
+    weights = [1.0, 3.0, 1.0, 1.0, 0.0, 1.0][: entry.num_frames]
+    write_annotations(tmp_path, [replace(entry, extra={**entry.extra, "frame_weights": weights})])
+    task = SFTTask(config)
+    assert task.samples.turn_frame_weights(0) == weights[:WINDOW]
+    tokens_per_turn = plain / entry.num_frames  # no class balance: every turn's tokens count 1
+    assert task.units([0, 1], [0, 1]) == pytest.approx(tokens_per_turn * sum(weights))
+    write_annotations(tmp_path, [replace(entry, extra={**entry.extra, "frame_weights": [1.0, -1.0]})])
+    with pytest.raises(DatasetError, match="frame_weights must hold one number >= 0 per frame"):
+        SFTTask(config)

@@ -139,3 +139,35 @@ def test_validate_sft_prints_and_writes_the_pair_scores(pair_world, tmp_path, ca
     pairs = json.loads(out.read_text())["sibling_pairs"]
     assert pairs["pairs"] == 2.0 and pairs["samples"] == 4.0
     assert f"pair_accuracy {pairs['pair_accuracy']:.4g}" in capsys.readouterr().out
+
+
+def test_mark_partings_weights_both_sides_of_each_pair_and_nothing_else(pair_world, tmp_path):
+    from adageovln.training.sibling_pairs import mark_partings
+
+    sources, siblings = Trajectories(pair_world / "src"), Trajectories(pair_world / "sib")
+    pairs = sibling_pairs(sources, siblings)
+    result = mark_partings([pair_world / "src"], pair_world / "sib", tmp_path / "w", weight=4.0, span=2)
+    marked_src, marked_sib = Trajectories(tmp_path / "w" / "src"), Trajectories(tmp_path / "w" / "sib")
+    assert result["pairs"] == len(pairs)
+    paired = {j for j, _, _ in pairs}
+    expected_frames = 0
+    for j, k, step in pairs:
+        for root, index in ((marked_src, j), (marked_sib, k)):
+            entry = root.entry(index)
+            weights = entry.extra["frame_weights"]
+            hot = list(range(step, min(step + 2, entry.num_frames)))
+            expected_frames += len(hot)
+            assert [f for f, w in enumerate(weights) if w != 1.0] == hot and all(weights[f] == 4.0 for f in hot)
+            assert np.array_equal(root.rgb(index, [0])[0], (sources if root is marked_src else siblings).rgb(index, [0])[0])
+    assert result["frames"] == expected_frames
+    for j, entry in enumerate(marked_src.entries):
+        assert entry.id == sources.entry(j).id and entry.actions == sources.entry(j).actions
+        assert ("frame_weights" in entry.extra) == (j in paired)
+    with pytest.raises(ValueError, match="names repeat"):
+        mark_partings([pair_world / "sib"], pair_world / "sib", tmp_path / "x", weight=2.0)
+    with pytest.raises(ValueError, match="weight > 0"):
+        mark_partings([pair_world / "src"], pair_world / "sib", tmp_path / "x", weight=0.0)
+    from adageovln.errors import RunFolderError
+
+    with pytest.raises(RunFolderError, match="source root itself"):
+        mark_partings([pair_world / "src"], pair_world / "sib", pair_world, weight=2.0)

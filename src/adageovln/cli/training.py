@@ -263,6 +263,23 @@ def _validate_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mark_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, nargs="+", help="trajectory roots of the source paths")
+    parser.add_argument("--siblings", required=True, help="trajectory root of their siblings (a `world siblings` split)")
+    parser.add_argument("--weight", type=float, required=True, help="loss multiplier of the frames where a pair parts")
+    parser.add_argument("--span", type=int, default=1, help="weighted frames per trajectory from the parting step on")
+    parser.add_argument("--out", required=True, help="folder for the new roots (out/NAME per root; frames linked)")
+
+
+def _mark_run(args: argparse.Namespace) -> int:
+    from adageovln.training.sibling_pairs import mark_partings
+
+    result = mark_partings(args.data, args.siblings, args.out, args.weight, args.span)
+    print(f"{args.out}: {result['pairs']} pairs, {result['frames']} frames weighted x{args.weight:g}; "
+          "the roots' feature caches serve the new roots unchanged")
+    return 0
+
+
 def _probe_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="training trajectory root")
     parser.add_argument("--cache", required=True, help="its GFM feature cache (cache-features)")
@@ -350,6 +367,8 @@ COMMANDS: list[Command] = [
      _grow_run),
     ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",
      _validate_args, _validate_run),
+    ("mark-partings", "weight the frames where paths and their siblings part (only the instruction tells them apart)",
+     _mark_args, _mark_run),
     ("probe-actions", "how well a small probe reads the oracle's actions from cached GFM features (held out)",
      _probe_args, _probe_run),
 ]

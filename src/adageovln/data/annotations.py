@@ -22,7 +22,7 @@ import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from adageovln.errors import DatasetError, DatasetNotFound
+from adageovln.errors import DatasetError, DatasetNotFound, RunFolderError
 
 ANNOTATIONS_FILE = "annotations.json"
 FRAME_SUFFIXES = (".jpg", ".jpeg", ".png")
@@ -106,6 +106,30 @@ def write_annotations(root_or_file: str | Path, entries: list[Annotation]) -> Pa
     tmp.write_text(json.dumps([e.to_json() for e in entries], ensure_ascii=False, indent=1) + "\n", encoding="utf-8")
     os.replace(tmp, path)
     return path
+
+
+def check_new_root(src: str | Path, dst: str | Path) -> None:
+    """Refuse to write a root's new annotations over the root itself (call before the slow work)."""
+    if Path(src).resolve() == Path(dst).resolve():
+        raise RunFolderError(f"--out {dst} is the source root itself; write the new annotations into a new root")
+
+
+def write_linked_root(src: str | Path, dst: str | Path, entries: list[Annotation]) -> Path:
+    """A new trajectory root `dst` over `src`'s frames: `entries` (new annotations of `src`'s
+    trajectories, same ids and frames) in `dst/annotations.json`, and a link to each of `src`'s
+    top-level frame folders the entries use. Refuses `dst` = `src`, and a `dst` whose folder of that
+    name is not already such a link. Returns the annotations file."""
+    src, dst = Path(src), Path(dst)
+    check_new_root(src, dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    for top in sorted({Path(e.video).parts[0] for e in entries}):
+        target, link = (src / top).resolve(), dst / top
+        if link.is_symlink() and Path(os.readlink(link)) == target:
+            continue
+        if link.exists() or link.is_symlink():
+            raise RunFolderError(f"{link} exists and is not a link to {target}; pick a new --out")
+        link.symlink_to(target, target_is_directory=True)
+    return write_annotations(dst, entries)
 
 
 def frame_paths(root: str | Path, entry: Annotation, kind: str = "rgb") -> list[Path]:

@@ -23,13 +23,12 @@ written anew, so trajectories collected before a target existed gain it here.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 from adageovln.constants import STOP
-from adageovln.data.annotations import Annotation, read_annotations, write_annotations
-from adageovln.errors import ConfigError, DatasetError, RunFolderError
+from adageovln.data.annotations import Annotation, check_new_root, read_annotations, write_linked_root
+from adageovln.errors import ConfigError, DatasetError
 from adageovln.evaluation.rollouts import rollout
 
 
@@ -80,8 +79,7 @@ def relabel_stop(entry: Annotation, distances: list[float], radius: float) -> tu
 def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: float) -> RelabelStats:
     """Relabel every trajectory of root `src` into root `dst` (see module doc)."""
     src, dst = Path(src), Path(dst)
-    if src.resolve() == dst.resolve():
-        raise RunFolderError(f"relabel_stop writes a new root: --out {dst} is the source itself")
+    check_new_root(src, dst)
     by_id = {str(ep.episode_id): ep for ep in episodes}
     stats = RelabelStats()
     out = []
@@ -105,16 +103,5 @@ def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: 
         stats.frames += entry.num_frames
         stats.relabelled += changed
         stats.stop_labels += sum(label == STOP for label in relabelled.step_labels())
-    dst.mkdir(parents=True, exist_ok=True)
-    for top in sorted({Path(e.video).parts[0] for e in out}):
-        _link(src / top, dst / top)
-    write_annotations(dst, out)
+    write_linked_root(src, dst, out)
     return stats
-
-
-def _link(target: Path, link: Path) -> None:
-    if link.is_symlink() and Path(os.readlink(link)) == target.resolve():
-        return
-    if link.exists() or link.is_symlink():
-        raise RunFolderError(f"{link} exists and is not a link to {target.resolve()}; pick a new --out")
-    link.symlink_to(target.resolve(), target_is_directory=True)

@@ -200,7 +200,9 @@ class SFTTask:
         return len(self.index)
 
     def _turn_weights(self, sample: int) -> list[float]:
-        return [float(self.action_weights[a]) for a in self.turn_firsts[sample]]
+        """Per turn: the class-balance weight of its first label times its frame's `frame_weights` entry."""
+        frames = self.samples.turn_frame_weights(sample)
+        return [float(self.action_weights[a]) * f for a, f in zip(self.turn_firsts[sample], frames, strict=True)]
 
     def units(self, indices: list[int], positions: list[int]) -> float:
         """Supervised answer tokens of these samples, each turn's counted with its class-balance weight."""

@@ -18,14 +18,21 @@ sibling's, p_s / p_b the action distributions under the source's / the sibling's
 - `log_ratio`: ½[(log p_s(a) − log p_b(a)) + (log p_b(b) − log p_s(b))] in nats, averaged: how far
   the words pull each label towards their own trajectory (0 when blind);
 - `l1`: the mean L1 distance between p_s and p_b (0 when blind, 2 when disjoint).
+
+Those frames are also where training can teach the words: everywhere else the frames predict the
+labels. `mark_partings` (`adageovln mark-partings`) writes new roots whose pair trajectories carry
+`frame_weights` (SFT's per-frame loss multiplier) of `weight` at the parting frame and the
+`span` − 1 frames after it, in both trajectories of each pair, and 1 elsewhere.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 
+from adageovln.data.annotations import check_new_root, write_linked_root
 from adageovln.data.episodes import path_key
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.siblings import SIBLING_ID_OFFSET
@@ -131,3 +138,42 @@ def pair_metrics(source_scores: torch.Tensor, sibling_scores: torch.Tensor, labe
         "log_ratio": float(ratio.mean()),
         "l1": float((log_s.exp() - log_b.exp()).abs().sum(dim=1).mean()),
     }
+
+
+def mark_partings(sources: list[str | Path], siblings: str | Path, out: str | Path, weight: float,
+                  span: int = 1) -> dict[str, int]:
+    """Write `out/{name}` for each root of `sources` and for `siblings` (names: the roots' folder
+    names, which must differ): the same trajectories and frames (linked), with `frame_weights`
+    multiplied by `weight` at frames p .. p + span − 1 of both trajectories of every pair that
+    parts at p (module doc). Returns `pairs` and `frames` (weighted frames, both sides)."""
+    if not weight > 0 or span < 1:
+        raise ValueError(f"mark_partings needs weight > 0 and span >= 1, got weight {weight} and span {span}")
+    roots = [Path(r) for r in (*sources, siblings)]
+    names = [r.name for r in roots]
+    if len(set(names)) != len(names):
+        raise ValueError(f"mark_partings writes out/NAME per root, but the roots' names repeat: {names}")
+    out = Path(out)
+    for root in roots:
+        check_new_root(root, out / root.name)
+    sibling_root = Trajectories(siblings)
+    marks: list[dict[int, int]] = [{} for _ in roots]  # per root: entry index -> parting step
+    for r, source in enumerate(sources):
+        for j, k, step in sibling_pairs(Trajectories(source), sibling_root):
+            marks[r][j] = step
+            marks[-1][k] = step
+    if not marks[-1]:
+        raise DatasetError(f"{siblings}: no trajectory is the sibling of one in {[str(s) for s in sources]} with labels "
+                           "that part from it; collect the siblings of the same paths")
+    frames = 0
+    for root, marked in zip(roots, marks, strict=True):
+        entries = []
+        for j, entry in enumerate(Trajectories(root).entries):
+            if j in marked:
+                weights = list(entry.extra.get("frame_weights") or [1.0] * entry.num_frames)
+                for f in range(marked[j], min(marked[j] + span, entry.num_frames)):
+                    weights[f] *= weight
+                    frames += 1
+                entry = replace(entry, extra={**entry.extra, "frame_weights": weights})
+            entries.append(entry)
+        write_linked_root(root, out / root.name, entries)
+    return {"pairs": len(marks[-1]), "frames": frames}

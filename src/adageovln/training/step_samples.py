@@ -19,6 +19,9 @@ With `subgoals` (a sub-goal target, a key of `SUBGOAL_FIELDS`: "rooms", "turns" 
 each example also carries its turns' sub-goal classes (the trajectories' per-frame `subgoal_rooms`,
 `route_turns` or `goal_distance_bins`, `adageovln.envs.world.subgoals`) for the policy's sub-goal
 head.
+
+A trajectory may carry `frame_weights` (one loss multiplier per frame, e.g. `mark-partings`' weight
+on the frames where a path and its sibling part); SFT multiplies each turn's weight by its frame's.
 """
 
 from __future__ import annotations
@@ -65,6 +68,7 @@ class StepSamples:
                                    "the built-in world), add them with relabel-stop, or train without --subgoal-weight")
             self.subgoals = [[int(r) for r in e.extra[field]] for e in trajectories.entries]
         self.executed = [e.extra.get("executed_actions") for e in trajectories.entries]
+        self.frame_weights = [_frame_weights(e) for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
         if self.dialogue and self.processor.config.actions_per_call != 1:
             raise NotImplementedError(
@@ -97,6 +101,13 @@ class StepSamples:
         if not self.dialogue or executed is None:
             return self.turns(index)
         return [[int(executed[f])] for f in range(t, t + len(self.turns(index)))]
+
+    def turn_frame_weights(self, index: int) -> list[float]:
+        """The `frame_weights` entry of each turn's frame of sample `index` (1 where a trajectory has none)."""
+        j, t = self.index[index]
+        weights = self.frame_weights[j]
+        frames = range(t, t + len(self.turns(index)))
+        return [1.0] * len(frames) if weights is None else [weights[f] for f in frames]
 
     def instruction(self, index: int, position: int) -> str:
         """The instruction sample `index` shows at data `position` (one of its trajectory's, drawn from (seed, position))."""
@@ -178,6 +189,22 @@ class ConcatSamples:
         samples, local = self._locate(index)
         return samples.answers(local)
 
+    def turn_frame_weights(self, index: int) -> list[float]:
+        samples, local = self._locate(index)
+        return samples.turn_frame_weights(local)
+
     def example(self, index: int, position: int) -> dict:
         samples, local = self._locate(index)
         return samples.example(local, position)
+
+
+def _frame_weights(entry) -> list[float] | None:
+    """A trajectory's optional per-frame loss multipliers (`frame_weights`, one non-negative number per
+    frame; `mark-partings` writes them), checked; None where it has none."""
+    weights = entry.extra.get("frame_weights")
+    if weights is None:
+        return None
+    if len(weights) != entry.num_frames or any(not (float(w) >= 0) for w in weights):
+        raise DatasetError(f"trajectory {entry.id}: frame_weights must hold one number >= 0 per frame ({entry.num_frames}), "
+                           f"got {len(weights)} values; write them again with mark-partings")
+    return [float(w) for w in weights]
