@@ -10,7 +10,7 @@
 #   RECIPE_RUNS=/elsewhere/runs bash ...      # run folders elsewhere (e.g. the script runs from a
 #                                             # frozen worktree while the main one is edited)
 #
-# Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c.
+# Stages: world, oracle, relabel, caches, siblings, dagger1, policy_b, dagger2, policy_c.
 # Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding issue 17's
 # runs from a fresh clone").
 set -euo pipefail
@@ -21,7 +21,7 @@ R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default
 DONE=$R/recipe
 mkdir -p "$DONE"
 UNTIL=${1:-policy_c}
-STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c)
+STAGES=(world oracle relabel caches siblings dagger1 policy_b dagger2 policy_c)
 if [[ $UNTIL != _round && ! " ${STAGES[*]} " =~ " ${UNTIL} " ]]; then
     echo "unknown stage '$UNTIL'; stages: ${STAGES[*]}" >&2
     exit 2
@@ -81,6 +81,24 @@ caches() {
     local c="${CLI[*]} cache-features --gfm $GFM --threads 1"
     both "$c --data $R/traj_v5/train_a --out $R/cache_v5_train_a && $c --data $R/traj_v5/val_unseen --out $R/cache_v5_val" \
          "$c --data $R/traj_v5/train_b --out $R/cache_v5_train_b"
+}
+
+siblings() {  # session 16: siblings of train paths 0-339 and of val_unseen, oracle trajectories, relabelled;
+              # the train siblings cached (the val_unseen ones are scored on their sources' features)
+    local split
+    for split in train val_unseen; do
+        local paths=()
+        [[ $split == train ]] && paths=(--paths 0:340)
+        [[ -e $WORLD/r2r/${split}_siblings ]] || "${CLI[@]}" world siblings --root "$WORLD" --split "$split" "${paths[@]}" --quiet
+    done
+    local c="${CLI[*]} collect-trajectories --episodes $WORLD --threads 1"
+    both "$c --split train_siblings --out $R/traj_v5/train_siblings" \
+         "$c --split val_unseen_siblings --out $R/traj_v5/val_unseen_siblings"
+    for split in train_siblings val_unseen_siblings; do
+        [[ -e $R/traj_v5_rtd/$split/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v5/$split" \
+            --out "$R/traj_v5_rtd/$split" --episodes "$WORLD" --split "$split" --radius 1.0
+    done
+    "${CLI[@]}" cache-features --gfm "$GFM" --data "$R/traj_v5/train_siblings" --out "$R/cache_v5_train_sib" --threads 1
 }
 
 dagger_round() {  # dagger_round POLICY NAME PATHS BETA MAX_ACTIONS SEED [EXTRA...]: collect, then relabel
