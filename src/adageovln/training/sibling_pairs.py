@@ -1,9 +1,10 @@
 """Does the action read the instruction where nothing else can tell? (teacher-forced, held out)
 
-A path and its sibling (`adageovln world siblings`) start from the same pose and go to goals in
-different rooms (the sibling's trajectory id is the source's plus `SIBLING_ID_OFFSET`). Their oracle trajectories show the same frames with the same labels up to the
-first step p where the labels part; at p both trajectories have shown the same frames and the
-same earlier answers, and only the instruction differs. So at p a policy that ignores its
+A path and its sibling (`adageovln world siblings`; the sibling's trajectory id is the source's
+plus `SIBLING_ID_OFFSET`) start from the same pose and go to goals in different rooms. Their oracle
+trajectories show the same frames with the same labels up to the first step p where the labels
+part; at p both trajectories have shown the same frames and the same earlier answers, and only
+the instruction differs. So at p a policy that ignores its
 instruction gives the same action distribution for both trajectories, and it can be right on at
 most one of the two: its **pair accuracy** (both labels the argmax under their own instruction)
 is exactly 0, whatever it learned from the frames.
