@@ -4,9 +4,8 @@ A path and its sibling (`adageovln world siblings`; the sibling's trajectory id 
 plus `SIBLING_ID_OFFSET`) start from the same pose and go to goals in different rooms. Their oracle
 trajectories show the same frames with the same labels up to the first step p where the labels
 part; at p both trajectories have shown the same frames and the same earlier answers, and only
-the instruction differs. So at p a policy that ignores its
-instruction gives the same action distribution for both trajectories, and it can be right on at
-most one of the two: its **pair accuracy** (both labels the argmax under their own instruction)
+the instruction differs. So at p a policy that ignores its instruction gives the same action
+distribution for both trajectories, and it can be right on at most one of the two: its **pair accuracy** (both labels the argmax under their own instruction)
 is exactly 0, whatever it learned from the frames.
 
 Scored on the source trajectory's own sample (its frames, GFM features and answers up to p, which
@@ -156,19 +155,19 @@ def mark_partings(sources: list[str | Path], siblings: str | Path, out: str | Pa
     out = Path(out)
     for root in roots:
         check_new_root(root, out / root.name)
-    sibling_root = Trajectories(siblings)
+    loaded = [Trajectories(root) for root in roots]  # the sources', then the siblings'
     marks: list[dict[int, int]] = [{} for _ in roots]  # per root: entry index -> parting step
-    for r, source in enumerate(sources):
-        for j, k, step in sibling_pairs(Trajectories(source), sibling_root):
+    for r, source in enumerate(loaded[:-1]):
+        for j, k, step in sibling_pairs(source, loaded[-1]):
             marks[r][j] = step
             marks[-1][k] = step
     if not marks[-1]:
         raise DatasetError(f"{siblings}: no trajectory is the sibling of one in {[str(s) for s in sources]} with labels "
                            "that part from it; collect the siblings of the same paths")
     frames = 0
-    for root, marked in zip(roots, marks, strict=True):
+    for root, trajectories, marked in zip(roots, loaded, marks, strict=True):
         entries = []
-        for j, entry in enumerate(Trajectories(root).entries):
+        for j, entry in enumerate(trajectories.entries):
             if j in marked:
                 weights = list(entry.extra.get("frame_weights") or [1.0] * entry.num_frames)
                 for f in range(marked[j], min(marked[j] + span, entry.num_frames)):
