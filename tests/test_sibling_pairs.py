@@ -15,7 +15,14 @@ from adageovln.errors import DatasetError
 from adageovln.policy import AdaGeoVLNPolicy
 from adageovln.training.collection import collect_in_world
 from adageovln.training.sft import LogitsCapture, turn_action_scores
-from adageovln.training.sibling_pairs import pair_metrics, parting_step, sibling_key, sibling_pair_scores, sibling_pairs
+from adageovln.training.sibling_pairs import (
+    pair_metrics,
+    parting_bucket,
+    parting_step,
+    sibling_key,
+    sibling_pair_scores,
+    sibling_pairs,
+)
 from adageovln.training.step_samples import StepSamples
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -105,6 +112,17 @@ def test_scores_equal_the_siblings_own_sample_at_the_parting_step(pair_world):
     result = sibling_pair_scores(policy, pair_world / "src", pair_world / "sib", max_pairs=3)
     assert result["pairs"] == min(3, len(sibling_pairs(sources, siblings))) and result["samples"] == 2 * result["pairs"]
     assert 0 < result["l1"] <= 2 and 0 <= result["pair_accuracy"] <= result["accuracy"] <= 1
+    buckets = result["by_parting"]
+    assert buckets and sum(b["pairs"] for b in buckets.values()) == result["pairs"]
+    assert sum(b["samples"] for b in buckets.values()) == result["samples"]
+    weighted_l1 = sum(b["l1"] * b["samples"] for b in buckets.values()) / result["samples"]
+    assert weighted_l1 == pytest.approx(result["l1"], rel=1e-9)
+
+
+def test_parting_buckets():
+    assert [parting_bucket(s, 4) for s in (0, 1, 3, 4, 9)] == ["step_0", "first_window", "first_window",
+                                                               "later_windows", "later_windows"]
+    assert [parting_bucket(s, 1) for s in (0, 1, 5)] == ["step_0", "later_windows", "later_windows"]
 
 
 def test_the_same_words_give_a_blind_score(pair_world, tmp_path):
@@ -138,7 +156,10 @@ def test_validate_sft_prints_and_writes_the_pair_scores(pair_world, tmp_path, ca
                  "--sibling-pairs", str(pair_world / "sib"), "--max-pairs", "2", "--out", str(out)]) == 0
     pairs = json.loads(out.read_text())["sibling_pairs"]
     assert pairs["pairs"] == 2.0 and pairs["samples"] == 4.0
-    assert f"pair_accuracy {pairs['pair_accuracy']:.4g}" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"pair_accuracy {pairs['pair_accuracy']:.4g}" in printed
+    for bucket, scores in pairs["by_parting"].items():
+        assert f"parting {bucket}: pairs {scores['pairs']:.4g}" in printed
 
 
 def test_mark_partings_weights_both_sides_of_each_pair_and_nothing_else(pair_world, tmp_path):

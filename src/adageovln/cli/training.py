@@ -227,6 +227,11 @@ def _validate_args(parser: argparse.ArgumentParser) -> None:
     add_threads(parser)
 
 
+def _scores_line(scores: dict) -> str:
+    """`name value` pairs of a flat score dict (nested dicts left out)."""
+    return " ".join(f"{k} {v:.4g}" for k, v in scores.items() if not isinstance(v, dict))
+
+
 def _validate_run(args: argparse.Namespace) -> int:
     from adageovln.policy import AdaGeoVLNPolicy
     from adageovln.training.sft import held_out_validator
@@ -255,7 +260,9 @@ def _validate_run(args: argparse.Namespace) -> int:
 
         pairs = sibling_pair_scores(policy, args.data, args.sibling_pairs, args.cache, max_pairs=args.max_pairs)
         result["sibling_pairs"] = pairs
-        print("sibling pairs (blind: pair accuracy 0, log ratio 0): " + " ".join(f"{k} {v:.4g}" for k, v in pairs.items()))
+        print("sibling pairs (blind: pair accuracy 0, log ratio 0): " + _scores_line(pairs))
+        for bucket, scores in pairs["by_parting"].items():
+            print(f"  parting {bucket}: " + _scores_line(scores))
     if args.out:
         import json
 

@@ -19,6 +19,10 @@ sibling's, p_s / p_b the action distributions under the source's / the sibling's
   the words pull each label towards their own trajectory (0 when blind);
 - `l1`: the mean L1 distance between p_s and p_b (0 when blind, 2 when disjoint).
 
+`by_parting` gives the same scores for the pairs that part at step 0 (the instruction's first
+phrase decides), later in the first window of a dialogue policy, and in a later window (the words
+must reach the decision through the window's prefix again, after the memory frames).
+
 Those frames are also where training can teach the words: everywhere else the frames predict the
 labels. `mark_partings` (`adageovln mark-partings`) writes new roots whose pair trajectories carry
 `frame_weights` (SFT's per-frame loss multiplier) of `weight` at the parting frame and the
@@ -76,11 +80,24 @@ def sibling_pairs(sources: Trajectories, siblings: Trajectories) -> list[tuple[i
     return pairs
 
 
+PARTING_BUCKETS = ("step_0", "first_window", "later_windows")
+
+
+def parting_bucket(step: int, window_turns: int) -> str:
+    """Which of `PARTING_BUCKETS` a pair parting at `step` falls in (`window_turns`: the policy's
+    turns per dialogue window, 1 for a per-step policy)."""
+    if step == 0:
+        return "step_0"
+    return "first_window" if step < window_turns else "later_windows"
+
+
 def sibling_pair_scores(policy, data: str | Path, siblings: str | Path, cache: str | Path | None = None,
-                        max_pairs: int = 256) -> dict[str, float]:
+                        max_pairs: int = 256) -> dict:
     """The module doc's scores over at most `max_pairs` pairs (spread evenly over the pairs found):
     `data` holds the source trajectories (with `cache`, their GFM features), `siblings` the
-    siblings' trajectories (labels and instructions only: no features are read)."""
+    siblings' trajectories (labels and instructions only: no features are read). Returns `pairs`,
+    `pair_metrics`' scores over all, and `by_parting`: {bucket: `pairs` and those scores} for each
+    non-empty `parting_bucket`."""
     sources, sibling_root = Trajectories(data), Trajectories(siblings)
     pairs = sibling_pairs(sources, sibling_root)
     if not pairs:
@@ -95,7 +112,7 @@ def sibling_pair_scores(policy, data: str | Path, siblings: str | Path, cache: s
     capture = LogitsCapture(policy.vlm.lm_head)
     was_training = policy.training
     policy.eval()
-    own, other, labels = [], [], []
+    own, other, labels, buckets = [], [], [], []
     try:
         with torch.no_grad():
             for j, k, step in pairs:
@@ -114,10 +131,19 @@ def sibling_pair_scores(policy, data: str | Path, siblings: str | Path, cache: s
                     own.append(rows[0])
                     other.append(rows[1])
                     labels.append((source_label, sibling_label))
+                    buckets.append(parting_bucket(step, width))
     finally:
         capture.close()
         policy.train(was_training)
-    return {"pairs": float(len(pairs)), **pair_metrics(torch.stack(own), torch.stack(other), torch.tensor(labels))}
+    own_scores, other_scores, label_pairs = torch.stack(own), torch.stack(other), torch.tensor(labels)
+    by_parting = {}
+    for bucket in PARTING_BUCKETS:
+        rows = torch.tensor([b == bucket for b in buckets])
+        if rows.any():
+            count = sum(parting_bucket(step, width) == bucket for _, _, step in pairs)
+            by_parting[bucket] = {"pairs": float(count),
+                                  **pair_metrics(own_scores[rows], other_scores[rows], label_pairs[rows])}
+    return {"pairs": float(len(pairs)), **pair_metrics(own_scores, other_scores, label_pairs), "by_parting": by_parting}
 
 
 def pair_metrics(source_scores: torch.Tensor, sibling_scores: torch.Tensor, labels: torch.Tensor) -> dict[str, float]:
