@@ -36,6 +36,12 @@ def test_swapping_instructions_moves_a_policy_that_reads_them(data):
     assert [g["group"] for g in groups] == [0, 1, 2] and [g["first_step"] for g in groups] == [0, 4, 8]
     assert [g["turns"] for g in groups] == [16.0, 16.0, 4.0]  # 4 trajectories × (4, 4, 1) turns
     assert all(0 < g["l1"] <= 2 for g in groups)
+    # per turn of the window: 4 turns in the full windows, 1 in the last; every sample has every
+    # turn of a full window, so the per-turn means average to the window's mean
+    assert [len(g["l1_by_turn"]) for g in groups] == [4, 4, 1]
+    for g in groups:
+        assert sum(g["l1_by_turn"]) / len(g["l1_by_turn"]) == pytest.approx(g["l1"], rel=1e-6)
+        assert all(0 < v <= 2 for v in g["l1_by_turn"])
     assert all(0 <= g["agree"] <= 1 and 0 <= g["accuracy"] <= 1 for g in groups)
 
 
@@ -53,7 +59,7 @@ def test_identical_instructions_give_no_effect(data, tmp_path):
     policy.add_subgoal_head(3)  # the sub-goal head is scored both ways too
     groups = instruction_reliance(policy, same, groups=2, samples=4)
     for g in groups:
-        assert g["l1"] == 0.0 and g["agree"] == 1.0
+        assert g["l1"] == 0.0 and g["agree"] == 1.0 and set(g["l1_by_turn"]) == {0.0}
         assert g["accuracy"] == g["accuracy_swapped"] and g["action_ce"] == g["action_ce_swapped"]
         assert 0 <= g["subgoal_accuracy"] == g["subgoal_accuracy_swapped"] <= 1
     assert "subgoal_accuracy" not in instruction_reliance(_policy(["x"]), data, groups=1, samples=4)[0]
@@ -62,3 +68,17 @@ def test_identical_instructions_give_no_effect(data, tmp_path):
 def test_needs_two_samples_and_a_group():
     with pytest.raises(ValueError, match="groups >= 1 and samples >= 2"):
         instruction_reliance(None, "unused", groups=0)
+
+
+def test_validate_sft_prints_and_writes_the_turn_profile(data, tmp_path, capsys):
+    from adageovln.cli import main
+    from adageovln.data.synthetic_trajectories import INSTRUCTIONS
+
+    _policy(list(INSTRUCTIONS)).save_pretrained(tmp_path / "p")
+    out = tmp_path / "v.json"
+    assert main(["validate-sft", "--policy", str(tmp_path / "p"), "--data", str(data), "--max-samples", "4",
+                 "--instruction-swap", "4", "--out", str(out)]) == 0
+    groups = json.loads(out.read_text())["instruction_swap"]
+    printed = capsys.readouterr().out
+    for g in groups:
+        assert f"window {g['group']} L1 by turn: " + " ".join(f"{v:.3f}" for v in g["l1_by_turn"]) in printed

@@ -255,6 +255,8 @@ def _validate_run(args: argparse.Namespace) -> int:
         for g in groups:
             print(f"{g['group']:<7} {int(g['turns']):<6} {g['l1']:.3f}  {g['agree']:.3f}  {g['accuracy']:.3f} "
                   f"({g['accuracy_swapped']:.3f})   {g['action_ce']:.3f} ({g['action_ce_swapped']:.3f})")
+        for g in groups:
+            print(f"window {g['group']} L1 by turn: " + " ".join(f"{v:.3f}" for v in g["l1_by_turn"]))
     if args.sibling_pairs:
         from adageovln.training.sibling_pairs import sibling_pair_scores
 

@@ -11,6 +11,9 @@ Positions are grouped by window (dialogue mode: window w covers steps w·W .. (w
 
 - `l1`: the mean L1 distance between the two action distributions (0 = the instruction is
   ignored, 2 = disjoint);
+- `l1_by_turn`: the same L1 per turn of the window (entry i: turn i, the (i+1)-th step of the
+  window, over the samples that reach it), which shows how far into a window the words still
+  reach the decision;
 - `agree`: how often the two argmax actions agree;
 - `accuracy` / `accuracy_swapped`, `action_ce` / `action_ce_swapped`: against the teacher's labels;
 - with a sub-goal head, on trajectories with its target: `subgoal_accuracy` /
@@ -42,7 +45,7 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
                          samples: int = 48, seed: int = 0) -> list[dict[str, float]]:
     """One dict per window group 0 .. `groups` − 1 that has samples (`samples` at most, spread
     evenly over the trajectories of `data` that reach it): `group`, `first_step`, `turns`, `l1`,
-    `agree`, `accuracy`, `accuracy_swapped`, `action_ce`, `action_ce_swapped` (see the module doc).
+    `l1_by_turn`, `agree`, `accuracy`, `accuracy_swapped`, `action_ce`, `action_ce_swapped` (see the module doc).
     Needs at least two trajectories per group (the swapped instruction comes from another one)."""
     if groups < 1 or samples < 2:
         raise ValueError(f"instruction_reliance needs groups >= 1 and samples >= 2, got {groups} and {samples}")
@@ -65,7 +68,7 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
                 members = [members[k] for k in evenly_spaced_indices(len(members), samples)]
                 if len(members) < 2:
                     continue
-                own, swapped, targets = [], [], []
+                own, swapped, targets, turn_of = [], [], [], []
                 subgoals: dict[str, list] = {"own": [], "swapped": [], "target": []}
                 for k, index in enumerate(members):
                     example = held_out.example(index, index)
@@ -76,10 +79,12 @@ def instruction_reliance(policy, data: str | Path, cache: str | Path | None = No
                         scores.append(turn_action_scores(capture.logits, batch["answer_turns"], first_tokens).cpu())
                         if subgoal_capture is not None:
                             subgoals[name].append(subgoal_capture.logits.argmax(dim=1).cpu())
-                    targets.extend(t[0] for t in example_turns(example))
+                    turns = example_turns(example)
+                    targets.extend(t[0] for t in turns)
+                    turn_of.extend(range(len(turns)))
                     subgoals["target"].extend(example.get("subgoals", []))
                 row = {"group": group, "first_step": first_step,
-                       **_compare(torch.cat(own), torch.cat(swapped), torch.tensor(targets))}
+                       **_compare(torch.cat(own), torch.cat(swapped), torch.tensor(targets), torch.tensor(turn_of))}
                 if subgoal_capture is not None:
                     row.update(_subgoal_hits(torch.cat(subgoals["own"]), torch.cat(subgoals["swapped"]),
                                              torch.tensor(subgoals["target"])))
@@ -102,13 +107,16 @@ def _subgoal_hits(own: torch.Tensor, swapped: torch.Tensor, target: torch.Tensor
             "subgoal_accuracy_swapped": float((swapped[has] == target[has]).float().mean())}
 
 
-def _compare(own: torch.Tensor, swapped: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-    """`own` / `swapped` `[N, 4]` action scores of the same turns, `target [N]` their labels."""
+def _compare(own: torch.Tensor, swapped: torch.Tensor, target: torch.Tensor, turn_of: torch.Tensor) -> dict:
+    """`own` / `swapped` `[N, 4]` action scores of the same turns, `target [N]` their labels,
+    `turn_of [N]` each turn's index in its window."""
     p, q = own.softmax(dim=1), swapped.softmax(dim=1)
+    l1 = (p - q).abs().sum(dim=1)
     ce = torch.nn.functional.cross_entropy
     return {
         "turns": float(len(target)),
-        "l1": float((p - q).abs().sum(dim=1).mean()),
+        "l1": float(l1.mean()),
+        "l1_by_turn": [float(l1[turn_of == i].mean()) for i in range(int(turn_of.max()) + 1)],
         "agree": float((own.argmax(dim=1) == swapped.argmax(dim=1)).float().mean()),
         "accuracy": float((own.argmax(dim=1) == target).float().mean()),
         "accuracy_swapped": float((swapped.argmax(dim=1) == target).float().mean()),
