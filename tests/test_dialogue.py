@@ -54,15 +54,15 @@ def _teacher_forced(policy, examples):
         capture.close()
 
 
-def _windows(policy, rgb, actions, geometry):
-    """Window examples over a trajectory with the agent's own actions as the turns' answers."""
+def _windows(policy, rgb, actions, geometry, width=WINDOW):
+    """Window examples of `width` turns over a trajectory with the agent's own actions as the turns' answers."""
     examples = []
-    for s in range(0, len(rgb), WINDOW):
+    for s in range(0, len(rgb), width):
         memory = sample_history(s, MEMORY)
-        frames = [*memory, *range(s, min(s + WINDOW, len(rgb)))]
+        frames = [*memory, *range(s, min(s + width, len(rgb)))]
         pixels = torch.cat([policy.processor.preprocess(np.ascontiguousarray(rgb[f]))[1] for f in frames])
         examples.append({"instruction": "walk to the sofa and stop.", "num_history": len(memory),
-                         "turns": [[a] for a in actions[s : s + WINDOW]], "pixel_values": pixels,
+                         "turns": [[a] for a in actions[s : s + width]], "pixel_values": pixels,
                          "geometry": {d: geometry[d][frames] for d in geometry}})
     return examples
 
@@ -116,6 +116,29 @@ def test_dialogue_agent_reusing_its_cache_equals_re_encoding_each_window(data):
     turns = [s.prompt_tokens for s in cached.stats]
     assert turns[1] > turns[0] and turns[WINDOW] < turns[WINDOW - 1]  # the window grows, then restarts
     assert [s.history_frames for s in cached.stats[: WINDOW + 1]] == [0, 0, 0, 0, 2]
+
+
+def test_a_shorter_window_at_inference_restarts_every_few_turns_as_training_windows_of_that_length(data):
+    policy = _policy(seed=3)
+    policy.use_window_turns(2)
+    rgb = Trajectories(data).rgb(0, list(range(11)))
+    agent, actions, logits = _run_agent(policy, rgb)
+    assert [s.history_frames for s in agent.stats[:5]] == [0, 0, 2, 2, 2]  # memory frames from step 2 on
+    tokens = [s.prompt_tokens for s in agent.stats]
+    # every window from step 2 on is re-prefilled alike: its first turn, then one turn more
+    assert tokens[1] > tokens[0] and len(set(tokens[2::2])) == 1 and len(set(tokens[3::2])) == 1 and tokens[3] > tokens[2]
+    geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
+    scores = _teacher_forced(policy, _windows(policy, rgb, actions, geometry, width=2))
+    assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
+
+
+def test_window_turns_are_a_dialogue_setting():
+    torch.manual_seed(0)
+    per_step = AdaGeoVLNPolicy.from_preset("tiny", corpus=["walk to the sofa and stop."])
+    with pytest.raises(ValueError, match="prompt_mode 'per_step'"):
+        per_step.use_window_turns(2)
+    with pytest.raises(ValueError, match="window_turns must be >= 1"):
+        _policy().use_window_turns(0)
 
 
 def test_a_one_turn_window_is_the_per_step_sample():

@@ -22,7 +22,7 @@ from adageovln.errors import RunFolderError
 from adageovln.evaluation.config import EvalConfig
 from adageovln.evaluation.metrics import aggregate
 from adageovln.evaluation.results import merge_run, rank_file, read_records, repair_tail
-from adageovln.evaluation.runner import Shard, plan_episodes, prepare_run_dir, run_eval, shard_episodes
+from adageovln.evaluation.runner import Shard, load_policy, plan_episodes, prepare_run_dir, run_eval, shard_episodes
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -320,6 +320,23 @@ def test_build_folders_of_dead_processes_are_removed(tmp_path):
 def test_fusion_variant_must_match_the_checkpoint(tiny_checkpoint, tiny_world, tmp_path):
     with pytest.raises(ValueError, match="trained with fusion 'hierarchical'"):
         run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "f", fusion="deep_x3"), shard=Shard(0, 1))
+
+
+def test_window_turns_change_a_dialogue_checkpoints_windows_and_refuse_a_per_step_one(tiny_checkpoint, tiny_world, tmp_path):
+    from adageovln.errors import ConfigError
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    torch.manual_seed(0)
+    AdaGeoVLNPolicy.from_preset("tiny", processor={"prompt_mode": "dialogue", "window_turns": 8}).save_pretrained(tmp_path / "d")
+    policy = load_policy(eval_config(tmp_path / "d", tiny_world, tmp_path / "r", window_turns=2), torch.device("cpu"))
+    assert policy.processor.config.window_turns == 2
+    assert load_policy(eval_config(tmp_path / "d", tiny_world, tmp_path / "r"), torch.device("cpu")).processor.config.window_turns == 8
+    with pytest.raises(ConfigError, match="--window-turns 2 changes dialogue windows.*prompt_mode 'per_step'"):
+        run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "p", window_turns=2), shard=Shard(0, 1))
+    assert not (tmp_path / "p").exists()  # refused before anything was written
+    with pytest.raises(ValueError, match="window_turns must be >= 1"):
+        EvalConfig(window_turns=0)
+    assert EvalConfig(window_turns=4).config_hash() != EvalConfig().config_hash()  # a measured field
 
 
 def test_config_is_strict_and_the_hash_ignores_execution_fields(tmp_path):

@@ -39,7 +39,7 @@ _CONFIG_FLAGS = {
     "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
     "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
-    "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
+    "window_turns": "window_turns", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
 _UNSET = object()
@@ -78,6 +78,9 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--decoding", default=d, choices=("scores", "generate"))
     parser.add_argument("--stop-threshold", default=d, type=float,
                         help="decision rule beside argmax: STOP exactly when P(STOP) >= this, else the best other action; tune it on another split (default: off)")
+    parser.add_argument("--window-turns", default=d, type=int,
+                        help="a dialogue checkpoint's window length at inference (turns per window, each window "
+                        "re-prefilled with the instruction; default: the checkpoint's own), a diagnostic")
     parser.add_argument("--instruction", default=d, choices=INSTRUCTION_SOURCES,
                         help="own (default), or other_path: each episode reads another path's instruction in the "
                         "same house, a language control to `compare` with the own run")

@@ -74,6 +74,10 @@ class EvalConfig:
     - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
       (the instruction of another path in the same house, `evaluation.instructions`): a language
       control, compared with the `own` run by `adageovln compare`.
+    - `window_turns`: an inference-time change of a dialogue checkpoint's window length (turns per
+      dialogue window, re-prefilled with the instruction and memory frames at each window start;
+      None: the checkpoint's own `window_turns`). A diagnostic beside the checkpoint's protocol:
+      the policy was trained on windows of its own length.
     - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
       habitat, a habitat preset (`streamvln` when None, `vlnce_224`, `rxr_challenge`, `navila_512`).
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the
@@ -104,6 +108,7 @@ class EvalConfig:
     camera_preset: str | None = None
     decoding: str = "scores"
     stop_threshold: float | None = None
+    window_turns: int | None = None
     instruction: str = "own"
     reuse_history: bool = True
     seed: int = 0
@@ -134,6 +139,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.memory_sample_every must be >= 1, got {self.memory_sample_every}")
         if self.stop_threshold is not None and not 0.0 < self.stop_threshold <= 1.0:
             raise ValueError(f"EvalConfig.stop_threshold must be in (0, 1] or None (argmax), got {self.stop_threshold}")
+        if self.window_turns is not None and self.window_turns < 1:
+            raise ValueError(f"EvalConfig.window_turns must be >= 1 or None (the checkpoint's), got {self.window_turns}")
         if self.instruction not in INSTRUCTION_SOURCES:
             raise ValueError(f"EvalConfig.instruction must be one of {INSTRUCTION_SOURCES}, got {self.instruction!r}")
         if self.decoding not in ("scores", "generate"):

@@ -147,7 +147,8 @@ def package_versions(backend: str) -> dict[str, str | None]:
 # ---------------------------------------------------------------------------------------- setup
 def check_checkpoint(config: EvalConfig) -> None:
     """A clear error if the checkpoint folder is missing or damaged (its configs, and the header of
-    each weights file), or its fusion is not `config.fusion`. Loads no weights."""
+    each weights file), its fusion is not `config.fusion`, or `config.window_turns` is set for a
+    checkpoint without dialogue windows. Loads no weights."""
     from adageovln.checkpoints import check_safetensors
     from adageovln.policy.config import PolicyConfig
     from adageovln.policy.modeling import GFM_FOLDER, MODEL_FILE
@@ -155,8 +156,11 @@ def check_checkpoint(config: EvalConfig) -> None:
 
     folder = config.checkpoint_folder()
     policy = PolicyConfig.load(folder)
-    ProcessorConfig.from_dict(read_json(folder / PROCESSOR_CONFIG, "the ProcessorConfig JSON object", CheckpointError),
-                              str(folder / PROCESSOR_CONFIG))
+    processor = ProcessorConfig.from_dict(
+        read_json(folder / PROCESSOR_CONFIG, "the ProcessorConfig JSON object", CheckpointError), str(folder / PROCESSOR_CONFIG))
+    if config.window_turns is not None and processor.prompt_mode != "dialogue":
+        raise ConfigError(f"--window-turns {config.window_turns} changes dialogue windows, but checkpoint {folder} uses "
+                          f"prompt_mode {processor.prompt_mode!r}: drop --window-turns or pass a dialogue checkpoint")
     check_safetensors(folder / MODEL_FILE)
     if policy.gfm_included:
         check_safetensors(folder / GFM_FOLDER / "model.safetensors")
@@ -219,11 +223,15 @@ def check_inputs(config: EvalConfig) -> list:
 
 
 def load_policy(config: EvalConfig, device: torch.device):
-    """The checkpoint's policy on `device`, after `check_checkpoint`."""
+    """The checkpoint's policy on `device`, after `check_checkpoint`, with `config.window_turns`
+    applied."""
     from adageovln.policy import AdaGeoVLNPolicy
 
     check_checkpoint(config)
-    return AdaGeoVLNPolicy.from_pretrained(config.checkpoint_folder()).to(device).eval()
+    policy = AdaGeoVLNPolicy.from_pretrained(config.checkpoint_folder()).to(device).eval()
+    if config.window_turns is not None:
+        policy.use_window_turns(config.window_turns)
+    return policy
 
 
 def tokens_per_frame(policy) -> int:

@@ -185,6 +185,15 @@ class AdaGeoVLNPolicy(nn.Module):
         self.config = dataclasses.replace(self.config, subgoal_classes=classes, subgoal_target=target)
         self.subgoal_head = nn.Linear(self.config.fusion_config.hidden_size, classes).to(self.device, self.dtype)
 
+    def use_window_turns(self, turns: int) -> None:
+        """Run this dialogue policy with windows of `turns` turns (an inference-time change: the
+        Agent re-prefills instruction + memory frames every `turns` steps; training samples and a
+        saved checkpoint take it too)."""
+        pc = self.processor.config
+        if pc.prompt_mode != "dialogue":
+            raise ValueError(f"window_turns applies to dialogue windows; this policy uses prompt_mode {pc.prompt_mode!r}")
+        self.processor.config = dataclasses.replace(pc, window_turns=turns)
+
     def attach_gfm(self, gfm) -> None:
         """Use `gfm` (frozen, eval) as the policy's geometry model."""
         fusion = self.config.fusion_config
