@@ -8,6 +8,7 @@ import torch
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
+from adageovln.errors import ConfigError
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.policy.processor import sample_history
 from adageovln.training.sft import LogitsCapture, SFTTask, sft_preset, turn_action_scores
@@ -135,9 +136,9 @@ def test_a_shorter_window_at_inference_restarts_every_few_turns_as_training_wind
 def test_window_turns_are_a_dialogue_setting():
     torch.manual_seed(0)
     per_step = AdaGeoVLNPolicy.from_preset("tiny", corpus=["walk to the sofa and stop."])
-    with pytest.raises(ValueError, match="prompt_mode 'per_step'"):
+    with pytest.raises(ConfigError, match="prompt_mode 'per_step'"):
         per_step.use_window_turns(2)
-    with pytest.raises(ValueError, match="window_turns must be >= 1"):
+    with pytest.raises(ConfigError, match="window_turns must be >= 1"):
         _policy().use_window_turns(0)
 
 

@@ -82,3 +82,16 @@ def test_validate_sft_prints_and_writes_the_turn_profile(data, tmp_path, capsys)
     printed = capsys.readouterr().out
     for g in groups:
         assert f"window {g['group']} L1 by turn: " + " ".join(f"{v:.3f}" for v in g["l1_by_turn"]) in printed
+
+
+def test_validate_sft_scores_shorter_windows_and_refuses_a_bad_length(data, tmp_path, capsys):
+    from adageovln.cli import main
+
+    _policy(["x"]).save_pretrained(tmp_path / "p")
+    out = tmp_path / "v.json"
+    assert main(["validate-sft", "--policy", str(tmp_path / "p"), "--data", str(data), "--max-samples", "4",
+                 "--instruction-swap", "4", "--window-turns", "2", "--out", str(out)]) == 0
+    groups = json.loads(out.read_text())["instruction_swap"]
+    assert [g["first_step"] for g in groups] == [0, 2, 4, 6] and {len(g["l1_by_turn"]) for g in groups} == {2}
+    assert main(["validate-sft", "--policy", str(tmp_path / "p"), "--data", str(data), "--window-turns", "0"]) == 2
+    assert "window_turns must be >= 1" in capsys.readouterr().err

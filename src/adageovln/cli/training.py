@@ -223,6 +223,8 @@ def _validate_args(parser: argparse.ArgumentParser) -> None:
                         help="also score the policy where --data's paths and their siblings (this trajectory root, "
                              "collected from a `world siblings` split) part: only the instruction tells the two apart")
     parser.add_argument("--max-pairs", type=int, default=256, help="sibling pairs to score, spread evenly")
+    parser.add_argument("--window-turns", type=int, metavar="N",
+                        help="score a dialogue policy on windows of N turns instead of its own length (as eval --window-turns)")
     parser.add_argument("--out", help="write the results as JSON here")
     add_threads(parser)
 
@@ -238,6 +240,8 @@ def _validate_run(args: argparse.Namespace) -> int:
 
     set_threads(args)
     policy = AdaGeoVLNPolicy.from_pretrained(args.policy)
+    if args.window_turns is not None:
+        policy.use_window_turns(args.window_turns)
     result = held_out_validator(args.data, args.cache, max_samples=args.max_samples)(policy)
     print(" ".join(f"{k} {v:.4g}" for k, v in result.items()))
     if args.spread:

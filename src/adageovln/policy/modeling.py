@@ -22,7 +22,7 @@ from torch import nn
 from adageovln.checkpoints import untied
 from adageovln.compute import DTYPE_NAMES, compute_dtype, dtype_name
 from adageovln.config import preset_lookup
-from adageovln.errors import CheckpointError
+from adageovln.errors import CheckpointError, ConfigError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
 from adageovln.policy.batching import make_batch, turn_decision_positions
 from adageovln.policy.config import PolicyConfig
@@ -188,10 +188,13 @@ class AdaGeoVLNPolicy(nn.Module):
     def use_window_turns(self, turns: int) -> None:
         """Run this dialogue policy with windows of `turns` turns (an inference-time change: the
         Agent re-prefills instruction + memory frames every `turns` steps; training samples and a
-        saved checkpoint take it too)."""
+        saved checkpoint take it too). A ConfigError for `turns` < 1 or a per-step policy."""
         pc = self.processor.config
+        if turns < 1:
+            raise ConfigError(f"window_turns must be >= 1 turn per dialogue window, got {turns}")
         if pc.prompt_mode != "dialogue":
-            raise ValueError(f"window_turns applies to dialogue windows; this policy uses prompt_mode {pc.prompt_mode!r}")
+            raise ConfigError(f"window_turns changes dialogue windows, but this policy uses prompt_mode {pc.prompt_mode!r}: "
+                              "leave the window length unset for it")
         self.processor.config = dataclasses.replace(pc, window_turns=turns)
 
     def attach_gfm(self, gfm) -> None:
