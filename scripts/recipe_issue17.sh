@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # Issue 17's data and policies, rebuilt from a fresh clone: the world build, the oracle trajectories
 # and their feature caches, the DAgger round from the shipped policy, policy B (session 14), the
-# second DAgger round from B, and policy C (session 15). Every stage writes runs/recipe/STAGE.done
+# second DAgger round from B, policy C (session 15), and the sibling paths of session 16's language
+# gate (last: neither B nor C trains on them). Every stage writes runs/recipe/STAGE.done
 # when it has finished, so rerunning the script skips what is done and resumes what was cut off
-# (every command it calls resumes its --out folder). Two processes at a time, one torch thread each.
+# (every command it calls resumes its --out folder). Two processes at a time, one torch thread each;
+# the SFT stages run alone, on RECIPE_SFT_THREADS torch threads (default 2).
 #
 #   bash scripts/recipe_issue17.sh            # all stages, in order
 #   bash scripts/recipe_issue17.sh oracle     # up to and including the named stage
 #   RECIPE_RUNS=/elsewhere/runs bash ...      # run folders elsewhere (e.g. the script runs from a
 #                                             # frozen worktree while the main one is edited)
 #
-# Stages: world, oracle, relabel, caches, siblings, dagger1, policy_b, dagger2, policy_c.
+# Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, siblings.
 # Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding issue 17's
 # runs from a fresh clone").
 set -euo pipefail
@@ -20,8 +22,9 @@ cd "$(dirname "$SELF")/.."
 R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default)
 DONE=$R/recipe
 mkdir -p "$DONE"
-UNTIL=${1:-policy_c}
-STAGES=(world oracle relabel caches siblings dagger1 policy_b dagger2 policy_c)
+STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c siblings)
+UNTIL=${1:-${STAGES[-1]}}
+SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 if [[ $UNTIL != _round && ! " ${STAGES[*]} " =~ " ${UNTIL} " ]]; then
     echo "unknown stage '$UNTIL'; stages: ${STAGES[*]}" >&2
     exit 2
@@ -135,7 +138,7 @@ sft() {  # sft INIT OUT DATA... -- CACHE...: session 14's continuation recipe (d
     local resume=()
     [[ -d $out/checkpoints ]] && resume=(--resume)
     "${CLI[@]}" train --preset small --prompt-mode dialogue --window-turns 16 --num-history 4 --gfm "$GFM" \
-        --init "$init" --data "${data[@]}" --cache "${cache[@]}" --threads 1 --max-steps 500 --batch 8 \
+        --init "$init" --data "${data[@]}" --cache "${cache[@]}" --threads "$SFT_THREADS" --max-steps 500 --batch 8 \
         --lr 3e-4 --class-balance 0.25 --subgoal-weight 0.5 --subgoal-target distance --save-every 25 \
         --val-every 250 --val-data "$R/traj_v5_rtd/val_unseen" --val-cache "$R/cache_v5_val" --out "$out" "${resume[@]}"
 }
