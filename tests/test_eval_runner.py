@@ -74,6 +74,7 @@ def test_records_hold_every_field_and_summary_is_their_aggregate(reference_run):
     assert summary["config_hash"] == EvalConfig.load(out / "config.json").config_hash()
     assert summary["versions"]["torch"] == torch.__version__ and summary["device"]["type"] == "cpu"
     assert summary["budget_scaling"]["total_layer_tokens"] == 21 * 24 * 4
+    assert summary["checkpoint"]["window_turns"] is None and "stop_turns" not in summary  # a per-step checkpoint
     views = [r for r in records if "view" in r]
     assert len(views) == 1
     held = views[0]["view"]["held"]
@@ -331,6 +332,13 @@ def test_window_turns_change_a_dialogue_checkpoints_windows_and_refuse_a_per_ste
     policy = load_policy(eval_config(tmp_path / "d", tiny_world, tmp_path / "r", window_turns=2), torch.device("cpu"))
     assert policy.processor.config.window_turns == 2
     assert load_policy(eval_config(tmp_path / "d", tiny_world, tmp_path / "r"), torch.device("cpu")).processor.config.window_turns == 8
+    summary = run_eval(eval_config(tmp_path / "d", tiny_world, tmp_path / "w2", num_episodes=2, window_turns=2,
+                                   view_episodes=0), shard=Shard(0, 1))
+    records = read_records(rank_file(tmp_path / "w2", 0, 1))
+    assert summary["checkpoint"]["window_turns"] == 2  # the length the agent ran, not the checkpoint's 8
+    stops = [len(r["agent_call_steps"]) - 1 for r in records if r["stop"]]
+    assert summary["stop_turns"] == {"window_turns": 2, "stops": len(stops), "first_window": sum(c < 2 for c in stops),
+                                     "by_turn": [sum(c % 2 == 0 for c in stops), sum(c % 2 == 1 for c in stops)]}
     with pytest.raises(ConfigError, match="--window-turns 2 changes dialogue windows.*prompt_mode 'per_step'"):
         run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "p", window_turns=2), shard=Shard(0, 1))
     assert not (tmp_path / "p").exists()  # refused before anything was written

@@ -6,7 +6,14 @@ import math
 
 import pytest
 
-from adageovln.evaluation.outcomes import OUTCOMES, episode_outcome, outcome_counts, outcome_line
+from adageovln.evaluation.outcomes import (
+    OUTCOMES,
+    episode_outcome,
+    outcome_counts,
+    outcome_line,
+    stop_turns,
+    stop_turns_line,
+)
 from adageovln.evaluation.results import summarize
 
 
@@ -60,3 +67,24 @@ def test_summary_carries_the_counts(tiny_checkpoint, tiny_world, tmp_path):
     assert sum(summary["outcomes"].values()) == summary["episodes"] == 3
     assert summary["outcomes"]["success"] == round(3 * summary["metrics"]["mean"]["success"])
     assert outcome_line(summary["outcomes"]) in run_report(summary)
+
+
+def _calls(calls: int, stop: bool, forced: bool = False) -> dict:
+    return {"agent_call_steps": list(range(calls)), "stop": stop, "forced_stop": forced}
+
+
+def test_stop_turns_place_each_policy_stop_in_its_window():
+    # STOPs at calls 16 (turn 0 of window 1), 32 (turn 0 of window 2), 5 (turn 5 of window 0) and
+    # 20 (turn 4 of window 1); a forced STOP and a timeout are not the policy's
+    records = [_calls(17, True), _calls(33, True), _calls(6, True), _calls(21, True),
+               _calls(40, False, forced=True), _calls(500, False)]
+    counts = stop_turns(records, 16)
+    assert counts["stops"] == 4 and counts["first_window"] == 1
+    assert counts["by_turn"][0] == 2 and counts["by_turn"][5] == 1 and counts["by_turn"][4] == 1
+    assert sum(counts["by_turn"]) == 4 and len(counts["by_turn"]) == 16
+    line = stop_turns_line(counts)
+    assert "0:2 4:1 5:1" in line and "2 of 4 (50%, 6% if spread evenly)" in line and "first window 1" in line
+    assert stop_turns(records, 1)["by_turn"] == [4]  # one-turn windows: every STOP at a re-prefill
+    assert stop_turns_line(stop_turns([_calls(9, False)], 4)).endswith("none")
+    with pytest.raises(ValueError, match="window_turns must be >= 1"):
+        stop_turns(records, 0)

@@ -16,6 +16,10 @@ falls in exactly one class:
 A forced STOP is the runner's, not the policy's, so it counts as "never stopped" here; a forced
 STOP inside the success distance is still a success, as in the metrics. A non-finite metric (a
 simulator without a geodesic) counts as not reached.
+
+For a dialogue checkpoint, `stop_turns` also says at which turn of its window each of the policy's
+STOPs came: turn 0 is the window's re-prefill (memory frames + instruction, no earlier turn in
+view), where the shipped policy's false STOPs gather (`docs/training.md`, session 19).
 """
 
 from __future__ import annotations
@@ -58,3 +62,36 @@ def outcome_line(counts: dict[str, int]) -> str:
         return "episode outcomes: no episodes"
     parts = [f"{OUTCOME_LABELS[name]} {counts[name]} ({100.0 * counts[name] / total:.0f}%)" for name in OUTCOMES]
     return "episode outcomes: " + "; ".join(parts)
+
+
+def stop_turns(records: list[dict[str, Any]], window_turns: int) -> dict[str, Any]:
+    """Where in its dialogue window of `window_turns` turns each policy STOP came.
+
+    A record's agent calls are its turns (`agent_call_steps`, one per call); a STOP ends the
+    episode, so it is the last call, turn (calls − 1) mod `window_turns` of window
+    (calls − 1) // `window_turns`. Forced STOPs and episodes without a STOP are left out.
+    Returns {"window_turns": W, "stops": n, "by_turn": [count at turn 0, …, turn W − 1],
+    "first_window": STOPs in window 0}.
+    """
+    if window_turns < 1:
+        raise ValueError(f"window_turns must be >= 1, got {window_turns}")
+    by_turn = [0] * window_turns
+    first_window = 0
+    for record in records:
+        if not record["stop"]:
+            continue
+        call = len(record["agent_call_steps"]) - 1
+        by_turn[call % window_turns] += 1
+        first_window += call < window_turns
+    return {"window_turns": window_turns, "stops": sum(by_turn), "by_turn": by_turn, "first_window": first_window}
+
+
+def stop_turns_line(counts: dict[str, Any]) -> str:
+    """One printable line of `stop_turns`: the share at the window's first turn against a uniform spread."""
+    stops, width = counts["stops"], counts["window_turns"]
+    if not stops:
+        return f"policy STOPs by turn of the {width}-turn dialogue window: none"
+    turns = " ".join(f"{t}:{n}" for t, n in enumerate(counts["by_turn"]) if n)
+    return (f"policy STOPs by turn of the {width}-turn dialogue window: {turns}; at turn 0 (re-prefill) "
+            f"{counts['by_turn'][0]} of {stops} ({100.0 * counts['by_turn'][0] / stops:.0f}%, "
+            f"{100.0 / width:.0f}% if spread evenly), in the first window {counts['first_window']}")

@@ -25,7 +25,7 @@ from typing import Any
 from adageovln.data.jsonl import read_jsonl
 from adageovln.errors import RunNotFound
 from adageovln.evaluation.metrics import aggregate
-from adageovln.evaluation.outcomes import outcome_counts
+from adageovln.evaluation.outcomes import outcome_counts, stop_turns
 
 MB = 10**6
 LATENCY_PARTS = ("gfm", "retention", "vlm", "env")
@@ -177,6 +177,9 @@ def merge_run(run_dir: str | Path, header: dict[str, Any] | None = None) -> dict
         "config_hash": config.config_hash(),
         "config": config.to_dict(),
     }
+    window_turns = meta.get("checkpoint", {}).get("window_turns")
+    if window_turns:  # a dialogue checkpoint (runs before session 19 did not record it)
+        summary["stop_turns"] = stop_turns(records, window_turns)
     with open(run_dir / f"episodes.jsonl.tmp.{os.getpid()}", "w", encoding="utf-8") as f:
         f.writelines(json.dumps(r, separators=(",", ":"), allow_nan=True) + "\n" for r in records)
     (run_dir / f"episodes.jsonl.tmp.{os.getpid()}").replace(run_dir / "episodes.jsonl")

@@ -487,7 +487,10 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
         "env": env_facts,
         "checkpoint": {"path": str(config.checkpoint_folder()), "sha256": checkpoint_digest(config.checkpoint_folder()),
                        "fusion": policy.config.fusion_config.mapping,
-                       "vlm_preset": policy.config.vlm_preset, "gfm_preset": policy.config.gfm_preset},
+                       "vlm_preset": policy.config.vlm_preset, "gfm_preset": policy.config.gfm_preset,
+                       # the window length the agent ran (after --window-turns); None: per-step prompt
+                       "window_turns": (policy.processor.config.window_turns
+                                        if policy.processor.config.prompt_mode == "dialogue" else None)},
         "budget_scaling": budget_scaling(agent, policy),
     }
     write_json(run_dir / f"rank{shard.rank}of{shard.world}.meta.json", meta)
