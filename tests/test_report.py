@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from eval_support import eval_config
 
-from adageovln.evaluation.report import format_number, write_report
+from adageovln.evaluation.outcomes import outcome_counts, stop_turns
+from adageovln.evaluation.report import _outcome_table, format_number, write_report
 from adageovln.evaluation.results import read_records
 from adageovln.evaluation.runner import Shard, run_eval
 from adageovln.evaluation.tables import METRIC_COLUMNS
@@ -87,3 +88,12 @@ def test_screenshot_is_not_blank(report, tmp_path):
     assert pixels.shape[:2] == (1800, 1280)
     assert pixels.std() > 10  # text, tables, maps and frames: far from a uniform page
     assert len(np.unique(pixels.reshape(-1, 3)[::97], axis=0)) > 50
+
+
+def test_the_outcome_section_shows_where_a_dialogue_policy_stopped():
+    records = [{"metrics": {"success": 0.0, "oracle_success": 0.0}, "stop": True, "agent_call_steps": list(range(calls))}
+               for calls in (17, 17, 5)]
+    summary = {"outcomes": outcome_counts(records), "stop_turns": stop_turns(records, 16)}
+    section = _outcome_table(summary, records)
+    assert "16-turn dialogue window: 0:2 4:1; at turn 0 (re-prefill) 2 of 3 (67%, 6% if spread evenly)" in section
+    assert "dialogue window" not in _outcome_table({"outcomes": summary["outcomes"]}, records)  # a per-step run

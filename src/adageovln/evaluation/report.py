@@ -22,7 +22,7 @@ from typing import Any
 
 from adageovln.constants import ACTION_NAMES, SUCCESS_DISTANCE
 from adageovln.errors import RunNotFound
-from adageovln.evaluation.outcomes import OUTCOME_LABELS, OUTCOMES, outcome_counts
+from adageovln.evaluation.outcomes import OUTCOME_LABELS, OUTCOMES, outcome_counts, stop_turns_line
 from adageovln.evaluation.results import load_summary, read_records
 from adageovln.evaluation.tables import MEMORY_LABELS, METRIC_COLUMNS, budget_line, metric_columns
 
@@ -113,9 +113,11 @@ def _outcome_table(summary: dict[str, Any], records: list[dict[str, Any]]) -> st
     rows = "".join(f"<tr><td class='l'>{html.escape(OUTCOME_LABELS[name])}</td>"
                    f"<td><span data-key='outcomes.{name}'>{counts[name]}</span></td>"
                    f"<td>{100.0 * counts[name] / total:.0f}</td></tr>" for name in OUTCOMES)
+    stops = (f"<p class='facts'>{html.escape(stop_turns_line(summary['stop_turns']))}</p>"
+             if "stop_turns" in summary else "")  # dialogue checkpoints (runs since session 19)
     return (f"<table><tr><th class='l'>how the episode ended</th><th>episodes</th><th>%</th></tr>{rows}</table>"
             "<p class='facts'>\"within it\": within the success distance at some step (OS); a forced STOP is "
-            "not the policy's, so it counts as never stopped.</p>")
+            "not the policy's, so it counts as never stopped.</p>" + stops)
 
 
 def _episode_table(records: list[dict[str, Any]], max_rows: int) -> str:
