@@ -9,11 +9,13 @@ import torch
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
+from adageovln.errors import DatasetError
 from adageovln.geometry import VGGT, VGGTConfig
 from adageovln.training.action_probe import (
     ProbeConfig,
     action_probe,
     fit_probe,
+    frame_targets,
     per_action_recall,
     probe_features,
     token_features,
@@ -100,3 +102,60 @@ def test_probe_features_are_pooled_frames_and_their_change(tmp_path):
     assert torch.equal(x_one, x[: trajectories.entries[0].num_frames])
     with pytest.raises(ValueError, match="--depth"):
         probe_features(tmp_path / "traj", tmp_path / "cache", 11, (2, 3))
+
+
+def test_the_probe_reads_seven_room_classes_when_the_target_is_rooms():
+    g = torch.Generator().manual_seed(0)
+
+    def rooms(n):
+        y = torch.randint(0, 7, (n,), generator=g)
+        return torch.eye(7, 12)[y] * 5 + torch.randn(n, 12, generator=g), y
+
+    (xt, yt), (xv, yv) = rooms(1400), rooms(350)
+    result = fit_probe(xt, yt, xv, yv, ProbeConfig(target="rooms", epochs=20, batch=64, lr=1e-2))
+    assert set(result["val"]) == {"bedroom", "kitchen", "living room", "bathroom", "hallway", "office", "dining room",
+                                  "balanced_accuracy"}
+    assert result["val"]["balanced_accuracy"] > 0.9
+    assert result["majority_baseline_val"]["balanced_accuracy"] == pytest.approx(1 / 7)
+    with pytest.raises(ValueError, match="target"):
+        ProbeConfig(target="objects")
+
+
+def _world_root(tmp_path):
+    """A trajectory root whose two trajectories stand, frame by frame, at the centres of a generated
+    house's rooms in order, with the house saved in a world build's scenes/."""
+    import json
+
+    from adageovln.envs.world.generator import generate_house
+    from adageovln.envs.world.scenes import scene_file
+
+    house = generate_house("train", 3, 0)
+    scene_id = "world/train_0003_s0"
+    (tmp_path / "world" / "scenes").mkdir(parents=True)
+    house.save(scene_file(tmp_path / "world" / "scenes", scene_id))
+    write_synthetic(tmp_path / "traj", num_trajectories=2, frames=5, size=64)
+    path = tmp_path / "traj" / "annotations.json"
+    entries = json.loads(path.read_text())
+    centres = [[r.center[0], 0.0, r.center[1], 0.0] for r in house.rooms]
+    for entry in entries:
+        entry["scene_id"] = scene_id
+        entry["poses"] = (centres * 5)[:5]
+    path.write_text(json.dumps(entries))
+    return house
+
+
+def test_the_rooms_target_is_the_room_type_at_each_pose(tmp_path):
+    from adageovln.envs.world.house import ROOM_TYPES
+
+    house = _world_root(tmp_path)
+    rooms = frame_targets("rooms", tmp_path / "world")
+    entry = Trajectories(tmp_path / "traj").entries[0]
+    expected = [ROOM_TYPES.index(r.type) for r in house.rooms] * 5
+    assert rooms(entry) == expected[:5]
+    assert frame_targets("actions")(entry) == entry.step_labels()[:5]
+    with pytest.raises(DatasetError, match="scenes/ folder"):
+        frame_targets("rooms", tmp_path / "traj")
+    plain = tmp_path / "plain"
+    write_synthetic(plain, num_trajectories=1, frames=3, size=64)
+    with pytest.raises(DatasetError, match="no scene_id"):
+        rooms(Trajectories(plain).entries[0])

@@ -304,6 +304,10 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
                         help="linear: pooled frame + change; token_mean: per-token MLP averaged over the "
                              "frame's grouped tokens (the policy's readout shape)")
     parser.add_argument("--no-position", action="store_true", help="token_mean without the token position embedding")
+    parser.add_argument("--target", choices=["actions", "rooms"], default="actions",
+                        help="what the probe reads: the oracle's action, or the type of the room the agent stands "
+                             "in (built-in world trajectories; needs --world)")
+    parser.add_argument("--world", help="the world build (adageovln world build --out) whose houses --target rooms reads")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -318,10 +322,11 @@ def _probe_run(args: argparse.Namespace) -> int:
 
     set_threads(args)
     config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
-                         readout=args.readout, position=not args.no_position)
-    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config)
-    print(f"{args.readout} action probe on depth-{args.depth} GFM features ({result['features']} inputs, "
-          f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per action")
+                         readout=args.readout, position=not args.no_position, target=args.target)
+    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world)
+    what = "action" if args.target == "actions" else "room type"
+    print(f"{args.readout} {what} probe on depth-{args.depth} GFM features ({result['features']} inputs, "
+          f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per class")
     for split in ("train", "val", "majority_baseline_val"):
         print(f"  {split:22s} " + "  ".join(f"{k} {v:.3f}" for k, v in result[split].items()))
     if args.out:
@@ -382,6 +387,7 @@ COMMANDS: list[Command] = [
      _validate_args, _validate_run),
     ("mark-partings", "weight the frames where paths and their siblings part (only the instruction tells them apart)",
      _mark_args, _mark_run),
-    ("probe-actions", "how well a small probe reads the oracle's actions from cached GFM features (held out)",
+    ("probe-actions", "how well a small probe reads the oracle's actions (or the room type) from cached GFM "
+                      "features (held out)",
      _probe_args, _probe_run),
 ]

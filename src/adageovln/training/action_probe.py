@@ -17,20 +17,31 @@ training set's statistics:
   fusion's Z, `fusion.branch.group_2x2`), plus a learned embedding per token position unless
   `position=False`, through a per-token MLP, averaged over the tokens, into a linear layer. With
   SFT's batch and step count it shows how many samples such a readout needs.
+
+Two targets (`ProbeConfig.target`): `actions`, each frame's oracle label, and `rooms`, the type
+of the room the agent stands in (`ROOM_TYPES`, from the built-in world's houses and the frame's
+pose: `envs.world.subgoals.room_types`). The rooms probe asks whether the features carry what the
+instructions name after their opening phrase ("into the kitchen"): a policy cannot follow a room
+name it cannot see. It needs trajectories of the built-in world (`scene_id` and per-frame `poses`)
+and the build's folder, whose `scenes/` hold the houses.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from adageovln.constants import ACTION_NAMES
-from adageovln.data.trajectories import Trajectories
+from adageovln.data.trajectories import Annotation, Trajectories
+from adageovln.envs.world.house import ROOM_TYPES
+from adageovln.errors import DatasetError
 from adageovln.fusion.branch import group_2x2
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.sft import action_weights, per_action_recall
@@ -50,23 +61,29 @@ class ProbeConfig:
     readout: str = "linear"  # or "token_mean" (see the module doc)
     hidden: int = 64  # token_mean: width of the per-token MLP
     position: bool = True  # token_mean: add a learned embedding per token position
+    target: str = "actions"  # or "rooms" (see the module doc)
 
     def __post_init__(self) -> None:
         if self.readout not in READOUTS:
             raise ValueError(f"ProbeConfig.readout must be one of {READOUTS}, got {self.readout!r}")
+        if self.target not in TARGET_CLASSES:
+            raise ValueError(f"ProbeConfig.target must be one of {tuple(TARGET_CLASSES)}, got {self.target!r}")
 
 
 READOUTS = ("linear", "token_mean")
+TARGET_CLASSES = {"actions": ACTION_NAMES, "rooms": ROOM_TYPES}  # target -> its class names, by id
 
 
 class TokenMeanReadout(nn.Module):
-    """`x: [B, tokens, F]` → action logits `[B, 4]`: head(mean over tokens of MLP(x + position))."""
+    """`x: [B, tokens, F]` → class logits `[B, classes]` (the 4 actions by default): head(mean over
+    tokens of MLP(x + position))."""
 
-    def __init__(self, tokens: int, width: int, hidden: int, position: bool = True) -> None:
+    def __init__(self, tokens: int, width: int, hidden: int, position: bool = True,
+                 classes: int = len(ACTION_NAMES)) -> None:
         super().__init__()
         self.position = nn.Parameter(torch.zeros(tokens, width)) if position else None
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, hidden))
-        self.head = nn.Linear(hidden, len(ACTION_NAMES))
+        self.head = nn.Linear(hidden, classes)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.position is not None:
@@ -74,9 +91,37 @@ class TokenMeanReadout(nn.Module):
         return self.head(self.mlp(x).mean(1))
 
 
-def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | None):
+def frame_targets(target: str, world: str | Path | None = None) -> Callable[[Annotation], list[int]]:
+    """The per-frame classes of `target` for one trajectory entry (-1: no class, the frame is left
+    out): its action labels, or the ROOM_TYPES index of the room at each pose, read from the
+    houses of the world build `world` (needed for "rooms")."""
+    if target == "actions":
+        return lambda entry: entry.step_labels()[: entry.num_frames]
+    if target != "rooms":
+        raise ValueError(f"probe target must be one of {tuple(TARGET_CLASSES)}, got {target!r}")
+    if world is None or not (Path(world) / "scenes").is_dir():
+        raise DatasetError(f"the rooms probe reads the houses of a world build: {world!r} has no scenes/ folder; "
+                           "pass the folder `adageovln world build --out` wrote (e.g. runs/world_v2)")
+    from adageovln.envs.world.scenes import SceneStore
+    from adageovln.envs.world.subgoals import room_types
+
+    store = SceneStore(Path(world) / "scenes")
+
+    def rooms(entry: Annotation) -> list[int]:
+        poses = entry.extra.get("poses")
+        if "scene_id" not in entry.extra or poses is None or len(poses) < entry.num_frames:
+            raise DatasetError(f"trajectory {entry.id} has no scene_id or no pose per frame: the rooms probe needs "
+                               "trajectories collected in the built-in world (collect-trajectories)")
+        points = np.asarray(poses, dtype=np.float64)[: entry.num_frames, :3]
+        return room_types(store.house(entry.extra["scene_id"]), points).tolist()
+
+    return rooms
+
+
+def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | None,
+                  targets: Callable[[Annotation], list[int]]):
     """Per trajectory of `data` (its first `limit`): (features `[T, grid_h · grid_w, 2C]` float32
-    in row-major patch order, grid_h, grid_w, the T action labels)."""
+    in row-major patch order, grid_h, grid_w, the T frame targets of `targets`)."""
     trajectories = Trajectories(data)
     if limit is not None:
         trajectories.entries = trajectories.entries[:limit]
@@ -88,41 +133,54 @@ def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | 
     for entry in trajectories.entries:
         tokens = features.features(entry.id)[depth].float()  # [T, gh*gw, 2C]
         rows = round((tokens.shape[1] * height / width) ** 0.5)  # the patch grid has the image's aspect
-        yield tokens, rows, tokens.shape[1] // rows, entry.step_labels()[: entry.num_frames]
+        entry_targets = targets(entry)
+        yield tokens, rows, tokens.shape[1] // rows, entry_targets
+
+
+def _kept(x: torch.Tensor, labels: list[int]) -> tuple[torch.Tensor, list[int]]:
+    """The rows of `x` (one per frame) and the labels of the frames that have a class (label >= 0)."""
+    keep = [i for i, y in enumerate(labels) if y >= 0]
+    return x[keep], [labels[i] for i in keep]
 
 
 def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[int, int],
-                   limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """`linear` inputs: (X `[samples, 2 · 2C · rows · cols]` float32, y `[samples]` action ids) of
-    every frame of the trajectories in `data` (its first `limit` only, if given), from their
-    feature `cache` (see the module doc)."""
+                   limit: int | None = None, targets: Callable[[Annotation], list[int]] | None = None,
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """`linear` inputs: (X `[samples, 2 · 2C · rows · cols]` float32, y `[samples]` class ids) of
+    every frame of the trajectories in `data` (its first `limit` only, if given) that has a class
+    in `targets` (`frame_targets`; default the action labels), from their feature `cache` (see
+    the module doc)."""
     xs, ys = [], []
-    for tokens, rows, cols, labels in _cached_grids(data, cache, depth, limit):
+    for tokens, rows, cols, labels in _cached_grids(data, cache, depth, limit, targets or frame_targets("actions")):
         grid = tokens.reshape(tokens.shape[0], rows, cols, -1).permute(0, 3, 1, 2)
         pooled = F.adaptive_avg_pool2d(grid, pool).flatten(1)
         previous = torch.cat([pooled[:1], pooled[:-1]])
-        xs.append(torch.cat([pooled, pooled - previous], dim=1))
-        ys.extend(labels)
+        x, y = _kept(torch.cat([pooled, pooled - previous], dim=1), labels)
+        xs.append(x)
+        ys.extend(y)
     return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
 
 
-def token_features(data: str | Path, cache: str | Path, depth: int,
-                   limit: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def token_features(data: str | Path, cache: str | Path, depth: int, limit: int | None = None,
+                   targets: Callable[[Annotation], list[int]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """`token_mean` inputs: (X `[samples, (grid_h/2)·(grid_w/2), 4 · 2C]`, the 2×2-grouped tokens of
     each frame, y `[samples]`), frames in the order of `probe_features`."""
     xs, ys = [], []
-    for tokens, rows, cols, labels in _cached_grids(data, cache, depth, limit):
-        xs.append(group_2x2(tokens, rows, cols))
-        ys.extend(labels)
+    for tokens, rows, cols, labels in _cached_grids(data, cache, depth, limit, targets or frame_targets("actions")):
+        x, y = _kept(group_2x2(tokens, rows, cols), labels)
+        xs.append(x)
+        ys.extend(y)
     return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
 
 
 def fit_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor, y_val: torch.Tensor,
               config: ProbeConfig | None = None) -> dict:
     """Train the probe of `config.readout` on (x_train, y_train) (`[N, F]` for `linear`,
-    `[N, tokens, F]` for `token_mean`); per-action recall and balanced accuracy on both sets, next
-    to the majority-action baseline (balanced accuracy 1 / number of actions present)."""
+    `[N, tokens, F]` for `token_mean`; y: class ids of `config.target`); per-class recall and
+    balanced accuracy on both sets, next to the majority-class baseline (balanced accuracy
+    1 / number of classes present)."""
     config = config or ProbeConfig()
+    names = TARGET_CLASSES[config.target]
     expected = 2 if config.readout == "linear" else 3
     if x_train.dim() != expected or x_val.dim() != expected:
         raise ValueError(f"the {config.readout} probe takes inputs of {expected} dimensions, got "
@@ -131,11 +189,11 @@ def fit_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor,
     dims = tuple(range(x_train.dim() - 1))  # statistics per feature channel
     mean, std = x_train.mean(dims), x_train.std(dims) + 1e-5
     x_train, x_val = (x_train - mean) / std, (x_val - mean) / std
-    weights = action_weights(y_train.tolist(), config.class_balance)
+    weights = action_weights(y_train.tolist(), config.class_balance, len(names))
     if config.readout == "linear":
-        probe = nn.Linear(x_train.shape[1], len(ACTION_NAMES))
+        probe = nn.Linear(x_train.shape[1], len(names))
     else:
-        probe = TokenMeanReadout(x_train.shape[1], x_train.shape[2], config.hidden, config.position)
+        probe = TokenMeanReadout(x_train.shape[1], x_train.shape[2], config.hidden, config.position, len(names))
     optimizer = torch.optim.AdamW(probe.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     for _ in range(config.epochs):
         order = torch.randperm(len(y_train))
@@ -146,24 +204,26 @@ def fit_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor,
             loss.backward()
             optimizer.step()
     with torch.no_grad():
-        train = per_action_recall(probe(x_train).argmax(1), y_train)
-        val = per_action_recall(probe(x_val).argmax(1), y_val)
-    majority = int(torch.bincount(y_train, minlength=len(ACTION_NAMES)).argmax())
+        train = per_action_recall(probe(x_train).argmax(1), y_train, names)
+        val = per_action_recall(probe(x_val).argmax(1), y_val, names)
+    majority = int(torch.bincount(y_train, minlength=len(names)).argmax())
     return {"train": train, "val": val,
-            "majority_baseline_val": per_action_recall(torch.full_like(y_val, majority), y_val),
+            "majority_baseline_val": per_action_recall(torch.full_like(y_val, majority), y_val, names),
             "samples": {"train": len(y_train), "val": len(y_val)}, "features": int(x_train[0].numel())}
 
 
 def action_probe(data: str | Path, cache: str | Path, val_data: str | Path, val_cache: str | Path,
-                 config: ProbeConfig | None = None) -> dict:
-    """`fit_probe` on the features of two trajectory sets (train on `data`, score `val_data`)."""
+                 config: ProbeConfig | None = None, world: str | Path | None = None) -> dict:
+    """`fit_probe` on the features of two trajectory sets (train on `data`, score `val_data`);
+    `world`: the world build whose houses the "rooms" target reads."""
     config = config or ProbeConfig()
+    targets = frame_targets(config.target, world)
     if config.readout == "linear":
-        x_train, y_train = probe_features(data, cache, config.depth, config.pool, config.train_limit)
-        x_val, y_val = probe_features(val_data, val_cache, config.depth, config.pool)
+        x_train, y_train = probe_features(data, cache, config.depth, config.pool, config.train_limit, targets)
+        x_val, y_val = probe_features(val_data, val_cache, config.depth, config.pool, targets=targets)
     else:
-        x_train, y_train = token_features(data, cache, config.depth, config.train_limit)
-        x_val, y_val = token_features(val_data, val_cache, config.depth)
+        x_train, y_train = token_features(data, cache, config.depth, config.train_limit, targets)
+        x_val, y_val = token_features(val_data, val_cache, config.depth, targets=targets)
     result = fit_probe(x_train, y_train, x_val, y_val, config)
     result["config"] = dataclasses.asdict(config)
     return result

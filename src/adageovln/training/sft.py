@@ -287,9 +287,11 @@ def first_action_hits(scores: torch.Tensor, targets: list[int]) -> dict[str, flo
     return out
 
 
-def per_action_recall(predicted: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
-    """Recall of each action present in `target`, and `balanced_accuracy`, their mean."""
-    out = {name: float((predicted[target == a] == a).float().mean()) for a, name in enumerate(ACTION_NAMES)
+def per_action_recall(predicted: torch.Tensor, target: torch.Tensor,
+                      names: tuple[str, ...] = ACTION_NAMES) -> dict[str, float]:
+    """Recall of each class present in `target` (class i named `names[i]`; the actions by
+    default), and `balanced_accuracy`, their mean."""
+    out = {name: float((predicted[target == a] == a).float().mean()) for a, name in enumerate(names)
            if bool((target == a).any())}
     out["balanced_accuracy"] = sum(out.values()) / len(out)
     return out
@@ -453,14 +455,15 @@ def repeated_index(turn_firsts: list[list[int]], repeat: dict) -> list[int]:
     return [i for i, firsts in enumerate(turn_firsts) for _ in range(max(counts[a] for a in firsts))]
 
 
-def action_weights(first_actions: list[int], power: float) -> torch.Tensor:
-    """`[4]` loss weight per action id: `(1 / freq_a)^power`, normalised so that the mean weight over
-    `first_actions` (one per sample) is 1; actions absent from the data get weight 0 (never used)."""
+def action_weights(first_actions: list[int], power: float, num_classes: int = len(ACTION_NAMES)) -> torch.Tensor:
+    """`[num_classes]` loss weight per class id (the 4 actions by default): `(1 / freq_a)^power`,
+    normalised so that the mean weight over `first_actions` (one per sample) is 1; classes absent
+    from the data get weight 0 (never used)."""
     if power < 0:
         raise ValueError(f"class_balance must be >= 0 (0 = plain cross-entropy), got {power}")
-    counts = torch.bincount(torch.tensor(first_actions, dtype=torch.long), minlength=len(ACTION_NAMES)).double()
+    counts = torch.bincount(torch.tensor(first_actions, dtype=torch.long), minlength=num_classes).double()
     present = counts > 0
-    weights = torch.zeros(len(ACTION_NAMES), dtype=torch.float64)
+    weights = torch.zeros(num_classes, dtype=torch.float64)
     weights[present] = (counts.sum() / counts[present]) ** power
     weights *= counts.sum() / (weights * counts).sum()
     return weights.float()

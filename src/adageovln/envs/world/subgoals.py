@@ -57,8 +57,9 @@ def route_waypoints(env, episode) -> np.ndarray:
     return route[keep][1:] if keep.sum() > 1 else route[-1:]
 
 
-def _room_types(house: House, points: np.ndarray) -> np.ndarray:
-    """int [n]: ROOM_TYPES index of each point's room; points in no room take the next known one."""
+def room_types(house: House, points: np.ndarray) -> np.ndarray:
+    """int [n]: ROOM_TYPES index of each point's room (`points` [n, 3] world x, y, z); points in no
+    room (a doorway) take the next known one, and all are -1 in a house without rooms."""
     rooms = [house.room_at(float(p[0]), float(p[2])) for p in points]
     for i in range(len(rooms) - 2, -1, -1):
         if rooms[i] < 0:
@@ -101,9 +102,9 @@ def subgoal_rooms(house: House, waypoints, positions) -> list[int]:
     """Per position (`positions` [T, 3] world points, frames in order) the ROOM_TYPES index of the
     room the route enters next (see the module docstring); -1 where the house has no room at all."""
     route, where = _route_and_positions(waypoints, positions)
-    route_rooms = _room_types(house, route)
+    route_rooms = room_types(house, route)
     out = []
-    for progress, here in zip(_progress(route, where), _room_types(house, where), strict=True):
+    for progress, here in zip(_progress(route, where), room_types(house, where), strict=True):
         ahead = route_rooms[progress:]
         other = ahead[ahead != here]
         out.append(int(other[0]) if len(other) else int(route_rooms[-1]))
