@@ -16,6 +16,7 @@ from adageovln.training.action_probe import (
     action_probe,
     fit_probe,
     frame_targets,
+    image_token_features,
     per_action_recall,
     probe_features,
     token_features,
@@ -159,3 +160,43 @@ def test_the_rooms_target_is_the_room_type_at_each_pose(tmp_path):
     write_synthetic(plain, num_trajectories=1, frames=3, size=64)
     with pytest.raises(DatasetError, match="no scene_id"):
         rooms(Trajectories(plain).entries[0])
+
+
+def test_image_token_features_are_the_policys_own_tokens(tmp_path):
+    import numpy as np
+
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    write_synthetic(tmp_path / "traj", num_trajectories=2, frames=4, size=64)
+    trajectories = Trajectories(tmp_path / "traj")
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny").eval()
+    tokens, y = image_token_features(tmp_path / "traj", policy, pooled=False)
+    per_image = policy.processor.config.tokens_per_image
+    assert tokens.shape == (8, per_image, policy.vlm.config.text_config.hidden_size)
+    assert y.tolist() == [a for e in trajectories.entries for a in e.step_labels()]
+    rgb = trajectories.rgb(1, [2])[0]
+    with torch.no_grad():
+        own = policy.encode_images(policy.processor.preprocess(np.ascontiguousarray(rgb))[1], 1)
+    assert torch.allclose(tokens[4 + 2], own.float(), atol=1e-5)  # trajectory 1, frame 2
+    pooled, _ = image_token_features(tmp_path / "traj", policy, pooled=True)
+    width = tokens.shape[-1]
+    assert torch.allclose(pooled[:, :width], tokens.mean(1), atol=1e-6)
+    assert torch.allclose(pooled[4, width:], torch.zeros(width))  # a trajectory's first frame has no change
+    assert torch.allclose(pooled[6, width:], tokens[6].mean(0) - tokens[5].mean(0), atol=1e-6)
+    result = action_probe(tmp_path / "traj", None, tmp_path / "traj", None, ProbeConfig(epochs=2), policy=policy)
+    assert result["samples"]["val"] == 8 and result["features"] == 2 * width
+    with pytest.raises(ValueError, match="feature cache of both"):
+        action_probe(tmp_path / "traj", None, tmp_path / "traj", None, ProbeConfig(epochs=2))
+
+
+def test_probe_actions_cli_needs_the_caches_or_a_policy(tmp_path, capsys):
+    from adageovln.cli import main
+
+    write_synthetic(tmp_path / "traj", num_trajectories=1, frames=3, size=64)
+    root = str(tmp_path / "traj")
+    assert main(["probe-actions", "--data", root, "--val-data", root, "--cache", root]) == 2
+    assert "give --cache and --val-cache" in capsys.readouterr().err
+    assert main(["probe-actions", "--data", root, "--val-data", root, "--cache", root, "--val-cache", root,
+                 "--target", "rooms"]) == 2  # no --world: the houses are unknown
+    assert "has no scenes/ folder" in capsys.readouterr().err

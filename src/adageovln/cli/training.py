@@ -295,9 +295,11 @@ def _mark_run(args: argparse.Namespace) -> int:
 
 def _probe_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="training trajectory root")
-    parser.add_argument("--cache", required=True, help="its GFM feature cache (cache-features)")
+    parser.add_argument("--cache", help="its GFM feature cache (cache-features); not read with --policy")
     parser.add_argument("--val-data", required=True, help="held-out trajectory root (e.g. val_unseen houses)")
-    parser.add_argument("--val-cache", required=True, help="its GFM feature cache")
+    parser.add_argument("--val-cache", help="its GFM feature cache")
+    parser.add_argument("--policy", help="probe this policy checkpoint's own image tokens (its VLM vision tower) "
+                                         "instead of cached GFM features")
     parser.add_argument("--depth", type=int, default=23, help="aggregator depth whose features are probed")
     parser.add_argument("--limit", type=int, help="train on the first N trajectories of --data only")
     parser.add_argument("--readout", choices=["linear", "token_mean"], default="linear",
@@ -318,14 +320,24 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
 def _probe_run(args: argparse.Namespace) -> int:
     import json
 
+    from adageovln.errors import ConfigError
     from adageovln.training.action_probe import ProbeConfig, action_probe
 
     set_threads(args)
     config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
                          readout=args.readout, position=not args.no_position, target=args.target)
-    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world)
+    if args.policy is None and (args.cache is None or args.val_cache is None):
+        raise ConfigError("probe-actions reads cached GFM features: give --cache and --val-cache "
+                          "(adageovln cache-features), or --policy CKPT to probe a policy's image tokens")
+    policy = None
+    if args.policy is not None:
+        from adageovln.policy import AdaGeoVLNPolicy
+
+        policy = AdaGeoVLNPolicy.from_pretrained(args.policy).eval()
+    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world, policy=policy)
     what = "action" if args.target == "actions" else "room type"
-    print(f"{args.readout} {what} probe on depth-{args.depth} GFM features ({result['features']} inputs, "
+    source = f"{args.policy}'s image tokens" if policy is not None else f"depth-{args.depth} GFM features"
+    print(f"{args.readout} {what} probe on {source} ({result['features']} inputs, "
           f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per class")
     for split in ("train", "val", "majority_baseline_val"):
         print(f"  {split:22s} " + "  ".join(f"{k} {v:.3f}" for k, v in result[split].items()))

@@ -24,6 +24,11 @@ pose: `envs.world.subgoals.room_types`). The rooms probe asks whether the featur
 instructions name after their opening phrase ("into the kitchen"): a policy cannot follow a room
 name it cannot see. It needs trajectories of the built-in world (`scene_id` and per-frame `poses`)
 and the build's folder, whose `scenes/` hold the houses.
+
+With a policy (`action_probe(..., policy=...)`) the inputs are that policy's own image tokens
+instead (its VLM vision tower and merger, `AdaGeoVLNPolicy.encode_images`, what the decoder reads
+for a frame before any fusion Δ): `linear` then reads the mean token and its change from the
+previous frame, `token_mean` the tokens.
 """
 
 from __future__ import annotations
@@ -173,6 +178,33 @@ def token_features(data: str | Path, cache: str | Path, depth: int, limit: int |
     return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
 
 
+@torch.no_grad()
+def image_token_features(data: str | Path, policy, pooled: bool, limit: int | None = None,
+                         targets: Callable[[Annotation], list[int]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Probe inputs from `policy`'s image tokens, frames in the order of `probe_features` (the
+    frames `targets` gives a class): (X, y `[samples]`), X the tokens `[samples, tokens_per_image, D]`
+    (`token_mean`), or with `pooled` the mean token and its change from the previous frame (zero at
+    a trajectory's first frame), `[samples, 2D]` (`linear`)."""
+    trajectories = Trajectories(data)
+    if limit is not None:
+        trajectories.entries = trajectories.entries[:limit]
+    targets = targets or frame_targets("actions")
+    xs, ys = [], []
+    for j, entry in enumerate(trajectories.entries):
+        frames = list(range(entry.num_frames))
+        pixels = torch.cat([policy.processor.preprocess(np.ascontiguousarray(rgb))[1]
+                            for rgb in trajectories.rgb(j, frames)])
+        tokens = policy.encode_images(pixels.to(policy.device, policy.dtype), len(frames)).float().cpu()
+        tokens = tokens.reshape(len(frames), -1, tokens.shape[-1])
+        if pooled:
+            mean = tokens.mean(1)
+            tokens = torch.cat([mean, mean - torch.cat([mean[:1], mean[:-1]])], dim=1)
+        x, y = _kept(tokens, targets(entry))
+        xs.append(x)
+        ys.extend(y)
+    return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
+
+
 def fit_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor, y_val: torch.Tensor,
               config: ProbeConfig | None = None) -> dict:
     """Train the probe of `config.readout` on (x_train, y_train) (`[N, F]` for `linear`,
@@ -212,13 +244,21 @@ def fit_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor,
             "samples": {"train": len(y_train), "val": len(y_val)}, "features": int(x_train[0].numel())}
 
 
-def action_probe(data: str | Path, cache: str | Path, val_data: str | Path, val_cache: str | Path,
-                 config: ProbeConfig | None = None, world: str | Path | None = None) -> dict:
-    """`fit_probe` on the features of two trajectory sets (train on `data`, score `val_data`);
-    `world`: the world build whose houses the "rooms" target reads."""
+def action_probe(data: str | Path, cache: str | Path | None, val_data: str | Path, val_cache: str | Path | None,
+                 config: ProbeConfig | None = None, world: str | Path | None = None, policy=None) -> dict:
+    """`fit_probe` on the features of two trajectory sets (train on `data`, score `val_data`):
+    their cached GFM features at `config.depth`, or with `policy` its image tokens (the caches are
+    then not read); `world`: the world build whose houses the "rooms" target reads."""
     config = config or ProbeConfig()
     targets = frame_targets(config.target, world)
-    if config.readout == "linear":
+    if policy is not None:
+        pooled = config.readout == "linear"
+        x_train, y_train = image_token_features(data, policy, pooled, config.train_limit, targets)
+        x_val, y_val = image_token_features(val_data, policy, pooled, targets=targets)
+    elif cache is None or val_cache is None:
+        raise ValueError("action_probe reads cached GFM features: give the feature cache of both trajectory sets, "
+                         "or a policy to probe its image tokens")
+    elif config.readout == "linear":
         x_train, y_train = probe_features(data, cache, config.depth, config.pool, config.train_limit, targets)
         x_val, y_val = probe_features(val_data, val_cache, config.depth, config.pool, targets=targets)
     else:
