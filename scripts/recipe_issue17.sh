@@ -1,18 +1,20 @@
 #!/usr/bin/env bash
 # Issue 17's data and policies, rebuilt from a fresh clone: the world build, the oracle trajectories
 # and their feature caches, the DAgger round from the shipped policy, policy B (session 14), the
-# second DAgger round from B, policy C (session 15), and the sibling paths of session 16's language
-# gate (last: neither B nor C trains on them). Every stage writes runs/recipe/STAGE.done
-# when it has finished, so rerunning the script skips what is done and resumes what was cut off
-# (every command it calls resumes its --out folder). Two processes at a time, one torch thread each;
-# the SFT stages run alone, on RECIPE_SFT_THREADS torch threads (default 2).
+# second DAgger round from B, policy C (session 15), the closed-loop checks of B and C (val_seen 40 as
+# in sessions 14-15, then gate C3's protocol for C: new in session 19), and the sibling paths of
+# session 16's language gate (last: neither B nor C trains on them). Every stage writes
+# runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
+# resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
+# time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
+# (default 2).
 #
 #   bash scripts/recipe_issue17.sh            # all stages, in order
 #   bash scripts/recipe_issue17.sh oracle     # up to and including the named stage
 #   RECIPE_RUNS=/elsewhere/runs bash ...      # run folders elsewhere (e.g. the script runs from a
 #                                             # frozen worktree while the main one is edited)
 #
-# Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, siblings.
+# Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings.
 # Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding issue 17's
 # runs from a fresh clone").
 set -euo pipefail
@@ -22,7 +24,7 @@ cd "$(dirname "$SELF")/.."
 R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default)
 DONE=$R/recipe
 mkdir -p "$DONE"
-STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c siblings)
+STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings)
 UNTIL=${1:-${STAGES[-1]}}
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 if [[ $UNTIL != _round && ! " ${STAGES[*]} " =~ " ${UNTIL} " ]]; then
@@ -155,6 +157,18 @@ dagger2() {  # session 15's round, from B
 policy_c() {
     sft "$R/s14_dist/final" "$R/s15_r2" "${ORACLE_DATA[@]}" "${ROUND1_DATA[@]}" "${ROUND2_DATA[@]}" \
         -- "${ORACLE_CACHE[@]}" "${ROUND1_CACHE[@]}" "${ROUND2_CACHE[@]}"
+}
+
+resumed() {  # resumed OUT: --resume when the run folder OUT was started before
+    [[ -e $1/config.json ]] && echo "--resume --out $1" || echo "--out $1"
+}
+
+evals() {  # B and C on session 13's 40 val_seen episodes side by side, then C on gate C3's protocol
+    local e="${CLI[*]} eval --data-dir $WORLD --no-progress"
+    both "$e --checkpoint $R/s14_dist/final --split val_seen --num-episodes 40 --workers 1 --threads 1 $(resumed "$R/eval_s14_dist_vs40")" \
+         "$e --checkpoint $R/s15_r2/final --split val_seen --num-episodes 40 --workers 1 --threads 1 $(resumed "$R/eval_s15_r2_vs40")"
+    $e --checkpoint "$R/s15_r2/final" --split val_unseen --num-episodes 100 --episode-selection houses --workers 2 \
+        $(resumed "$R/eval_s15_r2_vu100h")
 }
 
 if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 in a child process
