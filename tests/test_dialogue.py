@@ -331,6 +331,14 @@ def test_frame_weights_multiply_each_turns_weight_and_bad_ones_are_refused(tmp_p
     assert task.samples.turn_frame_weights(0) == weights[:WINDOW]
     tokens_per_turn = plain / entry.num_frames  # no class balance: every turn's tokens count 1
     assert task.units([0, 1], [0, 1]) == pytest.approx(tokens_per_turn * sum(weights))
+    parting = [1.0, 3.0, 1.0, 1.0, 1.0, 1.0][: entry.num_frames]  # only the first window holds a weight
+    write_annotations(tmp_path, [replace(entry, extra={**entry.extra, "frame_weights": parting})])
+    config.weighted_windows_only = True
+    kept = SFTTask(config).samples
+    assert len(task.samples) == 2 and len(kept) == 1 and kept.turn_frame_weights(0) == parting[:WINDOW]
+    write_annotations(tmp_path, [entry])  # no frame_weights: every window stays
+    assert len(SFTTask(config).samples) == 2
+    config.weighted_windows_only = False
     write_annotations(tmp_path, [replace(entry, extra={**entry.extra, "frame_weights": [1.0, -1.0]})])
     with pytest.raises(DatasetError, match="frame_weights must hold one number >= 0 per frame"):
         SFTTask(config)

@@ -117,6 +117,9 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="what the sub-goal head predicts: rooms (the room the route enters next, subgoal_rooms) or "
                         "turns (the turns still needed to face the route 1 m ahead, route_turns) or distance (the "
                         "geodesic distance to the goal in bins, goal_distance_bins); default rooms")
+    parser.add_argument("--weighted-windows-only", action="store_true",
+                        help="from trajectories with frame_weights (mark-partings), train only on the windows holding "
+                             "a frame weighted other than 1 (around a parting); others keep every window")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
                         help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
@@ -159,6 +162,7 @@ def _train_run(args: argparse.Namespace) -> int:
         config.class_balance = args.class_balance
     if args.repeat:
         config.repeat = dict(args.repeat)
+    config.weighted_windows_only = config.weighted_windows_only or args.weighted_windows_only
     if args.subgoal_weight is not None:
         config.subgoal_weight = args.subgoal_weight
     if args.subgoal_target is not None:

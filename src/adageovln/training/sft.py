@@ -62,6 +62,9 @@ class SFTConfig:
       turn; `adageovln.envs.world.subgoals`), added to the action loss; > 0 gives the policy a
       sub-goal head (`PolicyConfig.subgoal_classes`) and needs the target's per-frame field in
       every trajectory. 0: no auxiliary loss.
+    - `weighted_windows_only`: from a trajectory that carries `frame_weights` (`mark-partings`),
+      train only on its samples holding a frame whose weight is not 1 (the windows around a
+      parting); trajectories without them keep every sample (`StepSamples(weighted_only=...)`).
     - `subgoal_target`: which target ("rooms": the room the route enters next, `subgoal_rooms`;
       "turns": the turns still needed to face the route 1 m ahead, `route_turns`; "distance": the
       geodesic distance to the goal in bins, `goal_distance_bins`).
@@ -83,6 +86,7 @@ class SFTConfig:
     repeat: dict = field(default_factory=dict)
     subgoal_weight: float = 0.0
     subgoal_target: str = "rooms"
+    weighted_windows_only: bool = False
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -181,7 +185,8 @@ class SFTTask:
             policy.vlm.model.visual.requires_grad_(False)
         self.samples = ConcatSamples([
             StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed,
-                        subgoals=config.subgoal_target if config.subgoal_weight > 0 else None)
+                        subgoals=config.subgoal_target if config.subgoal_weight > 0 else None,
+                        weighted_only=config.weighted_windows_only)
             for trajectories, (_, cache) in zip(datasets, sources, strict=True)
         ])
         self.turn_firsts = [[turn[0] for turn in self.samples.turns(i)] for i in range(len(self.samples))]

@@ -22,6 +22,9 @@ head.
 
 A trajectory may carry `frame_weights` (one loss multiplier per frame, e.g. `mark-partings`' weight
 on the frames where a path and its sibling part); SFT multiplies each turn's weight by its frame's.
+With `weighted_only`, a trajectory that carries them keeps only its samples holding a frame whose
+weight is not 1 (the windows around its parting): the rest of its windows teach nothing the plain
+data does not, and cost as much. Trajectories without `frame_weights` keep every sample.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from adageovln.training.geometry_clips import position_random
 
 class StepSamples:
     def __init__(self, trajectories: Trajectories, policy, cache: FeatureCache | None = None, seed: int = 0,
-                 subgoals: str | None = None) -> None:
+                 subgoals: str | None = None, weighted_only: bool = False) -> None:
         self.trajectories = trajectories
         self.policy = policy
         self.processor = policy.processor
@@ -77,6 +80,9 @@ class StepSamples:
             )
         stride = self.processor.config.window_turns if self.dialogue else 1
         self.index = [(j, t) for j, e in enumerate(trajectories.entries) for t in range(0, e.num_frames, stride)]
+        if weighted_only:
+            self.index = [(j, t) for i, (j, t) in enumerate(self.index)
+                          if self.frame_weights[j] is None or any(w != 1.0 for w in self.turn_frame_weights(i))]
 
     def __len__(self) -> int:
         return len(self.index)
