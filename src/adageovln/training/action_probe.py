@@ -127,9 +127,7 @@ def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | 
                   targets: Callable[[Annotation], list[int]]):
     """Per trajectory of `data` (its first `limit`): (features `[T, grid_h · grid_w, 2C]` float32
     in row-major patch order, grid_h, grid_w, the T frame targets of `targets`)."""
-    trajectories = Trajectories(data)
-    if limit is not None:
-        trajectories.entries = trajectories.entries[:limit]
+    trajectories = _first_trajectories(data, limit)
     features = FeatureCache(cache)
     if depth not in features.config.depths:
         raise ValueError(f"feature cache {cache} holds depths {list(features.config.depths)}, not {depth}; "
@@ -140,6 +138,20 @@ def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | 
         rows = round((tokens.shape[1] * height / width) ** 0.5)  # the patch grid has the image's aspect
         entry_targets = targets(entry)
         yield tokens, rows, tokens.shape[1] // rows, entry_targets
+
+
+def _first_trajectories(data: str | Path, limit: int | None) -> Trajectories:
+    """The trajectory root `data`, cut to its first `limit` entries when given."""
+    trajectories = Trajectories(data)
+    if limit is not None:
+        trajectories.entries = trajectories.entries[:limit]
+    return trajectories
+
+
+def _with_change(x: torch.Tensor) -> torch.Tensor:
+    """Per-frame vectors `[T, F]` of one trajectory and their change from the previous frame (zero
+    at frame 0): `[T, 2F]`."""
+    return torch.cat([x, x - torch.cat([x[:1], x[:-1]])], dim=1)
 
 
 def _kept(x: torch.Tensor, labels: list[int]) -> tuple[torch.Tensor, list[int]]:
@@ -159,8 +171,7 @@ def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[
     for tokens, rows, cols, labels in _cached_grids(data, cache, depth, limit, targets or frame_targets("actions")):
         grid = tokens.reshape(tokens.shape[0], rows, cols, -1).permute(0, 3, 1, 2)
         pooled = F.adaptive_avg_pool2d(grid, pool).flatten(1)
-        previous = torch.cat([pooled[:1], pooled[:-1]])
-        x, y = _kept(torch.cat([pooled, pooled - previous], dim=1), labels)
+        x, y = _kept(_with_change(pooled), labels)
         xs.append(x)
         ys.extend(y)
     return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
@@ -185,9 +196,7 @@ def image_token_features(data: str | Path, policy, pooled: bool, limit: int | No
     frames `targets` gives a class): (X, y `[samples]`), X the tokens `[samples, tokens_per_image, D]`
     (`token_mean`), or with `pooled` the mean token and its change from the previous frame (zero at
     a trajectory's first frame), `[samples, 2D]` (`linear`)."""
-    trajectories = Trajectories(data)
-    if limit is not None:
-        trajectories.entries = trajectories.entries[:limit]
+    trajectories = _first_trajectories(data, limit)
     targets = targets or frame_targets("actions")
     xs, ys = [], []
     for j, entry in enumerate(trajectories.entries):
@@ -197,8 +206,7 @@ def image_token_features(data: str | Path, policy, pooled: bool, limit: int | No
         tokens = policy.encode_images(pixels.to(policy.device, policy.dtype), len(frames)).float().cpu()
         tokens = tokens.reshape(len(frames), -1, tokens.shape[-1])
         if pooled:
-            mean = tokens.mean(1)
-            tokens = torch.cat([mean, mean - torch.cat([mean[:1], mean[:-1]])], dim=1)
+            tokens = _with_change(tokens.mean(1))
         x, y = _kept(tokens, targets(entry))
         xs.append(x)
         ys.extend(y)
