@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from adageovln.data.sibling_ids import parting_step, sibling_key, source_key
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
 from adageovln.envs.world.siblings import build_siblings
@@ -18,8 +19,6 @@ from adageovln.training.sft import LogitsCapture, turn_action_scores
 from adageovln.training.sibling_pairs import (
     pair_metrics,
     parting_bucket,
-    parting_step,
-    sibling_key,
     sibling_pair_scores,
     sibling_pairs,
 )
@@ -37,6 +36,8 @@ def test_parting_step():
 def test_sibling_key():
     assert sibling_key("train_0003_r2r_000012") == "train_0003_r2r_1000012"
     assert sibling_key("r2r_12") is None and sibling_key("train_0003_r2r_x") is None
+    assert source_key("train_0003_r2r_1000012") == "train_0003_r2r_000012"
+    assert source_key("train_0003_r2r_000012") is None and source_key("r2r_1000012") is None
 
 
 def test_pair_metrics_blind_perfect_and_errors():

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from adageovln.cli.common import Command, add_threads, parse_size, set_threads
 from adageovln.compute import DTYPE_CHOICES
-from adageovln.constants import FUSION_DEPTHS, SUBGOAL_FIELDS
+from adageovln.constants import FUSION_DEPTHS, MATCH_NEGATIVES, SUBGOAL_FIELDS
 
 
 def _recipe(args: argparse.Namespace, preset, name: str):
@@ -120,6 +120,18 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weighted-windows-only", action="store_true",
                         help="from trajectories with frame_weights (mark-partings), train only on the windows holding "
                              "a frame weighted other than 1 (around a parting); others keep every window")
+    parser.add_argument("--match-weight", type=float,
+                        help="weight of the instruction-match loss: a share of the windows is shown again with another "
+                             "path's instruction (actions unsupervised) and a head tells own from other at every scored "
+                             "turn (default 0: none)")
+    parser.add_argument("--match-fraction", type=float,
+                        help="share of the samples that get a copy with another instruction (default 0.5)")
+    parser.add_argument("--match-negatives", choices=MATCH_NEGATIVES,
+                        help="where the other instruction comes from: the path's sibling (its trajectories among the "
+                             "--data roots; turns scored from --match-delay frames after the parting), another path of "
+                             "the same house (every turn), or both: the sibling where there is one (default both)")
+    parser.add_argument("--match-delay", type=int,
+                        help="frames after a sibling parting before a turn is scored (default 4)")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
                         help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
@@ -167,6 +179,10 @@ def _train_run(args: argparse.Namespace) -> int:
         config.subgoal_weight = args.subgoal_weight
     if args.subgoal_target is not None:
         config.subgoal_target = args.subgoal_target
+    for flag, key in ((args.match_weight, "match_weight"), (args.match_fraction, "match_fraction"),
+                      (args.match_negatives, "match_negatives"), (args.match_delay, "match_delay")):
+        if flag is not None:
+            setattr(config, key, flag)
     validator = sft_validator(args.val_data, args.val_cache, args.val_episodes, args.val_split, args.val_num)
     ctx = init_distributed(args.sharding)
     try:

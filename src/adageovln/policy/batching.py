@@ -22,6 +22,20 @@ def turn_decision_positions(answer_turns: torch.Tensor) -> tuple[torch.Tensor, t
     return rows, cols - 1
 
 
+def objective_units(batch: dict) -> torch.Tensor:
+    """The units `AdaGeoVLNPolicy.forward` averages over (a float scalar): the answer tokens'
+    `label_weights` (1 each when absent) plus `match_weight` times the turns `match_targets` scores."""
+    labels = batch["labels"][:, 1:]
+    weights = batch.get("label_weights")
+    answer = (labels != -100).float()
+    if weights is not None:
+        answer = answer * weights[:, 1:].float()
+    units = answer.sum()
+    if "match_targets" in batch:
+        units = units + float(batch.get("match_weight", 0.0)) * (batch["match_targets"] >= 0).sum()
+    return units
+
+
 def make_batch(processor: Processor, examples: list[dict]) -> dict:
     """Collate training examples (right padding).
 
@@ -33,7 +47,9 @@ def make_batch(processor: Processor, examples: list[dict]) -> dict:
     [(num_history + turns) · grid_h · grid_w, 3·T·p·p]` (see `Processor.preprocess`),
     `geometry: {depth: [num_history + turns, grid_h · grid_w, 2C]}` (frames oldest first), and
     optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens) and
-    `subgoals: list[int]` (each turn's sub-goal class, -100 = none; given by every example or by none).
+    `subgoals: list[int]` (each turn's sub-goal class, -100 = none; given by every example or by none)
+    and `match: list[int]` (each turn's instruction-match class, 1 own / 0 another's / -100 none;
+    examples without it score no turn).
     Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
     (0 where a token is not supervised: outside answers, and the unsupervised rest of an answer), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
     the concatenated pixel values and geometry, and `num_images`.
@@ -71,6 +87,9 @@ def make_batch(processor: Processor, examples: list[dict]) -> dict:
         raise ValueError("make_batch: some examples carry subgoals and some do not; give every example its subgoals or none")
     extra = {"subgoal_targets": torch.tensor([s for ex in examples for s in ex["subgoals"]], dtype=torch.long)} \
         if all(with_subgoals) else {}
+    if any("match" in ex for ex in examples):
+        extra["match_targets"] = torch.tensor([m for ex in examples
+                                               for m in ex.get("match", [-100] * len(example_turns(ex)))], dtype=torch.long)
     return {
         **extra,
         "input_ids": input_ids,

@@ -39,6 +39,9 @@ class PolicyConfig:
     - `subgoal_target`: what that head predicts, a key of `SUBGOAL_FIELDS`: "rooms" (the room the
       route enters next), "turns" (the turns still needed to face the route ahead) or "distance"
       (the geodesic distance to the goal, binned).
+    - `match_head`: an auxiliary two-class head at each turn's decision state telling the window's
+      own instruction (1) from another path's (0) (`adageovln.training.instruction_match`); a
+      training signal only, like the sub-goal head.
     """
 
     vlm_preset: str
@@ -50,6 +53,7 @@ class PolicyConfig:
     dtype: str = "float32"
     subgoal_classes: int = 0
     subgoal_target: str = "rooms"
+    match_head: bool = False
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:

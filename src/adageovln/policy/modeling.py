@@ -24,7 +24,7 @@ from adageovln.compute import DTYPE_NAMES, compute_dtype, dtype_name
 from adageovln.config import preset_lookup
 from adageovln.errors import CheckpointError, ConfigError
 from adageovln.fusion import FusionConfig, HierarchicalFusion, InjectionPlan
-from adageovln.policy.batching import make_batch, turn_decision_positions
+from adageovln.policy.batching import make_batch, objective_units, turn_decision_positions
 from adageovln.policy.config import PolicyConfig
 from adageovln.policy.decoding import Decision, DecodeState, generate, score_actions
 from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, Processor, ProcessorConfig, Prompt
@@ -76,6 +76,7 @@ class AdaGeoVLNPolicy(nn.Module):
         self.fusion = HierarchicalFusion(fusion_config).to(dtype)
         self.subgoal_head = nn.Linear(fusion_config.hidden_size, config.subgoal_classes).to(dtype) \
             if config.subgoal_classes else None
+        self.match_head = nn.Linear(fusion_config.hidden_size, 2).to(dtype) if config.match_head else None
         self._gfm = _FrozenReference(None)
         if gfm is not None:
             self.attach_gfm(gfm)
@@ -184,6 +185,13 @@ class AdaGeoVLNPolicy(nn.Module):
             return
         self.config = dataclasses.replace(self.config, subgoal_classes=classes, subgoal_target=target)
         self.subgoal_head = nn.Linear(self.config.fusion_config.hidden_size, classes).to(self.device, self.dtype)
+
+    def add_match_head(self) -> None:
+        """Give this policy a freshly initialised instruction-match head (`PolicyConfig.match_head`);
+        a policy that has one keeps it."""
+        if self.match_head is None:
+            self.config = dataclasses.replace(self.config, match_head=True)
+            self.match_head = nn.Linear(self.config.fusion_config.hidden_size, 2).to(self.device, self.dtype)
 
     def use_window_turns(self, turns: int) -> None:
         """Run this dialogue policy with windows of `turns` turns (an inference-time change: the
@@ -332,10 +340,18 @@ class AdaGeoVLNPolicy(nn.Module):
         return make_batch(self.processor, examples)
 
     def forward(self, batch: dict) -> torch.Tensor:
-        """Weighted mean next-token cross-entropy over the answer tokens of `batch` (see
-        `make_batch`; each token counts with its `label_weights` entry, 1 when absent), plus
-        `subgoal_weight` (a batch entry, 0 when absent) times the sub-goal head's mean
-        cross-entropy at each turn's decision position, where `subgoal_targets` give one."""
+        """The training objective of `batch` (see `make_batch`), a weighted mean over its units:
+
+            (Σ w·CE_answer + s·CE_subgoal·Σ w + m·Σ CE_match) / (Σ w + m·n_match)
+
+        - answer tokens count with their `label_weights` w (1 when absent);
+        - `subgoal_weight` s (a batch entry, 0 when absent) times the sub-goal head's mean
+          cross-entropy at each turn's decision position where `subgoal_targets` give one;
+        - `match_weight` m (a batch entry, 0 when absent) times the instruction-match head's
+          cross-entropy at each of the n_match turns that `match_targets` score (own 1 / other 0).
+
+        Without match turns this is the answer tokens' weighted mean plus s times the sub-goal mean.
+        `objective_units` gives the denominator, so that a caller can sum over batches."""
         input_ids = batch["input_ids"].to(self.device)
         attention = batch["attention_mask"].to(self.device)
         labels = batch["labels"].to(self.device)
@@ -346,11 +362,13 @@ class AdaGeoVLNPolicy(nn.Module):
             raise ValueError(f"batch has {int(image_mask.sum())} image tokens but {images.shape[0]} image embeddings")
         embeds = embeds.masked_scatter(image_mask[..., None], images.to(embeds.dtype))
         plan = InjectionPlan.from_mask(image_mask, self.fusion_deltas(batch["geometry"]))
-        subgoal_weight = float(batch.get("subgoal_weight", 0.0))
-        wants_subgoals = self.subgoal_head is not None and "subgoal_targets" in batch
+        heads = [(name, head, batch.get(f"{name}_targets")) for name, head in
+                 (("subgoal", self.subgoal_head), ("match", self.match_head))]
+        if self.match_head is None and "match_targets" in batch and float(batch.get("match_weight", 0.0)) > 0:
+            raise ValueError("batch has match_targets but this policy has no instruction-match head (add_match_head)")
+        heads = [(name, head, targets) for name, head, targets in heads if head is not None and targets is not None]
         captured: list[torch.Tensor] = []
-        hook = self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0])) \
-            if wants_subgoals else None
+        hook = self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0])) if heads else None
         try:
             out = self.language_model(embeds, self.position_ids(input_ids, attention), attention_mask=attention,
                                       plan=plan)
@@ -364,17 +382,25 @@ class AdaGeoVLNPolicy(nn.Module):
         token_weights = (targets != -100).to(token_loss)
         if weights is not None:
             token_weights = token_weights * weights[:, 1:].to(token_loss)
-        loss = (token_loss * token_weights).sum() / token_weights.sum()
-        if not wants_subgoals:
-            return loss
-        rows, cols = turn_decision_positions(batch["answer_turns"].to(self.device))
-        subgoal_logits = self.subgoal_head(captured[0][rows, cols]).float()
-        subgoal_targets = batch["subgoal_targets"].to(self.device)
-        if subgoal_logits.shape[0] != subgoal_targets.shape[0]:
-            raise ValueError(f"batch has {subgoal_logits.shape[0]} turns but {subgoal_targets.shape[0]} subgoal_targets")
-        if subgoal_weight == 0 or not bool((subgoal_targets >= 0).any()):
-            return loss + 0.0 * subgoal_logits.sum()  # the head takes part (DDP) without a gradient
-        return loss + subgoal_weight * F.cross_entropy(subgoal_logits, subgoal_targets, ignore_index=-100)
+        answer_weight = token_weights.sum()
+        total = (token_loss * token_weights).sum()
+        if heads:
+            rows, cols = turn_decision_positions(batch["answer_turns"].to(self.device))
+            states = captured[0][rows, cols]
+        for name, head, head_targets in heads:
+            head_logits = head(states).float()
+            head_targets = head_targets.to(self.device)
+            if head_logits.shape[0] != head_targets.shape[0]:
+                raise ValueError(f"batch has {head_logits.shape[0]} turns but {head_targets.shape[0]} {name}_targets")
+            weight = float(batch.get(f"{name}_weight", 0.0))
+            scored = head_targets >= 0
+            if weight == 0 or not bool(scored.any()):
+                total = total + 0.0 * head_logits.sum()  # the head takes part (DDP) without a gradient
+            elif name == "subgoal":
+                total = total + weight * F.cross_entropy(head_logits, head_targets, ignore_index=-100) * answer_weight
+            else:
+                total = total + weight * F.cross_entropy(head_logits[scored], head_targets[scored], reduction="sum")
+        return total / objective_units(batch).to(total).clamp_min(1e-12)
 
     # ------------------------------------------------------------------ inference
     @torch.no_grad()

@@ -68,7 +68,9 @@ LEGACY_LOOP_DTYPE = {"fp32": False, "bf16": True}
 
 # fields added to run configs after runs were started, with the default that leaves a run as it
 # was: fingerprinted only when set otherwise, so those runs still resume
-LATER_FIELD_DEFAULTS = {"init_processor": {}, "subgoal_weight": 0.0, "subgoal_target": "rooms"}
+LATER_FIELD_DEFAULTS = {"init_processor": {}, "subgoal_weight": 0.0, "subgoal_target": "rooms",
+                        "weighted_windows_only": False, "match_weight": 0.0, "match_fraction": 0.5,
+                        "match_negatives": "both", "match_delay": 4}
 
 
 def _stable(config):

@@ -28,9 +28,16 @@ from adageovln.constants import ACTION_NAMES, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.subgoals import subgoal_classes
 from adageovln.errors import ConfigError
-from adageovln.policy.batching import example_turns, turn_decision_positions
+from adageovln.policy.batching import example_turns, objective_units, turn_decision_positions
 from adageovln.training.distributed import DistContext
 from adageovln.training.feature_cache import FeatureCache
+from adageovln.training.instruction_match import (
+    MatchPlan,
+    match_hits,
+    match_negatives,
+    match_targets,
+    with_other_instruction,
+)
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
 from adageovln.training.step_samples import ConcatSamples, StepSamples, subgoal_target_of
 
@@ -68,6 +75,12 @@ class SFTConfig:
     - `subgoal_target`: which target ("rooms": the room the route enters next, `subgoal_rooms`;
       "turns": the turns still needed to face the route 1 m ahead, `route_turns`; "distance": the
       geodesic distance to the goal in bins, `goal_distance_bins`).
+    - `match_weight`: weight of the instruction-match loss (`adageovln.training.instruction_match`:
+      a share `match_fraction` of the samples is shown a second time with another path's
+      instruction, actions unsupervised, and a two-class head at every scored turn tells own from
+      other); > 0 gives the policy a match head. `match_negatives`: where the other instruction
+      comes from ("siblings", "scene" or "both", `MATCH_NEGATIVES`); `match_delay`: frames after a
+      sibling parting before turns are scored. 0: no match loss.
     """
 
     policy_preset: str = "small"
@@ -87,6 +100,10 @@ class SFTConfig:
     subgoal_weight: float = 0.0
     subgoal_target: str = "rooms"
     weighted_windows_only: bool = False
+    match_weight: float = 0.0
+    match_fraction: float = 0.5
+    match_negatives: str = "both"
+    match_delay: int = 4
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -180,6 +197,10 @@ class SFTTask:
             raise ConfigError(f"subgoal_target must be one of {sorted(SUBGOAL_FIELDS)}, got {config.subgoal_target!r}")
         if config.subgoal_weight > 0:
             policy.add_subgoal_head(subgoal_classes(config.subgoal_target), config.subgoal_target)
+        if config.match_weight < 0:
+            raise ConfigError(f"match_weight must be >= 0 (0 = no instruction-match loss), got {config.match_weight}")
+        if config.match_weight > 0:
+            policy.add_match_head()
         self.model = self.policy = policy
         if config.freeze_vision:
             policy.vlm.model.visual.requires_grad_(False)
@@ -192,8 +213,20 @@ class SFTTask:
         self.turn_firsts = [[turn[0] for turn in self.samples.turns(i)] for i in range(len(self.samples))]
         self.index = repeated_index(self.turn_firsts, config.repeat)
         self.action_weights = action_weights([a for i in self.index for a in self.turn_firsts[i]], config.class_balance)
+        self.match = None
+        if config.match_weight > 0:
+            try:
+                negatives = match_negatives(self.samples.entries, config.match_negatives, config.match_delay)
+                self.match = MatchPlan(negatives, self.samples.turn_frames, config.match_fraction, config.loop.seed)
+            except ValueError as error:
+                raise ConfigError(str(error)) from None
+            if not any(n is not None for n in negatives):
+                raise ConfigError(f"match_weight > 0 but no trajectory has a negative under match_negatives "
+                                  f"{config.match_negatives!r}: train with the siblings' trajectories among the data roots "
+                                  "(siblings) or with several paths per house (scene)")
         self.validator = validator
         self._capture = LogitsCapture(policy.vlm.lm_head)
+        self._match_capture = LogitsCapture(policy.match_head) if self.match is not None else None
         first = [p[0] for p in policy.processor.action_pieces(0)]
         self._first_tokens = torch.tensor(first)
 
@@ -213,30 +246,45 @@ class SFTTask:
         """Supervised answer tokens of these samples, each turn's counted with its class-balance weight."""
         targets = self.policy.processor.answer_targets
         total = 0.0
-        for sample in (self.index[i] for i in indices):
+        for i, position in zip(indices, positions, strict=True):
+            sample = self.index[i]
             turns, answers = self.samples.turns(sample), self.samples.answers(sample)
             total += sum(w * sum(t != -100 for t in targets(labels, shown))
                          for w, labels, shown in zip(self._turn_weights(sample), turns, answers, strict=True))
+            drawn = self.match.draw(sample, position) if self.match is not None else None
+            if drawn is not None:  # the own copy's and the other copy's scored turns
+                total += 2 * self.config.match_weight * sum(drawn[1])
         return float(total)
 
     def micro_loss(self, module, indices: list[int], positions: list[int]):
         indices = [self.index[i] for i in indices]
-        examples = []
+        examples, negatives = [], []
         for i, p in zip(indices, positions):
             example = self.samples.example(i, p)
             example["turn_weights"] = self._turn_weights(i)
             examples.append(example)
-        batch = self.policy.make_batch(examples)
+            drawn = self.match.draw(i, p) if self.match is not None else None
+            if drawn is not None:
+                negatives.append(with_other_instruction(example, *drawn))
+                example["match"] = match_targets(drawn[1], own=True)
+        batch = self.policy.make_batch(examples + negatives)
         batch["subgoal_weight"] = self.config.subgoal_weight
-        loss = module(batch) * float(batch["label_weights"].sum())  # the weights are 0 outside answers
+        batch["match_weight"] = self.config.match_weight
+        loss = module(batch) * float(objective_units(batch))
         return loss, self._accuracy(batch, examples)
 
     def _accuracy(self, batch: dict, examples: list[dict]) -> dict[str, float]:
+        """First-action hits of `examples`, the batch's first rows (the negative copies after them
+        answer another instruction and are not scored)."""
         logits = self._capture.logits
         if logits is None:
             return {}
         scores = turn_action_scores(logits, batch["answer_turns"], self._first_tokens)
-        return first_action_hits(scores, [t[0] for ex in examples for t in example_turns(ex)])
+        firsts = [t[0] for ex in examples for t in example_turns(ex)]
+        out = first_action_hits(scores[: len(firsts)], firsts)
+        if "match_targets" in batch and self.match is not None:
+            out.update(match_hits(self._match_capture.logits, batch["match_targets"]))
+        return out
 
     def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
         self.policy.save_pretrained(folder, state_dict)

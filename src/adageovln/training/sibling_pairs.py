@@ -37,32 +37,12 @@ from pathlib import Path
 import torch
 
 from adageovln.data.annotations import check_new_root, write_linked_root
-from adageovln.data.episodes import path_key
+from adageovln.data.sibling_ids import parting_step, sibling_key
 from adageovln.data.trajectories import Trajectories
-from adageovln.envs.world.siblings import SIBLING_ID_OFFSET
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
 from adageovln.training.step_samples import StepSamples
-
-
-def parting_step(source: list[int], sibling: list[int]) -> int | None:
-    """The first frame whose labels differ (`source`, `sibling`: per-frame labels), None when the
-    shorter list is a prefix of the longer one (the two never disagree on a shared frame)."""
-    for t, (a, b) in enumerate(zip(source, sibling)):
-        if a != b:
-            return t
-    return None
-
-
-def sibling_key(source_id: str) -> str | None:
-    """The trajectory id of the sibling of a collected path (`data.episodes.path_key`, the path's
-    id + `SIBLING_ID_OFFSET`); None for an id with no `{scene}_{dataset}_` prefix and number."""
-    prefix, _, number = source_id.rpartition("_")
-    scene, _, dataset = prefix.rpartition("_")
-    if not (scene and number.isdigit()):
-        return None
-    return path_key(scene, dataset, int(number) + SIBLING_ID_OFFSET)
 
 
 def sibling_pairs(sources: Trajectories, siblings: Trajectories) -> list[tuple[int, int, int]]:

@@ -108,11 +108,15 @@ class StepSamples:
             return self.turns(index)
         return [[int(executed[f])] for f in range(t, t + len(self.turns(index)))]
 
+    def turn_frames(self, index: int) -> tuple[int, list[int]]:
+        """(trajectory entry index, the frame of each turn) of sample `index`."""
+        j, t = self.index[index]
+        return j, list(range(t, t + len(self.turns(index))))
+
     def turn_frame_weights(self, index: int) -> list[float]:
         """The `frame_weights` entry of each turn's frame of sample `index` (1 where a trajectory has none)."""
-        j, t = self.index[index]
+        j, frames = self.turn_frames(index)
         weights = self.frame_weights[j]
-        frames = range(t, t + len(self.turns(index)))
         return [1.0] * len(frames) if weights is None else [weights[f] for f in frames]
 
     def instruction(self, index: int, position: int) -> str:
@@ -173,6 +177,12 @@ class ConcatSamples:
             raise ValueError("ConcatSamples needs at least one StepSamples")
         self.parts = parts
         self.starts = np.cumsum([0] + [len(p) for p in parts])
+        self.entry_starts = np.cumsum([0] + [len(p.trajectories.entries) for p in parts])
+
+    @property
+    def entries(self) -> list:
+        """Every part's trajectory entries, part 0's first (the index space of `turn_frames`)."""
+        return [e for p in self.parts for e in p.trajectories.entries]
 
     def __len__(self) -> int:
         return int(self.starts[-1])
@@ -198,6 +208,12 @@ class ConcatSamples:
     def turn_frame_weights(self, index: int) -> list[float]:
         samples, local = self._locate(index)
         return samples.turn_frame_weights(local)
+
+    def turn_frames(self, index: int) -> tuple[int, list[int]]:
+        """(entry index in `entries`, the frame of each turn) of sample `index`."""
+        samples, local = self._locate(index)
+        j, frames = samples.turn_frames(local)
+        return int(self.entry_starts[self.parts.index(samples)]) + j, frames
 
     def example(self, index: int, position: int) -> dict:
         samples, local = self._locate(index)
