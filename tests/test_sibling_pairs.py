@@ -15,8 +15,9 @@ from adageovln.envs.world.siblings import build_siblings
 from adageovln.errors import DatasetError
 from adageovln.policy import AdaGeoVLNPolicy
 from adageovln.training.collection import collect_in_world
-from adageovln.training.sft import LogitsCapture, turn_action_scores
+from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
 from adageovln.training.sibling_pairs import (
+    match_pair_scores,
     pair_metrics,
     parting_bucket,
     sibling_pair_scores,
@@ -142,6 +143,34 @@ def test_the_same_words_give_a_blind_score(pair_world, tmp_path):
     assert result["pair_accuracy"] == 0.0 and result["log_ratio"] == 0.0 and result["l1"] == 0.0
 
 
+def test_the_match_head_is_scored_past_the_parting_and_blind_to_equal_words(pair_world, tmp_path):
+    sources, siblings = Trajectories(pair_world / "src"), Trajectories(pair_world / "sib")
+    corpus = [t for root in (sources, siblings) for e in root.entries for t in e.instructions]
+    policy = _policy(corpus)
+    with pytest.raises(ValueError, match="no instruction-match head"):
+        match_pair_scores(policy, pair_world / "src", pair_world / "sib")
+    policy.add_match_head()
+    result = match_pair_scores(policy, pair_world / "src", pair_world / "sib", delay=1, max_pairs=3)
+    pairs = [sibling_pairs(sources, siblings)[i] for i in evenly_spaced_indices(len(sibling_pairs(sources, siblings)), 3)]
+    assert result["pairs"] == len(pairs)
+    assert result["turns"] == sum(sources.entry(j).num_frames - (step + 1) for j, _, step in pairs)
+    assert sum(result[w]["turns"] for w in ("first_window", "later_windows") if w in result) == result["turns"]
+    assert 0 <= result["pair_accuracy"] <= 1 and result["ce"] > 0
+    # every sibling reads its source's words: the head cannot tell the two copies apart
+    words = {sibling_key(e.id): e.instructions for e in sources.entries}
+    annotations = json.loads((pair_world / "sib" / "annotations.json").read_text())
+    for entry in annotations:
+        entry["instructions"] = words[entry["id"]]
+    same = tmp_path / "same"
+    same.mkdir()
+    (same / "annotations.json").write_text(json.dumps(annotations))
+    (same / "images").symlink_to(pair_world / "sib" / "images")
+    blind = match_pair_scores(policy, pair_world / "src", same, delay=1, max_pairs=3)
+    assert blind["pair_accuracy"] == 0.5 and blind["own_accuracy"] + blind["other_accuracy"] == pytest.approx(1.0)
+    with pytest.raises(DatasetError, match="lower the delay"):
+        match_pair_scores(policy, pair_world / "src", pair_world / "sib", delay=10_000)
+
+
 def test_no_pairs_is_an_error(pair_world):
     with pytest.raises(DatasetError, match="no trajectory is the sibling"):
         sibling_pair_scores(None, pair_world / "sib", pair_world / "sib")
@@ -161,6 +190,24 @@ def test_validate_sft_prints_and_writes_the_pair_scores(pair_world, tmp_path, ca
     assert f"pair_accuracy {pairs['pair_accuracy']:.4g}" in printed
     for bucket, scores in pairs["by_parting"].items():
         assert f"parting {bucket}: pairs {scores['pairs']:.4g}" in printed
+    assert "instruction match" not in printed  # the policy has no match head
+
+
+def test_validate_sft_scores_a_match_head_on_the_pairs(pair_world, tmp_path, capsys):
+    from adageovln.cli import main
+
+    sources = Trajectories(pair_world / "src")
+    policy = _policy([t for e in sources.entries for t in e.instructions])
+    policy.add_match_head()
+    policy.save_pretrained(tmp_path / "p")
+    out = tmp_path / "v.json"
+    assert main(["validate-sft", "--policy", str(tmp_path / "p"), "--data", str(pair_world / "src"), "--max-samples", "4",
+                 "--sibling-pairs", str(pair_world / "sib"), "--max-pairs", "2", "--match-delay", "1",
+                 "--out", str(out)]) == 0
+    match = json.loads(out.read_text())["match_pairs"]
+    assert match["pairs"] == 2.0 and match["turns"] > 0
+    assert f"instruction match (blind: pair accuracy 0.5, ce 0.693): pairs 2 turns {match['turns']:.4g}" \
+        in capsys.readouterr().out
 
 
 def test_mark_partings_weights_both_sides_of_each_pair_and_nothing_else(pair_world, tmp_path):

@@ -243,6 +243,9 @@ def _validate_args(parser: argparse.ArgumentParser) -> None:
                         help="also score the policy where --data's paths and their siblings (this trajectory root, "
                              "collected from a `world siblings` split) part: only the instruction tells the two apart")
     parser.add_argument("--max-pairs", type=int, default=256, help="sibling pairs to score, spread evenly")
+    parser.add_argument("--match-delay", type=int, default=4,
+                        help="with --sibling-pairs and a policy with an instruction-match head: score the head at the "
+                             "turns this many frames past each parting and later (default 4)")
     parser.add_argument("--window-turns", type=int, metavar="N",
                         help="score a dialogue policy on windows of N turns instead of its own length (as eval --window-turns)")
     parser.add_argument("--out", help="write the results as JSON here")
@@ -289,6 +292,16 @@ def _validate_run(args: argparse.Namespace) -> int:
         print("sibling pairs (blind: pair accuracy 0, log ratio 0): " + _scores_line(pairs))
         for bucket, scores in pairs["by_parting"].items():
             print(f"  parting {bucket}: " + _scores_line(scores))
+        if policy.match_head is not None:
+            from adageovln.training.sibling_pairs import match_pair_scores
+
+            match = match_pair_scores(policy, args.data, args.sibling_pairs, args.cache, delay=args.match_delay,
+                                      max_pairs=args.max_pairs)
+            result["match_pairs"] = match
+            print("instruction match (blind: pair accuracy 0.5, ce 0.693): " + _scores_line(match))
+            for window in ("first_window", "later_windows"):
+                if window in match:
+                    print(f"  {window}: " + _scores_line(match[window]))
     if args.out:
         import json
 

@@ -78,12 +78,7 @@ def sibling_pair_scores(policy, data: str | Path, siblings: str | Path, cache: s
     siblings' trajectories (labels and instructions only: no features are read). Returns `pairs`,
     `pair_metrics`' scores over all, and `by_parting`: {bucket: `pairs` and those scores} for each
     non-empty `parting_bucket`."""
-    sources, sibling_root = Trajectories(data), Trajectories(siblings)
-    pairs = sibling_pairs(sources, sibling_root)
-    if not pairs:
-        raise DatasetError(f"{siblings}: no trajectory is the sibling of one in {data} with labels that part from it; "
-                           "collect the siblings of the same split (world siblings, then collect-trajectories)")
-    pairs = [pairs[i] for i in evenly_spaced_indices(len(pairs), max_pairs)]
+    sources, sibling_root, pairs = _spread_pairs(data, siblings, max_pairs)
     samples = StepSamples(sources, policy, FeatureCache(cache) if cache else None)
     dialogue = policy.processor.config.prompt_mode == "dialogue"
     width = policy.processor.config.window_turns if dialogue else 1
@@ -124,6 +119,77 @@ def sibling_pair_scores(policy, data: str | Path, siblings: str | Path, cache: s
             by_parting[bucket] = {"pairs": float(count),
                                   **pair_metrics(own_scores[rows], other_scores[rows], label_pairs[rows])}
     return {"pairs": float(len(pairs)), **pair_metrics(own_scores, other_scores, label_pairs), "by_parting": by_parting}
+
+
+def _spread_pairs(data: str | Path, siblings: str | Path, max_pairs: int):
+    """(sources, siblings, at most `max_pairs` of their `sibling_pairs` spread evenly); a DatasetError
+    when the two roots hold no pair."""
+    sources, sibling_root = Trajectories(data), Trajectories(siblings)
+    pairs = sibling_pairs(sources, sibling_root)
+    if not pairs:
+        raise DatasetError(f"{siblings}: no trajectory is the sibling of one in {data} with labels that part from it; "
+                           "collect the siblings of the same split (world siblings, then collect-trajectories)")
+    return sources, sibling_root, [pairs[i] for i in evenly_spaced_indices(len(pairs), max_pairs)]
+
+
+def match_pair_scores(policy, data: str | Path, siblings: str | Path, cache: str | Path | None = None,
+                      delay: int = 4, max_pairs: int = 256) -> dict:
+    """The instruction-match head on held-out pairs (`adageovln.training.instruction_match`): every
+    window of a source trajectory holding a turn at frame >= p + `delay` (p: the parting) is scored
+    under the source's instruction and under its sibling's (first of each), at those turns. Returns
+    `pairs`, `turns`, `own_accuracy` (argmax own under the own words), `other_accuracy` (argmax
+    other under the sibling's), `pair_accuracy` (the own words' own-logit margin above the
+    sibling words', ties counting half: 0.5 for a head blind to the words), `ce` (nats; ln 2 ≈ 0.693 at chance), and
+    the same by `first_window` / `later_windows` of the scored turn."""
+    if policy.match_head is None:
+        raise ValueError("this policy has no instruction-match head; train it with --match-weight > 0")
+    sources, sibling_root, pairs = _spread_pairs(data, siblings, max_pairs)
+    samples = StepSamples(sources, policy, FeatureCache(cache) if cache else None)
+    width = policy.processor.config.window_turns if policy.processor.config.prompt_mode == "dialogue" else 1
+    capture = LogitsCapture(policy.match_head)
+    was_training = policy.training
+    policy.eval()
+    partner = {j: (k, step) for j, k, step in pairs}
+    margins, later = [], []  # per scored turn: (own-words margin, sibling-words margin); in a later window
+    try:
+        with torch.no_grad():
+            for index, (j, start) in enumerate(samples.index):
+                if j not in partner:
+                    continue
+                k, step = partner[j]
+                _, frames = samples.turn_frames(index)
+                scored = [f >= step + delay for f in frames]
+                if not any(scored):
+                    continue
+                example = samples.example(index, index)
+                rows = []
+                for text in (sources.entry(j).instructions[0], sibling_root.entry(k).instructions[0]):
+                    policy(policy.make_batch([{**example, "instruction": text, "match": [-100] * len(frames)}]))
+                    logits = capture.logits.float()
+                    rows.append((logits[:, 1] - logits[:, 0])[torch.tensor(scored)])
+                margins.append(torch.stack(rows, dim=1))
+                later.extend([start >= width] * int(sum(scored)))
+    finally:
+        capture.close()
+        policy.train(was_training)
+    if not margins:
+        raise DatasetError(f"no window of {data} reaches {delay} frames past its parting; lower the delay")
+    all_margins, in_later = torch.cat(margins).double(), torch.tensor(later)
+    out = {"pairs": float(len(pairs)), **_match_metrics(all_margins)}
+    for name, rows in (("first_window", ~in_later), ("later_windows", in_later)):
+        if rows.any():
+            out[name] = _match_metrics(all_margins[rows])
+    return out
+
+
+def _match_metrics(margins: torch.Tensor) -> dict[str, float]:
+    """Scores of `margins [N, 2]` (logit own − logit other under the own / the sibling's words)."""
+    own, other = margins[:, 0], margins[:, 1]
+    ce = 0.5 * (torch.nn.functional.softplus(-own) + torch.nn.functional.softplus(other))
+    return {"turns": float(len(margins)), "own_accuracy": float((own > 0).double().mean()),
+            "other_accuracy": float((other < 0).double().mean()),
+            "pair_accuracy": float(((own > other).double() + 0.5 * (own == other).double()).mean()),
+            "ce": float(ce.mean())}
 
 
 def pair_metrics(source_scores: torch.Tensor, sibling_scores: torch.Tensor, labels: torch.Tensor) -> dict[str, float]:
