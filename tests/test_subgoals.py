@@ -194,3 +194,47 @@ def test_a_distance_head_trains_on_the_goal_distance_bins(data):
     batch = task.policy.make_batch([task.samples.example(0, 0)])
     loss = task.policy({**batch, "subgoal_weight": 1.0}) - task.policy({**batch, "subgoal_weight": 0.0})
     assert float(loss) > 0  # the head's cross-entropy on the bins enters the loss
+
+
+@pytest.fixture(scope="module")
+def worded(tmp_path_factory, data):
+    """The sub-goal data with instructions that name every room type by each of its names."""
+    from adageovln.envs.world.instructions import ROOM_NAMES
+
+    root = tmp_path_factory.mktemp("worded")
+    entries = json.loads((data / "annotations.json").read_text())
+    names = [n for room in ROOM_TYPES for n in ROOM_NAMES[room]]
+    for k, e in enumerate(entries):
+        e["instructions"] = [f"walk from the {names[(k + i) % len(names)]} into the {names[(k + i + 5) % len(names)]}"
+                             for i in range(0, len(names), 2)]
+    (root / "annotations.json").write_text(json.dumps(entries))
+    (root / "images").symlink_to(data / "images")
+    return root
+
+
+def test_the_room_words_head_scores_rooms_with_the_language_heads_name_logits(worded, tmp_path):
+    from adageovln.policy.room_words import room_word_tokens
+
+    config = _config(worded, weight=1.0)
+    config.subgoal_target = "room_words"
+    task = SFTTask(config)
+    policy = task.policy
+    assert (policy.config.subgoal_classes, policy.config.subgoal_target) == (len(ROOM_TYPES), "room_words")
+    assert not list(policy.subgoal_head.parameters())  # nothing of its own: the tied embedding rows
+    groups = room_word_tokens(policy.processor.tokenizer)
+    assert len(groups[ROOM_TYPES.index("hallway")]) == 3 and len(groups[ROOM_TYPES.index("bedroom")]) == 1
+    state = torch.randn(5, policy.config.fusion_config.hidden_size)
+    logits = policy.vlm.lm_head(state)
+    expected = torch.stack([torch.logsumexp(logits[:, g], dim=1) for g in groups], dim=1)
+    assert torch.allclose(policy.subgoal_head(state), expected, atol=1e-5)
+    # its loss trains the room names' embeddings (tied to the head's rows), and nothing else is saved
+    batch = policy.make_batch([task.samples.example(0, 0)])
+    policy.train()
+    (policy({**batch, "subgoal_weight": 1.0}) - policy({**batch, "subgoal_weight": 0.0})).backward()
+    embedding = policy.vlm.get_input_embeddings().weight
+    assert embedding.grad[[t for g in groups for t in g]].abs().sum() > 0
+    policy.save_pretrained(tmp_path / "p")
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.config.subgoal_target == "room_words"
+    with torch.no_grad():
+        assert torch.allclose(loaded.subgoal_head(state), policy.subgoal_head(state), atol=1e-6)

@@ -114,7 +114,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="weight of the auxiliary sub-goal loss: a head predicts, at every turn, where the route goes "
                         "next (--subgoal-target; needs trajectories with its per-frame field; default 0: none)")
     parser.add_argument("--subgoal-target", choices=sorted(SUBGOAL_FIELDS),
-                        help="what the sub-goal head predicts: rooms (the room the route enters next, subgoal_rooms) or "
+                        help="what the sub-goal head predicts: rooms (the room the route enters next, subgoal_rooms; "
+                        "room_words: the same, scored by the language-model head's logits of the room names) or "
                         "turns (the turns still needed to face the route 1 m ahead, route_turns) or distance (the "
                         "geodesic distance to the goal in bins, goal_distance_bins); default rooms")
     parser.add_argument("--weighted-windows-only", action="store_true",

@@ -37,8 +37,9 @@ class PolicyConfig:
       state to a per-frame route target, `adageovln.envs.world.subgoals`; 0 = none). It is a
       training signal only: the actions stay the argmax of the language-model head.
     - `subgoal_target`: what that head predicts, a key of `SUBGOAL_FIELDS`: "rooms" (the room the
-      route enters next), "turns" (the turns still needed to face the route ahead) or "distance"
-      (the geodesic distance to the goal, binned).
+      route enters next), "room_words" (the same, scored by the language-model head's logits of the
+      room names: `adageovln.policy.room_words`), "turns" (the turns still needed to face the route
+      ahead) or "distance" (the geodesic distance to the goal, binned).
     - `match_head`: an auxiliary two-class head at each turn's decision state telling the window's
       own instruction (1) from another path's (0) (`adageovln.training.instruction_match`); a
       training signal only, like the sub-goal head.

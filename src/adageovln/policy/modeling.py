@@ -28,6 +28,7 @@ from adageovln.policy.batching import make_batch, objective_units, turn_decision
 from adageovln.policy.config import PolicyConfig
 from adageovln.policy.decoding import Decision, DecodeState, generate, score_actions
 from adageovln.policy.processor import ACTION_ARROWS, ACTION_WORDS, Processor, ProcessorConfig, Prompt
+from adageovln.policy.room_words import RoomWordHead, room_word_tokens
 from adageovln.policy.tokenizer import QwenVocabTokenizer, TextTokenizer, build_compact_tokenizer, load_tokenizer
 from adageovln.policy.vlm import (
     build_vlm,
@@ -74,7 +75,7 @@ class AdaGeoVLNPolicy(nn.Module):
         if fusion_config.layers and max(fusion_config.layers) >= num_layers:
             raise ValueError(f"fusion mapping {fusion_config.sites} targets layers beyond the VLM's {num_layers}")
         self.fusion = HierarchicalFusion(fusion_config).to(dtype)
-        self.subgoal_head = nn.Linear(fusion_config.hidden_size, config.subgoal_classes).to(dtype) \
+        self.subgoal_head = self._new_subgoal_head(config.subgoal_classes, config.subgoal_target, dtype) \
             if config.subgoal_classes else None
         self.match_head = nn.Linear(fusion_config.hidden_size, 2).to(dtype) if config.match_head else None
         self._gfm = _FrozenReference(None)
@@ -184,7 +185,17 @@ class AdaGeoVLNPolicy(nn.Module):
                                  f"not {target!r} with {classes}")
             return
         self.config = dataclasses.replace(self.config, subgoal_classes=classes, subgoal_target=target)
-        self.subgoal_head = nn.Linear(self.config.fusion_config.hidden_size, classes).to(self.device, self.dtype)
+        self.subgoal_head = self._new_subgoal_head(classes, target, self.dtype).to(self.device)
+
+    def _new_subgoal_head(self, classes: int, target: str, dtype: torch.dtype) -> nn.Module:
+        """A linear head of `classes` outputs, or for "room_words" the language-model head's room-name
+        logits (`adageovln.policy.room_words`; no parameters of its own)."""
+        if target != "room_words":
+            return nn.Linear(self.config.fusion_config.hidden_size, classes).to(dtype)
+        groups = room_word_tokens(self.processor.tokenizer)
+        if classes != len(groups):
+            raise ValueError(f"the room_words head has one class per room type ({len(groups)}), not {classes}")
+        return RoomWordHead(lambda: self.vlm.lm_head, groups)
 
     def add_match_head(self) -> None:
         """Give this policy a freshly initialised instruction-match head (`PolicyConfig.match_head`);

@@ -16,7 +16,7 @@ import numpy as np
 
 from adageovln.envs.world.house import House, WorldObject
 
-_ROOM_NAMES = {
+ROOM_NAMES = {  # the words an instruction names each room type with (repeats weigh the draw)
     "bedroom": ["bedroom"],
     "kitchen": ["kitchen"],
     "living room": ["living room", "lounge", "living room"],
@@ -183,7 +183,7 @@ def _pick(rng: np.random.Generator, options: list[str]) -> str:
 
 
 def _room(rng, room_type: str) -> str:
-    return _pick(rng, _ROOM_NAMES[room_type])
+    return _pick(rng, ROOM_NAMES[room_type])
 
 
 def _distance_phrase(rng, metres: float) -> str:

@@ -77,7 +77,7 @@ def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
         raise ValueError(f"sub-goal target must be one of {sorted(SUBGOAL_FIELDS)}, got {target!r}")
     if target == "distance":
         return len(GOAL_DISTANCE_EDGES_M) + 1
-    return len(ROOM_TYPES) if target == "rooms" else int(round(360.0 / turn_angle_deg))
+    return len(ROOM_TYPES) if target in ("rooms", "room_words") else int(round(360.0 / turn_angle_deg))
 
 
 def _progress(route: np.ndarray, where: np.ndarray) -> list[int]:
