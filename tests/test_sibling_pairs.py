@@ -127,17 +127,22 @@ def test_parting_buckets():
     assert [parting_bucket(s, 1) for s in (0, 1, 5)] == ["step_0", "later_windows", "later_windows"]
 
 
-def test_the_same_words_give_a_blind_score(pair_world, tmp_path):
-    # every sibling reads its source's instructions: the two inputs are identical, so nothing can part them
-    sources = Trajectories(pair_world / "src")
-    words = {sibling_key(e.id): e.instructions for e in sources.entries}
+def _siblings_with_their_sources_words(pair_world, folder):
+    """The siblings' root rewritten into `folder` with every sibling reading its source's
+    instructions: the two inputs of each pair are identical, so nothing can part them."""
+    words = {sibling_key(e.id): e.instructions for e in Trajectories(pair_world / "src").entries}
     annotations = json.loads((pair_world / "sib" / "annotations.json").read_text())
     for entry in annotations:
         entry["instructions"] = words[entry["id"]]
-    same = tmp_path / "same"
-    same.mkdir()
-    (same / "annotations.json").write_text(json.dumps(annotations))
-    (same / "images").symlink_to(pair_world / "sib" / "images")
+    folder.mkdir()
+    (folder / "annotations.json").write_text(json.dumps(annotations))
+    (folder / "images").symlink_to(pair_world / "sib" / "images")
+    return folder
+
+
+def test_the_same_words_give_a_blind_score(pair_world, tmp_path):
+    sources = Trajectories(pair_world / "src")
+    same = _siblings_with_their_sources_words(pair_world, tmp_path / "same")
     corpus = [t for e in sources.entries for t in e.instructions]
     result = sibling_pair_scores(_policy(corpus), pair_world / "src", same, max_pairs=2)
     assert result["pair_accuracy"] == 0.0 and result["log_ratio"] == 0.0 and result["l1"] == 0.0
@@ -156,15 +161,7 @@ def test_the_match_head_is_scored_past_the_parting_and_blind_to_equal_words(pair
     assert result["turns"] == sum(sources.entry(j).num_frames - (step + 1) for j, _, step in pairs)
     assert sum(result[w]["turns"] for w in ("first_window", "later_windows") if w in result) == result["turns"]
     assert 0 <= result["pair_accuracy"] <= 1 and result["ce"] > 0
-    # every sibling reads its source's words: the head cannot tell the two copies apart
-    words = {sibling_key(e.id): e.instructions for e in sources.entries}
-    annotations = json.loads((pair_world / "sib" / "annotations.json").read_text())
-    for entry in annotations:
-        entry["instructions"] = words[entry["id"]]
-    same = tmp_path / "same"
-    same.mkdir()
-    (same / "annotations.json").write_text(json.dumps(annotations))
-    (same / "images").symlink_to(pair_world / "sib" / "images")
+    same = _siblings_with_their_sources_words(pair_world, tmp_path / "same")  # the head cannot part the copies
     blind = match_pair_scores(policy, pair_world / "src", same, delay=1, max_pairs=3)
     assert blind["pair_accuracy"] == 0.5 and blind["own_accuracy"] + blind["other_accuracy"] == pytest.approx(1.0)
     with pytest.raises(DatasetError, match="lower the delay"):
