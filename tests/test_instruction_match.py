@@ -104,6 +104,16 @@ def test_units_count_the_answers_and_both_copies_scored_turns(data):
     assert torch.isfinite(loss) and loss > 0
 
 
+def test_a_micro_batch_without_a_negative_still_runs_the_head_without_a_gradient(data):
+    task = SFTTask(_config(data, weight=1.0, negatives="siblings"))  # the third path has no sibling
+    assert task.match.draw(task.index[4], 0) is None
+    loss, hits = task.micro_loss(task.policy, [4], [0])
+    loss.backward()
+    grad = task.policy.match_head.weight.grad
+    assert grad is not None and float(grad.abs().sum()) == 0.0  # in the graph (DDP needs it), no signal
+    assert hits["match_accuracy#count"] == 0
+
+
 def test_the_negative_copy_supervises_no_action_and_the_head_learns_own_from_other(data):
     task = SFTTask(_config(data, weight=1.0))
     policy = task.policy.train()

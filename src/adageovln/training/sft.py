@@ -267,6 +267,8 @@ class SFTTask:
             if drawn is not None:
                 negatives.append(with_other_instruction(example, *drawn))
                 example["match"] = match_targets(drawn[1], own=True)
+            elif self.match is not None:  # no turn scored, but the head takes part in every step (DDP)
+                example["match"] = [-100] * len(example_turns(example))
         batch = self.policy.make_batch(examples + negatives)
         batch["subgoal_weight"] = self.config.subgoal_weight
         batch["match_weight"] = self.config.match_weight
