@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from adageovln.data.sibling_ids import parting_step, sibling_key, source_key
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
+from adageovln.envs.world.sibling_ids import parting_step, sibling_key, source_key
 from adageovln.envs.world.siblings import build_siblings
 from adageovln.errors import DatasetError
 from adageovln.policy import AdaGeoVLNPolicy

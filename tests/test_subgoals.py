@@ -221,7 +221,8 @@ def test_the_room_words_head_scores_rooms_with_the_language_heads_name_logits(wo
     policy = task.policy
     assert (policy.config.subgoal_classes, policy.config.subgoal_target) == (len(ROOM_TYPES), "room_words")
     assert not list(policy.subgoal_head.parameters())  # nothing of its own: the tied embedding rows
-    groups = room_word_tokens(policy.processor.tokenizer)
+    assert policy.config.subgoal_words[ROOM_TYPES.index("hallway")] == ["hallway", "corridor", "hall"]
+    groups = room_word_tokens(policy.processor.tokenizer, policy.config.subgoal_words)
     assert len(groups[ROOM_TYPES.index("hallway")]) == 3 and len(groups[ROOM_TYPES.index("bedroom")]) == 1
     state = torch.randn(5, policy.config.fusion_config.hidden_size)
     logits = policy.vlm.lm_head(state)

@@ -40,6 +40,8 @@ class PolicyConfig:
       route enters next), "room_words" (the same, scored by the language-model head's logits of the
       room names: `adageovln.policy.room_words`), "turns" (the turns still needed to face the route
       ahead) or "distance" (the geodesic distance to the goal, binned).
+    - `subgoal_words`: for "room_words", the names of each class's room (the world's
+      `ROOM_NAMES`, saved so that the head is rebuilt from the checkpoint alone); empty otherwise.
     - `match_head`: an auxiliary two-class head at each turn's decision state telling the window's
       own instruction (1) from another path's (0) (`adageovln.training.instruction_match`); a
       training signal only, like the sub-goal head.
@@ -54,6 +56,7 @@ class PolicyConfig:
     dtype: str = "float32"
     subgoal_classes: int = 0
     subgoal_target: str = "rooms"
+    subgoal_words: list = dataclasses.field(default_factory=list)
     match_head: bool = False
 
     def __post_init__(self) -> None:

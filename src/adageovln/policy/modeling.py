@@ -174,17 +174,18 @@ class AdaGeoVLNPolicy(nn.Module):
             if getattr(pc, ours) != value:
                 raise ValueError(f"processor {ours}={getattr(pc, ours)} but the VLM vision tower has {theirs}={value}")
 
-    def add_subgoal_head(self, classes: int, target: str = "rooms") -> None:
+    def add_subgoal_head(self, classes: int, target: str = "rooms", words: list[list[str]] | None = None) -> None:
         """Give this policy a freshly initialised sub-goal head of `classes` outputs predicting
-        `target` (see `PolicyConfig.subgoal_classes` / `subgoal_target`); a policy that already has
-        one of that size and target keeps it."""
+        `target` (see `PolicyConfig.subgoal_classes` / `subgoal_target`; "room_words" needs `words`,
+        the names of each class's room); a policy that already has one of that size and target keeps it."""
         if self.subgoal_head is not None:
             have = (self.config.subgoal_classes, self.config.subgoal_target)
             if have != (classes, target):
                 raise ValueError(f"this policy's sub-goal head predicts {have[1]!r} with {have[0]} classes, "
                                  f"not {target!r} with {classes}")
             return
-        self.config = dataclasses.replace(self.config, subgoal_classes=classes, subgoal_target=target)
+        self.config = dataclasses.replace(self.config, subgoal_classes=classes, subgoal_target=target,
+                                          subgoal_words=[list(w) for w in words or []])
         self.subgoal_head = self._new_subgoal_head(classes, target, self.dtype).to(self.device)
 
     def _new_subgoal_head(self, classes: int, target: str, dtype: torch.dtype) -> nn.Module:
@@ -192,9 +193,11 @@ class AdaGeoVLNPolicy(nn.Module):
         logits (`adageovln.policy.room_words`; no parameters of its own)."""
         if target != "room_words":
             return nn.Linear(self.config.fusion_config.hidden_size, classes).to(dtype)
-        groups = room_word_tokens(self.processor.tokenizer)
-        if classes != len(groups):
-            raise ValueError(f"the room_words head has one class per room type ({len(groups)}), not {classes}")
+        words = self.config.subgoal_words
+        if classes != len(words):
+            raise ValueError(f"the room_words head needs the names of each of its {classes} rooms (subgoal_words), "
+                             f"got {len(words)}")
+        groups = room_word_tokens(self.processor.tokenizer, words)
         return RoomWordHead(lambda: self.vlm.lm_head, groups)
 
     def add_match_head(self) -> None:

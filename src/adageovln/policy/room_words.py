@@ -4,7 +4,8 @@ A linear sub-goal head (`PolicyConfig.subgoal_classes`) learns its own output ve
 decision state learns about rooms stays apart from the words. With tied embeddings (the `small` and
 `tiny` presets) the language-model head's row of a word *is* that word's input embedding, so
 scoring the room classes with those rows instead (class c: log Σ exp over the first tokens of c's
-names, " kitchen", " lounge", ...; `envs.world.instructions.ROOM_NAMES`) trains the state to point at
+names, " kitchen", " lounge", ...; `PolicyConfig.subgoal_words`, from the world's
+`envs.world.instructions.ROOM_NAMES`) trains the state to point at
 the embedding of the named room, and that embedding towards the states of the frames that show
 it: the instruction's room words and the frames then live in one space, where attention can match
 them. It has no parameters of its own.
@@ -15,17 +16,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from adageovln.envs.world.house import ROOM_TYPES
-from adageovln.envs.world.instructions import ROOM_NAMES
 
-
-def room_word_tokens(tokenizer) -> list[list[int]]:
-    """Per room type (`ROOM_TYPES` order) the distinct first tokens of its names after a space."""
-    return [list(dict.fromkeys(tokenizer.encode(" " + name)[0] for name in ROOM_NAMES[room])) for room in ROOM_TYPES]
+def room_word_tokens(tokenizer, words: list[list[str]]) -> list[list[int]]:
+    """Per class (`words[c]`: the names of room class c) the distinct first tokens of its names after a space."""
+    return [list(dict.fromkeys(tokenizer.encode(" " + name)[0] for name in names)) for names in words]
 
 
 class RoomWordHead(nn.Module):
-    """`forward(state [N, H]) -> [N, len(ROOM_TYPES)]` float32: each room's log-sum-exp of the
+    """`forward(state [N, H]) -> [N, classes]` float32: each room's log-sum-exp of the
     language-model head's logits of its name tokens (`room_word_tokens`). The head is held by
     reference (`lm_head`: a callable returning the `nn.Linear`), so its weights are not saved twice."""
 

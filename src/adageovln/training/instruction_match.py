@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import torch
 
 from adageovln.constants import MATCH_NEGATIVES
-from adageovln.data.sibling_ids import parting_step, scene_of, sibling_key, source_key
+from adageovln.envs.world.sibling_ids import parting_step, scene_of, sibling_key, source_key
 from adageovln.training.geometry_clips import position_random
 
 

@@ -26,6 +26,8 @@ import torch
 from adageovln.config import preset_lookup
 from adageovln.constants import ACTION_NAMES, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
+from adageovln.envs.world.house import ROOM_TYPES
+from adageovln.envs.world.instructions import ROOM_NAMES
 from adageovln.envs.world.subgoals import subgoal_classes
 from adageovln.errors import ConfigError
 from adageovln.policy.batching import example_turns, objective_units, turn_decision_positions
@@ -196,7 +198,8 @@ class SFTTask:
         if config.subgoal_target not in SUBGOAL_FIELDS:
             raise ConfigError(f"subgoal_target must be one of {sorted(SUBGOAL_FIELDS)}, got {config.subgoal_target!r}")
         if config.subgoal_weight > 0:
-            policy.add_subgoal_head(subgoal_classes(config.subgoal_target), config.subgoal_target)
+            words = [ROOM_NAMES[room] for room in ROOM_TYPES] if config.subgoal_target == "room_words" else None
+            policy.add_subgoal_head(subgoal_classes(config.subgoal_target), config.subgoal_target, words)
         if config.match_weight < 0:
             raise ConfigError(f"match_weight must be >= 0 (0 = no instruction-match loss), got {config.match_weight}")
         if config.match_weight > 0:

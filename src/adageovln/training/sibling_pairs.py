@@ -37,8 +37,8 @@ from pathlib import Path
 import torch
 
 from adageovln.data.annotations import check_new_root, write_linked_root
-from adageovln.data.sibling_ids import parting_step, sibling_key
 from adageovln.data.trajectories import Trajectories
+from adageovln.envs.world.sibling_ids import parting_step, sibling_key
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
