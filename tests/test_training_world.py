@@ -287,6 +287,18 @@ def test_dagger_saves_the_learners_features_as_cache_features_computes_them(worl
         for d in config.depths:
             assert got[d].shape[0] == entry.num_frames
             assert torch.allclose(got[d], want[d], atol=2e-3), (got[d] - want[d]).abs().max()
+    # a kill after the annotations were written but before the features' shard was: the resumed
+    # collection drives the trajectory whose features are missing again, and the cache is whole
+    index_path = tmp_path / "saved" / "index.json"
+    index = json.loads(index_path.read_text())
+    lost = data.entries[1].id
+    index.pop(lost)
+    index_path.write_text(json.dumps(index))
+    again = collect_in_world(world, "r2r", "train", tmp_path / "dagger", mode="dagger", policy=str(tmp_path / "learner"),
+                             features=str(tmp_path / "saved"), limit=2, max_actions=6, beta=beta, seed=3)
+    assert (again.written, again.skipped_existing) == (1, 1)
+    assert [e.id for e in Trajectories(tmp_path / "dagger").entries] == [data.entries[0].id, lost]
+    assert lost in FeatureCache(tmp_path / "saved")
     if beta > 0:  # a learner of k actions per call cannot be told single teacher steps
         AdaGeoVLNPolicy.from_preset("tiny", processor={"actions_per_call": 4}).save_pretrained(tmp_path / "chunked")
         with pytest.raises(ValueError, match="--beta 0.5"):

@@ -168,6 +168,14 @@ class TrajectoryWriter:
             self.flush()
         return entry
 
+    def discard(self, trajectory_ids) -> None:
+        """Drop these trajectories' entries (their frames stay until a new `add` of the id replaces
+        them) and rewrite `annotations.json`: a resumed collection then writes them again."""
+        gone = {str(t) for t in trajectory_ids}
+        self.entries = [e for e in self.entries if e.id not in gone]
+        self._ids -= gone
+        self.flush()
+
     def flush(self) -> None:
         write_annotations(self.root, self.entries)
         self._pending = 0

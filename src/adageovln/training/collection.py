@@ -308,6 +308,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                                  "single steps; collect with --beta 0, or with a policy of one action per call")
             learner = AgentLearner(agent) if k == 1 else agent_actor(agent)
             saver = None if features is None else _feature_saver(agent, features)
+            if saver is not None:  # a kill between the two writers' flushes: drive those trajectories again
+                writer.discard([e.id for e in writer.entries if e.id not in saver.writer])
             try:
                 return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
                                       with_geometry=with_geometry, limit=limit, max_actions=max_actions,
