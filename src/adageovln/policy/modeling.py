@@ -376,11 +376,11 @@ class AdaGeoVLNPolicy(nn.Module):
             raise ValueError(f"batch has {int(image_mask.sum())} image tokens but {images.shape[0]} image embeddings")
         embeds = embeds.masked_scatter(image_mask[..., None], images.to(embeds.dtype))
         plan = InjectionPlan.from_mask(image_mask, self.fusion_deltas(batch["geometry"]))
-        heads = [(name, head, batch.get(f"{name}_targets")) for name, head in
-                 (("subgoal", self.subgoal_head), ("match", self.match_head))]
         if self.match_head is None and "match_targets" in batch and float(batch.get("match_weight", 0.0)) > 0:
             raise ValueError("batch has match_targets but this policy has no instruction-match head (add_match_head)")
-        heads = [(name, head, targets) for name, head, targets in heads if head is not None and targets is not None]
+        heads = [(name, head, batch[f"{name}_targets"]) for name, head in
+                 (("subgoal", self.subgoal_head), ("match", self.match_head))
+                 if head is not None and f"{name}_targets" in batch]
         captured: list[torch.Tensor] = []
         hook = self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0])) if heads else None
         try:

@@ -266,12 +266,11 @@ class SFTTask:
             example = self.samples.example(i, p)
             example["turn_weights"] = self._turn_weights(i)
             examples.append(example)
-            drawn = self.match.draw(i, p) if self.match is not None else None
-            if drawn is not None:
-                negatives.append(with_other_instruction(example, *drawn))
-                example["match"] = match_targets(drawn[1], own=True)
-            elif self.match is not None:  # no turn scored, but the head takes part in every step (DDP)
-                example["match"] = [-100] * len(example_turns(example))
+            if self.match is not None:  # every example carries match targets: the head takes part in each step (DDP)
+                drawn = self.match.draw(i, p)
+                example["match"] = match_targets(drawn[1] if drawn else [0] * len(example_turns(example)), own=True)
+                if drawn is not None:
+                    negatives.append(with_other_instruction(example, *drawn))
         batch = self.policy.make_batch(examples + negatives)
         batch["subgoal_weight"] = self.config.subgoal_weight
         batch["match_weight"] = self.config.match_weight
@@ -287,7 +286,7 @@ class SFTTask:
         scores = turn_action_scores(logits, batch["answer_turns"], self._first_tokens)
         firsts = [t[0] for ex in examples for t in example_turns(ex)]
         out = first_action_hits(scores[: len(firsts)], firsts)
-        if "match_targets" in batch and self.match is not None:
+        if self.match is not None:
             out.update(match_hits(self._match_capture.logits, batch["match_targets"]))
         return out
 

@@ -187,10 +187,13 @@ class ConcatSamples:
     def __len__(self) -> int:
         return int(self.starts[-1])
 
-    def _locate(self, index: int) -> tuple[StepSamples, int]:
+    def _part(self, index: int) -> int:
         if not 0 <= index < len(self):
             raise IndexError(f"sample {index} outside [0, {len(self)})")
-        part = int(np.searchsorted(self.starts, index, side="right")) - 1
+        return int(np.searchsorted(self.starts, index, side="right")) - 1
+
+    def _locate(self, index: int) -> tuple[StepSamples, int]:
+        part = self._part(index)
         return self.parts[part], index - int(self.starts[part])
 
     def actions(self, index: int) -> list[int]:
@@ -211,9 +214,9 @@ class ConcatSamples:
 
     def turn_frames(self, index: int) -> tuple[int, list[int]]:
         """(entry index in `entries`, the frame of each turn) of sample `index`."""
-        samples, local = self._locate(index)
-        j, frames = samples.turn_frames(local)
-        return int(self.entry_starts[self.parts.index(samples)]) + j, frames
+        part = self._part(index)
+        j, frames = self.parts[part].turn_frames(index - int(self.starts[part]))
+        return int(self.entry_starts[part]) + j, frames
 
     def example(self, index: int, position: int) -> dict:
         samples, local = self._locate(index)
