@@ -27,12 +27,12 @@ def data(tmp_path_factory):
     return root
 
 
-def _policy(seed=0, answer_history="shown"):
+def _policy(seed=0, answer_history="shown", text_layers="hybrid"):
     torch.manual_seed(seed)
     return AdaGeoVLNPolicy.from_preset(
         "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY,
                            "answer_history": answer_history},
-        fusion={"scale_init": 0.5}, corpus=["walk to the sofa and stop."],
+        fusion={"scale_init": 0.5}, corpus=["walk to the sofa and stop."], text_layers=text_layers,
     ).eval()
 
 
@@ -68,8 +68,9 @@ def _windows(policy, rgb, actions, geometry, width=WINDOW):
     return examples
 
 
-def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(data):
-    policy = _policy()
+@pytest.mark.parametrize("text_layers", ["hybrid", "full_attention"])
+def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(data, text_layers):
+    policy = _policy(text_layers=text_layers)
     trajectories = Trajectories(data)
     rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
     _, actions, logits = _run_agent(policy, rgb)
@@ -94,10 +95,11 @@ def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(da
     assert torch.allclose(other[4:], scores[4:], atol=1e-6)
 
 
-def test_training_windows_give_the_agents_per_turn_logits_with_navigation_900k(tmp_path):
+@pytest.mark.parametrize("text_layers", ["hybrid", "full_attention"])
+def test_training_windows_give_the_agents_per_turn_logits_with_navigation_900k(tmp_path, text_layers):
     write_synthetic(tmp_path / "long", num_trajectories=1, frames=44, size=64)
     rgb = Trajectories(tmp_path / "long").rgb(0, list(range(44)))
-    policy = _policy(seed=1)
+    policy = _policy(seed=1, text_layers=text_layers)
     agent, actions, logits = _run_agent(policy, rgb, "navigation", retention_kwargs={"budgets": "900K"})
     full_agent, _, _ = _run_agent(policy, rgb)
     last = agent.features[-1][23]

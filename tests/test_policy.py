@@ -260,14 +260,14 @@ def test_free_generation_goes_through_the_parser():
         policy.decide(prompt, images, deltas, decoding="beam")
 
 
-@pytest.mark.parametrize("preset", ["tiny", "small"])
-def test_from_scratch_answer_state_reads_frames_and_instruction_after_each_fusion_layer(preset):
+@pytest.mark.parametrize("preset,text_layers", [("tiny", "hybrid"), ("small", "hybrid"), ("small", "full_attention")])
+def test_from_scratch_answer_state_reads_frames_and_instruction_after_each_fusion_layer(preset, text_layers):
     from adageovln.policy.diagnostics import answer_state_spread
 
     torch.manual_seed(0)
     instructions = ["Walk into the kitchen and stop by the fridge.", "Turn left, go down the hallway and wait at the sofa.",
                     "Exit the bedroom and stop at the sink.", "Go past the table into the living room."]
-    policy = AdaGeoVLNPolicy.from_preset(preset, corpus=instructions)
+    policy = AdaGeoVLNPolicy.from_preset(preset, corpus=instructions, text_layers=text_layers)
     examples = [_example(policy, instructions[i % 4], 2, [1], seed=10 + i) for i in range(8)]
     spread = answer_state_spread(policy, examples)
     assert len(spread) == len(policy.vlm.model.language_model.layers)
@@ -291,3 +291,29 @@ def test_linear_attention_decay_starts_in_the_mamba2_range():
         assert LINEAR_ATTENTION_DT_RANGE[0] * 0.999 <= float(dt.min()) and float(dt.max()) <= LINEAR_ATTENTION_DT_RANGE[1] * 1.001
         a = layer.A_log.detach().double().exp()
         assert LINEAR_ATTENTION_A_RANGE[0] <= float(a.min()) and float(a.max()) <= LINEAR_ATTENTION_A_RANGE[1]
+
+
+def test_an_all_full_attention_decoder_has_no_gated_deltanet_and_survives_a_round_trip(tmp_path):
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", corpus=["go to the kitchen."], text_layers="full_attention").eval()
+    layers = policy.vlm.model.language_model.layers
+    assert policy.vlm.config.text_config.layer_types == ["full_attention"] * len(layers)
+    assert all(hasattr(layer, "self_attn") and not hasattr(layer, "linear_attn") for layer in layers)
+    assert not [m for m in policy.modules() if hasattr(m, "dt_bias")]
+    hybrid = AdaGeoVLNPolicy.from_preset("tiny", corpus=["go to the kitchen."])
+    assert sum(hasattr(layer, "linear_attn") for layer in hybrid.vlm.model.language_model.layers) == 3
+    batch = policy.make_batch([_example(policy, "go to the kitchen.", 1, [1], seed=3)])
+    with torch.no_grad():
+        before = policy(batch)
+    policy.save_pretrained(tmp_path / "fa")
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "fa").eval()
+    assert loaded.vlm.config.text_config.layer_types == ["full_attention"] * len(layers)
+    with torch.no_grad():
+        assert torch.allclose(loaded(batch), before, atol=1e-6)
+
+
+def test_a_layer_pattern_is_checked_by_name_and_kept_off_loaded_vlms(tmp_path):
+    with pytest.raises(ValueError, match="text_layers must be one of"):
+        AdaGeoVLNPolicy.from_preset("tiny", text_layers="linear")
+    with pytest.raises(ValueError, match="keeps its own layers"):
+        AdaGeoVLNPolicy.from_preset("full", vlm_path=tmp_path, text_layers="full_attention")

@@ -185,6 +185,22 @@ def test_recipe_json_round_trips_strictly(data, tmp_path):
         load_config(SFTConfig, tmp_path / "bad.json")
 
 
+def test_text_layers_build_an_all_attention_policy_and_refuse_an_init_with_its_own(data, tmp_path):
+    from adageovln.errors import ConfigError
+
+    config = _config(data)
+    config.text_layers = "full_attention"
+    task, _ = train_policy(config, tmp_path / "fa", log=lambda m: None)
+    assert task.policy.vlm.config.text_config.layer_types == ["full_attention"] * 4
+    config = _config(data)
+    config.init = str(tmp_path / "fa" / "final")
+    config.text_layers = "full_attention"
+    with pytest.raises(ConfigError, match="brings its own layers"):
+        SFTTask(config)
+    config.text_layers = "hybrid"  # an init keeps its own pattern
+    assert SFTTask(config).policy.vlm.config.text_config.layer_types == ["full_attention"] * 4
+
+
 def test_repeat_oversamples_by_first_action_before_the_class_weights(data):
     from adageovln.training.sft import repeated_index
 

@@ -90,6 +90,9 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="GFM feature cache of each --data root (cache-features), in the same order; without it features are streamed")
     parser.add_argument("--gfm", help="frozen GFM folder (pretrain-geometry's final/); default: the preset's random GFM")
     parser.add_argument("--mapping", help="fusion mapping: hierarchical, none, single_deep, deep_x3")
+    parser.add_argument("--text-layers", choices=["hybrid", "full_attention"],
+                        help="decoder layer pattern of a policy built from scratch: hybrid (Qwen3.5's Gated-DeltaNet ×3 + "
+                        "full attention; default) or full_attention (every layer softmax attention, a control)")
     parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     parser.add_argument("--init", help="start from this policy checkpoint folder")
@@ -160,6 +163,8 @@ def _train_run(args: argparse.Namespace) -> int:
     config.vlm_path = args.vlm_path or config.vlm_path
     if args.mapping:
         config.mapping = args.mapping
+    if args.text_layers:
+        config.text_layers = args.text_layers
     for flag, key in ((args.num_history, "num_history"), (args.prompt_mode, "prompt_mode"),
                       (args.window_turns, "window_turns")):
         if flag is not None:

@@ -98,6 +98,7 @@ class AdaGeoVLNPolicy(nn.Module):
         processor: dict | None = None,
         fusion: dict | None = None,
         dtype: str = "float32",
+        text_layers: str = "hybrid",
     ) -> AdaGeoVLNPolicy:
         """Build a policy of a preset (`tiny`, `small`, `full`), randomly initialised unless a
         local Qwen3.5 folder `vlm_path` is given (`full`).
@@ -109,10 +110,16 @@ class AdaGeoVLNPolicy(nn.Module):
         `processor` / `fusion`: overrides of the preset's ProcessorConfig / FusionConfig fields.
         `dtype`: "float32", "bfloat16", "float16" or "auto" (`adageovln.compute.compute_dtype`: bf16
         where the default device computes it natively, else float32).
+        `text_layers`: the decoder's layer pattern, "hybrid" (Qwen3.5's) or "full_attention" (every
+        layer softmax attention; `adageovln.policy.vlm.TEXT_LAYER_PATTERNS`); a preset built from
+        scratch only (a `vlm_path` model keeps its own).
         """
         from adageovln.geometry import VGGTConfig
 
         preset_lookup(PRESET_GFM, preset, "policy preset")
+        if vlm_path is not None and text_layers != "hybrid":
+            raise ValueError(f"text_layers={text_layers!r} builds a VLM from scratch, but a loaded vlm_path keeps "
+                             "its own layers: leave text_layers at 'hybrid'")
         if dtype == "auto":
             dtype = DTYPE_NAMES[dtype_name(compute_dtype())]
         torch_dtype = _DTYPES[dtype]
@@ -131,7 +138,7 @@ class AdaGeoVLNPolicy(nn.Module):
             vlm_dict = hf_config_dict(vlm)
             preset_name = "custom"
         else:
-            vlm_dict = vlm_config(preset, tokenizer)
+            vlm_dict = vlm_config(preset, tokenizer, text_layers)
             vlm = build_vlm(vlm_dict, torch_dtype)
             preset_name = preset
         if build_gfm is None:

@@ -9,6 +9,9 @@ Presets (the token ids of `tiny`/`small` come from the compact tokenizer and are
 | `tiny` | 64 × 4 (3/1) | 32 × 1 | compact (~600) |
 | `small` | 256 × 4 (3/1) | 96 × 2 | compact (~1.1k) |
 | `full` | 2560 × 32 (24/8), Qwen3.5-4B | 1024 × 24 | 248,320 |
+
+`vlm_config(..., text_layers="full_attention")` makes every decoder layer of a preset full
+attention (e.g. `small`: 256 × 4 (0/4)), the all-softmax control of issue 17.
 """
 
 from __future__ import annotations
@@ -147,13 +150,27 @@ VLM_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-def vlm_config(preset: str, tokenizer: TextTokenizer | None = None) -> dict[str, Any]:
+# the decoder's token mixers: "hybrid" is Qwen3.5's own pattern (Gated-DeltaNet ×3, then one
+# full-attention layer, repeated); "full_attention" makes every layer softmax attention, the
+# documented control of issue 17 (a word of the instruction can then reach any later turn at
+# every layer, not only through the last one)
+TEXT_LAYER_PATTERNS = ("hybrid", "full_attention")
+
+
+def vlm_config(preset: str, tokenizer: TextTokenizer | None = None, text_layers: str = "hybrid") -> dict[str, Any]:
     """The `Qwen3_5Config` dictionary of a preset.
 
     For `tiny`/`small` the vocabulary size and the vision token ids come from `tokenizer` (the
     compact vocabulary); for `full` they are Qwen3.5's own and the tokenizer must agree.
+    `text_layers`: a `TEXT_LAYER_PATTERNS` name; "full_attention" writes `layer_types` with every
+    decoder layer "full_attention" (the Gated-DeltaNet weights are then not built at all).
     """
+    if text_layers not in TEXT_LAYER_PATTERNS:
+        raise ValueError(f"text_layers must be one of {TEXT_LAYER_PATTERNS}, got {text_layers!r}")
     config = copy.deepcopy(preset_lookup(VLM_PRESETS, preset, "VLM preset"))
+    if text_layers == "full_attention":
+        text = config["text_config"]
+        text["layer_types"] = ["full_attention"] * int(text["num_hidden_layers"])
     if preset != "full":
         if tokenizer is None:
             raise ValueError(f"VLM preset {preset!r} needs its compact tokenizer for the vocabulary size and token ids")

@@ -70,7 +70,7 @@ LEGACY_LOOP_DTYPE = {"fp32": False, "bf16": True}
 # was: fingerprinted only when set otherwise, so those runs still resume
 LATER_FIELD_DEFAULTS = {"init_processor": {}, "subgoal_weight": 0.0, "subgoal_target": "rooms",
                         "weighted_windows_only": False, "match_weight": 0.0, "match_fraction": 0.5,
-                        "match_negatives": "both", "match_delay": 4}
+                        "match_negatives": "both", "match_delay": 4, "text_layers": "hybrid"}
 
 
 def _stable(config):

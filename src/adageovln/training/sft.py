@@ -48,7 +48,9 @@ from adageovln.training.step_samples import ConcatSamples, StepSamples, subgoal_
 class SFTConfig:
     """What to fine-tune and on what.
 
-    - `policy_preset` / `mapping`: `AdaGeoVLNPolicy.from_preset` arguments; `processor` and
+    - `policy_preset` / `mapping` / `text_layers`: `AdaGeoVLNPolicy.from_preset` arguments (the
+      last: "hybrid", Qwen3.5's pattern, or "full_attention", every decoder layer softmax
+      attention; unused with `init`); `processor` and
       `fusion`: overrides of the preset's fields; `vlm_path`: a local Qwen3.5 folder (`full`).
     - `gfm`: the frozen GFM folder (None: the preset's random GFM; tests only).
     - `init`: start from a policy checkpoint folder instead (its architecture and processor win);
@@ -87,6 +89,7 @@ class SFTConfig:
 
     policy_preset: str = "small"
     mapping: str | tuple = "hierarchical"
+    text_layers: str = "hybrid"
     processor: dict = field(default_factory=lambda: {"num_history": 4})
     fusion: dict = field(default_factory=dict)
     vlm_path: str | None = None
@@ -147,6 +150,9 @@ def build_policy(config: SFTConfig, instructions: list[str]):
     from adageovln.policy import AdaGeoVLNPolicy
 
     if config.init:
+        if config.text_layers != "hybrid":
+            raise ConfigError(f"SFTConfig.text_layers={config.text_layers!r} builds a VLM from scratch, but init "
+                              f"{config.init!r} brings its own layers: drop one of the two")
         policy = AdaGeoVLNPolicy.from_pretrained(config.init)
         if config.init_processor:
             from adageovln.policy.processor import Processor
@@ -163,7 +169,7 @@ def build_policy(config: SFTConfig, instructions: list[str]):
     return AdaGeoVLNPolicy.from_preset(
         config.policy_preset, config.mapping, gfm=gfm, vlm_path=config.vlm_path,
         corpus=instructions if config.policy_preset != "full" else (),
-        processor=dict(config.processor), fusion=dict(config.fusion),
+        processor=dict(config.processor), fusion=dict(config.fusion), text_layers=config.text_layers,
     )
 
 
