@@ -147,10 +147,11 @@ def test_window_turns_are_a_dialogue_setting():
 def test_a_one_turn_window_is_the_per_step_sample():
     policy = _policy()
     processor = policy.processor
-    ids, owner = processor.encode_dialogue("walk to the sofa and stop.", 3, [[1]])
+    ids, owner, room_at = processor.encode_dialogue("walk to the sofa and stop.", 3, [[1]])
     prompt = processor.encode_prompt("walk to the sofa and stop.", 3)
     assert ids == prompt.input_ids.tolist() + processor.encode_actions([1])
     assert owner == [-1] * len(prompt) + [0] * len(processor.encode_actions([1]))
+    assert room_at == []  # no room hints
 
 
 def test_dialogue_sft_supervises_every_turn_and_weighs_each_by_its_action(data):
@@ -193,7 +194,7 @@ def test_a_dagger_window_shows_the_executed_actions_and_supervises_the_teachers_
     batch = policy.make_batch([example])
     row, targets, weights = batch["input_ids"][0], batch["labels"][0], batch["label_weights"][0]
     # the sequence shows the executed answers; a deviating turn supervises only its first token
-    shown = processor.encode_dialogue(example["instruction"], 0, example["answers"])[0]
+    shown = processor.encode_dialogue(example["instruction"], 0, example["answers"]).ids
     assert row[: len(shown)].tolist() == shown
     turn = batch["answer_turns"][0]
     for i in range(WINDOW):
@@ -224,7 +225,7 @@ def test_hidden_answers_give_the_agents_per_turn_logits_whatever_actions_were_ta
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
     # every turn's answer is <|im_end|> alone, supervised with the label's first token
     processor = policy.processor
-    ids, owner = processor.encode_dialogue("walk to the sofa and stop.", 0, [[1], [3], [0]])
+    ids, owner, _ = processor.encode_dialogue("walk to the sofa and stop.", 0, [[1], [3], [0]])
     assert [ids[i] for i, o in enumerate(owner) if o >= 0] == [processor.im_end_id] * 3
     assert processor.answer_targets([3], [1]) == [processor.action_pieces(0)[3][0]]
     # so another action fed back changes no later turn (with the actions shown it does, see above)
@@ -344,3 +345,73 @@ def test_frame_weights_multiply_each_turns_weight_and_bad_ones_are_refused(tmp_p
     write_annotations(tmp_path, [replace(entry, extra={**entry.extra, "frame_weights": [1.0, -1.0]})])
     with pytest.raises(DatasetError, match="frame_weights must hold one number >= 0 per frame"):
         SFTTask(config)
+
+
+ROOMS = ["bedroom", "kitchen", "hallway"]
+
+
+def _room_policy(seed=0):
+    torch.manual_seed(seed)
+    return AdaGeoVLNPolicy.from_preset(
+        "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY,
+                           "room_template": " You are in the {room}.", "room_names": ROOMS},
+        fusion={"scale_init": 0.5}, corpus=["walk out of the bedroom into the hallway and stop in the kitchen."],
+    ).eval()
+
+
+def test_room_hints_name_each_turns_room_after_its_image_and_supervise_its_first_token():
+    policy = _room_policy()
+    processor = policy.processor
+    ids, owner, room_at = processor.encode_dialogue("walk to the sofa and stop.", 1, [[1], [2], [0]], rooms=[2, 0, 1])
+    assert [ids[a] for a in room_at] == [processor.room_pieces[r][0] for r in (2, 0, 1)]
+    assert all(owner[a] == -1 for a in room_at)  # a room name is part of the query, not of an answer
+    assert processor.turn_query(False, 1) == processor.turn_query_parts(False)[0] + list(processor.room_pieces[1]) + \
+        processor.turn_query_parts(False)[1]
+    frame, pixels = processor.preprocess(np.zeros((64, 64, 3), np.uint8))
+    example = {"instruction": "walk to the sofa and stop.", "num_history": 1, "turns": [[1], [2], [0]], "rooms": [2, 0, 1],
+               "pixel_values": torch.cat([pixels] * 4), "geometry": policy.geometry_features(torch.stack([frame] * 4))}
+    batch = policy.make_batch([example], room_weight=0.5)
+    labels, weights = batch["labels"][0], batch["label_weights"][0]
+    assert [int(labels[a]) for a in room_at] == [processor.room_pieces[r][0] for r in (2, 0, 1)]
+    assert [float(weights[a]) for a in room_at] == [0.5] * 3
+    assert int((batch["answer_turns"][0] >= 0).sum()) == sum(len(processor.encode_actions([a])) for a in (1, 2, 0))
+    unsupervised = policy.make_batch([{**example, "room_weight": 0.0}])
+    assert all(int(unsupervised["labels"][0, a]) == -100 for a in room_at)
+    assert torch.equal(unsupervised["input_ids"], batch["input_ids"])  # shown all the same
+    with pytest.raises(ValueError, match="one room per turn"):
+        processor.encode_dialogue("walk to the sofa and stop.", 1, [[1], [2]], rooms=[0])
+    with pytest.raises(ValueError, match="a class 0..2"):
+        processor.turn_query(True, 3)
+    with pytest.raises(ValueError, match="needs prompt_mode='dialogue'"):
+        type(processor.config)(room_template=" You are in the {room}.", room_names=ROOMS)
+
+
+@pytest.mark.parametrize("reuse_history", [True, False])
+def test_training_windows_with_room_hints_give_the_agents_logits_whether_it_names_the_rooms_or_is_told(data, reuse_history):
+    policy = _room_policy(seed=2)
+    trajectories = Trajectories(data)
+    rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
+    # the agent reads each room from its own logits; the training path, fed those rooms, gives the same logits
+    agent, actions, logits = _run_agent(policy, rgb, reuse_history=reuse_history)
+    rooms = agent.rooms
+    assert len(rooms) == len(rgb) and all(0 <= r < len(ROOMS) for r in rooms)
+    geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
+    examples = _windows(policy, rgb, actions, geometry)
+    for ex, s in zip(examples, range(0, len(rgb), WINDOW), strict=True):
+        ex["rooms"] = rooms[s : s + WINDOW]
+    assert torch.allclose(_teacher_forced(policy, examples), logits, atol=1e-4)
+    # told other rooms (an oracle), it shows them and decides otherwise
+    told = [(r + 1) % len(ROOMS) for r in rooms]
+    oracle = Agent(policy, "full", reuse_history=reuse_history)
+    oracle.reset("walk to the sofa and stop.")
+    forced = [oracle.act(np.ascontiguousarray(f), room=r)[0] for f, r in zip(rgb, told, strict=True)]
+    assert oracle.rooms == told
+    for ex, s in zip(examples, range(0, len(rgb), WINDOW), strict=True):
+        ex["rooms"], ex["turns"] = told[s : s + WINDOW], [[a] for a in forced[s : s + WINDOW]]
+    oracle_logits = torch.stack([d.first_logits for d in oracle.decisions])
+    assert torch.allclose(_teacher_forced(policy, examples), oracle_logits, atol=1e-4)
+    assert not torch.allclose(oracle_logits, logits, atol=1e-4)
+    plain = Agent(_policy(), "full")
+    plain.reset("walk to the sofa and stop.")
+    with pytest.raises(ValueError, match="writes no room hints"):
+        plain.act(np.ascontiguousarray(rgb[0]), room=0)

@@ -14,7 +14,8 @@ DEFAULT_CAMERA_PRESET = "vlnce_224"  # the VLN-CE R2R camera: RGB 224x224, HFOV 
 FUSION_DEPTHS = (11, 17, 23)  # the GFM aggregator depths fused into the VLM (paper §III-B)
 # what a sub-goal head can predict → the per-frame trajectory field holding it (adageovln.envs.world.subgoals)
 SUBGOAL_FIELDS = {"rooms": "subgoal_rooms", "room_words": "subgoal_rooms", "turns": "route_turns",
-                  "distance": "goal_distance_bins"}
+                  "distance": "goal_distance_bins", "here": "here_rooms"}
+HERE_ROOMS_FIELD = SUBGOAL_FIELDS["here"]  # the room the agent stands in at each frame: also the room hints' source
 
 # where the instruction-match loss takes another path's instruction from (training.instruction_match)
 MATCH_NEGATIVES = ("siblings", "scene", "both")

@@ -120,7 +120,15 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="what the sub-goal head predicts: rooms (the room the route enters next, subgoal_rooms; "
                         "room_words: the same, scored by the language-model head's logits of the room names) or "
                         "turns (the turns still needed to face the route 1 m ahead, route_turns) or distance (the "
-                        "geodesic distance to the goal in bins, goal_distance_bins); default rooms")
+                        "geodesic distance to the goal in bins, goal_distance_bins) or here (the room the agent "
+                        "stands in, here_rooms); default rooms")
+    parser.add_argument("--room-hints", action="store_true",
+                        help="every turn's query names the room the agent stands in (' You are in the kitchen.'; needs "
+                             "per-frame here_rooms, which relabel-stop writes): the room word becomes a token the "
+                             "instruction's words can be matched with; the policy learns to say it (--room-weight)")
+    parser.add_argument("--room-weight", type=float,
+                        help="weight of each turn's room name as a target (default 1; 0 shows the true room without "
+                             "teaching it: an oracle's hints)")
     parser.add_argument("--weighted-windows-only", action="store_true",
                         help="from trajectories with frame_weights (mark-partings), train only on the windows holding "
                              "a frame weighted other than 1 (around a parting); others keep every window")
@@ -183,6 +191,9 @@ def _train_run(args: argparse.Namespace) -> int:
     config.weighted_windows_only = config.weighted_windows_only or args.weighted_windows_only
     if args.subgoal_weight is not None:
         config.subgoal_weight = args.subgoal_weight
+    config.room_hints = config.room_hints or args.room_hints
+    if args.room_weight is not None:
+        config.room_weight = args.room_weight
     if args.subgoal_target is not None:
         config.subgoal_target = args.subgoal_target
     for flag, key in ((args.match_weight, "match_weight"), (args.match_fraction, "match_fraction"),

@@ -154,6 +154,7 @@ class Agent:
         self.step = 0
         self.stats = []
         self.decisions = []
+        self.rooms: list[int] = []  # the room class each turn's query named (room hints only)
         self.features: list[dict[int, torch.Tensor]] = []
         self.pixels: list[torch.Tensor] = []  # VLM patches per frame, kept only to re-encode
         self._image_cache: list[torch.Tensor] = []
@@ -167,18 +168,23 @@ class Agent:
             self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0))
 
     @torch.no_grad()
-    def act(self, rgb, executed: list[int] | None = None) -> list[int]:
+    def act(self, rgb, executed: list[int] | None = None, room: int | None = None) -> list[int]:
         """`rgb: uint8 [H, W, 3]` → the k actions of this step (Habitat ids); see `last_stats`.
 
         `executed`: the k actions that run at this step instead of the policy's (a DAgger
         teacher's step). The frame is streamed and kept as at any step, nothing is chosen (no
         decision is recorded), and in dialogue mode the turn shows `executed` as its answer, so
-        the later turns see what the agent did, as a DAgger window trains them."""
+        the later turns see what the agent did, as a DAgger window trains them.
+        `room`: with room hints (`Processor.room_hints`), the room class this turn's query names
+        (told, e.g. by a simulator: an oracle); None reads it from the policy's own logits at the
+        name's position, restricted to the rooms' first tokens. `rooms` keeps each step's."""
         if self.instruction is None:
             raise RuntimeError("Agent.act called before Agent.reset(instruction)")
         k = self.processor.config.actions_per_call
         if executed is not None and len(executed) != k:
             raise ValueError(f"Agent.act: executed must hold this policy's {k} actions per call, got {list(executed)}")
+        if room is not None:
+            self.processor.room_name_ids(room)  # a policy without room hints, or a class out of range: one clear error
         device = self.policy.device
         frame, pixels = self.processor.preprocess(rgb)
 
@@ -198,7 +204,7 @@ class Agent:
 
         start = time.perf_counter()
         if self.processor.config.prompt_mode == "dialogue":
-            decision, prompt_tokens, num_history = self._dialogue_turn(pixels, projections, executed)
+            decision, prompt_tokens, num_history = self._dialogue_turn(pixels, projections, executed, room)
         else:
             decision, prompt_tokens, num_history = self._per_step_prompt(pixels, projections, executed)
         _sync(device)
@@ -243,9 +249,10 @@ class Agent:
                                       allow_stop=self.stop_threshold is None)
         return decision, len(prompt), len(history)
 
-    def _dialogue_turn(self, pixels: torch.Tensor, projections, executed: list[int] | None):
+    def _dialogue_turn(self, pixels: torch.Tensor, projections, executed: list[int] | None, room: int | None):
         """(decision, window tokens, memory frames) of this step's turn in its dialogue window;
-        with `executed` the turn is fed with it as the answer and nothing is chosen (decision None)."""
+        with `executed` the turn is fed with it as the answer and nothing is chosen (decision None).
+        With room hints the query names `room`, or the room the policy reads up to the name."""
         c = self.processor.config
         first = self.step == window_start(self.step, c.window_turns)
         if first:
@@ -254,7 +261,8 @@ class Agent:
                                    [], None)
         window = self._window
         window.frames.append(self.step)
-        ids = window.ids + window.pending + self.processor.turn_query(first)
+        before, after = self.processor.turn_query_parts(first)
+        head = window.ids + window.pending + before
         self._keep_frame(pixels, projections)
         if self.reuse_history:
             if first:
@@ -263,9 +271,17 @@ class Agent:
                 self.policy.feed(window.cache, torch.tensor([window.ids]), 0, *self._frame_inputs(memory))
             cache, begin = window.cache, len(window.ids)
             images, deltas = self._frame_inputs([self.step])
-        elif executed is None:
+        elif executed is None or (self.processor.room_hints and room is None):
             cache, begin = self.policy.new_cache(), 0
             images, deltas = self._frame_inputs(window.frames)
+        if self.processor.room_hints:
+            if room is None:  # the policy names the room: fed up to the name, read from its first-token logits
+                logits, _ = self.policy.feed(cache, torch.tensor([head]), begin, images, deltas)
+                firsts = torch.tensor([piece[0] for piece in self.processor.room_pieces], device=logits.device)
+                room = int(torch.argmax(logits[firsts]))
+                begin, images, deltas = len(head), None, {}
+            self.rooms.append(int(room))
+        ids = head + self.processor.room_name_ids(room if self.processor.room_hints else None) + after
         if executed is not None:  # the cache takes the turn; its answer is fed with the next turn's tokens
             if self.reuse_history:
                 self.policy.feed(cache, torch.tensor([ids]), begin, images, deltas)

@@ -36,7 +36,7 @@ def objective_units(batch: dict) -> torch.Tensor:
     return units
 
 
-def make_batch(processor: Processor, examples: list[dict]) -> dict:
+def make_batch(processor: Processor, examples: list[dict], room_weight: float = 1.0) -> dict:
     """Collate training examples (right padding).
 
     An example is a dialogue window (`turns: list[list[int]]`, k target actions per turn,
@@ -49,18 +49,21 @@ def make_batch(processor: Processor, examples: list[dict]) -> dict:
     optionally `turn_weights: list[float]` (the loss weight of each turn's answer tokens) and
     `subgoals: list[int]` (each turn's sub-goal class, -100 = none; given by every example or by none)
     and `match: list[int]` (each turn's instruction-match class, 1 own / 0 another's / -100 none;
-    examples without it score no turn).
+    examples without it score no turn); with room hints (`Processor.room_hints`) `rooms: list[int]`,
+    each turn's room class: the query shows it, and its name's first token is a target of weight
+    `room_weight` (an example's own `room_weight` entry wins; 0: shown, not supervised).
     Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
     (0 where a token is not supervised: outside answers, and the unsupervised rest of an answer), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
     the concatenated pixel values and geometry, and `num_images`.
     """
-    rows, owners, targets, num_images = [], [], [], 0
+    rows, owners, room_marks, targets, num_images = [], [], [], [], 0
     for ex in examples:
         turns = example_turns(ex)
         answers = ex.get("answers", turns)
-        ids, owner = processor.encode_dialogue(ex["instruction"], ex["num_history"], answers)
+        ids, owner, room_at = processor.encode_dialogue(ex["instruction"], ex["num_history"], answers, ex.get("rooms"))
         rows.append(ids)
         owners.append(owner)
+        room_marks.append([(at, processor.room_pieces[room][0]) for at, room in zip(room_at, ex.get("rooms", []))])
         # the answer tokens' targets, turn after turn, as they stand in the row
         targets.append([t for labels, shown in zip(turns, answers, strict=True)
                         for t in processor.answer_targets(labels, shown)])
@@ -80,6 +83,10 @@ def make_batch(processor: Processor, examples: list[dict]) -> dict:
         weights = torch.tensor([float(w) for w in ex.get("turn_weights", [1.0] * (int(turn.max()) + 1))])
         supervised = label_ids[i, : len(ids)] != -100
         label_weights[i, : len(ids)] = torch.where(supervised, weights[turn.clamp_min(0)], 0.0)
+        weight = float(ex.get("room_weight", room_weight))
+        if weight > 0:
+            for at, token in room_marks[i]:
+                label_ids[i, at], label_weights[i, at] = token, weight
         attention[i, : len(ids)] = 1
     depths = examples[0]["geometry"].keys()
     with_subgoals = ["subgoals" in ex for ex in examples]

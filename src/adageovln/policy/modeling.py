@@ -129,7 +129,8 @@ class AdaGeoVLNPolicy(nn.Module):
             if preset == "full":
                 tokenizer = load_tokenizer(vlm_path) if vlm_path is not None else QwenVocabTokenizer()
             else:
-                corpus = [*corpus, processor_config.task_template, *processor_config.action_help.values()]
+                corpus = [*corpus, processor_config.task_template, *processor_config.action_help.values(),
+                          processor_config.room_template.replace("{room}", " "), *processor_config.room_names]
                 tokenizer = build_compact_tokenizer(
                     corpus, PRESET_COMPACT_VOCAB[preset], reserved=(*ACTION_WORDS, *ACTION_ARROWS)
                 )
@@ -356,9 +357,9 @@ class AdaGeoVLNPolicy(nn.Module):
         return DynamicCache(config=self.vlm.config)
 
     # ------------------------------------------------------------------ training
-    def make_batch(self, examples: list[dict]) -> dict:
+    def make_batch(self, examples: list[dict], room_weight: float = 1.0) -> dict:
         """Collate training examples for `forward` (`adageovln.policy.batching.make_batch`)."""
-        return make_batch(self.processor, examples)
+        return make_batch(self.processor, examples, room_weight)
 
     def forward(self, batch: dict) -> torch.Tensor:
         """The training objective of `batch` (see `make_batch`), a weighted mean over its units:

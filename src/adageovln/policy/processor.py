@@ -34,6 +34,16 @@ Two prompt modes (`ProcessorConfig.prompt_mode`, saved with the checkpoint):
   previous action on 50% of the turns of learner-driven trajectories whose teacher labels repeat it
   on 26%, and in the world it spins in place. Hidden answers need k = 1 (the decision is the first
   answer token, nothing of it is fed back).
+
+  Room hints (dialogue only, `room_template` non-empty, e.g. " You are in the {room}."): each
+  turn's query names the room the agent stands in right after its image, one of `room_names`::
+
+    turn i:  ... " You can see " + image + "." + " You are in the" + " kitchen" + "."<|im_end|>\n<|im_start|>assistant\n...
+
+  A room word is then a token of the sequence, the same token the instruction names that room
+  with, so attention can find the words that follow it there. The name's first token is a training
+  target (the policy learns to say where it is from the frames, `room_weight`); at inference the
+  Agent either reads it from its own logits (restricted to the rooms' first tokens) or is told it.
 """
 
 from __future__ import annotations
@@ -43,7 +53,7 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -113,6 +123,9 @@ class ProcessorConfig:
     - `prompt_mode`: "per_step" (a whole prompt per step) or "dialogue" (turns of a window on one
       cache; see the module docstring); `window_turns`: turns per dialogue window;
       `answer_history`: "shown" or "hidden", what earlier turns of a window show as their answer.
+    - `room_template` / `room_names`: room hints (dialogue only; "" = none): the text each turn's
+      query carries after its image, with `{room}` the name of the room class the agent stands in
+      (`room_names[c]`, e.g. the world's room types in order).
     """
 
     image_size: tuple[int, int] = (64, 64)
@@ -129,6 +142,8 @@ class ProcessorConfig:
     prompt_mode: str = "per_step"
     window_turns: int = 16
     answer_history: str = "shown"
+    room_template: str = ""
+    room_names: list = field(default_factory=list)
     system_prompt: str = "You are a helpful assistant."
     task_template: str = (
         "You are an autonomous navigation assistant. Your task is to {instruction} "
@@ -169,6 +184,10 @@ class ProcessorConfig:
                              f"(got {self.prompt_mode!r}, k={self.actions_per_call}); use answer_history='shown'")
         if self.window_turns < 1:
             raise ValueError(f"ProcessorConfig.window_turns must be >= 1, got {self.window_turns}")
+        if self.room_template and (self.prompt_mode != "dialogue" or self.room_template.count("{room}") != 1
+                                   or not self.room_names):
+            raise ValueError("ProcessorConfig.room_template needs prompt_mode='dialogue', one '{room}' in the template "
+                             f"and the room_names (got {self.prompt_mode!r}, {self.room_template!r}, {self.room_names!r})")
         if self.num_history < 0 or self.actions_per_call < 1:
             raise ValueError("ProcessorConfig: num_history must be >= 0 and actions_per_call >= 1")
 
@@ -229,6 +248,15 @@ class Prompt:
         return int(self.input_ids.shape[0])
 
 
+class DialogueTokens(NamedTuple):
+    """`Processor.encode_dialogue`'s sequence: `ids`, `owner` (turn of each answer token, -1
+    elsewhere) and `room_at` (position of each turn's room-name first token; [] without room hints)."""
+
+    ids: list[int]
+    owner: list[int]
+    room_at: list[int]
+
+
 class Processor:
     """Prompt building, image preprocessing and action encoding for one tokenizer."""
 
@@ -240,6 +268,7 @@ class Processor:
         self.vision_end_id = tokenizer.token_id(VISION_END)
         self.im_end_id = tokenizer.token_id(IM_END)
         self._action_pieces = self._build_action_pieces()
+        self.room_pieces = self._build_room_pieces()
 
     # ------------------------------------------------------------------ actions
     @property
@@ -263,6 +292,22 @@ class Processor:
             raise ValueError(f"hidden answers feed nothing of the chosen action back, so each action must be one token; "
                              f"this tokenizer gives {first}: use answer_history='shown'")
         return first, later
+
+    def _build_room_pieces(self) -> tuple[tuple[int, ...], ...]:
+        """Token ids of each room name as the room hint writes it (" " + name); first tokens distinct."""
+        if not self.config.room_template:
+            return ()
+        pieces = tuple(tuple(self.tokenizer.encode(" " + name)) for name in self.config.room_names)
+        firsts = [p[0] for p in pieces]
+        if len(set(firsts)) != len(firsts):
+            raise ValueError(f"room names {self.config.room_names} share a first token under this tokenizer ({firsts}); "
+                             "the room hint is read from its first token: build the tokenizer with the names in its corpus")
+        return pieces
+
+    @property
+    def room_hints(self) -> bool:
+        """Whether each turn's query names the room the agent stands in (`room_template`)."""
+        return bool(self.config.room_template)
 
     def action_pieces(self, position: int) -> tuple[tuple[int, ...], ...]:
         """Token ids of each action (index = Habitat id) as the `position`-th action of an answer."""
@@ -343,27 +388,59 @@ class Processor:
             ids += self._with_images(c.history_template, "images", num_memory)
         return ids
 
-    def turn_query(self, first: bool) -> list[int]:
-        """Token ids of one turn up to the answer: (a new user message unless `first`) the current
-        frame, then the assistant header."""
+    def turn_query_parts(self, first: bool) -> tuple[list[int], list[int]]:
+        """The token ids of one turn's query before and after its room name: (a new user message
+        unless `first`) the current frame (and, with room hints, the hint's text up to the name),
+        then (the hint's rest and) the assistant header. Without room hints the second part holds
+        the header alone."""
         ids = [] if first else self.tokenizer.encode(f"\n{IM_START}user\n")
         ids += self._with_images(self.config.current_template, "image", 1)
-        return ids + self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n")
+        header = self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n")
+        if not self.room_hints:
+            return ids, header
+        before, after = self.config.room_template.split("{room}")
+        return ids + self.tokenizer.encode(before), self.tokenizer.encode(after) + header
 
-    def encode_dialogue(self, instruction: str, num_memory: int, turns: list[list[int]]) -> tuple[list[int], list[int]]:
+    def turn_query(self, first: bool, room: int | None = None) -> list[int]:
+        """Token ids of one turn up to the answer (`turn_query_parts` joined by room `room`'s name,
+        a `room_names` index, which room hints need and nothing else takes)."""
+        before, after = self.turn_query_parts(first)
+        return before + self.room_name_ids(room) + after
+
+    def room_name_ids(self, room: int | None) -> list[int]:
+        """The tokens a room hint writes for room class `room` ([] without room hints)."""
+        if not self.room_hints:
+            if room is not None:
+                raise ValueError("a room was given but this processor writes no room hints (room_template is empty)")
+            return []
+        if room is None or not 0 <= int(room) < len(self.room_pieces):
+            raise ValueError(f"room hints need each turn's room, a class 0..{len(self.room_pieces) - 1} of "
+                             f"{self.config.room_names}; got {room!r}")
+        return list(self.room_pieces[int(room)])
+
+    def encode_dialogue(self, instruction: str, num_memory: int, turns: list[list[int]],
+                        rooms: list[int] | None = None) -> DialogueTokens:
         """A training sequence: the window prefix, then per turn its query and answer (`turns[i]`:
-        that turn's k actions). Returns (input_ids, turn_of_token): turn_of_token[i] is the turn
-        index of answer token i and -1 outside answers. One turn is the per-step sample."""
+        that turn's k actions; `rooms[i]`: its room class, room hints only). Returns its ids, the
+        turn index of each answer token (-1 outside answers) and, with room hints, the position of
+        each turn's room-name first token. One turn is the per-step sample."""
         if not turns:
             raise ValueError("encode_dialogue: a window needs at least one turn")
+        if self.room_hints and (rooms is None or len(rooms) != len(turns)):
+            raise ValueError(f"encode_dialogue: room hints need one room per turn ({len(turns)} turns, rooms {rooms!r})")
         ids = self.window_prefix(instruction, num_memory)
         owner = [-1] * len(ids)
+        room_at: list[int] = []
         for i, actions in enumerate(turns):
-            query = self.turn_query(first=i == 0)
+            before, after = self.turn_query_parts(first=i == 0)
+            name = self.room_name_ids(rooms[i] if self.room_hints else None)
+            if name:
+                room_at.append(len(ids) + len(before))
+            query = before + name + after
             answer = self.shown_answer(list(actions))
             ids += query + answer
             owner += [-1] * len(query) + [i] * len(answer)
-        return ids, owner
+        return DialogueTokens(ids, owner, room_at)
 
     def segment_token_ids(self, text: str) -> list[int]:
         """Tokens of an instruction segment, for its embedding (retention, paper §III-C)."""

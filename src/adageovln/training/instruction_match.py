@@ -116,10 +116,10 @@ def match_targets(scored: list[int], own: bool) -> list[int]:
 
 def with_other_instruction(example: dict, instruction: str, scored: list[int]) -> dict:
     """The negative copy of a training `example` (`StepSamples.example`): the same frames, features
-    and answers under `instruction`, no action or sub-goal supervised, the `scored` turns' match
-    class 0. The tensors are shared with `example`, not copied."""
+    and answers under `instruction`, no action, sub-goal or room hint supervised, the `scored`
+    turns' match class 0. The tensors are shared with `example`, not copied."""
     turns = len(scored)
-    negative = {**example, "instruction": instruction, "turn_weights": [0.0] * turns,
+    negative = {**example, "instruction": instruction, "turn_weights": [0.0] * turns, "room_weight": 0.0,
                 "match": match_targets(scored, own=False)}
     if "subgoals" in example:
         negative["subgoals"] = [-100] * turns

@@ -85,6 +85,11 @@ class SFTConfig:
       other); > 0 gives the policy a match head. `match_negatives`: where the other instruction
       comes from ("siblings", "scene" or "both", `MATCH_NEGATIVES`); `match_delay`: frames after a
       sibling parting before turns are scored. 0: no match loss.
+    - `room_hints`: every turn's query names the room the agent stands in (`ROOM_HINT_TEMPLATE`
+      with the world's room types; the trajectories need per-frame `here_rooms`), switched on in
+      the processor of a new or an `init` policy; `room_weight`: the weight of each turn's room
+      name as a training target (the policy learns to name it from the frames, as the Agent then
+      does), 0 to show the true room without teaching it (an oracle's hints).
     """
 
     policy_preset: str = "small"
@@ -109,6 +114,8 @@ class SFTConfig:
     match_fraction: float = 0.5
     match_negatives: str = "both"
     match_delay: int = 4
+    room_hints: bool = False
+    room_weight: float = 1.0
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -154,10 +161,11 @@ def build_policy(config: SFTConfig, instructions: list[str]):
             raise ConfigError(f"SFTConfig.text_layers={config.text_layers!r} builds a VLM from scratch, but init "
                               f"{config.init!r} brings its own layers: drop one of the two")
         policy = AdaGeoVLNPolicy.from_pretrained(config.init)
-        if config.init_processor:
+        fields = {**config.init_processor, **room_hint_fields(config)}
+        if fields:
             from adageovln.policy.processor import Processor
 
-            processor_config = dataclasses.replace(policy.processor.config, **config.init_processor)
+            processor_config = dataclasses.replace(policy.processor.config, **fields)
             policy.processor = Processor(processor_config, policy.processor.tokenizer)
         return policy
     gfm = None
@@ -169,8 +177,18 @@ def build_policy(config: SFTConfig, instructions: list[str]):
     return AdaGeoVLNPolicy.from_preset(
         config.policy_preset, config.mapping, gfm=gfm, vlm_path=config.vlm_path,
         corpus=instructions if config.policy_preset != "full" else (),
-        processor=dict(config.processor), fusion=dict(config.fusion), text_layers=config.text_layers,
+        processor={**config.processor, **room_hint_fields(config)}, fusion=dict(config.fusion),
+        text_layers=config.text_layers,
     )
+
+
+# what each turn's query says with `SFTConfig.room_hints` (`ProcessorConfig.room_template`)
+ROOM_HINT_TEMPLATE = " You are in the {room}."
+
+
+def room_hint_fields(config: SFTConfig) -> dict:
+    """The processor fields `room_hints` sets: the template and the world's room types as names."""
+    return {"room_template": ROOM_HINT_TEMPLATE, "room_names": list(ROOM_TYPES)} if config.room_hints else {}
 
 
 class LogitsCapture:
@@ -199,6 +217,8 @@ class SFTTask:
                 trajectories.entries = trajectories.entries[: config.max_trajectories]
         if policy is None:
             policy = build_policy(config, [t for d in datasets for e in d.entries for t in e.instructions])
+        if config.room_weight < 0:
+            raise ConfigError(f"room_weight must be >= 0 (0 = room hints shown, not taught), got {config.room_weight}")
         if config.subgoal_weight < 0:
             raise ConfigError(f"subgoal_weight must be >= 0 (0 = no sub-goal loss), got {config.subgoal_weight}")
         if config.subgoal_target not in SUBGOAL_FIELDS:
@@ -260,6 +280,8 @@ class SFTTask:
             turns, answers = self.samples.turns(sample), self.samples.answers(sample)
             total += sum(w * sum(t != -100 for t in targets(labels, shown))
                          for w, labels, shown in zip(self._turn_weights(sample), turns, answers, strict=True))
+            if self.policy.processor.room_hints:  # each turn's room name
+                total += self.config.room_weight * len(turns)
             drawn = self.match.draw(sample, position) if self.match is not None else None
             if drawn is not None:  # the own copy's and the other copy's scored turns
                 total += 2 * self.config.match_weight * sum(drawn[1])
@@ -277,7 +299,7 @@ class SFTTask:
                 example["match"] = match_targets(drawn[1] if drawn else [0] * len(example_turns(example)), own=True)
                 if drawn is not None:
                     negatives.append(with_other_instruction(example, *drawn))
-        batch = self.policy.make_batch(examples + negatives)
+        batch = self.policy.make_batch(examples + negatives, room_weight=self.config.room_weight)
         batch["subgoal_weight"] = self.config.subgoal_weight
         batch["match_weight"] = self.config.match_weight
         loss = module(batch) * float(objective_units(batch))
@@ -405,7 +427,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
         policy.eval()
-        scores, targets, previous = [], [], []
+        scores, targets, previous, room_pairs = [], [], [], []
         loss_sum = tokens = 0.0
         try:
             with torch.no_grad():
@@ -421,6 +443,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     if subgoal_capture is not None:
                         subgoal_scores.append(subgoal_capture.logits.float().cpu())
                         subgoal_targets.append(encoded["subgoal_targets"])
+                    if policy.processor.room_hints:
+                        room_pairs.append(room_name_predictions(policy.processor, capture.logits, encoded))
         finally:
             capture.close()
             if subgoal_capture is not None:
@@ -439,9 +463,28 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
         if subgoal_scores:
             out.update(subgoal_metrics(torch.cat(subgoal_scores), torch.cat(subgoal_targets)))
+        if room_pairs:
+            rooms_predicted, rooms_true = (torch.cat(part) for part in zip(*room_pairs, strict=True))
+            out["val_room_accuracy"] = float((rooms_predicted == rooms_true).float().mean())
+            names = tuple(policy.processor.config.room_names)
+            out["val_room_balanced_accuracy"] = per_action_recall(rooms_predicted, rooms_true, names)["balanced_accuracy"]
+            out["val_room_majority"] = float(torch.bincount(rooms_true).max() / len(rooms_true))
         return out
 
     return validate
+
+
+def room_name_predictions(processor, logits: torch.Tensor, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """(predicted, true) room classes `[N]` at every room hint of a teacher-forced `batch` (room
+    hints on, `room_weight` > 0): the argmax of the language-model `logits [B, T, V]` over the rooms'
+    first tokens at the position before each name, as the Agent reads it."""
+    labels = batch["labels"].to(logits.device)
+    firsts = torch.tensor([piece[0] for piece in processor.room_pieces], device=logits.device)
+    hint = (labels != -100) & (batch["answer_turns"].to(logits.device) < 0)  # the room names: the labels outside answers
+    rows, cols = torch.nonzero(hint, as_tuple=True)
+    predicted = logits[rows, cols - 1][:, firsts].argmax(dim=1)
+    true = (labels[rows, cols][:, None] == firsts[None]).float().argmax(dim=1)
+    return predicted.cpu(), true.cpu()
 
 
 def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:

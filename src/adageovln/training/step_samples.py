@@ -18,7 +18,9 @@ fed it back, and is supervised with the teacher's label (`Processor.answer_targe
 With `subgoals` (a sub-goal target, a key of `SUBGOAL_FIELDS`: "rooms", "turns" or "distance"),
 each example also carries its turns' sub-goal classes (the trajectories' per-frame `subgoal_rooms`,
 `route_turns` or `goal_distance_bins`, `adageovln.envs.world.subgoals`) for the policy's sub-goal
-head.
+head. With a policy whose processor writes room hints (`Processor.room_hints`), each example
+carries its turns' rooms (`here_rooms`, the room the agent stands in at each frame), which the
+queries name and the training supervises (`make_batch`'s `room_weight`).
 
 A trajectory may carry `frame_weights` (one loss multiplier per frame, e.g. `mark-partings`' weight
 on the frames where a path and its sibling part); SFT multiplies each turn's weight by its frame's.
@@ -32,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from adageovln.constants import SUBGOAL_FIELDS
+from adageovln.constants import HERE_ROOMS_FIELD, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
@@ -63,13 +65,13 @@ class StepSamples:
         self.labels = [e.step_labels() for e in trajectories.entries]
         self.subgoals = None
         if subgoals is not None:
-            field = SUBGOAL_FIELDS[subgoals]
-            lacking = [e.id for e in trajectories.entries if len(e.extra.get(field, ())) != e.num_frames]
-            if lacking:
-                raise DatasetError(f"{trajectories.root}: {len(lacking)} trajectories (e.g. {lacking[0]}) have no per-frame "
-                                   f"{field}; collect them again with this version (collect-trajectories writes them in "
-                                   "the built-in world), add them with relabel-stop, or train without --subgoal-weight")
-            self.subgoals = [[int(r) for r in e.extra[field]] for e in trajectories.entries]
+            self.subgoals = _per_frame(trajectories, SUBGOAL_FIELDS[subgoals], "train without --subgoal-weight")
+        self.rooms = None
+        if self.processor.room_hints:
+            self.rooms = _per_frame(trajectories, HERE_ROOMS_FIELD, "use a policy without room hints")
+            if any(r < 0 for rooms in self.rooms for r in rooms):
+                raise DatasetError(f"{trajectories.root}: a frame stands in no room ({HERE_ROOMS_FIELD} -1), but the room "
+                                   "hints name one at every turn: use a policy without room hints for houses without rooms")
         self.executed = [e.extra.get("executed_actions") for e in trajectories.entries]
         self.frame_weights = [_frame_weights(e) for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
@@ -149,6 +151,8 @@ class StepSamples:
         example = {"instruction": instruction, "num_history": len(history), "pixel_values": pixels, "geometry": geometry}
         if self.subgoals is not None:  # -1 (no room, no direction) is no target
             example["subgoals"] = [r if r >= 0 else -100 for r in self.subgoals[j][t : t + len(turns)]]
+        if self.rooms is not None:
+            example["rooms"] = self.rooms[j][t : t + len(turns)]
         if self.dialogue:
             example["turns"] = turns
             answers = self.answers(index)
@@ -157,6 +161,17 @@ class StepSamples:
         else:
             example["actions"] = turns[0]
         return example
+
+
+def _per_frame(trajectories: Trajectories, field: str, otherwise: str) -> list[list[int]]:
+    """Each trajectory's per-frame int `field` (a `SUBGOAL_FIELDS` value); a clear error naming the
+    fix (and `otherwise`) when a trajectory lacks it."""
+    lacking = [e.id for e in trajectories.entries if len(e.extra.get(field, ())) != e.num_frames]
+    if lacking:
+        raise DatasetError(f"{trajectories.root}: {len(lacking)} trajectories (e.g. {lacking[0]}) have no per-frame "
+                           f"{field}; collect them again with this version (collect-trajectories writes them in "
+                           f"the built-in world), add them with relabel-stop, or {otherwise}")
+    return [[int(r) for r in e.extra[field]] for e in trajectories.entries]
 
 
 def subgoal_target_of(policy, trajectories: Trajectories) -> str | None:

@@ -26,7 +26,9 @@ allows): the geodesic distance from the frame's position to the goal, in the bin
 `GOAL_DISTANCE_EDGES_M` (class i: edges[i-1] <= d < edges[i]; finer near the 3 m success radius,
 where STOP is decided), -1 where the goal is unreachable. It needs no instruction to define, but
 the policy must read the goal from the instruction and the frames to predict it.
-`route_targets` gives the three targets of one trajectory, as collection and STOP relabelling
+`here_rooms` is the fourth: the room type the agent stands in at each frame (`room_types` of its
+positions), which the room hints of a dialogue policy name (`ProcessorConfig.room_template`).
+`route_targets` gives the four targets of one trajectory, as collection and STOP relabelling
 store them.
 """
 
@@ -77,7 +79,7 @@ def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
         raise ValueError(f"sub-goal target must be one of {sorted(SUBGOAL_FIELDS)}, got {target!r}")
     if target == "distance":
         return len(GOAL_DISTANCE_EDGES_M) + 1
-    return len(ROOM_TYPES) if target in ("rooms", "room_words") else int(round(360.0 / turn_angle_deg))
+    return len(ROOM_TYPES) if target in ("rooms", "room_words", "here") else int(round(360.0 / turn_angle_deg))
 
 
 def _progress(route: np.ndarray, where: np.ndarray) -> list[int]:
@@ -142,11 +144,12 @@ def goal_distance_bins(distances) -> list[int]:
 
 
 def route_targets(env, episode, poses) -> dict[str, list[int]]:
-    """The three sub-goal targets of one trajectory of `episode` in the world env `env` (reset to
+    """The four sub-goal targets of one trajectory of `episode` in the world env `env` (reset to
     `episode`, so its goal is loaded), keyed by their trajectory extra field (`SUBGOAL_FIELDS`);
     `poses` [T, 4] as recorded."""
     waypoints = route_waypoints(env, episode)
     rows = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
     return {SUBGOAL_FIELDS["rooms"]: subgoal_rooms(env.house, waypoints, rows[:, :3]),
+            SUBGOAL_FIELDS["here"]: room_types(env.house, rows[:, :3]).tolist(),
             SUBGOAL_FIELDS["turns"]: route_turns(waypoints, rows, env.config.agent.turn_angle_deg),
             SUBGOAL_FIELDS["distance"]: goal_distance_bins([env.distance_to_goal(p) for p in rows[:, :3]])}
