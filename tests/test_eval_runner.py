@@ -347,6 +347,31 @@ def test_window_turns_change_a_dialogue_checkpoints_windows_and_refuse_a_per_ste
     assert EvalConfig(window_turns=4).config_hash() != EvalConfig().config_hash()  # a measured field
 
 
+def test_a_room_hint_policy_names_its_rooms_and_the_oracle_tells_them(reference_run, tiny_checkpoint, tiny_world, tmp_path):
+    from adageovln.envs.world.house import ROOM_TYPES
+    from adageovln.errors import ConfigError
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    torch.manual_seed(0)
+    AdaGeoVLNPolicy.from_preset("tiny", processor={"prompt_mode": "dialogue", "window_turns": 4,
+                                                    "room_template": " You are in the {room}.",
+                                                    "room_names": list(ROOM_TYPES)}).save_pretrained(tmp_path / "h")
+    records = {}
+    for name, oracle in (("named", False), ("told", True)):
+        run_eval(eval_config(tmp_path / "h", tiny_world, tmp_path / name, num_episodes=2, room_oracle=oracle,
+                             view_episodes=0), shard=Shard(0, 1))
+        records[name] = read_records(rank_file(tmp_path / name, 0, 1))
+    assert [r["room_accuracy"] for r in records["told"]] == [1.0, 1.0]
+    assert all(0.0 <= r["room_accuracy"] <= 1.0 for r in records["named"])
+    assert "room_accuracy" not in read_records(rank_file(reference_run[0], 0, 1))[0]  # a policy without hints
+    with pytest.raises(ConfigError, match="--room-oracle tells a policy with room hints"):
+        run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "plain", room_oracle=True), shard=Shard(0, 1))
+    assert not (tmp_path / "plain").exists()
+    assert EvalConfig(room_oracle=True).config_hash() != EvalConfig().config_hash()
+    # a run recorded before the field existed hashes as it did
+    assert "room_oracle" not in EvalConfig().measured_dict()
+
+
 def test_config_is_strict_and_the_hash_ignores_execution_fields(tmp_path):
     a = EvalConfig(output_dir="runs/a", threads=1, progress=False)
     assert a.config_hash() == EvalConfig(output_dir="runs/b").config_hash() != EvalConfig(budget="600K").config_hash()

@@ -39,7 +39,7 @@ _CONFIG_FLAGS = {
     "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
     "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
-    "window_turns": "window_turns", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
+    "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
 _UNSET = object()
@@ -76,6 +76,9 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
                         help="PROTOCOL DEVIATION (JanusVLN): force STOP once this many steps were taken; off by default")
     parser.add_argument("--camera-preset", default=d, help="world: vlnce_224 or streamvln_640x480; habitat: streamvln, vlnce_224, rxr_challenge")
     parser.add_argument("--decoding", default=d, choices=("scores", "generate"))
+    parser.add_argument("--room-oracle", default=d, action="store_true",
+                        help="DIAGNOSTIC for a policy with room hints: the world tells each turn the room the agent "
+                             "stands in, instead of the policy naming it")
     parser.add_argument("--stop-threshold", default=d, type=float,
                         help="decision rule beside argmax: STOP exactly when P(STOP) >= this, else the best other action; tune it on another split (default: off)")
     parser.add_argument("--window-turns", default=d, type=int,

@@ -34,6 +34,9 @@ BACKENDS = ("world", "habitat")
 # Fields that say where and how a run is executed, not what it measures: left out of the hash,
 # so a resumed or sharded run of the same evaluation has the same config hash.
 _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "view_episodes")
+# fields added after runs were recorded, with the default that leaves a run as it was: hashed only
+# when set otherwise, so those runs still resume
+_LATER_DEFAULTS = {"room_oracle": False}
 
 
 def data_root() -> Path:
@@ -78,6 +81,10 @@ class EvalConfig:
       dialogue window, re-prefilled with the instruction and memory frames at each window start;
       None: the checkpoint's own `window_turns`). A diagnostic beside the checkpoint's protocol:
       the policy was trained on windows of its own length.
+    - `room_oracle`: a diagnostic for a policy with room hints (`train --room-hints`): each
+      turn's query names the room the agent truly stands in (the built-in world tells it) instead
+      of the one the policy names; False (default) lets the policy name it, as on a robot. Either
+      way an episode of such a policy records `room_accuracy`, how often the named room was right.
     - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
       habitat, a habitat preset (`streamvln` when None, `vlnce_224`, `rxr_challenge`, `navila_512`).
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the
@@ -109,6 +116,7 @@ class EvalConfig:
     decoding: str = "scores"
     stop_threshold: float | None = None
     window_turns: int | None = None
+    room_oracle: bool = False
     instruction: str = "own"
     reuse_history: bool = True
     seed: int = 0
@@ -133,6 +141,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.max_steps must be >= 1, got {self.max_steps}")
         if self.force_stop_at is not None and self.force_stop_at < 1:
             raise ValueError(f"EvalConfig.force_stop_at must be >= 1 or None, got {self.force_stop_at}")
+        if self.room_oracle and self.backend != "world":
+            raise ValueError("EvalConfig.room_oracle needs the built-in world (backend 'world'), which knows the rooms")
         if self.workers is not None and self.workers < 1:
             raise ValueError(f"EvalConfig.workers must be >= 1 or None (one per CPU core), got {self.workers}")
         if self.memory_sample_every < 1:
@@ -171,7 +181,8 @@ class EvalConfig:
         """The fields that define what is measured (the hashed part): the checkpoint as the digest
         of its files and the data folder as an absolute path, so that any spelling of the same
         inputs is the same evaluation."""
-        data = {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS and k != "checkpoint_sha256"}
+        data = {k: v for k, v in self.to_dict().items() if k not in _EXECUTION_FIELDS and k != "checkpoint_sha256"
+                and not (k in _LATER_DEFAULTS and v == _LATER_DEFAULTS[k])}
         data["checkpoint"] = "sha256:" + self.checkpoint_digest()
         if self.data_dir is not None:
             data["data_dir"] = str(Path(self.data_dir).expanduser().resolve())

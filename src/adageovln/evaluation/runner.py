@@ -224,13 +224,16 @@ def check_inputs(config: EvalConfig) -> list:
 
 def load_policy(config: EvalConfig, device: torch.device):
     """The checkpoint's policy on `device`, after `check_checkpoint`, with `config.window_turns`
-    applied."""
+    applied (and `room_oracle` checked against it)."""
     from adageovln.policy import AdaGeoVLNPolicy
 
     check_checkpoint(config)
     policy = AdaGeoVLNPolicy.from_pretrained(config.checkpoint_folder()).to(device).eval()
     if config.window_turns is not None:
         policy.use_window_turns(config.window_turns)
+    if config.room_oracle and not policy.processor.room_hints:
+        raise ConfigError("--room-oracle tells a policy with room hints where it stands, but this checkpoint writes "
+                          "none: train one with --room-hints, or evaluate without --room-oracle")
     return policy
 
 
@@ -330,11 +333,18 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     start = time.perf_counter()
     headings: list[float] = []
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
-    held, call_steps = [], []
+    held, call_steps, true_rooms = [], [], []
     taken, forced = 0, False
+    hints = agent.processor.room_hints
 
     def call(obs) -> list[int]:
-        actions = agent.act(obs.rgb)
+        room = None
+        if hints and hasattr(env, "house"):  # the built-in world knows the room the agent stands in
+            from adageovln.envs.world.subgoals import room_types
+
+            true_rooms.append(int(room_types(env.house, env.position[None])[0]))
+            room = true_rooms[-1] if config.room_oracle else None
+        actions = agent.act(obs.rgb, room=room)
         stats = agent.last_stats
         kv_bytes.append(stats.kv_bytes)
         lat["gfm"].append(stats.latency_gfm_s)
@@ -394,6 +404,8 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
         "wall_s": time.perf_counter() - start,
     }
+    if true_rooms:  # the rooms the policy named against the true ones (told to it under room_oracle)
+        record["room_accuracy"] = sum(a == b for a, b in zip(agent.rooms, true_rooms, strict=True)) / len(true_rooms)
     if "instruction_from" in episode.info:  # a language control: another path's instruction
         record["instruction_from"] = episode.info["instruction_from"]
     if "habitat_metrics" in info:
