@@ -335,13 +335,14 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
     held, call_steps, true_rooms = [], [], []
     taken, forced = 0, False
-    hints = agent.processor.room_hints
+    from adageovln.envs.world.subgoals import room_types
+
+    # the built-in world knows the room the agent stands in: a room-hint policy is scored on it
+    score_rooms = agent.processor.room_hints and hasattr(env, "house")
 
     def call(obs) -> list[int]:
         room = None
-        if hints and hasattr(env, "house"):  # the built-in world knows the room the agent stands in
-            from adageovln.envs.world.subgoals import room_types
-
+        if score_rooms:
             true_rooms.append(int(room_types(env.house, env.position[None])[0]))
             room = true_rooms[-1] if config.room_oracle else None
         actions = agent.act(obs.rgb, room=room)

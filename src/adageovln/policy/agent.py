@@ -277,11 +277,10 @@ class Agent:
         if self.processor.room_hints:
             if room is None:  # the policy names the room: fed up to the name, read from its first-token logits
                 logits, _ = self.policy.feed(cache, torch.tensor([head]), begin, images, deltas)
-                firsts = torch.tensor([piece[0] for piece in self.processor.room_pieces], device=logits.device)
-                room = int(torch.argmax(logits[firsts]))
+                room = int(torch.argmax(logits[torch.tensor(self.processor.room_first_tokens, device=logits.device)]))
                 begin, images, deltas = len(head), None, {}
             self.rooms.append(int(room))
-        ids = head + self.processor.room_name_ids(room if self.processor.room_hints else None) + after
+        ids = head + self.processor.room_name_ids(room) + after  # room is None without hints (act refuses one)
         if executed is not None:  # the cache takes the turn; its answer is fed with the next turn's tokens
             if self.reuse_history:
                 self.policy.feed(cache, torch.tensor([ids]), begin, images, deltas)

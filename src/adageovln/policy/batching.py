@@ -63,7 +63,7 @@ def make_batch(processor: Processor, examples: list[dict], room_weight: float = 
         ids, owner, room_at = processor.encode_dialogue(ex["instruction"], ex["num_history"], answers, ex.get("rooms"))
         rows.append(ids)
         owners.append(owner)
-        room_marks.append([(at, processor.room_pieces[room][0]) for at, room in zip(room_at, ex.get("rooms", []))])
+        room_marks.append([(at, processor.room_first_tokens[room]) for at, room in zip(room_at, ex.get("rooms", []))])
         # the answer tokens' targets, turn after turn, as they stand in the row
         targets.append([t for labels, shown in zip(turns, answers, strict=True)
                         for t in processor.answer_targets(labels, shown)])

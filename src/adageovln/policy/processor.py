@@ -269,6 +269,7 @@ class Processor:
         self.im_end_id = tokenizer.token_id(IM_END)
         self._action_pieces = self._build_action_pieces()
         self.room_pieces = self._build_room_pieces()
+        self.room_first_tokens = [piece[0] for piece in self.room_pieces]  # what a room is named by, class order
 
     # ------------------------------------------------------------------ actions
     @property

@@ -479,7 +479,7 @@ def room_name_predictions(processor, logits: torch.Tensor, batch: dict) -> tuple
     hints on, `room_weight` > 0): the argmax of the language-model `logits [B, T, V]` over the rooms'
     first tokens at the position before each name, as the Agent reads it."""
     labels = batch["labels"].to(logits.device)
-    firsts = torch.tensor([piece[0] for piece in processor.room_pieces], device=logits.device)
+    firsts = torch.tensor(processor.room_first_tokens, device=logits.device)
     hint = (labels != -100) & (batch["answer_turns"].to(logits.device) < 0)  # the room names: the labels outside answers
     rows, cols = torch.nonzero(hint, as_tuple=True)
     predicted = logits[rows, cols - 1][:, firsts].argmax(dim=1)
