@@ -68,7 +68,7 @@ def _windows(policy, rgb, actions, geometry, width=WINDOW):
     return examples
 
 
-@pytest.mark.parametrize("text_layers", ["hybrid", "full_attention"])
+@pytest.mark.parametrize("text_layers", ["hybrid", "full_attention", "linear_first"])
 def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(data, text_layers):
     policy = _policy(text_layers=text_layers)
     trajectories = Trajectories(data)
@@ -95,7 +95,7 @@ def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(da
     assert torch.allclose(other[4:], scores[4:], atol=1e-6)
 
 
-@pytest.mark.parametrize("text_layers", ["hybrid", "full_attention"])
+@pytest.mark.parametrize("text_layers", ["hybrid", "full_attention", "alternating"])
 def test_training_windows_give_the_agents_per_turn_logits_with_navigation_900k(tmp_path, text_layers):
     write_synthetic(tmp_path / "long", num_trajectories=1, frames=44, size=64)
     rgb = Trajectories(tmp_path / "long").rgb(0, list(range(44)))

@@ -260,7 +260,8 @@ def test_free_generation_goes_through_the_parser():
         policy.decide(prompt, images, deltas, decoding="beam")
 
 
-@pytest.mark.parametrize("preset,text_layers", [("tiny", "hybrid"), ("small", "hybrid"), ("small", "full_attention")])
+@pytest.mark.parametrize("preset,text_layers", [("tiny", "hybrid"), ("small", "hybrid"), ("small", "full_attention"),
+                                                        ("small", "linear_first")])
 def test_from_scratch_answer_state_reads_frames_and_instruction_after_each_fusion_layer(preset, text_layers):
     from adageovln.policy.diagnostics import answer_state_spread
 
@@ -291,6 +292,35 @@ def test_linear_attention_decay_starts_in_the_mamba2_range():
         assert LINEAR_ATTENTION_DT_RANGE[0] * 0.999 <= float(dt.min()) and float(dt.max()) <= LINEAR_ATTENTION_DT_RANGE[1] * 1.001
         a = layer.A_log.detach().double().exp()
         assert LINEAR_ATTENTION_A_RANGE[0] <= float(a.min()) and float(a.max()) <= LINEAR_ATTENTION_A_RANGE[1]
+
+
+@pytest.mark.parametrize("text_layers,expected", [
+    ("linear_first", ["linear_attention", "full_attention", "full_attention", "full_attention"]),
+    ("alternating", ["linear_attention", "full_attention", "linear_attention", "full_attention"]),
+])
+def test_mixed_decoder_patterns_build_their_layers_with_the_mamba2_decay(tmp_path, text_layers, expected):
+    from adageovln.policy.vlm import LINEAR_ATTENTION_A_RANGE, text_layer_types
+
+    assert text_layer_types(text_layers, 8) == expected * 2  # the unit repeats over deeper decoders
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("small", corpus=["go to the kitchen."], text_layers=text_layers)
+    layers = policy.vlm.model.language_model.layers
+    assert policy.vlm.config.text_config.layer_types == expected
+    linear = [i for i, layer in enumerate(layers) if hasattr(layer, "linear_attn")]
+    assert linear == [i for i, kind in enumerate(expected) if kind == "linear_attention"]
+    for i in linear:
+        a = layers[i].linear_attn.A_log.detach().double().exp()
+        assert LINEAR_ATTENTION_A_RANGE[0] <= float(a.min()) and float(a.max()) <= LINEAR_ATTENTION_A_RANGE[1]
+    policy.save_pretrained(tmp_path / "p")
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "p")
+    assert loaded.vlm.config.text_config.layer_types == expected
+
+
+def test_an_unknown_decoder_pattern_is_refused_with_the_names():
+    from adageovln.policy.vlm import text_layer_types
+
+    with pytest.raises(ValueError, match="linear_first"):
+        text_layer_types("mostly_linear", 4)
 
 
 def test_an_all_full_attention_decoder_has_no_gated_deltanet_and_survives_a_round_trip(tmp_path):

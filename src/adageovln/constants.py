@@ -17,5 +17,18 @@ SUBGOAL_FIELDS = {"rooms": "subgoal_rooms", "room_words": "subgoal_rooms", "turn
                   "distance": "goal_distance_bins", "here": "here_rooms"}
 HERE_ROOMS_FIELD = SUBGOAL_FIELDS["here"]  # the room the agent stands in at each frame: also the room hints' source
 
+# the VLM decoder's token mixers, each a unit repeated over the layers ("linear_attention" is Gated-
+# DeltaNet; adageovln.policy.vlm.text_layer_types): "hybrid" is Qwen3.5's own pattern and writes
+# nothing (the config's default); the others are issue 17's controls. With "full_attention" a word of
+# the instruction can reach any later turn at every layer; "linear_first" and "alternating" keep a
+# Gated-DeltaNet layer at the bottom, whose state favours the newest tokens, under attention layers
+# that can still read the words.
+TEXT_LAYER_PATTERNS = {
+    "hybrid": None,
+    "full_attention": ("full_attention",),
+    "linear_first": ("linear_attention", "full_attention", "full_attention", "full_attention"),
+    "alternating": ("linear_attention", "full_attention"),
+}
+
 # where the instruction-match loss takes another path's instruction from (training.instruction_match)
 MATCH_NEGATIVES = ("siblings", "scene", "both")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from adageovln.cli.common import Command, add_threads, parse_size, set_threads
 from adageovln.compute import DTYPE_CHOICES
-from adageovln.constants import FUSION_DEPTHS, MATCH_NEGATIVES, SUBGOAL_FIELDS
+from adageovln.constants import FUSION_DEPTHS, MATCH_NEGATIVES, SUBGOAL_FIELDS, TEXT_LAYER_PATTERNS
 
 
 def _recipe(args: argparse.Namespace, preset, name: str):
@@ -90,9 +90,10 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="GFM feature cache of each --data root (cache-features), in the same order; without it features are streamed")
     parser.add_argument("--gfm", help="frozen GFM folder (pretrain-geometry's final/); default: the preset's random GFM")
     parser.add_argument("--mapping", help="fusion mapping: hierarchical, none, single_deep, deep_x3")
-    parser.add_argument("--text-layers", choices=["hybrid", "full_attention"],
+    parser.add_argument("--text-layers", choices=list(TEXT_LAYER_PATTERNS),
                         help="decoder layer pattern of a policy built from scratch: hybrid (Qwen3.5's Gated-DeltaNet ×3 + "
-                        "full attention; default) or full_attention (every layer softmax attention, a control)")
+                        "full attention; default), or a control: full_attention (every layer softmax attention), "
+                        "linear_first (Gated-DeltaNet, then 3 full) or alternating (Gated-DeltaNet, full, ...)")
     parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
     parser.add_argument("--init", help="start from this policy checkpoint folder")

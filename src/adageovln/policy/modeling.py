@@ -110,9 +110,9 @@ class AdaGeoVLNPolicy(nn.Module):
         `processor` / `fusion`: overrides of the preset's ProcessorConfig / FusionConfig fields.
         `dtype`: "float32", "bfloat16", "float16" or "auto" (`adageovln.compute.compute_dtype`: bf16
         where the default device computes it natively, else float32).
-        `text_layers`: the decoder's layer pattern, "hybrid" (Qwen3.5's) or "full_attention" (every
-        layer softmax attention; `adageovln.policy.vlm.TEXT_LAYER_PATTERNS`); a preset built from
-        scratch only (a `vlm_path` model keeps its own).
+        `text_layers`: the decoder's layer pattern, "hybrid" (Qwen3.5's) or a control of
+        `adageovln.constants.TEXT_LAYER_PATTERNS` (e.g. "full_attention": every layer softmax
+        attention); a preset built from scratch only (a `vlm_path` model keeps its own).
         """
         from adageovln.geometry import VGGTConfig
 

@@ -10,8 +10,10 @@ Presets (the token ids of `tiny`/`small` come from the compact tokenizer and are
 | `small` | 256 × 4 (3/1) | 96 × 2 | compact (~1.1k) |
 | `full` | 2560 × 32 (24/8), Qwen3.5-4B | 1024 × 24 | 248,320 |
 
-`vlm_config(..., text_layers="full_attention")` makes every decoder layer of a preset full
-attention (e.g. `small`: 256 × 4 (0/4)), the all-softmax control of issue 17.
+`vlm_config(..., text_layers=NAME)` replaces Qwen3.5's layer pattern by another of
+`TEXT_LAYER_PATTERNS`: "full_attention" makes every decoder layer softmax attention (e.g. `small`:
+256 × 4 (0/4)), the all-softmax control of issue 17; "linear_first" (linear, full, full, full) and
+"alternating" (linear, full) keep one Gated-DeltaNet layer under more attention layers.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from typing import Any
 import torch
 
 from adageovln.config import preset_lookup
+from adageovln.constants import TEXT_LAYER_PATTERNS
 from adageovln.policy.tokenizer import IMAGE_PAD, VIDEO_PAD, VISION_END, VISION_START, TextTokenizer
 
 _QWEN35_4B_TEXT = {
@@ -150,11 +153,13 @@ VLM_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-# the decoder's token mixers: "hybrid" is Qwen3.5's own pattern (Gated-DeltaNet ×3, then one
-# full-attention layer, repeated); "full_attention" makes every layer softmax attention, the
-# documented control of issue 17 (a word of the instruction can then reach any later turn at
-# every layer, not only through the last one)
-TEXT_LAYER_PATTERNS = ("hybrid", "full_attention")
+def text_layer_types(text_layers: str, num_layers: int) -> list[str] | None:
+    """The `layer_types` list of pattern `text_layers` over `num_layers` decoder layers (None for
+    "hybrid": Qwen3.5's default, left to the config)."""
+    if text_layers not in TEXT_LAYER_PATTERNS:
+        raise ValueError(f"text_layers must be one of {tuple(TEXT_LAYER_PATTERNS)}, got {text_layers!r}")
+    unit = TEXT_LAYER_PATTERNS[text_layers]
+    return None if unit is None else [unit[i % len(unit)] for i in range(num_layers)]
 
 
 def vlm_config(preset: str, tokenizer: TextTokenizer | None = None, text_layers: str = "hybrid") -> dict[str, Any]:
@@ -162,15 +167,14 @@ def vlm_config(preset: str, tokenizer: TextTokenizer | None = None, text_layers:
 
     For `tiny`/`small` the vocabulary size and the vision token ids come from `tokenizer` (the
     compact vocabulary); for `full` they are Qwen3.5's own and the tokenizer must agree.
-    `text_layers`: a `TEXT_LAYER_PATTERNS` name; "full_attention" writes `layer_types` with every
-    decoder layer "full_attention" (the Gated-DeltaNet weights are then not built at all).
+    `text_layers`: a `TEXT_LAYER_PATTERNS` name; any but "hybrid" writes `layer_types`
+    (`text_layer_types`; with "full_attention" the Gated-DeltaNet weights are not built at all).
     """
-    if text_layers not in TEXT_LAYER_PATTERNS:
-        raise ValueError(f"text_layers must be one of {TEXT_LAYER_PATTERNS}, got {text_layers!r}")
     config = copy.deepcopy(preset_lookup(VLM_PRESETS, preset, "VLM preset"))
-    if text_layers == "full_attention":
-        text = config["text_config"]
-        text["layer_types"] = ["full_attention"] * int(text["num_hidden_layers"])
+    text = config["text_config"]
+    layer_types = text_layer_types(text_layers, int(text["num_hidden_layers"]))
+    if layer_types is not None:
+        text["layer_types"] = layer_types
     if preset != "full":
         if tokenizer is None:
             raise ValueError(f"VLM preset {preset!r} needs its compact tokenizer for the vocabulary size and token ids")

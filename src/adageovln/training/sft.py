@@ -49,8 +49,8 @@ class SFTConfig:
     """What to fine-tune and on what.
 
     - `policy_preset` / `mapping` / `text_layers`: `AdaGeoVLNPolicy.from_preset` arguments (the
-      last: "hybrid", Qwen3.5's pattern, or "full_attention", every decoder layer softmax
-      attention; unused with `init`); `processor` and
+      last: "hybrid", Qwen3.5's pattern, or a control of `constants.TEXT_LAYER_PATTERNS` such as
+      "full_attention", every decoder layer softmax attention; unused with `init`); `processor` and
       `fusion`: overrides of the preset's fields; `vlm_path`: a local Qwen3.5 folder (`full`).
     - `gfm`: the frozen GFM folder (None: the preset's random GFM; tests only).
     - `init`: start from a policy checkpoint folder instead (its architecture and processor win);
