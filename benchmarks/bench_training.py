@@ -1,6 +1,6 @@
 """Training throughput on this CPU: policy SFT with and without cached GFM features (fp32 and
 bf16 autocast), per-step samples against dialogue windows (every turn's action supervised in one
-pass), and geometry pretraining, for the small (or tiny) presets.
+pass; chat and compact turns), and geometry pretraining, for the small (or tiny) presets.
 
 Synthetic trajectories (random frames, box-room depth) are written to a temporary folder. Every
 configuration runs `--steps` optimizer steps after one warm-up step, interleaved round-robin (one
@@ -92,9 +92,12 @@ def main() -> None:
         dialogue = copy.deepcopy(policy)
         dialogue.processor.config = dataclasses.replace(policy.processor.config, prompt_mode="dialogue",
                                                         window_turns=args.window_turns)
+        compact = copy.deepcopy(dialogue)
+        compact.processor.config = dataclasses.replace(dialogue.processor.config, turn_style="compact")
         runners = [Runner("sft cached fp32", cached_task, args.batch),
                    Runner("sft cached bf16", cached_task, args.batch, bf16=True),
-                   Runner(f"dialogue W={args.window_turns} fp32", SFTTask(sft, policy=dialogue), args.batch)]
+                   Runner(f"dialogue W={args.window_turns} fp32", SFTTask(sft, policy=dialogue), args.batch),
+                   Runner(f"compact W={args.window_turns} fp32", SFTTask(sft, policy=compact), args.batch)]
         if not args.skip_uncached:
             sft.cache = None
             runners.append(Runner("sft streamed fp32", SFTTask(sft, policy=policy), args.batch))

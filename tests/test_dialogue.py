@@ -27,11 +27,11 @@ def data(tmp_path_factory):
     return root
 
 
-def _policy(seed=0, answer_history="shown", text_layers="hybrid"):
+def _policy(seed=0, answer_history="shown", text_layers="hybrid", turn_style="chat"):
     torch.manual_seed(seed)
     return AdaGeoVLNPolicy.from_preset(
         "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY,
-                           "answer_history": answer_history},
+                           "answer_history": answer_history, "turn_style": turn_style},
         fusion={"scale_init": 0.5}, corpus=["walk to the sofa and stop."], text_layers=text_layers,
     ).eval()
 
@@ -68,9 +68,10 @@ def _windows(policy, rgb, actions, geometry, width=WINDOW):
     return examples
 
 
-@pytest.mark.parametrize("text_layers", ["hybrid", "full_attention", "linear_first"])
-def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(data, text_layers):
-    policy = _policy(text_layers=text_layers)
+@pytest.mark.parametrize("text_layers,turn_style", [("hybrid", "chat"), ("full_attention", "chat"),
+                                                    ("linear_first", "chat"), ("hybrid", "compact")])
+def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(data, text_layers, turn_style):
+    policy = _policy(text_layers=text_layers, turn_style=turn_style)
     trajectories = Trajectories(data)
     rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
     _, actions, logits = _run_agent(policy, rgb)
@@ -109,8 +110,9 @@ def test_training_windows_give_the_agents_per_turn_logits_with_navigation_900k(t
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
 
 
-def test_dialogue_agent_reusing_its_cache_equals_re_encoding_each_window(data):
-    policy = _policy(seed=2)
+@pytest.mark.parametrize("turn_style", ["chat", "compact"])
+def test_dialogue_agent_reusing_its_cache_equals_re_encoding_each_window(data, turn_style):
+    policy = _policy(seed=2, turn_style=turn_style)
     rgb = Trajectories(data).rgb(1, list(range(11)))
     cached, actions, logits = _run_agent(policy, rgb)
     _, again, recomputed = _run_agent(policy, rgb, reuse_history=False)
@@ -133,6 +135,24 @@ def test_a_shorter_window_at_inference_restarts_every_few_turns_as_training_wind
     geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
     scores = _teacher_forced(policy, _windows(policy, rgb, actions, geometry, width=2))
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
+
+
+def test_compact_turns_drop_the_chat_headers_and_nothing_else():
+    chat, compact = _policy().processor, _policy(turn_style="compact").processor
+    instruction, turns = "walk to the sofa and stop.", [[1], [2], [0]]
+    a, b = chat.encode_dialogue(instruction, MEMORY, turns), compact.encode_dialogue(instruction, MEMORY, turns)
+    headers = len(chat.tokenizer.encode("\n<|im_start|>user\n")), len(chat.tokenizer.encode("<|im_end|>\n<|im_start|>assistant\n"))
+    assert len(a.ids) - len(b.ids) == len(turns) * headers[1] + (len(turns) - 1) * headers[0]
+    # the same prefix, images and answers, in the same order
+    assert compact.window_prefix(instruction, MEMORY) == chat.window_prefix(instruction, MEMORY)
+    image = chat.image_token_id
+    assert [t for t in a.ids if t == image] == [t for t in b.ids if t == image]
+    assert [t for t, o in zip(a.ids, a.owner, strict=True) if o >= 0] == [t for t, o in zip(b.ids, b.owner, strict=True) if o >= 0]
+    assert compact.turn_query(first=False) == compact.turn_query(first=True)
+    with pytest.raises(ValueError, match="turn_style"):
+        AdaGeoVLNPolicy.from_preset("tiny", processor={"turn_style": "compact"}, corpus=["walk."])
+    with pytest.raises(ValueError, match="turn_style"):
+        AdaGeoVLNPolicy.from_preset("tiny", processor={"prompt_mode": "dialogue", "turn_style": "short"}, corpus=["walk."])
 
 
 def test_window_turns_are_a_dialogue_setting():

@@ -30,5 +30,10 @@ TEXT_LAYER_PATTERNS = {
     "alternating": ("linear_attention", "full_attention"),
 }
 
+# how a dialogue turn is wrapped (ProcessorConfig.turn_style): "chat" as a Qwen chat message (user header, then the assistant
+# header before the answer: 13 tokens of the compact vocabulary per turn), "compact" with neither
+# (the answer follows the turn's query text directly), for a VLM trained from scratch
+TURN_STYLES = ("chat", "compact")
+
 # where the instruction-match loss takes another path's instruction from (training.instruction_match)
 MATCH_NEGATIVES = ("siblings", "scene", "both")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from adageovln.cli.common import Command, add_threads, parse_size, set_threads
 from adageovln.compute import DTYPE_CHOICES
-from adageovln.constants import FUSION_DEPTHS, MATCH_NEGATIVES, SUBGOAL_FIELDS, TEXT_LAYER_PATTERNS
+from adageovln.constants import FUSION_DEPTHS, MATCH_NEGATIVES, SUBGOAL_FIELDS, TEXT_LAYER_PATTERNS, TURN_STYLES
 
 
 def _recipe(args: argparse.Namespace, preset, name: str):
@@ -104,6 +104,9 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="per_step: a whole prompt per step (JanusVLN); dialogue: windows of turns, every action "
                         "supervised (processor prompt_mode)")
     parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
+    parser.add_argument("--turn-style", choices=list(TURN_STYLES),
+                        help="how a dialogue turn is wrapped (processor turn_style, from scratch): chat (a user message "
+                        "and an assistant answer; default) or compact (no chat headers, ~1/3 fewer tokens per turn)")
     parser.add_argument("--answer-history", choices=["shown", "hidden"],
                         help="what earlier turns of a dialogue window show as their answer: the actions chosen, or "
                         "<|im_end|> alone (processor answer_history; also applied to an --init policy)")
@@ -175,7 +178,7 @@ def _train_run(args: argparse.Namespace) -> int:
     if args.text_layers:
         config.text_layers = args.text_layers
     for flag, key in ((args.num_history, "num_history"), (args.prompt_mode, "prompt_mode"),
-                      (args.window_turns, "window_turns")):
+                      (args.window_turns, "window_turns"), (args.turn_style, "turn_style")):
         if flag is not None:
             config.processor = {**config.processor, key: flag}
     if args.answer_history is not None:

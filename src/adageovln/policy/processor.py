@@ -35,6 +35,13 @@ Two prompt modes (`ProcessorConfig.prompt_mode`, saved with the checkpoint):
   on 26%, and in the world it spins in place. Hidden answers need k = 1 (the decision is the first
   answer token, nothing of it is fed back).
 
+  With `turn_style` "compact" (dialogue only, for a VLM trained from scratch) a turn drops both chat
+  headers::
+
+    turn i:  " You can see " + image + "." + {actions}<|im_end|>
+
+  26 tokens instead of 39 with the compact vocabulary and k = 1.
+
   Room hints (dialogue only, `room_template` non-empty, e.g. " You are in the {room}."): each
   turn's query names the room the agent stands in right after its image, one of `room_names`::
 
@@ -59,7 +66,7 @@ import numpy as np
 import torch
 
 from adageovln.config import config_from_dict, read_json
-from adageovln.constants import ACTION_NAMES, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from adageovln.constants import ACTION_NAMES, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, TURN_STYLES
 from adageovln.errors import CheckpointError, CheckpointNotFound
 from adageovln.geometry.frames import resize_frames, rgb_to_float
 from adageovln.policy.tokenizer import (
@@ -126,6 +133,8 @@ class ProcessorConfig:
     - `room_template` / `room_names`: room hints (dialogue only; "" = none): the text each turn's
       query carries after its image, with `{room}` the name of the room class the agent stands in
       (`room_names[c]`, e.g. the world's room types in order).
+    - `turn_style`: "chat" (each turn a user message and an assistant answer) or "compact"
+      (dialogue only: a turn is its query text and its answer, no chat headers; `TURN_STYLES`).
     """
 
     image_size: tuple[int, int] = (64, 64)
@@ -144,6 +153,7 @@ class ProcessorConfig:
     answer_history: str = "shown"
     room_template: str = ""
     room_names: list = field(default_factory=list)
+    turn_style: str = "chat"
     system_prompt: str = "You are a helpful assistant."
     task_template: str = (
         "You are an autonomous navigation assistant. Your task is to {instruction} "
@@ -188,6 +198,9 @@ class ProcessorConfig:
                                    or not self.room_names):
             raise ValueError("ProcessorConfig.room_template needs prompt_mode='dialogue', one '{room}' in the template "
                              f"and the room_names (got {self.prompt_mode!r}, {self.room_template!r}, {self.room_names!r})")
+        if self.turn_style not in TURN_STYLES or (self.turn_style != "chat" and self.prompt_mode != "dialogue"):
+            raise ValueError(f"ProcessorConfig.turn_style must be one of {list(TURN_STYLES)}, and 'compact' needs "
+                             f"prompt_mode='dialogue' (got {self.turn_style!r}, {self.prompt_mode!r})")
         if self.num_history < 0 or self.actions_per_call < 1:
             raise ValueError("ProcessorConfig: num_history must be >= 0 and actions_per_call >= 1")
 
@@ -393,10 +406,11 @@ class Processor:
         """The token ids of one turn's query before and after its room name: (a new user message
         unless `first`) the current frame (and, with room hints, the hint's text up to the name),
         then (the hint's rest and) the assistant header. Without room hints the second part holds
-        the header alone."""
-        ids = [] if first else self.tokenizer.encode(f"\n{IM_START}user\n")
+        the header alone. A "compact" `turn_style` writes neither header."""
+        chat = self.config.turn_style == "chat"
+        ids = [] if first or not chat else self.tokenizer.encode(f"\n{IM_START}user\n")
         ids += self._with_images(self.config.current_template, "image", 1)
-        header = self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n")
+        header = self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n") if chat else []
         if not self.room_hints:
             return ids, header
         before, after = self.config.room_template.split("{room}")
