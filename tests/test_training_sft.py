@@ -199,6 +199,9 @@ def test_text_layers_build_an_all_attention_policy_and_refuse_an_init_with_its_o
         SFTTask(config)
     config.text_layers = "hybrid"  # an init keeps its own pattern
     assert SFTTask(config).policy.vlm.config.text_config.layer_types == ["full_attention"] * 4
+    config.processor = {**config.processor, "turn_style": "compact"}
+    with pytest.raises(ConfigError, match="keeps its own turns"):
+        SFTTask(config)
 
 
 def test_repeat_oversamples_by_first_action_before_the_class_weights(data):

@@ -160,6 +160,9 @@ def build_policy(config: SFTConfig, instructions: list[str]):
         if config.text_layers != "hybrid":
             raise ConfigError(f"SFTConfig.text_layers={config.text_layers!r} builds a VLM from scratch, but init "
                               f"{config.init!r} brings its own layers: drop one of the two")
+        if config.processor.get("turn_style", "chat") != "chat":
+            raise ConfigError(f"SFTConfig.processor turn_style={config.processor['turn_style']!r} builds a policy from "
+                              f"scratch, but init {config.init!r} keeps its own turns: drop one of the two")
         policy = AdaGeoVLNPolicy.from_pretrained(config.init)
         fields = {**config.init_processor, **room_hint_fields(config)}
         if fields:
