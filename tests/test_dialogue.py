@@ -288,6 +288,23 @@ def test_held_out_validation_reports_how_often_labels_repeat_within_windows(data
     repeats = [lab[t] == lab[t - 1] for lab in labels for t in range(len(lab)) if t % WINDOW]
     assert result["val_label_repeat_rate"] == pytest.approx(sum(repeats) / len(repeats))
     assert 0 <= result["val_repeat_rate"] <= 1
+    # the false-STOP rate by window index: one per window holding a moving label (11 frames, windows of 4)
+    by_window = {k: v for k, v in result.items() if k.startswith("val_false_stop_rate_window")}
+    assert sorted(by_window) == [f"val_false_stop_rate_window{w}" for w in range(3)]
+    assert all(0 <= v <= 1 for v in by_window.values())
+
+
+def test_false_stops_by_window_count_only_that_windows_moving_labels():
+    from adageovln.training.sft import false_stop_by_window
+
+    stop, forward = 0, 1
+    target = torch.tensor([forward, forward, forward, stop, forward, stop])
+    predicted = torch.tensor([stop, forward, forward, stop, stop, forward])
+    window = torch.tensor([0, 0, 1, 1, 2, 3])
+    rates = false_stop_by_window(predicted, target, window)
+    # window 3 holds only a STOP label: no rate
+    assert rates == {"val_false_stop_rate_window0": 0.5, "val_false_stop_rate_window1": 0.0,
+                     "val_false_stop_rate_window2": 1.0}
 
 
 def _act_with_teacher_steps(agent, rgb, forced: dict[int, int]) -> list[int]:

@@ -395,6 +395,16 @@ def false_stop_rate(predicted: torch.Tensor, target: torch.Tensor) -> float:
     return float((predicted[moving] == ACTION_NAMES.index("STOP")).float().mean())
 
 
+def false_stop_by_window(predicted: torch.Tensor, target: torch.Tensor, window: torch.Tensor) -> dict[str, float]:
+    """`val_false_stop_rate_window{w}`: `false_stop_rate` of the labels in each window index `w` of
+    their trajectory (`window [N]`: a dialogue window's start step // its length), for the windows
+    holding a label other than STOP. A policy that cannot tell how far into the episode a window is
+    answers STOP where the later windows' STOP labels lie."""
+    moving = target != ACTION_NAMES.index("STOP")
+    return {f"val_false_stop_rate_window{int(w)}": false_stop_rate(predicted[window == w], target[window == w])
+            for w in torch.unique(window[moving]).tolist()}
+
+
 def repeat_rates(predicted: torch.Tensor, target: torch.Tensor, previous: torch.Tensor) -> dict[str, float]:
     """How often the argmax (`predicted [N]`) and the label (`target [N]`) repeat the action the
     turn before showed as its answer (`previous [N]`; -1 for a window's first turn, left out):
@@ -414,7 +424,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     `max_samples` of them spread evenly over the set. Adds per-action recall `val_acc_{ACTION}`,
     `val_balanced_accuracy`, their mean over the actions present (the majority action alone scores
     1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`), `val_false_stop_rate` (`false_stop_rate`) and, for
-    dialogue windows, `val_repeat_rate` / `val_label_repeat_rate` (`repeat_rates`; a learner-driven
+    dialogue windows, that rate by window index (`false_stop_by_window`) and `val_repeat_rate` /
+    `val_label_repeat_rate` (`repeat_rates`; a learner-driven
     set such as a DAgger root shows how much the policy copies the actions it took). A policy with a
     sub-goal head, on trajectories with its target (`subgoal_rooms` or `route_turns`), adds
     `subgoal_metrics` (`val_loss` then includes the head's loss at weight 0, i.e. not at all)."""
@@ -430,7 +441,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
         policy.eval()
-        scores, targets, previous, room_pairs = [], [], [], []
+        scores, targets, previous, windows, room_pairs = [], [], [], [], []
+        window_turns = policy.processor.config.window_turns
         loss_sum = tokens = 0.0
         try:
             with torch.no_grad():
@@ -443,6 +455,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     scores.append(turn_action_scores(capture.logits, encoded["answer_turns"], first_tokens).cpu())
                     targets.extend(t[0] for ex in examples for t in example_turns(ex))
                     previous.extend(p for ex in examples for p in _previous_answers(ex))
+                    windows.extend(samples.index[i][1] // window_turns for i, ex in
+                                   zip(chosen[start : start + batch], examples, strict=True) for _ in example_turns(ex))
                     if subgoal_capture is not None:
                         subgoal_scores.append(subgoal_capture.logits.float().cpu())
                         subgoal_targets.append(encoded["subgoal_targets"])
@@ -463,6 +477,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         out["val_balanced_accuracy"] = recall["balanced_accuracy"]
         out["val_false_stop_rate"] = false_stop_rate(predicted, target)
         out.update(repeat_rates(predicted, target, torch.tensor(previous)))
+        if policy.processor.config.prompt_mode == "dialogue":
+            out.update(false_stop_by_window(predicted, target, torch.tensor(windows)))
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
         if subgoal_scores:
             out.update(subgoal_metrics(torch.cat(subgoal_scores), torch.cat(subgoal_targets)))
