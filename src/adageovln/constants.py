@@ -30,9 +30,9 @@ TEXT_LAYER_PATTERNS = {
     "alternating": ("linear_attention", "full_attention"),
 }
 
-# how a dialogue turn is wrapped (ProcessorConfig.turn_style): "chat" as a Qwen chat message (user header, then the assistant
-# header before the answer: 13 tokens of the compact vocabulary per turn), "compact" with neither
-# (the answer follows the turn's query text directly), for a VLM trained from scratch
+# how a dialogue turn is wrapped (ProcessorConfig.turn_style): "chat" as a Qwen chat message (the
+# user header, then the assistant header before the answer: 13 tokens of the compact vocabulary per
+# turn), "compact" with neither (the answer follows the turn's query text), for a VLM from scratch
 TURN_STYLES = ("chat", "compact")
 
 # where the instruction-match loss takes another path's instruction from (training.instruction_match)
