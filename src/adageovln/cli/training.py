@@ -130,6 +130,9 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="every turn's query names the room the agent stands in (' You are in the kitchen.'; needs "
                              "per-frame here_rooms, which relabel-stop writes): the room word becomes a token the "
                              "instruction's words can be matched with; the policy learns to say it (--room-weight)")
+    parser.add_argument("--step-hints", action="store_true",
+                        help="every turn's query ends with its frame's index in the episode (' Step 17.'), so a "
+                             "window knows how far the agent has come (new policies and --init alike)")
     parser.add_argument("--room-weight", type=float,
                         help="weight of each turn's room name as a target (default 1; 0 shows the true room without "
                              "teaching it: an oracle's hints)")
@@ -196,6 +199,7 @@ def _train_run(args: argparse.Namespace) -> int:
     if args.subgoal_weight is not None:
         config.subgoal_weight = args.subgoal_weight
     config.room_hints = config.room_hints or args.room_hints
+    config.step_hints = config.step_hints or args.step_hints
     if args.room_weight is not None:
         config.room_weight = args.room_weight
     if args.subgoal_target is not None:

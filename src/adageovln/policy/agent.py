@@ -165,7 +165,7 @@ class Agent:
         self._prefix_cache = None
         self._window: _Window | None = None
         if self.reuse_history and self.processor.config.prompt_mode == "per_step":
-            self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0))
+            self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0, self._step_hint()))
 
     @torch.no_grad()
     def act(self, rgb, executed: list[int] | None = None, room: int | None = None) -> list[int]:
@@ -235,6 +235,10 @@ class Agent:
         self.step += 1
         return actions
 
+    def _step_hint(self) -> int | None:
+        """What this step's query says of its frame with step hints (its index), else None."""
+        return self.step if self.processor.step_hints else None
+
     def _per_step_prompt(self, pixels: torch.Tensor, projections, executed: list[int] | None):
         """(decision, prompt tokens, history frames) of the per-step prompt at this step; with
         `executed` the frame is only kept (no prompt runs: (None, 0, 0))."""
@@ -243,7 +247,7 @@ class Agent:
             return None, 0, 0
         history = sample_history(self.step, self.processor.config.num_history)
         frames = [*history, self.step]
-        prompt = self.processor.encode_prompt(self.instruction, len(history))
+        prompt = self.processor.encode_prompt(self.instruction, len(history), self._step_hint())
         images, deltas = self._frame_inputs(frames)
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
                                       allow_stop=self.stop_threshold is None)
@@ -261,7 +265,7 @@ class Agent:
                                    [], None)
         window = self._window
         window.frames.append(self.step)
-        before, after = self.processor.turn_query_parts(first)
+        before, after = self.processor.turn_query_parts(first, self._step_hint())
         head = window.ids + window.pending + before
         self._keep_frame(pixels, projections)
         if self.reuse_history:

@@ -51,7 +51,8 @@ def make_batch(processor: Processor, examples: list[dict], room_weight: float = 
     and `match: list[int]` (each turn's instruction-match class, 1 own / 0 another's / -100 none;
     examples without it score no turn); with room hints (`Processor.room_hints`) `rooms: list[int]`,
     each turn's room class: the query shows it, and its name's first token is a target of weight
-    `room_weight` (an example's own `room_weight` entry wins; 0: shown, not supervised).
+    `room_weight` (an example's own `room_weight` entry wins; 0: shown, not supervised); with step
+    hints (`Processor.step_hints`) `start_step: int`, the first turn's frame index.
     Returns input_ids / attention_mask / labels `[B, T]`, `label_weights: float [B, T]`
     (0 where a token is not supervised: outside answers, and the unsupervised rest of an answer), `answer_turns: [B, T]` (turn index of each answer token, -1 elsewhere),
     the concatenated pixel values and geometry, and `num_images`.
@@ -60,7 +61,8 @@ def make_batch(processor: Processor, examples: list[dict], room_weight: float = 
     for ex in examples:
         turns = example_turns(ex)
         answers = ex.get("answers", turns)
-        ids, owner, room_at = processor.encode_dialogue(ex["instruction"], ex["num_history"], answers, ex.get("rooms"))
+        ids, owner, room_at = processor.encode_dialogue(ex["instruction"], ex["num_history"], answers, ex.get("rooms"),
+                                                        ex.get("start_step"))
         rows.append(ids)
         owners.append(owner)
         room_marks.append([(at, processor.room_first_tokens[room]) for at, room in zip(room_at, ex.get("rooms", []))])

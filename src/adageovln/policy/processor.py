@@ -51,6 +51,12 @@ Two prompt modes (`ProcessorConfig.prompt_mode`, saved with the checkpoint):
   with, so attention can find the words that follow it there. The name's first token is a training
   target (the policy learns to say where it is from the frames, `room_weight`); at inference the
   Agent either reads it from its own logits (restricted to the rooms' first tokens) or is told it.
+
+  Step hints (`step_template` non-empty, e.g. " Step {step}."): each turn's query says, right
+  before the assistant header, how many steps the episode has taken before this one (the frame's
+  index), so a window that starts after re-prefilling still knows how far the agent has come::
+
+    turn i:  ... " You can see " + image + "." (+ room hint) + " Step 17."<|im_end|>\n<|im_start|>assistant\n...
 """
 
 from __future__ import annotations
@@ -135,6 +141,8 @@ class ProcessorConfig:
       (`room_names[c]`, e.g. the world's room types in order).
     - `turn_style`: "chat" (each turn a user message and an assistant answer) or "compact"
       (dialogue only: a turn is its query text and its answer, no chat headers; `TURN_STYLES`).
+    - `step_template`: step hints ("" = none): the text each turn's query ends with, `{step}` the
+      index of the turn's frame in the episode (the steps taken before it).
     """
 
     image_size: tuple[int, int] = (64, 64)
@@ -154,6 +162,7 @@ class ProcessorConfig:
     room_template: str = ""
     room_names: list = field(default_factory=list)
     turn_style: str = "chat"
+    step_template: str = ""
     system_prompt: str = "You are a helpful assistant."
     task_template: str = (
         "You are an autonomous navigation assistant. Your task is to {instruction} "
@@ -201,6 +210,8 @@ class ProcessorConfig:
         if self.turn_style not in TURN_STYLES or (self.turn_style != "chat" and self.prompt_mode != "dialogue"):
             raise ValueError(f"ProcessorConfig.turn_style must be one of {list(TURN_STYLES)}, and 'compact' needs "
                              f"prompt_mode='dialogue' (got {self.turn_style!r}, {self.prompt_mode!r})")
+        if self.step_template and self.step_template.count("{step}") != 1:
+            raise ValueError(f"ProcessorConfig.step_template needs one '{{step}}', got {self.step_template!r}")
         if self.num_history < 0 or self.actions_per_call < 1:
             raise ValueError("ProcessorConfig: num_history must be >= 0 and actions_per_call >= 1")
 
@@ -379,11 +390,12 @@ class Processor:
             ids += self._image_ids()
         return ids + self.tokenizer.encode(after)
 
-    def encode_prompt(self, instruction: str, num_history: int) -> Prompt:
+    def encode_prompt(self, instruction: str, num_history: int, step: int | None = None) -> Prompt:
         """Prompt for `num_history` history frames plus the current frame (= a window's prefix
-        with `num_history` memory frames followed by its first turn's query)."""
+        with `num_history` memory frames followed by its first turn's query); `step`, the current
+        frame's index, is what step hints write and nothing else takes."""
         head = self.window_prefix(instruction, 0)
-        ids = self.window_prefix(instruction, num_history) + self.turn_query(first=True)
+        ids = self.window_prefix(instruction, num_history) + self.turn_query(first=True, step=step)
         input_ids = torch.tensor(ids, dtype=torch.long)
         return Prompt(input_ids, input_ids == self.image_token_id, len(head), num_history + 1)
 
@@ -402,24 +414,41 @@ class Processor:
             ids += self._with_images(c.history_template, "images", num_memory)
         return ids
 
-    def turn_query_parts(self, first: bool) -> tuple[list[int], list[int]]:
+    def turn_query_parts(self, first: bool, step: int | None = None) -> tuple[list[int], list[int]]:
         """The token ids of one turn's query before and after its room name: (a new user message
         unless `first`) the current frame (and, with room hints, the hint's text up to the name),
-        then (the hint's rest and) the assistant header. Without room hints the second part holds
-        the header alone. A "compact" `turn_style` writes neither header."""
+        then (the hint's rest, the step hint of frame `step` and) the assistant header. Without
+        room hints the second part holds the step hint and the header alone. A "compact"
+        `turn_style` writes neither header. Step hints need `step`; nothing else takes it."""
         chat = self.config.turn_style == "chat"
         ids = [] if first or not chat else self.tokenizer.encode(f"\n{IM_START}user\n")
         ids += self._with_images(self.config.current_template, "image", 1)
-        header = self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n") if chat else []
+        tail = self.step_hint_ids(step)
+        tail += self.tokenizer.encode(f"{IM_END}\n{IM_START}assistant\n") if chat else []
         if not self.room_hints:
-            return ids, header
+            return ids, tail
         before, after = self.config.room_template.split("{room}")
-        return ids + self.tokenizer.encode(before), self.tokenizer.encode(after) + header
+        return ids + self.tokenizer.encode(before), self.tokenizer.encode(after) + tail
 
-    def turn_query(self, first: bool, room: int | None = None) -> list[int]:
+    @property
+    def step_hints(self) -> bool:
+        """Whether each turn's query says the index of its frame (`step_template`)."""
+        return bool(self.config.step_template)
+
+    def step_hint_ids(self, step: int | None) -> list[int]:
+        """The tokens a step hint writes for frame `step` ([] without step hints)."""
+        if not self.step_hints:
+            if step is not None:
+                raise ValueError("a step was given but this processor writes no step hints (step_template is empty)")
+            return []
+        if step is None or int(step) < 0:
+            raise ValueError(f"step hints need each turn's frame index (>= 0), got {step!r}")
+        return self.tokenizer.encode(self.config.step_template.format(step=int(step)))
+
+    def turn_query(self, first: bool, room: int | None = None, step: int | None = None) -> list[int]:
         """Token ids of one turn up to the answer (`turn_query_parts` joined by room `room`'s name,
-        a `room_names` index, which room hints need and nothing else takes)."""
-        before, after = self.turn_query_parts(first)
+        a `room_names` index, which room hints need and nothing else takes; `step` as there)."""
+        before, after = self.turn_query_parts(first, step)
         return before + self.room_name_ids(room) + after
 
     def room_name_ids(self, room: int | None) -> list[int]:
@@ -434,20 +463,24 @@ class Processor:
         return list(self.room_pieces[int(room)])
 
     def encode_dialogue(self, instruction: str, num_memory: int, turns: list[list[int]],
-                        rooms: list[int] | None = None) -> DialogueTokens:
+                        rooms: list[int] | None = None, start_step: int | None = None) -> DialogueTokens:
         """A training sequence: the window prefix, then per turn its query and answer (`turns[i]`:
-        that turn's k actions; `rooms[i]`: its room class, room hints only). Returns its ids, the
-        turn index of each answer token (-1 outside answers) and, with room hints, the position of
-        each turn's room-name first token. One turn is the per-step sample."""
+        that turn's k actions; `rooms[i]`: its room class, room hints only; `start_step`: the
+        first turn's frame index, step hints only). Returns its ids, the turn index of each answer
+        token (-1 outside answers) and, with room hints, the position of each turn's room-name
+        first token. One turn is the per-step sample."""
         if not turns:
             raise ValueError("encode_dialogue: a window needs at least one turn")
         if self.room_hints and (rooms is None or len(rooms) != len(turns)):
             raise ValueError(f"encode_dialogue: room hints need one room per turn ({len(turns)} turns, rooms {rooms!r})")
+        if self.step_hints and start_step is None:
+            raise ValueError("encode_dialogue: step hints need the window's start_step (the first turn's frame index)")
         ids = self.window_prefix(instruction, num_memory)
         owner = [-1] * len(ids)
         room_at: list[int] = []
         for i, actions in enumerate(turns):
-            before, after = self.turn_query_parts(first=i == 0)
+            step = start_step + i if self.step_hints else None
+            before, after = self.turn_query_parts(first=i == 0, step=step)
             name = self.room_name_ids(rooms[i] if self.room_hints else None)
             if name:
                 room_at.append(len(ids) + len(before))

@@ -90,6 +90,9 @@ class SFTConfig:
       the processor of a new or an `init` policy; `room_weight`: the weight of each turn's room
       name as a training target (the policy learns to name it from the frames, as the Agent then
       does), 0 to show the true room without teaching it (an oracle's hints).
+    - `step_hints`: every turn's query ends with the index of its frame in the episode
+      (`STEP_HINT_TEMPLATE`), switched on in the processor of a new or an `init` policy: a window
+      then knows how far the agent has come, which its memory frames alone do not say.
     """
 
     policy_preset: str = "small"
@@ -116,6 +119,7 @@ class SFTConfig:
     match_delay: int = 4
     room_hints: bool = False
     room_weight: float = 1.0
+    step_hints: bool = False
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
 
@@ -164,7 +168,7 @@ def build_policy(config: SFTConfig, instructions: list[str]):
             raise ConfigError(f"SFTConfig.processor turn_style={config.processor['turn_style']!r} builds a policy from "
                               f"scratch, but init {config.init!r} keeps its own turns: drop one of the two")
         policy = AdaGeoVLNPolicy.from_pretrained(config.init)
-        fields = {**config.init_processor, **room_hint_fields(config)}
+        fields = {**config.init_processor, **hint_fields(config)}
         if fields:
             from adageovln.policy.processor import Processor
 
@@ -180,18 +184,22 @@ def build_policy(config: SFTConfig, instructions: list[str]):
     return AdaGeoVLNPolicy.from_preset(
         config.policy_preset, config.mapping, gfm=gfm, vlm_path=config.vlm_path,
         corpus=instructions if config.policy_preset != "full" else (),
-        processor={**config.processor, **room_hint_fields(config)}, fusion=dict(config.fusion),
+        processor={**config.processor, **hint_fields(config)}, fusion=dict(config.fusion),
         text_layers=config.text_layers,
     )
 
 
-# what each turn's query says with `SFTConfig.room_hints` (`ProcessorConfig.room_template`)
+# what each turn's query says with `SFTConfig.room_hints` (`ProcessorConfig.room_template`) and
+# `SFTConfig.step_hints` (`ProcessorConfig.step_template`)
 ROOM_HINT_TEMPLATE = " You are in the {room}."
+STEP_HINT_TEMPLATE = " Step {step}."
 
 
-def room_hint_fields(config: SFTConfig) -> dict:
-    """The processor fields `room_hints` sets: the template and the world's room types as names."""
-    return {"room_template": ROOM_HINT_TEMPLATE, "room_names": list(ROOM_TYPES)} if config.room_hints else {}
+def hint_fields(config: SFTConfig) -> dict:
+    """The processor fields `room_hints` and `step_hints` set: the room template and the world's
+    room types as names, the step template."""
+    fields = {"room_template": ROOM_HINT_TEMPLATE, "room_names": list(ROOM_TYPES)} if config.room_hints else {}
+    return {**fields, "step_template": STEP_HINT_TEMPLATE} if config.step_hints else fields
 
 
 class LogitsCapture:

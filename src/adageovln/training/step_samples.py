@@ -148,7 +148,8 @@ class StepSamples:
                              for r in self.trajectories.rgb(j, list(range(frames[-1] + 1)))]
             features = self.policy.geometry_features(torch.stack(stream_frames))
             geometry = {d: features[d][frames] for d in self.depths}
-        example = {"instruction": instruction, "num_history": len(history), "pixel_values": pixels, "geometry": geometry}
+        example = {"instruction": instruction, "num_history": len(history), "start_step": t, "pixel_values": pixels,
+                   "geometry": geometry}
         if self.subgoals is not None:  # -1 (no room, no direction) is no target
             example["subgoals"] = [r if r >= 0 else -100 for r in self.subgoals[j][t : t + len(turns)]]
         if self.rooms is not None:
