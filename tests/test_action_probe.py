@@ -9,7 +9,7 @@ import torch
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
-from adageovln.errors import DatasetError
+from adageovln.errors import ConfigError, DatasetError
 from adageovln.geometry import VGGT, VGGTConfig
 from adageovln.training.action_probe import (
     ProbeConfig,
@@ -186,7 +186,7 @@ def test_image_token_features_are_the_policys_own_tokens(tmp_path):
     assert torch.allclose(pooled[6, width:], tokens[6].mean(0) - tokens[5].mean(0), atol=1e-6)
     result = action_probe(tmp_path / "traj", None, tmp_path / "traj", None, ProbeConfig(epochs=2), policy=policy)
     assert result["samples"]["val"] == 8 and result["features"] == 2 * width
-    with pytest.raises(ValueError, match="feature cache of both"):
+    with pytest.raises(ConfigError, match="feature cache of both trajectory sets.*--val-cache"):
         action_probe(tmp_path / "traj", None, tmp_path / "traj", None, ProbeConfig(epochs=2))
 
 

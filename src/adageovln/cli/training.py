@@ -378,15 +378,11 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
 def _probe_run(args: argparse.Namespace) -> int:
     import json
 
-    from adageovln.errors import ConfigError
     from adageovln.training.action_probe import ProbeConfig, action_probe
 
     set_threads(args)
     config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
                          readout=args.readout, position=not args.no_position, target=args.target)
-    if args.policy is None and (args.cache is None or args.val_cache is None):
-        raise ConfigError("probe-actions reads cached GFM features: give --cache and --val-cache "
-                          "(adageovln cache-features), or --policy CKPT to probe a policy's image tokens")
     policy = None
     if args.policy is not None:
         from adageovln.policy import AdaGeoVLNPolicy

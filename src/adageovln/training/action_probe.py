@@ -46,7 +46,7 @@ from torch import nn
 from adageovln.constants import ACTION_NAMES
 from adageovln.data.trajectories import Annotation, Trajectories
 from adageovln.envs.world.house import ROOM_TYPES
-from adageovln.errors import DatasetError
+from adageovln.errors import ConfigError, DatasetError
 from adageovln.fusion.branch import group_2x2
 from adageovln.training.feature_cache import FeatureCache
 from adageovln.training.sft import action_weights, per_action_recall
@@ -264,8 +264,9 @@ def action_probe(data: str | Path, cache: str | Path | None, val_data: str | Pat
         x_train, y_train = image_token_features(data, policy, pooled, config.train_limit, targets)
         x_val, y_val = image_token_features(val_data, policy, pooled, targets=targets)
     elif cache is None or val_cache is None:
-        raise ValueError("action_probe reads cached GFM features: give the feature cache of both trajectory sets, "
-                         "or a policy to probe its image tokens")
+        raise ConfigError("the action probe reads cached GFM features: give the feature cache of both trajectory "
+                          "sets (probe-actions --cache and --val-cache, made by adageovln cache-features), or a "
+                          "policy to probe its image tokens (--policy CKPT)")
     elif config.readout == "linear":
         x_train, y_train = probe_features(data, cache, config.depth, config.pool, config.train_limit, targets)
         x_val, y_val = probe_features(val_data, val_cache, config.depth, config.pool, targets=targets)
