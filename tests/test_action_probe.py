@@ -196,7 +196,7 @@ def test_probe_actions_cli_needs_the_caches_or_a_policy(tmp_path, capsys):
     write_synthetic(tmp_path / "traj", num_trajectories=1, frames=3, size=64)
     root = str(tmp_path / "traj")
     assert main(["probe-actions", "--data", root, "--val-data", root, "--cache", root]) == 2
-    assert "give --cache and --val-cache" in capsys.readouterr().err
+    assert "--cache and --val-cache" in capsys.readouterr().err
     assert main(["probe-actions", "--data", root, "--val-data", root, "--cache", root, "--val-cache", root,
                  "--target", "rooms"]) == 2  # no --world: the houses are unknown
     assert "has no scenes/ folder" in capsys.readouterr().err
