@@ -5,13 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from dialogue_support import teacher_forced_scores
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.errors import ConfigError
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.policy.processor import sample_history
-from adageovln.training.sft import LogitsCapture, SFTTask, sft_preset, turn_action_scores
+from adageovln.training.sft import SFTTask, sft_preset
 from adageovln.training.step_samples import StepSamples
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -43,18 +44,6 @@ def _run_agent(policy, frames, retention="full", **kwargs):
     return agent, actions, torch.stack([d.first_logits for d in agent.decisions])
 
 
-def _teacher_forced(policy, examples):
-    capture = LogitsCapture(policy.vlm.lm_head)
-    try:
-        with torch.no_grad():
-            batch = policy.make_batch(examples)
-            policy(batch)
-        first = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
-        return turn_action_scores(capture.logits, batch["answer_turns"], first)
-    finally:
-        capture.close()
-
-
 def _windows(policy, rgb, actions, geometry, width=WINDOW):
     """Window examples of `width` turns over a trajectory with the agent's own actions as the turns' answers."""
     examples = []
@@ -84,13 +73,13 @@ def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(da
     for ex, s in zip(built, (0, WINDOW, 2 * WINDOW), strict=True):
         ex["turns"] = [[a] for a in actions[s : s + WINDOW]]
         ex["instruction"] = "walk to the sofa and stop."
-    scores = _teacher_forced(policy, built)
+    scores = teacher_forced_scores(policy, built)
     assert scores.shape == logits.shape == (len(rgb), 4)
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
     # a different action fed back at turn 1 changes the later turns of that window only
     changed = [dict(ex) for ex in built]
     changed[0]["turns"] = [changed[0]["turns"][0], [3 if actions[1] != 3 else 2], *changed[0]["turns"][2:]]
-    other = _teacher_forced(policy, changed)
+    other = teacher_forced_scores(policy, changed)
     assert torch.allclose(other[:2], scores[:2], atol=1e-6)
     assert not torch.allclose(other[2:4], scores[2:4], atol=1e-4)
     assert torch.allclose(other[4:], scores[4:], atol=1e-6)
@@ -106,7 +95,7 @@ def test_training_windows_give_the_agents_per_turn_logits_with_navigation_900k(t
     last = agent.features[-1][23]
     assert not torch.allclose(last, full_agent.features[-1][23], atol=1e-4)  # the budget evicted memory
     geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
-    scores = _teacher_forced(policy, _windows(policy, rgb, actions, geometry))
+    scores = teacher_forced_scores(policy, _windows(policy, rgb, actions, geometry))
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
 
 
@@ -133,7 +122,7 @@ def test_a_shorter_window_at_inference_restarts_every_few_turns_as_training_wind
     # every window from step 2 on is re-prefilled alike: its first turn, then one turn more
     assert tokens[1] > tokens[0] and len(set(tokens[2::2])) == 1 and len(set(tokens[3::2])) == 1 and tokens[3] > tokens[2]
     geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
-    scores = _teacher_forced(policy, _windows(policy, rgb, actions, geometry, width=2))
+    scores = teacher_forced_scores(policy, _windows(policy, rgb, actions, geometry, width=2))
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
 
 
@@ -228,7 +217,7 @@ def test_a_dagger_window_shows_the_executed_actions_and_supervises_the_teachers_
     # the turns' logits are those of the same sequence with the executed actions as targets (what the Agent saw)
     as_driven = {k: v for k, v in example.items() if k != "answers"}
     as_driven["turns"] = example["answers"]
-    assert torch.allclose(_teacher_forced(policy, [example]), _teacher_forced(policy, [as_driven]), atol=1e-6)
+    assert torch.allclose(teacher_forced_scores(policy, [example]), teacher_forced_scores(policy, [as_driven]), atol=1e-6)
 
 
 def test_hidden_answers_give_the_agents_per_turn_logits_whatever_actions_were_taken(data):
@@ -241,7 +230,7 @@ def test_hidden_answers_give_the_agents_per_turn_logits_whatever_actions_were_ta
     for ex, s in zip(built, (0, WINDOW, 2 * WINDOW), strict=True):
         ex["turns"] = [[a] for a in actions[s : s + WINDOW]]
         ex["instruction"] = "walk to the sofa and stop."
-    scores = _teacher_forced(policy, built)
+    scores = teacher_forced_scores(policy, built)
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
     # every turn's answer is <|im_end|> alone, supervised with the label's first token
     processor = policy.processor
@@ -251,7 +240,7 @@ def test_hidden_answers_give_the_agents_per_turn_logits_whatever_actions_were_ta
     # so another action fed back changes no later turn (with the actions shown it does, see above)
     changed = [dict(ex) for ex in built]
     changed[0]["turns"] = [changed[0]["turns"][0], [3 if actions[1] != 3 else 2], *changed[0]["turns"][2:]]
-    assert torch.allclose(_teacher_forced(policy, changed), scores, atol=1e-6)
+    assert torch.allclose(teacher_forced_scores(policy, changed), scores, atol=1e-6)
 
 
 def test_hidden_answers_need_dialogue_windows_of_one_action():
@@ -330,7 +319,7 @@ def test_an_agent_told_what_ran_shows_it_to_later_turns_as_a_dagger_window_does(
     decided = [t for t in range(len(rgb)) if t not in forced]
     logits = torch.stack([d.first_logits for d in agent.decisions])
     geometry = {d: torch.stack([f[d] for f in agent.features]) for d in agent.fusion_depths}
-    scores = _teacher_forced(policy, _windows(policy, rgb, executed, geometry))
+    scores = teacher_forced_scores(policy, _windows(policy, rgb, executed, geometry))
     assert torch.allclose(scores[decided], logits, atol=1e-4), (scores[decided] - logits).abs().max()
     # the shown answers matter: turn 3 follows two forced turns in its window
     assert not torch.allclose(logits[decided.index(3)], own_logits[3], atol=1e-4)
@@ -436,7 +425,7 @@ def test_training_windows_with_room_hints_give_the_agents_logits_whether_it_name
     examples = _windows(policy, rgb, actions, geometry)
     for ex, s in zip(examples, range(0, len(rgb), WINDOW), strict=True):
         ex["rooms"] = rooms[s : s + WINDOW]
-    assert torch.allclose(_teacher_forced(policy, examples), logits, atol=1e-4)
+    assert torch.allclose(teacher_forced_scores(policy, examples), logits, atol=1e-4)
     # told other rooms (an oracle), it shows them and decides otherwise
     told = [(r + 1) % len(ROOMS) for r in rooms]
     oracle = Agent(policy, "full", reuse_history=reuse_history)
@@ -446,7 +435,7 @@ def test_training_windows_with_room_hints_give_the_agents_logits_whether_it_name
     for ex, s in zip(examples, range(0, len(rgb), WINDOW), strict=True):
         ex["rooms"], ex["turns"] = told[s : s + WINDOW], [[a] for a in forced[s : s + WINDOW]]
     oracle_logits = torch.stack([d.first_logits for d in oracle.decisions])
-    assert torch.allclose(_teacher_forced(policy, examples), oracle_logits, atol=1e-4)
+    assert torch.allclose(teacher_forced_scores(policy, examples), oracle_logits, atol=1e-4)
     assert not torch.allclose(oracle_logits, logits, atol=1e-4)
     plain = Agent(_policy(), "full")
     plain.reset("walk to the sofa and stop.")

@@ -7,13 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from dialogue_support import teacher_forced_scores
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.policy.processor import ProcessorConfig
 from adageovln.training.loop import LoopConfig
-from adageovln.training.sft import STEP_HINT_TEMPLATE, LogitsCapture, SFTTask, sft_preset, train_policy, turn_action_scores
+from adageovln.training.sft import STEP_HINT_TEMPLATE, SFTTask, sft_preset, train_policy
 from adageovln.training.step_samples import StepSamples
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -36,18 +37,6 @@ def _policy(prompt_mode="dialogue", seed=0, text_layers="hybrid"):
                            "step_template": STEP_HINT_TEMPLATE},
         fusion={"scale_init": 0.5}, corpus=[INSTRUCTION], text_layers=text_layers,
     ).eval()
-
-
-def _teacher_forced(policy, examples):
-    capture = LogitsCapture(policy.vlm.lm_head)
-    try:
-        with torch.no_grad():
-            batch = policy.make_batch(examples)
-            policy(batch)
-        first = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
-        return turn_action_scores(capture.logits, batch["answer_turns"], first)
-    finally:
-        capture.close()
 
 
 def test_each_turn_ends_with_its_frames_index_and_bad_input_is_refused():
@@ -89,10 +78,10 @@ def test_training_windows_with_step_hints_give_the_agents_per_turn_logits(data, 
     for ex in built:
         ex["turns"] = [[a] for a in actions[ex["start_step"] : ex["start_step"] + WINDOW]]
         ex["instruction"] = INSTRUCTION
-    scores = _teacher_forced(policy, built)
+    scores = teacher_forced_scores(policy, built)
     assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
     # the hint is read: the same windows told other steps decide otherwise
-    shifted = _teacher_forced(policy, [{**ex, "start_step": ex["start_step"] + 40} for ex in built])
+    shifted = teacher_forced_scores(policy, [{**ex, "start_step": ex["start_step"] + 40} for ex in built])
     assert not torch.allclose(shifted, scores, atol=1e-4)
 
 
@@ -109,7 +98,7 @@ def test_per_step_prompts_with_step_hints_give_the_agents_logits(data):
     first = trajectories.entries[0].num_frames  # trajectory 1's samples follow trajectory 0's
     examples = [{**samples.example(first + t, position=0), "instruction": INSTRUCTION} for t in range(7)]
     assert [ex["start_step"] for ex in examples] == list(range(7))
-    assert torch.allclose(_teacher_forced(policy, examples), logits, atol=1e-4)
+    assert torch.allclose(teacher_forced_scores(policy, examples), logits, atol=1e-4)
 
 
 def test_an_init_policy_is_switched_to_step_hints(data, tmp_path):
