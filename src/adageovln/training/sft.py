@@ -455,8 +455,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         try:
             with torch.no_grad():
                 for start in range(0, len(chosen), batch):
-                    indices = chosen[start : start + batch]
-                    examples = [samples.example(i, i) for i in indices]
+                    examples = [samples.example(i, i) for i in chosen[start : start + batch]]
                     encoded = policy.make_batch(examples)
                     count = float((encoded["labels"][:, 1:] != -100).sum())
                     loss_sum += float(policy(encoded)) * count
@@ -464,7 +463,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     scores.append(turn_action_scores(capture.logits, encoded["answer_turns"], first_tokens).cpu())
                     targets.extend(t[0] for ex in examples for t in example_turns(ex))
                     previous.extend(p for ex in examples for p in _previous_answers(ex))
-                    windows.extend(samples.index[i][1] // window_turns for i, ex in zip(indices, examples, strict=True)
+                    windows.extend(ex["start_step"] // window_turns for ex in examples
                                    for _ in example_turns(ex))  # each turn's window: its start step // W
                     if subgoal_capture is not None:
                         subgoal_scores.append(subgoal_capture.logits.float().cpu())
