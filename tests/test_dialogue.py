@@ -177,9 +177,6 @@ def test_dialogue_sft_supervises_every_turn_and_weighs_each_by_its_action(data):
     weights = task.action_weights
     expected_units = sum(float(weights[t[0]]) * 2 for w in turns[:2] for t in w)  # action token + <|im_end|>
     assert task.units([0, 1], [0, 1]) == pytest.approx(expected_units)
-    with pytest.raises(NotImplementedError, match="actions_per_call"):
-        config.processor = {**config.processor, "actions_per_call": 4}
-        SFTTask(config)
 
 
 def test_a_dagger_window_shows_the_executed_actions_and_supervises_the_teachers_labels(tmp_path):

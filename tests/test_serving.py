@@ -122,11 +122,12 @@ def _side_by_side(url, frames):
 def test_metadata_comes_first_and_describes_the_model(running, policy):
     with PolicyClient.connect(running.url) as client:
         m = client.metadata
-    assert m["protocol_version"] == 1 and m["server_version"] == "0.1.0"
+    assert m["protocol_version"] == 2 and m["server_version"] == "0.1.0"
     assert m["model"]["name"] == "tiny-test" and m["model"]["preset"] == "tiny"
     assert m["action_space"]["names"] == ["STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT"]
     assert m["image_size"] == list(policy.processor.config.image_size)
     assert m["actions_per_call"] == policy.processor.config.actions_per_call
+    assert m["observe_between"] is (policy.processor.config.actions_per_call > 1)
     assert m["limits"]["max_sessions"] == 6 and m["session_id"]
 
 
@@ -617,3 +618,102 @@ def test_serve_help_says_a_command_line_key_shows_in_ps(capsys):
         main(["serve", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "visible" in text and "`ps`" in text and "ADAGEOVLN_API_KEY" in text
+
+
+# ---------------------------------------------------------------------------------------- k > 1 actions per call
+@pytest.fixture(scope="module")
+def chunk_policy(checkpoint):  # after `checkpoint`: one torch thread
+    """A dialogue policy answering 2 actions per call, which streams every frame (`Agent.observe`)."""
+    torch.manual_seed(1)
+    return AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 1.0}, processor={
+        "prompt_mode": "dialogue", "window_turns": 2, "num_history": 2, "actions_per_call": 2}).eval()
+
+
+@pytest.fixture(scope="module")
+def chunk_server(chunk_policy):
+    with ServerThread(PolicyServer(chunk_policy, ServerConfig(port=0, torch_threads=1), name="chunks")) as server:
+        yield server
+
+
+def _in_process_observing(policy, frames):
+    """The Agent over every frame: a call at each k-th, the others observed → (chunks, logits)."""
+    agent = Agent(policy)
+    agent.reset(INSTRUCTIONS[0])
+    k = policy.processor.config.actions_per_call
+    chunks = []
+    for i, frame in enumerate(frames):
+        if i % k:
+            agent.observe(frame)
+        else:
+            chunks.append(agent.act(frame))
+    return chunks, [d.first_logits.numpy() for d in agent.decisions]
+
+
+def test_a_k_action_dialogue_policy_is_served_with_the_frames_between_calls_observed(chunk_server, chunk_policy):
+    frames = _frames(9, seed=11)
+    expected, logits = _in_process_observing(chunk_policy, frames)
+    with PolicyClient.connect(chunk_server.url) as client:
+        assert client.metadata["observe_between"] is True and client.metadata["actions_per_call"] == 2
+        client.reset(INSTRUCTIONS[0])
+        answers = [client.step(f) if i % 2 == 0 else client.observe(f, timestamp=float(i)) for i, f in enumerate(frames)]
+    steps, observed = answers[::2], answers[1::2]
+    assert [r.actions for r in steps] == expected and all(len(c) == 2 for c in expected)
+    assert all(np.allclose(r.action_logits, x, atol=1e-5) for r, x in zip(steps, logits, strict=True))
+    assert [r.step for r in steps] == [0, 2, 4, 6, 8]
+    assert [o["type"] for o in observed] == ["observed"] * 4 and [o["step"] for o in observed] == [1, 3, 5, 7]
+    assert [o["timestamp"] for o in observed] == [1.0, 3.0, 5.0, 7.0] and observed[0]["latency"]["gfm_s"] > 0
+
+
+def test_frames_out_of_turn_are_refused_and_the_episode_goes_on(chunk_server, chunk_policy, running):
+    frames = _frames(3, seed=12)
+    expected, _ = _in_process_observing(chunk_policy, frames)
+    with PolicyClient.connect(chunk_server.url) as client:
+        with pytest.raises(ServerError, match="observe") as refused:
+            client.observe(frames[0])  # before reset
+        assert refused.value.code == "not_reset"
+        client.reset(INSTRUCTIONS[0])
+        with pytest.raises(ServerError, match="a call's") as refused:
+            client.observe(frames[0])  # frame 0 is a call's
+        assert refused.value.code == "out_of_turn"
+        first = client.step(frames[0])
+        with pytest.raises(ServerError, match="between two calls") as refused:
+            client.step(frames[1])  # frame 1 lies between calls
+        assert refused.value.code == "out_of_turn"
+        client.observe(frames[1])
+        assert [first.actions, client.step(frames[2]).actions] == expected
+    with PolicyClient.connect(running.url) as client:  # one action per call: nothing lies between calls
+        assert client.metadata["observe_between"] is False
+        client.reset(INSTRUCTIONS[0])
+        client.step(frames[0])
+        with pytest.raises(ServerError, match="a call's"):
+            client.observe(frames[1])
+
+
+def test_the_fixed_rate_loop_observes_between_calls_for_a_k_action_policy(chunk_server, chunk_policy):
+    from adageovln_client import run_fixed_rate
+
+    frames = _frames(12, seed=13)
+    captured = iter(frames)
+    executed: list[int] = []
+    with PolicyClient.connect(chunk_server.url) as client:
+        client.reset(INSTRUCTIONS[0])
+        with pytest.raises(ValueError, match="request_ahead=0"):
+            run_fixed_rate(client, lambda: frames[0], executed.append, request_ahead=1)
+        report = run_fixed_rate(client, lambda: next(captured), executed.append, rate_hz=50.0, max_requests=4)
+    used = report.requests + report.observed
+    expected, _ = _in_process_observing(chunk_policy, frames[:used])
+    flat = [a for chunk in expected for a in chunk]
+    flat = flat[: flat.index(0) + 1] if 0 in flat else flat
+    assert executed == report.actions == flat
+    assert report.observed == len(report.actions) - report.requests  # every action but a chunk's first
+
+
+def test_replayed_k_action_episodes_over_the_server_equal_in_process(chunk_server, chunk_policy):
+    from adageovln.evaluation.replay import AgentDriver, ClientDriver, run_episode
+
+    episode = {"episode_id": "c", "start": [0.5, 0.0], "goal": [2.0, -3.0], "instruction": INSTRUCTIONS[1]}
+    env = _StandInWorld(max_steps=7)
+    with PolicyClient.connect(chunk_server.url) as client:
+        served = run_episode(env, episode, ClientDriver(client, "png"))
+    in_process = run_episode(env, episode, AgentDriver(Agent(chunk_policy)))
+    assert served == in_process and len(served["actions"]) >= 3  # more than one call, frames observed between

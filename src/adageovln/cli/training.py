@@ -104,6 +104,10 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="per_step: a whole prompt per step (JanusVLN); dialogue: windows of turns, every action "
                         "supervised (processor prompt_mode)")
     parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
+    parser.add_argument("--actions-per-call", type=int, metavar="K",
+                        help="k actions answered per VLM call (processor actions_per_call; StreamVLN 4): a dialogue "
+                        "turn shows every k-th frame, the frames between stream through the GFM only; also applied "
+                        "to an --init policy")
     parser.add_argument("--turn-style", choices=list(TURN_STYLES),
                         help="how a dialogue turn is wrapped (processor turn_style, from scratch): chat (a user message "
                         "and an assistant answer; default) or compact (no chat headers, ~1/3 fewer tokens per turn)")
@@ -184,9 +188,10 @@ def _train_run(args: argparse.Namespace) -> int:
                       (args.window_turns, "window_turns"), (args.turn_style, "turn_style")):
         if flag is not None:
             config.processor = {**config.processor, key: flag}
-    if args.answer_history is not None:
-        config.processor = {**config.processor, "answer_history": args.answer_history}
-        config.init_processor = {"answer_history": args.answer_history}
+    for flag, key in ((args.answer_history, "answer_history"), (args.actions_per_call, "actions_per_call")):
+        if flag is not None:
+            config.processor = {**config.processor, key: flag}
+            config.init_processor = {**config.init_processor, key: flag}
     config.freeze_vision = config.freeze_vision or args.freeze_vision
     if args.dtype is not None:
         config.loop.dtype = args.dtype

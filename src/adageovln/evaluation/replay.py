@@ -45,6 +45,9 @@ class AgentDriver:
     def act(self, rgb: np.ndarray) -> list[int]:
         return self.agent.act(rgb)
 
+    def observe(self, rgb: np.ndarray) -> None:
+        self.agent.observe(rgb)
+
 
 class ClientDriver:
     """The same episode through a server session; `image_format` png or raw keeps it exact."""
@@ -59,10 +62,14 @@ class ClientDriver:
     def act(self, rgb: np.ndarray) -> list[int]:
         return self.client.step(rgb, image_format=self.image_format).actions
 
+    def observe(self, rgb: np.ndarray) -> None:
+        self.client.observe(rgb, image_format=self.image_format)
+
 
 def run_episode(env, episode, driver) -> dict[str, Any]:
-    """One episode through `rollout`: `env.reset(episode)`, then the driver's actions (k per call)
-    until done; the driver is reset on the first observation's instruction and intrinsics.
+    """One episode through `rollout`: `env.reset(episode)`, then the driver's actions (k per call,
+    the frames between calls observed) until done; the driver is reset on the first observation's
+    instruction and intrinsics.
 
     `env` follows the NavEnv protocol: observations with `rgb` uint8 [H, W, 3], `intrinsics`
     float [3, 3] and `instruction`; `step(a)` → (observation, done, info with `metrics` when done).
@@ -80,7 +87,7 @@ def run_episode(env, episode, driver) -> dict[str, Any]:
                 started = True
             return driver.act(obs.rgb)
 
-        return chunked(call, f"episode {episode_id}: the policy")
+        return chunked(call, f"episode {episode_id}: the policy", lambda obs: driver.observe(obs.rgb))
 
     done = rollout(env, episode, actor)
     return {"episode_id": episode_id, "actions": done.actions, "metrics": dict(done.info["metrics"])}

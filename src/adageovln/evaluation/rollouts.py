@@ -70,9 +70,12 @@ def rollout(env, episode, actor: Actor, *, observe: Callable[[Any, bool], None] 
     return result
 
 
-def chunked(call: Callable[[Any], list[int]], name: str = "the policy") -> Act:
+def chunked(call: Callable[[Any], list[int]], name: str = "the policy",
+            observe: Callable[[Any], None] | None = None) -> Act:
     """An act function from a policy answering k actions per call (`call(obs) -> [a_1 .. a_k]`):
-    the k actions are executed in order before it is called again; an empty answer is an error."""
+    the k actions are executed in order before it is called again, and `observe(obs)` sees each
+    observation in between (the frames after a call's first k - 1 actions); an empty answer is
+    an error."""
     queue: list[int] = []
 
     def act(obs, info) -> int:
@@ -80,17 +83,25 @@ def chunked(call: Callable[[Any], list[int]], name: str = "the policy") -> Act:
             queue.extend(call(obs))
             if not queue:
                 raise RuntimeError(f"{name} answered no action")
+        elif observe is not None:
+            observe(obs)
         return queue.pop(0)
 
     return act
 
 
+def agent_chunks(agent, call: Callable[[Any], list[int]], name: str) -> Act:
+    """`chunked(call)` for an `Agent`: the frames between its calls go to `Agent.observe`, so its
+    GFM streams every frame, as training's feature cache does."""
+    return chunked(call, name, lambda obs: agent.observe(obs.rgb))
+
+
 def agent_actor(agent) -> Actor:
     """An `Agent` as an actor: reset on each episode's instruction; the k actions of a call are
-    executed before it is called again."""
+    executed before it is called again, the frames between them observed."""
     def make(env, episode):
         agent.reset(episode.instruction_text, {"episode_id": episode.episode_id})
-        return chunked(lambda obs: agent.act(obs.rgb), f"the agent (episode {episode.episode_id})")
+        return agent_chunks(agent, lambda obs: agent.act(obs.rgb), f"the agent (episode {episode.episode_id})")
 
     return make
 

@@ -46,7 +46,7 @@ from adageovln.evaluation.results import (
     run_records,
     write_json,
 )
-from adageovln.evaluation.rollouts import chunked, rollout
+from adageovln.evaluation.rollouts import agent_chunks, rollout
 
 THUMBNAIL_WIDTH = 112
 
@@ -360,7 +360,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     def actor(env_, episode_):
         agent.reset(episode.instruction_text, {"episode_id": episode.episode_id, "scene_id": episode.scene_id})
         probe.start_episode()
-        chunks = chunked(call, f"the agent (episode {episode.episode_id})")
+        chunks = agent_chunks(agent, call, f"the agent (episode {episode.episode_id})")
 
         def act(obs, info) -> int:
             nonlocal taken, forced

@@ -183,30 +183,19 @@ class Agent:
         k = self.processor.config.actions_per_call
         if executed is not None and len(executed) != k:
             raise ValueError(f"Agent.act: executed must hold this policy's {k} actions per call, got {list(executed)}")
+        if self.processor.config.prompt_mode == "dialogue" and self.step % k:
+            raise ValueError(f"Agent.act at frame {self.step}: a dialogue policy answering {k} actions per call takes a "
+                             f"turn every {k}th frame; give it the {k - 1} frames between calls with Agent.observe")
         if room is not None:
             self.processor.room_name_ids(room)  # a policy without room hints, or a class out of range: one clear error
         device = self.policy.device
-        frame, pixels = self.processor.preprocess(rgb)
-
-        gfm_and_retention = retention_s = 0.0
-        kv_bytes = 0
-        if self.stream is not None:
-            start = time.perf_counter()
-            out = self.stream.step(frame.to(device))
-            _sync(device)
-            gfm_and_retention = time.perf_counter() - start
-            retention_s = out.seconds["retention"]
-            kv_bytes = int(out.memory_bytes)
-            self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
-        # Φ₁₁ ran once for retention this step (navigation); the fusion Δ of this frame reuses it
-        phi = self._shared_phi.take() if self._shared_phi is not None else None
-        projections = {self._shared_phi.site: phi[None]} if phi is not None else None
+        gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
 
         start = time.perf_counter()
         if self.processor.config.prompt_mode == "dialogue":
-            decision, prompt_tokens, num_history = self._dialogue_turn(pixels, projections, executed, room)
+            decision, prompt_tokens, num_history = self._dialogue_turn(executed, room)
         else:
-            decision, prompt_tokens, num_history = self._per_step_prompt(pixels, projections, executed)
+            decision, prompt_tokens, num_history = self._per_step_prompt(executed)
         _sync(device)
         vlm_s = time.perf_counter() - start
         if decision is None:
@@ -235,14 +224,51 @@ class Agent:
         self.step += 1
         return actions
 
+    @torch.no_grad()
+    def observe(self, rgb) -> tuple[float, float, int]:
+        """`rgb: uint8 [H, W, 3]`, a frame seen between two calls of a policy answering k > 1
+        actions per call (after each of a call's first k - 1 actions): streamed through the GFM
+        and kept as a possible memory frame, with no VLM turn, as training's feature cache (every
+        frame streamed) and memory frames assume. A dialogue policy needs all k - 1 of them.
+        Returns (GFM s, retention s, KV-memory bytes) of the frame."""
+        if self.instruction is None:
+            raise RuntimeError("Agent.observe called before Agent.reset(instruction)")
+        k = self.processor.config.actions_per_call
+        if self.step % k == 0:
+            raise ValueError(f"Agent.observe at frame {self.step}: with {k} action(s) per call this frame is a "
+                             "call's (Agent.act); observe only the frames between calls")
+        gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
+        self.step += 1
+        return gfm_and_retention - retention_s, retention_s, kv_bytes
+
+    def _stream(self, rgb):
+        """Stream frame `self.step` through the GFM and keep its features and VLM input
+        (`_keep_frame`): (GFM + retention s, retention s, KV bytes)."""
+        device = self.policy.device
+        frame, pixels = self.processor.preprocess(rgb)
+        gfm_and_retention = retention_s = 0.0
+        kv_bytes = 0
+        if self.stream is not None:
+            start = time.perf_counter()
+            out = self.stream.step(frame.to(device))
+            _sync(device)
+            gfm_and_retention = time.perf_counter() - start
+            retention_s = out.seconds["retention"]
+            kv_bytes = int(out.memory_bytes)
+            self.features.append({d: out.features[d].detach().to("cpu") for d in self.fusion_depths})
+        # Φ₁₁ ran once for retention this step (navigation); the fusion Δ of this frame reuses it
+        phi = self._shared_phi.take() if self._shared_phi is not None else None
+        projections = {self._shared_phi.site: phi[None]} if phi is not None else None
+        self._keep_frame(pixels, projections)
+        return gfm_and_retention, retention_s, kv_bytes
+
     def _step_hint(self) -> int | None:
         """What this step's query says of its frame with step hints (its index), else None."""
         return self.step if self.processor.step_hints else None
 
-    def _per_step_prompt(self, pixels: torch.Tensor, projections, executed: list[int] | None):
+    def _per_step_prompt(self, executed: list[int] | None):
         """(decision, prompt tokens, history frames) of the per-step prompt at this step; with
-        `executed` the frame is only kept (no prompt runs: (None, 0, 0))."""
-        self._keep_frame(pixels, projections)
+        `executed` nothing runs ((None, 0, 0))."""
         if executed is not None:
             return None, 0, 0
         history = sample_history(self.step, self.processor.config.num_history)
@@ -253,12 +279,12 @@ class Agent:
                                       allow_stop=self.stop_threshold is None)
         return decision, len(prompt), len(history)
 
-    def _dialogue_turn(self, pixels: torch.Tensor, projections, executed: list[int] | None, room: int | None):
+    def _dialogue_turn(self, executed: list[int] | None, room: int | None):
         """(decision, window tokens, memory frames) of this step's turn in its dialogue window;
         with `executed` the turn is fed with it as the answer and nothing is chosen (decision None).
         With room hints the query names `room`, or the room the policy reads up to the name."""
         c = self.processor.config
-        first = self.step == window_start(self.step, c.window_turns)
+        first = self.step == window_start(self.step, c.window_frames)
         if first:
             memory = sample_history(self.step, c.num_history)
             self._window = _Window(self.processor.window_prefix(self.instruction, len(memory)), [*memory], len(memory),
@@ -267,7 +293,6 @@ class Agent:
         window.frames.append(self.step)
         before, after = self.processor.turn_query_parts(first, self._step_hint())
         head = window.ids + window.pending + before
-        self._keep_frame(pixels, projections)
         if self.reuse_history:
             if first:
                 window.cache = self.policy.new_cache()

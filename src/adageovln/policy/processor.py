@@ -25,7 +25,10 @@ Two prompt modes (`ProcessorConfig.prompt_mode`, saved with the checkpoint):
 
   so prefix + turn 0 is exactly the per-step prompt of the window's first step, and every later
   step costs one turn on top of the KV/recurrent cache of the window so far. A window starts at
-  every step that is a multiple of `window_turns` turns (`window_start`).
+  every frame that is a multiple of its `window_frames` (`window_turns` turns, `window_start`).
+  With k = `actions_per_call` > 1 a turn answers k actions and shows every k-th frame (frames 0, k,
+  2k, ...); the frames between are streamed through the GFM (`Agent.observe`) and may be memory
+  frames, but have no turn, so a window spans `window_turns · k` frames.
 
   `answer_history` (dialogue only) says what an earlier turn shows as its answer: `shown` (the
   actions chosen, StreamVLN) or `hidden` (`<|im_end|>` alone, every turn alike): the VLM then sees
@@ -214,6 +217,11 @@ class ProcessorConfig:
             raise ValueError(f"ProcessorConfig.step_template needs one '{{step}}', got {self.step_template!r}")
         if self.num_history < 0 or self.actions_per_call < 1:
             raise ValueError("ProcessorConfig: num_history must be >= 0 and actions_per_call >= 1")
+
+    @property
+    def window_frames(self) -> int:
+        """Frames a dialogue window spans: `window_turns` turns, one every `actions_per_call` frames."""
+        return self.window_turns * self.actions_per_call
 
     def _misalignment(self, aligned: tuple[int, int]) -> str:
         h, w = self.gfm_image_size
@@ -466,7 +474,7 @@ class Processor:
                         rooms: list[int] | None = None, start_step: int | None = None) -> DialogueTokens:
         """A training sequence: the window prefix, then per turn its query and answer (`turns[i]`:
         that turn's k actions; `rooms[i]`: its room class, room hints only; `start_step`: the
-        first turn's frame index, step hints only). Returns its ids, the turn index of each answer
+        first turn's frame index, step hints only; turn i shows frame `start_step + i·k`). Returns its ids, the turn index of each answer
         token (-1 outside answers) and, with room hints, the position of each turn's room-name
         first token. One turn is the per-step sample."""
         if not turns:
@@ -479,7 +487,7 @@ class Processor:
         owner = [-1] * len(ids)
         room_at: list[int] = []
         for i, actions in enumerate(turns):
-            step = start_step + i if self.step_hints else None
+            step = start_step + i * self.config.actions_per_call if self.step_hints else None
             before, after = self.turn_query_parts(first=i == 0, step=step)
             name = self.room_name_ids(rooms[i] if self.room_hints else None)
             if name:
@@ -551,9 +559,10 @@ class Processor:
         return cls(ProcessorConfig.from_dict(data, str(path)), load_tokenizer(folder))
 
 
-def window_start(step: int, window_turns: int) -> int:
-    """The first step of the dialogue window that step `step` belongs to."""
-    return step - step % window_turns
+def window_start(step: int, window_frames: int) -> int:
+    """The first frame of the dialogue window that frame `step` belongs to (windows of
+    `window_frames` frames, `ProcessorConfig.window_frames`)."""
+    return step - step % window_frames
 
 
 def sample_history(step: int, num_history: int) -> list[int]:

@@ -83,6 +83,8 @@ class PolicyServer:
             },
             "action_space": {"type": "discrete", "ids": list(range(len(ACTION_NAMES))), "names": list(ACTION_NAMES)},
             "actions_per_call": pc.actions_per_call,
+            # k > 1: the frames between calls are streamed too ("observe"), as in training
+            "observe_between": pc.actions_per_call > 1,
             # what the model looks at; frames of any size up to max_image_pixels are resized to it
             "image_size": list(pc.image_size),
             "gfm_image_size": list(pc.gfm_image_size),
@@ -201,6 +203,8 @@ class PolicyServer:
                 return await self._reset(session, message)
             if request == "step":
                 return await self._step(session, message, received)
+            if request == "observe":
+                return await self._observe(session, message, received)
             return {"type": "closed", "steps": session.steps}
         except ProtocolError as exc:
             return error_message(exc.code, str(exc), request)
@@ -220,24 +224,12 @@ class PolicyServer:
         return {"type": "reset_ok", "session_id": session.session_id, "episode_id": session.episode_id, "step": 0}
 
     async def _step(self, session: Session, message: dict, received: float) -> dict:
-        step = parse_step(message)
-        if session.instruction is None:
-            raise ProtocolError("not_reset", 'send "reset" with the instruction before the first "step"')
+        step, rgb, decode_s = await self._frame(session, message, "step")
         if session.steps >= self.config.max_episode_steps:
             raise ProtocolError(
                 "episode_limit", f"the episode reached {self.config.max_episode_steps} steps; send reset to start anew"
             )
-        loop = asyncio.get_running_loop()
-        start = time.perf_counter()
-        rgb = await loop.run_in_executor(self._decoders, decode_image, step.image, self.config.max_image_pixels)
-        decode_s = time.perf_counter() - start
-        session.check_frame(rgb)
-        try:
-            result = await asyncio.wrap_future(self.scheduler.submit(session.session_id, lambda: session.act(rgb)))
-        except Exception as exc:
-            log.exception("step failed in session %s", session.session_id)
-            session.instruction = None
-            raise ProtocolError("internal", f"step failed ({type(exc).__name__}: {exc}); reset the episode") from None
+        result = await self._infer(session, "step", lambda: session.act(rgb))
         out = result.value
         latency = {
             "decode_s": decode_s,
@@ -249,6 +241,37 @@ class PolicyServer:
             "server_s": time.perf_counter() - received,
         }
         return {"type": "actions", **out, "latency": latency, "timestamp": step.timestamp}
+
+    async def _observe(self, session: Session, message: dict, received: float) -> dict:
+        frame, rgb, decode_s = await self._frame(session, message, "observe")
+        result = await self._infer(session, "observe", lambda: session.observe(rgb))
+        out = result.value
+        latency = {"decode_s": decode_s, "queue_s": result.queue_s, "gfm_s": out.pop("gfm_s"),
+                   "retention_s": out.pop("retention_s"), "server_s": time.perf_counter() - received}
+        return {"type": "observed", **out, "latency": latency, "timestamp": frame.timestamp}
+
+    async def _frame(self, session: Session, message: dict, request: str):
+        """(the parsed request, its decoded frame `uint8 [H, W, 3]`, decode seconds) of a `step`
+        or `observe`, once the session is in an episode and expects that request now."""
+        parsed = parse_step(message)
+        if session.instruction is None:
+            raise ProtocolError("not_reset", f'send "reset" with the instruction before the first "{request}"')
+        session.check_turn(request)
+        loop = asyncio.get_running_loop()
+        start = time.perf_counter()
+        rgb = await loop.run_in_executor(self._decoders, decode_image, parsed.image, self.config.max_image_pixels)
+        decode_s = time.perf_counter() - start
+        session.check_frame(rgb)
+        return parsed, rgb, decode_s
+
+    async def _infer(self, session: Session, request: str, job):
+        """Run `job` on the session's inference worker; a failure ends the episode (reset it)."""
+        try:
+            return await asyncio.wrap_future(self.scheduler.submit(session.session_id, job))
+        except Exception as exc:
+            log.exception("%s failed in session %s", request, session.session_id)
+            session.instruction = None
+            raise ProtocolError("internal", f"{request} failed ({type(exc).__name__}: {exc}); reset the episode") from None
 
 
 class ServerThread:

@@ -76,6 +76,28 @@ class Session:
                 f"({source}); send every frame at one size, or reset with new intrinsics",
             )
 
+    def check_turn(self, request: str) -> None:
+        """A `step` must come at a call's frame of a dialogue policy answering k > 1 actions per
+        call, an `observe` between two calls (after each of a chunk's first k - 1 actions); a
+        per-step policy also takes steps without the frames between (its history then holds
+        only the call frames)."""
+        config = self.agent.processor.config
+        k, frame = config.actions_per_call, self.agent.step
+        between = frame % k != 0
+        if request == "observe" and not between:
+            raise ProtocolError("out_of_turn", f'"observe" at frame {frame}, which is a call\'s: send it as a "step" '
+                                f"(with {k} action(s) per call, observe only the frames after each chunk's first "
+                                f"{k - 1} actions)")
+        if request == "step" and between and config.prompt_mode == "dialogue":
+            raise ProtocolError("out_of_turn", f'"step" at frame {frame}, between two calls: this policy answers {k} '
+                                f'actions per call and streams every frame; send the frames after each of a chunk\'s '
+                                f'first {k - 1} actions as "observe" (metadata observe_between)')
+
+    def observe(self, rgb: np.ndarray) -> dict:
+        """Runs on the inference worker: one frame between calls streamed (`Agent.observe`)."""
+        gfm_s, retention_s, kv_bytes = self.agent.observe(rgb)
+        return {"step": int(self.agent.step - 1), "kv_bytes": int(kv_bytes), "gfm_s": gfm_s, "retention_s": retention_s}
+
     def act(self, rgb: np.ndarray) -> dict:
         """Runs on the inference worker: one Agent step → the fields of the `actions` answer."""
         actions = self.agent.act(rgb)

@@ -450,7 +450,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         was_training = policy.training
         policy.eval()
         scores, targets, previous, windows, room_pairs = [], [], [], [], []
-        window_turns = policy.processor.config.window_turns
+        window_frames = policy.processor.config.window_frames
         loss_sum = tokens = 0.0
         try:
             with torch.no_grad():
@@ -463,8 +463,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
                     scores.append(turn_action_scores(capture.logits, encoded["answer_turns"], first_tokens).cpu())
                     targets.extend(t[0] for ex in examples for t in example_turns(ex))
                     previous.extend(p for ex in examples for p in _previous_answers(ex))
-                    windows.extend(ex["start_step"] // window_turns for ex in examples
-                                   for _ in example_turns(ex))  # each turn's window: its start step // W
+                    windows.extend(ex["start_step"] // window_frames for ex in examples
+                                   for _ in example_turns(ex))  # each turn's window: its start frame // (W·k)
                     if subgoal_capture is not None:
                         subgoal_scores.append(subgoal_capture.logits.float().cpu())
                         subgoal_targets.append(encoded["subgoal_targets"])

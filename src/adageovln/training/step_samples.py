@@ -8,12 +8,15 @@ end). VLM pixels come from the frames through the policy processor; GFM features
 depths come from a `FeatureCache` or, without one, by streaming frames 0..t through the frozen GFM
 (`AdaGeoVLNPolicy.geometry_features`, full retention, as the cache's `full` setting).
 
-Window sample (trajectory j, window start s, a multiple of `window_turns`): the instruction as
-above, memory frames `sample_history(s, N)`, then one turn per frame s .. s + window_turns − 1
-(cut at the trajectory's end), each turn labelled with its frame's next k labels: exactly what
-the dialogue-mode `Agent` shows the VLM over those steps. In a DAgger trajectory (the learner
-drove, `executed_actions` recorded) each turn's answer shows the executed action, as the Agent
-fed it back, and is supervised with the teacher's label (`Processor.answer_targets`).
+Window sample (trajectory j, window start s, a multiple of `window_frames` = W·k for W
+`window_turns` and k actions per call): the instruction as above, memory frames
+`sample_history(s, N)` (any earlier frames), then one turn per k-th frame s, s + k, ...,
+s + (W − 1)·k (cut at the trajectory's end), each turn labelled with its frame's next k labels:
+exactly what the dialogue-mode `Agent` shows the VLM over those steps, the frames between turns
+streamed through the GFM only (`Agent.observe`), as the cache's features, computed over every
+frame, assume. In a DAgger trajectory (the learner drove, `executed_actions` recorded) each
+turn's answer shows the executed actions, as the Agent fed them back, and is supervised with the
+teacher's labels (`Processor.answer_targets`).
 
 With `subgoals` (a sub-goal target, a key of `SUBGOAL_FIELDS`: "rooms", "turns" or "distance"),
 each example also carries its turns' sub-goal classes (the trajectories' per-frame `subgoal_rooms`,
@@ -34,7 +37,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from adageovln.constants import HERE_ROOMS_FIELD, SUBGOAL_FIELDS
+from adageovln.constants import HERE_ROOMS_FIELD, STOP, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
@@ -75,12 +78,7 @@ class StepSamples:
         self.executed = [e.extra.get("executed_actions") for e in trajectories.entries]
         self.frame_weights = [_frame_weights(e) for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
-        if self.dialogue and self.processor.config.actions_per_call != 1:
-            raise NotImplementedError(
-                "dialogue windows with actions_per_call > 1 need GFM features of every k-th frame streamed on its own; "
-                "train dialogue windows with actions_per_call = 1"
-            )
-        stride = self.processor.config.window_turns if self.dialogue else 1
+        stride = self.processor.config.window_frames if self.dialogue else 1
         self.index = [(j, t) for j, e in enumerate(trajectories.entries) for t in range(0, e.num_frames, stride)]
         if weighted_only:
             self.index = [(j, t) for i, (j, t) in enumerate(self.index)
@@ -94,26 +92,28 @@ class StepSamples:
         return self.turns(index)[0]
 
     def turns(self, index: int) -> list[list[int]]:
-        """The k labels of each turn of sample `index` (one turn per step sample)."""
-        j, t = self.index[index]
-        k = self.processor.config.actions_per_call
-        labels = self.labels[j]
-        end = min(t + self.processor.config.window_turns, len(labels)) if self.dialogue else t + 1
-        return [[labels[i] if i < len(labels) else 0 for i in range(f, f + k)] for f in range(t, end)]
+        """The k labels of each turn of sample `index` (one turn per step sample): the labels of
+        the turn's frame and the k - 1 after it, STOP past the trajectory's end."""
+        j, frames = self.turn_frames(index)
+        return [_chunk(self.labels[j], f, self.processor.config.actions_per_call) for f in frames]
 
     def answers(self, index: int) -> list[list[int]]:
         """The actions each turn of sample `index` shows as its answer: the executed ones of a
         DAgger trajectory in dialogue mode, else the labels (`turns`)."""
-        j, t = self.index[index]
+        j, frames = self.turn_frames(index)
         executed = self.executed[j]
         if not self.dialogue or executed is None:
             return self.turns(index)
-        return [[int(executed[f])] for f in range(t, t + len(self.turns(index)))]
+        return [_chunk([int(a) for a in executed], f, self.processor.config.actions_per_call) for f in frames]
 
     def turn_frames(self, index: int) -> tuple[int, list[int]]:
-        """(trajectory entry index, the frame of each turn) of sample `index`."""
+        """(trajectory entry index, the frame of each turn) of sample `index`: its start frame,
+        and in dialogue mode every k-th frame after it inside the window (k = actions_per_call)."""
         j, t = self.index[index]
-        return j, list(range(t, t + len(self.turns(index))))
+        if not self.dialogue:
+            return j, [t]
+        c = self.processor.config
+        return j, list(range(t, min(t + c.window_frames, len(self.labels[j])), c.actions_per_call))
 
     def turn_frame_weights(self, index: int) -> list[float]:
         """The `frame_weights` entry of each turn's frame of sample `index` (1 where a trajectory has none)."""
@@ -135,7 +135,8 @@ class StepSamples:
         instruction = self.instruction(index, position)
         history = sample_history(t, self.processor.config.num_history)
         turns = self.turns(index)
-        frames = [*history, *range(t, t + len(turns))]
+        turn_frames = self.turn_frames(index)[1]
+        frames = [*history, *turn_frames]
         rgb = self.trajectories.rgb(j, frames)
         prepared = [self.processor.preprocess(np.ascontiguousarray(r)) for r in rgb]
         pixels = torch.cat([p[1] for p in prepared])
@@ -151,9 +152,9 @@ class StepSamples:
         example = {"instruction": instruction, "num_history": len(history), "start_step": t, "pixel_values": pixels,
                    "geometry": geometry}
         if self.subgoals is not None:  # -1 (no room, no direction) is no target
-            example["subgoals"] = [r if r >= 0 else -100 for r in self.subgoals[j][t : t + len(turns)]]
+            example["subgoals"] = [self.subgoals[j][f] if self.subgoals[j][f] >= 0 else -100 for f in turn_frames]
         if self.rooms is not None:
-            example["rooms"] = self.rooms[j][t : t + len(turns)]
+            example["rooms"] = [self.rooms[j][f] for f in turn_frames]
         if self.dialogue:
             example["turns"] = turns
             answers = self.answers(index)
@@ -162,6 +163,11 @@ class StepSamples:
         else:
             example["actions"] = turns[0]
         return example
+
+
+def _chunk(actions: list[int], frame: int, k: int) -> list[int]:
+    """The k actions from `frame` on (STOP past the end): one turn's answer."""
+    return [actions[i] if i < len(actions) else STOP for i in range(frame, frame + k)]
 
 
 def _per_frame(trajectories: Trajectories, field: str, otherwise: str) -> list[list[int]]:

@@ -57,8 +57,8 @@ class StepResult:
 
 
 class PolicyClient:
-    """One session on the server (one episode at a time). Not thread-safe except `step_async`,
-    which serialises its requests on one background thread."""
+    """One session on the server (one episode at a time). Not thread-safe except `step_async`
+    and `observe_async`, which serialise their requests on one background thread."""
 
     def __init__(self, connection: ClientConnection, metadata: dict, timeout: float = 10.0) -> None:
         self._ws = connection
@@ -150,14 +150,8 @@ class PolicyClient:
     ) -> StepResult:
         """Send a frame (`uint8 [H, W, 3]`, or an already encoded image) and get the actions.
         `pose`: optional odometry, e.g. `{"position": [x, y, z], "rotation": [x, y, z, w]}`."""
-        encoded = encode_image(image, image_format) if isinstance(image, np.ndarray) else image
-        message = {"type": "step", "image": encoded}
-        if timestamp is not None:
-            message["timestamp"] = float(timestamp)
-        if pose is not None:
-            message["pose"] = pose
         start = time.perf_counter()
-        answer = self.request(message, timeout)
+        answer = self.request(_frame_message("step", image, image_format, timestamp, pose), timeout)
         latency = {k: float(v) for k, v in dict(answer.get("latency", {})).items()}
         latency["round_trip_s"] = time.perf_counter() - start
         return StepResult(
@@ -171,11 +165,26 @@ class PolicyClient:
             raw=answer,
         )
 
+    def observe(self, image, *, image_format: str = "png", timestamp: float | None = None,
+                pose: dict | None = None, timeout: float | None = None) -> dict:
+        """Send a frame seen between two calls (after each of a chunk's first k - 1 actions, when
+        the metadata's `observe_between` is true); the model streams it and answers no action.
+        Returns the `observed` message (`step`: the frame's index in the episode, `latency`)."""
+        return self.request(_frame_message("observe", image, image_format, timestamp, pose), timeout)
+
     def step_async(self, image, **kwargs) -> Future:
         """`step` on a background thread; returns a Future of the StepResult."""
+        return self._background(self.step, image, **kwargs)
+
+    def observe_async(self, image, **kwargs) -> Future:
+        """`observe` on the same background thread as `step_async` (so the two keep their order);
+        returns a Future of the `observed` message."""
+        return self._background(self.observe, image, **kwargs)
+
+    def _background(self, fn, *args, **kwargs) -> Future:
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="adageovln-client")
-        return self._executor.submit(self.step, image, **kwargs)
+        return self._executor.submit(fn, *args, **kwargs)
 
     def close(self) -> None:
         """End the session politely (`close` message), then the connection."""
@@ -194,6 +203,18 @@ class PolicyClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _frame_message(kind: str, image, image_format: str, timestamp: float | None, pose: dict | None) -> dict:
+    """A `step` or `observe` message: the frame (`uint8 [H, W, 3]` encoded as `image_format`, or
+    already encoded) and the optional timestamp and pose."""
+    encoded = encode_image(image, image_format) if isinstance(image, np.ndarray) else image
+    message = {"type": kind, "image": encoded}
+    if timestamp is not None:
+        message["timestamp"] = float(timestamp)
+    if pose is not None:
+        message["pose"] = pose
+    return message
 
 
 def _receive(ws: ClientConnection, timeout: float) -> dict:

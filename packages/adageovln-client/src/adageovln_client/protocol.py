@@ -7,18 +7,24 @@ ever pickled, and decoding an array never executes code or allocates more than i
 
 Server → client:
 - `metadata` (first message of every connection): `server_version`, `protocol_version`,
-  `session_id`, `model`, `action_space`, `actions_per_call`, `image_size`, `limits`, ...
+  `session_id`, `model`, `action_space`, `actions_per_call`, `observe_between`, `image_size`,
+  `limits`, ... `observe_between` true: the model answers k > 1 actions per call and streams
+  every frame, so the client sends the frame after each of a chunk's first k - 1 actions as an
+  `observe` before the next `step` (a dialogue policy refuses a `step` without them).
 - `reset_ok`: `episode_id`, `step` (0).
 - `actions`: `actions` (list of action ids, k per call), `step`, `latency` (seconds: `decode_s`,
   `queue_s`, `gfm_s`, `retention_s`, `vlm_s`, `server_s`), `kv_bytes`, `prompt_tokens`,
   `action_logits` (float32 [4]), `timestamp` (echoed).
+- `observed`: `step` (the frame's index in the episode), `kv_bytes`, `latency` (`decode_s`, `queue_s`,
+  `gfm_s`, `retention_s`, `server_s`), `timestamp` (echoed).
 - `closed`: `steps` of the episode.
 - `error`: `code` (one of `ERROR_CODES`), `message` (what was wrong and how to fix it),
   `request` (the offending message's type when known). The connection stays open unless the
   code is in `FATAL_ERROR_CODES`.
 
 Client → server: `reset` (`instruction`, optional `episode_id`, optional `intrinsics`),
-`step` (`image`, optional `timestamp`, optional `pose`), `close`.
+`step` (`image`, optional `timestamp`, optional `pose`), `observe` (the same fields: a frame
+between two calls, see `observe_between`), `close`.
 """
 
 from __future__ import annotations
@@ -28,13 +34,13 @@ from typing import Any
 import msgpack
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 
 # Habitat's discrete action ids (STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3).
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 
-CLIENT_MESSAGES = ("reset", "step", "close")
-SERVER_MESSAGES = ("metadata", "reset_ok", "actions", "closed", "error")
+CLIENT_MESSAGES = ("reset", "step", "observe", "close")
+SERVER_MESSAGES = ("metadata", "reset_ok", "actions", "observed", "closed", "error")
 
 ERROR_CODES = (
     "bad_message",  # not msgpack, not a map, or no string "type"
@@ -44,6 +50,7 @@ ERROR_CODES = (
     "bad_image",  # the image cannot be decoded
     "image_size",  # the image is too large or not the size declared at reset
     "not_reset",  # step before reset
+    "out_of_turn",  # an observe where the model expects a step's frame, or a step where it expects an observe
     "episode_limit",  # the episode reached the server's max_episode_steps; reset
     "too_many_sessions",  # the server is full (fatal: the connection is closed)
     "idle_timeout",  # no message for too long (fatal)
