@@ -4,7 +4,9 @@ Image topic in, velocity commands out. The policy's primitives are executed as t
 MOVE_FORWARD = 0.25 m at `linear_speed`, TURN_LEFT / TURN_RIGHT = 15° at `angular_speed`, STOP =
 zero velocity and the end of the episode. One primitive per control tick; the next frame is sent
 while the current chunk is still being executed (`request_ahead`), as in
-`adageovln_client.run_fixed_rate`.
+`adageovln_client.run_fixed_rate`; a model whose metadata says `observe_between` (k > 1 actions
+per call, every frame streamed) also gets the frame after each of a chunk's first k - 1 primitives
+(`observe`), and then the next frame is sent only after the chunk (request_ahead 0).
 
     ros2 run <your_pkg> ros2_navigation_node --ros-args \\
         -p server:=ws://10.0.0.2:8765 -p instruction:="walk past the plant on your left and stop at the door" \\
@@ -58,6 +60,9 @@ class NavigationNode(Node):
 
         self.client = PolicyClient.connect(server, api_key=os.environ.get("ADAGEOVLN_API_KEY"), retries=10)
         self.send_size = tuple(self.client.metadata["image_size"])  # resize on the robot: fewer bytes
+        self.observe_between = bool(self.client.metadata.get("observe_between", False))
+        if self.observe_between:
+            self.request_ahead = 0  # the model streams the frame after every primitive
         self.client.reset(self.instruction)
         self.get_logger().info(f"connected to {server}: {self.client.metadata['model']}")
 
@@ -87,6 +92,13 @@ class NavigationNode(Node):
         self.pending = self.client.step_async(frame, image_format="jpeg")
         return True
 
+    def observe_frame(self) -> None:
+        """The frame after the chunk's previous primitive, between two calls (no answer awaited:
+        it shares the step requests' background thread, so it reaches the server first)."""
+        with self.lock:
+            frame = self.latest
+        self.client.observe_async(frame, image_format="jpeg")
+
     def on_tick(self) -> None:
         if self.done:
             return
@@ -98,6 +110,8 @@ class NavigationNode(Node):
                 return
             result, self.pending = self.pending.result(), None
             self.chunk.extend(result.actions)
+        elif self.observe_between:
+            self.observe_frame()
         action = self.chunk.popleft()
         self.execute(action)
         if action == STOP:
