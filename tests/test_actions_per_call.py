@@ -183,3 +183,16 @@ def test_sft_trains_k_action_windows_and_an_init_policy_switches_to_them(data, t
     policy = build_policy(config, [])
     assert policy.processor.config.actions_per_call == 4 and policy.processor.config.window_turns == WINDOW
     assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(), source.state_dict().values()))
+
+
+def test_the_train_command_gives_an_init_policy_its_k_and_window(monkeypatch, tmp_path):
+    import adageovln.training.sft as sft
+    from adageovln.cli import main
+
+    seen = {}
+    monkeypatch.setattr(sft, "train_policy", lambda config, out, **kwargs: seen.setdefault("config", config))
+    assert main(["train", "--init", str(tmp_path / "ckpt"), "--data", str(tmp_path), "--out", str(tmp_path / "run"),
+                 "--actions-per-call", "4", "--window-turns", "8"]) == 0
+    config = seen["config"]
+    assert config.init_processor == {"actions_per_call": 4, "window_turns": 8}
+    assert config.processor["actions_per_call"] == 4 and config.processor["window_turns"] == 8

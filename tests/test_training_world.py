@@ -306,6 +306,31 @@ def test_dagger_saves_the_learners_features_as_cache_features_computes_them(worl
                              beta=beta, limit=1, max_actions=3)
 
 
+def test_a_dagger_learner_of_k_actions_per_call_saves_the_features_of_every_frame(world, tmp_path):
+    import math
+
+    import torch
+
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.training.feature_cache import FeatureCache, FeatureCacheConfig, build_feature_cache
+
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 0.5}, processor={
+        "prompt_mode": "dialogue", "window_turns": 2, "num_history": 2, "actions_per_call": 4})
+    policy.save_pretrained(tmp_path / "learner")
+    stats = collect_in_world(world, "r2r", "train", tmp_path / "dagger", mode="dagger", policy=str(tmp_path / "learner"),
+                             features=str(tmp_path / "saved"), limit=1, max_actions=10, learner_stop_threshold=math.inf)
+    assert stats.written == 1
+    data = Trajectories(tmp_path / "dagger")
+    entry = data.entries[0]
+    assert entry.num_frames == 10  # calls at frames 0, 4 and 8, the seven between observed
+    config = FeatureCacheConfig(depths=policy.fusion.config.depths, image_size=policy.processor.config.gfm_image_size)
+    recomputed = build_feature_cache(policy.gfm, data, tmp_path / "recomputed", config, progress=False)
+    got, want = FeatureCache(tmp_path / "saved").features(entry.id), recomputed.features(entry.id)
+    for d in config.depths:
+        assert got[d].shape[0] == 10 and torch.allclose(got[d], want[d], atol=2e-3), (got[d] - want[d]).abs().max()
+
+
 def test_a_dagger_learner_that_never_stops_drives_to_the_action_cap(world, tmp_path):
     import math
 

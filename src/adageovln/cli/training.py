@@ -103,7 +103,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prompt-mode", choices=["per_step", "dialogue"],
                         help="per_step: a whole prompt per step (JanusVLN); dialogue: windows of turns, every action "
                         "supervised (processor prompt_mode)")
-    parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns)")
+    parser.add_argument("--window-turns", type=int, help="turns per dialogue window (processor window_turns; also "
+                        "applied to an --init policy)")
     parser.add_argument("--actions-per-call", type=int, metavar="K",
                         help="k actions answered per VLM call (processor actions_per_call; StreamVLN 4): a dialogue "
                         "turn shows every k-th frame, the frames between stream through the GFM only; also applied "
@@ -185,10 +186,11 @@ def _train_run(args: argparse.Namespace) -> int:
     if args.text_layers:
         config.text_layers = args.text_layers
     for flag, key in ((args.num_history, "num_history"), (args.prompt_mode, "prompt_mode"),
-                      (args.window_turns, "window_turns"), (args.turn_style, "turn_style")):
+                      (args.turn_style, "turn_style")):
         if flag is not None:
             config.processor = {**config.processor, key: flag}
-    for flag, key in ((args.answer_history, "answer_history"), (args.actions_per_call, "actions_per_call")):
+    for flag, key in ((args.answer_history, "answer_history"), (args.actions_per_call, "actions_per_call"),
+                      (args.window_turns, "window_turns")):
         if flag is not None:
             config.processor = {**config.processor, key: flag}
             config.init_processor = {**config.init_processor, key: flag}

@@ -357,15 +357,11 @@ class _FeatureSaver:
 
 
 def _feature_saver(agent, folder: str) -> _FeatureSaver:
-    """A `_FeatureSaver` into cache `folder`: the agent must stream every frame (one action per
-    call, so it is told the teacher's steps) with full retention, so that its features are those
-    `cache-features` computes."""
+    """A `_FeatureSaver` into cache `folder`: the agent streams every frame (the teacher's steps it
+    is told, and with k > 1 actions per call the frames between its calls, `Agent.observe`) with
+    full retention, so that its features are those `cache-features` computes."""
     from adageovln.training.feature_cache import FeatureCacheConfig, FeatureCacheWriter, gfm_fingerprint
 
-    k = agent.processor.config.actions_per_call
-    if k != 1:
-        raise ValueError(f"--features needs the learner to stream every frame (actions_per_call 1, got {k}); "
-                         "collect without it and run cache-features on the trajectories")
     if not agent.fusion_depths:
         raise ValueError("--features: this policy reads no GFM features (fusion mapping 'none'); there is nothing to save")
     config = FeatureCacheConfig(depths=agent.fusion_depths, retention="full",
