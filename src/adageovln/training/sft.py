@@ -542,9 +542,9 @@ def entropy(freq: torch.Tensor) -> float:
 
 
 def _previous_answers(example: dict) -> list[int]:
-    """Per turn of an example (`example_turns` order), the first action the turn before showed as
-    its answer (the executed one of a DAgger window), -1 for the first turn."""
-    shown = [a[0] for a in example.get("answers", example_turns(example))]
+    """Per turn of an example (`example_turns` order), the action just before it: the last one the
+    turn before showed as its answer (the executed one of a DAgger window), -1 for the first turn."""
+    shown = [a[-1] for a in example.get("answers", example_turns(example))]
     return [-1, *shown[:-1]]
 
 
