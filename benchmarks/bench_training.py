@@ -1,6 +1,7 @@
 """Training throughput on this CPU: policy SFT with and without cached GFM features (fp32 and
 bf16 autocast), per-step samples against dialogue windows (every turn's action supervised in one
-pass; chat and compact turns), and geometry pretraining, for the small (or tiny) presets.
+pass; chat and compact turns, one action per turn or k = 4 as StreamVLN), and geometry
+pretraining, for the small (or tiny) presets. A label is one supervised action.
 
 Synthetic trajectories (random frames, box-room depth) are written to a temporary folder. Every
 configuration runs `--steps` optimizer steps after one warm-up step, interleaved round-robin (one
@@ -51,7 +52,7 @@ class Runner:
         indices = [p % n for p in positions]
         self.position += self.batch
         if hasattr(self.task, "samples") and hasattr(self.task.samples, "turns"):
-            self.labels += sum(len(self.task.samples.turns(self.task.index[i])) for i in indices)
+            self.labels += sum(len(turn) for i in indices for turn in self.task.samples.turns(self.task.index[i]))
         started = time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             loss, _ = self.task.micro_loss(self.task.model, indices, positions)
@@ -94,10 +95,15 @@ def main() -> None:
                                                         window_turns=args.window_turns)
         compact = copy.deepcopy(dialogue)
         compact.processor.config = dataclasses.replace(dialogue.processor.config, turn_style="compact")
+        chunks = copy.deepcopy(dialogue)  # StreamVLN's turns: 4 actions each, half as many turns per window
+        chunk_turns = max(1, args.window_turns // 2)
+        chunks.processor.config = dataclasses.replace(dialogue.processor.config, window_turns=chunk_turns,
+                                                      actions_per_call=4)
         runners = [Runner("sft cached fp32", cached_task, args.batch),
                    Runner("sft cached bf16", cached_task, args.batch, bf16=True),
                    Runner(f"dialogue W={args.window_turns} fp32", SFTTask(sft, policy=dialogue), args.batch),
-                   Runner(f"compact W={args.window_turns} fp32", SFTTask(sft, policy=compact), args.batch)]
+                   Runner(f"compact W={args.window_turns} fp32", SFTTask(sft, policy=compact), args.batch),
+                   Runner(f"dialogue W={chunk_turns} k=4 fp32", SFTTask(sft, policy=chunks), args.batch)]
         if not args.skip_uncached:
             sft.cache = None
             runners.append(Runner("sft streamed fp32", SFTTask(sft, policy=policy), args.batch))
