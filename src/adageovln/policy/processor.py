@@ -474,9 +474,9 @@ class Processor:
                         rooms: list[int] | None = None, start_step: int | None = None) -> DialogueTokens:
         """A training sequence: the window prefix, then per turn its query and answer (`turns[i]`:
         that turn's k actions; `rooms[i]`: its room class, room hints only; `start_step`: the
-        first turn's frame index, step hints only; turn i shows frame `start_step + i·k`). Returns its ids, the turn index of each answer
-        token (-1 outside answers) and, with room hints, the position of each turn's room-name
-        first token. One turn is the per-step sample."""
+        first turn's frame index, step hints only; turn i shows frame `start_step + i·k`).
+        Returns its ids, the turn index of each answer token (-1 outside answers) and, with room
+        hints, the position of each turn's room-name first token. One turn is the per-step sample."""
         if not turns:
             raise ValueError("encode_dialogue: a window needs at least one turn")
         if self.room_hints and (rooms is None or len(rooms) != len(turns)):
