@@ -186,8 +186,8 @@ def test_sft_trains_k_action_windows_and_an_init_policy_switches_to_them(data, t
 
 
 def test_the_train_command_gives_an_init_policy_its_k_and_window(monkeypatch, tmp_path):
-    import adageovln.training.sft as sft
     from adageovln.cli import main
+    from adageovln.training import sft
 
     seen = {}
     monkeypatch.setattr(sft, "train_policy", lambda config, out, **kwargs: seen.setdefault("config", config))
