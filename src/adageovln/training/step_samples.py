@@ -75,7 +75,8 @@ class StepSamples:
             if any(r < 0 for rooms in self.rooms for r in rooms):
                 raise DatasetError(f"{trajectories.root}: a frame stands in no room ({HERE_ROOMS_FIELD} -1), but the room "
                                    "hints name one at every turn: use a policy without room hints for houses without rooms")
-        self.executed = [e.extra.get("executed_actions") for e in trajectories.entries]
+        self.executed = [None if e.extra.get("executed_actions") is None else [int(a) for a in e.extra["executed_actions"]]
+                         for e in trajectories.entries]
         self.frame_weights = [_frame_weights(e) for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
         stride = self.processor.config.window_frames if self.dialogue else 1
@@ -104,7 +105,7 @@ class StepSamples:
         executed = self.executed[j]
         if not self.dialogue or executed is None:
             return self.turns(index)
-        return [_chunk([int(a) for a in executed], f, self.processor.config.actions_per_call) for f in frames]
+        return [_chunk(executed, f, self.processor.config.actions_per_call) for f in frames]
 
     def turn_frames(self, index: int) -> tuple[int, list[int]]:
         """(trajectory entry index, the frame of each turn) of sample `index`: its start frame,
