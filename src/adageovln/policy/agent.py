@@ -167,6 +167,13 @@ class Agent:
         if self.reuse_history and self.processor.config.prompt_mode == "per_step":
             self._prefix_cache = self.policy.prefill_prefix(self.processor.encode_prompt(instruction, 0, self._step_hint()))
 
+    @property
+    def between_calls(self) -> bool:
+        """Whether frame `step` falls between two calls of a policy answering k > 1 actions per
+        call (step % k != 0): `observe` takes such a frame, a dialogue policy's `act` refuses it
+        (a per-step policy may act there, its history then holds only the call frames)."""
+        return self.step % self.processor.config.actions_per_call != 0
+
     @torch.no_grad()
     def act(self, rgb, executed: list[int] | None = None, room: int | None = None) -> list[int]:
         """`rgb: uint8 [H, W, 3]` → the k actions of this step (Habitat ids); see `last_stats`.
@@ -183,7 +190,7 @@ class Agent:
         k = self.processor.config.actions_per_call
         if executed is not None and len(executed) != k:
             raise ValueError(f"Agent.act: executed must hold this policy's {k} actions per call, got {list(executed)}")
-        if self.processor.config.prompt_mode == "dialogue" and self.step % k:
+        if self.processor.config.prompt_mode == "dialogue" and self.between_calls:
             raise ValueError(f"Agent.act at frame {self.step}: a dialogue policy answering {k} actions per call takes a "
                              f"turn every {k}th frame; give it the {k - 1} frames between calls with Agent.observe")
         if room is not None:
@@ -234,7 +241,7 @@ class Agent:
         if self.instruction is None:
             raise RuntimeError("Agent.observe called before Agent.reset(instruction)")
         k = self.processor.config.actions_per_call
-        if self.step % k == 0:
+        if not self.between_calls:
             raise ValueError(f"Agent.observe at frame {self.step}: with {k} action(s) per call this frame is a "
                              "call's (Agent.act); observe only the frames between calls")
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)

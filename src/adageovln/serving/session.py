@@ -82,8 +82,7 @@ class Session:
         per-step policy also takes steps without the frames between (its history then holds
         only the call frames)."""
         config = self.agent.processor.config
-        k, frame = config.actions_per_call, self.agent.step
-        between = frame % k != 0
+        k, frame, between = config.actions_per_call, self.agent.step, self.agent.between_calls
         if request == "observe" and not between:
             raise ProtocolError("out_of_turn", f'"observe" at frame {frame}, which is a call\'s: send it as a "step" '
                                 f"(with {k} action(s) per call, observe only the frames after each chunk's first "
