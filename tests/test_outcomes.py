@@ -13,6 +13,8 @@ from adageovln.evaluation.outcomes import (
     outcome_line,
     stop_turns,
     stop_turns_line,
+    stopped_short_line,
+    stopped_short_progress,
 )
 from adageovln.evaluation.results import summarize
 
@@ -88,3 +90,27 @@ def test_stop_turns_place_each_policy_stop_in_its_window():
     assert stop_turns_line(stop_turns([_calls(9, False)], 4)).endswith("none")
     with pytest.raises(ValueError, match="window_turns must be >= 1"):
         stop_turns(records, 0)
+
+
+def _walk(distances: list[float], walked: float, stop: bool = True, success: float = 0.0, oracle: float = 0.0) -> dict:
+    return {"metrics": {"success": success, "oracle_success": oracle, "path_length": walked}, "stop": stop,
+            "forced_stop": False, "steps": len(distances) - 1, "distance_to_goal": distances}
+
+
+def test_stopped_short_progress_takes_medians_over_the_false_stops_only():
+    records = [
+        _walk([8.0, 7.5, 7.0, 7.25], 1.0),  # false STOP at step 3, gain 0.75
+        _walk([6.0, 6.5, 5.0], 2.0),  # false STOP at step 2, gain 1.0
+        _walk([9.0] * 6, 0.0),  # false STOP at step 5, gain 0
+        _walk([5.0, 2.0], 3.0, success=1.0, oracle=1.0),  # a success: left out
+        _walk([7.0, 6.0, 5.0, 4.0], 3.0, stop=False),  # never near, never stopped: left out
+        _walk([math.inf, 3.5], 0.5),  # no finite start distance: left out
+    ]
+    progress = stopped_short_progress(records)
+    assert progress == {"episodes": 3, "stop_step": 3, "path_length_m": 1.0, "start_distance_m": 8.0,
+                        "end_distance_m": 7.25, "gain_m": 0.75}
+    line = stopped_short_line(progress)
+    assert "3 episodes" in line and "step 3 " in line and "gain +0.75 m" in line
+    empty = stopped_short_progress(records[3:5])
+    assert empty["episodes"] == 0 and empty["gain_m"] is None
+    assert stopped_short_line(empty) == "false STOPs (stopped, never came within it): none"

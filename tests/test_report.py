@@ -97,3 +97,11 @@ def test_the_outcome_section_shows_where_a_dialogue_policy_stopped():
     section = _outcome_table(summary, records)
     assert "16-turn dialogue window: 0:2 4:1; at turn 0 (re-prefill) 2 of 3 (67%, 6% if spread evenly)" in section
     assert "dialogue window" not in _outcome_table({"outcomes": summary["outcomes"]}, records)  # a per-step run
+
+
+def test_the_outcome_section_says_how_far_the_false_stops_came():
+    records = [{"metrics": {"success": 0.0, "oracle_success": 0.0, "path_length": walked}, "stop": True, "steps": 2,
+                "distance_to_goal": [8.0, 7.5, end]} for walked, end in ((0.5, 7.5), (1.0, 7.0), (1.5, 6.5))]
+    section = _outcome_table({"outcomes": outcome_counts(records)}, records)
+    assert "false STOPs (3 episodes, medians): STOP at step 2 after 1.00 m walked" in section
+    assert "(gain +1.00 m)" in section

@@ -17,6 +17,10 @@ A forced STOP is the runner's, not the policy's, so it counts as "never stopped"
 STOP inside the success distance is still a success, as in the metrics. A non-finite metric (a
 simulator without a geodesic) counts as not reached.
 
+`stopped_short_progress` says how far the false STOPs came: the median step of the STOP, the
+metres walked, the start's and the end's distance to the goal (the gain is start minus end). A
+policy whose STOP follows the clock stops at about the same step whatever the distance.
+
 For a dialogue checkpoint, `stop_turns` also says at which turn of its window each of the policy's
 STOPs came: turn 0 is the window's re-prefill (memory frames + instruction, no earlier turn in
 view), where the shipped policy's false STOPs gather (`docs/training.md`, session 19).
@@ -24,6 +28,8 @@ view), where the shipped policy's false STOPs gather (`docs/training.md`, sessio
 
 from __future__ import annotations
 
+import math
+import statistics
 from typing import Any
 
 OUTCOMES = ("success", "stopped_after_passing", "passed_never_stopped", "stopped_short", "never_near")
@@ -95,3 +101,30 @@ def stop_turns_line(counts: dict[str, Any]) -> str:
     return (f"policy STOPs by turn of the {width}-turn dialogue window: {turns}; at turn 0 (re-prefill) "
             f"{counts['by_turn'][0]} of {stops} ({100.0 * counts['by_turn'][0] / stops:.0f}%, "
             f"{100.0 / width:.0f}% if spread evenly), in the first window {counts['first_window']}")
+
+
+def stopped_short_progress(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """How far the `stopped_short` episodes came before their false STOP (medians over those
+    with a finite distance to the goal at the start and the end; a record's `distance_to_goal` is
+    `[steps + 1]`, one per position). Returns {"episodes": n, "stop_step", "path_length_m",
+    "start_distance_m", "end_distance_m", "gain_m"}, the medians None when n is 0."""
+    rows = []
+    for record in records:
+        distances = record.get("distance_to_goal") or []
+        if episode_outcome(record) != "stopped_short" or not distances:
+            continue
+        start, end = float(distances[0]), float(distances[-1])
+        if math.isfinite(start) and math.isfinite(end):
+            rows.append((int(record["steps"]), float(record["metrics"]["path_length"]), start, end, start - end))
+    keys = ("stop_step", "path_length_m", "start_distance_m", "end_distance_m", "gain_m")
+    medians = [statistics.median(column) for column in zip(*rows, strict=True)] if rows else [None] * len(keys)
+    return {"episodes": len(rows), **dict(zip(keys, medians, strict=True))}
+
+
+def stopped_short_line(progress: dict[str, Any]) -> str:
+    """One printable line of `stopped_short_progress`."""
+    if not progress["episodes"]:
+        return "false STOPs (stopped, never came within it): none"
+    return (f"false STOPs ({progress['episodes']} episodes, medians): STOP at step {progress['stop_step']:g} after "
+            f"{progress['path_length_m']:.2f} m walked; {progress['start_distance_m']:.2f} m from the goal at the start, "
+            f"{progress['end_distance_m']:.2f} m at the STOP (gain {progress['gain_m']:+.2f} m)")

@@ -22,7 +22,14 @@ from typing import Any
 
 from adageovln.constants import ACTION_NAMES, SUCCESS_DISTANCE
 from adageovln.errors import RunNotFound
-from adageovln.evaluation.outcomes import OUTCOME_LABELS, OUTCOMES, outcome_counts, stop_turns_line
+from adageovln.evaluation.outcomes import (
+    OUTCOME_LABELS,
+    OUTCOMES,
+    outcome_counts,
+    stop_turns_line,
+    stopped_short_line,
+    stopped_short_progress,
+)
 from adageovln.evaluation.results import load_summary, read_records
 from adageovln.evaluation.tables import MEMORY_LABELS, METRIC_COLUMNS, budget_line, metric_columns
 
@@ -115,6 +122,9 @@ def _outcome_table(summary: dict[str, Any], records: list[dict[str, Any]]) -> st
                    f"<td>{100.0 * counts[name] / total:.0f}</td></tr>" for name in OUTCOMES)
     stops = (f"<p class='facts'>{html.escape(stop_turns_line(summary['stop_turns']))}</p>"
              if "stop_turns" in summary else "")  # dialogue checkpoints (runs since session 19)
+    progress = stopped_short_progress(records) if records else summary.get("stopped_short")
+    if progress:
+        stops = f"<p class='facts'>{html.escape(stopped_short_line(progress))}</p>" + stops
     return (f"<table><tr><th class='l'>how the episode ended</th><th>episodes</th><th>%</th></tr>{rows}</table>"
             "<p class='facts'>\"within it\": within the success distance at some step (OS); a forced STOP is "
             "not the policy's, so it counts as never stopped.</p>" + stops)

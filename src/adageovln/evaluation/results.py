@@ -25,7 +25,7 @@ from typing import Any
 from adageovln.data.jsonl import read_jsonl
 from adageovln.errors import RunNotFound
 from adageovln.evaluation.metrics import aggregate
-from adageovln.evaluation.outcomes import outcome_counts, stop_turns
+from adageovln.evaluation.outcomes import outcome_counts, stop_turns, stopped_short_progress
 
 MB = 10**6
 LATENCY_PARTS = ("gfm", "retention", "vlm", "env")
@@ -115,6 +115,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "agent_ms_per_call": 1000.0 * agent_seconds / calls if calls else None,
         "forced_stops": sum(1 for r in records if r.get("forced_stop")),
         "outcomes": outcome_counts(records),
+        "stopped_short": stopped_short_progress(records),
         "wall_s": wall,
         # per process: episode time summed over ranks, so W ranks together run W× this
         "throughput": {"episodes_per_min": 60.0 * len(records) / wall, "steps_per_s": steps / wall} if wall > 0 else None,

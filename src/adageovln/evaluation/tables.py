@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from adageovln.evaluation.outcomes import outcome_line, stop_turns_line
+from adageovln.evaluation.outcomes import outcome_line, stop_turns_line, stopped_short_line
 
 # (key in the summary's metrics, column title, scale, decimals)
 METRIC_COLUMNS = (
@@ -91,6 +91,8 @@ def run_report(summary: dict[str, Any]) -> str:
     ]
     if "outcomes" in summary:  # runs summarised before session 15 lack it
         lines.append(outcome_line(summary["outcomes"]))
+    if "stopped_short" in summary:  # runs summarised before session 25 lack it
+        lines.append(stopped_short_line(summary["stopped_short"]))
     if "stop_turns" in summary:
         lines.append(stop_turns_line(summary["stop_turns"]))
     lines += [
