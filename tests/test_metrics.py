@@ -17,7 +17,8 @@ from adageovln.envs.measures import (
     ndtw,
 )
 from adageovln.errors import DatasetError
-from adageovln.evaluation.metrics import aggregate, metrics_from_record, recompute
+from adageovln.evaluation.metrics import aggregate, metrics_from_record, rate_intervals, recompute, wilson_interval
+from adageovln.evaluation.tables import interval_line
 
 LINE = [[0, 0, 0], [1, 0, 0], [2, 0, 0]]
 
@@ -135,3 +136,27 @@ def test_recompute_errors_name_the_problem(tmp_path):
     write_gt(tmp_path / "gt.json.gz", {"1": GroundTruth([(0, 0, 0)], [0], 0)})
     with pytest.raises(DatasetError, match="'9'"):
         recompute(traj, tmp_path / "gt.json.gz")
+
+
+def test_wilson_interval_matches_the_closed_form_and_stays_in_bounds():
+    low, high = wilson_interval(12, 100)  # the figure quoted for a 12-of-100 SR in docs/training.md
+    assert (round(100 * low, 1), round(100 * high, 1)) == (7.0, 19.8)
+    assert wilson_interval(0, 40)[0] == 0.0 and 0.08 < wilson_interval(0, 40)[1] < 0.09
+    assert wilson_interval(40, 40)[1] == 1.0
+    low, high = wilson_interval(30, 100)
+    assert low < 0.30 < high and abs((low + high) / 2 - 0.30) < 0.01  # shrunk toward 1/2 only a little
+    for bad in ((5, 4), (-1, 4), (0, 0)):
+        with pytest.raises(ValueError, match="successes <= trials"):
+            wilson_interval(*bad)
+
+
+def test_rate_intervals_count_the_successes_of_every_episode():
+    records = [{"success": 1.0, "oracle_success": 1.0}, {"success": 0.0, "oracle_success": 1.0},
+               {"success": 0.0, "oracle_success": 0.0}, {"success": 0.0}]
+    out = rate_intervals(records)
+    assert (out["success"]["successes"], out["success"]["episodes"]) == (1, 4)
+    assert (out["oracle_success"]["successes"], out["oracle_success"]["episodes"]) == (2, 3)
+    assert out["success"]["low"] < 0.25 < out["success"]["high"]
+    assert rate_intervals([{"spl": 0.5}]) == {}
+    line = interval_line(out)
+    assert line.startswith("Wilson 95% intervals: SR 25.0 (") and "1 of 4); OS 66.7 (" in line

@@ -69,6 +69,8 @@ def test_summary_carries_the_counts(tiny_checkpoint, tiny_world, tmp_path):
     assert sum(summary["outcomes"].values()) == summary["episodes"] == 3
     assert summary["outcomes"]["success"] == round(3 * summary["metrics"]["mean"]["success"])
     assert outcome_line(summary["outcomes"]) in run_report(summary)
+    assert summary["rate_intervals"]["success"]["episodes"] == 3
+    assert "Wilson 95% intervals: SR " in run_report(summary)
 
 
 def _calls(calls: int, stop: bool, forced: bool = False) -> dict:

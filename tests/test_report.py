@@ -105,3 +105,4 @@ def test_the_outcome_section_says_how_far_the_false_stops_came():
     section = _outcome_table({"outcomes": outcome_counts(records)}, records)
     assert "false STOPs (3 episodes, medians): STOP at step 2 after 1.00 m walked" in section
     assert "(gain +1.00 m)" in section
+    assert "Wilson 95% intervals: SR 0.0 (0.0-56.1, 0 of 3); OS 0.0 (0.0-56.1, 0 of 3)" in section

@@ -38,6 +38,39 @@ def aggregate(records: Iterable[dict[str, float]], keys: Iterable[str] = METRIC_
     return {"episodes": len(records), "mean": means, "finite": finite, "non_finite": non_finite}
 
 
+RATE_KEYS = ("success", "oracle_success")  # 0/1 per episode: their mean is a binomial proportion
+Z_95 = 1.959963984540054  # two-sided 95% normal quantile
+
+
+def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval (fractions in [0, 1]) of a proportion of `successes` in `trials`."""
+    if trials < 1 or not 0 <= successes <= trials:
+        raise ValueError(f"wilson_interval needs 0 <= successes <= trials and trials >= 1, got {successes} of {trials}")
+    p = successes / trials
+    shrink = 1.0 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / shrink
+    half = z * math.sqrt(p * (1.0 - p) / trials + z * z / (4 * trials * trials)) / shrink
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rate_intervals(records: Iterable[dict[str, float]], keys: Iterable[str] = RATE_KEYS) -> dict[str, dict[str, Any]]:
+    """Wilson 95% interval of each 0/1 metric (SR, OS) over the episodes that have it.
+
+    Returns {key: {"successes": k, "episodes": n, "low": fraction, "high": fraction}}; a key no
+    episode has is left out.
+    """
+    records = list(records)
+    out = {}
+    for key in keys:
+        values = [r[key] for r in records if key in r and math.isfinite(r[key])]
+        if not values:
+            continue
+        successes = sum(1 for v in values if v >= 0.5)
+        low, high = wilson_interval(successes, len(values))
+        out[key] = {"successes": successes, "episodes": len(values), "low": low, "high": high}
+    return out
+
+
 def metrics_from_record(record: dict[str, Any], gt_locations=None, config: MetricsConfig | None = None) -> dict[str, float]:
     """Recompute one episode's metrics from a saved trajectory record (None distances = unreachable)."""
     eid = record.get("episode_id", "?")

@@ -22,6 +22,7 @@ from typing import Any
 
 from adageovln.constants import ACTION_NAMES, SUCCESS_DISTANCE
 from adageovln.errors import RunNotFound
+from adageovln.evaluation.metrics import rate_intervals
 from adageovln.evaluation.outcomes import (
     OUTCOME_LABELS,
     OUTCOMES,
@@ -31,7 +32,7 @@ from adageovln.evaluation.outcomes import (
     stopped_short_progress,
 )
 from adageovln.evaluation.results import load_summary, read_records
-from adageovln.evaluation.tables import MEMORY_LABELS, METRIC_COLUMNS, budget_line, metric_columns
+from adageovln.evaluation.tables import MEMORY_LABELS, METRIC_COLUMNS, budget_line, interval_line, metric_columns
 
 ACTION_SYMBOLS = {0: "STOP", 1: "↑", 2: "←", 3: "→"}
 
@@ -125,6 +126,9 @@ def _outcome_table(summary: dict[str, Any], records: list[dict[str, Any]]) -> st
     progress = stopped_short_progress(records) if records else summary.get("stopped_short")
     if progress:
         stops = f"<p class='facts'>{html.escape(stopped_short_line(progress))}</p>" + stops
+    intervals = rate_intervals([r["metrics"] for r in records]) if records else summary.get("rate_intervals")
+    if intervals:
+        stops = f"<p class='facts'>{html.escape(interval_line(intervals))}</p>" + stops
     return (f"<table><tr><th class='l'>how the episode ended</th><th>episodes</th><th>%</th></tr>{rows}</table>"
             "<p class='facts'>\"within it\": within the success distance at some step (OS); a forced STOP is "
             "not the policy's, so it counts as never stopped.</p>" + stops)

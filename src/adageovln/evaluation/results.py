@@ -24,7 +24,7 @@ from typing import Any
 
 from adageovln.data.jsonl import read_jsonl
 from adageovln.errors import RunNotFound
-from adageovln.evaluation.metrics import aggregate
+from adageovln.evaluation.metrics import aggregate, rate_intervals
 from adageovln.evaluation.outcomes import outcome_counts, stop_turns, stopped_short_progress
 
 MB = 10**6
@@ -84,6 +84,8 @@ def _weighted(blocks: list[dict[str, float]]) -> dict[str, float] | None:
 def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     """Metric means (finite values only, non-finite counted), memory in MB and latency in ms.
 
+    rate_intervals: the Wilson 95% interval of SR and OS (`metrics.rate_intervals`).
+
     memory: {"gfm_kv_mb": {mean, peak}, probe_mb: {mean, peak}} — means over every agent step of
     every episode, peaks over the whole run. latency_ms: per-step mean of each component.
     """
@@ -108,6 +110,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     wall = sum(float(r.get("wall_s", 0.0)) for r in records)
     return {
         "metrics": metrics,
+        "rate_intervals": rate_intervals([r["metrics"] for r in records]),
         "memory": memory,
         "latency_ms": latency,
         "agent_calls": calls,

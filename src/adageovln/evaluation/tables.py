@@ -89,6 +89,8 @@ def run_report(summary: dict[str, Any]) -> str:
         "",
         text_table([titles[k] for k in keys], [[format_metric(summary, k) for k in keys]]),
     ]
+    if summary.get("rate_intervals"):  # runs summarised before session 26 lack it
+        lines.append(interval_line(summary["rate_intervals"]))
     if "outcomes" in summary:  # runs summarised before session 15 lack it
         lines.append(outcome_line(summary["outcomes"]))
     if "stopped_short" in summary:  # runs summarised before session 25 lack it
@@ -120,6 +122,14 @@ def run_report(summary: dict[str, Any]) -> str:
     if device:
         lines.append(f"device: {device.get('type')} {device.get('name', '')}; config hash {summary['config_hash']}")
     return "\n".join(lines)
+
+
+def interval_line(intervals: dict[str, dict[str, Any]]) -> str:
+    """One printable line: SR and OS with their Wilson 95% intervals, in percent."""
+    titles = {k: t for k, t, *_ in METRIC_COLUMNS}
+    parts = [f"{titles[key]} {100.0 * b['successes'] / b['episodes']:.1f} ({100.0 * b['low']:.1f}-{100.0 * b['high']:.1f}, "
+             f"{b['successes']} of {b['episodes']})" for key, b in intervals.items()]
+    return "Wilson 95% intervals: " + "; ".join(parts)
 
 
 def budget_line(scaling: dict[str, Any]) -> str:
