@@ -3,7 +3,10 @@
 # and their feature caches, the DAgger round from the shipped policy, policy B (session 14), the
 # second DAgger round from B, policy C (session 15), the closed-loop checks of B and C (val_seen 40 as
 # in sessions 14-15, then gate C3's protocol for C: new in session 19), and the sibling paths of
-# session 16's language gate (last: neither B nor C trains on them). Every stage writes
+# session 16's language gate (neither B nor C trains on them); then sessions 24-25: the oracle
+# trajectories of the other 1,260 train paths and their caches (scale, scale_caches), the k1 policy
+# on all four oracle roots (k1) and its gate-C3 run (eval_k1), the DAgger round from k1
+# (dagger_k1) and its two 300-step continuations with and without that round (k1_cont). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -11,12 +14,16 @@
 #
 #   bash scripts/recipe_issue17.sh            # all stages, in order
 #   bash scripts/recipe_issue17.sh oracle     # up to and including the named stage
+#   bash scripts/recipe_issue17.sh --only world oracle relabel caches scale scale_caches k1
+#                                             # just the named stages, in the order given (those
+#                                             # the named ones need must be among them or done)
 #   RECIPE_RUNS=/elsewhere/runs bash ...      # run folders elsewhere (e.g. the script runs from a
 #                                             # frozen worktree while the main one is edited)
 #
-# Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings.
-# Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding issue 17's
-# runs from a fresh clone").
+# Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
+# scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont. Wall times on a 2-core AMD EPYC (AVX2,
+# fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh clone", and the
+# sessions 24-26 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
 cd "$(dirname "$SELF")/.."
@@ -24,12 +31,25 @@ cd "$(dirname "$SELF")/.."
 R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default)
 DONE=$R/recipe
 mkdir -p "$DONE"
-STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings)
-UNTIL=${1:-${STAGES[-1]}}
+STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
+        dagger_k1 k1_cont)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
-if [[ $UNTIL != _round && ! " ${STAGES[*]} " =~ " ${UNTIL} " ]]; then
-    echo "unknown stage '$UNTIL'; stages: ${STAGES[*]}" >&2
-    exit 2
+known_stage() {
+    if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
+        echo "unknown stage '$1'; stages: ${STAGES[*]}" >&2
+        exit 2
+    fi
+}
+if [[ ${1:-} == --only ]]; then  # just the named stages
+    shift
+    if [[ $# == 0 ]]; then echo "--only needs at least one stage; stages: ${STAGES[*]}" >&2; exit 2; fi
+    for s in "$@"; do known_stage "$s"; done
+    RUN=("$@")
+    UNTIL=${RUN[-1]}
+else
+    UNTIL=${1:-${STAGES[-1]}}
+    [[ $UNTIL == _* ]] || known_stage "$UNTIL"  # _round, _relabel, _cont: pieces run by a stage
+    RUN=("${STAGES[@]}")
 fi
 CLI=(nice python -m adageovln.cli)
 GFM=checkpoints/small/gfm
@@ -66,6 +86,11 @@ world() {
     fi
 }
 
+relabel_root() {  # relabel_root ROOT SPLIT: STOP within 1 m and the per-frame targets, into traj_v5_rtd
+    [[ -e $R/traj_v5_rtd/$1/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v5/$1" \
+        --out "$R/traj_v5_rtd/$1" --episodes "$WORLD" --split "$2" --radius 1.0
+}
+
 oracle() {  # train paths 0-339 in two roots (one cache process each later), val_unseen for validation
     local c="${CLI[*]} collect-trajectories --episodes $WORLD --threads 1"
     both "$c --split train --paths 0:200 --out $R/traj_v5/train_a" \
@@ -73,13 +98,9 @@ oracle() {  # train paths 0-339 in two roots (one cache process each later), val
 }
 
 relabel() {  # STOP within 1 m (geodesic), and the route-turn / goal-distance targets of every frame
-    local root
-    for root in train_a train_b val_unseen; do
-        local split=train
-        [[ $root == val_unseen ]] && split=val_unseen
-        [[ -e $R/traj_v5_rtd/$root/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v5/$root" \
-            --out "$R/traj_v5_rtd/$root" --episodes "$WORLD" --split "$split" --radius 1.0
-    done
+    relabel_root train_a train
+    relabel_root train_b train
+    relabel_root val_unseen val_unseen
 }
 
 caches() {
@@ -99,10 +120,8 @@ siblings() {  # session 16: siblings of train paths 0-339 and of val_unseen, ora
     local c="${CLI[*]} collect-trajectories --episodes $WORLD --threads 1"
     both "$c --split train_siblings --out $R/traj_v5/train_siblings" \
          "$c --split val_unseen_siblings --out $R/traj_v5/val_unseen_siblings"
-    for split in train_siblings val_unseen_siblings; do
-        [[ -e $R/traj_v5_rtd/$split/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v5/$split" \
-            --out "$R/traj_v5_rtd/$split" --episodes "$WORLD" --split "$split" --radius 1.0
-    done
+    relabel_root train_siblings train_siblings
+    relabel_root val_unseen_siblings val_unseen_siblings
     "${CLI[@]}" cache-features --gfm "$GFM" --data "$R/traj_v5/train_siblings" --out "$R/cache_v5_train_sib" --threads 1
 }
 
@@ -171,9 +190,59 @@ evals() {  # B and C on session 13's 40 val_seen episodes side by side, then C o
         $(resumed "$R/eval_s15_r2_vu100h")
 }
 
-if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 in a child process
+scale() {  # session 24: the oracle trajectories of train paths 340-969 and 970-1599, relabelled
+    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --threads 1"
+    both "$c --paths 340:970 --out $R/traj_v5/train_c && bash $SELF _relabel train_c train" \
+         "$c --paths 970:1600 --out $R/traj_v5/train_d && bash $SELF _relabel train_d train"
+}
+
+scale_caches() {
+    local c="${CLI[*]} cache-features --gfm $GFM --threads 1"
+    both "$c --data $R/traj_v5/train_c --out $R/cache_v5_train_c" "$c --data $R/traj_v5/train_d --out $R/cache_v5_train_d"
+}
+
+ALL_ORACLE_DATA=("$R"/traj_v5_rtd/train_{a,b,c,d})
+ALL_ORACLE_CACHE=("$R"/cache_v5_train_{a,b,c,d})
+
+step_hint_sft() {  # step_hint_sft INIT OUT STEPS LR THREADS DATA... -- CACHE...: session 23's step-hint recipe
+    local init=$1 out=$2 steps=$3 lr=$4 threads=$5
+    shift 5
+    local data=() cache=()
+    while [[ $1 != -- ]]; do data+=("$1"); shift; done
+    shift
+    cache=("$@")
+    local resume=()
+    [[ -d $out/checkpoints ]] && resume=(--resume)
+    "${CLI[@]}" train --init "$init" --step-hints --data "${data[@]}" --cache "${cache[@]}" --threads "$threads" \
+        --max-steps "$steps" --batch 8 --lr "$lr" --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}"
+}
+
+k1() {  # session 24's k1 arm: the shipped policy, 400 more steps on all 1,600 oracle paths, one action per turn
+    step_hint_sft checkpoints/small "$R/s24_k1" 400 5e-4 "$SFT_THREADS" "${ALL_ORACLE_DATA[@]}" -- "${ALL_ORACLE_CACHE[@]}"
+}
+
+eval_k1() {  # gate C3's protocol: 100 val_unseen episodes over all 16 houses, 500 steps, no forced STOP
+    "${CLI[@]}" eval --checkpoint "$R/s24_k1/final" --data-dir "$WORLD" --split val_unseen --num-episodes 100 \
+        --episode-selection houses --workers 2 --threads 1 --no-progress $(resumed "$R/eval_s24_k1_vu100h")
+}
+
+dagger_k1() {  # session 25's round: k1 drives train paths 0-399 (beta 0.3), the oracle labels
+    both "bash $SELF _round $R/s24_k1/final k1a 0:200 0.3 120 25" "bash $SELF _round $R/s24_k1/final k1b 200:400 0.3 120 26"
+}
+
+k1_cont() {  # session 25: 300 more steps from k1, on the oracle roots alone (ctrl) and with the round (dagger)
+    both "bash $SELF _cont $R/s25_k1_ctrl ${ALL_ORACLE_DATA[*]} -- ${ALL_ORACLE_CACHE[*]}" \
+         "bash $SELF _cont $R/s25_k1_dagger ${ALL_ORACLE_DATA[*]} $R/traj_dagger_k1a_d $R/traj_dagger_k1b_d -- \
+              ${ALL_ORACLE_CACHE[*]} $R/cache_dagger_k1a $R/cache_dagger_k1b"
+}
+
+case ${1:-} in  # the pieces run by the stages above in a child process
+    _relabel) relabel_root "$2" "$3"; exit 0 ;;
+    _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
+esac
+if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 / dagger_k1 in a child process
     shift
     dagger_round "$@"
     exit 0
 fi
-for s in "${STAGES[@]}"; do run_stage "$s" "$s"; done
+for s in "${RUN[@]}"; do run_stage "$s" "$s"; done
