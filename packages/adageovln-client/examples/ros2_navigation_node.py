@@ -25,12 +25,11 @@ from collections import deque
 
 import numpy as np
 import rclpy
+from adageovln_client import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, PolicyClient, resize_image
 from geometry_msgs.msg import Twist
 from rclpy.duration import Duration
 from rclpy.node import Node
 from sensor_msgs.msg import Image
-
-from adageovln_client import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, PolicyClient, resize_image
 
 FORWARD_M = 0.25
 TURN_RAD = math.radians(15.0)

@@ -76,7 +76,7 @@ class PolicyClient:
         retries: int = 3,
         retry_delay: float = 0.5,
         max_message_bytes: int = 16 * 2**20,
-    ) -> "PolicyClient":
+    ) -> PolicyClient:
         """Open a session: connect (with `retries` more attempts, `retry_delay` doubling each
         time) and read the server's metadata message. An API-key rejection is not retried; a
         server that refuses the session answers an error instead of metadata, raised as
@@ -198,7 +198,7 @@ class PolicyClient:
         finally:
             self._ws.close()
 
-    def __enter__(self) -> "PolicyClient":
+    def __enter__(self) -> PolicyClient:
         return self
 
     def __exit__(self, *exc) -> None:
