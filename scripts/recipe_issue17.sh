@@ -6,7 +6,9 @@
 # session 16's language gate (neither B nor C trains on them); then sessions 24-25: the oracle
 # trajectories of the other 1,260 train paths and their caches (scale, scale_caches), the k1 policy
 # on all four oracle roots (k1) and its gate-C3 run (eval_k1), the DAgger round from k1
-# (dagger_k1) and its two 300-step continuations with and without that round (k1_cont). Every stage writes
+# (dagger_k1) and its two 300-step continuations with and without that round (k1_cont); session 26:
+# k1's recipe run six times as long (k1_long: 2,400 steps, ~4 epochs of the 82k oracle frames) and
+# its gate-C3 run (eval_k1_long). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -21,7 +23,7 @@
 #                                             # frozen worktree while the main one is edited)
 #
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
-# scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont. Wall times on a 2-core AMD EPYC (AVX2,
+# scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long. Wall times on a 2-core AMD EPYC (AVX2,
 # fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh clone", and the
 # sessions 24-26 sections).
 set -euo pipefail
@@ -32,7 +34,7 @@ R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default
 DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
-        dagger_k1 k1_cont)
+        dagger_k1 k1_cont k1_long eval_k1_long)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -204,17 +206,18 @@ scale_caches() {
 ALL_ORACLE_DATA=("$R"/traj_v5_rtd/train_{a,b,c,d})
 ALL_ORACLE_CACHE=("$R"/cache_v5_train_{a,b,c,d})
 
-step_hint_sft() {  # step_hint_sft INIT OUT STEPS LR THREADS DATA... -- CACHE...: session 23's step-hint recipe
+step_hint_sft() {  # step_hint_sft INIT OUT STEPS LR THREADS DATA... -- CACHE... [-- FLAG...]: session 23's step-hint recipe
     local init=$1 out=$2 steps=$3 lr=$4 threads=$5
     shift 5
     local data=() cache=()
     while [[ $1 != -- ]]; do data+=("$1"); shift; done
     shift
-    cache=("$@")
+    while [[ $# -gt 0 && $1 != -- ]]; do cache+=("$1"); shift; done
+    [[ $# -gt 0 ]] && shift
     local resume=()
     [[ -d $out/checkpoints ]] && resume=(--resume)
     "${CLI[@]}" train --init "$init" --step-hints --data "${data[@]}" --cache "${cache[@]}" --threads "$threads" \
-        --max-steps "$steps" --batch 8 --lr "$lr" --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}"
+        --max-steps "$steps" --batch 8 --lr "$lr" --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}" "$@"
 }
 
 k1() {  # session 24's k1 arm: the shipped policy, 400 more steps on all 1,600 oracle paths, one action per turn
@@ -234,6 +237,16 @@ k1_cont() {  # session 25: 300 more steps from k1, on the oracle roots alone (ct
     both "bash $SELF _cont $R/s25_k1_ctrl ${ALL_ORACLE_DATA[*]} -- ${ALL_ORACLE_CACHE[*]}" \
          "bash $SELF _cont $R/s25_k1_dagger ${ALL_ORACLE_DATA[*]} $R/traj_dagger_k1a_d $R/traj_dagger_k1b_d -- \
               ${ALL_ORACLE_CACHE[*]} $R/cache_dagger_k1a $R/cache_dagger_k1b"
+}
+
+k1_long() {  # k1's recipe over 2,400 steps (one cosine schedule), held-out CE every 400 steps
+    step_hint_sft checkpoints/small "$R/s26_k1_long" 2400 5e-4 "$SFT_THREADS" "${ALL_ORACLE_DATA[@]}" \
+        -- "${ALL_ORACLE_CACHE[@]}" -- --val-every 400 --val-data "$R/traj_v5_rtd/val_unseen" --val-cache "$R/cache_v5_val"
+}
+
+eval_k1_long() {
+    "${CLI[@]}" eval --checkpoint "$R/s26_k1_long/final" --data-dir "$WORLD" --split val_unseen --num-episodes 100 \
+        --episode-selection houses --workers 2 --threads 1 --no-progress $(resumed "$R/eval_s26_k1_long_vu100h")
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
