@@ -22,7 +22,15 @@ from adageovln.errors import RunFolderError
 from adageovln.evaluation.config import EvalConfig
 from adageovln.evaluation.metrics import aggregate
 from adageovln.evaluation.results import merge_run, rank_file, read_records, repair_tail
-from adageovln.evaluation.runner import Shard, load_policy, plan_episodes, prepare_run_dir, run_eval, shard_episodes
+from adageovln.evaluation.runner import (
+    Shard,
+    check_inputs,
+    load_policy,
+    plan_episodes,
+    prepare_run_dir,
+    run_eval,
+    shard_episodes,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -222,6 +230,29 @@ def test_plan_groups_by_scene_and_shards_rank_world():
             Shard.from_env()
         finally:
             del os.environ["RANK"], os.environ["WORLD_SIZE"]
+
+
+def test_paths_run_only_the_episodes_of_those_reference_paths(tiny_checkpoint, tiny_world, tmp_path):
+    from adageovln.cli.common import path_range
+    from adageovln.errors import DatasetError
+
+    every = check_inputs(eval_config(tiny_checkpoint, tiny_world, tmp_path / "a", num_episodes=None))
+    order = sorted({e.trajectory_id for e in every}, key=str)
+    assert len(order) == 3  # the tiny world's three val_unseen paths
+    tail = check_inputs(eval_config(tiny_checkpoint, tiny_world, tmp_path / "b", num_episodes=None, paths=(1, None)))
+    assert sorted(e.trajectory_id for e in tail) == sorted(e.trajectory_id for e in every if e.trajectory_id != order[0])
+    one = check_inputs(eval_config(tiny_checkpoint, tiny_world, tmp_path / "c", num_episodes=None, paths=(1, 2)))
+    assert [e.trajectory_id for e in one] == [order[1]]
+    with pytest.raises(DatasetError, match=r"has 3 reference paths, none in --paths 5:"):
+        check_inputs(eval_config(tiny_checkpoint, tiny_world, tmp_path / "d", paths=(5, None)))
+    for bad in ((2, 2), (-1, 3), (0, 1, 2)):
+        with pytest.raises(ValueError, match="EvalConfig.paths"):
+            eval_config(tiny_checkpoint, tiny_world, tmp_path / "e", paths=bad)
+    assert path_range("0:340") == (0, 340) and path_range("7:") == (7, None)
+    # a run without paths keeps the hash it had before the field existed
+    plain = eval_config(tiny_checkpoint, tiny_world, tmp_path / "f")
+    assert "paths" not in plain.measured_dict()
+    assert eval_config(tiny_checkpoint, tiny_world, tmp_path / "f", paths=(0, 2)).config_hash() != plain.config_hash()
 
 
 def test_a_run_folder_of_another_config_is_refused(reference_run, tiny_checkpoint, tiny_world):

@@ -134,8 +134,7 @@ def test_world_evaluation_reports_the_metrics(world, tmp_path):
 
 
 def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():
-    from adageovln.data.episodes import Episode
-    from adageovln.training.collection import select_paths
+    from adageovln.data.episodes import Episode, select_paths
 
     def ep(i, path):
         return Episode(str(i), path, "world/s", (0, 0, 0), (0, 0, 0, 1), (1, 0, 1), 3.0, [], "go")

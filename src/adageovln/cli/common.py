@@ -47,3 +47,11 @@ def json_flag(flag: str, text: str):
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{flag} {text!r} is not valid JSON ({exc}); e.g. '{{\"budgets\": 4096}}'") from None
+
+
+def path_range(text: str) -> tuple[int, int | None]:
+    """'START:STOP' (STOP may be empty) -> (start, stop or None), the `--paths` flags' range."""
+    start, colon, stop = text.partition(":")
+    if not colon or not start.isdigit() or not (stop.isdigit() or stop == "") or (stop and int(stop) <= int(start)):
+        raise argparse.ArgumentTypeError(f"--paths takes START:STOP with START < STOP (STOP may be empty), got {text!r}")
+    return int(start), int(stop) if stop else None

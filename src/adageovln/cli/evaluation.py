@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from adageovln.cli.common import Command, add_device, add_threads
+from adageovln.cli.common import Command, add_device, add_threads, path_range
 from adageovln.constants import SUCCESS_DISTANCE
 
 
@@ -37,7 +37,8 @@ def _budget(text: str) -> str | int | None:
 _CONFIG_FLAGS = {
     "checkpoint": "checkpoint", "fusion": "fusion", "backend": "backend", "dataset": "dataset", "split": "split",
     "data_dir": "data_dir", "retention": "retention", "budget": "budget", "budget_profile": "budget_profile",
-    "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps", "force_stop_at": "force_stop_at",
+    "paths": "paths", "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps",
+    "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
     "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
@@ -67,6 +68,10 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--retention", default=d, help="retention policy (navigation, start_recent_8+24, start_recent_8+48, ghost, infinite, full, navigation_wo_*)")
     parser.add_argument("--budget", default=d, type=_budget, help="600K, 800K, 900K, 1.2M (scaled to the GFM), a layer-token count, or 'default'")
     parser.add_argument("--budget-profile", default=d, help="per-layer budget profile (ghost-vggt-1b, uniform or a JSON file)")
+    parser.add_argument("--paths", default=d, type=path_range, metavar="START:STOP",
+                        help="only the split's reference paths START..STOP-1 (file order, as collect-trajectories "
+                        "counts them; STOP may be empty), before --num-episodes chooses: e.g. --split train "
+                        "--paths 0:340 runs the closed loop on the paths a policy trained on")
     parser.add_argument("--num-episodes", default=d, type=_episodes, help=f"N episodes of the split, or 'all' (default {MAIN_JOB_EPISODES})")
     parser.add_argument("--episode-selection", default=d, choices=EPISODE_SELECTIONS,
                         help="which N: spread evenly over the split (default), evenly over its houses and then "

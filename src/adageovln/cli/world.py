@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from adageovln.cli.common import Command, add_threads, set_threads
+from adageovln.cli.common import Command, add_threads, path_range, set_threads
 from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS
 
 
@@ -27,7 +27,7 @@ def _world_args(parser: argparse.ArgumentParser) -> None:
     siblings.add_argument("--root", required=True, help="the build folder (`world build --out`)")
     siblings.add_argument("--split", default="train", help="the split whose paths give the start poses (default train)")
     siblings.add_argument("--out-split", help="name of the new split (default {split}_siblings)")
-    siblings.add_argument("--paths", type=_path_range, metavar="START:STOP", help="only these source paths (file order)")
+    siblings.add_argument("--paths", type=path_range, metavar="START:STOP", help="only these source paths (file order)")
     siblings.add_argument("--instructions-per-path", type=int, help="default: the build's")
     siblings.add_argument("--seed", type=int, default=0)
     siblings.add_argument("--quiet", action="store_true")
@@ -70,13 +70,6 @@ def _siblings_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _path_range(text: str) -> tuple[int, int | None]:
-    start, colon, stop = text.partition(":")
-    if not colon or not start.isdigit() or not (stop.isdigit() or stop == "") or (stop and int(stop) <= int(start)):
-        raise argparse.ArgumentTypeError(f"--paths takes START:STOP with START < STOP (STOP may be empty), got {text!r}")
-    return int(start), int(stop) if stop else None
-
-
 def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", required=True, help="dataset root (adageovln world build output) or an episode file")
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
@@ -88,7 +81,7 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--beta", type=float, default=0.0, help="dagger: probability that the teacher drives a step")
     parser.add_argument("--geometry", action="store_true", help="also store depth and cameras (geometry pretraining)")
     parser.add_argument("--limit", type=int, help="at most this many trajectories")
-    parser.add_argument("--paths", type=_path_range, metavar="START:STOP",
+    parser.add_argument("--paths", type=path_range, metavar="START:STOP",
                         help="only the split's reference paths START..STOP-1 (file order; e.g. 0:160 and 160: in two processes)")
     parser.add_argument("--stop-radius", type=float, default=0.25,
                         help="oracle/dagger: the teacher answers STOP within this many m of the goal (default 0.25, habitat's)")

@@ -305,3 +305,16 @@ def group_by_path(episodes: Iterable) -> OrderedDict[str, list]:
         scene = str(ep.scene_id).split("/")[-1].split(".")[0]
         groups.setdefault(path_key(scene, ep.dataset, ep.trajectory_id), []).append(ep)
     return groups
+
+
+def select_paths(episodes: list, paths: tuple[int, int | None] | None = None, one_per_path: bool = False) -> list:
+    """The episodes of reference paths `[start, stop)` of `episodes` (paths in first-appearance
+    order; None = all). With `one_per_path`, path i (counted over all paths, before the range) keeps
+    only its episode i mod (its episode count): one instruction per path, the instructions taken in
+    turn, so a range selects the same episodes as the whole list does."""
+    groups = list(group_by_path(episodes).values())
+    if one_per_path:
+        groups = [[group[i % len(group)]] for i, group in enumerate(groups)]
+    if paths is not None:
+        groups = groups[paths[0] : paths[1]]
+    return [ep for group in groups for ep in group]

@@ -36,7 +36,7 @@ BACKENDS = ("world", "habitat")
 _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "view_episodes")
 # fields added after runs were recorded, with the default that leaves a run as it was: hashed only
 # when set otherwise, so those runs still resume
-_LATER_DEFAULTS = {"room_oracle": False}
+_LATER_DEFAULTS = {"room_oracle": False, "paths": None}
 
 
 def data_root() -> Path:
@@ -63,6 +63,10 @@ class EvalConfig:
     - `retention`: a name of `adageovln.memory.RETENTION_POLICIES`; `budget`: a preset (`600K`,
       `800K`, `900K`, `1.2M`, scaled to the GFM's tokens per frame) or an int layer-token total
       (None: the policy's default); `budget_profile`: per-layer split (None: the policy's default).
+    - `paths`: only the episodes of the split's reference paths [start, stop) (file order, as
+      `collect-trajectories --paths` counts them; stop None = to the end), before `num_episodes`
+      and `episode_selection` choose among them; None (default) = every path. The closed loop on
+      the train paths a policy was trained on is `split="train", paths=(0, N)`.
     - `num_episodes`: how many episodes of the split are run (before sharding); None = all.
     - `episode_selection`: which ones: `spread` (indices i·len/N, the default: a split lists a
       path's instructions next to each other), `first` (file order, as runs before it existed) or
@@ -108,6 +112,7 @@ class EvalConfig:
     retention: str = "navigation"
     budget: str | int | None = "900K"
     budget_profile: str | None = None
+    paths: tuple[int, int | None] | None = None
     num_episodes: int | None = MAIN_JOB_EPISODES
     episode_selection: str = "spread"
     max_steps: int = MAX_STEPS
@@ -133,6 +138,12 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.dataset not in ("r2r", "rxr"):
             raise ValueError(f"EvalConfig.dataset must be 'r2r' or 'rxr', got {self.dataset!r}")
+        if self.paths is not None:
+            self.paths = tuple(self.paths)
+            if (len(self.paths) != 2 or self.paths[0] < 0
+                    or (self.paths[1] is not None and self.paths[1] <= self.paths[0])):
+                raise ValueError(f"EvalConfig.paths must be (start, stop) with 0 <= start < stop (stop None = to the "
+                                 f"end), or None (every path), got {self.paths}")
         if self.num_episodes is not None and self.num_episodes < 1:
             raise ValueError(f"EvalConfig.num_episodes must be >= 1 or None (all), got {self.num_episodes}")
         if self.episode_selection not in EPISODE_SELECTIONS:

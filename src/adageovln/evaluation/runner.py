@@ -33,6 +33,7 @@ import torch
 from adageovln.checkpoints import checkpoint_digest
 from adageovln.config import closest_key_error, read_json
 from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
+from adageovln.data.episodes import group_by_path, select_paths
 from adageovln.errors import CheckpointError, ConfigError, DatasetError, RunFolderError
 from adageovln.evaluation.config import EPISODE_SELECTIONS, EvalConfig
 from adageovln.evaluation.instructions import with_instructions
@@ -209,7 +210,11 @@ def check_inputs(config: EvalConfig) -> list:
 
         require_habitat()
         episodes = habitat_split(config)[1]
-    planned = with_instructions(plan_episodes(episodes, config.num_episodes, config.episode_selection), episodes,
+    chosen = select_paths(episodes, config.paths)
+    if episodes and not chosen:
+        raise DatasetError(f"split {config.dataset}/{config.split} has {len(group_by_path(episodes))} reference paths, none "
+                           f"in --paths {config.paths[0]}:{config.paths[1] or ''}; pick a range inside it")
+    planned = with_instructions(plan_episodes(chosen, config.num_episodes, config.episode_selection), episodes,
                                 config.instruction)
     if config.backend == "world":
         from adageovln.envs.world.env import WorldEnv, WorldEnvConfig

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from adageovln.constants import DEFAULT_CAMERA_PRESET, STOP
-from adageovln.data.episodes import group_by_path
+from adageovln.data.episodes import group_by_path, select_paths
 from adageovln.data.trajectories import FrameCameras, TrajectoryWriter
 from adageovln.envs.base import quaternion_to_heading
 from adageovln.evaluation.rollouts import Actor, agent_actor, rollout
@@ -49,19 +49,6 @@ def world_teacher(env, episode, stop_radius: float = 0.25) -> Callable[[], int]:
     follower = PathFollower(env.grid, route_waypoints(env, episode), agent.forward_step, agent.turn_angle_deg,
                             goal_radius=stop_radius, allow_sliding=agent.allow_sliding)
     return lambda: follower.act(env.position, env.heading)
-
-
-def select_paths(episodes: list, paths: tuple[int, int | None] | None = None, one_per_path: bool = False) -> list:
-    """The episodes of reference paths `[start, stop)` of `episodes` (paths in first-appearance
-    order; None = all). With `one_per_path`, path i (counted over all paths, before the range) keeps
-    only its episode i mod (its episode count): one instruction per path, the instructions taken in
-    turn, so a range selects the same episodes as the whole list does."""
-    groups = list(group_by_path(episodes).values())
-    if one_per_path:
-        groups = [[group[i % len(group)]] for i, group in enumerate(groups)]
-    if paths is not None:
-        groups = groups[paths[0] : paths[1]]
-    return [ep for group in groups for ep in group]
 
 
 @dataclass
