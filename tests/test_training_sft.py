@@ -318,7 +318,11 @@ def test_repeat_rates_compare_the_policys_repeats_with_the_labels():
     previous = torch.tensor([-1, 1, 1, 2, -1, 3])
     predicted = torch.tensor([0, 1, 1, 2, 1, 3])  # repeats on all 4 turns with a previous one
     target = torch.tensor([0, 1, 2, 3, 1, 0])  # repeats on 1 of them
-    assert repeat_rates(predicted, target, previous) == {"val_repeat_rate": 1.0, "val_label_repeat_rate": 0.25}
+    # a copier: right on the one turn whose label repeats, wrong on the three where it changes
+    assert repeat_rates(predicted, target, previous) == {"val_repeat_rate": 1.0, "val_label_repeat_rate": 0.25,
+                                                          "val_change_accuracy": 0.0, "val_repeat_accuracy": 1.0}
+    changes = repeat_rates(torch.tensor([0, 1, 2, 3, 1, 0]), target, previous)  # the labels themselves
+    assert changes["val_change_accuracy"] == 1.0 and changes["val_repeat_rate"] == 0.25
     assert repeat_rates(predicted, target, torch.full((6,), -1)) == {}  # per-step samples: no previous turn
 
 

@@ -358,6 +358,31 @@ def _mark_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mark_changes_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, nargs="+", help="trajectory roots (out/NAME per root; names must differ)")
+    parser.add_argument("--weight", type=float, required=True, help="loss multiplier of the frames where the label changes")
+    parser.add_argument("--min-run", type=int, default=1,
+                        help="weight a change only after a run of at least this many equal labels (default 1: every change)")
+    parser.add_argument("--after-turns", action="store_true", help="only the changes that end a run of turns")
+    parser.add_argument("--span", type=int, default=1, help="weighted frames from each change on")
+    parser.add_argument("--out", required=True, help="folder for the new roots (frames linked)")
+
+
+def _mark_changes_run(args: argparse.Namespace) -> int:
+    from adageovln.errors import InputError
+    from adageovln.training.frame_weights import mark_label_changes
+
+    try:
+        result = mark_label_changes(args.data, args.out, args.weight, args.min_run, args.span, args.after_turns)
+    except InputError:
+        raise
+    except ValueError as exc:  # the weight, span or min-run
+        raise InputError(f"--weight/--span/--min-run: {exc}") from exc
+    print(f"{args.out}: {result['frames']} frames of {result['trajectories']} trajectories weighted x{args.weight:g}; "
+          "the roots' feature caches serve the new roots unchanged")
+    return 0
+
+
 def _probe_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, help="training trajectory root")
     parser.add_argument("--cache", help="its GFM feature cache (cache-features); not read with --policy")
@@ -460,6 +485,8 @@ COMMANDS: list[Command] = [
      _validate_args, _validate_run),
     ("mark-partings", "weight the frames where paths and their siblings part (only the instruction tells them apart)",
      _mark_args, _mark_run),
+    ("mark-label-changes", "weight the frames where the label changes (the ends of turn runs: copying the last answer "
+                           "fails there)", _mark_changes_args, _mark_changes_run),
     ("probe-actions", "how well a small probe reads the oracle's actions (or the room type) from cached GFM "
                       "features (held out)",
      _probe_args, _probe_run),

@@ -417,12 +417,18 @@ def repeat_rates(predicted: torch.Tensor, target: torch.Tensor, previous: torch.
     """How often the argmax (`predicted [N]`) and the label (`target [N]`) repeat the action the
     turn before showed as its answer (`previous [N]`; -1 for a window's first turn, left out):
     `val_repeat_rate` far above `val_label_repeat_rate` is a policy copying its own last action.
+    `val_change_accuracy` / `val_repeat_accuracy`: the accuracy on the turns whose label differs
+    from / equals that previous answer (a copier scores 0 / 1; the ends of turn runs are changes).
     Empty when no turn has a previous one (per-step samples)."""
     has = previous >= 0
     if not bool(has.any()):
         return {}
-    return {"val_repeat_rate": float((predicted[has] == previous[has]).float().mean()),
-            "val_label_repeat_rate": float((target[has] == previous[has]).float().mean())}
+    out = {"val_repeat_rate": float((predicted[has] == previous[has]).float().mean()),
+           "val_label_repeat_rate": float((target[has] == previous[has]).float().mean())}
+    for name, subset in (("change", has & (target != previous)), ("repeat", has & (target == previous))):
+        if bool(subset.any()):
+            out[f"val_{name}_accuracy"] = float((predicted[subset] == target[subset]).float().mean())
+    return out
 
 
 def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,

@@ -31,7 +31,6 @@ labels. `mark_partings` (`adageovln mark-partings`) writes new roots whose pair 
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -41,6 +40,7 @@ from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.sibling_ids import parting_step, sibling_key
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
+from adageovln.training.frame_weights import scale_frames
 from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
 from adageovln.training.step_samples import StepSamples
 
@@ -241,11 +241,9 @@ def mark_partings(sources: list[str | Path], siblings: str | Path, out: str | Pa
         entries = []
         for j, entry in enumerate(trajectories.entries):
             if j in marked:
-                weights = list(entry.extra.get("frame_weights") or [1.0] * entry.num_frames)
-                for f in range(marked[j], min(marked[j] + span, entry.num_frames)):
-                    weights[f] *= weight
-                    frames += 1
-                entry = replace(entry, extra={**entry.extra, "frame_weights": weights})
+                chosen = range(marked[j], min(marked[j] + span, entry.num_frames))
+                entry = scale_frames(entry, list(chosen), weight)
+                frames += len(chosen)
             entries.append(entry)
         write_linked_root(root, out / root.name, entries)
     return {"pairs": len(marks[-1]), "frames": frames}

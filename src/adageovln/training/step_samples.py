@@ -41,6 +41,7 @@ from adageovln.constants import HERE_ROOMS_FIELD, STOP, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
+from adageovln.training.frame_weights import read_frame_weights
 from adageovln.training.geometry_clips import position_random
 
 
@@ -77,7 +78,7 @@ class StepSamples:
                                    "hints name one at every turn: use a policy without room hints for houses without rooms")
         self.executed = [None if e.extra.get("executed_actions") is None else [int(a) for a in e.extra["executed_actions"]]
                          for e in trajectories.entries]
-        self.frame_weights = [_frame_weights(e) for e in trajectories.entries]
+        self.frame_weights = [read_frame_weights(e) for e in trajectories.entries]
         self.dialogue = self.processor.config.prompt_mode == "dialogue"
         stride = self.processor.config.window_frames if self.dialogue else 1
         self.index = [(j, t) for j, e in enumerate(trajectories.entries) for t in range(0, e.num_frames, stride)]
@@ -244,15 +245,3 @@ class ConcatSamples:
     def example(self, index: int, position: int) -> dict:
         samples, local = self._locate(index)
         return samples.example(local, position)
-
-
-def _frame_weights(entry) -> list[float] | None:
-    """A trajectory's optional per-frame loss multipliers (`frame_weights`, one non-negative number per
-    frame; `mark-partings` writes them), checked; None where it has none."""
-    weights = entry.extra.get("frame_weights")
-    if weights is None:
-        return None
-    if len(weights) != entry.num_frames or any(not (float(w) >= 0) for w in weights):
-        raise DatasetError(f"trajectory {entry.id}: frame_weights must hold one number >= 0 per frame ({entry.num_frames}), "
-                           f"got {len(weights)} values; write them again with mark-partings")
-    return [float(w) for w in weights]
