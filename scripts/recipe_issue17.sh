@@ -8,11 +8,13 @@
 # on all four oracle roots (k1) and its gate-C3 run (eval_k1), the DAgger round from k1
 # (dagger_k1) and its two 300-step continuations with and without that round (k1_cont); session 26:
 # k1's recipe run six times as long (k1_long: 2,400 steps, ~4 epochs of the 82k oracle frames) and
-# its gate-C3 run (eval_k1_long). Every stage writes
+# its gate-C3 run (eval_k1_long); session 27: the shipped policy's recipe continued with the ends of
+# turn runs weighted, against a plain continuation (turn_ends), both scored teacher-forced and in
+# the closed loop on training paths and val_unseen (eval_turn_ends). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
-# (default 2).
+# (default 2); the A/B arms of k1_cont and turn_ends run side by side on one thread each.
 #
 #   bash scripts/recipe_issue17.sh            # all stages, in order
 #   bash scripts/recipe_issue17.sh oracle     # up to and including the named stage
@@ -23,7 +25,8 @@
 #                                             # frozen worktree while the main one is edited)
 #
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
-# scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long. Wall times on a 2-core AMD EPYC (AVX2,
+# scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
+# eval_turn_ends. Wall times on a 2-core AMD EPYC (AVX2,
 # fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh clone", and the
 # sessions 24-26 sections).
 set -euo pipefail
@@ -34,7 +37,7 @@ R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default
 DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
-        dagger_k1 k1_cont k1_long eval_k1_long)
+        dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -249,9 +252,30 @@ eval_k1_long() {
         --episode-selection houses --workers 2 --threads 1 --no-progress $(resumed "$R/eval_s26_k1_long_vu100h")
 }
 
+turn_ends() {  # session 27: the shipped policy, 300 more steps on train_a + b, plain (ctrl) and with the
+               # ends of turn runs (the label changes after >= 2 turns) weighted x8 (turnend)
+    [[ -e $R/traj_v5_te8/train_b/annotations.json ]] || "${CLI[@]}" mark-label-changes \
+        --data "${ORACLE_DATA[@]}" --weight 8 --min-run 2 --after-turns --out "$R/traj_v5_te8"
+    both "bash $SELF _arm $R/s27_ctrl ${ORACLE_DATA[*]}" "bash $SELF _arm $R/s27_turnend $R/traj_v5_te8/train_a $R/traj_v5_te8/train_b"
+}
+
+eval_turn_ends() {  # both arms teacher-forced (val_unseen, train_a) and in the closed loop on 40 of their own
+                    # training paths (0-339) and 40 val_unseen episodes, over the houses, 500 steps
+    local arm
+    for arm in ctrl turnend; do
+        local p=$R/s27_$arm/final v="${CLI[*]} validate-sft --policy $R/s27_$arm/final --max-samples 64 --threads 1"
+        both "$v --data $R/traj_v5_rtd/val_unseen --cache $R/cache_v5_val --out $R/s27_$arm/val_unseen.json" \
+             "$v --data $R/traj_v5_rtd/train_a --cache $R/cache_v5_train_a --out $R/s27_$arm/train_a.json"
+        local e="${CLI[*]} eval --checkpoint $p --data-dir $WORLD --num-episodes 40 --episode-selection houses --workers 1 --threads 1 --no-progress"
+        both "$e --split train --paths 0:340 $(resumed "$R/eval_s27_${arm}_train40")" \
+             "$e --split val_unseen $(resumed "$R/eval_s27_${arm}_vu40")"
+    done
+}
+
 case ${1:-} in  # the pieces run by the stages above in a child process
     _relabel) relabel_root "$2" "$3"; exit 0 ;;
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
+    _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
 esac
 if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 / dagger_k1 in a child process
     shift
