@@ -51,6 +51,21 @@ def scale_frames(entry: Annotation, frames: list[int], weight: float) -> Annotat
     return replace(entry, extra={**entry.extra, "frame_weights": weights})
 
 
+def checked_marking(writer: str, roots: list[str | Path], out: str | Path, weight: float, span: int) -> list[Path]:
+    """The checks of a writer of marked roots (`writer`: its name, for the errors), before the slow
+    work: weight > 0, span ≥ 1, root names that differ (each goes to `out/NAME`) and no root written
+    over itself. Returns the roots as paths."""
+    if not weight > 0 or span < 1:
+        raise ValueError(f"{writer} needs weight > 0 and span >= 1, got weight {weight} and span {span}")
+    paths = [Path(r) for r in roots]
+    names = [r.name for r in paths]
+    if len(set(names)) != len(names):
+        raise ValueError(f"{writer} writes out/NAME per root, but the roots' names repeat: {names}")
+    for root in paths:
+        check_new_root(root, Path(out) / root.name)
+    return paths
+
+
 def label_changes(labels: list[int], min_run: int = 1, after: frozenset[int] | None = None) -> list[int]:
     """The frames f ≥ 1 whose label differs from frame f − 1's, where the run of equal labels ending
     at f − 1 is at least `min_run` long and (with `after`) its label is one of `after`.
@@ -75,15 +90,8 @@ def mark_label_changes(sources: list[str | Path], out: str | Path, weight: float
     at each `label_changes` frame f (after runs of ≥ `min_run`; with `after_turns` only the ends of
     turn runs) and the `span` − 1 frames after it. Returns `trajectories` (with at least one
     weighted frame) and `frames` (weighted frames)."""
-    if not weight > 0 or span < 1:
-        raise ValueError(f"mark_label_changes needs weight > 0 and span >= 1, got weight {weight} and span {span}")
-    roots = [Path(r) for r in sources]
-    names = [r.name for r in roots]
-    if len(set(names)) != len(names):
-        raise ValueError(f"mark_label_changes writes out/NAME per root, but the roots' names repeat: {names}")
+    roots = checked_marking("mark_label_changes", sources, out, weight, span)
     out = Path(out)
-    for root in roots:
-        check_new_root(root, out / root.name)
     marked = frames = 0
     for root in roots:
         entries = []

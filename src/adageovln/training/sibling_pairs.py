@@ -35,12 +35,12 @@ from pathlib import Path
 
 import torch
 
-from adageovln.data.annotations import check_new_root, write_linked_root
+from adageovln.data.annotations import write_linked_root
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.sibling_ids import parting_step, sibling_key
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
-from adageovln.training.frame_weights import scale_frames
+from adageovln.training.frame_weights import checked_marking, scale_frames
 from adageovln.training.sft import LogitsCapture, evenly_spaced_indices, turn_action_scores
 from adageovln.training.step_samples import StepSamples
 
@@ -218,15 +218,8 @@ def mark_partings(sources: list[str | Path], siblings: str | Path, out: str | Pa
     names, which must differ): the same trajectories and frames (linked), with `frame_weights`
     multiplied by `weight` at frames p .. p + span − 1 of both trajectories of every pair that
     parts at p (module doc). Returns `pairs` and `frames` (weighted frames, both sides)."""
-    if not weight > 0 or span < 1:
-        raise ValueError(f"mark_partings needs weight > 0 and span >= 1, got weight {weight} and span {span}")
-    roots = [Path(r) for r in (*sources, siblings)]
-    names = [r.name for r in roots]
-    if len(set(names)) != len(names):
-        raise ValueError(f"mark_partings writes out/NAME per root, but the roots' names repeat: {names}")
+    roots = checked_marking("mark_partings", [*sources, siblings], out, weight, span)
     out = Path(out)
-    for root in roots:
-        check_new_root(root, out / root.name)
     loaded = [Trajectories(root) for root in roots]  # the sources', then the siblings'
     marks: list[dict[int, int]] = [{} for _ in roots]  # per root: entry index -> parting step
     for r, source in enumerate(loaded[:-1]):
