@@ -259,13 +259,17 @@ turn_ends() {  # session 27: the shipped policy, 300 more steps on train_a + b, 
     both "bash $SELF _arm $R/s27_ctrl ${ORACLE_DATA[*]}" "bash $SELF _arm $R/s27_turnend $R/traj_v5_te8/train_a $R/traj_v5_te8/train_b"
 }
 
-eval_turn_ends() {  # both arms teacher-forced (val_unseen, train_a) and in the closed loop on 40 of their own
-                    # training paths (0-339) and 40 val_unseen episodes, over the houses, 500 steps
+eval_turn_ends() {  # both arms and the shipped policy they start from, teacher-forced (val_unseen, train_a)
+                    # and in the closed loop on 40 of their own training paths (0-339) and 40 val_unseen
+                    # episodes, over the houses, 500 steps
     local arm
-    for arm in ctrl turnend; do
-        local p=$R/s27_$arm/final v="${CLI[*]} validate-sft --policy $R/s27_$arm/final --max-samples 64 --threads 1"
-        both "$v --data $R/traj_v5_rtd/val_unseen --cache $R/cache_v5_val --out $R/s27_$arm/val_unseen.json" \
-             "$v --data $R/traj_v5_rtd/train_a --cache $R/cache_v5_train_a --out $R/s27_$arm/train_a.json"
+    for arm in turnend ctrl shipped; do
+        local p=$R/s27_$arm/final
+        [[ $arm == shipped ]] && p=checkpoints/small
+        local v="${CLI[*]} validate-sft --policy $p --max-samples 64 --threads 1" scores=$R/s27_scores/$arm
+        mkdir -p "$R/s27_scores"
+        both "$v --data $R/traj_v5_rtd/val_unseen --cache $R/cache_v5_val --out ${scores}_val_unseen.json" \
+             "$v --data $R/traj_v5_rtd/train_a --cache $R/cache_v5_train_a --out ${scores}_train_a.json"
         local e="${CLI[*]} eval --checkpoint $p --data-dir $WORLD --num-episodes 40 --episode-selection houses --workers 1 --threads 1 --no-progress"
         both "$e --split train --paths 0:340 $(resumed "$R/eval_s27_${arm}_train40")" \
              "$e --split val_unseen $(resumed "$R/eval_s27_${arm}_vu40")"
