@@ -280,6 +280,26 @@ def test_held_out_validation_reports_how_often_labels_repeat_within_windows(data
     assert all(0 <= v <= 1 for v in by_window.values())
 
 
+def test_held_out_validation_scores_the_marked_turns_of_a_marked_root(data, tmp_path):
+    from adageovln.data.annotations import write_linked_root
+    from adageovln.training.frame_weights import label_changes, mark_label_changes, scale_frames
+    from adageovln.training.sft import held_out_validator
+
+    policy = _policy(seed=5)
+    plain = held_out_validator(data, max_samples=64)(policy)
+    assert "val_marked_accuracy" not in plain  # nothing marked
+    mark_label_changes([data], tmp_path / "m", weight=3.0, min_run=2)
+    result = held_out_validator(tmp_path / "m" / data.name, max_samples=64)(policy)
+    entries = Trajectories(data).entries
+    assert result["val_marked_labels"] == sum(len(label_changes(e.step_labels(), min_run=2)) for e in entries) > 0
+    assert 0 <= result["val_marked_accuracy"] <= 1
+    # every frame marked: the marked turns are all the turns
+    write_linked_root(data, tmp_path / "all", [scale_frames(e, list(range(e.num_frames)), 2.0) for e in entries])
+    everything = held_out_validator(tmp_path / "all", max_samples=64)(policy)
+    assert everything["val_marked_labels"] == plain["val_labels"]
+    assert everything["val_marked_accuracy"] == pytest.approx(plain["val_accuracy"])
+
+
 def test_false_stops_by_window_count_only_that_windows_moving_labels():
     from adageovln.training.sft import false_stop_by_window
 

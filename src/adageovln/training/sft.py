@@ -431,6 +431,17 @@ def repeat_rates(predicted: torch.Tensor, target: torch.Tensor, previous: torch.
     return out
 
 
+def marked_accuracy(predicted: torch.Tensor, target: torch.Tensor, marked: torch.Tensor) -> dict[str, float]:
+    """`val_marked_accuracy` / `val_marked_labels`: the accuracy and the count of the turns whose
+    frame carries a `frame_weights` entry other than 1 (`marked [N]` bool; the frames that
+    `mark-partings` or `mark-label-changes` weighted, so marking a held-out root scores a policy
+    exactly there). Empty when no turn is marked."""
+    if not bool(marked.any()):
+        return {}
+    return {"val_marked_accuracy": float((predicted[marked] == target[marked]).float().mean()),
+            "val_marked_labels": float(marked.sum())}
+
+
 def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,
                        batch: int = 16, seed: int = 0) -> Callable:
     """Periodic SFT validation without an environment: teacher-forced loss and first-action accuracy
@@ -440,7 +451,8 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     1/4), `val_auc_{ACTION}` (`one_vs_rest_auc`), `val_false_stop_rate` (`false_stop_rate`) and, for
     dialogue windows, that rate by window index (`false_stop_by_window`) and `val_repeat_rate` /
     `val_label_repeat_rate` (`repeat_rates`; a learner-driven
-    set such as a DAgger root shows how much the policy copies the actions it took). A policy with a
+    set such as a DAgger root shows how much the policy copies the actions it took), and on a root
+    with `frame_weights` the accuracy on the weighted turns (`marked_accuracy`). A policy with a
     sub-goal head, on trajectories with its target (`subgoal_rooms` or `route_turns`), adds
     `subgoal_metrics` (`val_loss` then includes the head's loss at weight 0, i.e. not at all)."""
     trajectories = Trajectories(data)
@@ -455,13 +467,14 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
         policy.eval()
-        scores, targets, previous, windows, room_pairs = [], [], [], [], []
+        scores, targets, previous, windows, room_pairs, marked = [], [], [], [], [], []
         window_frames = policy.processor.config.window_frames
         loss_sum = tokens = 0.0
         try:
             with torch.no_grad():
                 for start in range(0, len(chosen), batch):
                     examples = [samples.example(i, i) for i in chosen[start : start + batch]]
+                    marked.extend(w != 1.0 for i in chosen[start : start + batch] for w in samples.turn_frame_weights(i))
                     encoded = policy.make_batch(examples)
                     count = float((encoded["labels"][:, 1:] != -100).sum())
                     loss_sum += float(policy(encoded)) * count
@@ -491,6 +504,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         out["val_balanced_accuracy"] = recall["balanced_accuracy"]
         out["val_false_stop_rate"] = false_stop_rate(predicted, target)
         out.update(repeat_rates(predicted, target, torch.tensor(previous)))
+        out.update(marked_accuracy(predicted, target, torch.tensor(marked, dtype=torch.bool)))
         if policy.processor.config.prompt_mode == "dialogue":
             out.update(false_stop_by_window(predicted, target, torch.tensor(windows)))
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
