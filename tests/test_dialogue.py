@@ -293,6 +293,10 @@ def test_held_out_validation_scores_the_marked_turns_of_a_marked_root(data, tmp_
     entries = Trajectories(data).entries
     assert result["val_marked_labels"] == sum(len(label_changes(e.step_labels(), min_run=2)) for e in entries) > 0
     assert 0 <= result["val_marked_accuracy"] <= 1
+    only = held_out_validator(tmp_path / "m" / data.name, max_samples=64, weighted_only=True)(policy)
+    assert only["val_marked_labels"] == result["val_marked_labels"]  # every marked turn, in fewer windows
+    assert only["val_marked_accuracy"] == pytest.approx(result["val_marked_accuracy"])
+    assert only["val_labels"] < result["val_labels"]  # the windows without a marked turn left out
     # every frame marked: the marked turns are all the turns
     write_linked_root(data, tmp_path / "all", [scale_frames(e, list(range(e.num_frames)), 2.0) for e in entries])
     everything = held_out_validator(tmp_path / "all", max_samples=64)(policy)

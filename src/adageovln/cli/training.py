@@ -280,6 +280,9 @@ def _validate_args(parser: argparse.ArgumentParser) -> None:
                              "turns this many frames past each parting and later (default 4)")
     parser.add_argument("--window-turns", type=int, metavar="N",
                         help="score a dialogue policy on windows of N turns instead of its own length (as eval --window-turns)")
+    parser.add_argument("--marked-windows-only", action="store_true",
+                        help="of trajectories with frame_weights (mark-label-changes, mark-partings), score only the "
+                             "samples holding a weighted frame (val_marked_accuracy: the accuracy on those frames)")
     parser.add_argument("--out", help="write the results as JSON here")
     add_threads(parser)
 
@@ -297,7 +300,8 @@ def _validate_run(args: argparse.Namespace) -> int:
     policy = AdaGeoVLNPolicy.from_pretrained(args.policy)
     if args.window_turns is not None:
         policy.use_window_turns(args.window_turns)
-    result = held_out_validator(args.data, args.cache, max_samples=args.max_samples)(policy)
+    result = held_out_validator(args.data, args.cache, max_samples=args.max_samples,
+                                weighted_only=args.marked_windows_only)(policy)
     print(" ".join(f"{k} {v:.4g}" for k, v in result.items()))
     if args.spread:
         from adageovln.training.sft import held_out_answer_spread

@@ -443,7 +443,7 @@ def marked_accuracy(predicted: torch.Tensor, target: torch.Tensor, marked: torch
 
 
 def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,
-                       batch: int = 16, seed: int = 0) -> Callable:
+                       batch: int = 16, seed: int = 0, weighted_only: bool = False) -> Callable:
     """Periodic SFT validation without an environment: teacher-forced loss and first-action accuracy
     on the step samples of held-out trajectories (`data`, with its feature `cache`), at most
     `max_samples` of them spread evenly over the set. Adds per-action recall `val_acc_{ACTION}`,
@@ -452,14 +452,16 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     dialogue windows, that rate by window index (`false_stop_by_window`) and `val_repeat_rate` /
     `val_label_repeat_rate` (`repeat_rates`; a learner-driven
     set such as a DAgger root shows how much the policy copies the actions it took), and on a root
-    with `frame_weights` the accuracy on the weighted turns (`marked_accuracy`). A policy with a
+    with `frame_weights` the accuracy on the weighted turns (`marked_accuracy`; with `weighted_only`
+    only the samples holding such a turn are drawn, as `train --weighted-windows-only`). A policy with a
     sub-goal head, on trajectories with its target (`subgoal_rooms` or `route_turns`), adds
     `subgoal_metrics` (`val_loss` then includes the head's loss at weight 0, i.e. not at all)."""
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
         target = subgoal_target_of(policy, trajectories)
-        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed, subgoals=target)
+        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed, subgoals=target,
+                              weighted_only=weighted_only)
         chosen = evenly_spaced_indices(len(samples), max_samples)
         capture = LogitsCapture(policy.vlm.lm_head)
         subgoal_capture = LogitsCapture(policy.subgoal_head) if target is not None else None
