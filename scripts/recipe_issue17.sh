@@ -28,7 +28,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends. Wall times on a 2-core AMD EPYC (AVX2,
 # fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh clone", and the
-# sessions 24-26 sections).
+# sessions 24-27 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
 cd "$(dirname "$SELF")/.."
