@@ -10,7 +10,9 @@
 # k1's recipe run six times as long (k1_long: 2,400 steps, ~4 epochs of the 82k oracle frames) and
 # its gate-C3 run (eval_k1_long); session 27: the shipped policy's recipe continued with the ends of
 # turn runs weighted, against a plain continuation (turn_ends), both scored teacher-forced and in
-# the closed loop on training paths and val_unseen (eval_turn_ends). Every stage writes
+# the closed loop on training paths and val_unseen (eval_turn_ends); the better arm driving 100
+# training paths without stopping, scored on those states (nostop_probe), and 150 more steps
+# with and without them (nostop_arms). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -26,7 +28,7 @@
 #
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
-# eval_turn_ends. Wall times on a 2-core AMD EPYC (AVX2,
+# eval_turn_ends, nostop_probe, nostop_arms. Wall times on a 2-core AMD EPYC (AVX2,
 # fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh clone", and the
 # sessions 24-27 sections).
 set -euo pipefail
@@ -37,7 +39,7 @@ R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default
 DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
-        dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends)
+        dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -276,9 +278,37 @@ eval_turn_ends() {  # both arms and the shipped policy they start from, teacher-
     done
 }
 
+nostop_probe() {  # session 27: ctrl drives train paths 0-99 alone and never stops; the oracle labels every
+                  # state; ctrl scored teacher-forced on them (the states its own walk reaches)
+    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger --policy $R/s27_ctrl/final
+             --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf --threads 1"
+    both "$c --paths 0:50 --features $R/cache_nostop_a --out $R/traj_nostop_a --seed 27" \
+         "$c --paths 50:100 --features $R/cache_nostop_b --out $R/traj_nostop_b --seed 28"
+    local r
+    for r in a b; do
+        [[ -e $R/traj_nostop_${r}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop_$r" \
+            --out "$R/traj_nostop_${r}_d" --episodes "$WORLD" --split train --radius 1.0
+    done
+    mkdir -p "$R/s27_scores"
+    local v="${CLI[*]} validate-sft --policy $R/s27_ctrl/final --max-samples 128 --threads 1"
+    both "$v --data $R/traj_nostop_a_d --cache $R/cache_nostop_a --out $R/s27_scores/ctrl_nostop_a.json" \
+         "$v --data $R/traj_nostop_b_d --cache $R/cache_nostop_b --out $R/s27_scores/ctrl_nostop_b.json"
+}
+
+nostop_arms() {  # 150 more steps from ctrl: on train_a + b alone (plain150) and with the two no-STOP roots
+    both "bash $SELF _from_ctrl $R/s27_plain150 ${ORACLE_DATA[*]} -- ${ORACLE_CACHE[*]}" \
+         "bash $SELF _from_ctrl $R/s27_nostop150 ${ORACLE_DATA[*]} $R/traj_nostop_a_d $R/traj_nostop_b_d \
+              -- ${ORACLE_CACHE[*]} $R/cache_nostop_a $R/cache_nostop_b"
+    local e="${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 40 --episode-selection houses
+             --workers 1 --threads 1 --no-progress"
+    both "$e --checkpoint $R/s27_plain150/final $(resumed "$R/eval_s27_plain150_vu40")" \
+         "$e --checkpoint $R/s27_nostop150/final $(resumed "$R/eval_s27_nostop150_vu40")"
+}
+
 case ${1:-} in  # the pieces run by the stages above in a child process
     _relabel) relabel_root "$2" "$3"; exit 0 ;;
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
+    _from_ctrl) out=$2; shift 2; step_hint_sft "$R/s27_ctrl/final" "$out" 150 3e-4 1 "$@"; exit 0 ;;
     _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
 esac
 if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 / dagger_k1 in a child process
