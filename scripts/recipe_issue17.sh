@@ -280,7 +280,7 @@ eval_turn_ends() {  # both arms and the shipped policy they start from, teacher-
 
 nostop_probe() {  # session 27: ctrl drives train paths 0-99 alone and never stops; the oracle labels every
                   # state; ctrl scored teacher-forced on them (the states its own walk reaches)
-    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger --policy $R/s27_ctrl/final
+    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger --policy $R/s27_ctrl/final \
              --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf --threads 1"
     both "$c --paths 0:50 --features $R/cache_nostop_a --out $R/traj_nostop_a --seed 27" \
          "$c --paths 50:100 --features $R/cache_nostop_b --out $R/traj_nostop_b --seed 28"
@@ -299,7 +299,7 @@ nostop_arms() {  # 150 more steps from ctrl: on train_a + b alone (plain150) and
     both "bash $SELF _from_ctrl $R/s27_plain150 ${ORACLE_DATA[*]} -- ${ORACLE_CACHE[*]}" \
          "bash $SELF _from_ctrl $R/s27_nostop150 ${ORACLE_DATA[*]} $R/traj_nostop_a_d $R/traj_nostop_b_d \
               -- ${ORACLE_CACHE[*]} $R/cache_nostop_a $R/cache_nostop_b"
-    local e="${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 40 --episode-selection houses
+    local e="${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 40 --episode-selection houses \
              --workers 1 --threads 1 --no-progress"
     both "$e --checkpoint $R/s27_plain150/final $(resumed "$R/eval_s27_plain150_vu40")" \
          "$e --checkpoint $R/s27_nostop150/final $(resumed "$R/eval_s27_nostop150_vu40")"
