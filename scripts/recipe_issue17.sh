@@ -12,7 +12,8 @@
 # turn runs weighted, against a plain continuation (turn_ends), both scored teacher-forced and in
 # the closed loop on training paths and val_unseen (eval_turn_ends); the better arm driving 100
 # training paths without stopping, scored on those states (nostop_probe), and 150 more steps
-# with and without them (nostop_arms). Every stage writes
+# with and without them (nostop_arms), and nostop150 over the other 1,500 training paths
+# (nostop_round). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -28,7 +29,7 @@
 #
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
-# eval_turn_ends, nostop_probe, nostop_arms. Wall times on a 2-core AMD EPYC (AVX2,
+# eval_turn_ends, nostop_probe, nostop_arms, nostop_round. Wall times on a 2-core AMD EPYC (AVX2,
 # fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh clone", and the
 # sessions 24-27 sections).
 set -euo pipefail
@@ -39,7 +40,7 @@ R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default
 DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
-        dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms)
+        dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -303,6 +304,20 @@ nostop_arms() {  # 150 more steps from ctrl: on train_a + b alone (plain150) and
              --workers 1 --threads 1 --no-progress"
     both "$e --checkpoint $R/s27_plain150/final $(resumed "$R/eval_s27_plain150_vu40")" \
          "$e --checkpoint $R/s27_nostop150/final $(resumed "$R/eval_s27_nostop150_vu40")"
+}
+
+nostop_round() {  # session 27, left running: nostop150 drives train paths 100-1599 alone and never stops,
+                  # the oracle labels (~20 s per trajectory per process; resumable, hours)
+    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger \
+             --policy $R/s27_nostop150/final --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 \
+             --learner-stop-threshold inf --threads 1"
+    both "$c --paths 100:850 --features $R/cache_nostop2_a --out $R/traj_nostop2_a --seed 29" \
+         "$c --paths 850:1600 --features $R/cache_nostop2_b --out $R/traj_nostop2_b --seed 30"
+    local r
+    for r in a b; do
+        [[ -e $R/traj_nostop2_${r}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop2_$r" \
+            --out "$R/traj_nostop2_${r}_d" --episodes "$WORLD" --split train --radius 1.0
+    done
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
