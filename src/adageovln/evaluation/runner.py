@@ -210,7 +210,7 @@ def check_inputs(config: EvalConfig) -> list:
 
         require_habitat()
         episodes = habitat_split(config)[1]
-    chosen = select_paths(episodes, config.paths)
+    chosen = episodes if config.paths is None else select_paths(episodes, config.paths)  # no range: file order kept
     if episodes and not chosen:
         raise DatasetError(f"split {config.dataset}/{config.split} has {len(group_by_path(episodes))} reference paths, none "
                            f"in --paths {config.paths[0]}:{config.paths[1] or ''}; pick a range inside it")

@@ -43,11 +43,10 @@ def read_frame_weights(entry: Annotation) -> list[float] | None:
 
 def scale_frames(entry: Annotation, frames: list[int], weight: float) -> Annotation:
     """`entry` with its `frame_weights` (1 where it has none) multiplied by `weight` at `frames`
-    (frame indices; those past its last frame are left out)."""
+    (indices of its frames)."""
     weights = read_frame_weights(entry) or [1.0] * entry.num_frames
     for f in frames:
-        if 0 <= f < entry.num_frames:
-            weights[f] *= weight
+        weights[f] *= weight
     return replace(entry, extra={**entry.extra, "frame_weights": weights})
 
 

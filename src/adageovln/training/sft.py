@@ -475,8 +475,9 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
         try:
             with torch.no_grad():
                 for start in range(0, len(chosen), batch):
-                    examples = [samples.example(i, i) for i in chosen[start : start + batch]]
-                    marked.extend(w != 1.0 for i in chosen[start : start + batch] for w in samples.turn_frame_weights(i))
+                    indices = chosen[start : start + batch]
+                    examples = [samples.example(i, i) for i in indices]
+                    marked.extend(w != 1.0 for i in indices for w in samples.turn_frame_weights(i))
                     encoded = policy.make_batch(examples)
                     count = float((encoded["labels"][:, 1:] != -100).sum())
                     loss_sum += float(policy(encoded)) * count
