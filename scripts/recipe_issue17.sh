@@ -279,17 +279,24 @@ eval_turn_ends() {  # both arms and the shipped policy they start from, teacher-
     done
 }
 
-nostop_probe() {  # session 27: ctrl drives train paths 0-99 alone and never stops; the oracle labels every
-                  # state; ctrl scored teacher-forced on them (the states its own walk reaches)
-    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger --policy $R/s27_ctrl/final \
+nostop_collect() {  # nostop_collect POLICY NAME PATHS_A PATHS_B SEED: POLICY drives the two path ranges alone
+                    # (traj_NAME_a / _b, seeds SEED and SEED + 1) and never stops, the oracle labels every
+                    # state, features cached as they are computed; then relabelled to STOP within 1 m
+    local policy=$1 name=$2 paths_a=$3 paths_b=$4 seed=$5
+    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger --policy $policy \
              --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf --threads 1"
-    both "$c --paths 0:50 --features $R/cache_nostop_a --out $R/traj_nostop_a --seed 27" \
-         "$c --paths 50:100 --features $R/cache_nostop_b --out $R/traj_nostop_b --seed 28"
+    both "$c --paths $paths_a --features $R/cache_${name}_a --out $R/traj_${name}_a --seed $seed" \
+         "$c --paths $paths_b --features $R/cache_${name}_b --out $R/traj_${name}_b --seed $((seed + 1))"
     local r
     for r in a b; do
-        [[ -e $R/traj_nostop_${r}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop_$r" \
-            --out "$R/traj_nostop_${r}_d" --episodes "$WORLD" --split train --radius 1.0
+        [[ -e $R/traj_${name}_${r}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_${name}_$r" \
+            --out "$R/traj_${name}_${r}_d" --episodes "$WORLD" --split train --radius 1.0
     done
+}
+
+nostop_probe() {  # session 27: ctrl drives train paths 0-99 alone and never stops; the oracle labels every
+                  # state; ctrl scored teacher-forced on them (the states its own walk reaches)
+    nostop_collect "$R/s27_ctrl/final" nostop 0:50 50:100 27
     mkdir -p "$R/s27_scores"
     local v="${CLI[*]} validate-sft --policy $R/s27_ctrl/final --max-samples 128 --threads 1"
     both "$v --data $R/traj_nostop_a_d --cache $R/cache_nostop_a --out $R/s27_scores/ctrl_nostop_a.json" \
@@ -307,17 +314,8 @@ nostop_arms() {  # 150 more steps from ctrl: on train_a + b alone (plain150) and
 }
 
 nostop_round() {  # session 27, left running: nostop150 drives train paths 100-1599 alone and never stops,
-                  # the oracle labels (~20 s per trajectory per process; resumable, hours)
-    local c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger \
-             --policy $R/s27_nostop150/final --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 \
-             --learner-stop-threshold inf --threads 1"
-    both "$c --paths 100:850 --features $R/cache_nostop2_a --out $R/traj_nostop2_a --seed 29" \
-         "$c --paths 850:1600 --features $R/cache_nostop2_b --out $R/traj_nostop2_b --seed 30"
-    local r
-    for r in a b; do
-        [[ -e $R/traj_nostop2_${r}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop2_$r" \
-            --out "$R/traj_nostop2_${r}_d" --episodes "$WORLD" --split train --radius 1.0
-    done
+                  # the oracle labels (~13-20 s per trajectory per process; resumable, hours)
+    nostop_collect "$R/s27_nostop150/final" nostop2 100:850 850:1600 29
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
