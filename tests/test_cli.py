@@ -45,3 +45,30 @@ def test_serve_replay_runs_world_episodes_through_a_server_it_starts(tiny_checkp
     result = json.loads(out.read_text())
     assert result["episodes"] == 1 and result["all_actions_equal"]
     assert "every action equal: True" in capsys.readouterr().out
+
+
+def test_sigterm_stops_a_command_as_ctrl_c_does_and_its_finally_blocks_run(monkeypatch, capsys):
+    import os
+    import signal
+    import time
+
+    from adageovln import cli
+
+    flushed = []
+
+    def killed_while_writing(args):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(30)  # the handler interrupts this
+            return 0
+        finally:
+            flushed.append(True)  # where a writer flushes what the command finished
+
+    commands = [(name, text, add, killed_while_writing if name == "info" else run) for name, text, add, run in COMMANDS]
+    monkeypatch.setattr(cli, "COMMANDS", commands)
+    before = signal.getsignal(signal.SIGTERM)
+    started = time.monotonic()
+    assert main(["info"]) == 130
+    assert flushed == [True] and time.monotonic() - started < 10
+    assert capsys.readouterr().err == "adageovln info: interrupted; what it had finished is kept\n"
+    assert signal.getsignal(signal.SIGTERM) is before  # the caller's handler is back

@@ -96,6 +96,27 @@ def test_cached_features_equal_streaming_and_the_cache_resumes(data, tmp_path):
         build_feature_cache(policy.gfm, trajectories, tmp_path / "cache", other, progress=False)
 
 
+def test_an_interrupted_cache_build_keeps_the_trajectories_it_computed(data, tmp_path, monkeypatch):
+    from adageovln.training import feature_cache
+
+    policy = SFTTask(_config(data)).policy
+    config = FeatureCacheConfig(depths=policy.fusion.config.depths, image_size=policy.processor.config.gfm_image_size,
+                                shard_size=16)
+    computed = []
+
+    def compute_once_then_interrupt(gfm, frames, config):
+        if computed:
+            raise KeyboardInterrupt
+        computed.append(real_features(gfm, frames, config))
+        return computed[-1]
+
+    real_features = feature_cache.trajectory_features
+    monkeypatch.setattr(feature_cache, "trajectory_features", compute_once_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        build_feature_cache(policy.gfm, Trajectories(data), tmp_path / "cache", config, progress=False)
+    assert list(FeatureCache(tmp_path / "cache").index) == [Trajectories(data).entries[0].id]  # under one shard
+
+
 def test_several_data_roots_train_as_one_sample_index_with_their_own_caches(data, tmp_path):
     write_synthetic(tmp_path / "more", num_trajectories=2, frames=4, size=64, seed=1)
     single = SFTTask(_config(data))

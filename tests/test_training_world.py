@@ -75,6 +75,27 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
     assert again.written == 0 and again.skipped_existing == 2  # resumable
 
 
+def test_an_interrupted_collection_keeps_the_trajectories_it_finished(world, tmp_path, monkeypatch):
+    from adageovln.training import collection
+
+    written = []
+
+    def write_once_then_interrupt(*args, **kwargs):
+        if written:
+            raise KeyboardInterrupt  # Ctrl-C, or `kill` through the CLI, during the second trajectory
+        written.append(args[1])
+        real_write(*args, **kwargs)
+
+    real_write = collection._write
+    monkeypatch.setattr(collection, "_write", write_once_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        collect_in_world(world, "r2r", "train", tmp_path / "cut")
+    assert [e.id for e in Trajectories(tmp_path / "cut").entries] == written  # flushed though fewer than 10
+    monkeypatch.undo()
+    again = collect_in_world(world, "r2r", "train", tmp_path / "cut")
+    assert (again.written, again.skipped_existing) == (1, 1)
+
+
 def test_dagger_labels_learner_states_with_the_teacher(world, tmp_path):
     env, episodes = world_env(world, "r2r", "train", render_depth=False)
     teacher_labels = []

@@ -4,12 +4,14 @@ The subcommands live by area in this package (`info`, `world`, `memory`, `traini
 `evaluation`), each listing its `COMMANDS` as (name, help, add_arguments, run); keep the heavy
 imports inside `run` so that `adageovln --help` stays fast. Bad input (any
 `adageovln.errors.InputError`) is one line on stderr and exit status 2 (`main`); `--debug` shows
-its traceback. Any other exception is a bug and keeps its traceback.
+its traceback. Any other exception is a bug and keeps its traceback. `kill` (SIGTERM) stops a
+command as Ctrl-C does: its writers flush what it finished, and it exits with status 130.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from adageovln.cli import evaluation, info, memory, serving, training, world
@@ -42,10 +44,21 @@ def main(argv: list[str] | None = None) -> int:
     from adageovln.errors import InputError
 
     args = build_parser().parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"adageovln {args.command}: interrupted; what it had finished is kept", file=sys.stderr)
+        return 130
     except InputError as exc:
         if args.debug:
             raise
         print(f"adageovln {args.command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum, frame) -> None:
+    """SIGTERM handler: raise KeyboardInterrupt, so that `finally` blocks flush what a command wrote."""
+    raise KeyboardInterrupt(f"signal {signum}")

@@ -305,7 +305,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                 if saver is not None:
                     saver.writer.flush()
         raise ValueError(f"mode must be 'oracle', 'gt' or 'dagger', got {mode!r}")
-    finally:
+    finally:  # an interrupted collection keeps every trajectory it finished (the features are flushed above)
+        writer.flush()
         env.close()
 
 

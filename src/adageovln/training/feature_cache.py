@@ -205,13 +205,15 @@ def build_feature_cache(gfm, trajectories: Trajectories, folder: str | Path, con
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="cache GFM features", unit="traj")
-    for tid in todo:
-        writer.add(tid, trajectory_features(gfm, _frames(trajectories, tid, config.image_size).to(_device(gfm)), config))
+    try:
+        for tid in todo:
+            writer.add(tid, trajectory_features(gfm, _frames(trajectories, tid, config.image_size).to(_device(gfm)), config))
+            if bar is not None:
+                bar.update(1)
+    finally:  # an interrupted build keeps every trajectory it computed
+        writer.flush()
         if bar is not None:
-            bar.update(1)
-    writer.flush()
-    if bar is not None:
-        bar.close()
+            bar.close()
     return FeatureCache(folder)
 
 
