@@ -40,7 +40,8 @@ R=${RECIPE_RUNS:-runs}  # where the run folders go (git-ignored runs/ by default
 DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
-        dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round)
+        dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
+        nostop_train)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -313,15 +314,31 @@ nostop_arms() {  # 150 more steps from ctrl: on train_a + b alone (plain150) and
          "$e --checkpoint $R/s27_nostop150/final $(resumed "$R/eval_s27_nostop150_vu40")"
 }
 
-nostop_round() {  # session 27, left running: nostop150 drives train paths 100-1599 alone and never stops,
-                  # the oracle labels (~13-20 s per trajectory per process; resumable, hours)
-    nostop_collect "$R/s27_nostop150/final" nostop2 100:850 850:1600 29
+nostop_round() {  # session 28: nostop150 drives train paths NOSTOP2_A and NOSTOP2_B alone and never stops, the
+                  # oracle labels (~19 s per trajectory per process, 4,016 s)
+    nostop_collect "$R/s27_nostop150/final" nostop2 "$NOSTOP2_A" "$NOSTOP2_B" 29
+}
+
+NOSTOP2_A=100:309  # the train paths session 28 drove in its hour (209 + 208 trajectories); the rest of
+NOSTOP2_B=850:1058  # 100-1599 is for the next round, driven by the policy this one trains
+NOSTOP_DATA=("$R"/traj_nostop_{a,b}_d "$R"/traj_nostop2_{a,b}_d)
+NOSTOP_CACHE=("$R"/cache_nostop_{a,b} "$R"/cache_nostop2_{a,b})
+
+nostop_train() {  # session 28: 300 more steps from nostop150 on train_a + b and the four no-STOP roots (round2),
+                  # beside nostop150 on gate C3's protocol; then round2 and the shipped policy on it
+    local e="${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 100 --episode-selection houses \
+             --workers 1 --threads 1 --no-progress"
+    both "bash $SELF _from_nostop150 $R/s28_round2 ${ORACLE_DATA[*]} ${NOSTOP_DATA[*]} -- ${ORACLE_CACHE[*]} ${NOSTOP_CACHE[*]}" \
+         "$e --checkpoint $R/s27_nostop150/final $(resumed "$R/eval_s27_nostop150_vu100h")"
+    both "$e --checkpoint $R/s28_round2/final $(resumed "$R/eval_s28_round2_vu100h")" \
+         "$e --checkpoint checkpoints/small $(resumed "$R/eval_shipped_vu100h")"
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
     _relabel) relabel_root "$2" "$3"; exit 0 ;;
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _from_ctrl) out=$2; shift 2; step_hint_sft "$R/s27_ctrl/final" "$out" 150 3e-4 1 "$@"; exit 0 ;;
+    _from_nostop150) out=$2; shift 2; step_hint_sft "$R/s27_nostop150/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
 esac
 if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 / dagger_k1 in a child process
