@@ -41,7 +41,7 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train)
+        nostop_train nostop_mix)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -332,6 +332,15 @@ nostop_train() {  # session 28: 300 more steps from nostop150 on train_a + b and
          "$e --checkpoint $R/s27_nostop150/final $(resumed "$R/eval_s27_nostop150_vu100h")"
     both "$e --checkpoint $R/s28_round2/final $(resumed "$R/eval_s28_round2_vu100h")" \
          "$e --checkpoint checkpoints/small $(resumed "$R/eval_shipped_vu100h")"
+}
+
+nostop_mix() {  # session 28: round2's recipe with the oracle roots four times over (54% of the frames, not 22%:
+                # round2 learned not to stop), then gate C3's protocol
+    local oracle4=("${ORACLE_DATA[@]}" "${ORACLE_DATA[@]}" "${ORACLE_DATA[@]}" "${ORACLE_DATA[@]}")
+    local cache4=("${ORACLE_CACHE[@]}" "${ORACLE_CACHE[@]}" "${ORACLE_CACHE[@]}" "${ORACLE_CACHE[@]}")
+    bash "$SELF" _from_nostop150 "$R/s28_mix" "${oracle4[@]}" "${NOSTOP_DATA[@]}" -- "${cache4[@]}" "${NOSTOP_CACHE[@]}"
+    "${CLI[@]}" eval --checkpoint "$R/s28_mix/final" --data-dir "$WORLD" --split val_unseen --num-episodes 100 \
+        --episode-selection houses --workers 2 --threads 1 --no-progress $(resumed "$R/eval_s28_mix_vu100h")
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
