@@ -12,8 +12,10 @@
 # turn runs weighted, against a plain continuation (turn_ends), both scored teacher-forced and in
 # the closed loop on training paths and val_unseen (eval_turn_ends); the better arm driving 100
 # training paths without stopping, scored on those states (nostop_probe), and 150 more steps
-# with and without them (nostop_arms), and nostop150 over the other 1,500 training paths
-# (nostop_round). Every stage writes
+# with and without them (nostop_arms); session 28: nostop150 over 417 more training paths
+# (nostop_round), 300 more steps on every no-STOP root with nostop150, round2 and the shipped
+# policy on gate C3 (nostop_train), and the same steps with the oracle roots four times over
+# (nostop_mix). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -29,9 +31,9 @@
 #
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
-# eval_turn_ends, nostop_probe, nostop_arms, nostop_round. Wall times on a 2-core AMD EPYC (AVX2,
-# fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh clone", and the
-# sessions 24-27 sections).
+# eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix. Wall times on
+# a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh
+# clone", and the sessions 24-28 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
 cd "$(dirname "$SELF")/.."
