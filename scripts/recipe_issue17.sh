@@ -317,7 +317,7 @@ nostop_arms() {  # 150 more steps from ctrl: on train_a + b alone (plain150) and
 }
 
 nostop_round() {  # session 28: nostop150 drives train paths NOSTOP2_A and NOSTOP2_B alone and never stops, the
-                  # oracle labels (~19 s per trajectory per process, 4,016 s)
+                  # oracle labels (~19 s per trajectory per process, 4,030 s)
     nostop_collect "$R/s27_nostop150/final" nostop2 "$NOSTOP2_A" "$NOSTOP2_B" 29
 }
 
