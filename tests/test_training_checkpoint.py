@@ -77,6 +77,22 @@ def test_end_at_saves_that_step_on_the_full_schedule_and_resume_goes_on(data, tm
         train_policy(config, tmp_path / "late", end_at=5, log=_quiet)
 
 
+def test_resuming_a_finished_run_leaves_its_final_folder_as_it_was(data, tmp_path):
+    from adageovln.checkpoints import checkpoint_digest
+
+    config = _config(data)
+    train_policy(config, tmp_path / "run", log=_quiet)
+    final = tmp_path / "run" / "final"
+    summary, digest = (final / "training_summary.json").read_text(), checkpoint_digest(final)
+    messages = []
+    _, result = train_policy(config, tmp_path / "run", resume=True, log=messages.append)
+    assert result.resumed_from == 4 and result.steps == 4
+    assert (final / "training_summary.json").read_text() == summary  # not the resumed session's empty one
+    assert json.loads(summary)["last"]  # the first session's last metrics
+    assert checkpoint_digest(final) == digest  # evaluations keyed on the digest still resume
+    assert any("had finished before" in m for m in messages)
+
+
 def test_geometry_pretraining_killed_by_sigkill_resumes_exactly(tmp_path):
     write_synthetic(tmp_path / "data", num_trajectories=2, frames=4, size=28)
     env = {**os.environ, "PYTHONPATH": str(REPO / "src"), "OMP_NUM_THREADS": "1"}

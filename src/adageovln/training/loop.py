@@ -174,6 +174,15 @@ class RunResult:
         return {"steps": self.steps, "seconds_this_session": round(self.seconds, 1), "last": self.last_metrics,
                 "resumed_from": self.resumed_from}
 
+    def writes_final(self, run_dir: str | Path, max_steps: int) -> bool:
+        """Whether the run should (re)write `{run_dir}/final`: it reached `max_steps` and is not a
+        resume of a run that had finished and written `final/` before. Rewriting that folder would
+        replace the first session's summary with an empty one and change the folder's digest, on
+        which evaluations of the checkpoint resume."""
+        if self.steps < max_steps:
+            return False
+        return not (self.resumed_from == self.steps and (Path(run_dir) / "final" / "training_summary.json").is_file())
+
 
 def train(
     task: Task,
