@@ -31,7 +31,7 @@
 #
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
-# eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix. Wall times on
+# eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3. Wall times on
 # a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh
 # clone", and the sessions 24-28 sections).
 set -euo pipefail
@@ -43,7 +43,7 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train nostop_mix)
+        nostop_train nostop_mix nostop_round3)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -323,6 +323,13 @@ nostop_round() {  # session 28: nostop150 drives train paths NOSTOP2_A and NOSTO
 
 NOSTOP2_A=100:309  # the train paths session 28 drove in its hour (209 + 208 trajectories); the rest of
 NOSTOP2_B=850:1058  # 100-1599 is for the next round, driven by the policy this one trains
+nostop_round3() {  # session 29: mix (the closer walker of the two on C3) drives train paths NOSTOP3_A and
+                   # NOSTOP3_B alone and never stops, the oracle labels
+    nostop_collect "$R/s28_mix/final" nostop3 "$NOSTOP3_A" "$NOSTOP3_B" 31
+}
+
+NOSTOP3_A=309:849  # the rest of the train paths no policy has driven yet
+NOSTOP3_B=1058:1600
 NOSTOP_DATA=("$R"/traj_nostop_{a,b}_d "$R"/traj_nostop2_{a,b}_d)
 NOSTOP_CACHE=("$R"/cache_nostop_{a,b} "$R"/cache_nostop2_{a,b})
 
