@@ -15,7 +15,9 @@
 # with and without them (nostop_arms); session 28: nostop150 over 417 more training paths
 # (nostop_round), 300 more steps on every no-STOP root with nostop150, round2 and the shipped
 # policy on gate C3 (nostop_train), and the same steps with the oracle roots four times over
-# (nostop_mix). Every stage writes
+# (nostop_mix); session 29: mix over the train paths no policy had driven (nostop_round3), then
+# 300 steps from mix on every no-STOP root with their STOP within 1 m or 2 m, and both on gate C3
+# (nostop_train3). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -31,9 +33,9 @@
 #
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
-# eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3. Wall times on
-# a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding issue 17's runs from a fresh
-# clone", and the sessions 24-28 sections).
+# eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
+# nostop_train3. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
 cd "$(dirname "$SELF")/.."
@@ -43,7 +45,7 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train nostop_mix nostop_round3)
+        nostop_train nostop_mix nostop_round3 nostop_train3)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -290,10 +292,15 @@ nostop_collect() {  # nostop_collect POLICY NAME PATHS_A PATHS_B SEED: POLICY dr
              --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf --threads 1"
     both "$c --paths $paths_a --features $R/cache_${name}_a --out $R/traj_${name}_a --seed $seed" \
          "$c --paths $paths_b --features $R/cache_${name}_b --out $R/traj_${name}_b --seed $((seed + 1))"
-    local r
+    relabel_learner "$name" 1.0 d
+}
+
+relabel_learner() {  # relabel_learner NAME RADIUS SUFFIX: traj_NAME_{a,b} with STOP within RADIUS m, into
+                     # traj_NAME_{a,b}_SUFFIX
+    local name=$1 radius=$2 suffix=$3 r
     for r in a b; do
-        [[ -e $R/traj_${name}_${r}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_${name}_$r" \
-            --out "$R/traj_${name}_${r}_d" --episodes "$WORLD" --split train --radius 1.0
+        [[ -e $R/traj_${name}_${r}_$suffix/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_${name}_$r" \
+            --out "$R/traj_${name}_${r}_$suffix" --episodes "$WORLD" --split train --radius "$radius"
     done
 }
 
@@ -331,6 +338,9 @@ nostop_round3() {  # session 29: mix (the closer walker of the two on C3) drives
 NOSTOP3_A=309:849  # the rest of the train paths no policy has driven yet
 NOSTOP3_B=1058:1600
 NOSTOP_DATA=("$R"/traj_nostop_{a,b}_d "$R"/traj_nostop2_{a,b}_d)
+NOSTOP3_DATA=("$R"/traj_nostop{,2,3}_{a,b}_d)  # every no-STOP root after round 3: STOP within 1 m
+NOSTOP3_R20=("$R"/traj_nostop{,2,3}_{a,b}_r20)  # the same with STOP within 2 m
+NOSTOP3_CACHE=("$R"/cache_nostop{,2,3}_{a,b})
 NOSTOP_CACHE=("$R"/cache_nostop_{a,b} "$R"/cache_nostop2_{a,b})
 
 nostop_train() {  # session 28: 300 more steps from nostop150 on train_a + b and the four no-STOP roots (round2),
@@ -352,10 +362,26 @@ nostop_mix() {  # session 28: round2's recipe with the oracle roots four times o
         --episode-selection houses --workers 2 --threads 1 --no-progress $(resumed "$R/eval_s28_mix_vu100h")
 }
 
+nostop_train3() {  # session 29: 300 more steps from mix on the oracle roots six times over and every no-STOP root,
+                   # their STOP within 1 m (s29_r10) or within 2 m (s29_r20: every such frame a success),
+                   # side by side; then both on gate C3's protocol, side by side
+    local r
+    for r in nostop nostop2 nostop3; do relabel_learner $r 2.0 r20; done
+    local oracle6=() cache6=() i
+    for i in 1 2 3 4 5 6; do oracle6+=("${ORACLE_DATA[@]}"); cache6+=("${ORACLE_CACHE[@]}"); done
+    both "bash $SELF _from $R/s28_mix/final $R/s29_r10 ${oracle6[*]} ${NOSTOP3_DATA[*]} -- ${cache6[*]} ${NOSTOP3_CACHE[*]}" \
+         "bash $SELF _from $R/s28_mix/final $R/s29_r20 ${oracle6[*]} ${NOSTOP3_R20[*]} -- ${cache6[*]} ${NOSTOP3_CACHE[*]}"
+    local e="${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 100 --episode-selection houses \
+             --workers 1 --threads 1 --no-progress"
+    both "$e --checkpoint $R/s29_r10/final $(resumed "$R/eval_s29_r10_vu100h")" \
+         "$e --checkpoint $R/s29_r20/final $(resumed "$R/eval_s29_r20_vu100h")"
+}
+
 case ${1:-} in  # the pieces run by the stages above in a child process
     _relabel) relabel_root "$2" "$3"; exit 0 ;;
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _from_ctrl) out=$2; shift 2; step_hint_sft "$R/s27_ctrl/final" "$out" 150 3e-4 1 "$@"; exit 0 ;;
+    _from) init=$2 out=$3; shift 3; step_hint_sft "$init" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _from_nostop150) out=$2; shift 2; step_hint_sft "$R/s27_nostop150/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
 esac
