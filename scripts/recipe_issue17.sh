@@ -335,8 +335,8 @@ nostop_round3() {  # session 29: mix (the closer walker of the two on C3) drives
     nostop_collect "$R/s28_mix/final" nostop3 "$NOSTOP3_A" "$NOSTOP3_B" 31
 }
 
-NOSTOP3_A=309:849  # the rest of the train paths no policy has driven yet
-NOSTOP3_B=1058:1600
+NOSTOP3_A=309:464  # the train paths session 29 drove in the 80 minutes it set aside (155 + 155); the rest
+NOSTOP3_B=1058:1213  # of 309-849 and 1058-1599 is for the next round
 NOSTOP_DATA=("$R"/traj_nostop_{a,b}_d "$R"/traj_nostop2_{a,b}_d)
 NOSTOP3_DATA=("$R"/traj_nostop{,2,3}_{a,b}_d)  # every no-STOP root after round 3: STOP within 1 m
 NOSTOP3_R20=("$R"/traj_nostop{,2,3}_{a,b}_r20)  # the same with STOP within 2 m
