@@ -331,7 +331,8 @@ nostop_round() {  # session 28: nostop150 drives train paths NOSTOP2_A and NOSTO
 NOSTOP2_A=100:309  # the train paths session 28 drove in its hour (209 + 208 trajectories); the rest of
 NOSTOP2_B=850:1058  # 100-1599 is for the next round, driven by the policy this one trains
 nostop_round3() {  # session 29: mix (the closer walker of the two on C3) drives train paths NOSTOP3_A and
-                   # NOSTOP3_B alone and never stops, the oracle labels
+                   # NOSTOP3_B alone and never stops, the oracle labels (~21 s per trajectory per process;
+                   # 4,800 s, the first 50 min beside mix's C3 run)
     nostop_collect "$R/s28_mix/final" nostop3 "$NOSTOP3_A" "$NOSTOP3_B" 31
 }
 
@@ -364,7 +365,7 @@ nostop_mix() {  # session 28: round2's recipe with the oracle roots four times o
 
 nostop_train3() {  # session 29: 300 more steps from mix on the oracle roots six times over and every no-STOP root,
                    # their STOP within 1 m (s29_r10) or within 2 m (s29_r20: every such frame a success),
-                   # side by side; then both on gate C3's protocol, side by side
+                   # side by side (1,686 s each); then both on gate C3's protocol, side by side
     local r
     for r in nostop nostop2 nostop3; do relabel_learner $r 2.0 r20; done
     local oracle6=() cache6=() i
