@@ -332,7 +332,7 @@ NOSTOP2_A=100:309  # the train paths session 28 drove in its hour (209 + 208 tra
 NOSTOP2_B=850:1058  # 100-1599 is for the next round, driven by the policy this one trains
 nostop_round3() {  # session 29: mix (the closer walker of the two on C3) drives train paths NOSTOP3_A and
                    # NOSTOP3_B alone and never stops, the oracle labels (~21 s per trajectory per process;
-                   # 4,840 s until killed, the first 45 min beside mix's C3 run)
+                   # 4,840 s until killed, the first 41 min beside mix's C3 run)
     nostop_collect "$R/s28_mix/final" nostop3 "$NOSTOP3_A" "$NOSTOP3_B" 31
 }
 
