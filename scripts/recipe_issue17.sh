@@ -191,6 +191,13 @@ policy_c() {
         -- "${ORACLE_CACHE[@]}" "${ROUND1_CACHE[@]}" "${ROUND2_CACHE[@]}"
 }
 
+times() {  # times N WORD...: the words N times over (a root passed N times weighs N times; paths have no spaces)
+    local n=$1 i words=()
+    shift
+    for ((i = 0; i < n; i++)); do words+=("$@"); done
+    echo "${words[*]}"
+}
+
 resumed() {  # resumed OUT: --resume when the run folder OUT was started before
     [[ -e $1/config.json ]] && echo "--resume --out $1" || echo "--out $1"
 }
@@ -339,16 +346,16 @@ nostop_round3() {  # session 29: mix (the closer walker of the two on C3) drives
 NOSTOP3_A=309:464  # the train paths session 29 drove in the 80 minutes it set aside (155 + 155); the rest
 NOSTOP3_B=1058:1213  # of 309-849 and 1058-1599 is for the next round
 NOSTOP_DATA=("$R"/traj_nostop_{a,b}_d "$R"/traj_nostop2_{a,b}_d)
+NOSTOP_CACHE=("$R"/cache_nostop_{a,b} "$R"/cache_nostop2_{a,b})
 NOSTOP3_DATA=("$R"/traj_nostop{,2,3}_{a,b}_d)  # every no-STOP root after round 3: STOP within 1 m
 NOSTOP3_R20=("$R"/traj_nostop{,2,3}_{a,b}_r20)  # the same with STOP within 2 m
 NOSTOP3_CACHE=("$R"/cache_nostop{,2,3}_{a,b})
-NOSTOP_CACHE=("$R"/cache_nostop_{a,b} "$R"/cache_nostop2_{a,b})
 
 nostop_train() {  # session 28: 300 more steps from nostop150 on train_a + b and the four no-STOP roots (round2),
                   # beside nostop150 on gate C3's protocol; then round2 and the shipped policy on it
     local e="${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 100 --episode-selection houses \
              --workers 1 --threads 1 --no-progress"
-    both "bash $SELF _from_nostop150 $R/s28_round2 ${ORACLE_DATA[*]} ${NOSTOP_DATA[*]} -- ${ORACLE_CACHE[*]} ${NOSTOP_CACHE[*]}" \
+    both "bash $SELF _from $R/s27_nostop150/final $R/s28_round2 ${ORACLE_DATA[*]} ${NOSTOP_DATA[*]} -- ${ORACLE_CACHE[*]} ${NOSTOP_CACHE[*]}" \
          "$e --checkpoint $R/s27_nostop150/final $(resumed "$R/eval_s27_nostop150_vu100h")"
     both "$e --checkpoint $R/s28_round2/final $(resumed "$R/eval_s28_round2_vu100h")" \
          "$e --checkpoint checkpoints/small $(resumed "$R/eval_shipped_vu100h")"
@@ -356,9 +363,8 @@ nostop_train() {  # session 28: 300 more steps from nostop150 on train_a + b and
 
 nostop_mix() {  # session 28: round2's recipe with the oracle roots four times over (54% of the frames, not 22%:
                 # round2 learned not to stop), then gate C3's protocol
-    local oracle4=("${ORACLE_DATA[@]}" "${ORACLE_DATA[@]}" "${ORACLE_DATA[@]}" "${ORACLE_DATA[@]}")
-    local cache4=("${ORACLE_CACHE[@]}" "${ORACLE_CACHE[@]}" "${ORACLE_CACHE[@]}" "${ORACLE_CACHE[@]}")
-    bash "$SELF" _from_nostop150 "$R/s28_mix" "${oracle4[@]}" "${NOSTOP_DATA[@]}" -- "${cache4[@]}" "${NOSTOP_CACHE[@]}"
+    bash "$SELF" _from "$R/s27_nostop150/final" "$R/s28_mix" $(times 4 "${ORACLE_DATA[@]}") "${NOSTOP_DATA[@]}" \
+        -- $(times 4 "${ORACLE_CACHE[@]}") "${NOSTOP_CACHE[@]}"
     "${CLI[@]}" eval --checkpoint "$R/s28_mix/final" --data-dir "$WORLD" --split val_unseen --num-episodes 100 \
         --episode-selection houses --workers 2 --threads 1 --no-progress $(resumed "$R/eval_s28_mix_vu100h")
 }
@@ -368,10 +374,10 @@ nostop_train3() {  # session 29: 300 more steps from mix on the oracle roots six
                    # side by side (1,686 s each); then both on gate C3's protocol, side by side
     local r
     for r in nostop nostop2 nostop3; do relabel_learner $r 2.0 r20; done
-    local oracle6=() cache6=() i
-    for i in 1 2 3 4 5 6; do oracle6+=("${ORACLE_DATA[@]}"); cache6+=("${ORACLE_CACHE[@]}"); done
-    both "bash $SELF _from $R/s28_mix/final $R/s29_r10 ${oracle6[*]} ${NOSTOP3_DATA[*]} -- ${cache6[*]} ${NOSTOP3_CACHE[*]}" \
-         "bash $SELF _from $R/s28_mix/final $R/s29_r20 ${oracle6[*]} ${NOSTOP3_R20[*]} -- ${cache6[*]} ${NOSTOP3_CACHE[*]}"
+    local oracle6 cache6
+    oracle6=$(times 6 "${ORACLE_DATA[@]}") cache6=$(times 6 "${ORACLE_CACHE[@]}")
+    both "bash $SELF _from $R/s28_mix/final $R/s29_r10 $oracle6 ${NOSTOP3_DATA[*]} -- $cache6 ${NOSTOP3_CACHE[*]}" \
+         "bash $SELF _from $R/s28_mix/final $R/s29_r20 $oracle6 ${NOSTOP3_R20[*]} -- $cache6 ${NOSTOP3_CACHE[*]}"
     local e="${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 100 --episode-selection houses \
              --workers 1 --threads 1 --no-progress"
     both "$e --checkpoint $R/s29_r10/final $(resumed "$R/eval_s29_r10_vu100h")" \
@@ -383,7 +389,6 @@ case ${1:-} in  # the pieces run by the stages above in a child process
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _from_ctrl) out=$2; shift 2; step_hint_sft "$R/s27_ctrl/final" "$out" 150 3e-4 1 "$@"; exit 0 ;;
     _from) init=$2 out=$3; shift 3; step_hint_sft "$init" "$out" 300 3e-4 1 "$@"; exit 0 ;;
-    _from_nostop150) out=$2; shift 2; step_hint_sft "$R/s27_nostop150/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
 esac
 if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 / dagger_k1 in a child process

@@ -168,20 +168,15 @@ class RunResult:
     seconds: float
     last_metrics: dict[str, float]
     resumed_from: int | None
+    # the run reached max_steps and `{run_dir}/final` is to be written: False also for a resume of a
+    # run that had finished and written it before (rewriting it would replace that session's summary
+    # with an empty one and change the folder's digest, on which evaluations of the checkpoint resume)
+    writes_final: bool = False
 
     def summary(self) -> dict:
         """The run's `training_summary.json` fields: steps, this session's seconds, last metrics, resumed step."""
         return {"steps": self.steps, "seconds_this_session": round(self.seconds, 1), "last": self.last_metrics,
                 "resumed_from": self.resumed_from}
-
-    def writes_final(self, run_dir: str | Path, max_steps: int) -> bool:
-        """Whether the run should (re)write `{run_dir}/final`: it reached `max_steps` and is not a
-        resume of a run that had finished and written `final/` before. Rewriting that folder would
-        replace the first session's summary with an empty one and change the folder's digest, on
-        which evaluations of the checkpoint resume."""
-        if self.steps < max_steps:
-            return False
-        return not (self.resumed_from == self.steps and (Path(run_dir) / "final" / "training_summary.json").is_file())
 
 
 def train(
@@ -245,7 +240,11 @@ def train(
             logger.validation(step, task)
         if loop.save_every and (step % loop.save_every == 0 or step == last_step):
             _save(manager, task, optimizer, scheduler, step, step * loop.global_batch, ctx)
-    return RunResult(step, time.perf_counter() - logger.started, last, resumed_from)
+    finished_before = resumed_from == loop.max_steps and (run_dir / "final" / "training_summary.json").is_file()
+    if finished_before and ctx.is_main:
+        log(f"{run_dir} had finished before; {run_dir / 'final'} is left as it was")
+    return RunResult(step, time.perf_counter() - logger.started, last, resumed_from,
+                     writes_final=step >= loop.max_steps and not finished_before)
 
 
 def _restore(restored, model: nn.Module, optimizer, scheduler, ctx: DistContext, log: Callable[[str], None]) -> int | None:

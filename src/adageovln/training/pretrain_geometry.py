@@ -155,10 +155,7 @@ def pretrain_geometry(config: GeometryPretrainConfig, out: str | Path, resume: b
         init_file.write_text(json.dumps(evaluate_depth(task.model, task.val, config.val_clips), indent=2) + "\n")
     result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
                    stop_after=stop_after, end_at=end_at, log=log)
-    reached_end = ctx.is_main and result.steps >= config.loop.max_steps
-    if reached_end and not result.writes_final(out, config.loop.max_steps):
-        log(f"{out} had finished before; {out / 'final'} is left as it was")
-    elif reached_end:
+    if ctx.is_main and result.writes_final:
         task.model.save_pretrained(out / "final")
         summary = result.summary()
         if task.val is not None:

@@ -638,9 +638,7 @@ def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: 
     run_config = {"command": "train", **config_dict(config)}
     result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
                    parameters=task.parameters(), stop_after=stop_after, end_at=end_at, log=log)
-    done = result.writes_final(out, config.loop.max_steps)
-    if ctx.is_main and not done and result.steps >= config.loop.max_steps:
-        log(f"{out} had finished before; {out / 'final'} is left as it was")
+    done = result.writes_final
     if done and ctx.enabled and ctx.sharding == "fsdp":
         from adageovln.training.distributed import full_state_dict
 
