@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -85,12 +86,26 @@ def test_resuming_a_finished_run_leaves_its_final_folder_as_it_was(data, tmp_pat
     final = tmp_path / "run" / "final"
     summary, digest = (final / "training_summary.json").read_text(), checkpoint_digest(final)
     messages = []
-    _, result = train_policy(config, tmp_path / "run", resume=True, log=messages.append)
-    assert result.resumed_from == 4 and result.steps == 4
+    task, result = train_policy(config, tmp_path / "run", resume=True, log=messages.append)
+    assert task is None  # nothing loaded: no model, data or cache
+    assert result.resumed_from == 4 and result.steps == 4 and not result.writes_final
+    assert result.last_metrics == json.loads(summary)["last"] != {}  # the first session's last metrics
     assert (final / "training_summary.json").read_text() == summary  # not the resumed session's empty one
-    assert json.loads(summary)["last"]  # the first session's last metrics
     assert checkpoint_digest(final) == digest  # evaluations keyed on the digest still resume
-    assert any("had finished before" in m for m in messages)
+    assert sum("had finished before" in m for m in messages) == 1
+    config.optim.lr *= 2  # another config is not "finished": the resume's config check refuses it
+    with pytest.raises(CheckpointError, match="different config"):
+        train_policy(config, tmp_path / "run", resume=True, log=_quiet)
+
+
+def test_a_run_killed_after_its_last_checkpoint_writes_final_on_resume(data, tmp_path):
+    config = _config(data)
+    train_policy(config, tmp_path / "run", log=_quiet)
+    final = tmp_path / "run" / "final"
+    shutil.rmtree(final)  # as if killed between the step-4 checkpoint and writing final/
+    task, result = train_policy(config, tmp_path / "run", resume=True, log=_quiet)
+    assert task is not None and result.writes_final
+    assert (final / "training_summary.json").is_file() and (final / "model.safetensors").is_file()
 
 
 def test_geometry_pretraining_killed_by_sigkill_resumes_exactly(tmp_path):

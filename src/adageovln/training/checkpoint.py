@@ -197,6 +197,23 @@ class CheckpointManager:
             return None
         return self.dir / pointer.read_text().strip()
 
+    def latest_step(self) -> int | None:
+        """The step the latest checkpoint's manifest names, its files not verified (cheap); None
+        when there is no checkpoint, or its manifest cannot be read (`load` then says why)."""
+        folder = self.latest()
+        try:
+            return int(json.loads((folder / MANIFEST).read_text())["step"]) if folder is not None else None
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+
+    def same_config(self) -> bool:
+        """Whether the run folder's saved config has this manager's fingerprint (False when there is
+        none or it cannot be read: `start` then says why)."""
+        try:
+            return fingerprint(json.loads((self.run_dir / RUN_CONFIG).read_text())) == self.fingerprint
+        except (OSError, ValueError):
+            return False
+
     def verify(self, folder: Path) -> dict:
         """The manifest of a checkpoint folder after checking version, fingerprint and hashes."""
         manifest_path = folder / MANIFEST

@@ -169,14 +169,35 @@ class RunResult:
     last_metrics: dict[str, float]
     resumed_from: int | None
     # the run reached max_steps and `{run_dir}/final` is to be written: False also for a resume of a
-    # run that had finished and written it before (rewriting it would replace that session's summary
-    # with an empty one and change the folder's digest, on which evaluations of the checkpoint resume)
+    # run that had finished and written it before (`finished_before`)
     writes_final: bool = False
 
     def summary(self) -> dict:
         """The run's `training_summary.json` fields: steps, this session's seconds, last metrics, resumed step."""
         return {"steps": self.steps, "seconds_this_session": round(self.seconds, 1), "last": self.last_metrics,
                 "resumed_from": self.resumed_from}
+
+
+def finished_before(run_dir: str | Path, run_config: dict, max_steps: int, ctx: DistContext | None = None,
+                    log: Callable[[str], None] = print) -> RunResult | None:
+    """The result of a resume of a run that had reached `max_steps` and written `{run_dir}/final`
+    before, read from its files alone (no model, data or cache loaded; nothing written), or None.
+
+    Its `final/` is left as it was: rewriting it would replace that session's summary with an empty
+    one and change the folder's digest, on which evaluations of the checkpoint resume. A run folder
+    of another config is not finished: the resume goes on, and its config check raises."""
+    run_dir = Path(run_dir)
+    manager = CheckpointManager(run_dir, run_config)
+    summary_path = run_dir / "final" / "training_summary.json"
+    if not (summary_path.is_file() and manager.same_config() and manager.latest_step() == max_steps):
+        return None
+    try:
+        last = json.loads(summary_path.read_text()).get("last", {})
+    except ValueError:
+        last = {}
+    if (ctx or DistContext()).is_main:
+        log(f"{run_dir} had finished before ({max_steps} steps); {run_dir / 'final'} is left as it was")
+    return RunResult(max_steps, 0.0, last, max_steps, writes_final=False)
 
 
 def train(
@@ -205,6 +226,9 @@ def train(
     last_step = loop.max_steps if end_at is None else end_at
     ctx = ctx or DistContext()
     run_dir = Path(run_dir)
+    done = finished_before(run_dir, run_config, loop.max_steps, ctx, log) if resume else None
+    if done is not None:
+        return done
     manager = CheckpointManager(run_dir, run_config, keep=loop.keep)
     if ctx.is_main:
         manager.start(resume)
@@ -240,11 +264,8 @@ def train(
             logger.validation(step, task)
         if loop.save_every and (step % loop.save_every == 0 or step == last_step):
             _save(manager, task, optimizer, scheduler, step, step * loop.global_batch, ctx)
-    finished_before = resumed_from == loop.max_steps and (run_dir / "final" / "training_summary.json").is_file()
-    if finished_before and ctx.is_main:
-        log(f"{run_dir} had finished before; {run_dir / 'final'} is left as it was")
     return RunResult(step, time.perf_counter() - logger.started, last, resumed_from,
-                     writes_final=step >= loop.max_steps and not finished_before)
+                     writes_final=step >= loop.max_steps)
 
 
 def _restore(restored, model: nn.Module, optimizer, scheduler, ctx: DistContext, log: Callable[[str], None]) -> int | None:

@@ -23,7 +23,7 @@ from adageovln.geometry import VGGT, VGGTConfig
 from adageovln.training.distributed import DistContext
 from adageovln.training.geometry_clips import GeometryClips
 from adageovln.training.geometry_losses import GeometryLossConfig, depth_metrics, geometry_loss, make_targets
-from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
+from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, finished_before, save_recipe, train
 
 
 @dataclass
@@ -143,12 +143,17 @@ def pretrain_geometry(config: GeometryPretrainConfig, out: str | Path, resume: b
                       log=print):
     """Pretrain (or resume) into `out`; the final GFM is written to `{out}/final` (save_pretrained).
 
-    `end_at`: end at this step (its checkpoint's `model/` is the result; no `final/`), see `loop.train`."""
-    task = GeometryTask(config)
+    `end_at`: end at this step (its checkpoint's `model/` is the result; no `final/`), see `loop.train`.
+    Returns (task, result); (None, result) for a resume of a run that had finished before, which
+    loads nothing (`loop.finished_before`)."""
     out = Path(out)
     ctx = ctx or DistContext()
-    save_recipe(config, out, ctx)
     run_config = {"command": "pretrain-geometry", **config_dict(config)}
+    done = finished_before(out, run_config, config.loop.max_steps, ctx, log) if resume else None
+    if done is not None:
+        return None, done
+    task = GeometryTask(config)
+    save_recipe(config, out, ctx)
     init_file = out / "init_validation.json"
     if ctx.is_main and task.val is not None and not resume and not init_file.exists():
         out.mkdir(parents=True, exist_ok=True)

@@ -40,7 +40,7 @@ from adageovln.training.instruction_match import (
     match_targets,
     with_other_instruction,
 )
-from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, save_recipe, train
+from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, finished_before, save_recipe, train
 from adageovln.training.step_samples import ConcatSamples, StepSamples, subgoal_target_of
 
 
@@ -630,12 +630,17 @@ def train_policy(config: SFTConfig, out: str | Path, resume: bool = False, ctx: 
                  log=print, policy=None):
     """SFT (or resume) into `out`; the final policy is written to `{out}/final` (save_pretrained).
 
-    `end_at`: end at this step (its checkpoint's `model/` is the result; no `final/`), see `loop.train`."""
-    task = SFTTask(config, policy=policy, validator=validator)
+    `end_at`: end at this step (its checkpoint's `model/` is the result; no `final/`), see `loop.train`.
+    Returns (task, result); (None, result) for a resume of a run that had finished before, which
+    loads nothing (`loop.finished_before`)."""
     out = Path(out)
     ctx = ctx or DistContext()
-    save_recipe(config, out, ctx)
     run_config = {"command": "train", **config_dict(config)}
+    done = finished_before(out, run_config, config.loop.max_steps, ctx, log) if resume else None
+    if done is not None:
+        return None, done
+    task = SFTTask(config, policy=policy, validator=validator)
+    save_recipe(config, out, ctx)
     result = train(task, config.optim, config.loop, out, run_config, ctx=ctx, resume=resume,
                    parameters=task.parameters(), stop_after=stop_after, end_at=end_at, log=log)
     done = result.writes_final
