@@ -403,6 +403,36 @@ def test_a_room_hint_policy_names_its_rooms_and_the_oracle_tells_them(reference_
     assert "room_oracle" not in EvalConfig().measured_dict()
 
 
+def test_the_oracle_tells_a_next_room_policy_the_room_its_route_enters_next(tiny_world, tmp_path):
+    from adageovln.envs.world.house import ROOM_TYPES
+    from adageovln.envs.world.subgoals import NextRoomOracle, route_waypoints
+    from adageovln.evaluation.runner import make_env
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    torch.manual_seed(0)
+    AdaGeoVLNPolicy.from_preset("tiny", processor={"prompt_mode": "dialogue", "window_turns": 4,
+                                                    "room_template": " Next: the {room}.", "room_source": "next",
+                                                    "room_names": list(ROOM_TYPES)}).save_pretrained(tmp_path / "n")
+    config = eval_config(tmp_path / "n", tiny_world, tmp_path / "told", num_episodes=2, room_oracle=True, view_episodes=0,
+                         decoding="scores", stop_threshold=1.0)  # no STOP: every step a call
+    run_eval(config, shard=Shard(0, 1))
+    records = read_records(rank_file(tmp_path / "told", 0, 1))
+    env, split_episodes, _ = make_env(config)
+    episodes = {str(e.episode_id): e for e in split_episodes}
+    for record in records:
+        assert record["room_accuracy"] == 1.0
+        episode = episodes[record["episode_id"]]
+        env.reset(episode)
+        oracle, expected, seen = NextRoomOracle(env.house, route_waypoints(env, episode)), [], 0
+        for step in record["agent_call_steps"]:  # replayed over the recorded positions up to each call
+            while seen <= step:
+                oracle.see(record["positions"][seen])
+                seen += 1
+            expected.append(oracle.room())
+        assert record["true_rooms"] == expected and len(expected) == record["steps"] > 1
+    env.close()
+
+
 def test_config_is_strict_and_the_hash_ignores_execution_fields(tmp_path):
     a = EvalConfig(output_dir="runs/a", threads=1, progress=False)
     assert a.config_hash() == EvalConfig(output_dir="runs/b").config_hash() != EvalConfig(budget="600K").config_hash()

@@ -13,8 +13,16 @@ from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.errors import ConfigError, DatasetError
 from adageovln.policy.batching import objective_units
+from adageovln.policy.processor import ProcessorConfig
 from adageovln.training.loop import LoopConfig
-from adageovln.training.sft import ROOM_HINT_TEMPLATE, SFTTask, held_out_validator, sft_preset, train_policy
+from adageovln.training.sft import (
+    NEXT_ROOM_HINT_TEMPLATE,
+    ROOM_HINT_TEMPLATE,
+    SFTTask,
+    held_out_validator,
+    sft_preset,
+    train_policy,
+)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -26,6 +34,11 @@ def _rooms_of(frames: int) -> list[int]:
     return [(i // 2) % len(ROOM_TYPES) for i in range(frames)]
 
 
+def _next_rooms_of(frames: int) -> list[int]:
+    """subgoal_rooms of a synthetic trajectory: the room type after each frame's here_rooms."""
+    return [(r + 1) % len(ROOM_TYPES) for r in _rooms_of(frames)]
+
+
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("room_hint_data")
@@ -34,6 +47,7 @@ def data(tmp_path_factory):
     entries = json.loads(path.read_text())
     for e in entries:
         e["here_rooms"] = _rooms_of(len(e["actions"]))
+        e["subgoal_rooms"] = _next_rooms_of(len(e["actions"]))
     path.write_text(json.dumps(entries))
     return root
 
@@ -106,3 +120,21 @@ def test_an_init_policy_is_switched_to_room_hints_and_bad_input_is_refused(data,
     write_synthetic(tmp_path / "bare", num_trajectories=1, frames=4, size=64)
     with pytest.raises(DatasetError, match="no per-frame here_rooms.*relabel-stop"):
         SFTTask(_config(tmp_path / "bare"))
+
+
+def test_next_room_hints_name_the_room_the_route_enters_next(data, tmp_path):
+    task = SFTTask(_config(data, room_weight=0.0, room_source="next"))
+    config = task.policy.processor.config
+    assert (config.room_template, config.room_source) == (NEXT_ROOM_HINT_TEMPLATE, "next")
+    assert task.samples.example(1, 0)["rooms"] == _next_rooms_of(7)[3:6]  # not here_rooms
+    task.policy.save_pretrained(tmp_path / "next")
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    assert AdaGeoVLNPolicy.from_pretrained(tmp_path / "next").processor.config.room_source == "next"
+    with pytest.raises(ConfigError, match="room_source='next'.*room_hints is off"):
+        SFTTask(_config(data, room_hints=False, room_source="next"))
+    with pytest.raises(ConfigError, match="room_source must be one of"):
+        SFTTask(_config(data, room_source="there"))
+    with pytest.raises(ValueError, match="room_source must be one of"):
+        ProcessorConfig(room_source="there")
+    assert ProcessorConfig().room_source == "here"  # what a processor saved before the field names

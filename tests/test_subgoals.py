@@ -14,6 +14,7 @@ from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.envs.world.house import ROOM_TYPES, House, Room
 from adageovln.envs.world.subgoals import (
     GOAL_DISTANCE_EDGES_M,
+    NextRoomOracle,
     goal_distance_bins,
     route_turns,
     subgoal_classes,
@@ -48,6 +49,19 @@ def test_subgoal_is_the_next_room_of_the_route_then_the_goal_room():
     there_and_back = _points([*np.arange(0.25, 3.6, 0.25), *np.arange(3.5, 0.2, -0.25)])
     walk = _points([0.5, 1.5, 2.5, 3.5, 3.0, 2.5, 1.5])
     assert subgoal_rooms(_house(), there_and_back, walk) == [HALL, HALL, BEDROOM, BEDROOM, BEDROOM, BEDROOM, BEDROOM]
+
+
+def test_the_online_next_room_oracle_gives_the_recorded_targets_frame_by_frame():
+    for route, walk in ((_points(np.arange(0.25, 5.8, 0.25)), _points([0.3, 1.0, 1.9, 2.5, 3.5, 4.2, 5.5])),
+                        (_points([*np.arange(0.25, 3.6, 0.25), *np.arange(3.5, 0.2, -0.25)]),
+                         _points([0.5, 1.5, 2.5, 3.5, 3.0, 2.5, 1.5]))):
+        oracle, online = NextRoomOracle(_house(), route), []
+        for p in walk:
+            oracle.see(p)
+            online.append(oracle.room())
+        assert online == subgoal_rooms(_house(), route, walk)
+    with pytest.raises(RuntimeError, match="before any see"):
+        NextRoomOracle(_house(), route).room()
 
 
 def test_a_lost_agent_aims_at_the_routes_next_room():

@@ -16,6 +16,9 @@ FUSION_DEPTHS = (11, 17, 23)  # the GFM aggregator depths fused into the VLM (pa
 SUBGOAL_FIELDS = {"rooms": "subgoal_rooms", "room_words": "subgoal_rooms", "turns": "route_turns",
                   "distance": "goal_distance_bins", "here": "here_rooms"}
 HERE_ROOMS_FIELD = SUBGOAL_FIELDS["here"]  # the room the agent stands in at each frame: also the room hints' source
+# which room a room hint names (`ProcessorConfig.room_source`) → the per-frame trajectory field holding it:
+# the room the agent stands in, or the room its route enters next (an oracle that knows the route)
+ROOM_HINT_FIELDS = {"here": HERE_ROOMS_FIELD, "next": SUBGOAL_FIELDS["rooms"]}
 
 # the VLM decoder's token mixers, each a unit repeated over the layers ("linear_attention" is Gated-
 # DeltaNet; adageovln.policy.vlm.text_layer_types): "hybrid" is Qwen3.5's own pattern and writes

@@ -135,6 +135,10 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="every turn's query names the room the agent stands in (' You are in the kitchen.'; needs "
                              "per-frame here_rooms, which relabel-stop writes): the room word becomes a token the "
                              "instruction's words can be matched with; the policy learns to say it (--room-weight)")
+    parser.add_argument("--room-source", choices=("here", "next"),
+                        help="which room the --room-hints name: here (the room the agent stands in, default) or next "
+                             "(the room its route enters next, per-frame subgoal_rooms; ' Next: the kitchen.'): with "
+                             "--room-weight 0 and eval --room-oracle, the instruction's rooms read perfectly")
     parser.add_argument("--step-hints", action="store_true",
                         help="every turn's query ends with its frame's index in the episode (' Step 17.'), so a "
                              "window knows how far the agent has come (new policies and --init alike)")
@@ -209,6 +213,8 @@ def _train_run(args: argparse.Namespace) -> int:
     config.step_hints = config.step_hints or args.step_hints
     if args.room_weight is not None:
         config.room_weight = args.room_weight
+    if args.room_source is not None:
+        config.room_source = args.room_source
     if args.subgoal_target is not None:
         config.subgoal_target = args.subgoal_target
     for flag, key in ((args.match_weight, "match_weight"), (args.match_fraction, "match_fraction"),

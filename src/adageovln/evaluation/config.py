@@ -86,9 +86,10 @@ class EvalConfig:
       None: the checkpoint's own `window_turns`). A diagnostic beside the checkpoint's protocol:
       the policy was trained on windows of its own length.
     - `room_oracle`: a diagnostic for a policy with room hints (`train --room-hints`): each
-      turn's query names the room the agent truly stands in (the built-in world tells it) instead
-      of the one the policy names; False (default) lets the policy name it, as on a robot. Either
-      way an episode of such a policy records `room_accuracy`, how often the named room was right.
+      turn's query names the true room (the built-in world tells it: the room the agent stands in,
+      or with `room_source` "next" the room its route enters next) instead of the one the policy
+      names; False (default) lets the policy name it, as on a robot. Either way an episode of such
+      a policy records `room_accuracy`, how often the named room was right.
     - `camera_preset`: the world's camera (`vlnce_224` when None, `streamvln_640x480`) or, for
       habitat, a habitat preset (`streamvln` when None, `vlnce_224`, `rxr_challenge`, `navila_512`).
     - `view_episodes`: per rank, how many episodes keep the report views (frame thumbnails and the

@@ -340,15 +340,18 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
     held, call_steps, true_rooms = [], [], []
     taken, forced = 0, False
-    from adageovln.envs.world.subgoals import room_types
+    from adageovln.envs.world.subgoals import NextRoomOracle, room_types, route_waypoints
 
-    # the built-in world knows the room the agent stands in: a room-hint policy is scored on it
+    # the built-in world knows the room the agent stands in and the one its route enters next: a
+    # room-hint policy is scored on the one its hints name (`room_source`)
     score_rooms = agent.processor.room_hints and hasattr(env, "house")
+    next_rooms: NextRoomOracle | None = None
 
     def call(obs) -> list[int]:
         room = None
         if score_rooms:
-            true_rooms.append(int(room_types(env.house, env.position[None])[0]))
+            true_rooms.append(next_rooms.room() if next_rooms is not None
+                              else int(room_types(env.house, env.position[None])[0]))
             room = true_rooms[-1] if config.room_oracle else None
         actions = agent.act(obs.rgb, room=room)
         stats = agent.last_stats
@@ -363,6 +366,9 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         return actions
 
     def actor(env_, episode_):
+        nonlocal next_rooms
+        if score_rooms and agent.processor.config.room_source == "next":  # the house is the episode's after the reset
+            next_rooms = NextRoomOracle(env.house, route_waypoints(env, episode))
         agent.reset(episode.instruction_text, {"episode_id": episode.episode_id, "scene_id": episode.scene_id})
         probe.start_episode()
         chunks = agent_chunks(agent, call, f"the agent (episode {episode.episode_id})")
@@ -379,6 +385,8 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
 
     def observe(obs, done: bool) -> None:
         headings.append(quaternion_to_heading(obs.rotation))
+        if next_rooms is not None:
+            next_rooms.see(env.position)
         if views_dir is not None and not done:
             _save_thumbnail(obs.rgb, views_dir / f"frame_{len(headings) - 1:04d}.jpg")
 
@@ -410,8 +418,9 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
         "wall_s": time.perf_counter() - start,
     }
-    if true_rooms:  # the rooms the policy named against the true ones (told to it under room_oracle)
+    if true_rooms:  # the rooms the policy named against the true ones (told to it under room_oracle), per call
         record["room_accuracy"] = sum(a == b for a, b in zip(agent.rooms, true_rooms, strict=True)) / len(true_rooms)
+        record["true_rooms"] = true_rooms
     if "instruction_from" in episode.info:  # a language control: another path's instruction
         record["instruction_from"] = episode.info["instruction_from"]
     if "habitat_metrics" in info:

@@ -46,7 +46,8 @@ Two prompt modes (`ProcessorConfig.prompt_mode`, saved with the checkpoint):
   26 tokens instead of 39 with the compact vocabulary and k = 1.
 
   Room hints (dialogue only, `room_template` non-empty, e.g. " You are in the {room}."): each
-  turn's query names the room the agent stands in right after its image, one of `room_names`::
+  turn's query names the room the agent stands in (or, `room_source` "next", the room its route
+  enters next: " Next: the {room}.") right after its image, one of `room_names`::
 
     turn i:  ... " You can see " + image + "." + " You are in the" + " kitchen" + "."<|im_end|>\n<|im_start|>assistant\n...
 
@@ -75,7 +76,7 @@ import numpy as np
 import torch
 
 from adageovln.config import config_from_dict, read_json
-from adageovln.constants import ACTION_NAMES, MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, TURN_STYLES
+from adageovln.constants import ACTION_NAMES, MOVE_FORWARD, ROOM_HINT_FIELDS, STOP, TURN_LEFT, TURN_RIGHT, TURN_STYLES
 from adageovln.errors import CheckpointError, CheckpointNotFound
 from adageovln.geometry.frames import resize_frames, rgb_to_float
 from adageovln.policy.tokenizer import (
@@ -140,8 +141,11 @@ class ProcessorConfig:
       cache; see the module docstring); `window_turns`: turns per dialogue window;
       `answer_history`: "shown" or "hidden", what earlier turns of a window show as their answer.
     - `room_template` / `room_names`: room hints (dialogue only; "" = none): the text each turn's
-      query carries after its image, with `{room}` the name of the room class the agent stands in
-      (`room_names[c]`, e.g. the world's room types in order).
+      query carries after its image, with `{room}` the name of a room class (`room_names[c]`, e.g.
+      the world's room types in order); `room_source` says which room (`ROOM_HINT_FIELDS`): "here"
+      the one the agent stands in, "next" the one its route enters next (in training and under
+      `eval --room-oracle` the route is known: a diagnostic of how far the instruction's rooms,
+      read perfectly, would take the policy).
     - `turn_style`: "chat" (each turn a user message and an assistant answer) or "compact"
       (dialogue only: a turn is its query text and its answer, no chat headers; `TURN_STYLES`).
     - `step_template`: step hints ("" = none): the text each turn's query ends with, `{step}` the
@@ -164,6 +168,7 @@ class ProcessorConfig:
     answer_history: str = "shown"
     room_template: str = ""
     room_names: list = field(default_factory=list)
+    room_source: str = "here"
     turn_style: str = "chat"
     step_template: str = ""
     system_prompt: str = "You are a helpful assistant."
@@ -210,6 +215,8 @@ class ProcessorConfig:
                                    or not self.room_names):
             raise ValueError("ProcessorConfig.room_template needs prompt_mode='dialogue', one '{room}' in the template "
                              f"and the room_names (got {self.prompt_mode!r}, {self.room_template!r}, {self.room_names!r})")
+        if self.room_source not in ROOM_HINT_FIELDS:
+            raise ValueError(f"ProcessorConfig.room_source must be one of {list(ROOM_HINT_FIELDS)}, got {self.room_source!r}")
         if self.turn_style not in TURN_STYLES or (self.turn_style != "chat" and self.prompt_mode != "dialogue"):
             raise ValueError(f"ProcessorConfig.turn_style must be one of {list(TURN_STYLES)}, and 'compact' needs "
                              f"prompt_mode='dialogue' (got {self.turn_style!r}, {self.prompt_mode!r})")
@@ -339,7 +346,7 @@ class Processor:
 
     @property
     def room_hints(self) -> bool:
-        """Whether each turn's query names the room the agent stands in (`room_template`)."""
+        """Whether each turn's query names a room (`room_template`; which one: `room_source`)."""
         return bool(self.config.room_template)
 
     def action_pieces(self, position: int) -> tuple[tuple[int, ...], ...]:

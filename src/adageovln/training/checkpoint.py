@@ -71,7 +71,8 @@ LEGACY_LOOP_DTYPE = {"fp32": False, "bf16": True}
 LATER_FIELD_DEFAULTS = {"init_processor": {}, "subgoal_weight": 0.0, "subgoal_target": "rooms",
                         "weighted_windows_only": False, "match_weight": 0.0, "match_fraction": 0.5,
                         "match_negatives": "both", "match_delay": 4, "text_layers": "hybrid",
-                        "room_hints": False, "room_weight": 1.0, "step_hints": False}
+                        "room_hints": False, "room_weight": 1.0, "step_hints": False,
+                        "room_source": "here"}
 
 
 def _stable(config):

@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 from adageovln.config import preset_lookup
-from adageovln.constants import ACTION_NAMES, SUBGOAL_FIELDS
+from adageovln.constants import ACTION_NAMES, ROOM_HINT_FIELDS, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.envs.world.instructions import ROOM_NAMES
@@ -89,7 +89,9 @@ class SFTConfig:
       with the world's room types; the trajectories need per-frame `here_rooms`), switched on in
       the processor of a new or an `init` policy; `room_weight`: the weight of each turn's room
       name as a training target (the policy learns to name it from the frames, as the Agent then
-      does), 0 to show the true room without teaching it (an oracle's hints).
+      does), 0 to show the true room without teaching it (an oracle's hints). `room_source`
+      "next": the hint names the room the route enters next instead (`NEXT_ROOM_HINT_TEMPLATE`,
+      per-frame `subgoal_rooms`), what the instruction's rooms say when read perfectly.
     - `step_hints`: every turn's query ends with the index of its frame in the episode
       (`STEP_HINT_TEMPLATE`), switched on in the processor of a new or an `init` policy: a window
       then knows how far the agent has come, which its memory frames alone do not say.
@@ -119,6 +121,7 @@ class SFTConfig:
     match_delay: int = 4
     room_hints: bool = False
     room_weight: float = 1.0
+    room_source: str = "here"
     step_hints: bool = False
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-3, warmup_steps=20, weight_decay=0.01))
     loop: LoopConfig = field(default_factory=lambda: LoopConfig(max_steps=200, global_batch=8, save_every=20, log_every=10))
@@ -192,13 +195,21 @@ def build_policy(config: SFTConfig, instructions: list[str]):
 # what each turn's query says with `SFTConfig.room_hints` (`ProcessorConfig.room_template`) and
 # `SFTConfig.step_hints` (`ProcessorConfig.step_template`)
 ROOM_HINT_TEMPLATE = " You are in the {room}."
+NEXT_ROOM_HINT_TEMPLATE = " Next: the {room}."  # room_source "next"
 STEP_HINT_TEMPLATE = " Step {step}."
 
 
 def hint_fields(config: SFTConfig) -> dict:
-    """The processor fields `room_hints` and `step_hints` set: the room template and the world's
-    room types as names, the step template."""
-    fields = {"room_template": ROOM_HINT_TEMPLATE, "room_names": list(ROOM_TYPES)} if config.room_hints else {}
+    """The processor fields `room_hints` (with `room_source`) and `step_hints` set: the room
+    template, the world's room types as names and the room's source, the step template."""
+    if config.room_source not in ROOM_HINT_FIELDS:
+        raise ConfigError(f"SFTConfig.room_source must be one of {list(ROOM_HINT_FIELDS)}, got {config.room_source!r}")
+    if config.room_source != "here" and not config.room_hints:
+        raise ConfigError(f"SFTConfig.room_source={config.room_source!r} says which room the room hints name, but "
+                          "room_hints is off: add --room-hints, or drop --room-source")
+    template = NEXT_ROOM_HINT_TEMPLATE if config.room_source == "next" else ROOM_HINT_TEMPLATE
+    fields = ({"room_template": template, "room_names": list(ROOM_TYPES), "room_source": config.room_source}
+              if config.room_hints else {})
     return {**fields, "step_template": STEP_HINT_TEMPLATE} if config.step_hints else fields
 
 

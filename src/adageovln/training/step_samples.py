@@ -22,8 +22,9 @@ With `subgoals` (a sub-goal target, a key of `SUBGOAL_FIELDS`: "rooms", "turns" 
 each example also carries its turns' sub-goal classes (the trajectories' per-frame `subgoal_rooms`,
 `route_turns` or `goal_distance_bins`, `adageovln.envs.world.subgoals`) for the policy's sub-goal
 head. With a policy whose processor writes room hints (`Processor.room_hints`), each example
-carries its turns' rooms (`here_rooms`, the room the agent stands in at each frame), which the
-queries name and the training supervises (`make_batch`'s `room_weight`).
+carries its turns' rooms (`here_rooms`, the room the agent stands in at each frame, or with
+`room_source` "next" `subgoal_rooms`, the room its route enters next), which the queries name and
+the training supervises (`make_batch`'s `room_weight`).
 
 A trajectory may carry `frame_weights` (one loss multiplier per frame, e.g. `mark-partings`' weight
 on the frames where a path and its sibling part); SFT multiplies each turn's weight by its frame's.
@@ -37,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from adageovln.constants import HERE_ROOMS_FIELD, STOP, SUBGOAL_FIELDS
+from adageovln.constants import ROOM_HINT_FIELDS, STOP, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.errors import DatasetError
 from adageovln.training.feature_cache import FeatureCache
@@ -72,9 +73,10 @@ class StepSamples:
             self.subgoals = _per_frame(trajectories, SUBGOAL_FIELDS[subgoals], "train without --subgoal-weight")
         self.rooms = None
         if self.processor.room_hints:
-            self.rooms = _per_frame(trajectories, HERE_ROOMS_FIELD, "use a policy without room hints")
+            rooms_field = ROOM_HINT_FIELDS[self.processor.config.room_source]
+            self.rooms = _per_frame(trajectories, rooms_field, "use a policy without room hints")
             if any(r < 0 for rooms in self.rooms for r in rooms):
-                raise DatasetError(f"{trajectories.root}: a frame stands in no room ({HERE_ROOMS_FIELD} -1), but the room "
+                raise DatasetError(f"{trajectories.root}: a frame has no room ({rooms_field} -1), but the room "
                                    "hints name one at every turn: use a policy without room hints for houses without rooms")
         self.executed = [None if e.extra.get("executed_actions") is None else [int(a) for a in e.extra["executed_actions"]]
                          for e in trajectories.entries]

@@ -82,15 +82,32 @@ def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
     return len(ROOM_TYPES) if target in ("rooms", "room_words", "here") else int(round(360.0 / turn_angle_deg))
 
 
+class _Progress:
+    """The progress waypoint along `route` [n, 3] (module docstring), advanced one position at a time."""
+
+    def __init__(self, route: np.ndarray) -> None:
+        self.route, self.index = route, 0
+
+    def advance(self, p: np.ndarray) -> int:
+        """The progress waypoint's index after the agent's next position `p` [3]."""
+        stop = min(len(self.route), self.index + LOOKAHEAD + 1)
+        d = np.linalg.norm((self.route[self.index:stop] - p)[:, [0, 2]], axis=1)
+        self.index += int(d.argmin())
+        return self.index
+
+
 def _progress(route: np.ndarray, where: np.ndarray) -> list[int]:
     """Per position (frames in order) the index of its progress waypoint (see the module docstring)."""
-    out, progress = [], 0
-    for p in where:
-        stop = min(len(route), progress + LOOKAHEAD + 1)
-        d = np.linalg.norm((route[progress:stop] - p)[:, [0, 2]], axis=1)
-        progress += int(d.argmin())
-        out.append(progress)
-    return out
+    progress = _Progress(route)
+    return [progress.advance(p) for p in where]
+
+
+def _next_room(route_rooms: np.ndarray, progress: int, here: int) -> int:
+    """The room type of the first route waypoint at or after `progress` outside room type `here`,
+    else the route's last room."""
+    ahead = route_rooms[progress:]
+    other = ahead[ahead != here]
+    return int(other[0]) if len(other) else int(route_rooms[-1])
 
 
 def _route_and_positions(waypoints, positions) -> tuple[np.ndarray, np.ndarray]:
@@ -105,12 +122,33 @@ def subgoal_rooms(house: House, waypoints, positions) -> list[int]:
     room the route enters next (see the module docstring); -1 where the house has no room at all."""
     route, where = _route_and_positions(waypoints, positions)
     route_rooms = room_types(house, route)
-    out = []
-    for progress, here in zip(_progress(route, where), room_types(house, where), strict=True):
-        ahead = route_rooms[progress:]
-        other = ahead[ahead != here]
-        out.append(int(other[0]) if len(other) else int(route_rooms[-1]))
-    return out
+    return [_next_room(route_rooms, progress, int(here))
+            for progress, here in zip(_progress(route, where), room_types(house, where), strict=True)]
+
+
+class NextRoomOracle:
+    """`subgoal_rooms` online, for an agent driven in the world (`eval --room-oracle` of a policy
+    whose room hints name the next room): `see(position)` at every frame in order, `room()` the
+    ROOM_TYPES index of the room the route enters next from the last position seen. One deviation
+    from `subgoal_rooms`, which sees the whole trajectory: a position in no room (a doorway) counts
+    as in none, where the recorded targets give it the room of the frame after it."""
+
+    def __init__(self, house: House, waypoints) -> None:
+        route, _ = _route_and_positions(waypoints, np.zeros((0, 3)))
+        self.house, self.route_rooms, self._progress = house, room_types(house, route), _Progress(route)
+        self._room: int | None = None
+
+    def see(self, position) -> None:
+        p = np.asarray(position, dtype=np.float64).reshape(3)
+        progress = self._progress.advance(p)
+        here = self.house.room_at(float(p[0]), float(p[2]))
+        here_type = ROOM_TYPES.index(self.house.rooms[here].type) if here >= 0 else -1
+        self._room = _next_room(self.route_rooms, progress, here_type)
+
+    def room(self) -> int:
+        if self._room is None:
+            raise RuntimeError("NextRoomOracle.room() before any see(position)")
+        return self._room
 
 
 def route_turns(waypoints, poses, turn_angle_deg: float = 15.0) -> list[int]:
