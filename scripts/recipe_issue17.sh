@@ -17,7 +17,9 @@
 # policy on gate C3 (nostop_train), and the same steps with the oracle roots four times over
 # (nostop_mix); session 29: mix over the train paths no policy had driven (nostop_round3), then
 # 300 steps from mix on every no-STOP root with their STOP within 1 m or 2 m, and both on gate C3
-# (nostop_train3). Every stage writes
+# (nostop_train3); session 30: the shipped policy on gate C3 with its own and another path's
+# instruction (language_c3), and 200 steps from it told the room its route enters next against
+# the same steps without (next_room), both on gate C3. Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -34,7 +36,7 @@
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
-# nostop_train3. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# nostop_train3, language_c3, next_room. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -45,7 +47,7 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train nostop_mix nostop_round3 nostop_train3)
+        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -384,12 +386,33 @@ nostop_train3() {  # session 29: 300 more steps from mix on the oracle roots six
          "$e --checkpoint $R/s29_r20/final $(resumed "$R/eval_s29_r20_vu100h")"
 }
 
+C3=(eval --data-dir "$WORLD" --split val_unseen --num-episodes 100 --episode-selection houses --workers 1 --threads 1
+    --no-progress)  # gate C3's protocol (500 steps, no forced STOP), one worker
+
+language_c3() {  # session 30: the shipped policy on gate C3 with its own and with another path's instruction
+    both "${CLI[*]} ${C3[*]} --checkpoint checkpoints/small --instruction own $(resumed "$R/eval_s30_shipped_vu100h_own")" \
+         "${CLI[*]} ${C3[*]} --checkpoint checkpoints/small --instruction other_path \
+              $(resumed "$R/eval_s30_shipped_vu100h_other_path")"
+}
+
+next_room() {  # session 30: 200 steps from the shipped policy on train_a + b, each turn told the room its route
+               # enters next (weight 0: shown, not taught) or not (ctrl), side by side; both on gate C3, the
+               # first told the next room by the world (--room-oracle)
+    both "bash $SELF _hint $R/s30_ctrl200" "bash $SELF _hint $R/s30_next200 --room-hints --room-source next --room-weight 0"
+    both "${CLI[*]} ${C3[*]} --checkpoint $R/s30_ctrl200/final $(resumed "$R/eval_s30_ctrl200_vu100h")" \
+         "${CLI[*]} ${C3[*]} --checkpoint $R/s30_next200/final --room-oracle $(resumed "$R/eval_s30_next200_vu100h")"
+}
+
 case ${1:-} in  # the pieces run by the stages above in a child process
     _relabel) relabel_root "$2" "$3"; exit 0 ;;
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _from_ctrl) out=$2; shift 2; step_hint_sft "$R/s27_ctrl/final" "$out" 150 3e-4 1 "$@"; exit 0 ;;
     _from) init=$2 out=$3; shift 3; step_hint_sft "$init" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
+    _hint) out=$2; shift 2; resume=(); [[ -d $out/checkpoints ]] && resume=(--resume)
+        "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" --threads 1 \
+            --max-steps 200 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}" "$@"
+        exit 0 ;;
 esac
 if [[ $UNTIL == _round ]]; then  # one DAgger collection, run by dagger1 / dagger2 / dagger_k1 in a child process
     shift
