@@ -249,6 +249,28 @@ def test_repeat_oversamples_by_first_action_before_the_class_weights(data):
     assert task.units([repeated], [0]) == task.units([repeated + 1], [0])  # a repeat is the same sample
 
 
+def test_data_weights_enter_a_root_as_often_as_passing_it_that_many_times(data, tmp_path):
+    from adageovln.errors import ConfigError
+
+    write_synthetic(tmp_path / "other", num_trajectories=2, frames=6, size=64, seed=3)
+    twice = _config(data)
+    twice.data = [str(data), str(data), str(tmp_path / "other")]
+    weighted = _config(data)
+    weighted.data, weighted.data_weights = [str(data), str(tmp_path / "other")], [2, 1]
+    a = SFTTask(twice)
+    b = SFTTask(weighted, policy=a.policy)
+    assert len(b.samples.parts) == 2 and b.num_samples() == a.num_samples()  # loaded once, weighed twice
+    key = lambda task, i: (task.samples.actions(i), task.samples.turns(i))
+    assert sorted(map(str, (key(a, i) for i in a.index))) == sorted(map(str, (key(b, i) for i in b.index)))
+    torch.testing.assert_close(a.action_weights, b.action_weights)
+    first_root = len(b.samples.parts[0])
+    assert all(b.index.count(i) == 2 for i in range(first_root)) and b.index.count(first_root) == 1
+    for bad in ([2], [2, 0], [2, 1.5]):
+        weighted.data_weights = bad
+        with pytest.raises(ConfigError, match="one integer >= 1 per data root"):
+            SFTTask(weighted, policy=a.policy)
+
+
 def test_action_weights_balance_the_classes_and_average_one():
     from adageovln.training.sft import action_weights
 

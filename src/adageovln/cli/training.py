@@ -160,6 +160,9 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                              "the same house (every turn), or both: the sibling where there is one (default both)")
     parser.add_argument("--match-delay", type=int,
                         help="frames after a sibling parting before a turn is scored (default 4)")
+    parser.add_argument("--data-weights", nargs="+", type=int, metavar="N",
+                        help="how many times each --data root's samples enter an epoch, one integer >= 1 per root "
+                             "(default 1 each): weighs a root without loading it twice")
     parser.add_argument("--repeat", nargs="+", metavar="ACTION=N", type=_action_repeat,
                         help="oversample: each sample whose first action is ACTION enters an epoch N times, e.g. STOP=8")
     parser.add_argument("--sharding", choices=("none", "fsdp"), default="none", help="multi-process: DDP (none) or FSDP2")
@@ -206,6 +209,8 @@ def _train_run(args: argparse.Namespace) -> int:
         config.class_balance = args.class_balance
     if args.repeat:
         config.repeat = dict(args.repeat)
+    if args.data_weights:
+        config.data_weights = list(args.data_weights)
     config.weighted_windows_only = config.weighted_windows_only or args.weighted_windows_only
     if args.subgoal_weight is not None:
         config.subgoal_weight = args.subgoal_weight

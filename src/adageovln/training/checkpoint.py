@@ -72,7 +72,7 @@ LATER_FIELD_DEFAULTS = {"init_processor": {}, "subgoal_weight": 0.0, "subgoal_ta
                         "weighted_windows_only": False, "match_weight": 0.0, "match_fraction": 0.5,
                         "match_negatives": "both", "match_delay": 4, "text_layers": "hybrid",
                         "room_hints": False, "room_weight": 1.0, "step_hints": False,
-                        "room_source": "here"}
+                        "room_source": "here", "data_weights": []}
 
 
 def _stable(config):

@@ -69,6 +69,9 @@ class SFTConfig:
       epoch (e.g. `{"STOP": 8}`); 1 for the others. Oversampling puts the rare action in most
       batches at a moderate weight instead of in few batches at a large one; `class_balance`
       then weighs the frequencies after repetition.
+    - `data_weights`: how many times each sample of each `data` root enters an epoch (one integer
+      >= 1 per root, in order; empty: once each), multiplied with `repeat`: a root weighed N
+      times is loaded once, where passing it N times loads it N times.
     - `subgoal_weight`: weight of the auxiliary sub-goal loss (a per-frame route target at every
       turn; `adageovln.envs.world.subgoals`), added to the action loss; > 0 gives the policy a
       sub-goal head (`PolicyConfig.subgoal_classes`) and needs the target's per-frame field in
@@ -112,6 +115,7 @@ class SFTConfig:
     freeze_vision: bool = False
     class_balance: float = 0.0
     repeat: dict = field(default_factory=dict)
+    data_weights: list = field(default_factory=list)
     subgoal_weight: float = 0.0
     subgoal_target: str = "rooms"
     weighted_windows_only: bool = False
@@ -149,14 +153,32 @@ def sft_preset(name: str) -> SFTConfig:
 
 def data_sources(data: str | list, cache: str | list | None) -> list[tuple[str, str | None]]:
     """(trajectory root, feature cache or None) pairs of `SFTConfig.data` / `cache`."""
-    roots = [data] if isinstance(data, str) else list(data)
-    if not roots or not all(roots):
-        raise ValueError(f"SFTConfig.data needs a trajectory root or a list of them, got {data!r}")
+    roots = data_roots(data)
     caches = [None] * len(roots) if cache is None else [cache] if isinstance(cache, str) else list(cache)
     if len(caches) != len(roots):
         raise ValueError(f"SFTConfig.cache must name one feature cache per data root: {len(roots)} roots {roots}, "
                          f"caches {cache!r}")
     return list(zip(roots, caches, strict=True))
+
+
+def data_roots(data: str | list) -> list[str]:
+    """The trajectory roots of `SFTConfig.data` (one root or a list), in order."""
+    roots = [data] if isinstance(data, str) else list(data)
+    if not roots or not all(roots):
+        raise ValueError(f"SFTConfig.data needs a trajectory root or a list of them, got {data!r}")
+    return roots
+
+
+def sample_weights(data: str | list, weights: list, part_sizes: list[int]) -> list[int]:
+    """Per sample (parts in order, `part_sizes[k]` samples from root k) its root's weight of
+    `SFTConfig.data_weights` (all 1 when `weights` is empty)."""
+    roots = data_roots(data)
+    if not weights:
+        weights = [1] * len(roots)
+    if len(weights) != len(roots) or not all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in weights):
+        raise ConfigError(f"SFTConfig.data_weights must be one integer >= 1 per data root ({len(roots)} roots), got "
+                          f"{weights!r}: give --data-weights as many counts as --data roots, or none")
+    return [w for w, size in zip(weights, part_sizes, strict=True) for _ in range(size)]
 
 
 def build_policy(config: SFTConfig, instructions: list[str]):
@@ -262,7 +284,8 @@ class SFTTask:
             for trajectories, (_, cache) in zip(datasets, sources, strict=True)
         ])
         self.turn_firsts = [[turn[0] for turn in self.samples.turns(i)] for i in range(len(self.samples))]
-        self.index = repeated_index(self.turn_firsts, config.repeat)
+        weights = sample_weights(config.data, config.data_weights, [len(p) for p in self.samples.parts])
+        self.index = repeated_index(self.turn_firsts, config.repeat, weights)
         self.action_weights = action_weights([a for i in self.index for a in self.turn_firsts[i]], config.class_balance)
         self.match = None
         if config.match_weight > 0:
@@ -608,10 +631,11 @@ def action_cross_entropy(scores: torch.Tensor, target: torch.Tensor) -> dict[str
     return {"val_action_ce": float(ce), "val_label_entropy": entropy(class_frequencies(target, scores.shape[1]))}
 
 
-def repeated_index(turn_firsts: list[list[int]], repeat: dict) -> list[int]:
+def repeated_index(turn_firsts: list[list[int]], repeat: dict, weights: list[int] | None = None) -> list[int]:
     """Sample indices of an epoch: sample i (`turn_firsts[i]`: the first action of each of its
     turns; one turn per step sample) appears as many times as the largest `repeat[name]` of those
-    actions (1 if unnamed), in sample order."""
+    actions (1 if unnamed), times `weights[i]` (its root's `data_weights`; 1 without), in sample
+    order."""
     unknown = sorted(set(repeat) - set(ACTION_NAMES))
     if unknown:
         raise KeyError(f"SFTConfig.repeat names unknown actions {unknown}; use {list(ACTION_NAMES)}")
@@ -619,7 +643,9 @@ def repeated_index(turn_firsts: list[list[int]], repeat: dict) -> list[int]:
     if bad:
         raise ValueError(f"SFTConfig.repeat counts must be integers >= 1, got {bad}")
     counts = [repeat.get(name, 1) for name in ACTION_NAMES]
-    return [i for i, firsts in enumerate(turn_firsts) for _ in range(max(counts[a] for a in firsts))]
+    weights = weights or [1] * len(turn_firsts)
+    return [i for i, (firsts, w) in enumerate(zip(turn_firsts, weights, strict=True))
+            for _ in range(w * max(counts[a] for a in firsts))]
 
 
 def action_weights(first_actions: list[int], power: float, num_classes: int = len(ACTION_NAMES)) -> torch.Tensor:
