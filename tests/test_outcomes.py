@@ -11,6 +11,8 @@ from adageovln.evaluation.outcomes import (
     episode_outcome,
     outcome_counts,
     outcome_line,
+    start_room_exits,
+    start_room_line,
     stop_turns,
     stop_turns_line,
     stopped_short_line,
@@ -69,6 +71,19 @@ def test_summary_carries_the_counts(tiny_checkpoint, tiny_world, tmp_path):
     assert sum(summary["outcomes"].values()) == summary["episodes"] == 3
     assert summary["outcomes"]["success"] == round(3 * summary["metrics"]["mean"]["success"])
     assert outcome_line(summary["outcomes"]) in run_report(summary)
+    from adageovln.envs.world.subgoals import route_waypoints
+    from adageovln.evaluation.runner import left_room, make_env
+
+    env, episodes, _ = make_env(eval_config(tiny_checkpoint, tiny_world, tmp_path / "run"))
+    by_id = {str(e.episode_id): e for e in episodes}
+    for record in records:  # recomputed from the recorded positions and the route
+        env.reset(by_id[record["episode_id"]])
+        start = env.house.room_at(float(record["positions"][0][0]), float(record["positions"][0][2]))
+        assert record["left_start_room"] == left_room(env.house, start, record["positions"])
+        assert record["route_leaves_start_room"] == left_room(env.house, start, route_waypoints(env, by_id[record["episode_id"]]))
+    env.close()
+    assert summary["start_room"] == start_room_exits(records)
+    assert start_room_line(summary["start_room"]) in run_report(summary)
     assert summary["rate_intervals"]["success"]["episodes"] == 3
     assert "Wilson 95% intervals: SR " in run_report(summary)
 
@@ -116,3 +131,17 @@ def test_stopped_short_progress_takes_medians_over_the_false_stops_only():
     empty = stopped_short_progress(records[3:5])
     assert empty["episodes"] == 0 and empty["gain_m"] is None
     assert stopped_short_line(empty) == "false STOPs (stopped, never came within it): none"
+
+
+def test_start_room_exits_count_the_routes_that_leave_and_the_agents_that_follow():
+    def rec(route_leaves, left, success=0.0, stop=True):
+        return {**_record(success, success, stop), "route_leaves_start_room": route_leaves, "left_start_room": left}
+
+    records = [rec(True, True, 1.0), rec(True, True), rec(True, False), rec(True, False, stop=False),
+               rec(False, False, 1.0)]  # the last route ends in its start room: left out
+    exits = start_room_exits(records)
+    assert exits == {"episodes": 4, "left": 2, "left_success": 1, "stopped_inside": 1}
+    assert start_room_line(exits) == ("start room: the route leaves it in 4 episodes, the agent in 2 (50%, SR among "
+                                      "them 50%); 1 of the other 2 ended with a STOP inside it")
+    assert start_room_exits([_record(1.0, 1.0, True)]) is None  # habitat, or a run before the fields
+    assert start_room_line(start_room_exits([rec(False, True)])) == "start room: no route leaves it"

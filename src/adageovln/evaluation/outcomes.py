@@ -21,6 +21,11 @@ simulator without a geodesic) counts as not reached.
 metres walked, the start's and the end's distance to the goal (the gain is start minus end). A
 policy whose STOP follows the clock stops at about the same step whatever the distance.
 
+In the built-in world an episode record also says whether the agent ever stood in a room other
+than the one it started in (`left_start_room`) and whether its reference route does
+(`route_leaves_start_room`); `start_room_exits` counts them. Session 30 found half of the shipped
+policy's gate-C3 episodes ending inside the start room, every route leaving it.
+
 For a dialogue checkpoint, `stop_turns` also says at which turn of its window each of the policy's
 STOPs came: turn 0 is the window's re-prefill (memory frames + instruction, no earlier turn in
 view), where the shipped policy's false STOPs gather (`docs/training.md`, session 19).
@@ -101,6 +106,29 @@ def stop_turns_line(counts: dict[str, Any]) -> str:
     return (f"policy STOPs by turn of the {width}-turn dialogue window: {turns}; at turn 0 (re-prefill) "
             f"{counts['by_turn'][0]} of {stops} ({100.0 * counts['by_turn'][0] / stops:.0f}%, "
             f"{100.0 / width:.0f}% if spread evenly), in the first window {counts['first_window']}")
+
+
+def start_room_exits(records: list[dict[str, Any]]) -> dict[str, int] | None:
+    """Over the records whose route leaves its start room (`route_leaves_start_room`): how many
+    (`episodes`), in how many the agent left it too (`left`) and succeeded (`left_success`), and
+    how many of the others the policy ended with a STOP inside it (`stopped_inside`). None when no
+    record carries the fields (another simulator, a run from before session 30)."""
+    rows = [r for r in records if r.get("route_leaves_start_room")]
+    if not any("left_start_room" in r for r in records):
+        return None
+    left = [r for r in rows if r["left_start_room"]]
+    return {"episodes": len(rows), "left": len(left), "left_success": sum(r["metrics"]["success"] >= 0.5 for r in left),
+            "stopped_inside": sum(bool(r["stop"]) for r in rows if not r["left_start_room"])}
+
+
+def start_room_line(exits: dict[str, int]) -> str:
+    """One printable line of `start_room_exits`."""
+    n, left = exits["episodes"], exits["left"]
+    if not n:
+        return "start room: no route leaves it"
+    rate = f", SR among them {100.0 * exits['left_success'] / left:.0f}%" if left else ""
+    return (f"start room: the route leaves it in {n} episodes, the agent in {left} ({100.0 * left / n:.0f}%{rate}); "
+            f"{exits['stopped_inside']} of the other {n - left} ended with a STOP inside it")
 
 
 def stopped_short_progress(records: list[dict[str, Any]]) -> dict[str, Any]:

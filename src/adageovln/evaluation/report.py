@@ -27,6 +27,8 @@ from adageovln.evaluation.outcomes import (
     OUTCOME_LABELS,
     OUTCOMES,
     outcome_counts,
+    start_room_exits,
+    start_room_line,
     stop_turns_line,
     stopped_short_line,
     stopped_short_progress,
@@ -126,6 +128,9 @@ def _outcome_table(summary: dict[str, Any], records: list[dict[str, Any]]) -> st
     progress = stopped_short_progress(records) if records else summary.get("stopped_short")
     if progress:
         stops = f"<p class='facts'>{html.escape(stopped_short_line(progress))}</p>" + stops
+    exits = start_room_exits(records) if records else summary.get("start_room")
+    if exits:  # world runs since session 30
+        stops += f"<p class='facts'>{html.escape(start_room_line(exits))}</p>"
     intervals = rate_intervals([r["metrics"] for r in records]) if records else summary.get("rate_intervals")
     if intervals:
         stops = f"<p class='facts'>{html.escape(interval_line(intervals))}</p>" + stops

@@ -418,6 +418,10 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
         "wall_s": time.perf_counter() - start,
     }
+    if hasattr(env, "house") and env.house.rooms:  # the built-in world: did agent and route leave the start room?
+        start = env.house.room_at(float(trajectory["positions"][0][0]), float(trajectory["positions"][0][2]))
+        record["left_start_room"] = left_room(env.house, start, trajectory["positions"])
+        record["route_leaves_start_room"] = left_room(env.house, start, route_waypoints(env, episode))
     if true_rooms:  # the rooms the policy named against the true ones (told to it under room_oracle), per call
         record["room_accuracy"] = sum(a == b for a, b in zip(agent.rooms, true_rooms, strict=True)) / len(true_rooms)
         record["true_rooms"] = true_rooms
@@ -428,6 +432,12 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     if views_dir is not None:
         record["view"] = {"frames": f"views/{views_dir.name}", "held": held}
     return record
+
+
+def left_room(house, room: int, points) -> bool:
+    """Whether any of `points` ([x, y, z] world) stands in a room of `house` other than `room`
+    (points in no room, a doorway, do not count)."""
+    return any((other := house.room_at(float(p[0]), float(p[2]))) >= 0 and other != room for p in points)
 
 
 def _per_episode(values: list[int]) -> dict[str, float]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from adageovln.evaluation.outcomes import outcome_line, stop_turns_line, stopped_short_line
+from adageovln.evaluation.outcomes import outcome_line, start_room_line, stop_turns_line, stopped_short_line
 
 # (key in the summary's metrics, column title, scale, decimals)
 METRIC_COLUMNS = (
@@ -95,6 +95,8 @@ def run_report(summary: dict[str, Any]) -> str:
         lines.append(outcome_line(summary["outcomes"]))
     if "stopped_short" in summary:  # runs summarised before session 25 lack it
         lines.append(stopped_short_line(summary["stopped_short"]))
+    if "start_room" in summary:  # world runs from session 30 on
+        lines.append(start_room_line(summary["start_room"]))
     if "stop_turns" in summary:
         lines.append(stop_turns_line(summary["stop_turns"]))
     lines += [
