@@ -71,8 +71,8 @@ def test_summary_carries_the_counts(tiny_checkpoint, tiny_world, tmp_path):
     assert sum(summary["outcomes"].values()) == summary["episodes"] == 3
     assert summary["outcomes"]["success"] == round(3 * summary["metrics"]["mean"]["success"])
     assert outcome_line(summary["outcomes"]) in run_report(summary)
-    from adageovln.envs.world.subgoals import route_waypoints
-    from adageovln.evaluation.runner import left_room, make_env
+    from adageovln.envs.world.subgoals import left_room, route_waypoints
+    from adageovln.evaluation.runner import make_env
 
     env, episodes, _ = make_env(eval_config(tiny_checkpoint, tiny_world, tmp_path / "run"))
     by_id = {str(e.episode_id): e for e in episodes}

@@ -113,9 +113,9 @@ def start_room_exits(records: list[dict[str, Any]]) -> dict[str, int] | None:
     (`episodes`), in how many the agent left it too (`left`) and succeeded (`left_success`), and
     how many of the others the policy ended with a STOP inside it (`stopped_inside`). None when no
     record carries the fields (another simulator, a run from before session 30)."""
-    rows = [r for r in records if r.get("route_leaves_start_room")]
     if not any("left_start_room" in r for r in records):
         return None
+    rows = [r for r in records if r.get("route_leaves_start_room")]
     left = [r for r in rows if r["left_start_room"]]
     return {"episodes": len(rows), "left": len(left), "left_success": sum(r["metrics"]["success"] >= 0.5 for r in left),
             "stopped_inside": sum(bool(r["stop"]) for r in rows if not r["left_start_room"])}

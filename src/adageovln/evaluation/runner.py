@@ -340,7 +340,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
     held, call_steps, true_rooms = [], [], []
     taken, forced = 0, False
-    from adageovln.envs.world.subgoals import NextRoomOracle, room_types, route_waypoints
+    from adageovln.envs.world.subgoals import NextRoomOracle, left_room, room_types, route_waypoints
 
     # the built-in world knows the room the agent stands in and the one its route enters next: a
     # room-hint policy is scored on the one its hints name (`room_source`)
@@ -432,12 +432,6 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     if views_dir is not None:
         record["view"] = {"frames": f"views/{views_dir.name}", "held": held}
     return record
-
-
-def left_room(house, room: int, points) -> bool:
-    """Whether any of `points` ([x, y, z] world) stands in a room of `house` other than `room`
-    (points in no room, a doorway, do not count)."""
-    return any((other := house.room_at(float(p[0]), float(p[2]))) >= 0 and other != room for p in points)
 
 
 def _per_episode(values: list[int]) -> dict[str, float]:

@@ -153,7 +153,9 @@ def sft_preset(name: str) -> SFTConfig:
 
 def data_sources(data: str | list, cache: str | list | None) -> list[tuple[str, str | None]]:
     """(trajectory root, feature cache or None) pairs of `SFTConfig.data` / `cache`."""
-    roots = data_roots(data)
+    roots = [data] if isinstance(data, str) else list(data)
+    if not roots or not all(roots):
+        raise ValueError(f"SFTConfig.data needs a trajectory root or a list of them, got {data!r}")
     caches = [None] * len(roots) if cache is None else [cache] if isinstance(cache, str) else list(cache)
     if len(caches) != len(roots):
         raise ValueError(f"SFTConfig.cache must name one feature cache per data root: {len(roots)} roots {roots}, "
@@ -161,22 +163,13 @@ def data_sources(data: str | list, cache: str | list | None) -> list[tuple[str, 
     return list(zip(roots, caches, strict=True))
 
 
-def data_roots(data: str | list) -> list[str]:
-    """The trajectory roots of `SFTConfig.data` (one root or a list), in order."""
-    roots = [data] if isinstance(data, str) else list(data)
-    if not roots or not all(roots):
-        raise ValueError(f"SFTConfig.data needs a trajectory root or a list of them, got {data!r}")
-    return roots
-
-
-def sample_weights(data: str | list, weights: list, part_sizes: list[int]) -> list[int]:
-    """Per sample (parts in order, `part_sizes[k]` samples from root k) its root's weight of
+def sample_weights(weights: list, part_sizes: list[int]) -> list[int]:
+    """Per sample (parts in order, `part_sizes[k]` samples from data root k) its root's weight of
     `SFTConfig.data_weights` (all 1 when `weights` is empty)."""
-    roots = data_roots(data)
-    if not weights:
-        weights = [1] * len(roots)
-    if len(weights) != len(roots) or not all(isinstance(w, int) and not isinstance(w, bool) and w >= 1 for w in weights):
-        raise ConfigError(f"SFTConfig.data_weights must be one integer >= 1 per data root ({len(roots)} roots), got "
+    weights = weights or [1] * len(part_sizes)
+    if len(weights) != len(part_sizes) or not all(isinstance(w, int) and not isinstance(w, bool) and w >= 1
+                                                  for w in weights):
+        raise ConfigError(f"SFTConfig.data_weights must be one integer >= 1 per data root ({len(part_sizes)} roots), got "
                           f"{weights!r}: give --data-weights as many counts as --data roots, or none")
     return [w for w, size in zip(weights, part_sizes, strict=True) for _ in range(size)]
 
@@ -284,7 +277,7 @@ class SFTTask:
             for trajectories, (_, cache) in zip(datasets, sources, strict=True)
         ])
         self.turn_firsts = [[turn[0] for turn in self.samples.turns(i)] for i in range(len(self.samples))]
-        weights = sample_weights(config.data, config.data_weights, [len(p) for p in self.samples.parts])
+        weights = sample_weights(config.data_weights, [len(p) for p in self.samples.parts])
         self.index = repeated_index(self.turn_firsts, config.repeat, weights)
         self.action_weights = action_weights([a for i in self.index for a in self.turn_firsts[i]], config.class_balance)
         self.match = None

@@ -73,6 +73,12 @@ def room_types(house: House, points: np.ndarray) -> np.ndarray:
     return np.array([ROOM_TYPES.index(house.rooms[r].type) if r >= 0 else -1 for r in rooms], dtype=np.int64)
 
 
+def left_room(house: House, room: int, points) -> bool:
+    """Whether any of `points` ([x, y, z] world) stands in a room of `house` (an index of
+    `house.rooms`) other than `room` (points in no room, a doorway, do not count)."""
+    return any((other := house.room_at(float(p[0]), float(p[2]))) >= 0 and other != room for p in points)
+
+
 def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
     """How many classes the sub-goal head has for `target` (a key of `SUBGOAL_FIELDS`)."""
     if target not in SUBGOAL_FIELDS:
@@ -139,11 +145,8 @@ class NextRoomOracle:
         self._room: int | None = None
 
     def see(self, position) -> None:
-        p = np.asarray(position, dtype=np.float64).reshape(3)
-        progress = self._progress.advance(p)
-        here = self.house.room_at(float(p[0]), float(p[2]))
-        here_type = ROOM_TYPES.index(self.house.rooms[here].type) if here >= 0 else -1
-        self._room = _next_room(self.route_rooms, progress, here_type)
+        p = np.asarray(position, dtype=np.float64).reshape(1, 3)
+        self._room = _next_room(self.route_rooms, self._progress.advance(p[0]), int(room_types(self.house, p)[0]))
 
     def room(self) -> int:
         if self._room is None:
