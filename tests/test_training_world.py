@@ -171,41 +171,6 @@ def test_select_paths_takes_one_instruction_per_path_in_turn_and_ranges_agree():
     assert select_paths(episodes) == episodes
 
 
-def test_stop_sweep_scores_a_threshold_as_the_threshold_agent_does(world):
-    import math
-
-    import torch
-
-    from adageovln.evaluation.stop_sweep import score_thresholds, stop_curves
-    from adageovln.policy import AdaGeoVLNPolicy, Agent
-
-    torch.manual_seed(0)
-    policy = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
-    env, episodes = world_env(world, "r2r", "train", render_depth=False, max_steps=12)
-    curves = stop_curves(env, episodes, Agent(policy, stop_threshold=math.inf))
-    assert all(len(c["p_stop"]) == len(c["distance"]) == 12 for c in curves)  # never stopped
-    threshold = sorted(max(c["p_stop"]) for c in curves)[len(curves) // 2]  # some episodes reach it, some not
-    [row] = score_thresholds(curves, [threshold])
-    ruled = Agent(policy, stop_threshold=threshold)
-    successes, distances, calls = 0, [], 0
-    for episode in episodes:
-        obs = env.reset(episode)
-        ruled.reset(episode.instruction_text)
-        done = False
-        while not done:
-            obs, done, info = env.step(ruled.act(obs.rgb)[0])
-        successes += info["metrics"]["success"]
-        distances.append(info["metrics"]["distance_to_goal"])
-        calls += ruled.step
-    env.close()
-    assert 0 < row["stopped"] < len(episodes)
-    assert row["SR"] == pytest.approx(100.0 * successes / len(episodes))
-    assert row["NE"] == pytest.approx(sum(distances) / len(distances))
-    assert row["mean_calls"] == pytest.approx(calls / len(episodes))
-    with pytest.raises(ValueError, match="never stops"):
-        stop_curves(env, episodes, ruled)
-
-
 def test_a_larger_stop_radius_makes_the_oracle_stop_earlier_within_it(world, tmp_path):
     import numpy as np
 

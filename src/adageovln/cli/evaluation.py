@@ -40,6 +40,7 @@ _CONFIG_FLAGS = {
     "paths": "paths", "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps",
     "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
+    "stop_after_forward": "stop_after_forward",
     "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
@@ -85,7 +86,11 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
                         help="DIAGNOSTIC for a policy with room hints: the world tells each turn the room the agent "
                              "stands in, instead of the policy naming it")
     parser.add_argument("--stop-threshold", default=d, type=float,
-                        help="decision rule beside argmax: STOP exactly when P(STOP) >= this, else the best other action; tune it on another split (default: off)")
+                        help="decision rule beside argmax: STOP exactly when P(STOP) >= this, else the best other action; tune it "
+                             "on another split (default: off); inf never stops, a run `stop-rules` scores")
+    parser.add_argument("--stop-after-forward", default=d, type=int,
+                        help="decision rule beside argmax: no STOP before the agent took this many MOVE_FORWARD "
+                             "actions (its odometry); tune it on another split with `stop-rules` (default: 0, off)")
     parser.add_argument("--window-turns", default=d, type=int,
                         help="a dialogue checkpoint's window length at inference (turns per window, each window "
                         "re-prefilled with the instruction; default: the checkpoint's own), a diagnostic")
@@ -273,6 +278,31 @@ def _metrics_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.evaluation.stop_rules import DEFAULT_MIN_FORWARDS
+
+    parser.add_argument("run", help="folder of an `adageovln eval ... --stop-threshold inf` run (the agent never stopped)")
+    parser.add_argument("--min-forward", type=int, nargs="+", default=list(DEFAULT_MIN_FORWARDS),
+                        help="the `--stop-after-forward` values to score (default: a grid from 0)")
+    parser.add_argument("--thresholds", type=float, nargs="*", default=[],
+                        help="P(STOP) thresholds to score beside the argmax (`--stop-threshold`)")
+    parser.add_argument("--out", help="write the rows (JSON)")
+
+
+def _stop_rules_run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from adageovln.evaluation.stop_rules import markdown, never_stopping_records, score_rules
+
+    records = never_stopping_records(args.run)
+    rows = score_rules(records, tuple(args.min_forward), (None, *args.thresholds))
+    print(f"{args.run}: {len(records)} episodes")
+    print(markdown(rows))
+    if args.out:
+        Path(args.out).write_text(json.dumps({"run": str(args.run), "episodes": len(records), "rows": rows}, indent=1) + "\n")
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("eval", "evaluate a checkpoint (no arguments: the main job on the built-in world)", eval_args, eval_run),
     ("ablate", "run one of the paper's ablation suites (table3, table4, table5, fig3)", ablate_args, ablate_run),
@@ -280,5 +310,7 @@ COMMANDS: list[Command] = [
     ("compare", "compare two evaluations episode by episode (paired differences, bootstrap interval, sign test)",
      compare_args, compare_run),
     ("merge", "merge the per-rank results of a run (offline, works if a rank died)", merge_args, merge_run_command),
+    ("stop-rules", "score STOP rules (argmax, P(STOP) thresholds, no STOP before N forward moves) exactly from "
+     "one never-stopping eval run", _stop_rules_args, _stop_rules_run),
     ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
 ]

@@ -185,46 +185,12 @@ def _rollouts_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _stop_sweep_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--policy", required=True, help="policy checkpoint folder")
-    parser.add_argument("--episodes", required=True, help="world dataset root (adageovln world build)")
-    parser.add_argument("--split", default="val_seen", help="the split to tune on (default val_seen; report on another)")
-    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
-    parser.add_argument("--num", type=int, help="episodes spread evenly over the split (default: all)")
-    parser.add_argument("--retention", default="full", help="Agent retention policy")
-    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="episode step limit (VLN-CE: 500)")
-    parser.add_argument("--thresholds", type=float, nargs="+", help="P(STOP) thresholds to score (default: a grid)")
-    parser.add_argument("--out", help="write the curves and the scores (JSON)")
-    add_threads(parser)
-
-
-def _stop_sweep_run(args: argparse.Namespace) -> int:
-    import json
-
-    from adageovln.evaluation.stop_sweep import DEFAULT_THRESHOLDS, markdown, score_thresholds, world_stop_curves
-    from adageovln.policy import AdaGeoVLNPolicy
-
-    set_threads(args)
-    records = world_stop_curves(AdaGeoVLNPolicy.from_pretrained(args.policy), args.episodes, args.dataset, args.split,
-                                args.num, args.retention, args.max_steps)
-    rows = score_thresholds(records, args.thresholds or DEFAULT_THRESHOLDS)
-    print(markdown(rows))
-    if args.out:
-        from pathlib import Path
-
-        Path(args.out).write_text(json.dumps({"policy": args.policy, "split": args.split, "max_steps": args.max_steps,
-                                              "retention": args.retention, "scores": rows, "curves": records}) + "\n")
-    return 0
-
-
 COMMANDS: list[Command] = [
     ("world", "the built-in navigation world (`world build --out DIR`)", _world_args, _world_run),
     ("collect-trajectories", "training trajectories in the built-in world: oracle, gt replay or DAgger", _collect_args,
      _collect_run),
     ("relabel-stop", "label STOP at every frame of collected trajectories within R m of the goal", _relabel_args,
      _relabel_run),
-    ("stop-sweep", "score P(STOP) thresholds of a policy exactly from one rollout per episode with STOP ruled out",
-     _stop_sweep_args, _stop_sweep_run),
     ("world-rollouts", "SR / SPL / NE / OS / nDTW of a policy or a trivial baseline on world episodes", _rollouts_args,
      _rollouts_run),
 ]

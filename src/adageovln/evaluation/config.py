@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +37,7 @@ BACKENDS = ("world", "habitat")
 _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "view_episodes")
 # fields added after runs were recorded, with the default that leaves a run as it was: hashed only
 # when set otherwise, so those runs still resume
-_LATER_DEFAULTS = {"room_oracle": False, "paths": None}
+_LATER_DEFAULTS = {"room_oracle": False, "paths": None, "stop_after_forward": 0}
 
 
 def data_root() -> Path:
@@ -77,7 +78,11 @@ class EvalConfig:
       None (default) follows VLN-CE: hitting `max_steps` without STOP is a failure.
     - `stop_threshold`: a labelled decision rule beside the paper's argmax (None): STOP exactly when
       the policy's P(STOP) is at least this value, else the best other action (`Agent`); tune it
-      on another split than the one reported.
+      on another split than the one reported. `math.inf` never stops: a diagnostic run whose
+      episode records (`p_stop`, `stop_won` per call) score every STOP rule exactly
+      (`evaluation.stop_rules`), as the agent's walk until a rule's STOP is the never-stopping one.
+    - `stop_after_forward`: a labelled decision rule beside the argmax (0: off): STOP is ruled out
+      until the agent has taken this many MOVE_FORWARD actions (`Agent`); tune it on another split.
     - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
       (the instruction of another path in the same house, `evaluation.instructions`): a language
       control, compared with the `own` run by `adageovln compare`.
@@ -121,6 +126,7 @@ class EvalConfig:
     camera_preset: str | None = None
     decoding: str = "scores"
     stop_threshold: float | None = None
+    stop_after_forward: int = 0
     window_turns: int | None = None
     room_oracle: bool = False
     instruction: str = "own"
@@ -159,16 +165,20 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.workers must be >= 1 or None (one per CPU core), got {self.workers}")
         if self.memory_sample_every < 1:
             raise ValueError(f"EvalConfig.memory_sample_every must be >= 1, got {self.memory_sample_every}")
-        if self.stop_threshold is not None and not 0.0 < self.stop_threshold <= 1.0:
-            raise ValueError(f"EvalConfig.stop_threshold must be in (0, 1] or None (argmax), got {self.stop_threshold}")
+        if self.stop_threshold is not None and not (0.0 < self.stop_threshold <= 1.0 or self.stop_threshold == math.inf):
+            raise ValueError(f"EvalConfig.stop_threshold must be in (0, 1], inf (never STOP) or None (argmax), "
+                             f"got {self.stop_threshold}")
+        if self.stop_after_forward < 0:
+            raise ValueError(f"EvalConfig.stop_after_forward must be >= 0 (0: off), got {self.stop_after_forward}")
         if self.window_turns is not None and self.window_turns < 1:
             raise ValueError(f"EvalConfig.window_turns must be >= 1 or None (the checkpoint's), got {self.window_turns}")
         if self.instruction not in INSTRUCTION_SOURCES:
             raise ValueError(f"EvalConfig.instruction must be one of {INSTRUCTION_SOURCES}, got {self.instruction!r}")
         if self.decoding not in ("scores", "generate"):
             raise ValueError(f"EvalConfig.decoding must be 'scores' or 'generate', got {self.decoding!r}")
-        if self.stop_threshold is not None and self.decoding != "scores":
-            raise ValueError("EvalConfig.stop_threshold needs decoding 'scores' (it rules STOP out of the scoring)")
+        for name in ("stop_threshold", "stop_after_forward"):
+            if getattr(self, name) not in (None, 0) and self.decoding != "scores":
+                raise ValueError(f"EvalConfig.{name} needs decoding 'scores' (it rules STOP out of the scoring)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

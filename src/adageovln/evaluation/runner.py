@@ -338,9 +338,10 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     start = time.perf_counter()
     headings: list[float] = []
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
-    held, call_steps, true_rooms = [], [], []
+    held, call_steps, true_rooms, p_stop, stop_won = [], [], [], [], []
     taken, forced = 0, False
     from adageovln.envs.world.subgoals import NextRoomOracle, left_room, room_types, route_waypoints
+    from adageovln.policy.agent import stop_probability
 
     # the built-in world knows the room the agent stands in and the one its route enters next: a
     # room-hint policy is scored on the one its hints name (`room_source`)
@@ -360,6 +361,9 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         lat["retention"].append(stats.latency_retention_s)
         lat["vlm"].append(stats.latency_vlm_s)
         call_steps.append(taken)
+        first = agent.decisions[-1].first_logits  # every eval call decides (nothing is executed for it)
+        p_stop.append(round(stop_probability(agent.processor, first), 6))
+        stop_won.append(bool(first[STOP] >= first.max()))
         probe.sample(stats.step)
         if views_dir is not None:
             held.append(frames_held(agent.memory, agent.step))
@@ -413,6 +417,8 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "goal": list(episode.goal_position),
         "reference_path": [list(p) for p in episode.reference_path],
         "agent_call_steps": call_steps,
+        "p_stop": p_stop,  # per call: P(STOP) over the actions' first tokens, and whether STOP tops them
+        "stop_won": stop_won,
         "kv_bytes": kv_bytes,
         "latency_s": lat,
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
@@ -505,7 +511,8 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     from adageovln.policy import Agent
 
     agent = Agent(policy, config.retention, retention_kwargs(config), reuse_history=config.reuse_history,
-                  decoding=config.decoding, stop_threshold=config.stop_threshold)
+                  decoding=config.decoding, stop_threshold=config.stop_threshold,
+                  stop_after_forward=config.stop_after_forward)
     run_dir = prepare_run_dir(config, resume, shard)  # nothing is written before the inputs are valid
     env, _, env_facts = make_env(config)
     write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})

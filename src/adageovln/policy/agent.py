@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from adageovln.constants import FUSION_DEPTHS, STOP
+from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
 from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.processor import sample_history, window_start
@@ -70,9 +70,14 @@ class Agent:
     `stop_threshold`: a decision rule beside the paper's argmax, None by default. With it a call
     answers STOP alone exactly when the probability of STOP's first token (softmax over the
     actions' distinct first tokens) is at least this value, and otherwise the best of the other
-    actions (STOP is ruled out of the scoring); `math.inf` never stops (what `stop-sweep`
-    records). Tune it on a validation split: a policy can rank STOP high near the goal without it
-    ever winning the argmax, or win it too early. Needs decoding "scores".
+    actions (STOP is ruled out of the scoring); `math.inf` never stops (what `eval
+    --stop-threshold inf` records for `stop-rules`). Tune it on a validation split: a policy can
+    rank STOP high near the goal without it ever winning the argmax, or win it too early. Needs
+    decoding "scores".
+    `stop_after_forward`: a second decision rule beside the argmax, 0 (off) by default: STOP is
+    ruled out of the scoring until this many MOVE_FORWARD actions were taken in the episode (the
+    agent's own odometry, known on a robot too); from then on the argmax (or
+    `stop_threshold`) decides as before. Needs decoding "scores".
     """
 
     def __init__(
@@ -84,6 +89,7 @@ class Agent:
         reuse_history: bool = True,
         decoding: str = "scores",
         stop_threshold: float | None = None,
+        stop_after_forward: int = 0,
     ) -> None:
         from adageovln.geometry import GeometryStream
 
@@ -96,9 +102,14 @@ class Agent:
             raise ValueError(f"stop_threshold must be in (0, 1], inf (never STOP) or None (argmax), got {stop_threshold}")
         if stop_threshold is not None and decoding != "scores":
             raise ValueError(f"stop_threshold needs decoding='scores', got decoding={decoding!r}")
+        if stop_after_forward < 0:
+            raise ValueError(f"stop_after_forward must be >= 0 (0: off), got {stop_after_forward}")
+        if stop_after_forward and decoding != "scores":
+            raise ValueError(f"stop_after_forward needs decoding='scores', got decoding={decoding!r}")
         if policy.processor.config.prompt_mode == "dialogue" and decoding != "scores":
             raise ValueError("a dialogue-mode policy feeds its chosen actions back as the answer; use decoding='scores'")
         self.stop_threshold = stop_threshold
+        self.stop_after_forward = stop_after_forward
         self.policy = policy.eval()
         self.processor = policy.processor
         self.reuse_history = reuse_history
@@ -152,6 +163,7 @@ class Agent:
         self.instruction = instruction
         self.episode_info = dict(episode_info or {})
         self.step = 0
+        self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`)
         self.stats = []
         self.decisions = []
         self.rooms: list[int] = []  # the room class each turn's query named (room hints only)
@@ -211,9 +223,10 @@ class Agent:
         else:
             self.decisions.append(decision)
             actions, passes = list(decision.actions), decision.forward_passes
-            if self.stop_threshold is not None and \
+            if self.stop_threshold is not None and self._stop_allowed() and \
                     stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
                 actions = [STOP]
+        self.forward_moves += sum(a == MOVE_FORWARD for a in actions)
 
         self.stats.append(
             StepStats(
@@ -269,6 +282,15 @@ class Agent:
         self._keep_frame(pixels, projections)
         return gfm_and_retention, retention_s, kv_bytes
 
+    def _stop_allowed(self) -> bool:
+        """Whether this call may answer STOP at all (`stop_after_forward`)."""
+        return self.forward_moves >= self.stop_after_forward
+
+    def _argmax_may_stop(self) -> bool:
+        """Whether STOP takes part in this call's scoring: not under `stop_threshold` (which
+        decides STOP by itself) and not before `stop_after_forward` forward moves."""
+        return self.stop_threshold is None and self._stop_allowed()
+
     def _step_hint(self) -> int | None:
         """What this step's query says of its frame with step hints (its index), else None."""
         return self.step if self.processor.step_hints else None
@@ -283,7 +305,7 @@ class Agent:
         prompt = self.processor.encode_prompt(self.instruction, len(history), self._step_hint())
         images, deltas = self._frame_inputs(frames)
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
-                                      allow_stop=self.stop_threshold is None)
+                                      allow_stop=self._argmax_may_stop())
         return decision, len(prompt), len(history)
 
     def _dialogue_turn(self, executed: list[int] | None, room: int | None):
@@ -323,7 +345,7 @@ class Agent:
             window.ids, window.pending = ids, self.processor.shown_answer(list(executed))
             return None, len(ids), window.num_memory
         decision, fed = self.policy.decide_turn(cache, torch.tensor([ids]), begin, images, deltas, self.decoding,
-                                                allow_stop=self.stop_threshold is None)
+                                                allow_stop=self._argmax_may_stop())
         answer = self.processor.shown_answer(list(decision.actions))
         window.ids = ids + answer[:fed]
         window.pending = answer[fed:]

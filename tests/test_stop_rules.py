@@ -1,0 +1,102 @@
+"""STOP rules scored from one never-stopping evaluation equal the evaluations of those rules.
+
+The tiny random policy on the tiny world: `eval --stop-threshold inf` records its walk and per call
+P(STOP) and whether STOP won; cutting that walk at a rule's first STOP must give, episode by
+episode, exactly the metrics of an evaluation run with the rule (`stop_after_forward`,
+`stop_threshold`), and a rule that never fires walks the never-stopping walk itself.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from eval_support import eval_config
+
+from adageovln.constants import MOVE_FORWARD, STOP
+from adageovln.errors import DatasetError
+from adageovln.evaluation.config import EvalConfig
+from adageovln.evaluation.results import run_records
+from adageovln.evaluation.runner import Shard, run_eval
+from adageovln.evaluation.stop_rules import never_stopping_records, rule_metrics, score_rules, stop_call
+
+STEPS = 16
+COMPARED = ("success", "oracle_success", "distance_to_goal", "oracle_navigation_error", "spl", "path_length", "steps")
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def never_run(tiny_checkpoint, tiny_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("never") / "run"
+    run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=STEPS, stop_threshold=math.inf), shard=Shard(0, 1))
+    return out
+
+
+def _run(tiny_checkpoint, tiny_world, out, **rule):
+    run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=STEPS, **rule), shard=Shard(0, 1))
+    return {r["episode_id"]: r for r in run_records(out)}
+
+
+def test_the_never_stopping_run_walks_to_the_limit_and_records_every_call(never_run):
+    records = never_stopping_records(never_run)
+    assert len(records) == 3
+    for r in records:
+        assert not r["stop"] and r["steps"] == STEPS and STOP not in r["actions"]
+        assert len(r["p_stop"]) == len(r["stop_won"]) == len(r["agent_call_steps"]) == STEPS
+
+
+def test_rules_cut_from_the_never_stopping_walk_equal_runs_of_those_rules(never_run, tiny_checkpoint, tiny_world,
+                                                                           tmp_path):
+    records = never_stopping_records(never_run)
+    p = sorted(v for r in records for v in r["p_stop"])
+    median = p[len(p) // 2]  # fires at some calls and not at others
+    forwards = max(sum(a == MOVE_FORWARD for a in r["actions"]) for r in records)
+    stopped = 0
+    for min_forward, threshold in [(0, None), (0, median), (max(1, forwards // 2), median)]:
+        real = _run(tiny_checkpoint, tiny_world, tmp_path / f"rule{min_forward}_{threshold}",
+                    stop_after_forward=min_forward, stop_threshold=threshold)
+        for r in records:
+            cut, measured = rule_metrics(r, min_forward, threshold), real[r["episode_id"]]
+            assert {k: cut[k] for k in COMPARED} == pytest.approx({k: measured["metrics"][k] for k in COMPARED})
+            assert bool(cut["stopped"]) == measured["stop"]
+            call = stop_call(r, min_forward, threshold)
+            if call is not None:  # no STOP before the rule's forward moves
+                step = r["agent_call_steps"][call]
+                assert sum(a == MOVE_FORWARD for a in r["actions"][:step]) >= min_forward
+                assert measured["actions"] == [*r["actions"][:step], STOP]
+            stopped += call is not None
+    assert stopped > 0  # the rules did cut walks
+
+
+def test_a_rule_that_never_fires_walks_the_never_stopping_walk(never_run, tiny_checkpoint, tiny_world, tmp_path):
+    records = never_stopping_records(never_run)
+    real = _run(tiny_checkpoint, tiny_world, tmp_path / "late", stop_after_forward=STEPS + 1)
+    for r in records:
+        assert real[r["episode_id"]]["actions"] == r["actions"] and stop_call(r, STEPS + 1) is None
+    rows = score_rules(records, (0, STEPS + 1))
+    assert rows[1]["stopped"] == 0 and rows[1]["steps"] == STEPS and rows[1]["SR"] == 0.0
+    assert rows[1]["capped"] == 3  # a 16-step run cannot tell what these episodes would do by step 500
+    assert rows[0]["capped"] == 3 - rows[0]["stopped"]
+    assert rows[0]["episodes"] == 3 and rows[0]["SR_low"] <= rows[0]["SR"] + 1e-9 <= rows[0]["SR_high"] + 2e-9
+
+
+def test_bad_input_is_one_clear_error(never_run, tiny_checkpoint, tiny_world, tmp_path):
+    stopping = tmp_path / "argmax"
+    _run(tiny_checkpoint, tiny_world, stopping)
+    with pytest.raises(DatasetError, match="--stop-threshold inf"):
+        never_stopping_records(stopping)
+    with pytest.raises(DatasetError, match="no config.json"):
+        never_stopping_records(tmp_path / "missing")
+    with pytest.raises(ValueError, match="stop_after_forward"):
+        EvalConfig(stop_after_forward=-1)
+    with pytest.raises(ValueError, match="stop_after_forward needs decoding"):
+        EvalConfig(stop_after_forward=2, decoding="generate")
+    with pytest.raises(ValueError, match="min_forward"):
+        score_rules(never_stopping_records(never_run), (-1,))
