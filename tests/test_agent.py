@@ -206,7 +206,7 @@ def test_stop_threshold_answers_stop_exactly_when_its_probability_reaches_it():
     allowed = []
 
     def forward_with_scripted_scores(*args, **kwargs):
-        allowed.append(kwargs["allow_stop"])
+        allowed.append(0 not in kwargs["ruled_out"])
         return dataclasses.replace(decide(*args, **kwargs), actions=[1], first_logits=next(scripted))
 
     plain.decide = forward_with_scripted_scores
@@ -237,13 +237,54 @@ def test_decide_without_stop_answers_the_best_other_action():
     answers = {}
     for shift in (100.0, -100.0):  # STOP's first token far above, then far below the others
         bias[stop_token] = shift
-        answers[shift] = (policy.decide(prompt, images, {}), policy.decide(prompt, images, {}, allow_stop=False))
+        answers[shift] = (policy.decide(prompt, images, {}), policy.decide(prompt, images, {}, ruled_out=(0,)))
     assert answers[100.0][0].actions == [0]
     assert answers[100.0][1].actions == answers[-100.0][0].actions == answers[-100.0][1].actions
     assert answers[100.0][1].actions[0] != 0
     assert float(answers[100.0][1].first_logits[0]) > float(answers[100.0][1].first_logits[1:].max())  # STOP still scored
     with pytest.raises(ValueError, match="decoding='scores'"):
-        policy.decide(prompt, images, {}, decoding="generate", allow_stop=False)
+        policy.decide(prompt, images, {}, decoding="generate", ruled_out=(0,))
+
+
+def _forward_then_left_policy():
+    """The tiny policy with MOVE_FORWARD's first token far above the others (it always walks on),
+    TURN_LEFT's second."""
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
+    bias = torch.zeros(policy.vlm.get_output_embeddings().out_features)
+    bias[policy.processor.action_pieces(0)[1][0]] = 100.0
+    bias[policy.processor.action_pieces(0)[2][0]] = 50.0
+    policy.vlm.get_output_embeddings().register_forward_hook(lambda module, inputs, output: output + bias.to(output.dtype))
+    return policy
+
+
+def test_turn_when_blocked_rules_forward_out_after_a_bump_only():
+    policy = _forward_then_left_policy()
+    a, b, c = _observations(3)
+    # a forward that moved (a -> b), one that did not (b -> b), then a turn that left the view (b -> b)
+    frames = [a, b, b, b, c]
+    plain = Agent(policy, "full")
+    assert [x[0] for x in _episode(plain, frames)[0]] == [1, 1, 1, 1, 1]  # the same view, the same answer
+    ruled = Agent(policy, "full", turn_when_blocked=True)
+    actions = [x[0] for x in _episode(ruled, frames)[0]]
+    assert actions == [1, 1, 2, 1, 1]  # the bump at call 2 turns; after a turn the same view is no bump
+    assert ruled.blocked_calls == 1
+    with pytest.raises(ValueError, match="turn_when_blocked needs decoding"):
+        Agent(policy, "full", turn_when_blocked=True, decoding="generate")
+
+
+def test_stop_after_forward_rules_stop_out_until_enough_forward_moves():
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", "none", build_gfm=False)
+    bias = torch.zeros(policy.vlm.get_output_embeddings().out_features)
+    stop, forward = (policy.processor.action_pieces(0)[a][0] for a in (0, 1))
+    bias[stop], bias[forward] = 100.0, 50.0  # STOP first, MOVE_FORWARD when STOP is ruled out
+    policy.vlm.get_output_embeddings().register_forward_hook(lambda module, inputs, output: output + bias.to(output.dtype))
+    actions, _ = _episode(Agent(policy, "full", stop_after_forward=3), _observations(5))
+    assert [x[0] for x in actions] == [1, 1, 1, 0, 0]
+    assert [x[0] for x in _episode(Agent(policy, "full"), _observations(2))[0]] == [0, 0]
+    with pytest.raises(ValueError, match="stop_after_forward must be"):
+        Agent(policy, "full", stop_after_forward=-1)
 
 
 @pytest.mark.parametrize("prompt_mode", ["per_step", "dialogue"])

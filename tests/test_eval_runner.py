@@ -75,6 +75,7 @@ def test_records_hold_every_field_and_summary_is_their_aggregate(reference_run):
         assert len(r["p_stop"]) == len(r["stop_won"]) == len(r["agent_call_steps"])
         assert all(0.0 <= p <= 1.0 for p in r["p_stop"])
         assert r["stop_won"] == [False] * (len(r["stop_won"]) - 1) + [r["stop"]]
+        assert r["blocked_calls"] == 0  # turn_when_blocked is off
         assert all(b > 0 for b in r["kv_bytes"]) and len(r["latency_s"]["env"]) == steps
         assert r["memory"]["cpu_rss"]["peak"] > 0 and r["memory"]["cpu_live_tensors"]["mean"] > 0
         assert r["memory"]["gfm_kv"]["peak"] == max(r["kv_bytes"]) and r["memory"]["gfm_kv"]["samples"] == len(r["kv_bytes"])

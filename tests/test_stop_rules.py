@@ -98,5 +98,7 @@ def test_bad_input_is_one_clear_error(never_run, tiny_checkpoint, tiny_world, tm
         EvalConfig(stop_after_forward=-1)
     with pytest.raises(ValueError, match="stop_after_forward needs decoding"):
         EvalConfig(stop_after_forward=2, decoding="generate")
+    with pytest.raises(ValueError, match="turn_when_blocked needs decoding"):
+        EvalConfig(turn_when_blocked=True, decoding="generate")
     with pytest.raises(ValueError, match="min_forward"):
         score_rules(never_stopping_records(never_run), (-1,))

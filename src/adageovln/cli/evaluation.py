@@ -40,7 +40,7 @@ _CONFIG_FLAGS = {
     "paths": "paths", "num_episodes": "num_episodes", "episode_selection": "episode_selection", "max_steps": "max_steps",
     "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
-    "stop_after_forward": "stop_after_forward",
+    "stop_after_forward": "stop_after_forward", "turn_when_blocked": "turn_when_blocked",
     "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
@@ -91,6 +91,9 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-after-forward", default=d, type=int,
                         help="decision rule beside argmax: no STOP before the agent took this many MOVE_FORWARD "
                              "actions (its odometry); tune it on another split with `stop-rules` (default: 0, off)")
+    parser.add_argument("--turn-when-blocked", default=d, action="store_true",
+                        help="decision rule beside argmax: after a MOVE_FORWARD that left the view unchanged (a "
+                             "bump), the next call may not answer MOVE_FORWARD (default: off)")
     parser.add_argument("--window-turns", default=d, type=int,
                         help="a dialogue checkpoint's window length at inference (turns per window, each window "
                         "re-prefilled with the instruction; default: the checkpoint's own), a diagnostic")

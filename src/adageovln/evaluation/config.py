@@ -37,7 +37,7 @@ BACKENDS = ("world", "habitat")
 _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "view_episodes")
 # fields added after runs were recorded, with the default that leaves a run as it was: hashed only
 # when set otherwise, so those runs still resume
-_LATER_DEFAULTS = {"room_oracle": False, "paths": None, "stop_after_forward": 0}
+_LATER_DEFAULTS = {"room_oracle": False, "paths": None, "stop_after_forward": 0, "turn_when_blocked": False}
 
 
 def data_root() -> Path:
@@ -83,6 +83,9 @@ class EvalConfig:
       (`evaluation.stop_rules`), as the agent's walk until a rule's STOP is the never-stopping one.
     - `stop_after_forward`: a labelled decision rule beside the argmax (0: off): STOP is ruled out
       until the agent has taken this many MOVE_FORWARD actions (`Agent`); tune it on another split.
+    - `turn_when_blocked`: a labelled decision rule beside the argmax (False: off): after a
+      MOVE_FORWARD that left the view unchanged (the agent bumped into something), the next call
+      may not answer MOVE_FORWARD first (`Agent`). Records count such calls (`blocked_calls`).
     - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
       (the instruction of another path in the same house, `evaluation.instructions`): a language
       control, compared with the `own` run by `adageovln compare`.
@@ -127,6 +130,7 @@ class EvalConfig:
     decoding: str = "scores"
     stop_threshold: float | None = None
     stop_after_forward: int = 0
+    turn_when_blocked: bool = False
     window_turns: int | None = None
     room_oracle: bool = False
     instruction: str = "own"
@@ -176,8 +180,8 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.instruction must be one of {INSTRUCTION_SOURCES}, got {self.instruction!r}")
         if self.decoding not in ("scores", "generate"):
             raise ValueError(f"EvalConfig.decoding must be 'scores' or 'generate', got {self.decoding!r}")
-        for name in ("stop_threshold", "stop_after_forward"):
-            if getattr(self, name) not in (None, 0) and self.decoding != "scores":
+        for name in ("stop_threshold", "stop_after_forward", "turn_when_blocked"):
+            if getattr(self, name) not in (None, 0, False) and self.decoding != "scores":
                 raise ValueError(f"EvalConfig.{name} needs decoding 'scores' (it rules STOP out of the scoring)")
 
     def to_dict(self) -> dict[str, Any]:

@@ -419,6 +419,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "agent_call_steps": call_steps,
         "p_stop": p_stop,  # per call: P(STOP) over the actions' first tokens, and whether STOP tops them
         "stop_won": stop_won,
+        "blocked_calls": agent.blocked_calls,  # calls at which turn_when_blocked ruled MOVE_FORWARD out
         "kv_bytes": kv_bytes,
         "latency_s": lat,
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
@@ -512,7 +513,7 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
 
     agent = Agent(policy, config.retention, retention_kwargs(config), reuse_history=config.reuse_history,
                   decoding=config.decoding, stop_threshold=config.stop_threshold,
-                  stop_after_forward=config.stop_after_forward)
+                  stop_after_forward=config.stop_after_forward, turn_when_blocked=config.turn_when_blocked)
     run_dir = prepare_run_dir(config, resume, shard)  # nothing is written before the inputs are valid
     env, _, env_facts = make_env(config)
     write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})

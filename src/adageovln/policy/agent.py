@@ -33,6 +33,7 @@ import math
 import time
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 
 from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
@@ -78,6 +79,10 @@ class Agent:
     ruled out of the scoring until this many MOVE_FORWARD actions were taken in the episode (the
     agent's own odometry, known on a robot too); from then on the argmax (or
     `stop_threshold`) decides as before. Needs decoding "scores".
+    `turn_when_blocked`: a third rule beside the argmax, off by default: a call whose frame equals
+    the frame before the last action, a MOVE_FORWARD (the agent bumped into something and did not
+    move; the simulator renders the same view), may not answer MOVE_FORWARD first. Without it such a
+    state repeats itself: the same view, the same answer. Needs decoding "scores".
     """
 
     def __init__(
@@ -90,6 +95,7 @@ class Agent:
         decoding: str = "scores",
         stop_threshold: float | None = None,
         stop_after_forward: int = 0,
+        turn_when_blocked: bool = False,
     ) -> None:
         from adageovln.geometry import GeometryStream
 
@@ -106,10 +112,13 @@ class Agent:
             raise ValueError(f"stop_after_forward must be >= 0 (0: off), got {stop_after_forward}")
         if stop_after_forward and decoding != "scores":
             raise ValueError(f"stop_after_forward needs decoding='scores', got decoding={decoding!r}")
+        if turn_when_blocked and decoding != "scores":
+            raise ValueError(f"turn_when_blocked needs decoding='scores', got decoding={decoding!r}")
         if policy.processor.config.prompt_mode == "dialogue" and decoding != "scores":
             raise ValueError("a dialogue-mode policy feeds its chosen actions back as the answer; use decoding='scores'")
         self.stop_threshold = stop_threshold
         self.stop_after_forward = stop_after_forward
+        self.turn_when_blocked = turn_when_blocked
         self.policy = policy.eval()
         self.processor = policy.processor
         self.reuse_history = reuse_history
@@ -164,6 +173,10 @@ class Agent:
         self.episode_info = dict(episode_info or {})
         self.step = 0
         self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`)
+        self.blocked = False  # this call's frame equals the last call's after its MOVE_FORWARD
+        self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out
+        self._previous_frame: np.ndarray | None = None  # the frame before the last action (act or observe)
+        self._last_action: int | None = None  # the last action of the previous call
         self.stats = []
         self.decisions = []
         self.rooms: list[int] = []  # the room class each turn's query named (room hints only)
@@ -208,6 +221,9 @@ class Agent:
         if room is not None:
             self.processor.room_name_ids(room)  # a policy without room hints, or a class out of range: one clear error
         device = self.policy.device
+        frame = np.asarray(rgb)
+        self.blocked = self._last_action == MOVE_FORWARD and np.array_equal(frame, self._previous_frame)
+        self.blocked_calls += self.blocked and self.turn_when_blocked
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
 
         start = time.perf_counter()
@@ -227,6 +243,7 @@ class Agent:
                     stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
                 actions = [STOP]
         self.forward_moves += sum(a == MOVE_FORWARD for a in actions)
+        self._previous_frame, self._last_action = frame.copy(), actions[-1]
 
         self.stats.append(
             StepStats(
@@ -258,6 +275,7 @@ class Agent:
             raise ValueError(f"Agent.observe at frame {self.step}: with {k} action(s) per call this frame is a "
                              "call's (Agent.act); observe only the frames between calls")
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
+        self._previous_frame = np.asarray(rgb).copy()
         self.step += 1
         return gfm_and_retention - retention_s, retention_s, kv_bytes
 
@@ -286,10 +304,12 @@ class Agent:
         """Whether this call may answer STOP at all (`stop_after_forward`)."""
         return self.forward_moves >= self.stop_after_forward
 
-    def _argmax_may_stop(self) -> bool:
-        """Whether STOP takes part in this call's scoring: not under `stop_threshold` (which
-        decides STOP by itself) and not before `stop_after_forward` forward moves."""
-        return self.stop_threshold is None and self._stop_allowed()
+    def _ruled_out(self) -> tuple[int, ...]:
+        """The actions this call's scoring may not choose first: STOP under `stop_threshold` (which
+        decides STOP by itself) and before `stop_after_forward` forward moves; MOVE_FORWARD when
+        `turn_when_blocked` and the last forward move was blocked."""
+        stop = () if self.stop_threshold is None and self._stop_allowed() else (STOP,)
+        return stop + ((MOVE_FORWARD,) if self.turn_when_blocked and self.blocked else ())
 
     def _step_hint(self) -> int | None:
         """What this step's query says of its frame with step hints (its index), else None."""
@@ -305,7 +325,7 @@ class Agent:
         prompt = self.processor.encode_prompt(self.instruction, len(history), self._step_hint())
         images, deltas = self._frame_inputs(frames)
         decision = self.policy.decide(prompt, images, deltas, prefix_cache=self._prefix_cache, decoding=self.decoding,
-                                      allow_stop=self._argmax_may_stop())
+                                      ruled_out=self._ruled_out())
         return decision, len(prompt), len(history)
 
     def _dialogue_turn(self, executed: list[int] | None, room: int | None):
@@ -345,7 +365,7 @@ class Agent:
             window.ids, window.pending = ids, self.processor.shown_answer(list(executed))
             return None, len(ids), window.num_memory
         decision, fed = self.policy.decide_turn(cache, torch.tensor([ids]), begin, images, deltas, self.decoding,
-                                                allow_stop=self._argmax_may_stop())
+                                                ruled_out=self._ruled_out())
         answer = self.processor.shown_answer(list(decision.actions))
         window.ids = ids + answer[:fed]
         window.pending = answer[fed:]

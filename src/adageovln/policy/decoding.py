@@ -60,15 +60,17 @@ def first_logits(processor, logits: torch.Tensor) -> torch.Tensor:
     return logits[[p[0] for p in processor.action_pieces(0)]].float().cpu()
 
 
-def score_actions(processor, logits: torch.Tensor, state: DecodeState, allow_stop: bool = True) -> Decision:
+def score_actions(processor, logits: torch.Tensor, state: DecodeState, ruled_out: tuple[int, ...] = ()) -> Decision:
     """Greedy decoding restricted to the action trie: each of the k answer positions chooses among
-    the actions' token sequences (STOP ruled out unless `allow_stop`), chosen tokens fed through `state`."""
+    the actions' token sequences, chosen tokens fed through `state`. `ruled_out`: action ids the
+    first position may not choose; STOP among them is ruled out at every position (a call that
+    may not stop may not end its chunk with a STOP either)."""
     first = first_logits(processor, logits)
     actions: list[int] = []
     pending: list[int] = []
     for position in range(processor.config.actions_per_call):
         pieces = processor.action_pieces(position)
-        alive = [a for a in range(len(pieces)) if allow_stop or a != STOP]
+        alive = [a for a in range(len(pieces)) if a not in ruled_out or (position > 0 and a != STOP)]
         depth = 0
         while len(alive) > 1:
             if pending:

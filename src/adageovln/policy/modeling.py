@@ -442,7 +442,7 @@ class AdaGeoVLNPolicy(nn.Module):
         deltas: dict[int, torch.Tensor],
         prefix_cache=None,
         decoding: str = "scores",
-        allow_stop: bool = True,
+        ruled_out: tuple[int, ...] = (),
     ) -> Decision:
         """Actions for one prompt.
 
@@ -450,13 +450,13 @@ class AdaGeoVLNPolicy(nn.Module):
         prompt's images in order. With `prefix_cache` (from `prefill_prefix`, not modified) only
         the tokens after the prefix are run, at positions sliced from the whole-sequence M-RoPE.
         `decoding`: "scores" (action-vocabulary scoring, see module doc) or "generate".
-        `allow_stop=False` scores the other actions only, at every position ("scores" decoding
-        only); `first_logits` still holds STOP's score.
+        `ruled_out`: action ids the first answer position may not choose (STOP: no position),
+        "scores" decoding only (`decoding.score_actions`); `first_logits` still scores them all.
         """
         ids = prompt.input_ids[None].to(self.device)
         start = prompt.prefix_len if prefix_cache is not None else 0
         cache = copy.deepcopy(prefix_cache) if prefix_cache is not None else self.new_cache()
-        decision, _ = self.decide_turn(cache, ids, start, image_embeds, deltas, decoding, allow_stop)
+        decision, _ = self.decide_turn(cache, ids, start, image_embeds, deltas, decoding, ruled_out)
         return decision
 
     @torch.no_grad()
@@ -468,7 +468,7 @@ class AdaGeoVLNPolicy(nn.Module):
         image_embeds: torch.Tensor,
         deltas: dict[int, torch.Tensor],
         decoding: str = "scores",
-        allow_stop: bool = True,
+        ruled_out: tuple[int, ...] = (),
     ) -> tuple[Decision, int]:
         """Run `ids[:, start:]` on top of `cache` (which holds `ids[:, :start]`; modified in place)
         and choose the actions at its end.
@@ -481,10 +481,11 @@ class AdaGeoVLNPolicy(nn.Module):
         logits, positions = self.feed(cache, ids, start, image_embeds, deltas)
         state = DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
         if decoding == "scores":
-            decision = score_actions(self.processor, logits, state, allow_stop)
+            decision = score_actions(self.processor, logits, state, tuple(ruled_out))
         elif decoding == "generate":
-            if not allow_stop:
-                raise ValueError("allow_stop=False needs decoding='scores': free generation cannot rule STOP out")
+            if ruled_out:
+                raise ValueError(f"ruled_out={tuple(ruled_out)} needs decoding='scores': free generation cannot rule "
+                                 "actions out")
             decision = generate(self.processor, logits, state)
         else:
             raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
