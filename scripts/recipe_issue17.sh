@@ -19,7 +19,9 @@
 # 300 steps from mix on every no-STOP root with their STOP within 1 m or 2 m, and both on gate C3
 # (nostop_train3); session 30: the shipped policy on gate C3 with its own and another path's
 # instruction (language_c3), and 200 steps from it told the room its route enters next against
-# the same steps without (next_room), both on gate C3. Every stage writes
+# the same steps without (next_room), both on gate C3; session 31: the shipped policy never
+# stopping, plain and turning when blocked, every STOP rule scored from those runs (stop_rules).
+# Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -36,7 +38,7 @@
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
-# nostop_train3, language_c3, next_room. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# nostop_train3, language_c3, next_room, stop_rules. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -47,7 +49,7 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room)
+        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -401,6 +403,22 @@ next_room() {  # session 30: 200 steps from the shipped policy on train_a + b, e
     both "bash $SELF _hint $R/s30_ctrl200" "bash $SELF _hint $R/s30_next200 --room-hints --room-source next --room-weight 0"
     both "${CLI[*]} ${C3[*]} --checkpoint $R/s30_ctrl200/final $(resumed "$R/eval_s30_ctrl200_vu100h")" \
          "${CLI[*]} ${C3[*]} --checkpoint $R/s30_next200/final --room-oracle $(resumed "$R/eval_s30_next200_vu100h")"
+}
+
+stop_rules() {  # session 31: the shipped policy never stopping for 200 steps on val_seen 40 and on gate C3's
+                # episodes, plain and with --turn-when-blocked; every STOP rule scored from those four runs
+                # (stop-rules; a rule none of whose episodes is `capped` is scored as on the 500-step protocol)
+    local never="--checkpoint checkpoints/small --max-steps 200 --stop-threshold inf" run tb
+    local seen="${CLI[*]} eval --data-dir $WORLD --split val_seen --num-episodes 40 --workers 1 --threads 1 --no-progress"
+    for tb in "" _tb; do
+        local flag=""
+        [[ -n $tb ]] && flag=--turn-when-blocked
+        both "$seen $never $flag $(resumed "$R/eval_s31_shipped_val_seen_never200$tb")" \
+             "${CLI[*]} ${C3[*]} $never $flag $(resumed "$R/eval_s31_shipped_val_unseen_never200$tb")"
+        for run in "$R/eval_s31_shipped_val_seen_never200$tb" "$R/eval_s31_shipped_val_unseen_never200$tb"; do
+            "${CLI[@]}" stop-rules "$run" --thresholds 0.3 --out "$run.rules.json"
+        done
+    done
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
