@@ -84,6 +84,7 @@ def test_a_rule_that_never_fires_walks_the_never_stopping_walk(never_run, tiny_c
     assert rows[1]["stopped"] == 0 and rows[1]["steps"] == STEPS and rows[1]["SR"] == 0.0
     assert rows[1]["capped"] == 3  # a 16-step run cannot tell what these episodes would do by step 500
     assert rows[0]["capped"] == 3 - rows[0]["stopped"]
+    assert rows[0]["gained"] == rows[0]["lost"] == 0 and rows[0]["sign_p"] == 1.0  # the argmax against itself
     assert rows[0]["episodes"] == 3 and rows[0]["SR_low"] <= rows[0]["SR"] + 1e-9 <= rows[0]["SR_high"] + 2e-9
 
 

@@ -21,7 +21,8 @@ part) scores every rule that fires within it exactly; one that has not fired by 
 - `rule_metrics(record, min_forward, threshold)` → the episode's metrics (`envs.measures.
   episode_metrics`, without DTW: the gt file is not read) and the STOP step.
 - `score_rules(records, min_forwards, thresholds)` → one row per rule: SR with its Wilson interval,
-  OS, NE, oracle NE, SPL, mean steps, how many stopped.
+  OS, NE, oracle NE, SPL, mean steps, how many stopped, and against the plain argmax on the same
+  episodes the successes gained and lost with their sign-test p.
 - `never_stopping_records(run_dir)`: the records of such a run, or one clear error.
 
 Tune a rule on one split (val_seen, or training paths), report it on another.
@@ -100,20 +101,25 @@ def rule_metrics(record: dict[str, Any], min_forward: int = 0, threshold: float 
 def score_rules(records: list[dict[str, Any]], min_forwards=DEFAULT_MIN_FORWARDS,
                 thresholds: tuple[float | None, ...] = (None,)) -> list[dict[str, Any]]:
     """One row per (min_forward, threshold): SR (percent, Wilson 95%), OS, NE, oracle NE, SPL,
-    mean steps, episodes that stopped, episodes `capped` (see `rule_metrics`). `threshold` None is
-    the argmax."""
+    mean steps, episodes that stopped, episodes `capped` (see `rule_metrics`), and the successes
+    `gained` / `lost` against the plain argmax (min_forward 0) with their sign-test p. `threshold`
+    None is the argmax."""
     from adageovln.evaluation.metrics import wilson_interval
+    from adageovln.evaluation.paired import sign_test_p
 
     if not records:
         raise ValueError("score_rules needs at least one never-stopping episode record")
     rows = []
     n = len(records)
+    argmax = [rule_metrics(r)["success"] for r in records]
     for threshold in thresholds:
         for min_forward in min_forwards:
             if min_forward < 0:
                 raise ValueError(f"score_rules: min_forward must be >= 0, got {min_forward}")
             episodes = [rule_metrics(r, min_forward, threshold) for r in records]
             successes = int(sum(e["success"] for e in episodes))
+            gained = sum(e["success"] > a for e, a in zip(episodes, argmax, strict=True))
+            lost = sum(e["success"] < a for e, a in zip(episodes, argmax, strict=True))
             low, high = wilson_interval(successes, n)
             finite = [e["distance_to_goal"] for e in episodes if math.isfinite(e["distance_to_goal"])]
             rows.append({
@@ -126,18 +132,19 @@ def score_rules(records: list[dict[str, Any]], min_forwards=DEFAULT_MIN_FORWARDS
                 "steps": sum(e["steps"] for e in episodes) / n,
                 "stopped": int(sum(e["stopped"] for e in episodes)),
                 "capped": int(sum(e["capped"] for e in episodes)),
+                "gained": gained, "lost": lost, "sign_p": sign_test_p(gained, lost),
             })
     return rows
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| no STOP before N forward moves | rule | SR (Wilson 95%) | OS | NE | oracle NE | SPL | steps | stopped | capped |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| no STOP before N forward moves | rule | SR (Wilson 95%) | OS | NE | oracle NE | SPL | steps | stopped | capped "
+             "| vs argmax: gained / lost (sign p) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rule = "argmax" if r["threshold"] is None else f"P(STOP) >= {r['threshold']:g}"
         ne = "n/a" if r["NE"] is None else f"{r['NE']:.2f}"
         lines.append(f"| {r['min_forward']} | {rule} | {r['SR']:.1f} ({r['SR_low']:.1f}-{r['SR_high']:.1f}) | "
                      f"{r['OS']:.1f} | {ne} | {r['oracle_NE']:.2f} | {r['SPL']:.1f} | {r['steps']:.1f} | "
-                     f"{r['stopped']}/{r['episodes']} | {r['capped']} |")
+                     f"{r['stopped']}/{r['episodes']} | {r['capped']} | {r['gained']} / {r['lost']} ({r['sign_p']:.3f}) |")
     return "\n".join(lines)
 
