@@ -20,8 +20,9 @@
 # (nostop_train3); session 30: the shipped policy on gate C3 with its own and another path's
 # instruction (language_c3), and 200 steps from it told the room its route enters next against
 # the same steps without (next_room), both on gate C3; session 31: the shipped policy never
-# stopping, plain and turning when blocked, every STOP rule scored from those runs (stop_rules).
-# Every stage writes
+# stopping, plain and turning when blocked, every STOP rule scored from those runs (stop_rules);
+# 150 steps from the shipped policy with its own never-stopping walks labelled by the oracle, and
+# gate C3 for it (nostop_shipped). Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -38,7 +39,7 @@
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
-# nostop_train3, language_c3, next_room, stop_rules. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -49,7 +50,7 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules)
+        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -406,7 +407,8 @@ next_room() {  # session 30: 200 steps from the shipped policy on train_a + b, e
 }
 
 stop_rules() {  # session 31: the shipped policy never stopping for 200 steps on val_seen 40 and on gate C3's
-                # episodes, plain and with --turn-when-blocked; every STOP rule scored from those four runs
+                # episodes, plain and with --turn-when-blocked, and plain on 100 train paths it did not
+                # train on; every STOP rule scored from those runs
                 # (stop-rules; a rule none of whose episodes is `capped` is scored as on the 500-step protocol)
     local never="--checkpoint checkpoints/small --max-steps 200 --stop-threshold inf" run tb
     local seen="${CLI[*]} eval --data-dir $WORLD --split val_seen --num-episodes 40 --workers 1 --threads 1 --no-progress"
@@ -419,6 +421,28 @@ stop_rules() {  # session 31: the shipped policy never stopping for 200 steps on
             "${CLI[@]}" stop-rules "$run" --thresholds 0.3 --out "$run.rules.json"
         done
     done
+    # a larger tuning split: 100 train paths the policy did not train on (340-1599), over the houses
+    local train=$R/eval_s31_shipped_train340_never200
+    "${CLI[@]}" eval --data-dir "$WORLD" --split train --paths 340:1600 --num-episodes 100 --episode-selection houses \
+        --workers 1 --threads 1 --no-progress $never $(resumed "$train")
+    "${CLI[@]}" stop-rules "$train" --thresholds 0.3 --out "$train.rules.json"
+}
+
+nostop_shipped() {  # sessions 30-31: the shipped policy drives train paths 340-413 alone and never stops, the
+                    # oracle labels (session 30 stopped the collection after these 74); relabelled to STOP
+                    # within 1 m; 150 steps from the shipped policy on train_a + b and that root; gate C3
+    [[ -e $R/traj_nostop_s30/annotations.json ]] || "${CLI[@]}" collect-trajectories --episodes "$WORLD" --split train \
+        --mode dagger --policy checkpoints/small --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 \
+        --learner-stop-threshold inf --threads 1 --paths 340:414 --features "$R/cache_nostop_s30" \
+        --out "$R/traj_nostop_s30" --seed 33
+    [[ -e $R/traj_nostop_s30_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop_s30" \
+        --out "$R/traj_nostop_s30_d" --episodes "$WORLD" --split train --radius 1.0
+    local resume=()
+    [[ -d $R/s31_nostop150/checkpoints ]] && resume=(--resume)
+    "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" "$R/traj_nostop_s30_d" \
+        --cache "${ORACLE_CACHE[@]}" "$R/cache_nostop_s30" --threads 1 --max-steps 150 --batch 8 --lr 5e-4 \
+        --class-balance 0.25 --save-every 25 --out "$R/s31_nostop150" "${resume[@]}"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s31_nostop150/final" $(resumed "$R/eval_s31_nostop150_vu100h")
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
