@@ -35,11 +35,7 @@ from adageovln.evaluation.runner import (
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # the runner sets one thread; restored after
 
 
 @pytest.fixture(scope="module")

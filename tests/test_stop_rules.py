@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 
 import pytest
-import torch
 from eval_support import eval_config
 
 from adageovln.constants import MOVE_FORWARD, STOP
@@ -25,11 +24,7 @@ STEPS = 16
 COMPARED = ("success", "oracle_success", "distance_to_goal", "oracle_navigation_error", "spl", "path_length", "steps")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # the runner sets one thread; restored after
 
 
 @pytest.fixture(scope="module")
