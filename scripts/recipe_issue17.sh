@@ -430,7 +430,8 @@ stop_rules() {  # session 31: the shipped policy never stopping for 200 steps on
 
 nostop_shipped() {  # sessions 30-31: the shipped policy drives train paths 340-413 alone and never stops, the
                     # oracle labels (session 30 stopped the collection after these 74); relabelled to STOP
-                    # within 1 m; 150 steps from the shipped policy on train_a + b and that root; gate C3
+                    # within 1 m; 150 steps from the shipped policy on train_a + b and that root; gate C3,
+                    # and its never-stopping walk on those episodes
     [[ -e $R/traj_nostop_s30/annotations.json ]] || "${CLI[@]}" collect-trajectories --episodes "$WORLD" --split train \
         --mode dagger --policy checkpoints/small --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 \
         --learner-stop-threshold inf --threads 1 --paths 340:414 --features "$R/cache_nostop_s30" \
@@ -443,6 +444,10 @@ nostop_shipped() {  # sessions 30-31: the shipped policy drives train paths 340-
         --cache "${ORACLE_CACHE[@]}" "$R/cache_nostop_s30" --threads 1 --max-steps 150 --batch 8 --lr 5e-4 \
         --class-balance 0.25 --save-every 25 --out "$R/s31_nostop150" "${resume[@]}"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s31_nostop150/final" $(resumed "$R/eval_s31_nostop150_vu100h")
+    # its never-stopping walk on the same episodes (what its P(STOP) reads there), every STOP rule scored
+    local never=$R/eval_s31_nostop150_val_unseen_never200
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s31_nostop150/final" --max-steps 200 --stop-threshold inf $(resumed "$never")
+    "${CLI[@]}" stop-rules "$never" --thresholds 0.3 --out "$never.rules.json"
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
