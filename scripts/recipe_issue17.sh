@@ -426,6 +426,9 @@ stop_rules() {  # session 31: the shipped policy never stopping for 200 steps on
     "${CLI[@]}" eval --data-dir "$WORLD" --split train --paths 340:1600 --num-episodes 100 --episode-selection houses \
         --workers 1 --threads 1 --no-progress $never $(resumed "$train")
     "${CLI[@]}" stop-rules "$train" --thresholds 0.3 --out "$train.rules.json"
+    # the N the train paths chose (28), on gate C3's 500-step protocol
+    "${CLI[@]}" "${C3[@]}" --checkpoint checkpoints/small --stop-after-forward 28 --workers 2 \
+        $(resumed "$R/eval_s31_shipped_vu100h_saf28")
 }
 
 nostop_shipped() {  # sessions 30-31: the shipped policy drives train paths 340-413 alone and never stops, the
