@@ -182,7 +182,7 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.decoding must be 'scores' or 'generate', got {self.decoding!r}")
         for name in ("stop_threshold", "stop_after_forward", "turn_when_blocked"):
             if getattr(self, name) not in (None, 0, False) and self.decoding != "scores":
-                raise ValueError(f"EvalConfig.{name} needs decoding 'scores' (it rules STOP out of the scoring)")
+                raise ValueError(f"EvalConfig.{name} needs decoding 'scores' (it rules actions out of the scoring)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

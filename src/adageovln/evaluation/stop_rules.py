@@ -19,7 +19,8 @@ part) scores every rule that fires within it exactly; one that has not fired by 
 
 - `stop_call(record, min_forward, threshold)` → the call index at which the rule stops, or None.
 - `rule_metrics(record, min_forward, threshold)` → the episode's metrics (`envs.measures.
-  episode_metrics`, without DTW: the gt file is not read) and the STOP step.
+  episode_metrics`, without DTW: the gt file is not read), whether it stopped and whether it was
+  `capped`.
 - `score_rules(records, min_forwards, thresholds)` → one row per rule: SR with its Wilson interval,
   OS, NE, oracle NE, SPL, mean steps, how many stopped, and against the plain argmax on the same
   episodes the successes gained and lost with their sign-test p.

@@ -106,14 +106,13 @@ class Agent:
             )
         if stop_threshold is not None and not (0.0 < stop_threshold <= 1.0 or stop_threshold == math.inf):
             raise ValueError(f"stop_threshold must be in (0, 1], inf (never STOP) or None (argmax), got {stop_threshold}")
-        if stop_threshold is not None and decoding != "scores":
-            raise ValueError(f"stop_threshold needs decoding='scores', got decoding={decoding!r}")
         if stop_after_forward < 0:
             raise ValueError(f"stop_after_forward must be >= 0 (0: off), got {stop_after_forward}")
-        if stop_after_forward and decoding != "scores":
-            raise ValueError(f"stop_after_forward needs decoding='scores', got decoding={decoding!r}")
-        if turn_when_blocked and decoding != "scores":
-            raise ValueError(f"turn_when_blocked needs decoding='scores', got decoding={decoding!r}")
+        rules = {"stop_threshold": stop_threshold is not None, "stop_after_forward": stop_after_forward > 0,
+                 "turn_when_blocked": turn_when_blocked}
+        for name, on in rules.items():  # each rules actions out of the scoring
+            if on and decoding != "scores":
+                raise ValueError(f"{name} needs decoding='scores', got decoding={decoding!r}")
         if policy.processor.config.prompt_mode == "dialogue" and decoding != "scores":
             raise ValueError("a dialogue-mode policy feeds its chosen actions back as the answer; use decoding='scores'")
         self.stop_threshold = stop_threshold
@@ -173,9 +172,9 @@ class Agent:
         self.episode_info = dict(episode_info or {})
         self.step = 0
         self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`)
-        self.blocked = False  # this call's frame equals the last call's after its MOVE_FORWARD
+        self.blocked = False  # `turn_when_blocked`: this call's frame equals the one before its MOVE_FORWARD
         self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out
-        self._previous_frame: np.ndarray | None = None  # the frame before the last action (act or observe)
+        self._previous_frame: np.ndarray | None = None  # the frame before the last action (turn_when_blocked)
         self._last_action: int | None = None  # the last action of the previous call
         self.stats = []
         self.decisions = []
@@ -221,9 +220,9 @@ class Agent:
         if room is not None:
             self.processor.room_name_ids(room)  # a policy without room hints, or a class out of range: one clear error
         device = self.policy.device
-        frame = np.asarray(rgb)
-        self.blocked = self._last_action == MOVE_FORWARD and np.array_equal(frame, self._previous_frame)
-        self.blocked_calls += self.blocked and self.turn_when_blocked
+        self.blocked = (self.turn_when_blocked and self._last_action == MOVE_FORWARD
+                        and np.array_equal(rgb, self._previous_frame))
+        self.blocked_calls += self.blocked
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
 
         start = time.perf_counter()
@@ -243,7 +242,8 @@ class Agent:
                     stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
                 actions = [STOP]
         self.forward_moves += sum(a == MOVE_FORWARD for a in actions)
-        self._previous_frame, self._last_action = frame.copy(), actions[-1]
+        self._last_action = actions[-1]
+        self._remember_frame(rgb)
 
         self.stats.append(
             StepStats(
@@ -275,7 +275,7 @@ class Agent:
             raise ValueError(f"Agent.observe at frame {self.step}: with {k} action(s) per call this frame is a "
                              "call's (Agent.act); observe only the frames between calls")
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
-        self._previous_frame = np.asarray(rgb).copy()
+        self._remember_frame(rgb)
         self.step += 1
         return gfm_and_retention - retention_s, retention_s, kv_bytes
 
@@ -300,6 +300,11 @@ class Agent:
         self._keep_frame(pixels, projections)
         return gfm_and_retention, retention_s, kv_bytes
 
+    def _remember_frame(self, rgb) -> None:
+        """Keep this frame as the one before the next action (only `turn_when_blocked` reads it)."""
+        if self.turn_when_blocked:
+            self._previous_frame = np.array(rgb, copy=True)
+
     def _stop_allowed(self) -> bool:
         """Whether this call may answer STOP at all (`stop_after_forward`)."""
         return self.forward_moves >= self.stop_after_forward
@@ -309,7 +314,7 @@ class Agent:
         decides STOP by itself) and before `stop_after_forward` forward moves; MOVE_FORWARD when
         `turn_when_blocked` and the last forward move was blocked."""
         stop = () if self.stop_threshold is None and self._stop_allowed() else (STOP,)
-        return stop + ((MOVE_FORWARD,) if self.turn_when_blocked and self.blocked else ())
+        return stop + ((MOVE_FORWARD,) if self.blocked else ())
 
     def _step_hint(self) -> int | None:
         """What this step's query says of its frame with step hints (its index), else None."""
