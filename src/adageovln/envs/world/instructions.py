@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adageovln.envs.world.house import House, WorldObject
+from adageovln.envs.world.goal_view import goal_landmark, landmarks
+from adageovln.envs.world.house import House
 
 ROOM_NAMES = {  # the words an instruction names each room type with (repeats weigh the draw)
     "bedroom": ["bedroom"],
@@ -85,10 +86,6 @@ def _turn_word(delta: float) -> str | None:
     return "around"
 
 
-def _landmarks(house: House) -> list[WorldObject]:
-    return [o for o in house.objects if o.category not in ("door",)]
-
-
 def describe_path(house: House, path, start_heading: float) -> PathDescription:
     """Events along `path` (world points [x, y, z], the agent's route) for an agent starting with
     `start_heading` (radians about +Y)."""
@@ -141,18 +138,8 @@ def describe_path(house: House, path, start_heading: float) -> PathDescription:
             events.append(PathEvent("turn", float(cum[i]), direction=word,
                                     room=house.rooms[rooms[min(len(rooms) - 1, int(cum[i] / 0.2 + 0.5))]].type))
     # landmarks passed and at the goal
-    goal = pts[-1]
-    objs = _landmarks(house)
-    goal_room = rooms[-1]
-    goal_obj = None
-    best = 2.2
-    for o in objs:
-        if o.room != goal_room:
-            continue
-        c = np.array([o.center[0], 0.0, o.center[1]])
-        d = np.linalg.norm((c - goal)[[0, 2]]) - 0.5 * min(o.footprint[2] - o.footprint[0], o.footprint[3] - o.footprint[1])
-        if d < best:
-            best, goal_obj = d, o
+    objs = landmarks(house)
+    goal_obj = goal_landmark(house, pts[-1], rooms[-1])
     if goal_obj is not None:
         desc.goal_landmark = goal_obj.phrase()
     used = {id(goal_obj)}

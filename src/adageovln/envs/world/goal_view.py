@@ -1,0 +1,86 @@
+"""Where the instruction's goal landmark is, and whether the agent sees it from a pose.
+
+Every instruction of the built-in world ends at the goal with its landmark ("stand beside the
+green plant") or, where no landmark stands near the goal, with the goal's room ("stop in the
+kitchen"). `goal_landmark` finds that landmark the way the instruction generator picked it: the
+object of the goal's room whose footprint edge lies nearest the goal, if nearer than
+`GOAL_LANDMARK_REACH_M`.
+
+`GoalView(house, goal).sees(position, heading, max_distance, hfov_deg)` says whether an agent at
+`position` looking along `heading` sees that landmark: it stands in the landmark's room, the
+landmark's centre lies within `max_distance` m and inside the horizontal field of view. Walls are
+the rooms' bounds, so "the same room" stands for a clear line of sight; furniture in between is
+not checked. For a goal without a landmark it is whether the agent stands in the goal's room.
+
+This knows the goal, so it is never an input to a policy: it scores what a perfect goal detector
+would do on a walk (`adageovln.evaluation.stop_rules`) and places visually grounded STOP labels
+(`adageovln.training.relabel`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from adageovln.envs.base import forward_vector
+from adageovln.envs.world.house import House, WorldObject
+
+GOAL_LANDMARK_REACH_M = 2.2  # the generator names a landmark whose footprint edge is this close to the goal
+GOAL_LANDMARK_SKIP = ("door",)  # categories an instruction never names as a landmark
+
+
+def landmarks(house: House) -> list[WorldObject]:
+    """The objects an instruction may name (every object but doors)."""
+    return [o for o in house.objects if o.category not in GOAL_LANDMARK_SKIP]
+
+
+def goal_landmark(house: House, goal, goal_room: int) -> WorldObject | None:
+    """The landmark an instruction ending at `goal` (world [x, y, z]) in room `goal_room` names, or
+    None where no object of that room stands within `GOAL_LANDMARK_REACH_M` (then the instruction
+    names the room)."""
+    goal = np.asarray(goal, dtype=np.float64)
+    best, found = GOAL_LANDMARK_REACH_M, None
+    for o in landmarks(house):
+        if o.room != goal_room:
+            continue
+        centre = np.array([o.center[0], 0.0, o.center[1]])
+        half_short_side = 0.5 * min(o.footprint[2] - o.footprint[0], o.footprint[3] - o.footprint[1])
+        edge = float(np.linalg.norm((centre - goal)[[0, 2]])) - half_short_side
+        if edge < best:
+            best, found = edge, o
+    return found
+
+
+class GoalView:
+    """The goal of one episode as an agent may see it: its room and its landmark (None: the
+    instruction names the room). `sees(position, heading, max_distance, hfov_deg)` (see module doc)."""
+
+    def __init__(self, house: House, goal) -> None:
+        self.house = house
+        self.goal = np.asarray(goal, dtype=np.float64).reshape(3)
+        self.room = house.room_at(float(self.goal[0]), float(self.goal[2]))
+        if self.room < 0:
+            raise ValueError(f"goal {self.goal.tolist()} lies in no room of house {house.name}")
+        self.landmark = goal_landmark(house, self.goal, self.room)
+
+    def sees(self, position, heading: float, max_distance: float, hfov_deg: float) -> bool:
+        """Whether an agent at `position` (world [x, y, z]) facing `heading` (radians about +Y) sees
+        the goal's landmark within `max_distance` m; without a landmark, whether it stands in the
+        goal's room."""
+        if not max_distance > 0 or not 0 < hfov_deg <= 360:
+            raise ValueError(f"GoalView.sees needs max_distance > 0 and hfov_deg in (0, 360], "
+                             f"got {max_distance}, {hfov_deg}")
+        here = self.house.room_at(float(position[0]), float(position[2]))
+        if self.landmark is None:
+            return here == self.room
+        if here != self.landmark.room:
+            return False
+        offset = np.array([self.landmark.center[0] - float(position[0]), self.landmark.center[1] - float(position[2])])
+        distance = float(np.linalg.norm(offset))
+        if distance > max_distance:
+            return False
+        if distance < 1e-6:
+            return True
+        forward = forward_vector(heading)[[0, 2]]
+        return float(forward @ offset) / distance >= math.cos(math.radians(hfov_deg) / 2.0) - 1e-12
