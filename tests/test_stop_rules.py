@@ -18,7 +18,16 @@ from adageovln.errors import DatasetError
 from adageovln.evaluation.config import EvalConfig
 from adageovln.evaluation.results import run_records
 from adageovln.evaluation.runner import Shard, run_eval
-from adageovln.evaluation.stop_rules import never_stopping_records, rule_metrics, score_rules, stop_call
+from adageovln.evaluation.stop_rules import (
+    cut_metrics,
+    goal_view_call,
+    goal_views,
+    never_stopping_records,
+    rule_metrics,
+    score_goal_view,
+    score_rules,
+    stop_call,
+)
 
 STEPS = 16
 COMPARED = ("success", "oracle_success", "distance_to_goal", "oracle_navigation_error", "spl", "path_length", "steps")
@@ -81,6 +90,26 @@ def test_a_rule_that_never_fires_walks_the_never_stopping_walk(never_run, tiny_c
     assert rows[0]["capped"] == 3 - rows[0]["stopped"]
     assert rows[0]["gained"] == rows[0]["lost"] == 0 and rows[0]["sign_p"] == 1.0  # the argmax against itself
     assert rows[0]["episodes"] == 3 and rows[0]["SR_low"] <= rows[0]["SR"] + 1e-9 <= rows[0]["SR_high"] + 2e-9
+
+
+def test_the_goal_view_ceiling_stops_at_the_first_call_that_sees_the_goal(never_run):
+    records = never_stopping_records(never_run)
+    views, hfov = goal_views(never_run, records)
+    assert hfov == 90.0 and [v.goal.tolist() for v in views] == [r["goal"] for r in records]
+    fired = 0
+    for r, v in zip(records, views, strict=True):
+        call = goal_view_call(r, v, 100.0, 360.0)  # anywhere in the landmark's (or the goal's) room
+        sees = [v.sees(r["positions"][s], r["headings"][s], 100.0, 360.0) for s in r["agent_call_steps"]]
+        assert call == (sees.index(True) if any(sees) else None)
+        fired += call is not None
+        assert goal_view_call(r, v, 1e-3, 1.0) is None  # a view that never sees: the never-stopping walk
+    rows = score_goal_view(records, views, (1e-3, 100.0), 360.0)
+    assert rows[0]["stopped"] == 0 and rows[0]["SR"] == 0.0 and rows[0]["capped"] == 3
+    assert rows[1]["stopped"] == fired
+    episodes = [cut_metrics(r, goal_view_call(r, v, 100.0, 360.0)) for r, v in zip(records, views, strict=True)]
+    assert rows[1]["successes"] == sum(e["success"] for e in episodes)
+    with pytest.raises(ValueError, match="one GoalView per record"):
+        score_goal_view(records, views[:1], (1.0,), 90.0)
 
 
 def test_bad_input_is_one_clear_error(never_run, tiny_checkpoint, tiny_world, tmp_path):

@@ -289,16 +289,22 @@ def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
                         help="the `--stop-after-forward` values to score (default: a grid from 0)")
     parser.add_argument("--thresholds", type=float, nargs="*", default=[],
                         help="P(STOP) thresholds to score beside the argmax (`--stop-threshold`)")
+    parser.add_argument("--goal-view", type=float, nargs="*", default=[], metavar="M",
+                        help="also score the ceiling \"STOP at the first call that sees the goal landmark within M "
+                             "m\" (a perfect goal detector; built-in world runs only)")
     parser.add_argument("--out", help="write the rows (JSON)")
 
 
 def _stop_rules_run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from adageovln.evaluation.stop_rules import markdown, never_stopping_records, score_rules
+    from adageovln.evaluation.stop_rules import goal_views, markdown, never_stopping_records, score_goal_view, score_rules
 
     records = never_stopping_records(args.run)
     rows = score_rules(records, tuple(args.min_forward), (None, *args.thresholds))
+    if args.goal_view:
+        views, hfov = goal_views(args.run, records)
+        rows += score_goal_view(records, views, args.goal_view, hfov)
     print(f"{args.run}: {len(records)} episodes")
     print(markdown(rows))
     if args.out:
@@ -313,7 +319,7 @@ COMMANDS: list[Command] = [
     ("compare", "compare two evaluations episode by episode (paired differences, bootstrap interval, sign test)",
      compare_args, compare_run),
     ("merge", "merge the per-rank results of a run (offline, works if a rank died)", merge_args, merge_run_command),
-    ("stop-rules", "score STOP rules (argmax, P(STOP) thresholds, no STOP before N forward moves) exactly from "
-     "one never-stopping eval run", _stop_rules_args, _stop_rules_run),
+    ("stop-rules", "score STOP rules (argmax, P(STOP) thresholds, no STOP before N forward moves, the goal-view "
+     "ceiling) exactly from one never-stopping eval run", _stop_rules_args, _stop_rules_run),
     ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
 ]

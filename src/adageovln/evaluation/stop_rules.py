@@ -26,6 +26,14 @@ part) scores every rule that fires within it exactly; one that has not fired by 
   episodes the successes gained and lost with their sign-test p.
 - `never_stopping_records(run_dir)`: the records of such a run, or one clear error.
 
+Ceilings (the built-in world only): `goal_view_call(record, view, max_distance, hfov_deg)` is the
+first call at which the agent sees the instruction's goal landmark within `max_distance` m
+(`adageovln.envs.world.goal_view`); `score_goal_view(records, views, distances, hfov_deg)` scores
+"STOP there" like the rules above. That rule knows the goal, so no agent has it: it is what a
+perfect goal detector would score on this walk, an upper bound for any STOP that reads the view,
+and what is left beyond it is the walk's (it never came near, or never faced the landmark).
+`goal_views(run_dir, records)` builds each episode's `GoalView` from the run's world.
+
 Tune a rule on one split (val_seen, or training paths), report it on another.
 """
 
@@ -80,13 +88,13 @@ def stop_call(record: dict[str, Any], min_forward: int = 0, threshold: float | N
     return None
 
 
-def rule_metrics(record: dict[str, Any], min_forward: int = 0, threshold: float | None = None) -> dict[str, float]:
-    """The episode of the rule, cut from the never-stopping `record`: its metrics (success, oracle
-    success, NE, oracle NE, SPL, path length, steps), `stopped` (0/1) and `capped` (1: the rule did
-    not fire within a run shorter than VLN-CE's `MAX_STEPS`, whose episode would go on)."""
+def cut_metrics(record: dict[str, Any], call: int | None) -> dict[str, float]:
+    """The episode of a rule that answers STOP at `call` (None: never), cut from the never-stopping
+    `record`: its metrics (success, oracle success, NE, oracle NE, SPL, path length, steps),
+    `stopped` (0/1) and `capped` (1: the rule did not fire within a run shorter than VLN-CE's
+    `MAX_STEPS`, whose episode would go on)."""
     from adageovln.envs.measures import episode_metrics
 
-    call = stop_call(record, min_forward, threshold)
     positions = record["positions"]
     distances = [math.inf if d is None else float(d) for d in record["distance_to_goal"]]
     if call is None:
@@ -99,53 +107,114 @@ def rule_metrics(record: dict[str, Any], min_forward: int = 0, threshold: float 
     return {**out, "stopped": float(call is not None), "capped": float(capped)}
 
 
-def score_rules(records: list[dict[str, Any]], min_forwards=DEFAULT_MIN_FORWARDS,
-                thresholds: tuple[float | None, ...] = (None,)) -> list[dict[str, Any]]:
-    """One row per (min_forward, threshold): SR (percent, Wilson 95%), OS, NE, oracle NE, SPL,
-    mean steps, episodes that stopped, episodes `capped` (see `rule_metrics`), and the successes
-    `gained` / `lost` against the plain argmax (min_forward 0) with their sign-test p. `threshold`
-    None is the argmax."""
+def rule_metrics(record: dict[str, Any], min_forward: int = 0, threshold: float | None = None) -> dict[str, float]:
+    """`cut_metrics` of the rule (`min_forward`, `threshold`) on the never-stopping `record`."""
+    return cut_metrics(record, stop_call(record, min_forward, threshold))
+
+
+def goal_view_call(record: dict[str, Any], view, max_distance: float, hfov_deg: float) -> int | None:
+    """Index of the first call at whose pose `view` (the episode's `GoalView`) sees the goal's
+    landmark within `max_distance` m, or None."""
+    positions, headings = record["positions"], record["headings"]
+    for call, step in enumerate(record["agent_call_steps"]):
+        if view.sees(positions[step], headings[step], max_distance, hfov_deg):
+            return call
+    return None
+
+
+def _argmax_successes(records: list[dict[str, Any]]) -> list[float]:
+    """Each record's success under the plain argmax: the baseline every row is paired with."""
+    return [rule_metrics(r)["success"] for r in records]
+
+
+def _row(rule: str, episodes: list[dict[str, float]], argmax: list[float]) -> dict[str, Any]:
     from adageovln.evaluation.metrics import wilson_interval
     from adageovln.evaluation.paired import sign_test_p
 
+    n = len(episodes)
+    successes = int(sum(e["success"] for e in episodes))
+    gained = sum(e["success"] > a for e, a in zip(episodes, argmax, strict=True))
+    lost = sum(e["success"] < a for e, a in zip(episodes, argmax, strict=True))
+    low, high = wilson_interval(successes, n)
+    finite = [e["distance_to_goal"] for e in episodes if math.isfinite(e["distance_to_goal"])]
+    return {
+        "rule": rule, "episodes": n, "successes": successes,
+        "SR": 100.0 * successes / n, "SR_low": 100.0 * low, "SR_high": 100.0 * high,
+        "OS": 100.0 * sum(e["oracle_success"] for e in episodes) / n,
+        "NE": sum(finite) / len(finite) if finite else None,
+        "oracle_NE": sum(e["oracle_navigation_error"] for e in episodes) / n,
+        "SPL": 100.0 * sum(e["spl"] for e in episodes) / n,
+        "steps": sum(e["steps"] for e in episodes) / n,
+        "stopped": int(sum(e["stopped"] for e in episodes)),
+        "capped": int(sum(e["capped"] for e in episodes)),
+        "gained": gained, "lost": lost, "sign_p": sign_test_p(gained, lost),
+    }
+
+
+def score_rules(records: list[dict[str, Any]], min_forwards=DEFAULT_MIN_FORWARDS,
+                thresholds: tuple[float | None, ...] = (None,)) -> list[dict[str, Any]]:
+    """One row per (min_forward, threshold): its `rule` (a label), SR (percent, Wilson 95%), OS,
+    NE, oracle NE, SPL, mean steps, episodes that stopped, episodes `capped` (see `cut_metrics`),
+    and the successes `gained` / `lost` against the plain argmax (min_forward 0) with their
+    sign-test p. `threshold` None is the argmax."""
     if not records:
         raise ValueError("score_rules needs at least one never-stopping episode record")
     rows = []
-    n = len(records)
-    argmax = [rule_metrics(r)["success"] for r in records]
+    argmax = _argmax_successes(records)
     for threshold in thresholds:
         for min_forward in min_forwards:
             if min_forward < 0:
                 raise ValueError(f"score_rules: min_forward must be >= 0, got {min_forward}")
+            decides = "argmax" if threshold is None else f"P(STOP) >= {threshold:g}"
+            label = decides if min_forward == 0 else f"{decides}, after {min_forward} forward moves"
             episodes = [rule_metrics(r, min_forward, threshold) for r in records]
-            successes = int(sum(e["success"] for e in episodes))
-            gained = sum(e["success"] > a for e, a in zip(episodes, argmax, strict=True))
-            lost = sum(e["success"] < a for e, a in zip(episodes, argmax, strict=True))
-            low, high = wilson_interval(successes, n)
-            finite = [e["distance_to_goal"] for e in episodes if math.isfinite(e["distance_to_goal"])]
-            rows.append({
-                "min_forward": min_forward, "threshold": threshold, "episodes": n, "successes": successes,
-                "SR": 100.0 * successes / n, "SR_low": 100.0 * low, "SR_high": 100.0 * high,
-                "OS": 100.0 * sum(e["oracle_success"] for e in episodes) / n,
-                "NE": sum(finite) / len(finite) if finite else None,
-                "oracle_NE": sum(e["oracle_navigation_error"] for e in episodes) / n,
-                "SPL": 100.0 * sum(e["spl"] for e in episodes) / n,
-                "steps": sum(e["steps"] for e in episodes) / n,
-                "stopped": int(sum(e["stopped"] for e in episodes)),
-                "capped": int(sum(e["capped"] for e in episodes)),
-                "gained": gained, "lost": lost, "sign_p": sign_test_p(gained, lost),
-            })
+            rows.append({**_row(label, episodes, argmax), "min_forward": min_forward, "threshold": threshold})
     return rows
 
 
+def score_goal_view(records: list[dict[str, Any]], views: list, distances, hfov_deg: float) -> list[dict[str, Any]]:
+    """One row per distance d: the ceiling rule "STOP at the first call that sees the goal's landmark
+    within d m" (`goal_view_call`; `views[i]` is `records[i]`'s `GoalView`), scored like
+    `score_rules` rows (`max_distance` d, `hfov_deg`)."""
+    if not records or len(views) != len(records):
+        raise ValueError(f"score_goal_view needs one GoalView per record, got {len(views)} for {len(records)}")
+    argmax = _argmax_successes(records)
+    rows = []
+    for d in distances:
+        episodes = [cut_metrics(r, goal_view_call(r, v, d, hfov_deg)) for r, v in zip(records, views, strict=True)]
+        rows.append({**_row(f"ceiling: sees the goal landmark within {d:g} m", episodes, argmax),
+                     "max_distance": d, "hfov_deg": hfov_deg})
+    return rows
+
+
+def goal_views(run_dir: str | Path, records: list[dict[str, Any]]) -> tuple[list, float]:
+    """Each record's `GoalView` in the built-in world the run of `run_dir` evaluated, and its
+    camera's horizontal field of view (degrees)."""
+    from adageovln.constants import DEFAULT_CAMERA_PRESET
+    from adageovln.envs.base import camera_preset
+    from adageovln.envs.world.goal_view import GoalView
+    from adageovln.envs.world.scenes import SceneStore
+    from adageovln.evaluation.config import EvalConfig
+    from adageovln.evaluation.world_data import ensure_world_split
+
+    config = EvalConfig.load(Path(run_dir) / "config.json")
+    if config.backend != "world":
+        raise DatasetError(f"{run_dir} ran on backend {config.backend!r}: the goal-view ceiling needs the built-in "
+                           "world's houses (drop --goal-view)")
+    store = SceneStore(ensure_world_split(config.dataset, config.split, config.data_dir, progress=False).scenes_dir)
+    views = [GoalView(store.house(r["scene_id"]), r["goal"]) for r in records]
+    presets = {r.get("preset", config.camera_preset or DEFAULT_CAMERA_PRESET) for r in records}
+    if len(presets) != 1:
+        raise DatasetError(f"{run_dir}: episodes ran with several cameras {sorted(presets)}")
+    return views, camera_preset(presets.pop()).hfov_deg
+
+
 def markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| no STOP before N forward moves | rule | SR (Wilson 95%) | OS | NE | oracle NE | SPL | steps | stopped | capped "
-             "| vs argmax: gained / lost (sign p) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| rule | SR (Wilson 95%) | OS | NE | oracle NE | SPL | steps | stopped | capped "
+             "| vs argmax: gained / lost (sign p) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        rule = "argmax" if r["threshold"] is None else f"P(STOP) >= {r['threshold']:g}"
         ne = "n/a" if r["NE"] is None else f"{r['NE']:.2f}"
-        lines.append(f"| {r['min_forward']} | {rule} | {r['SR']:.1f} ({r['SR_low']:.1f}-{r['SR_high']:.1f}) | "
+        lines.append(f"| {r['rule']} | {r['SR']:.1f} ({r['SR_low']:.1f}-{r['SR_high']:.1f}) | "
                      f"{r['OS']:.1f} | {ne} | {r['oracle_NE']:.2f} | {r['SPL']:.1f} | {r['steps']:.1f} | "
                      f"{r['stopped']}/{r['episodes']} | {r['capped']} | {r['gained']} / {r['lost']} ({r['sign_p']:.3f}) |")
     return "\n".join(lines)
-
