@@ -248,6 +248,45 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
                  "--episodes", str(world), "--radius", "1.0"]) == 2  # never over its source
 
 
+def test_relabel_stop_in_view_labels_stop_only_where_the_frame_sees_the_goal(world, tmp_path, capsys):
+    from adageovln.cli import main
+    from adageovln.envs.world.goal_view import GoalView
+    from adageovln.training.relabel import goal_distances, relabel_stop
+
+    collect_in_world(world, "r2r", "train", tmp_path / "oracle")
+    args = ["relabel-stop", "--data", str(tmp_path / "oracle"), "--episodes", str(world), "--radius", "3.0"]
+    assert main([*args, "--out", str(tmp_path / "wide")]) == 0
+    assert main([*args, "--out", str(tmp_path / "seen"), "--in-view", "2.0"]) == 0
+    source, wide, seen = (Trajectories(tmp_path / name) for name in ("oracle", "wide", "seen"))
+    env, episodes = world_env(world, "r2r", "train", render_depth=False)
+    by_id = {e.episode_id: e for e in episodes}
+    kept, cut = 0, 0
+    for a, w, v in zip(source.entries, wide.entries, seen.entries, strict=True):
+        episode = by_id[a.extra["episode_ids"][0]]
+        view = GoalView(env.store.house(episode.scene_id), episode.goal_position)
+        distances = goal_distances(env, episode, a)
+        for i, (old, pose) in enumerate(zip(a.step_labels(), a.extra["poses"], strict=True)):
+            sees = view.sees(pose[:3], pose[3], 2.0, env.camera.hfov_deg)
+            assert v.step_labels()[i] == (0 if distances[i] < 3.0 and sees else old)
+            assert w.step_labels()[i] == (0 if distances[i] < 3.0 else old)
+            kept += v.step_labels()[i] == 0 and old != 0
+            cut += w.step_labels()[i] == 0 and v.step_labels()[i] != 0
+        assert v.extra["stop_relabel_in_view"] == 2.0 and "stop_relabel_in_view" not in w.extra
+    assert kept > 0 and cut > 0  # it labels STOP where the goal is seen, and not where it is not
+    with pytest.raises(ValueError, match="views"):
+        relabel_stop(a, distances, 3.0, [True])
+    no_poses = json.loads((tmp_path / "oracle" / "annotations.json").read_text())
+    for e in no_poses:
+        e.pop("poses")
+    (tmp_path / "bare").mkdir()
+    (tmp_path / "bare" / "annotations.json").write_text(json.dumps(no_poses))
+    assert main([*args[:2], str(tmp_path / "bare"), *args[3:], "--out", str(tmp_path / "x"), "--in-view", "2.0"]) == 2
+    assert "needs its per-frame poses" in capsys.readouterr().err
+    assert main([*args, "--out", str(tmp_path / "y"), "--in-view", "0"]) == 2
+    assert "in_view must be > 0" in capsys.readouterr().err
+    env.close()
+
+
 @pytest.mark.parametrize("beta", [0.0, 0.5])
 def test_dagger_saves_the_learners_features_as_cache_features_computes_them(world, tmp_path, beta):
     import torch
@@ -334,3 +373,33 @@ def test_a_dagger_learner_that_never_stops_drives_to_the_action_cap(world, tmp_p
         assert len(executed) == entry.num_frames == 7 and STOP not in executed
     with pytest.raises(ValueError, match="--mode dagger"):
         collect_in_world(world, "r2r", "train", tmp_path / "oracle", learner_stop_threshold=math.inf, limit=1)
+
+
+def test_the_dagger_learner_takes_the_agents_other_decision_rules(world, tmp_path, monkeypatch):
+    import torch
+
+    import adageovln.policy
+    from adageovln.constants import MOVE_FORWARD
+    from adageovln.policy import AdaGeoVLNPolicy, Agent
+
+    torch.manual_seed(0)
+    AdaGeoVLNPolicy.from_preset("tiny", fusion={"scale_init": 0.5}).save_pretrained(tmp_path / "learner")
+    made = []
+
+    class Recorded(Agent):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(adageovln.policy, "Agent", Recorded)
+    stats = collect_in_world(world, "r2r", "train", tmp_path / "dagger", mode="dagger", policy=str(tmp_path / "learner"),
+                             limit=2, max_actions=12, learner_stop_after_forward=2, learner_turn_when_blocked=True)
+    assert stats.written == 2 and len(made) == 1
+    assert made[0].stop_after_forward == 2 and made[0].turn_when_blocked
+    for entry in Trajectories(tmp_path / "dagger").entries:  # under the argmax it stops at its first step
+        executed = entry.extra["executed_actions"]
+        first_stop = executed.index(STOP) if STOP in executed else len(executed)
+        assert first_stop > 0 and sum(a == MOVE_FORWARD for a in executed[:first_stop]) >= 2
+    for rule in ({"learner_stop_after_forward": 3}, {"learner_turn_when_blocked": True}):
+        with pytest.raises(ValueError, match="--mode dagger"):
+            collect_in_world(world, "r2r", "train", tmp_path / "oracle", limit=1, **rule)

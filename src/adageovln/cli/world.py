@@ -95,6 +95,12 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--learner-stop-threshold", type=float, metavar="T",
                         help="dagger: the learner's STOP rule (the Agent's stop_threshold; default argmax). inf: it never "
                              "stops, so a trajectory runs to --max-actions and also visits the states after a false STOP")
+    parser.add_argument("--learner-stop-after-forward", type=int, default=0, metavar="N",
+                        help="dagger: no learner STOP before N MOVE_FORWARD actions (`eval --stop-after-forward`; "
+                             "default 0, off)")
+    parser.add_argument("--learner-turn-when-blocked", action="store_true",
+                        help="dagger: after a forward move that left the view unchanged the learner may not answer "
+                             "MOVE_FORWARD first (`eval --turn-when-blocked`)")
     parser.add_argument("--one-per-path", action="store_true",
                         help="one episode per path, its instructions taken in turn (path i: its episode i mod count)")
     parser.add_argument("--image-format", choices=("png", "jpg"), default="png")
@@ -112,7 +118,9 @@ def _collect_run(args: argparse.Namespace) -> int:
                              image_format=args.image_format, camera_preset=args.camera_preset, seed=args.seed,
                              paths=args.paths, one_per_path=args.one_per_path, stop_radius=args.stop_radius,
                              features=args.features, max_actions=args.max_actions,
-                             learner_stop_threshold=args.learner_stop_threshold)
+                             learner_stop_threshold=args.learner_stop_threshold,
+                             learner_stop_after_forward=args.learner_stop_after_forward,
+                             learner_turn_when_blocked=args.learner_turn_when_blocked)
     print(f"written {stats.written} trajectories ({stats.frames} frames), skipped {stats.skipped_existing} existing, "
           f"dropped {stats.dropped}")
     return 0
@@ -125,6 +133,9 @@ def _relabel_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
     parser.add_argument("--split", default="train")
     parser.add_argument("--radius", type=float, required=True, help="label STOP at every frame closer than this (m, geodesic)")
+    parser.add_argument("--in-view", type=float, metavar="M",
+                        help="label STOP only where the frame also sees the instruction's goal landmark within M m "
+                             "(the goal's room where it names no landmark); needs recorded poses (default: off)")
 
 
 def _relabel_run(args: argparse.Namespace) -> int:
@@ -133,7 +144,7 @@ def _relabel_run(args: argparse.Namespace) -> int:
 
     env, episodes = world_env(args.episodes, args.dataset, args.split, render_depth=False)
     try:
-        stats = relabel_root(args.data, args.out, env, episodes, args.radius)
+        stats = relabel_root(args.data, args.out, env, episodes, args.radius, args.in_view)
     finally:
         env.close()
     print(f"{args.out}: {stats.trajectories} trajectories, {stats.frames} frames, {stats.relabelled} relabelled STOP, "

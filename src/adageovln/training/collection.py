@@ -255,7 +255,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                      beta: float = 0.0, with_geometry: bool = False, limit: int | None = None, image_format: str = "png",
                      camera_preset: str = DEFAULT_CAMERA_PRESET, seed: int = 0, paths: tuple[int, int | None] | None = None,
                      one_per_path: bool = False, stop_radius: float = 0.25, features: str | None = None,
-                     max_actions: int = 498, learner_stop_threshold: float | None = None):
+                     max_actions: int = 498, learner_stop_threshold: float | None = None,
+                     learner_stop_after_forward: int = 0, learner_turn_when_blocked: bool = False):
     """Collect trajectories of a world split (see the collectors above); `paths` and
     `one_per_path` choose the episodes (`select_paths`); `stop_radius`: where the oracle teacher
     answers STOP (`world_teacher`). `features` (dagger): a feature cache folder that receives the
@@ -263,13 +264,20 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
     `cache-features` default), so the trajectories need no second GFM pass. `max_actions`: the
     per-trajectory action cap (498: StreamVLN's). `learner_stop_threshold` (dagger): the learner
     Agent's `stop_threshold` (None: the argmax; `math.inf`: it never stops, so its trajectories run to
-    `max_actions` and the teacher also labels the states after what would have been a false STOP)."""
+    `max_actions` and the teacher also labels the states after what would have been a false STOP);
+    `learner_stop_after_forward`, `learner_turn_when_blocked` (dagger): its other two decision rules
+    (the Agent's `stop_after_forward`, `turn_when_blocked`; 0 / False: off), so the round visits the
+    states an agent with those rules reaches."""
     if stop_radius <= 0:
         raise ValueError(f"stop_radius must be > 0 m, got {stop_radius}")
     if max_actions < 1:
         raise ValueError(f"max_actions must be >= 1, got {max_actions}")
-    if learner_stop_threshold is not None and mode != "dagger":
-        raise ValueError(f"learner_stop_threshold is the DAgger learner's STOP rule: it needs --mode dagger, got {mode!r}")
+    rules = {"learner_stop_threshold": learner_stop_threshold is not None,
+             "learner_stop_after_forward": learner_stop_after_forward != 0,
+             "learner_turn_when_blocked": learner_turn_when_blocked}
+    for name, on in rules.items():
+        if on and mode != "dagger":
+            raise ValueError(f"{name} is a rule of the DAgger learner: it needs --mode dagger, got {mode!r}")
     if features is not None and mode != "dagger":
         raise ValueError(f"features are saved while the learner drives: --features needs --mode dagger, got {mode!r}")
     teacher = functools.partial(world_teacher, stop_radius=stop_radius)
@@ -288,7 +296,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                 raise ValueError("--mode dagger needs --policy (the learner checkpoint)")
             from adageovln.policy import AdaGeoVLNPolicy, Agent
 
-            agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy), stop_threshold=learner_stop_threshold)
+            agent = Agent(AdaGeoVLNPolicy.from_pretrained(policy), stop_threshold=learner_stop_threshold,
+                          stop_after_forward=learner_stop_after_forward, turn_when_blocked=learner_turn_when_blocked)
             k = agent.processor.config.actions_per_call
             if beta > 0 and k != 1:
                 raise ValueError(f"--beta {beta}: a learner answering {k} actions per call cannot be told the teacher's "

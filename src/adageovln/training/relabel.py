@@ -6,11 +6,17 @@ to win with STOP. `relabel_stop` labels STOP at every frame closer than `radius`
 the goal instead. The frames, ids and frame counts stay the same, so a feature cache of the
 source root serves the relabelled root unchanged.
 
+With `in_view` (m), STOP is labelled only where the frame also shows the instruction's goal
+landmark within `in_view` m, in the camera's field of view (`adageovln.envs.world.goal_view`; for a
+goal the instruction names by its room, where the agent stands in it): a visually grounded STOP,
+one the view can tell, so that a wide `radius` (the 3 m of success) does not label STOP at frames
+that face a wall. It needs the entries' recorded `poses`.
+
 Distances come from replaying each trajectory's executed actions in the world it was collected in
 (`executed_actions` for DAgger data, the labels themselves for oracle data); the world's dynamics
 are deterministic, so the replay visits the recorded states.
 
-`relabel_root(src, dst, env, episodes, radius)` writes `dst/annotations.json` and links the frame
+`relabel_root(src, dst, env, episodes, radius, in_view=None)` writes `dst/annotations.json` and links the frame
 folders of `src` into `dst`. Each entry keeps its original labels under `original_actions`, the
 radius under `stop_relabel_radius`, and the actions that moved the agent under `executed_actions`
 (an oracle trajectory's original labels), so a dialogue window shows them as its answers and
@@ -57,15 +63,19 @@ def goal_distances(env, episode, entry: Annotation) -> list[float]:
     return distances
 
 
-def relabel_stop(entry: Annotation, distances: list[float], radius: float) -> tuple[Annotation, int]:
-    """`entry` with STOP labelled at every frame whose distance is below `radius` (m), and the
-    number of frames whose label changed to STOP."""
+def relabel_stop(entry: Annotation, distances: list[float], radius: float,
+                 sees: list[bool] | None = None) -> tuple[Annotation, int]:
+    """`entry` with STOP labelled at every frame whose distance is below `radius` (m) and, where
+    `sees` (per frame) is given, that sees the goal, and the number of frames whose label changed
+    to STOP."""
     if radius <= 0:
         raise ConfigError(f"radius must be > 0 m, got {radius}")
     labels = entry.step_labels()
-    if len(distances) != len(labels):
-        raise DatasetError(f"trajectory {entry.id}: {len(distances)} distances for {len(labels)} frames")
-    new = [STOP if d < radius else label for label, d in zip(labels, distances, strict=True)]
+    if len(distances) != len(labels) or (sees is not None and len(sees) != len(labels)):
+        raise DatasetError(f"trajectory {entry.id}: {len(distances)} distances"
+                           f"{'' if sees is None else f' and {len(sees)} views'} for {len(labels)} frames")
+    sees = [True] * len(labels) if sees is None else sees
+    new = [STOP if d < radius and seen else label for label, d, seen in zip(labels, distances, sees, strict=True)]
     changed = sum(a != b for a, b in zip(labels, new, strict=True))
     extra = {k: v for k, v in entry.extra.items() if k != "final_label"}
     if new[-1] != STOP:
@@ -76,8 +86,26 @@ def relabel_stop(entry: Annotation, distances: list[float], radius: float) -> tu
     return replace(entry, actions=[-1, *new[:-1]], extra=extra), changed
 
 
-def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: float) -> RelabelStats:
+def goal_seen(env, episode, entry: Annotation, in_view: float) -> list[bool]:
+    """Per frame of `entry`, whether its recorded pose sees `episode`'s goal landmark within
+    `in_view` m in the field of view of `env`'s camera (`env` a `WorldEnv`)."""
+    from adageovln.envs.world.goal_view import GoalView
+
+    poses = entry.extra.get("poses")
+    if poses is None or len(poses) != entry.num_frames:
+        raise DatasetError(f"trajectory {entry.id}: relabelling STOP in view needs its per-frame poses "
+                           f"({0 if poses is None else len(poses)} for {entry.num_frames} frames); collect it with "
+                           "this version of collect-trajectories, or relabel without --in-view")
+    view = GoalView(env.store.house(episode.scene_id), episode.goal_position)
+    hfov = env.camera.hfov_deg
+    return [view.sees(pose[:3], pose[3], in_view, hfov) for pose in poses]
+
+
+def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: float,
+                 in_view: float | None = None) -> RelabelStats:
     """Relabel every trajectory of root `src` into root `dst` (see module doc)."""
+    if in_view is not None and not in_view > 0:
+        raise ConfigError(f"in_view must be > 0 m (or None), got {in_view}")
     src, dst = Path(src), Path(dst)
     check_new_root(src, dst)
     by_id = {str(ep.episode_id): ep for ep in episodes}
@@ -93,7 +121,11 @@ def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: 
                 "pass the world dataset and split it was collected from (collect-trajectories writes episode_ids "
                 "and scene_id)"
             )
-        relabelled, changed = relabel_stop(entry, goal_distances(env, episode, entry), radius)
+        distances = goal_distances(env, episode, entry)
+        sees = None if in_view is None else goal_seen(env, episode, entry, in_view)
+        relabelled, changed = relabel_stop(entry, distances, radius, sees)
+        if in_view is not None:
+            relabelled.extra["stop_relabel_in_view"] = in_view
         if getattr(env, "house", None) is not None and len(entry.extra.get("poses", ())) == entry.num_frames:
             from adageovln.envs.world.subgoals import route_targets
 
