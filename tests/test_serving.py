@@ -381,6 +381,25 @@ def test_a_public_address_needs_an_api_key():
         ServerConfig.from_dict({"max_session": 3})
 
 
+def test_the_servers_stop_rules_are_the_agents(policy):
+    frames = _frames(n=6, seed=3)
+    plain, _ = _in_process(policy, INSTRUCTIONS[0], frames)
+    assert 0 in {a for chunk in plain for a in chunk}  # the plain argmax stops, so a served rule shows
+    for rule in ({"stop_threshold": float("inf")}, {"stop_after_forward": 2}):
+        agent = Agent(policy, **rule)
+        agent.reset(INSTRUCTIONS[0])
+        expected = [agent.act(f) for f in frames]
+        config = ServerConfig(port=0, torch_threads=1, **rule)
+        with ServerThread(PolicyServer(policy, config, name="tiny-rules")) as server:
+            actions, _, _ = _episode(server.url, INSTRUCTIONS[0], frames)
+        assert actions == expected
+        assert expected != plain
+        if "stop_threshold" in rule:
+            assert 0 not in {a for chunk in expected for a in chunk}
+    with pytest.raises(ValueError, match="stop_after_forward must be >= 0"):
+        PolicyServer(policy, ServerConfig(stop_after_forward=-1))
+
+
 def test_a_bad_retention_fails_when_the_server_is_built(policy):
     with pytest.raises(KeyError):
         PolicyServer(policy, ServerConfig(retention="no_such_policy"))

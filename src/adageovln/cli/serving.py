@@ -20,6 +20,11 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help="a ServerConfig JSON file; flags given here override it")
     parser.add_argument("--retention", default=None, help="retention policy of every session (default: full)")
     parser.add_argument("--retention-kwargs", default=None, help='JSON, e.g. \'{"budgets": 4096}\'')
+    parser.add_argument("--stop-threshold", type=float, default=None,
+                        help="STOP when P(STOP) reaches this, as `eval --stop-threshold` (default: the argmax)")
+    parser.add_argument("--stop-after-forward", type=int, default=None, metavar="N",
+                        help="no STOP before N MOVE_FORWARD answers in an episode, as `eval --stop-after-forward` "
+                             "(default: 0, off)")
     parser.add_argument("--max-sessions", type=int, default=None)
     parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
     add_device(parser, default="cpu", help="torch device of the policy, e.g. cuda:0")
@@ -44,6 +49,8 @@ def _serve_run(args: argparse.Namespace) -> int:
         "api_key": args.api_key,
         "retention": args.retention,
         "retention_kwargs": json_flag("--retention-kwargs", args.retention_kwargs) if args.retention_kwargs else None,
+        "stop_threshold": args.stop_threshold,
+        "stop_after_forward": args.stop_after_forward,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,
         "torch_threads": args.threads,

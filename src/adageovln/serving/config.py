@@ -33,6 +33,10 @@ class ServerConfig:
       retention grows with every step).
     - `max_instruction_chars`: the longest instruction.
     - `retention`, `retention_kwargs`, `reuse_history`, `decoding`: passed to each session's Agent.
+    - `stop_threshold`, `stop_after_forward`: the Agent's STOP decision rules (`adageovln.policy.
+      Agent`; None and 0: the argmax, the default), as `adageovln eval --stop-threshold /
+      --stop-after-forward` measured them. The simulator-only `turn_when_blocked` (exact frame
+      equality) is not offered: a real camera never repeats a frame.
     - `torch_threads`: CPU threads of each inference worker (None: torch's default).
     - `workers`: inference worker threads, i.e. how many sessions step at the same time. 1 suits a
       CPU (one step already uses every intra-op thread); a GPU deployment may overlap sessions with
@@ -53,6 +57,8 @@ class ServerConfig:
     retention_kwargs: dict = field(default_factory=dict)
     reuse_history: bool = True
     decoding: str = "scores"
+    stop_threshold: float | None = None
+    stop_after_forward: int = 0
     torch_threads: int | None = None
     workers: int = 1
 

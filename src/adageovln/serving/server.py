@@ -54,13 +54,15 @@ class PolicyServer:
         c = self.config
 
         def make_agent():
-            return Agent(policy, c.retention, c.retention_kwargs, reuse_history=c.reuse_history, decoding=c.decoding)
+            return Agent(policy, c.retention, c.retention_kwargs, reuse_history=c.reuse_history, decoding=c.decoding,
+                         stop_threshold=c.stop_threshold, stop_after_forward=c.stop_after_forward)
 
-        try:  # a bad retention name or kwargs fails here, at start, not in the first session
+        try:  # a bad retention or decision rule fails here, at start, not in the first session
             make_agent()
         except (KeyError, TypeError, ValueError) as exc:
             text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
-            raise ConfigError(f"--retention {c.retention!r} / --retention-kwargs {c.retention_kwargs}: {text}") from None
+            raise ConfigError(f"--retention {c.retention!r} / --retention-kwargs {c.retention_kwargs} / --stop-threshold "
+                              f"{c.stop_threshold} / --stop-after-forward {c.stop_after_forward}: {text}") from None
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
         self.scheduler = FairScheduler(workers=config.workers, initializer=self._init_worker)
