@@ -11,6 +11,8 @@ from adageovln.evaluation.outcomes import (
     episode_outcome,
     outcome_counts,
     outcome_line,
+    route_room_line,
+    route_room_progress,
     start_room_exits,
     start_room_line,
     stop_turns,
@@ -71,7 +73,7 @@ def test_summary_carries_the_counts(tiny_checkpoint, tiny_world, tmp_path):
     assert sum(summary["outcomes"].values()) == summary["episodes"] == 3
     assert summary["outcomes"]["success"] == round(3 * summary["metrics"]["mean"]["success"])
     assert outcome_line(summary["outcomes"]) in run_report(summary)
-    from adageovln.envs.world.subgoals import left_room, route_waypoints
+    from adageovln.envs.world.subgoals import left_room, route_rooms_walked, route_waypoints
     from adageovln.evaluation.runner import make_env
 
     env, episodes, _ = make_env(eval_config(tiny_checkpoint, tiny_world, tmp_path / "run"))
@@ -80,8 +82,13 @@ def test_summary_carries_the_counts(tiny_checkpoint, tiny_world, tmp_path):
         env.reset(by_id[record["episode_id"]])
         start = env.house.room_at(float(record["positions"][0][0]), float(record["positions"][0][2]))
         assert record["left_start_room"] == left_room(env.house, start, record["positions"])
-        assert record["route_leaves_start_room"] == left_room(env.house, start, route_waypoints(env, by_id[record["episode_id"]]))
+        route = route_waypoints(env, by_id[record["episode_id"]])
+        assert record["route_leaves_start_room"] == left_room(env.house, start, route)
+        walked = route_rooms_walked(env.house, [record["positions"][0], *route], record["positions"])
+        assert {k: record[k] for k in walked} == walked and 1 <= walked["route_rooms_reached"] <= walked["route_rooms"]
     env.close()
+    assert summary["route_rooms"] == route_room_progress(records)
+    assert route_room_line(summary["route_rooms"]) in run_report(summary)
     assert summary["start_room"] == start_room_exits(records)
     assert start_room_line(summary["start_room"]) in run_report(summary)
     assert summary["rate_intervals"]["success"]["episodes"] == 3
@@ -145,3 +152,52 @@ def test_start_room_exits_count_the_routes_that_leave_and_the_agents_that_follow
                                       "them 50%); 1 of the other 2 ended with a STOP inside it")
     assert start_room_exits([_record(1.0, 1.0, True)]) is None  # habitat, or a run before the fields
     assert start_room_line(start_room_exits([rec(False, True)])) == "start room: no route leaves it"
+
+
+def _rooms_in_a_row():
+    """Four 2 m rooms along x (0: [0, 2], 1: [2, 4], 2: [4, 6], 3: [6, 8]); doorways 0-1, 1-2, 2-3 and 1-3."""
+    from adageovln.envs.world.house import Doorway, House, Room
+
+    rooms = [Room(i, "hallway", (2.0 * i, 0.0, 2.0 * i + 2.0, 2.0), "plain", (0.5,) * 3, "plain", (0.8,) * 3)
+             for i in range(4)]
+    doors = [Doorway((a, b), "x", (2.0 * b, 1.0), 0.9) for a, b in ((0, 1), (1, 2), (2, 3), (1, 3))]
+    return House("row", 8.0, 2.0, 2.5, rooms, doors, [], [])
+
+
+def _at(*xs):
+    return [(x, 0.0, 1.0) for x in xs]
+
+
+def test_route_rooms_walked_follows_the_route_room_by_room():
+    from adageovln.envs.world.subgoals import room_sequence, route_rooms_walked
+
+    house = _rooms_in_a_row()
+    route = _at(0.5, 1.5, 2.5, 3.5, 4.5, 5.5)  # rooms 0, 1, 2
+    assert room_sequence(house, _at(0.5, 1.0, 2.0, 2.5, 9.0, 4.5)) == [0, 1, 2]  # repeats and no room dropped
+    assert route_rooms_walked(house, route, _at(0.5, 2.5, 4.5)) == {
+        "route_rooms": 3, "route_rooms_reached": 3, "reached_goal_room": True, "first_room_on_route": True,
+        "start_room_neighbours": 1}
+    detour = route_rooms_walked(house, _at(2.5, 4.5), _at(2.5, 0.5, 2.5, 6.5, 4.5))  # from room 1: 0, back, 3, then 2
+    assert detour["route_rooms_reached"] == 2 and detour["first_room_on_route"] is False
+    assert detour["start_room_neighbours"] == 3 and detour["reached_goal_room"]
+    stayed = route_rooms_walked(house, route, _at(0.5, 1.5))
+    assert stayed["route_rooms_reached"] == 1 and stayed["first_room_on_route"] is None
+    assert not stayed["reached_goal_room"]
+    with pytest.raises(ValueError, match="stand in a room"):
+        route_rooms_walked(house, route, _at(9.0))
+
+
+def test_route_room_progress_sums_the_walks_up():
+    def rec(reached, length, first, neighbours, goal):
+        return {**_record(0.0, 0.0, True), "route_rooms": length, "route_rooms_reached": reached,
+                "first_room_on_route": first, "start_room_neighbours": neighbours, "reached_goal_room": goal}
+
+    records = [rec(3, 3, True, 2, True), rec(1, 3, False, 2, False), rec(2, 4, True, 4, False), rec(1, 2, None, 1, False)]
+    progress = route_room_progress(records)
+    assert progress == {"episodes": 4, "left": 3, "first_on_route": 2, "first_chance": 1.25, "goal_room": 1,
+                        "whole_route": 1, "share": pytest.approx((1 + 1 / 3 + 0.5 + 0.5) / 4)}
+    assert route_room_line(progress) == (
+        "route rooms: the goal room reached in 1 of 4 episodes, the whole route in order in 1, 58% of its rooms on "
+        "average; of the 3 walks that left the start room, 2 (67%) entered the route's next room first (a random "
+        "neighbour: 42%)")
+    assert route_room_progress([_record(1.0, 1.0, True)]) is None  # habitat, or a run before the fields

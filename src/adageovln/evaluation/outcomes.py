@@ -26,6 +26,12 @@ than the one it started in (`left_start_room`) and whether its reference route d
 (`route_leaves_start_room`); `start_room_exits` counts them. Session 30 found half of the shipped
 policy's gate-C3 episodes ending inside the start room, every route leaving it.
 
+Since session 32 such a record also says how far the walk got along its route's rooms
+(`envs.world.subgoals.route_rooms_walked`); `route_room_progress` sums them up: whether the first
+room entered after the start room is the route's next one (against what a random choice among
+the start room's neighbours would give), the goal room reached, the whole route walked in order.
+Session 32 found the shipped policy's first choice little better than chance.
+
 For a dialogue checkpoint, `stop_turns` also says at which turn of its window each of the policy's
 STOPs came: turn 0 is the window's re-prefill (memory frames + instruction, no earlier turn in
 view), where the shipped policy's false STOPs gather (`docs/training.md`, session 19).
@@ -129,6 +135,34 @@ def start_room_line(exits: dict[str, int]) -> str:
     rate = f", SR among them {100.0 * exits['left_success'] / left:.0f}%" if left else ""
     return (f"start room: the route leaves it in {n} episodes, the agent in {left} ({100.0 * left / n:.0f}%{rate}); "
             f"{exits['stopped_inside']} of the other {n - left} ended with a STOP inside it")
+
+
+def route_room_progress(records: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Over the records carrying the route-room fields (`route_rooms_walked`): `episodes`, the walks
+    that left the start room on a route that does (`left`), how many of those entered the route's
+    next room first (`first_on_route`) and what a random neighbour would give them (`first_chance`:
+    the sum of 1 / neighbours, an expected count), how many reached the goal room (`goal_room`) and
+    walked the whole route in order (`whole_route`), and the mean share of the route's rooms reached
+    in order (`share`). None when no record carries them (another simulator, a run before session 32)."""
+    rows = [r for r in records if "route_rooms" in r]
+    if not rows:
+        return None
+    left = [r for r in rows if r["first_room_on_route"] is not None]
+    return {"episodes": len(rows), "left": len(left), "first_on_route": sum(bool(r["first_room_on_route"]) for r in left),
+            "first_chance": sum(1.0 / max(int(r["start_room_neighbours"]), 1) for r in left),
+            "goal_room": sum(bool(r["reached_goal_room"]) for r in rows),
+            "whole_route": sum(r["route_rooms_reached"] == r["route_rooms"] for r in rows),
+            "share": sum(r["route_rooms_reached"] / r["route_rooms"] for r in rows) / len(rows)}
+
+
+def route_room_line(progress: dict[str, Any]) -> str:
+    """One printable line of `route_room_progress`."""
+    n, left = progress["episodes"], progress["left"]
+    first = (f"; of the {left} walks that left the start room, {progress['first_on_route']} "
+             f"({100.0 * progress['first_on_route'] / left:.0f}%) entered the route's next room first "
+             f"(a random neighbour: {100.0 * progress['first_chance'] / left:.0f}%)") if left else ""
+    return (f"route rooms: the goal room reached in {progress['goal_room']} of {n} episodes, the whole route in order "
+            f"in {progress['whole_route']}, {100.0 * progress['share']:.0f}% of its rooms on average{first}")
 
 
 def stopped_short_progress(records: list[dict[str, Any]]) -> dict[str, Any]:

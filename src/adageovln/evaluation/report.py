@@ -27,6 +27,8 @@ from adageovln.evaluation.outcomes import (
     OUTCOME_LABELS,
     OUTCOMES,
     outcome_counts,
+    route_room_line,
+    route_room_progress,
     start_room_exits,
     start_room_line,
     stop_turns_line,
@@ -131,6 +133,9 @@ def _outcome_table(summary: dict[str, Any], records: list[dict[str, Any]]) -> st
     exits = start_room_exits(records) if records else summary.get("start_room")
     if exits:  # world runs since session 30
         stops += f"<p class='facts'>{html.escape(start_room_line(exits))}</p>"
+    rooms = route_room_progress(records) if records else summary.get("route_rooms")
+    if rooms:  # world runs since session 32
+        stops += f"<p class='facts'>{html.escape(route_room_line(rooms))}</p>"
     intervals = rate_intervals([r["metrics"] for r in records]) if records else summary.get("rate_intervals")
     if intervals:
         stops = f"<p class='facts'>{html.escape(interval_line(intervals))}</p>" + stops

@@ -25,7 +25,13 @@ from typing import Any
 from adageovln.data.jsonl import read_jsonl
 from adageovln.errors import RunNotFound
 from adageovln.evaluation.metrics import aggregate, rate_intervals
-from adageovln.evaluation.outcomes import outcome_counts, start_room_exits, stop_turns, stopped_short_progress
+from adageovln.evaluation.outcomes import (
+    outcome_counts,
+    route_room_progress,
+    start_room_exits,
+    stop_turns,
+    stopped_short_progress,
+)
 
 MB = 10**6
 LATENCY_PARTS = ("gfm", "retention", "vlm", "env")
@@ -109,6 +115,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
     steps = sum(int(r["steps"]) for r in records)
     wall = sum(float(r.get("wall_s", 0.0)) for r in records)
     exits = start_room_exits(records)
+    rooms = route_room_progress(records)
     return {
         "metrics": metrics,
         "rate_intervals": rate_intervals([r["metrics"] for r in records]),
@@ -121,6 +128,7 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
         "outcomes": outcome_counts(records),
         "stopped_short": stopped_short_progress(records),
         **({"start_room": exits} if exits is not None else {}),
+        **({"route_rooms": rooms} if rooms is not None else {}),
         "wall_s": wall,
         # per process: episode time summed over ranks, so W ranks together run W× this
         "throughput": {"episodes_per_min": 60.0 * len(records) / wall, "steps_per_s": steps / wall} if wall > 0 else None,

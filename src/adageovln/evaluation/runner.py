@@ -340,7 +340,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
     held, call_steps, true_rooms, p_stop, stop_won = [], [], [], [], []
     taken, forced = 0, False
-    from adageovln.envs.world.subgoals import NextRoomOracle, left_room, room_types, route_waypoints
+    from adageovln.envs.world.subgoals import NextRoomOracle, left_room, room_types, route_rooms_walked, route_waypoints
     from adageovln.policy.agent import stop_probability
 
     # the built-in world knows the room the agent stands in and the one its route enters next: a
@@ -428,7 +428,9 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     if hasattr(env, "house") and env.house.rooms:  # the built-in world: did agent and route leave the start room?
         start = env.house.room_at(float(trajectory["positions"][0][0]), float(trajectory["positions"][0][2]))
         record["left_start_room"] = left_room(env.house, start, trajectory["positions"])
-        record["route_leaves_start_room"] = left_room(env.house, start, route_waypoints(env, episode))
+        route = route_waypoints(env, episode)
+        record["route_leaves_start_room"] = left_room(env.house, start, route)
+        record.update(route_rooms_walked(env.house, [trajectory["positions"][0], *route], trajectory["positions"]))
     if true_rooms:  # the rooms the policy named against the true ones (told to it under room_oracle), per call
         record["room_accuracy"] = sum(a == b for a, b in zip(agent.rooms, true_rooms, strict=True)) / len(true_rooms)
         record["true_rooms"] = true_rooms

@@ -8,7 +8,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from adageovln.evaluation.outcomes import outcome_line, start_room_line, stop_turns_line, stopped_short_line
+from adageovln.evaluation.outcomes import (
+    outcome_line,
+    route_room_line,
+    start_room_line,
+    stop_turns_line,
+    stopped_short_line,
+)
 
 # (key in the summary's metrics, column title, scale, decimals)
 METRIC_COLUMNS = (
@@ -97,6 +103,8 @@ def run_report(summary: dict[str, Any]) -> str:
         lines.append(stopped_short_line(summary["stopped_short"]))
     if "start_room" in summary:  # world runs from session 30 on
         lines.append(start_room_line(summary["start_room"]))
+    if "route_rooms" in summary:  # world runs from session 32 on
+        lines.append(route_room_line(summary["route_rooms"]))
     if "stop_turns" in summary:
         lines.append(stop_turns_line(summary["stop_turns"]))
     lines += [

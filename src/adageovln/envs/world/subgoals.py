@@ -30,6 +30,9 @@ the policy must read the goal from the instruction and the frames to predict it.
 positions), which the room hints of a dialogue policy name (`ProcessorConfig.room_template`).
 `route_targets` gives the four targets of one trajectory, as collection and STOP relabelling
 store them.
+
+`route_rooms_walked` says how far a walk got along its route's rooms (`room_sequence`: the rooms
+passed, in order), which an evaluation records per episode (`evaluation.outcomes`).
 """
 
 from __future__ import annotations
@@ -77,6 +80,40 @@ def left_room(house: House, room: int, points) -> bool:
     """Whether any of `points` ([x, y, z] world) stands in a room of `house` (an index of
     `house.rooms`) other than `room` (points in no room, a doorway, do not count)."""
     return any((other := house.room_at(float(p[0]), float(p[2]))) >= 0 and other != room for p in points)
+
+
+def room_sequence(house: House, points) -> list[int]:
+    """The room indices `points` ([n, 3] world, in order) pass through, in order: consecutive repeats
+    and points in no room (doorways) dropped."""
+    rooms: list[int] = []
+    for p in points:
+        room = house.room_at(float(p[0]), float(p[2]))
+        if room >= 0 and (not rooms or rooms[-1] != room):
+            rooms.append(room)
+    return rooms
+
+
+def route_rooms_walked(house: House, waypoints, positions) -> dict:
+    """How far the walk `positions` ([T, 3], from the start) got along the rooms of the route
+    `waypoints` ([n, 3], from the start): `route_rooms` (the rooms the route passes, in order, L),
+    `route_rooms_reached` (k: the walk entered the route's rooms 1..k in that order, detours
+    allowed; 1 = only the start room), `reached_goal_room` (it stood in the route's last room),
+    `first_room_on_route` (the first room it entered after the start room is the route's second;
+    None where the walk or the route never leaves the start room) and `start_room_neighbours`
+    (the rooms a doorway of the start room leads to: a walk choosing one at random would be
+    `first_room_on_route` 1 / that often)."""
+    route, walk = room_sequence(house, waypoints), room_sequence(house, positions)
+    if not route or not walk:
+        raise ValueError("route_rooms_walked needs a route and a walk that stand in a room")
+    reached = 0
+    for room in walk:
+        if reached < len(route) and room == route[reached]:
+            reached += 1
+    start = walk[0]
+    neighbours = {b if a == start else a for a, b in (d.rooms for d in house.doorways) if start in (a, b)}
+    return {"route_rooms": len(route), "route_rooms_reached": reached, "reached_goal_room": route[-1] in walk,
+            "first_room_on_route": walk[1] == route[1] if len(walk) > 1 and len(route) > 1 else None,
+            "start_room_neighbours": len(neighbours)}
 
 
 def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
