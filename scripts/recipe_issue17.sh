@@ -22,7 +22,9 @@
 # the same steps without (next_room), both on gate C3; session 31: the shipped policy never
 # stopping, plain and turning when blocked, every STOP rule scored from those runs (stop_rules);
 # 150 steps from the shipped policy with its own never-stopping walks labelled by the oracle, and
-# gate C3 for it (nostop_shipped). Every stage writes
+# gate C3 for it (nostop_shipped); session 32: the perfect-goal-detector ceiling of those walks,
+# STOP labelled where the goal landmark is in view, 150 steps from the shipped policy so (goal_view).
+# Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
 # time, one torch thread each; the SFT stages run alone, on RECIPE_SFT_THREADS torch threads
@@ -39,7 +41,7 @@
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
-# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -50,7 +52,7 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped)
+        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -431,6 +433,15 @@ stop_rules() {  # session 31: the shipped policy never stopping for 200 steps on
         $(resumed "$R/eval_s31_shipped_vu100h_saf28")
 }
 
+shipped150() {  # shipped150 NAME ROOT CACHE: 150 steps from the shipped policy on train_a + b and the learner
+                # root ROOT (its feature cache CACHE) into $R/NAME, then gate C3 for it (eval_NAME_vu100h)
+    local resume=()
+    [[ -d $R/$1/checkpoints ]] && resume=(--resume)
+    "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" "$2" --cache "${ORACLE_CACHE[@]}" "$3" \
+        --threads 1 --max-steps 150 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$R/$1" "${resume[@]}"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/$1/final" $(resumed "$R/eval_$1_vu100h")
+}
+
 nostop_shipped() {  # sessions 30-31: the shipped policy drives train paths 340-413 alone and never stops, the
                     # oracle labels (session 30 stopped the collection after these 74); relabelled to STOP
                     # within 1 m; 150 steps from the shipped policy on train_a + b and that root; gate C3,
@@ -441,16 +452,43 @@ nostop_shipped() {  # sessions 30-31: the shipped policy drives train paths 340-
         --out "$R/traj_nostop_s30" --seed 33
     [[ -e $R/traj_nostop_s30_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop_s30" \
         --out "$R/traj_nostop_s30_d" --episodes "$WORLD" --split train --radius 1.0
-    local resume=()
-    [[ -d $R/s31_nostop150/checkpoints ]] && resume=(--resume)
-    "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" "$R/traj_nostop_s30_d" \
-        --cache "${ORACLE_CACHE[@]}" "$R/cache_nostop_s30" --threads 1 --max-steps 150 --batch 8 --lr 5e-4 \
-        --class-balance 0.25 --save-every 25 --out "$R/s31_nostop150" "${resume[@]}"
-    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s31_nostop150/final" $(resumed "$R/eval_s31_nostop150_vu100h")
+    shipped150 s31_nostop150 "$R/traj_nostop_s30_d" "$R/cache_nostop_s30"
     # its never-stopping walk on the same episodes (what its P(STOP) reads there), every STOP rule scored
     local never=$R/eval_s31_nostop150_val_unseen_never200
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s31_nostop150/final" --max-steps 200 --stop-threshold inf $(resumed "$never")
     "${CLI[@]}" stop-rules "$never" --thresholds 0.3 --out "$never.rules.json"
+}
+
+goal_view() {  # session 32 (needs stop_rules and nostop_shipped): what a perfect goal detector would score on
+               # session 31's never-stopping walks
+               # (stop-rules --goal-view); the shipped policy's walks on train paths 414-519; STOP relabelled
+               # within 3 m where the frame sees the goal landmark within 3 m (relabel-stop --in-view), and
+               # 150 steps from the shipped policy with session 30's walks so labelled (s32_view150), as
+               # s31_nostop150 with its 1 m labels; gate C3 for it
+    local run view
+    for run in val_unseen_never200 val_seen_never200 train340_never200 val_seen_never200_tb; do
+        view=$R/eval_s31_shipped_$run
+        "${CLI[@]}" stop-rules "$view" --min-forward 0 28 --goal-view 1.5 2 2.5 3 4 --out "$view.view.json"
+    done
+    [[ -e $R/traj_nostop_s32/annotations.json ]] || "${CLI[@]}" collect-trajectories --episodes "$WORLD" --split train \
+        --mode dagger --policy checkpoints/small --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 \
+        --learner-stop-threshold inf --threads 1 --paths 414:520 --features "$R/cache_nostop_s32" \
+        --out "$R/traj_nostop_s32" --seed 34
+    local name
+    for name in s30 s32; do
+        [[ -e $R/traj_nostop_${name}_v3/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop_$name" \
+            --out "$R/traj_nostop_${name}_v3" --episodes "$WORLD" --split train --radius 3.0 --in-view 3.0
+        [[ -e $R/traj_nostop_${name}_r3/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop_$name" \
+            --out "$R/traj_nostop_${name}_r3" --episodes "$WORLD" --split train --radius 3.0
+    done
+    shipped150 s32_view150 "$R/traj_nostop_s30_v3" "$R/cache_nostop_s30"
+    # session 31's two partial C3 walks, completed (their stages resume them), scored with the ceiling
+    for view in "$R/eval_s31_nostop150_val_unseen_never200" "$R/eval_s31_shipped_val_unseen_never200_tb"; do
+        "${CLI[@]}" stop-rules "$view" --min-forward 0 24 28 32 --thresholds 0.3 --goal-view 2 2.5 3 --out "$view.view.json"
+    done
+    # gate C3 with both decision rules of session 31 (N as the train paths chose it)
+    "${CLI[@]}" "${C3[@]}" --checkpoint checkpoints/small --turn-when-blocked --stop-after-forward 28 --workers 2 \
+        $(resumed "$R/eval_s32_shipped_vu100h_tb_saf28")
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
