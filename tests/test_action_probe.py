@@ -119,7 +119,7 @@ def test_the_probe_reads_seven_room_classes_when_the_target_is_rooms():
     assert result["val"]["balanced_accuracy"] > 0.9
     assert result["majority_baseline_val"]["balanced_accuracy"] == pytest.approx(1 / 7)
     with pytest.raises(ValueError, match="target"):
-        ProbeConfig(target="objects")
+        ProbeConfig(target="doors")
 
 
 def _world_root(tmp_path):
@@ -160,6 +160,31 @@ def test_the_rooms_target_is_the_room_type_at_each_pose(tmp_path):
     write_synthetic(plain, num_trajectories=1, frames=3, size=64)
     with pytest.raises(DatasetError, match="no scene_id"):
         rooms(Trajectories(plain).entries[0])
+
+
+def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_path):
+    import json
+    import math
+
+    from adageovln.envs.world.goal_view import nearest_in_view
+    from adageovln.training.action_probe import OBJECT_CLASSES
+
+    house = _world_root(tmp_path)
+    path = tmp_path / "traj" / "annotations.json"
+    entries = json.loads(path.read_text())
+    room = house.rooms[0]
+    poses = [[room.center[0], 0.0, room.center[1], k * math.pi / 2] for k in range(4)] + [[-50.0, 0.0, -50.0, 0.0]]
+    entries[0]["poses"] = poses
+    path.write_text(json.dumps(entries))
+    objects = frame_targets("objects", tmp_path / "world", view_m=6.0)(Trajectories(tmp_path / "traj").entries[0])
+    expected = []
+    for x, y, z, heading in poses:
+        seen = nearest_in_view(house, (x, y, z), heading, 6.0, 90.0)
+        expected.append(0 if seen is None else OBJECT_CLASSES.index(seen.category))
+    assert objects == expected
+    assert objects[-1] == 0  # outside the house: nothing
+    assert any(c > 0 for c in objects[:4])  # a room's centre sees some landmark at one of four headings
+    assert frame_targets("objects", tmp_path / "world", view_m=1e-3)(Trajectories(tmp_path / "traj").entries[0]) == [0] * 5
 
 
 def test_image_token_features_are_the_policys_own_tokens(tmp_path):

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from adageovln.data.episodes import load_episodes
-from adageovln.envs.world.goal_view import GoalView, goal_landmark
+from adageovln.envs.world.goal_view import GoalView, goal_landmark, nearest_in_view
 from adageovln.envs.world.house import House, Room, WorldObject
 from adageovln.envs.world.instructions import ROOM_NAMES
 from adageovln.envs.world.scenes import SceneStore
@@ -91,3 +91,20 @@ def test_every_instruction_of_a_built_world_names_its_goals_landmark_or_room(tin
             assert view.landmark.phrase() in last
         else:
             assert any(name in last for name in ROOM_NAMES[house.rooms[view.room].type])
+
+
+def test_the_nearest_landmark_in_view_keeps_to_the_room_the_field_of_view_and_the_distance():
+    bed = _object("bed", "blue", 1, (4.6, 2.5))
+    house = _house([PLANT, FRIDGE, DOOR, bed])
+    # facing -z (heading 0) from (1.5, 2.5): the plant 1.58 m ahead; the door, nearer, is no landmark
+    assert nearest_in_view(house, (1.5, 0.0, 2.5), 0.0, 3.0, 90.0) is PLANT
+    assert nearest_in_view(house, (1.5, 0.0, 2.5), 0.0, 1.5, 90.0) is None
+    assert nearest_in_view(house, (2.5, 0.0, 2.0), math.pi, 3.0, 90.0) is FRIDGE  # facing +z
+    assert nearest_in_view(house, (2.5, 0.0, 2.0), math.pi, 3.0, 30.0) is None  # 26.6 degrees off the axis
+    assert nearest_in_view(house, (2.0, 0.0, 2.0), 0.0, 3.0, 360.0) is not DOOR  # doors are never landmarks
+    # facing +x (heading -pi/2) from the kitchen: the bed, 0.6 m past the wall, is in the other room
+    assert nearest_in_view(house, (3.5, 0.0, 2.5), -math.pi / 2, 3.0, 60.0) is None
+    assert nearest_in_view(house, (4.2, 0.0, 2.5), -math.pi / 2, 3.0, 60.0) is bed
+    assert nearest_in_view(house, (-1.0, 0.0, 2.0), 0.0, 9.0, 360.0) is None  # in no room
+    with pytest.raises(ValueError, match="max_distance > 0"):
+        nearest_in_view(house, (2.0, 0.0, 2.0), 0.0, 0.0, 90.0)

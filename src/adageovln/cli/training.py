@@ -411,10 +411,17 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
                         help="linear: pooled frame + change; token_mean: per-token MLP averaged over the "
                              "frame's grouped tokens (the policy's readout shape)")
     parser.add_argument("--no-position", action="store_true", help="token_mean without the token position embedding")
-    parser.add_argument("--target", choices=["actions", "rooms"], default="actions",
-                        help="what the probe reads: the oracle's action, or the type of the room the agent stands "
-                             "in (built-in world trajectories; needs --world)")
-    parser.add_argument("--world", help="the world build (adageovln world build --out) whose houses --target rooms reads")
+    parser.add_argument("--target", choices=["actions", "rooms", "objects"], default="actions",
+                        help="what the probe reads: the oracle's action, the type of the room the agent stands in, "
+                             "or the category of the nearest landmark in view (the last two: built-in world "
+                             "trajectories; need --world)")
+    parser.add_argument("--world", help="the world build (adageovln world build --out) whose houses --target "
+                                        "rooms|objects reads")
+    parser.add_argument("--view-m", type=float, default=3.0,
+                        help="--target objects: the farthest a landmark may stand from the agent (m)")
+    parser.add_argument("--hfov", type=float, default=90.0,
+                        help="--target objects: the camera's horizontal field of view in degrees (default: the "
+                             "VLN-CE R2R camera, collect-trajectories' default)")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -429,14 +436,15 @@ def _probe_run(args: argparse.Namespace) -> int:
 
     set_threads(args)
     config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
-                         readout=args.readout, position=not args.no_position, target=args.target)
+                         readout=args.readout, position=not args.no_position, target=args.target,
+                         view_m=args.view_m, hfov_deg=args.hfov)
     policy = None
     if args.policy is not None:
         from adageovln.policy import AdaGeoVLNPolicy
 
         policy = AdaGeoVLNPolicy.from_pretrained(args.policy).eval()
     result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world, policy=policy)
-    what = "action" if args.target == "actions" else "room type"
+    what = {"actions": "action", "rooms": "room type", "objects": "object in view"}[args.target]
     source = f"{args.policy}'s image tokens" if policy is not None else f"depth-{args.depth} GFM features"
     print(f"{args.readout} {what} probe on {source} ({result['features']} inputs, "
           f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per class")

@@ -18,12 +18,16 @@ training set's statistics:
   `position=False`, through a per-token MLP, averaged over the tokens, into a linear layer. With
   SFT's batch and step count it shows how many samples such a readout needs.
 
-Two targets (`ProbeConfig.target`): `actions`, each frame's oracle label, and `rooms`, the type
+Three targets (`ProbeConfig.target`): `actions`, each frame's oracle label; `rooms`, the type
 of the room the agent stands in (`ROOM_TYPES`, from the built-in world's houses and the frame's
-pose: `envs.world.subgoals.room_types`). The rooms probe asks whether the features carry what the
-instructions name after their opening phrase ("into the kitchen"): a policy cannot follow a room
-name it cannot see. It needs trajectories of the built-in world (`scene_id` and per-frame `poses`)
-and the build's folder, whose `scenes/` hold the houses.
+pose: `envs.world.subgoals.room_types`); `objects`, the category of the nearest landmark the
+frame sees within `view_m` m in its room and field of view `hfov_deg` (`OBJECT_CLASSES`:
+"nothing" or one of the world's furniture categories; `envs.world.goal_view.nearest_in_view`).
+The rooms probe asks whether the features carry what the instructions name after their opening
+phrase ("into the kitchen"), the objects probe whether they carry what an instruction's goal names
+("stand beside the green plant"): a policy cannot follow a name it cannot see. Both need
+trajectories of the built-in world (`scene_id` and per-frame `poses`) and the build's folder,
+whose `scenes/` hold the houses.
 
 With a policy (`action_probe(..., policy=...)`) the inputs are that policy's own image tokens
 instead (its VLM vision tower and merger, `AdaGeoVLNPolicy.encode_images`, what the decoder reads
@@ -45,6 +49,7 @@ from torch import nn
 
 from adageovln.constants import ACTION_NAMES
 from adageovln.data.trajectories import Annotation, Trajectories
+from adageovln.envs.world.furniture import ITEMS
 from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.errors import ConfigError, DatasetError
 from adageovln.fusion.branch import group_2x2
@@ -66,7 +71,9 @@ class ProbeConfig:
     readout: str = "linear"  # or "token_mean" (see the module doc)
     hidden: int = 64  # token_mean: width of the per-token MLP
     position: bool = True  # token_mean: add a learned embedding per token position
-    target: str = "actions"  # or "rooms" (see the module doc)
+    target: str = "actions"  # or "rooms", "objects" (see the module doc)
+    view_m: float = 3.0  # objects: how far a landmark may stand from the agent
+    hfov_deg: float = 90.0  # objects: the camera's horizontal field of view (the VLN-CE R2R camera's)
 
     def __post_init__(self) -> None:
         if self.readout not in READOUTS:
@@ -76,7 +83,8 @@ class ProbeConfig:
 
 
 READOUTS = ("linear", "token_mean")
-TARGET_CLASSES = {"actions": ACTION_NAMES, "rooms": ROOM_TYPES}  # target -> its class names, by id
+OBJECT_CLASSES = ("nothing", *ITEMS)  # the objects target: what the nearest landmark in view is
+TARGET_CLASSES = {"actions": ACTION_NAMES, "rooms": ROOM_TYPES, "objects": OBJECT_CLASSES}  # target -> class names
 
 
 class TokenMeanReadout(nn.Module):
@@ -96,31 +104,43 @@ class TokenMeanReadout(nn.Module):
         return self.head(self.mlp(x).mean(1))
 
 
-def frame_targets(target: str, world: str | Path | None = None) -> Callable[[Annotation], list[int]]:
+def frame_targets(target: str, world: str | Path | None = None, view_m: float = 3.0,
+                  hfov_deg: float = 90.0) -> Callable[[Annotation], list[int]]:
     """The per-frame classes of `target` for one trajectory entry (-1: no class, the frame is left
-    out): its action labels, or the ROOM_TYPES index of the room at each pose, read from the
-    houses of the world build `world` (needed for "rooms")."""
+    out): its action labels, the ROOM_TYPES index of the room at each pose, or the OBJECT_CLASSES
+    index of the nearest landmark each pose sees within `view_m` m (field of view `hfov_deg`), the
+    last two read from the houses of the world build `world`."""
     if target == "actions":
         return lambda entry: entry.step_labels()[: entry.num_frames]
-    if target != "rooms":
+    if target not in TARGET_CLASSES:
         raise ValueError(f"probe target must be one of {tuple(TARGET_CLASSES)}, got {target!r}")
     if world is None or not (Path(world) / "scenes").is_dir():
-        raise DatasetError(f"the rooms probe reads the houses of a world build: {world!r} has no scenes/ folder; "
+        raise DatasetError(f"the {target} probe reads the houses of a world build: {world!r} has no scenes/ folder; "
                            "pass the folder `adageovln world build --out` wrote (e.g. runs/world_v2)")
+    from adageovln.envs.world.goal_view import nearest_in_view
     from adageovln.envs.world.scenes import SceneStore
     from adageovln.envs.world.subgoals import room_types
 
     store = SceneStore(Path(world) / "scenes")
 
-    def rooms(entry: Annotation) -> list[int]:
+    def poses(entry: Annotation) -> np.ndarray:
         poses = entry.extra.get("poses")
         if "scene_id" not in entry.extra or poses is None or len(poses) < entry.num_frames:
-            raise DatasetError(f"trajectory {entry.id} has no scene_id or no pose per frame: the rooms probe needs "
+            raise DatasetError(f"trajectory {entry.id} has no scene_id or no pose per frame: the {target} probe needs "
                                "trajectories collected in the built-in world (collect-trajectories)")
-        points = np.asarray(poses, dtype=np.float64)[: entry.num_frames, :3]
+        return np.asarray(poses, dtype=np.float64)[: entry.num_frames]
+
+    def rooms(entry: Annotation) -> list[int]:
+        points = poses(entry)[:, :3]
         return room_types(store.house(entry.extra["scene_id"]), points).tolist()
 
-    return rooms
+    def objects(entry: Annotation) -> list[int]:
+        frames = poses(entry)
+        house = store.house(entry.extra["scene_id"])
+        seen = [nearest_in_view(house, pose[:3], float(pose[3]), view_m, hfov_deg) for pose in frames]
+        return [0 if o is None else OBJECT_CLASSES.index(o.category) for o in seen]
+
+    return rooms if target == "rooms" else objects
 
 
 def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | None,
@@ -256,9 +276,9 @@ def action_probe(data: str | Path, cache: str | Path | None, val_data: str | Pat
                  config: ProbeConfig | None = None, world: str | Path | None = None, policy=None) -> dict:
     """`fit_probe` on the features of two trajectory sets (train on `data`, score `val_data`):
     their cached GFM features at `config.depth`, or with `policy` its image tokens (the caches are
-    then not read); `world`: the world build whose houses the "rooms" target reads."""
+    then not read); `world`: the world build whose houses the "rooms" and "objects" targets read."""
     config = config or ProbeConfig()
-    targets = frame_targets(config.target, world)
+    targets = frame_targets(config.target, world, config.view_m, config.hfov_deg)
     if policy is not None:
         pooled = config.readout == "linear"
         x_train, y_train = image_token_features(data, policy, pooled, config.train_limit, targets)

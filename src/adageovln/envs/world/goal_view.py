@@ -12,6 +12,9 @@ landmark's centre lies within `max_distance` m and inside the horizontal field o
 the rooms' bounds, so "the same room" stands for a clear line of sight; furniture in between is
 not checked. For a goal without a landmark it is whether the agent stands in the goal's room.
 
+`nearest_in_view(house, position, heading, max_distance, hfov)` is the same view without a
+goal: the nearest landmark the pose sees (the target of `probe-actions --target objects`).
+
 This knows the goal, so it is never an input to a policy: it scores what a perfect goal detector
 would do on a walk (`adageovln.evaluation.stop_rules`) and places visually grounded STOP labels
 (`adageovln.training.relabel`).
@@ -68,19 +71,39 @@ class GoalView:
         """Whether an agent at `position` (world [x, y, z]) facing `heading` (radians about +Y) sees
         the goal's landmark within `max_distance` m; without a landmark, whether it stands in the
         goal's room."""
-        if not max_distance > 0 or not 0 < hfov_deg <= 360:
-            raise ValueError(f"GoalView.sees needs max_distance > 0 and hfov_deg in (0, 360], "
-                             f"got {max_distance}, {hfov_deg}")
+        _check_view(max_distance, hfov_deg)
         here = self.house.room_at(float(position[0]), float(position[2]))
         if self.landmark is None:
             return here == self.room
-        if here != self.landmark.room:
-            return False
-        offset = np.array([self.landmark.center[0] - float(position[0]), self.landmark.center[1] - float(position[2])])
-        distance = float(np.linalg.norm(offset))
-        if distance > max_distance:
-            return False
-        if distance < 1e-6:
-            return True
-        forward = forward_vector(heading)[[0, 2]]
-        return float(forward @ offset) / distance >= math.cos(math.radians(hfov_deg) / 2.0) - 1e-12
+        return here == self.landmark.room and view_distance(self.landmark, position, heading, hfov_deg) <= max_distance
+
+
+def _check_view(max_distance: float, hfov_deg: float) -> None:
+    if not max_distance > 0 or not 0 < hfov_deg <= 360:
+        raise ValueError(f"a view needs max_distance > 0 and hfov_deg in (0, 360], got {max_distance}, {hfov_deg}")
+
+
+def view_distance(obj: WorldObject, position, heading: float, hfov_deg: float) -> float:
+    """The distance (m, on the floor) from `position` to `obj`'s centre if that centre lies inside
+    the horizontal field of view `hfov_deg` of an agent facing `heading`, else inf. Rooms are not
+    checked: callers keep to the agent's room."""
+    offset = np.array([obj.center[0] - float(position[0]), obj.center[1] - float(position[2])])
+    distance = float(np.linalg.norm(offset))
+    if distance < 1e-6:
+        return 0.0
+    forward = forward_vector(heading)[[0, 2]]
+    inside = float(forward @ offset) / distance >= math.cos(math.radians(hfov_deg) / 2.0) - 1e-12
+    return distance if inside else math.inf
+
+
+def nearest_in_view(house: House, position, heading: float, max_distance: float, hfov_deg: float) -> WorldObject | None:
+    """The landmark (`landmarks`: any object but a door) of the agent's room whose centre is nearest
+    `position` among those inside the field of view within `max_distance` m, or None (the agent
+    stands in no room, or sees none)."""
+    _check_view(max_distance, hfov_deg)
+    here = house.room_at(float(position[0]), float(position[2]))
+    if here < 0:
+        return None
+    seen = [(view_distance(o, position, heading, hfov_deg), i, o) for i, o in enumerate(landmarks(house)) if o.room == here]
+    seen = [(d, i, o) for d, i, o in seen if d <= max_distance]
+    return min(seen, key=lambda t: t[:2])[2] if seen else None
