@@ -91,7 +91,7 @@ def test_route_turns_count_the_turns_to_face_the_route_ahead():
     # walking it: progress follows, and at the end of the route the direction is undefined (no target)
     assert route_turns(route, [[x, 0.0, 1.0, east] for x in (0.3, 1.5, 3.0, 4.5, 5.6)]) == [0, 0, 0, 0, -1]
     assert subgoal_classes("turns") == 24 and subgoal_classes("turns", 30.0) == 12 and subgoal_classes("rooms") == 7
-    assert subgoal_classes("distance") == len(GOAL_DISTANCE_EDGES_M) + 1
+    assert subgoal_classes("distance") == len(GOAL_DISTANCE_EDGES_M) + 1 and subgoal_classes("goal_view") == 2
     with pytest.raises(ValueError, match="must be one of"):
         subgoal_classes("doors")
 
@@ -99,7 +99,8 @@ def test_route_turns_count_the_turns_to_face_the_route_ahead():
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """Synthetic dialogue-ready trajectories with per-frame sub-goal rooms (class = frame index mod 7)
-    route turns (5, none, 23, repeating) and goal-distance bins (11 down to 0)."""
+    route turns (5, none, 23, repeating), goal-distance bins (11 down to 0) and the goal landmark in
+    view from frame 2 on."""
     root = tmp_path_factory.mktemp("subgoal_data")
     write_synthetic(root, num_trajectories=3, frames=5, size=64)
     path = root / "annotations.json"
@@ -108,6 +109,7 @@ def data(tmp_path_factory):
         e["subgoal_rooms"] = [i % len(ROOM_TYPES) for i in range(len(e["actions"]))]
         e["route_turns"] = [[5, -1, 23][i % 3] for i in range(len(e["actions"]))]
         e["goal_distance_bins"] = [max(11 - 3 * i, 0) for i in range(len(e["actions"]))]
+        e["goal_in_view"] = [int(i >= 2) for i in range(len(e["actions"]))]
     path.write_text(json.dumps(entries))
     return root
 
@@ -208,6 +210,21 @@ def test_a_distance_head_trains_on_the_goal_distance_bins(data):
     batch = task.policy.make_batch([task.samples.example(0, 0)])
     loss = task.policy({**batch, "subgoal_weight": 1.0}) - task.policy({**batch, "subgoal_weight": 0.0})
     assert float(loss) > 0  # the head's cross-entropy on the bins enters the loss
+
+
+def test_a_goal_view_head_trains_on_whether_the_frame_sees_the_goal_landmark(data, tmp_path):
+    config = _config(data, weight=1.0)
+    config.subgoal_target = "goal_view"
+    task = SFTTask(config)
+    assert (task.policy.config.subgoal_classes, task.policy.config.subgoal_target) == (2, "goal_view")
+    assert task.samples.example(0, 0)["subgoals"] == [0, 0, 1]
+    batch = task.policy.make_batch([task.samples.example(0, 0)])
+    loss = task.policy({**batch, "subgoal_weight": 1.0}) - task.policy({**batch, "subgoal_weight": 0.0})
+    assert float(loss) > 0
+    task.policy.save_pretrained(tmp_path / "view")
+    loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "view")
+    assert (loaded.config.subgoal_classes, loaded.config.subgoal_target) == (2, "goal_view")
+    assert held_out_validator(data, max_samples=6, batch=3)(loaded)["val_subgoal_majority"] == pytest.approx(3 / 5)
 
 
 @pytest.fixture(scope="module")

@@ -14,6 +14,7 @@ from adageovln.constants import STOP, TURN_LEFT, TURN_RIGHT
 from adageovln.data.episodes import find_episode_file, find_gt_file, load_gt
 from adageovln.data.trajectories import Trajectories, TrajectoryWriter
 from adageovln.envs.world.build import SplitSizes, WorldBuildConfig, build_world
+from adageovln.envs.world.goal_view import GoalView
 from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.evaluation.rollouts import forward_until_blocked
 from adageovln.evaluation.world_eval import evaluate_in_world, world_env
@@ -38,6 +39,7 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
     stats = collect_in_world(world, "r2r", "train", tmp_path / "oracle", with_geometry=True)
     assert stats.written == 2 and stats.dropped == {}
     data = Trajectories(tmp_path / "oracle")
+    in_view = 0
     for entry in data.entries:
         assert len(entry.instructions) == 2  # the path's two episodes share one trajectory
         first = gt[entry.extra["episode_ids"][0]]
@@ -51,9 +53,10 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
         cameras = data.cameras(entry.id)
         centres = -np.einsum("tji,tj->ti", cameras.extrinsics[:, :, :3], cameras.extrinsics[:, :, 3])
         assert np.abs(centres[:, [0, 2]] - poses[:, [0, 2]]).max() < 1e-3  # the camera stands above the pose
-        env, _ = world_env(world, "r2r", "train", render_depth=False)
+        env, episodes = world_env(world, "r2r", "train", render_depth=False)
         house = env.store.house(entry.extra["scene_id"])
         env.close()
+        goal = next(e.goal_position for e in episodes if str(e.episode_id) == str(entry.extra["episode_ids"][0]))
         goal_room = house.rooms[house.room_at(poses[-1, 0], poses[-1, 2])].type
         assert subgoals[-1] == ROOM_TYPES.index(goal_room) and all(0 <= s < len(ROOM_TYPES) for s in subgoals)
         # the turns still needed to face the route agree with the oracle's own turns
@@ -67,6 +70,19 @@ def test_oracle_and_gt_replay_trajectories_follow_the_gt(world, tmp_path):
         assert len(bins) == entry.num_frames and bins[-1] == 0 and bins[0] >= 3
         steps = list(itertools.pairwise(bins))
         assert all(a - b <= 1 for a, b in steps) and sum(a > b for a, b in steps) >= 3
+        # where the frame sees the goal landmark, it stands in the landmark's room, within 3 m of it
+        seen = entry.extra["goal_in_view"]
+        view = GoalView(house, goal)
+        assert len(seen) == entry.num_frames and set(seen) <= {0, 1}
+        for flag, pose in zip(seen, poses, strict=True):
+            here = house.room_at(pose[0], pose[2])
+            if view.landmark is None:
+                assert flag == (here == view.room)
+            elif flag:
+                assert here == view.landmark.room
+                assert np.hypot(view.landmark.center[0] - pose[0], view.landmark.center[1] - pose[2]) <= 3.0
+        in_view += sum(seen)
+    assert in_view > 0  # the oracle walks up to its goals: some frames see their landmark
     replay = collect_in_world(world, "r2r", "train", tmp_path / "gt", mode="gt")
     assert replay.written == 2
     for entry in Trajectories(tmp_path / "gt").entries:
@@ -199,7 +215,7 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
 
     collect_in_world(world, "r2r", "train", tmp_path / "oracle")
     collected = json.loads((tmp_path / "oracle" / "annotations.json").read_text())
-    fields = ("subgoal_rooms", "route_turns", "goal_distance_bins")
+    fields = ("subgoal_rooms", "route_turns", "goal_distance_bins", "goal_in_view")
     targets = [{k: e.pop(k) for k in fields} for e in collected]
     (tmp_path / "oracle" / "annotations.json").write_text(json.dumps(collected))  # as collected before the targets
     assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "r10"),

@@ -130,7 +130,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         "room_words: the same, scored by the language-model head's logits of the room names) or "
                         "turns (the turns still needed to face the route 1 m ahead, route_turns) or distance (the "
                         "geodesic distance to the goal in bins, goal_distance_bins) or here (the room the agent "
-                        "stands in, here_rooms); default rooms")
+                        "stands in, here_rooms) or goal_view (whether the frame sees the instruction's goal landmark "
+                        "within 3 m, goal_in_view); default rooms")
     parser.add_argument("--room-hints", action="store_true",
                         help="every turn's query names the room the agent stands in (' You are in the kitchen.'; needs "
                              "per-frame here_rooms, which relabel-stop writes): the room word becomes a token the "

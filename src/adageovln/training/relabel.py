@@ -97,8 +97,7 @@ def goal_seen(env, episode, entry: Annotation, in_view: float) -> list[bool]:
                            f"({0 if poses is None else len(poses)} for {entry.num_frames} frames); collect it with "
                            "this version of collect-trajectories, or relabel without --in-view")
     view = GoalView(env.store.house(episode.scene_id), episode.goal_position)
-    hfov = env.camera.hfov_deg
-    return [view.sees(pose[:3], pose[3], in_view, hfov) for pose in poses]
+    return view.seen_along(poses, in_view, env.camera.hfov_deg)
 
 
 def relabel_root(src: str | Path, dst: str | Path, env, episodes: list, radius: float,

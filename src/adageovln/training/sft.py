@@ -81,7 +81,8 @@ class SFTConfig:
       parting); trajectories without them keep every sample (`StepSamples(weighted_only=...)`).
     - `subgoal_target`: which target ("rooms": the room the route enters next, `subgoal_rooms`;
       "turns": the turns still needed to face the route 1 m ahead, `route_turns`; "distance": the
-      geodesic distance to the goal in bins, `goal_distance_bins`).
+      geodesic distance to the goal in bins, `goal_distance_bins`; "here": the room the agent stands
+      in, `here_rooms`; "goal_view": whether the frame sees the goal landmark within 3 m, `goal_in_view`).
     - `match_weight`: weight of the instruction-match loss (`adageovln.training.instruction_match`:
       a share `match_fraction` of the samples is shown a second time with another path's
       instruction, actions unsupervised, and a two-class head at every scored turn tells own from

@@ -77,6 +77,10 @@ class GoalView:
             return here == self.room
         return here == self.landmark.room and view_distance(self.landmark, position, heading, hfov_deg) <= max_distance
 
+    def seen_along(self, poses, max_distance: float, hfov_deg: float) -> list[bool]:
+        """`sees` at every pose of `poses` ([T, 4] rows x, y, z, heading, as trajectories record them)."""
+        return [self.sees(pose[:3], float(pose[3]), max_distance, hfov_deg) for pose in poses]
+
 
 def _check_view(max_distance: float, hfov_deg: float) -> None:
     if not max_distance > 0 or not 0 < hfov_deg <= 360:

@@ -28,7 +28,11 @@ where STOP is decided), -1 where the goal is unreachable. It needs no instructio
 the policy must read the goal from the instruction and the frames to predict it.
 `here_rooms` is the fourth: the room type the agent stands in at each frame (`room_types` of its
 positions), which the room hints of a dialogue policy name (`ProcessorConfig.room_template`).
-`route_targets` gives the four targets of one trajectory, as collection and STOP relabelling
+`goal_in_view` is the fifth: 1 where the frame sees the instruction's goal landmark within
+`GOAL_VIEW_M` (the success radius) in the camera's field of view, else 0 (`envs.world.goal_view`;
+for a goal named by its room, standing in that room). It is what a STOP the view can tell needs:
+the goal's phrase from the instruction and the object from the frame.
+`route_targets` gives the five targets of one trajectory, as collection and STOP relabelling
 store them.
 
 `route_rooms_walked` says how far a walk got along its route's rooms (`room_sequence`: the rooms
@@ -48,6 +52,7 @@ LOOKAHEAD = 12  # waypoints progress may advance per frame (the gt routes' waypo
 TURN_AHEAD_M = 1.0  # how far along the route `route_turns` aims
 TURN_MIN_M = 0.3  # closer than this to the aim point the direction is undefined: no target
 GOAL_DISTANCE_EDGES_M = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0)  # `goal_distance_bins`
+GOAL_VIEW_M = 3.0  # `goal_in_view`: how near the goal landmark must be (the VLN-CE success radius)
 
 
 def route_waypoints(env, episode) -> np.ndarray:
@@ -122,6 +127,8 @@ def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
         raise ValueError(f"sub-goal target must be one of {sorted(SUBGOAL_FIELDS)}, got {target!r}")
     if target == "distance":
         return len(GOAL_DISTANCE_EDGES_M) + 1
+    if target == "goal_view":
+        return 2
     return len(ROOM_TYPES) if target in ("rooms", "room_words", "here") else int(round(360.0 / turn_angle_deg))
 
 
@@ -222,12 +229,16 @@ def goal_distance_bins(distances) -> list[int]:
 
 
 def route_targets(env, episode, poses) -> dict[str, list[int]]:
-    """The four sub-goal targets of one trajectory of `episode` in the world env `env` (reset to
+    """The five sub-goal targets of one trajectory of `episode` in the world env `env` (reset to
     `episode`, so its goal is loaded), keyed by their trajectory extra field (`SUBGOAL_FIELDS`);
     `poses` [T, 4] as recorded."""
+    from adageovln.envs.world.goal_view import GoalView
+
     waypoints = route_waypoints(env, episode)
     rows = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
+    view = GoalView(env.house, episode.goal_position)
     return {SUBGOAL_FIELDS["rooms"]: subgoal_rooms(env.house, waypoints, rows[:, :3]),
             SUBGOAL_FIELDS["here"]: room_types(env.house, rows[:, :3]).tolist(),
             SUBGOAL_FIELDS["turns"]: route_turns(waypoints, rows, env.config.agent.turn_angle_deg),
-            SUBGOAL_FIELDS["distance"]: goal_distance_bins([env.distance_to_goal(p) for p in rows[:, :3]])}
+            SUBGOAL_FIELDS["distance"]: goal_distance_bins([env.distance_to_goal(p) for p in rows[:, :3]]),
+            SUBGOAL_FIELDS["goal_view"]: [int(s) for s in view.seen_along(rows, GOAL_VIEW_M, env.camera.hfov_deg)]}
