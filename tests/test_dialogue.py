@@ -462,3 +462,33 @@ def test_training_windows_with_room_hints_give_the_agents_logits_whether_it_name
     plain.reset("walk to the sofa and stop.")
     with pytest.raises(ValueError, match="writes no room hints"):
         plain.act(np.ascontiguousarray(rgb[0]), room=0)
+
+
+def test_the_agents_sub_goal_probabilities_are_the_training_paths_head_at_each_turns_decision(data):
+    from adageovln.training.sft import LogitsCapture
+
+    policy = _policy()
+    torch.manual_seed(1)
+    policy.add_subgoal_head(2, "goal_view")
+    policy.eval()
+    trajectories = Trajectories(data)
+    rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
+    agent, actions, _ = _run_agent(policy, rgb)
+    probs = torch.stack([d.subgoal_probs for d in agent.decisions])
+    assert probs.shape == (len(rgb), 2) and torch.allclose(probs.sum(1), torch.ones(len(rgb)))
+    assert float(probs[:, 1].max() - probs[:, 1].min()) > 1e-4  # the head reads each turn's own state
+    samples = StepSamples(trajectories, policy)
+    built = [samples.example(i, position=0) for i in range(3)]
+    for ex, s in zip(built, (0, WINDOW, 2 * WINDOW), strict=True):
+        ex["turns"] = [[a] for a in actions[s : s + WINDOW]]
+        ex["instruction"] = "walk to the sofa and stop."
+        ex["subgoals"] = [0] * len(ex["turns"])
+    capture = LogitsCapture(policy.subgoal_head)
+    try:
+        with torch.no_grad():
+            policy({**policy.make_batch(built), "subgoal_weight": 1.0})
+    finally:
+        capture.close()
+    assert torch.allclose(torch.softmax(capture.logits.float(), dim=1), probs, atol=1e-4)
+    plain, _, _ = _run_agent(_policy(), rgb[:2])
+    assert all(d.subgoal_probs is None for d in plain.decisions)  # no head, nothing read

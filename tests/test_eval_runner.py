@@ -72,6 +72,7 @@ def test_records_hold_every_field_and_summary_is_their_aggregate(reference_run):
         assert all(0.0 <= p <= 1.0 for p in r["p_stop"])
         assert r["stop_won"] == [False] * (len(r["stop_won"]) - 1) + [r["stop"]]
         assert r["blocked_calls"] == 0  # turn_when_blocked is off
+        assert "subgoal_probs" not in r  # the checkpoint has no sub-goal head
         assert all(b > 0 for b in r["kv_bytes"]) and len(r["latency_s"]["env"]) == steps
         assert r["memory"]["cpu_rss"]["peak"] > 0 and r["memory"]["cpu_live_tensors"]["mean"] > 0
         assert r["memory"]["gfm_kv"]["peak"] == max(r["kv_bytes"]) and r["memory"]["gfm_kv"]["samples"] == len(r["kv_bytes"])
@@ -353,6 +354,21 @@ def test_build_folders_of_dead_processes_are_removed(tmp_path):
 def test_fusion_variant_must_match_the_checkpoint(tiny_checkpoint, tiny_world, tmp_path):
     with pytest.raises(ValueError, match="trained with fusion 'hierarchical'"):
         run_eval(eval_config(tiny_checkpoint, tiny_world, tmp_path / "f", fusion="deep_x3"), shard=Shard(0, 1))
+
+
+def test_a_checkpoint_with_a_sub_goal_head_records_its_probabilities_at_every_call(tiny_world, tmp_path):
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny", processor={"prompt_mode": "dialogue", "window_turns": 4})
+    policy.add_subgoal_head(2, "goal_view")
+    policy.save_pretrained(tmp_path / "headed")
+    run_eval(eval_config(tmp_path / "headed", tiny_world, tmp_path / "run", num_episodes=2, max_steps=12,
+                         view_episodes=0), shard=Shard(0, 1))
+    for r in read_records(rank_file(tmp_path / "run", 0, 1)):
+        assert r["subgoal_target"] == "goal_view"
+        assert len(r["subgoal_probs"]) == len(r["agent_call_steps"])
+        assert all(len(p) == 2 and abs(sum(p) - 1.0) < 1e-5 for p in r["subgoal_probs"])
 
 
 def test_window_turns_change_a_dialogue_checkpoints_windows_and_refuse_a_per_step_one(tiny_checkpoint, tiny_world, tmp_path):

@@ -338,7 +338,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
     start = time.perf_counter()
     headings: list[float] = []
     kv_bytes, lat = [], {"gfm": [], "retention": [], "vlm": [], "env": []}
-    held, call_steps, true_rooms, p_stop, stop_won = [], [], [], [], []
+    held, call_steps, true_rooms, p_stop, stop_won, subgoal_probs = [], [], [], [], [], []
     taken, forced = 0, False
     from adageovln.envs.world.subgoals import NextRoomOracle, left_room, room_types, route_rooms_walked, route_waypoints
     from adageovln.policy.agent import stop_probability
@@ -364,6 +364,8 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         first = agent.decisions[-1].first_logits  # every eval call decides (nothing is executed for it)
         p_stop.append(round(stop_probability(agent.processor, first), 6))
         stop_won.append(bool(first[STOP] >= first.max()))
+        if agent.decisions[-1].subgoal_probs is not None:
+            subgoal_probs.append([round(float(p), 6) for p in agent.decisions[-1].subgoal_probs])
         probe.sample(stats.step)
         if views_dir is not None:
             held.append(frames_held(agent.memory, agent.step))
@@ -419,6 +421,9 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "agent_call_steps": call_steps,
         "p_stop": p_stop,  # per call: P(STOP) over the actions' first tokens, and whether STOP tops them
         "stop_won": stop_won,
+        # per call, for a policy with a sub-goal head: its softmax over the head's classes (subgoal_target)
+        **({"subgoal_probs": subgoal_probs, "subgoal_target": agent.policy.config.subgoal_target}
+           if subgoal_probs else {}),
         "blocked_calls": agent.blocked_calls,  # calls at which turn_when_blocked ruled MOVE_FORWARD out
         "kv_bytes": kv_bytes,
         "latency_s": lat,

@@ -29,6 +29,8 @@ class Decision:
     text: str
     forward_passes: int
     first_logits: torch.Tensor  # [4] float32: logit of each action's first token at the first answer position
+    # [classes] float32: the policy's sub-goal head's softmax at the first answer position (None without a head)
+    subgoal_probs: torch.Tensor | None = None
 
 
 class DecodeState:

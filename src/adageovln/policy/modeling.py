@@ -477,8 +477,17 @@ class AdaGeoVLNPolicy(nn.Module):
         all of it and sliced); `image_embeds` / `deltas[layer]` cover the image tokens of the new
         chunk only. Returns the decision and how many of its answer tokens the cache now holds
         (decoding feeds chosen tokens while candidates share a prefix): the caller feeds the rest.
+        A policy with a sub-goal head also reads it at the first answer position, the turn's
+        decision state (`Decision.subgoal_probs`).
         """
-        logits, positions = self.feed(cache, ids, start, image_embeds, deltas)
+        captured: list[torch.Tensor] = []
+        hook = None if self.subgoal_head is None else \
+            self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0]))
+        try:
+            logits, positions = self.feed(cache, ids, start, image_embeds, deltas)
+        finally:
+            if hook is not None:
+                hook.remove()
         state = DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
         if decoding == "scores":
             decision = score_actions(self.processor, logits, state, tuple(ruled_out))
@@ -489,6 +498,8 @@ class AdaGeoVLNPolicy(nn.Module):
             decision = generate(self.processor, logits, state)
         else:
             raise ValueError(f"decoding must be 'scores' or 'generate', got {decoding!r}")
+        if captured:  # the hidden state the first answer logits were read from
+            decision.subgoal_probs = torch.softmax(self.subgoal_head(captured[0][0, -1:]).float()[0], dim=0).cpu()
         return decision, state.text_pos - ids.shape[1]
 
     @torch.no_grad()
