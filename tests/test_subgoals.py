@@ -172,6 +172,11 @@ def test_validation_reports_the_subgoal_accuracy_beside_its_baselines(data):
     assert metrics["val_subgoal_majority"] == pytest.approx(2 / 3)
     assert metrics["val_subgoal_entropy"] == pytest.approx(-(1 / 3 * math.log(1 / 3) + 2 / 3 * math.log(2 / 3)))
     assert subgoal_metrics(scores, torch.full((4,), -100)) == {}
+    # a two-class head (goal_view) is also ranked: the AUC of its class-1 margin
+    two = torch.tensor([0, 1, 1, 0])
+    assert subgoal_metrics(torch.tensor([[0.0, 1.0], [0.0, 3.0], [0.0, 2.0], [0.0, 0.0]]), two)["val_subgoal_auc"] == 1.0
+    assert subgoal_metrics(torch.tensor([[0.0, 3.0], [0.0, 1.0], [0.0, 2.0], [0.0, 0.0]]), two)["val_subgoal_auc"] == 0.5
+    assert "val_subgoal_auc" not in result  # seven classes: no AUC
 
 
 def test_trajectories_without_subgoal_rooms_are_one_clear_error(tmp_path):

@@ -387,14 +387,21 @@ def one_vs_rest_auc(scores: torch.Tensor, target: torch.Tensor) -> dict[str, flo
     probs = scores.softmax(dim=1)
     out = {}
     for a, name in enumerate(ACTION_NAMES):
-        positive = target == a
-        n_pos, n_neg = int(positive.sum()), int((~positive).sum())
-        if n_pos == 0 or n_neg == 0:
-            continue
-        ranks = torch.empty(len(target), dtype=torch.float64)
-        ranks[probs[:, a].argsort()] = torch.arange(1, len(target) + 1, dtype=torch.float64)
-        out[name] = float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+        auc = rank_auc(probs[:, a], target == a)
+        if auc is not None:
+            out[name] = auc
     return out
+
+
+def rank_auc(score: torch.Tensor, positive: torch.Tensor) -> float | None:
+    """The ROC AUC of `score [N]` for telling the `positive [N]` (bool) samples from the rest
+    (Mann-Whitney, ties broken by order; 0.5 = no information), None when either side is empty."""
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    ranks = torch.empty(len(score), dtype=torch.float64)
+    ranks[score.argsort()] = torch.arange(1, len(score) + 1, dtype=torch.float64)
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def first_action_hits(scores: torch.Tensor, targets: list[int]) -> dict[str, float]:
@@ -575,10 +582,12 @@ def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor) -> dict[str, flo
         return {}
     scores, target = scores[has].double(), target[has]
     freq = class_frequencies(target, scores.shape[1])
-    return {"val_subgoal_accuracy": float((scores.argmax(dim=1) == target).double().mean()),
-            "val_subgoal_ce": float(torch.nn.functional.cross_entropy(scores, target)),
-            "val_subgoal_majority": float(freq.max()),
-            "val_subgoal_entropy": entropy(freq)}
+    out = {"val_subgoal_accuracy": float((scores.argmax(dim=1) == target).double().mean()),
+           "val_subgoal_ce": float(torch.nn.functional.cross_entropy(scores, target)),
+           "val_subgoal_majority": float(freq.max()),
+           "val_subgoal_entropy": entropy(freq)}
+    auc = rank_auc(scores[:, 1] - scores[:, 0], target == 1) if scores.shape[1] == 2 else None
+    return out if auc is None else {**out, "val_subgoal_auc": auc}
 
 
 def class_frequencies(target: torch.Tensor, classes: int) -> torch.Tensor:
