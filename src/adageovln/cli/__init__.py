@@ -22,7 +22,7 @@ _BY_NAME = {c[0]: c for area in (info, world, memory, training, serving, evaluat
 _ORDER = ("info", "world", "metrics", "serve", "serve-replay", "memory", "calibrate-budget", "pretrain-geometry", "train",
           "cache-features", "collect-trajectories", "export-checkpoint", "grow-policy", "validate-sft", "mark-partings", "mark-label-changes",
           "probe-actions", "relabel-stop",
-          "world-rollouts", "eval", "stop-rules", "ablate", "report", "compare", "merge")
+          "world-rollouts", "eval", "stop-rules", "stop-signal", "ablate", "report", "compare", "merge")
 COMMANDS: list[Command] = sorted(_BY_NAME.values(), key=lambda command: _ORDER.index(command[0]))
 
 

@@ -312,6 +312,39 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stop_signal_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", help="folder of an `adageovln eval` run in the built-in world")
+    parser.add_argument("--view-m", type=float, default=3.0, metavar="M",
+                        help="a call 'sees the goal' when the goal landmark is in view within M m (default 3)")
+    parser.add_argument("--out", help="write the AUCs (JSON)")
+
+
+def _stop_signal_run(args: argparse.Namespace) -> int:
+    from adageovln.errors import DatasetError
+    from adageovln.evaluation.results import run_records
+    from adageovln.evaluation.stop_rules import goal_views
+    from adageovln.evaluation.stop_signal import signal_aucs
+
+    records = run_records(args.run)
+    if not records:
+        raise DatasetError(f"{args.run} holds no finished episodes yet")
+    missing = [r.get("episode_id") for r in records if "p_stop" not in r or "headings" not in r]
+    if missing:
+        raise DatasetError(f"{args.run}: episodes {missing[:3]} have no per-call p_stop or headings (recorded before "
+                           "they were); rerun the evaluation with this version")
+    views, hfov = goal_views(args.run, records)
+    result = signal_aucs(records, views, args.view_m, hfov)
+    print(f"{args.run}: {len(records)} episodes, {result['calls']} calls; within {SUCCESS_DISTANCE:g} m of the goal: "
+          f"{result['positives']['within_radius']}, seeing its landmark within {args.view_m:g} m: "
+          f"{result['positives']['sees_goal']}")
+    for signal, aucs in result["auc"].items():
+        shown = "  ".join(f"{fact} {'n/a' if auc is None else f'{auc:.3f}'}" for fact, auc in aucs.items())
+        print(f"  AUC of {signal:<12} {shown}")
+    if args.out:
+        Path(args.out).write_text(json.dumps({"run": str(args.run), "episodes": len(records), **result}, indent=1) + "\n")
+    return 0
+
+
 COMMANDS: list[Command] = [
     ("eval", "evaluate a checkpoint (no arguments: the main job on the built-in world)", eval_args, eval_run),
     ("ablate", "run one of the paper's ablation suites (table3, table4, table5, fig3)", ablate_args, ablate_run),
@@ -321,5 +354,7 @@ COMMANDS: list[Command] = [
     ("merge", "merge the per-rank results of a run (offline, works if a rank died)", merge_args, merge_run_command),
     ("stop-rules", "score STOP rules (argmax, P(STOP) thresholds, no STOP before N forward moves, the goal-view "
      "ceiling) exactly from one never-stopping eval run", _stop_rules_args, _stop_rules_run),
+    ("stop-signal", "how well each per-call signal (P(STOP), a goal_view head) ranks the calls near or in view of the "
+     "goal on the run's own walk (AUC; built-in world runs)", _stop_signal_args, _stop_signal_run),
     ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
 ]

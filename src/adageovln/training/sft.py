@@ -30,6 +30,7 @@ from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.envs.world.instructions import ROOM_NAMES
 from adageovln.envs.world.subgoals import subgoal_classes
 from adageovln.errors import ConfigError
+from adageovln.evaluation.stop_signal import rank_auc
 from adageovln.policy.batching import example_turns, objective_units, turn_decision_positions
 from adageovln.training.distributed import DistContext
 from adageovln.training.feature_cache import FeatureCache
@@ -391,17 +392,6 @@ def one_vs_rest_auc(scores: torch.Tensor, target: torch.Tensor) -> dict[str, flo
         if auc is not None:
             out[name] = auc
     return out
-
-
-def rank_auc(score: torch.Tensor, positive: torch.Tensor) -> float | None:
-    """The ROC AUC of `score [N]` for telling the `positive [N]` (bool) samples from the rest
-    (Mann-Whitney, ties broken by order; 0.5 = no information), None when either side is empty."""
-    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
-    if n_pos == 0 or n_neg == 0:
-        return None
-    ranks = torch.empty(len(score), dtype=torch.float64)
-    ranks[score.argsort()] = torch.arange(1, len(score) + 1, dtype=torch.float64)
-    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
 def first_action_hits(scores: torch.Tensor, targets: list[int]) -> dict[str, float]:
