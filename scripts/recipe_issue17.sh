@@ -23,7 +23,9 @@
 # stopping, plain and turning when blocked, every STOP rule scored from those runs (stop_rules);
 # 150 steps from the shipped policy with its own never-stopping walks labelled by the oracle, and
 # gate C3 for it (nostop_shipped); session 32: the perfect-goal-detector ceiling of those walks,
-# STOP labelled where the goal landmark is in view, 150 steps from the shipped policy so (goal_view).
+# STOP labelled where the goal landmark is in view, 150 steps from the shipped policy so (goal_view);
+# session 33: a round of the shipped policy's walks turning when blocked, 150 steps on it with and without
+# a head told whether the frame sees the goal landmark, both on gate C3 (tb_round).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -41,7 +43,7 @@
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
-# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -52,7 +54,8 @@ DONE=$R/recipe
 mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
-        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view)
+        nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
+        tb_round)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -491,12 +494,36 @@ goal_view() {  # session 32 (needs stop_rules and nostop_shipped): what a perfec
         $(resumed "$R/eval_s32_shipped_vu100h_tb_saf28")
 }
 
+tb_round() {  # session 33: the shipped policy drives train paths 520-599 turning when blocked and never
+              # stopping (two processes), the oracle labels, STOP relabelled within 1 m; 150 steps from the
+              # shipped policy on train_a + b and that root, plain (s33_tb150) and with a sub-goal head told
+              # whether each frame sees the goal landmark within 3 m (s33_tbview150), side by side; gate C3
+              # for both with both decision rules
+    local name c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger --policy checkpoints/small \
+--beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf --learner-turn-when-blocked --threads 1"
+    both "$c --paths 520:560 --features $R/cache_tb_s33_a --out $R/traj_tb_s33_a --seed 35" \
+         "$c --paths 560:600 --features $R/cache_tb_s33_b --out $R/traj_tb_s33_b --seed 36"  # resumes a cut one
+    for name in a b; do
+        [[ -e $R/traj_tb_s33_${name}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_tb_s33_$name" \
+            --out "$R/traj_tb_s33_${name}_d" --episodes "$WORLD" --split train --radius 1.0
+    done
+    both "bash $SELF _tb $R/s33_tb150" "bash $SELF _tb $R/s33_tbview150 --subgoal-weight 0.5 --subgoal-target goal_view"
+    local rules="--turn-when-blocked --stop-after-forward 28"
+    both "${CLI[*]} ${C3[*]} --checkpoint $R/s33_tb150/final $rules $(resumed "$R/eval_s33_tb150_vu100h_tb_saf28")" \
+         "${CLI[*]} ${C3[*]} --checkpoint $R/s33_tbview150/final $rules $(resumed "$R/eval_s33_tbview150_vu100h_tb_saf28")"
+}
+
 case ${1:-} in  # the pieces run by the stages above in a child process
     _relabel) relabel_root "$2" "$3"; exit 0 ;;
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _from_ctrl) out=$2; shift 2; step_hint_sft "$R/s27_ctrl/final" "$out" 150 3e-4 1 "$@"; exit 0 ;;
     _from) init=$2 out=$3; shift 3; step_hint_sft "$init" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
+    _tb) out=$2; shift 2; resume=(); [[ -d $out/checkpoints ]] && resume=(--resume)  # tb_round's arms
+        "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" "$R"/traj_tb_s33_{a,b}_d \
+            --cache "${ORACLE_CACHE[@]}" "$R"/cache_tb_s33_{a,b} --threads 1 --max-steps 150 --batch 8 --lr 5e-4 \
+            --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}" "$@"
+        exit 0 ;;
     _hint) out=$2; shift 2; resume=(); [[ -d $out/checkpoints ]] && resume=(--resume)
         "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" --threads 1 \
             --max-steps 200 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}" "$@"
