@@ -206,26 +206,26 @@ def test_a_turns_head_trains_on_route_turns_and_is_saved_with_its_target(data, t
     assert result["val_subgoal_majority"] == pytest.approx(2 / 3)  # 5, 23, 5 per trajectory (the rooms: 1/5)
 
 
-def test_a_distance_head_trains_on_the_goal_distance_bins(data):
+def _head_task(data, target: str, classes: int, first_window: list[int]) -> SFTTask:
+    """An SFT task whose sub-goal head predicts `target` (`classes` classes): the first window's
+    targets are `first_window`, and the head's cross-entropy enters the loss."""
     config = _config(data, weight=1.0)
-    config.subgoal_target = "distance"
+    config.subgoal_target = target
     task = SFTTask(config)
-    assert (task.policy.config.subgoal_classes, task.policy.config.subgoal_target) == (12, "distance")
-    assert task.samples.example(0, 0)["subgoals"] == [11, 8, 5]
-    batch = task.policy.make_batch([task.samples.example(0, 0)])
-    loss = task.policy({**batch, "subgoal_weight": 1.0}) - task.policy({**batch, "subgoal_weight": 0.0})
-    assert float(loss) > 0  # the head's cross-entropy on the bins enters the loss
-
-
-def test_a_goal_view_head_trains_on_whether_the_frame_sees_the_goal_landmark(data, tmp_path):
-    config = _config(data, weight=1.0)
-    config.subgoal_target = "goal_view"
-    task = SFTTask(config)
-    assert (task.policy.config.subgoal_classes, task.policy.config.subgoal_target) == (2, "goal_view")
-    assert task.samples.example(0, 0)["subgoals"] == [0, 0, 1]
+    assert (task.policy.config.subgoal_classes, task.policy.config.subgoal_target) == (classes, target)
+    assert task.samples.example(0, 0)["subgoals"] == first_window
     batch = task.policy.make_batch([task.samples.example(0, 0)])
     loss = task.policy({**batch, "subgoal_weight": 1.0}) - task.policy({**batch, "subgoal_weight": 0.0})
     assert float(loss) > 0
+    return task
+
+
+def test_a_distance_head_trains_on_the_goal_distance_bins(data):
+    _head_task(data, "distance", 12, [11, 8, 5])
+
+
+def test_a_goal_view_head_trains_on_whether_the_frame_sees_the_goal_landmark(data, tmp_path):
+    task = _head_task(data, "goal_view", 2, [0, 0, 1])
     task.policy.save_pretrained(tmp_path / "view")
     loaded = AdaGeoVLNPolicy.from_pretrained(tmp_path / "view")
     assert (loaded.config.subgoal_classes, loaded.config.subgoal_target) == (2, "goal_view")
