@@ -167,7 +167,7 @@ def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_pat
     import math
 
     from adageovln.envs.world.goal_view import nearest_in_view
-    from adageovln.training.action_probe import OBJECT_CLASSES
+    from adageovln.training.action_probe import COLOR_CLASSES, OBJECT_CLASSES
 
     house = _world_root(tmp_path)
     path = tmp_path / "traj" / "annotations.json"
@@ -185,6 +185,10 @@ def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_pat
     assert objects[-1] == 0  # outside the house: nothing
     assert any(c > 0 for c in objects[:4])  # a room's centre sees some landmark at one of four headings
     assert frame_targets("objects", tmp_path / "world", view_m=1e-3)(Trajectories(tmp_path / "traj").entries[0]) == [0] * 5
+    colors = frame_targets("colors", tmp_path / "world", view_m=6.0)(Trajectories(tmp_path / "traj").entries[0])
+    named = [nearest_in_view(house, (x, y, z), heading, 6.0, 90.0) for x, y, z, heading in poses]
+    assert colors == [0 if o is None else COLOR_CLASSES.index(o.color or "unnamed") for o in named]
+    assert [c > 0 for c in colors] == [o > 0 for o in objects]  # a colour exactly where an object is seen
 
 
 def test_image_token_features_are_the_policys_own_tokens(tmp_path):

@@ -412,16 +412,16 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
                         help="linear: pooled frame + change; token_mean: per-token MLP averaged over the "
                              "frame's grouped tokens (the policy's readout shape)")
     parser.add_argument("--no-position", action="store_true", help="token_mean without the token position embedding")
-    parser.add_argument("--target", choices=["actions", "rooms", "objects"], default="actions",
+    parser.add_argument("--target", choices=["actions", "rooms", "objects", "colors"], default="actions",
                         help="what the probe reads: the oracle's action, the type of the room the agent stands in, "
-                             "or the category of the nearest landmark in view (the last two: built-in world "
-                             "trajectories; need --world)")
+                             "the category of the nearest landmark in view or its colour (the last three: built-in "
+                             "world trajectories; need --world)")
     parser.add_argument("--world", help="the world build (adageovln world build --out) whose houses --target "
                                         "rooms|objects reads")
     parser.add_argument("--view-m", type=float, default=3.0,
-                        help="--target objects: the farthest a landmark may stand from the agent (m)")
+                        help="--target objects|colors: the farthest a landmark may stand from the agent (m)")
     parser.add_argument("--hfov", type=float, default=90.0,
-                        help="--target objects: the camera's horizontal field of view in degrees (default: the "
+                        help="--target objects|colors: the camera's horizontal field of view in degrees (default: the "
                              "VLN-CE R2R camera, collect-trajectories' default)")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch", type=int, default=256)
@@ -445,7 +445,7 @@ def _probe_run(args: argparse.Namespace) -> int:
 
         policy = AdaGeoVLNPolicy.from_pretrained(args.policy).eval()
     result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world, policy=policy)
-    what = {"actions": "action", "rooms": "room type", "objects": "object in view"}[args.target]
+    what = {"actions": "action", "rooms": "room type", "objects": "object in view", "colors": "colour in view"}[args.target]
     source = f"{args.policy}'s image tokens" if policy is not None else f"depth-{args.depth} GFM features"
     print(f"{args.readout} {what} probe on {source} ({result['features']} inputs, "
           f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per class")

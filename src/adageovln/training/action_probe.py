@@ -18,11 +18,13 @@ training set's statistics:
   `position=False`, through a per-token MLP, averaged over the tokens, into a linear layer. With
   SFT's batch and step count it shows how many samples such a readout needs.
 
-Three targets (`ProbeConfig.target`): `actions`, each frame's oracle label; `rooms`, the type
+Four targets (`ProbeConfig.target`): `actions`, each frame's oracle label; `rooms`, the type
 of the room the agent stands in (`ROOM_TYPES`, from the built-in world's houses and the frame's
 pose: `envs.world.subgoals.room_types`); `objects`, the category of the nearest landmark the
 frame sees within `view_m` m in its room and field of view `hfov_deg` (`OBJECT_CLASSES`:
-"nothing" or one of the world's furniture categories; `envs.world.goal_view.nearest_in_view`).
+"nothing" or one of the world's furniture categories; `envs.world.goal_view.nearest_in_view`);
+`colors`, that landmark's colour as instructions name it (`COLOR_CLASSES`; "unnamed" for a
+category whose colour they do not say, e.g. "the fireplace").
 The rooms probe asks whether the features carry what the instructions name after their opening
 phrase ("into the kitchen"), the objects probe whether they carry what an instruction's goal names
 ("stand beside the green plant"): a policy cannot follow a name it cannot see. Both need
@@ -49,7 +51,7 @@ from torch import nn
 
 from adageovln.constants import ACTION_NAMES
 from adageovln.data.trajectories import Annotation, Trajectories
-from adageovln.envs.world.furniture import ITEMS
+from adageovln.envs.world.furniture import COLORS, ITEMS
 from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.errors import ConfigError, DatasetError
 from adageovln.fusion.branch import group_2x2
@@ -71,9 +73,9 @@ class ProbeConfig:
     readout: str = "linear"  # or "token_mean" (see the module doc)
     hidden: int = 64  # token_mean: width of the per-token MLP
     position: bool = True  # token_mean: add a learned embedding per token position
-    target: str = "actions"  # or "rooms", "objects" (see the module doc)
-    view_m: float = 3.0  # objects: how far a landmark may stand from the agent
-    hfov_deg: float = 90.0  # objects: the camera's horizontal field of view (the VLN-CE R2R camera's)
+    target: str = "actions"  # or "rooms", "objects", "colors" (see the module doc)
+    view_m: float = 3.0  # objects / colors: how far a landmark may stand from the agent
+    hfov_deg: float = 90.0  # objects / colors: the camera's horizontal field of view (the VLN-CE R2R camera's)
 
     def __post_init__(self) -> None:
         if self.readout not in READOUTS:
@@ -84,7 +86,9 @@ class ProbeConfig:
 
 READOUTS = ("linear", "token_mean")
 OBJECT_CLASSES = ("nothing", *ITEMS)  # the objects target: what the nearest landmark in view is
-TARGET_CLASSES = {"actions": ACTION_NAMES, "rooms": ROOM_TYPES, "objects": OBJECT_CLASSES}  # target -> class names
+COLOR_CLASSES = ("nothing", "unnamed", *COLORS)  # the colors target: its colour ("unnamed": instructions say none)
+TARGET_CLASSES = {"actions": ACTION_NAMES, "rooms": ROOM_TYPES, "objects": OBJECT_CLASSES,
+                  "colors": COLOR_CLASSES}  # target -> class names
 
 
 class TokenMeanReadout(nn.Module):
@@ -108,8 +112,8 @@ def frame_targets(target: str, world: str | Path | None = None, view_m: float = 
                   hfov_deg: float = 90.0) -> Callable[[Annotation], list[int]]:
     """The per-frame classes of `target` for one trajectory entry (-1: no class, the frame is left
     out): its action labels, the ROOM_TYPES index of the room at each pose, or the OBJECT_CLASSES
-    index of the nearest landmark each pose sees within `view_m` m (field of view `hfov_deg`), the
-    last two read from the houses of the world build `world`."""
+    (COLOR_CLASSES) index of the nearest landmark (its colour) each pose sees within `view_m` m
+    (field of view `hfov_deg`), the last three read from the houses of the world build `world`."""
     if target == "actions":
         return lambda entry: entry.step_labels()[: entry.num_frames]
     if target not in TARGET_CLASSES:
@@ -134,13 +138,18 @@ def frame_targets(target: str, world: str | Path | None = None, view_m: float = 
         points = poses(entry)[:, :3]
         return room_types(store.house(entry.extra["scene_id"]), points).tolist()
 
-    def objects(entry: Annotation) -> list[int]:
+    def nearest(entry: Annotation) -> list:
         frames = poses(entry)
         house = store.house(entry.extra["scene_id"])
-        seen = [nearest_in_view(house, pose[:3], float(pose[3]), view_m, hfov_deg) for pose in frames]
-        return [0 if o is None else OBJECT_CLASSES.index(o.category) for o in seen]
+        return [nearest_in_view(house, pose[:3], float(pose[3]), view_m, hfov_deg) for pose in frames]
 
-    return rooms if target == "rooms" else objects
+    def objects(entry: Annotation) -> list[int]:
+        return [0 if o is None else OBJECT_CLASSES.index(o.category) for o in nearest(entry)]
+
+    def colors(entry: Annotation) -> list[int]:
+        return [0 if o is None else COLOR_CLASSES.index(o.color or "unnamed") for o in nearest(entry)]
+
+    return {"rooms": rooms, "objects": objects, "colors": colors}[target]
 
 
 def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | None,
