@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from world_support import world_root
 
 from adageovln.data.synthetic_trajectories import write_synthetic
 from adageovln.data.trajectories import Trajectories
@@ -122,33 +123,10 @@ def test_the_probe_reads_seven_room_classes_when_the_target_is_rooms():
         ProbeConfig(target="doors")
 
 
-def _world_root(tmp_path):
-    """A trajectory root whose two trajectories stand, frame by frame, at the centres of a generated
-    house's rooms in order, with the house saved in a world build's scenes/."""
-    import json
-
-    from adageovln.envs.world.generator import generate_house
-    from adageovln.envs.world.scenes import scene_file
-
-    house = generate_house("train", 3, 0)
-    scene_id = "world/train_0003_s0"
-    (tmp_path / "world" / "scenes").mkdir(parents=True)
-    house.save(scene_file(tmp_path / "world" / "scenes", scene_id))
-    write_synthetic(tmp_path / "traj", num_trajectories=2, frames=5, size=64)
-    path = tmp_path / "traj" / "annotations.json"
-    entries = json.loads(path.read_text())
-    centres = [[r.center[0], 0.0, r.center[1], 0.0] for r in house.rooms]
-    for entry in entries:
-        entry["scene_id"] = scene_id
-        entry["poses"] = (centres * 5)[:5]
-    path.write_text(json.dumps(entries))
-    return house
-
-
 def test_the_rooms_target_is_the_room_type_at_each_pose(tmp_path):
     from adageovln.envs.world.house import ROOM_TYPES
 
-    house = _world_root(tmp_path)
+    house = world_root(tmp_path)
     rooms = frame_targets("rooms", tmp_path / "world")
     entry = Trajectories(tmp_path / "traj").entries[0]
     expected = [ROOM_TYPES.index(r.type) for r in house.rooms] * 5
@@ -169,7 +147,7 @@ def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_pat
     from adageovln.envs.world.goal_view import nearest_in_view
     from adageovln.training.action_probe import COLOR_CLASSES, OBJECT_CLASSES
 
-    house = _world_root(tmp_path)
+    house = world_root(tmp_path)
     path = tmp_path / "traj" / "annotations.json"
     entries = json.loads(path.read_text())
     room = house.rooms[0]

@@ -73,6 +73,43 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pretrain_vision_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.training.pretrain_vision import VISION_TARGETS
+
+    parser.add_argument("--init", required=True, help="the policy checkpoint whose vision tower is trained "
+                                                      "(e.g. checkpoints/small)")
+    parser.add_argument("--data", required=True, nargs="+", help="built-in world trajectory root(s) (collect-trajectories)")
+    parser.add_argument("--val-data", help="held-out trajectory root (e.g. world val_unseen) for the balanced accuracies")
+    parser.add_argument("--world", required=True, help="the world build (adageovln world build --out) whose houses "
+                                                       "label the frames")
+    parser.add_argument("--targets", nargs="+", choices=VISION_TARGETS, default=list(VISION_TARGETS),
+                        help="what each frame is labelled with: the nearest landmark in view, its colour, the room")
+    parser.add_argument("--view-m", type=float, default=3.0, help="how far a landmark in view may stand (m)")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    _loop_args(parser, batch_help="global batch (frames per optimizer step)",
+               val_help="validate every N steps (with --val-data)")
+
+
+def _pretrain_vision_run(args: argparse.Namespace) -> int:
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.pretrain_vision import VisionPretrainConfig, pretrain_vision
+
+    set_threads(args)
+    config = VisionPretrainConfig(init=args.init, data=list(args.data), val_data=args.val_data, world=args.world,
+                                  targets=tuple(args.targets), view_m=args.view_m)
+    _override_loop(args, config)
+    ctx = init_distributed()
+    try:
+        _, result = pretrain_vision(config, args.out, resume=args.resume, ctx=ctx, end_at=args.end_at,
+                                    log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    if ctx.is_main and result.writes_final:
+        print(f"{args.out}/final: the policy with its pretrained vision tower (train --init it)")
+    return 0
+
+
 def _action_repeat(text: str) -> tuple[str, int]:
     name, _, count = text.partition("=")
     if not count.isdigit() or int(count) < 1:
@@ -499,6 +536,8 @@ def _grow_run(args: argparse.Namespace) -> int:
 COMMANDS: list[Command] = [
     ("pretrain-geometry", "pretrain a small GFM on rendered depth, points and poses (VGGT losses)", _pretrain_geometry_args,
      _pretrain_geometry_run),
+    ("pretrain-vision", "pretrain a policy's vision tower on world frames: the landmark in view, its colour, the room",
+     _pretrain_vision_args, _pretrain_vision_run),
     ("train", "policy SFT with the GFM frozen (teacher forcing on action tokens)", _train_args, _train_run),
     ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
     ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
