@@ -47,7 +47,7 @@ def test_every_frame_carries_its_targets_from_the_house_and_its_pose(setup):
 
 def test_only_the_vision_tower_trains_and_the_result_is_a_policy_checkpoint(setup):
     before = AdaGeoVLNPolicy.from_pretrained(setup / "init")
-    task, result = pretrain_vision(_config(setup, 3), setup / "run", log=lambda _m: None)
+    _, result = pretrain_vision(_config(setup, 3), setup / "run", log=lambda _m: None)
     assert result.steps == 3 and (setup / "run" / "final" / HEADS_FILE).is_file()
     after = AdaGeoVLNPolicy.from_pretrained(setup / "run" / "final")
     old, new = before.state_dict(), after.state_dict()
