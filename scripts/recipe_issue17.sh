@@ -24,8 +24,9 @@
 # 150 steps from the shipped policy with its own never-stopping walks labelled by the oracle, and
 # gate C3 for it (nostop_shipped); session 32: the perfect-goal-detector ceiling of those walks,
 # STOP labelled where the goal landmark is in view, 150 steps from the shipped policy so (goal_view);
-# session 33: a round of the shipped policy's walks turning when blocked, 150 steps on it with and without
-# a head told whether the frame sees the goal landmark, both on gate C3 (tb_round).
+# session 33: a round of the shipped policy's walks turning when blocked, its vision tower pretrained on
+# what the frames show, 150 steps on the round with a head told whether the frame sees the goal
+# landmark from the shipped and from the pretrained-vision policy, both on gate C3 (tb_round).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -495,10 +496,11 @@ goal_view() {  # session 32 (needs stop_rules and nostop_shipped): what a perfec
 }
 
 tb_round() {  # session 33: the shipped policy drives train paths 520-599 turning when blocked and never
-              # stopping (two processes), the oracle labels, STOP relabelled within 1 m; 150 steps from the
-              # shipped policy on train_a + b and that root, plain (s33_tb150) and with a sub-goal head told
-              # whether each frame sees the goal landmark within 3 m (s33_tbview150), side by side; gate C3
-              # for both with both decision rules
+              # stopping (two processes), the oracle labels, STOP relabelled within 1 m; its vision tower
+              # pretrained on the oracle frames (the landmark in view, its colour, the room: vision600);
+              # 150 steps on train_a + b and that root with a sub-goal head told whether each frame sees the
+              # goal landmark within 3 m, from the shipped policy (s33_tbview150) and from vision600
+              # (s33_vistbview150), side by side; gate C3 for both with both decision rules
     local name c="${CLI[*]} collect-trajectories --episodes $WORLD --split train --mode dagger --policy checkpoints/small \
 --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf --learner-turn-when-blocked --threads 1"
     both "$c --paths 520:560 --features $R/cache_tb_s33_a --out $R/traj_tb_s33_a --seed 35" \
@@ -507,10 +509,16 @@ tb_round() {  # session 33: the shipped policy drives train paths 520-599 turnin
         [[ -e $R/traj_tb_s33_${name}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_tb_s33_$name" \
             --out "$R/traj_tb_s33_${name}_d" --episodes "$WORLD" --split train --radius 1.0
     done
-    both "bash $SELF _tb $R/s33_tb150" "bash $SELF _tb $R/s33_tbview150 --subgoal-weight 0.5 --subgoal-target goal_view"
-    local rules="--turn-when-blocked --stop-after-forward 28"
-    both "${CLI[*]} ${C3[*]} --checkpoint $R/s33_tb150/final $rules $(resumed "$R/eval_s33_tb150_vu100h_tb_saf28")" \
-         "${CLI[*]} ${C3[*]} --checkpoint $R/s33_tbview150/final $rules $(resumed "$R/eval_s33_tbview150_vu100h_tb_saf28")"
+    "${CLI[@]}" pretrain-vision --init checkpoints/small --data "${ORACLE_DATA[@]/_rtd/}" --val-data "$R/traj_v5/val_unseen" \
+        --world "$WORLD" --out "$R/s33/vision600" --max-steps 600 --threads 1 $(resumed "$R/s33/vision600")
+    local view="--subgoal-weight 0.5 --subgoal-target goal_view"
+    both "bash $SELF _tb checkpoints/small $R/s33_tbview150 $view" "bash $SELF _tb $R/s33/vision600/final $R/s33_vistbview150 $view"
+    local rules="--turn-when-blocked --stop-after-forward 28" run
+    both "${CLI[*]} ${C3[*]} --checkpoint $R/s33_tbview150/final $rules $(resumed "$R/eval_s33_tbview150_vu100h_tb_saf28")" \
+         "${CLI[*]} ${C3[*]} --checkpoint $R/s33_vistbview150/final $rules $(resumed "$R/eval_s33_vistbview150_vu100h_tb_saf28")"
+    for run in tbview150 vistbview150; do
+        "${CLI[@]}" stop-signal "$R/eval_s33_${run}_vu100h_tb_saf28" --out "$R/eval_s33_${run}_vu100h_tb_saf28.signal.json"
+    done
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
@@ -519,8 +527,8 @@ case ${1:-} in  # the pieces run by the stages above in a child process
     _from_ctrl) out=$2; shift 2; step_hint_sft "$R/s27_ctrl/final" "$out" 150 3e-4 1 "$@"; exit 0 ;;
     _from) init=$2 out=$3; shift 3; step_hint_sft "$init" "$out" 300 3e-4 1 "$@"; exit 0 ;;
     _arm) out=$2; shift 2; step_hint_sft checkpoints/small "$out" 300 5e-4 1 "$@" -- "${ORACLE_CACHE[@]}"; exit 0 ;;
-    _tb) out=$2; shift 2; resume=(); [[ -d $out/checkpoints ]] && resume=(--resume)  # tb_round's arms
-        "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" "$R"/traj_tb_s33_{a,b}_d \
+    _tb) init=$2 out=$3; shift 3; resume=(); [[ -d $out/checkpoints ]] && resume=(--resume)  # tb_round's arms
+        "${CLI[@]}" train --init "$init" --data "${ORACLE_DATA[@]}" "$R"/traj_tb_s33_{a,b}_d \
             --cache "${ORACLE_CACHE[@]}" "$R"/cache_tb_s33_{a,b} --threads 1 --max-steps 150 --batch 8 --lr 5e-4 \
             --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}" "$@"
         exit 0 ;;
