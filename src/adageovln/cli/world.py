@@ -31,11 +31,27 @@ def _world_args(parser: argparse.ArgumentParser) -> None:
     siblings.add_argument("--instructions-per-path", type=int, help="default: the build's")
     siblings.add_argument("--seed", type=int, default=0)
     siblings.add_argument("--quiet", action="store_true")
+    views = sub.add_parser("views", help="random views of freshly generated houses (none of a build's), labelled by "
+                           "their pose: a trajectory root OUT/frames and its houses OUT/scenes for pretrain-vision")
+    views.add_argument("--out", required=True, help="output folder (frames/, scenes/); resumes one written before")
+    views.add_argument("--houses", type=int, required=True, help="houses to generate")
+    views.add_argument("--per-house", type=int, default=50, help="views of each house (default 50)")
+    views.add_argument("--first-index", type=int, default=0, help="index of the first house (default 0)")
+    views.add_argument("--seed", type=int, default=0)
+    views.add_argument("--camera-preset", default=DEFAULT_CAMERA_PRESET)
+    views.add_argument("--quiet", action="store_true")
 
 
 def _world_run(args: argparse.Namespace) -> int:
     if args.world_command == "siblings":
         return _siblings_run(args)
+    if args.world_command == "views":
+        from adageovln.envs.world.views import write_views
+
+        stats = write_views(args.out, args.houses, args.per_house, args.seed, args.first_index, args.camera_preset,
+                            progress=not args.quiet)
+        print(f"{args.out}: {stats.houses} houses written ({stats.frames} views), {stats.skipped_existing} written before")
+        return 0
     import dataclasses
 
     from adageovln.config import config_from_dict, load_config
