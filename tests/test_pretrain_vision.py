@@ -71,3 +71,16 @@ def test_bad_input_is_one_clear_error(setup):
         VisionPretrainConfig(targets=("doors",))
     with pytest.raises(ConfigError, match="--init"):
         pretrain_vision(VisionPretrainConfig(data=[str(setup / "traj")], world=str(setup / "world")), setup / "x")
+
+
+def test_the_held_out_frames_may_come_from_another_world(setup, tmp_path):
+    import shutil
+
+    from adageovln.errors import DatasetError
+    from adageovln.training.pretrain_vision import VisionTask
+
+    shutil.copytree(setup / "world", tmp_path / "other")
+    task = VisionTask(_config(setup, 1, val_world=str(tmp_path / "other")))
+    assert len(task.val) == 10
+    with pytest.raises(DatasetError, match="scenes/ folder"):
+        VisionTask(_config(setup, 1, val_world=str(tmp_path / "nowhere")))

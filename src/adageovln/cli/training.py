@@ -80,8 +80,9 @@ def _pretrain_vision_args(parser: argparse.ArgumentParser) -> None:
                                                       "(e.g. checkpoints/small)")
     parser.add_argument("--data", required=True, nargs="+", help="built-in world trajectory root(s) (collect-trajectories)")
     parser.add_argument("--val-data", help="held-out trajectory root (e.g. world val_unseen) for the balanced accuracies")
-    parser.add_argument("--world", required=True, help="the world build (adageovln world build --out) whose houses "
-                                                       "label the frames")
+    parser.add_argument("--world", required=True, help="the world build (adageovln world build --out, or world views "
+                                                       "--out) whose houses label the --data frames")
+    parser.add_argument("--val-world", help="the world build whose houses label --val-data (default: --world)")
     parser.add_argument("--targets", nargs="+", choices=VISION_TARGETS, default=list(VISION_TARGETS),
                         help="what each frame is labelled with: the nearest landmark in view, its colour, the room")
     parser.add_argument("--view-m", type=float, default=3.0, help="how far a landmark in view may stand (m)")
@@ -97,7 +98,7 @@ def _pretrain_vision_run(args: argparse.Namespace) -> int:
 
     set_threads(args)
     config = VisionPretrainConfig(init=args.init, data=list(args.data), val_data=args.val_data, world=args.world,
-                                  targets=tuple(args.targets), view_m=args.view_m)
+                                  val_world=args.val_world, targets=tuple(args.targets), view_m=args.view_m)
     _override_loop(args, config)
     ctx = init_distributed()
     try:

@@ -45,7 +45,8 @@ HEADS_FILE = "vision_heads.safetensors"
 class VisionPretrainConfig:
     """- `init`: the policy checkpoint whose vision tower is trained (e.g. checkpoints/small).
     - `data` / `val_data`: built-in world trajectory roots (`scene_id` and per-frame `poses`);
-      `world`: the world build whose houses label them.
+      `world`: the world build whose houses label `data` (`world views`' folder for its views),
+      `val_world` the one that labels `val_data` (default: `world`).
     - `targets`: a subset of `VISION_TARGETS`; `view_m` / `hfov_deg`: the landmark view
       (`action_probe.frame_targets`); `hidden`: the readouts' MLP width.
     - `class_balance`: exponent p of the per-class loss weight (1 / freq)^p (`sft.action_weights`).
@@ -56,6 +57,7 @@ class VisionPretrainConfig:
     data: list[str] = field(default_factory=list)
     val_data: str | None = None
     world: str = ""
+    val_world: str | None = None
     targets: tuple[str, ...] = VISION_TARGETS
     view_m: float = 3.0
     hfov_deg: float = 90.0
@@ -143,8 +145,8 @@ class VisionTask:
                                        len(TARGET_CLASSES[t])) for t, column in zip(config.targets, self.frames.targets.T)]
         self.val = None
         if config.val_data:
-            self.val = WorldFrames([config.val_data], config.world, tuple(config.targets), config.view_m,
-                                   config.hfov_deg)
+            self.val = WorldFrames([config.val_data], config.val_world or config.world, tuple(config.targets),
+                                   config.view_m, config.hfov_deg)
 
     def num_samples(self) -> int:
         return len(self.frames)
