@@ -44,6 +44,8 @@ def test_views_stand_in_free_cells_and_the_aimed_ones_see_a_landmark(tmp_path, c
     assert (again.houses, again.skipped_existing) == (1, 2)  # resumed
     assert main(["world", "views", "--out", str(tmp_path / "cli"), "--houses", "1", "--per-house", "2", "--quiet"]) == 0
     assert "1 houses written (2 views)" in capsys.readouterr().out
+    gap = write_views(tmp_path / "gap", houses=1, per_house=2, first_index=197, progress=False)
+    assert (gap.houses, gap.unconnected) == (0, 1)  # views_0197_s0 has no connected layout: skipped
     with pytest.raises(ValueError, match="houses >= 1"):
         write_views(tmp_path / "bad", houses=0, per_house=2)
     assert math.isfinite(heading_towards((1.0, 0.0, 1.0), (1.0, 0.0, 1.0)))  # a target underfoot: any heading

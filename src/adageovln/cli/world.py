@@ -50,7 +50,8 @@ def _world_run(args: argparse.Namespace) -> int:
 
         stats = write_views(args.out, args.houses, args.per_house, args.seed, args.first_index, args.camera_preset,
                             progress=not args.quiet)
-        print(f"{args.out}: {stats.houses} houses written ({stats.frames} views), {stats.skipped_existing} written before")
+        print(f"{args.out}: {stats.houses} houses written ({stats.frames} views), {stats.skipped_existing} written before, "
+              f"{stats.unconnected} indices without a connected house skipped")
         return 0
     import dataclasses
 

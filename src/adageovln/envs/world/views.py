@@ -12,7 +12,8 @@ nothing). Half the views stand
 at a random free position with a random heading; the other half look at a random landmark from a
 free position of its room within `AIM_M` m, the heading jittered by up to `AIM_JITTER_DEG`, so
 that objects fill more frames than a walk shows. `pretrain-vision --data OUT/frames --world OUT`
-then labels every view from its house and pose. Houses already written are skipped (resumable).
+then labels every view from its house and pose. Houses already written are skipped (resumable), and
+so is an index whose layout the generator cannot connect (`ViewStats.unconnected`).
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ FRAMES_DIR = "frames"
 class ViewStats:
     houses: int = 0
     skipped_existing: int = 0
+    unconnected: int = 0  # indices the generator gives no connected house for (skipped)
     frames: int = 0
 
 
@@ -99,7 +101,11 @@ def write_views(out: str | Path, houses: int, per_house: int, seed: int = 0, fir
             if writer.has(trajectory_id):
                 stats.skipped_existing += 1
                 continue
-            house = generate_house(VIEWS_GROUP, index, seed)
+            try:
+                house = generate_house(VIEWS_GROUP, index, seed)
+            except RuntimeError:  # the generator's layout is not connected: no house of that index
+                stats.unconnected += 1
+                continue
             house.save(scene_file(out / "scenes", name))
             grid = NavGrid(house.obstacle_footprints(), (0.0, 0.0, house.width, house.depth), radius=0.1,
                            resolution=0.1)
