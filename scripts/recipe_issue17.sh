@@ -26,7 +26,8 @@
 # STOP labelled where the goal landmark is in view, 150 steps from the shipped policy so (goal_view);
 # session 33: a round of the shipped policy's walks turning when blocked, its vision tower pretrained on
 # what the frames show, 150 steps on the round with a head told whether the frame sees the goal
-# landmark from the shipped and from the pretrained-vision policy, both on gate C3 (tb_round).
+# landmark from the shipped and from the pretrained-vision policy, both on gate C3 (tb_round); views of
+# 400 new houses, the vision tower pretrained on them, 200 steps of SFT from it, gate C3 (vision_views).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -44,7 +45,7 @@
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
-# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -56,7 +57,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round)
+        tb_round vision_views)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -211,6 +212,10 @@ times() {  # times N WORD...: the words N times over (a root passed N times weig
 
 resumed() {  # resumed OUT: --resume when the run folder OUT was started before
     [[ -e $1/config.json ]] && echo "--resume --out $1" || echo "--out $1"
+}
+
+run_resumed() {  # run_resumed OUT: --resume when the training run OUT has a checkpoint
+    [[ -d $1/checkpoints ]] && echo "--resume" || true
 }
 
 evals() {  # B and C on session 13's 40 val_seen episodes side by side, then C on gate C3's protocol
@@ -510,7 +515,7 @@ tb_round() {  # session 33: the shipped policy drives train paths 520-599 turnin
             --out "$R/traj_tb_s33_${name}_d" --episodes "$WORLD" --split train --radius 1.0
     done
     "${CLI[@]}" pretrain-vision --init checkpoints/small --data "${ORACLE_DATA[@]/_rtd/}" --val-data "$R/traj_v5/val_unseen" \
-        --world "$WORLD" --out "$R/s33/vision600" --max-steps 600 --threads 1 $(resumed "$R/s33/vision600")
+        --world "$WORLD" --out "$R/s33/vision600" --max-steps 600 --threads 1 $(run_resumed "$R/s33/vision600")
     local view="--subgoal-weight 0.5 --subgoal-target goal_view"
     both "bash $SELF _tb checkpoints/small $R/s33_tbview150 $view" "bash $SELF _tb $R/s33/vision600/final $R/s33_vistbview150 $view"
     local rules="--turn-when-blocked --stop-after-forward 28" run
@@ -519,6 +524,18 @@ tb_round() {  # session 33: the shipped policy drives train paths 520-599 turnin
     for run in tbview150 vistbview150; do
         "${CLI[@]}" stop-signal "$R/eval_s33_${run}_vu100h_tb_saf28" --out "$R/eval_s33_${run}_vu100h_tb_saf28.signal.json"
     done
+}
+
+vision_views() {  # session 33: views of 400 new houses, the shipped policy's vision tower pretrained on them
+                  # (visviews600), 200 steps of session 30's ctrl200 recipe from it, gate C3 (argmax)
+    "${CLI[@]}" world views --out "$R/views_s33" --houses 400 --per-house 50 --quiet
+    "${CLI[@]}" pretrain-vision --init checkpoints/small --data "$R/views_s33/frames" --world "$R/views_s33" \
+        --val-data "$R/traj_v5/val_unseen" --val-world "$WORLD" --out "$R/s33/visviews600" --max-steps 600 --threads 2 \
+        $(run_resumed "$R/s33/visviews600")
+    "${CLI[@]}" train --init "$R/s33/visviews600/final" --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" \
+        --threads "$SFT_THREADS" --max-steps 200 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
+        --out "$R/s33_visviews_sft200" $(run_resumed "$R/s33_visviews_sft200")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s33_visviews_sft200/final" --workers 2 $(resumed "$R/eval_s33_visviews_sft200_vu100h")
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
