@@ -527,7 +527,8 @@ tb_round() {  # session 33: the shipped policy drives train paths 520-599 turnin
 }
 
 vision_views() {  # session 33: views of 400 new houses, the shipped policy's vision tower pretrained on them
-                  # (visviews600), 200 steps of session 30's ctrl200 recipe from it, gate C3 (argmax)
+                  # (visviews600), 200 steps of session 30's ctrl200 recipe from it, gate C3 (argmax); then
+                  # the same from 1,194 houses and 3,000 steps (visviews3000); ctrl200 is next_room's arm
     "${CLI[@]}" world views --out "$R/views_s33" --houses 400 --per-house 50 --quiet
     "${CLI[@]}" pretrain-vision --init checkpoints/small --data "$R/views_s33/frames" --world "$R/views_s33" \
         --val-data "$R/traj_v5/val_unseen" --val-world "$WORLD" --out "$R/s33/visviews600" --max-steps 600 --threads 2 \
@@ -536,6 +537,19 @@ vision_views() {  # session 33: views of 400 new houses, the shipped policy's vi
         --threads "$SFT_THREADS" --max-steps 200 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
         --out "$R/s33_visviews_sft200" $(run_resumed "$R/s33_visviews_sft200")
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s33_visviews_sft200/final" --workers 2 $(resumed "$R/eval_s33_visviews_sft200_vu100h")
+    # the same on 1,194 houses (indices 0-1199) for 3,000 steps, its probe, SFT and gate C3
+    "${CLI[@]}" world views --out "$R/views_s33" --houses 1200 --per-house 50 --quiet
+    "${CLI[@]}" pretrain-vision --init checkpoints/small --data "$R/views_s33/frames" --world "$R/views_s33" \
+        --val-data "$R/traj_v5/val_unseen" --val-world "$WORLD" --out "$R/s33/visviews3000" --max-steps 3000 \
+        --val-every 500 --save-every 250 --threads 2 $(run_resumed "$R/s33/visviews3000")
+    "${CLI[@]}" probe-actions --data "$R/traj_v5/train_a" --val-data "$R/traj_v5/val_unseen" --target objects \
+        --world "$WORLD" --policy "$R/s33/visviews3000/final" --readout token_mean --threads 1 \
+        --out "$R/s33/probe_objects_visviews3000_tm.json"
+    "${CLI[@]}" train --init "$R/s33/visviews3000/final" --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" \
+        --threads "$SFT_THREADS" --max-steps 200 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
+        --out "$R/s33_visviews3000_sft200" $(run_resumed "$R/s33_visviews3000_sft200")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s33_visviews3000_sft200/final" --workers 2 \
+        $(resumed "$R/eval_s33_visviews3000_sft200_vu100h")
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
