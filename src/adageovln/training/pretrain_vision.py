@@ -2,7 +2,7 @@
 
 The small presets' VLM vision tower starts from scratch and, trained by the action loss alone,
 learns little of what instructions name: a token-mean probe of the shipped policy's image tokens
-tells the nearest landmark in view (26 classes) at a held-out balanced accuracy of 0.20 (session
+tells the nearest landmark in view (25 classes, 23 of them in the held-out frames) at a held-out balanced accuracy of 0.20 (session
 33, `probe-actions --target objects --readout token_mean`). This stage teaches it before SFT, the
 way a pretrained VLM's vision tower arrives knowing objects: every frame of world trajectories is
 labelled from its house and pose (`training.action_probe.frame_targets`: the category and the
