@@ -2,8 +2,9 @@
 
 The small presets' VLM vision tower starts from scratch and, trained by the action loss alone,
 learns little of what instructions name: a token-mean probe of the shipped policy's image tokens
-tells the nearest landmark in view (25 classes, 23 of them in the held-out frames) at a held-out balanced accuracy of 0.20 (session
-33, `probe-actions --target objects --readout token_mean`). This stage teaches it before SFT, the
+tells the nearest landmark in view (25 classes, 23 of them in the held-out frames) at a held-out
+balanced accuracy of 0.20 (session 33, `probe-actions --target objects --readout token_mean`);
+trained here on 1,194 generated houses (`world views`) it tells them at 0.43. This stage teaches it before SFT, the
 way a pretrained VLM's vision tower arrives knowing objects: every frame of world trajectories is
 labelled from its house and pose (`training.action_probe.frame_targets`: the category and the
 colour of the nearest landmark in view within `view_m` m, the room type), and the vision tower
