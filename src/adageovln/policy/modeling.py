@@ -11,6 +11,7 @@ always in eval mode, and it follows `.to()` / `.cuda()` of the policy.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 from pathlib import Path
@@ -389,14 +390,9 @@ class AdaGeoVLNPolicy(nn.Module):
         heads = [(name, head, batch[f"{name}_targets"]) for name, head in
                  (("subgoal", self.subgoal_head), ("match", self.match_head))
                  if head is not None and f"{name}_targets" in batch]
-        captured: list[torch.Tensor] = []
-        hook = self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0])) if heads else None
-        try:
+        with self._lm_head_inputs(bool(heads)) as captured:
             out = self.language_model(embeds, self.position_ids(input_ids, attention), attention_mask=attention,
                                       plan=plan)
-        finally:
-            if hook is not None:
-                hook.remove()
         logits = out.logits[:, :-1].float()
         targets = labels[:, 1:]
         token_loss = F.cross_entropy(logits.transpose(1, 2), targets, ignore_index=-100, reduction="none")
@@ -459,6 +455,18 @@ class AdaGeoVLNPolicy(nn.Module):
         decision, _ = self.decide_turn(cache, ids, start, image_embeds, deltas, decoding, ruled_out)
         return decision
 
+    @contextlib.contextmanager
+    def _lm_head_inputs(self, enabled: bool):
+        """A list that receives the language-model head's input (the decoder's last hidden states)
+        of every call inside the block while `enabled`; the heads read their states from it."""
+        captured: list[torch.Tensor] = []
+        hook = self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0])) if enabled else None
+        try:
+            yield captured
+        finally:
+            if hook is not None:
+                hook.remove()
+
     @torch.no_grad()
     def decide_turn(
         self,
@@ -480,14 +488,8 @@ class AdaGeoVLNPolicy(nn.Module):
         A policy with a sub-goal head also reads it at the first answer position, the turn's
         decision state (`Decision.subgoal_probs`).
         """
-        captured: list[torch.Tensor] = []
-        hook = None if self.subgoal_head is None else \
-            self.vlm.lm_head.register_forward_pre_hook(lambda _, args: captured.append(args[0]))
-        try:
+        with self._lm_head_inputs(self.subgoal_head is not None) as captured:
             logits, positions = self.feed(cache, ids, start, image_embeds, deltas)
-        finally:
-            if hook is not None:
-                hook.remove()
         state = DecodeState(self, cache, text_pos=ids.shape[1], rope_pos=int(positions[1:].max()) + 1)
         if decoding == "scores":
             decision = score_actions(self.processor, logits, state, tuple(ruled_out))
