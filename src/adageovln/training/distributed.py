@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 from dataclasses import dataclass
 
@@ -88,8 +89,13 @@ def init_distributed(sharding: str = "none") -> DistContext:
 
 
 def shutdown(ctx: DistContext) -> None:
+    """Destroy the process group, then free what still refers to it while the interpreter is
+    alive: left to interpreter teardown, a gloo process group held by a sharded model sometimes
+    aborted the process after a finished run ("terminate called without an active exception",
+    SIGABRT; 4 of 36 two-process FSDP runs of the tiny preset, 0 of 40 with the collection)."""
     if ctx.enabled and dist.is_initialized():
         dist.destroy_process_group()
+        gc.collect()
 
 
 def _shard_units(model: nn.Module) -> list[nn.Module]:
