@@ -156,3 +156,40 @@ def test_the_evaluation_split_folder_is_named_after_the_generator_and_the_build_
     assert split_folder_name("r2r", "val_unseen", changed) != name
     monkeypatch.setattr(generator, "GENERATOR_VERSION", generator.GENERATOR_VERSION + 1)
     assert split_folder_name("r2r", "val_unseen", cfg) != name
+
+
+def test_a_house_index_the_generator_cannot_connect_is_skipped_for_the_next(tmp_path, monkeypatch):
+    from adageovln.envs.world import scenes
+    from adageovln.envs.world.generator import UnconnectedLayout
+
+    real = scenes.generate_house
+
+    def generate(group, index, seed, config=None):
+        if group == "train" and index == 1:
+            raise UnconnectedLayout(f"house {group}_{index}: not connected")
+        return real(group, index, seed, config)
+
+    monkeypatch.setattr(scenes, "generate_house", generate)
+    cfg = WorldBuildConfig(train_houses=2, val_unseen_houses=1, r2r_paths=SplitSizes(4, 0, 1),
+                           rxr_paths=SplitSizes(0, 0, 0), r2r_instructions_per_path=1)
+    summary = build_world(tmp_path, cfg, progress=False)
+    assert summary["houses"] == {"train": 2, "val_unseen": 1}
+    assert summary["unconnected_indices"] == {"train": [1], "val_unseen": []}
+    assert sorted(p.stem for p in (tmp_path / "scenes").glob("*.json")) == [
+        "train_0000_s0", "train_0002_s0", "val_unseen_0000_s0"]
+    scenes_used = {e.scene_id for e in load_episodes(find_episode_file(tmp_path, "r2r", "train"))}
+    assert scenes_used == {"world/train_0000_s0", "world/train_0002_s0"}
+
+
+def test_a_house_config_the_generator_seldom_connects_is_refused(tmp_path, monkeypatch):
+    from adageovln.envs.world import scenes
+    from adageovln.envs.world.generator import UnconnectedLayout
+
+    def never(group, index, seed, config=None):
+        raise UnconnectedLayout("not connected")
+
+    monkeypatch.setattr(scenes, "generate_house", never)
+    cfg = WorldBuildConfig(train_houses=1, val_unseen_houses=1, r2r_paths=SplitSizes(1, 0, 1),
+                           rxr_paths=SplitSizes(0, 0, 0))
+    with pytest.raises(ValueError, match="connected only 0 of train houses"):
+        build_world(tmp_path, cfg, progress=False)

@@ -7,6 +7,8 @@ Output folder (the StreamVLN/JanusVLN layout; `{out}/r2r` alone is the VLN-CE R2
   r2r/{split}/{split}.json.gz      episodes + instruction_vocab;  {split}_gt.json.gz
   rxr/{split}/{split}_guide.json.gz  episodes (language, role);   {split}_guide_gt.json.gz
 Splits: train and val_seen over the "train" houses (different paths), val_unseen over new houses.
+A house index the generator cannot connect is skipped for the next one (summary.json's
+`unconnected_indices`), so a build always has the houses it asked for.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from adageovln.constants import MAX_STEPS, SUCCESS_DISTANCE
 from adageovln.data.episodes import Episode, GroundTruth, write_episodes, write_gt
 from adageovln.envs.base import heading_to_quaternion
 from adageovln.envs.world.env import AgentConfig, WorldEnv, WorldEnvConfig
-from adageovln.envs.world.generator import HouseGenConfig, house_name
+from adageovln.envs.world.generator import HouseGenConfig, UnconnectedLayout, house_name
 from adageovln.envs.world.instructions import describe_path, r2r_instruction, rxr_instruction
 from adageovln.envs.world.oracle import rollout
 from adageovln.envs.world.scenes import SceneStore, scene_file
@@ -289,6 +291,27 @@ def build_world_in_place(out: str | Path, config: WorldBuildConfig, overwrite: b
     return summary
 
 
+def connected_houses(store: SceneStore, group: str, count: int, seed: int) -> tuple[list[str], list[int]]:
+    """The first `count` house names of `group` the generator can connect, in index order, and the
+    indices it skipped (`UnconnectedLayout`; summary.json lists them). Raises ValueError when
+    more than `count` + 16 indices are skipped (a house config the generator seldom connects)."""
+    names: list[str] = []
+    skipped: list[int] = []
+    index = 0
+    while len(names) < count:
+        name = house_name(group, index, seed)
+        try:
+            store.house(name)
+            names.append(name)
+        except UnconnectedLayout:
+            skipped.append(index)
+            if len(skipped) > count + 16:
+                raise ValueError(f"world build: the generator connected only {len(names)} of {group} houses "
+                                 f"0..{index} (seed {seed}); loosen the house config") from None
+        index += 1
+    return names, skipped
+
+
 def build_world(out: str | Path, config: WorldBuildConfig | None = None, progress: bool = True) -> dict:
     """Build every dataset into `out`; returns the summary (also written to summary.json)."""
     cfg = config or WorldBuildConfig()
@@ -298,19 +321,18 @@ def build_world(out: str | Path, config: WorldBuildConfig | None = None, progres
     t0 = time.perf_counter()
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     store = SceneStore(house_config=cfg.house, max_houses=max(cfg.train_houses, cfg.val_unseen_houses) + 2)
-    houses = {
-        "train": [house_name("train", i, cfg.seed) for i in range(cfg.train_houses)],
-        "val_unseen": [house_name("val_unseen", i, cfg.seed) for i in range(cfg.val_unseen_houses)],
-    }
     scenes_dir = out / "scenes"
     scenes_dir.mkdir(exist_ok=True)
-    for names in houses.values():
-        for name in names:
+    houses, unconnected = {}, {}
+    for group, count in (("train", cfg.train_houses), ("val_unseen", cfg.val_unseen_houses)):
+        houses[group], unconnected[group] = connected_houses(store, group, count, cfg.seed)
+        for name in houses[group]:
             store.house(name).save(scene_file(scenes_dir, name))
     env = WorldEnv(WorldEnvConfig(agent=cfg.agent, max_steps=cfg.max_steps, render_rgb=False, render_depth=False),
                    store=store)
     sampler = PathSampler(store, cfg)
-    summary: dict = {"houses": {k: len(v) for k, v in houses.items()}, "datasets": {}}
+    summary: dict = {"houses": {k: len(v) for k, v in houses.items()}, "unconnected_indices": unconnected,
+                     "datasets": {}}
     for kind in ("r2r", "rxr"):
         sizes = cfg.r2r_paths if kind == "r2r" else cfg.rxr_paths
         per_path = cfg.r2r_instructions_per_path if kind == "r2r" else cfg.rxr_instructions_per_path

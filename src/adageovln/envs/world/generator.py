@@ -114,6 +114,11 @@ def _partition(rng: np.random.Generator, length: float, lo: float, hi: float) ->
     return pieces
 
 
+class UnconnectedLayout(RuntimeError):
+    """The generator gives no connected house for this (group, index, seed): its room layout leaves
+    a room or doorway unreachable for the validation radius. Callers skip the index."""
+
+
 def generate_house(group: str, index: int, seed: int = 0, config: HouseGenConfig | None = None) -> House:
     """Generate house (group, index, seed); the same arguments always give the same house."""
     from adageovln.envs.world.navgrid import NavGrid
@@ -133,7 +138,7 @@ def generate_house(group: str, index: int, seed: int = 0, config: HouseGenConfig
                        resolution=CONNECTIVITY_RESOLUTION)
         if _connected(house, grid):
             return house
-    raise RuntimeError(f"house {name}: the layout itself is not connected for radius {config.validation_radius}")
+    raise UnconnectedLayout(f"house {name}: the layout itself is not connected for radius {config.validation_radius}")
 
 
 def _connected(house: House, grid) -> bool:

@@ -81,7 +81,7 @@ def write_views(out: str | Path, houses: int, per_house: int, seed: int = 0, fir
     from adageovln.data.trajectories import TrajectoryWriter
     from adageovln.envs.base import camera_preset as preset_camera
     from adageovln.envs.base import camera_to_world
-    from adageovln.envs.world.generator import generate_house, house_name
+    from adageovln.envs.world.generator import UnconnectedLayout, generate_house, house_name
     from adageovln.envs.world.navgrid import NavGrid
     from adageovln.envs.world.renderer import Renderer
     from adageovln.envs.world.scenes import scene_file
@@ -103,7 +103,7 @@ def write_views(out: str | Path, houses: int, per_house: int, seed: int = 0, fir
                 continue
             try:
                 house = generate_house(VIEWS_GROUP, index, seed)
-            except RuntimeError:  # the generator's layout is not connected: no house of that index
+            except UnconnectedLayout:  # no house of that index
                 stats.unconnected += 1
                 continue
             house.save(scene_file(out / "scenes", name))
