@@ -27,7 +27,8 @@
 # session 33: a round of the shipped policy's walks turning when blocked, its vision tower pretrained on
 # what the frames show, 150 steps on the round with a head told whether the frame sees the goal
 # landmark from the shipped and from the pretrained-vision policy, both on gate C3 (tb_round); views of
-# 400 new houses, the vision tower pretrained on them, 200 steps of SFT from it, gate C3 (vision_views).
+# 400 new houses, the vision tower pretrained on them, 200 steps of SFT from it, gate C3 (vision_views);
+# session 34: 600 steps from it with the tower frozen and trained, and on a world of 256 new houses (houses_v3).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -45,7 +46,8 @@
 # Stages: world, oracle, relabel, caches, dagger1, policy_b, dagger2, policy_c, evals, siblings,
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
-# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
+# houses_v3. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -57,7 +59,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views)
+        tb_round vision_views houses_v3)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -552,6 +554,34 @@ vision_views() {  # session 33: views of 400 new houses, the shipped policy's vi
         $(resumed "$R/eval_s33_visviews3000_sft200_vu100h")
 }
 
+houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on train_a + b, with the vision
+               # tower frozen (s34_vv3000_fz600) and trained (s34_vv3000_sft600), side by side, gate C3 for
+               # both; then world_v3 (seed 1: 256 training houses none of world_v2's), oracle trajectories of
+               # its 768 paths (two roots), STOP relabelled within 1 m, their caches, and the trained-tower
+               # recipe on train_a + b and both roots (s34_v3w_sft600), gate C3 with the argmax and both rules
+    local v3=$R/world_v3 part paths
+    both "bash $SELF _v3arm $R/s34_vv3000_fz600 --freeze-vision" "bash $SELF _v3arm $R/s34_vv3000_sft600"
+    both "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_fz600/final $(resumed "$R/eval_s34_vv3000_fz600_vu100h")" \
+         "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_sft600/final $(resumed "$R/eval_s34_vv3000_sft600_vu100h")"
+    [[ -e $v3/summary.json ]] || "${CLI[@]}" world build --out "$v3" --seed 1 --train-houses 256 --val-unseen-houses 2 \
+        --r2r-train-paths 768 --r2r-val-seen-paths 8 --r2r-val-unseen-paths 8 --rxr-train-paths 8 --rxr-val-seen-paths 2 \
+        --rxr-val-unseen-paths 2 --quiet
+    local c="${CLI[*]} collect-trajectories --episodes $v3 --split train --threads 1"
+    both "$c --paths 0:384 --out $R/traj_v3w/train_a" "$c --paths 384:768 --out $R/traj_v3w/train_b"
+    for part in a b; do
+        [[ -e $R/traj_v3w_rtd/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v3w/train_$part" \
+            --out "$R/traj_v3w_rtd/train_$part" --episodes "$v3" --split train --radius 1.0
+    done
+    c="${CLI[*]} cache-features --gfm $GFM --threads 1"
+    both "$c --data $R/traj_v3w/train_a --out $R/cache_v3w_train_a" "$c --data $R/traj_v3w/train_b --out $R/cache_v3w_train_b"
+    "${CLI[@]}" train --init "$R/s33/visviews3000/final" --data "${ORACLE_DATA[@]}" "$R"/traj_v3w_rtd/train_{a,b} \
+        --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" --max-steps 600 --batch 8 \
+        --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$R/s34_v3w_sft600" $(run_resumed "$R/s34_v3w_sft600")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_sft600/final" --workers 2 $(resumed "$R/eval_s34_v3w_sft600_vu100h")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_sft600/final" --workers 2 --turn-when-blocked --stop-after-forward 28 \
+        $(resumed "$R/eval_s34_v3w_sft600_vu100h_tb_saf28")
+}
+
 case ${1:-} in  # the pieces run by the stages above in a child process
     _relabel) relabel_root "$2" "$3"; exit 0 ;;
     _cont) out=$2; shift 2; step_hint_sft "$R/s24_k1/final" "$out" 300 3e-4 1 "$@"; exit 0 ;;
@@ -562,6 +592,11 @@ case ${1:-} in  # the pieces run by the stages above in a child process
         "${CLI[@]}" train --init "$init" --data "${ORACLE_DATA[@]}" "$R"/traj_tb_s33_{a,b}_d \
             --cache "${ORACLE_CACHE[@]}" "$R"/cache_tb_s33_{a,b} --threads 1 --max-steps 150 --batch 8 --lr 5e-4 \
             --class-balance 0.25 --save-every 25 --out "$out" "${resume[@]}" "$@"
+        exit 0 ;;
+    _v3arm) out=$2; shift 2  # houses_v3's arms on train_a + b
+        "${CLI[@]}" train --init "$R/s33/visviews3000/final" --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" \
+            --threads 1 --max-steps 600 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$out" \
+            $(run_resumed "$out") "$@"
         exit 0 ;;
     _hint) out=$2; shift 2; resume=(); [[ -d $out/checkpoints ]] && resume=(--resume)
         "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" --threads 1 \
