@@ -558,8 +558,9 @@ houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on
                # tower frozen (s34_vv3000_fz600) and trained (s34_vv3000_sft600), side by side, gate C3 for
                # both; then world_v3 (seed 1: 256 training houses none of world_v2's), oracle trajectories of
                # its 768 paths (two roots), STOP relabelled within 1 m, their caches, and the trained-tower
-               # recipe on train_a + b and both roots (s34_v3w_sft600), gate C3 with the argmax and both rules
-    local v3=$R/world_v3 part paths
+               # recipe on train_a + b and both roots (s34_v3w_sft600), gate C3 with the argmax and both rules;
+               # a never-stopping round of it on world_v3 and 150 steps with it (s34_v3w_nostop150)
+    local v3=$R/world_v3 part
     both "bash $SELF _v3arm $R/s34_vv3000_fz600 --freeze-vision" "bash $SELF _v3arm $R/s34_vv3000_sft600"
     both "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_fz600/final $(resumed "$R/eval_s34_vv3000_fz600_vu100h")" \
          "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_sft600/final $(resumed "$R/eval_s34_vv3000_sft600_vu100h")"
@@ -580,6 +581,21 @@ houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_sft600/final" --workers 2 $(resumed "$R/eval_s34_v3w_sft600_vu100h")
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_sft600/final" --workers 2 --turn-when-blocked --stop-after-forward 28 \
         $(resumed "$R/eval_s34_v3w_sft600_vu100h_tb_saf28")
+    # s34_v3w_sft600 drives world_v3 paths 0-79 and 384-463 alone, never stopping, the oracle labels;
+    # 150 steps from it on the four oracle roots and that round (s34_v3w_nostop150), gate C3 (argmax)
+    c="${CLI[*]} collect-trajectories --episodes $v3 --split train --mode dagger --policy $R/s34_v3w_sft600/final --beta 0 \
+--one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf --threads 1"
+    both "$c --paths 0:80 --features $R/cache_nostop_v3_a --out $R/traj_nostop_v3_a --seed 41" \
+         "$c --paths 384:464 --features $R/cache_nostop_v3_b --out $R/traj_nostop_v3_b --seed 42"
+    for part in a b; do
+        [[ -e $R/traj_nostop_v3_${part}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_nostop_v3_$part" \
+            --out "$R/traj_nostop_v3_${part}_d" --episodes "$v3" --split train --radius 1.0
+    done
+    "${CLI[@]}" train --init "$R/s34_v3w_sft600/final" --data "${ORACLE_DATA[@]}" "$R"/traj_v3w_rtd/train_{a,b} \
+        "$R"/traj_nostop_v3_{a,b}_d --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} "$R"/cache_nostop_v3_{a,b} \
+        --threads "$SFT_THREADS" --max-steps 150 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
+        --out "$R/s34_v3w_nostop150" $(run_resumed "$R/s34_v3w_nostop150")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_nostop150/final" --workers 2 $(resumed "$R/eval_s34_v3w_nostop150_vu100h")
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
