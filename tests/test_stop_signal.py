@@ -58,6 +58,11 @@ def test_the_facts_of_each_call_are_the_success_radius_and_the_landmark_in_view(
     assert set(signal_aucs([_record(), plain], [view, view], 3.0, 90.0)["auc"]) == {"p_stop"}  # only the shared one
     with pytest.raises(ValueError, match="one GoalView per record"):
         signal_aucs([_record()], [], 3.0, 90.0)
+    # a goal-distance head's P(within 3 m): its six bins under the success radius, summed
+    distance = {**_record(), "subgoal_target": "distance",
+                "subgoal_probs": [[0.0] * 6 + [1.0] + [0.0] * 5, [0.1] * 6 + [0.4] + [0.0] * 5,
+                                  [0.05] * 12, [0.5] + [0.0] * 10 + [0.5]]}
+    assert call_signals(distance)["p_near"] == pytest.approx([0.0, 0.6, 0.3, 0.5])
 
 
 def test_stop_signal_reads_a_world_run(tiny_checkpoint, tiny_world, tmp_path, capsys):

@@ -16,6 +16,8 @@ from adageovln.envs.world.subgoals import (
     GOAL_DISTANCE_EDGES_M,
     NextRoomOracle,
     goal_distance_bins,
+    near_goal_bins,
+    near_goal_probability,
     route_turns,
     subgoal_classes,
     subgoal_rooms,
@@ -23,7 +25,7 @@ from adageovln.envs.world.subgoals import (
 from adageovln.errors import ConfigError, DatasetError
 from adageovln.policy import AdaGeoVLNPolicy
 from adageovln.training.loop import LoopConfig
-from adageovln.training.sft import SFTTask, held_out_validator, sft_preset, subgoal_metrics
+from adageovln.training.sft import SFTTask, held_out_validator, sft_preset, subgoal_metrics, train_policy
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -76,6 +78,18 @@ def test_goal_distance_bins_are_the_edges_at_or_below_the_distance_and_none_when
     assert GOAL_DISTANCE_EDGES_M[:6] == (0.5, 1.0, 1.5, 2.0, 2.5, 3.0)  # fine up to the 3 m success radius
     assert goal_distance_bins([0.0, 0.49, 0.5, 2.9, 3.0, 7.0, 10.0, 42.0, math.inf, math.nan]) == \
         [0, 0, 1, 5, 6, 9, 11, 11, -1, -1]
+
+
+def test_the_near_goal_probability_sums_the_bins_inside_the_success_radius():
+    assert near_goal_bins() == 6 and near_goal_bins(1.0) == 2
+    probs = torch.full((2, 12), 1 / 12)
+    probs[1] = torch.tensor([0.1, 0.1, 0.1, 0.1, 0.1, 0.05, 0.45, 0, 0, 0, 0, 0.0])
+    assert near_goal_probability(probs).tolist() == pytest.approx([0.5, 0.55])
+    assert near_goal_probability(probs[1], radius=1.0) == pytest.approx(0.2)
+    # the bins counted are exactly those of distances strictly under the radius
+    assert max(goal_distance_bins([0.0, 1.0, 2.99])) < near_goal_bins() <= min(goal_distance_bins([3.0, 9.0]))
+    with pytest.raises(ValueError, match="not a goal-distance bin edge"):
+        near_goal_bins(2.2)
 
 
 def test_route_turns_count_the_turns_to_face_the_route_ahead():
@@ -177,6 +191,29 @@ def test_validation_reports_the_subgoal_accuracy_beside_its_baselines(data):
     assert subgoal_metrics(torch.tensor([[0.0, 1.0], [0.0, 3.0], [0.0, 2.0], [0.0, 0.0]]), two)["val_subgoal_auc"] == 1.0
     assert subgoal_metrics(torch.tensor([[0.0, 3.0], [0.0, 1.0], [0.0, 2.0], [0.0, 0.0]]), two)["val_subgoal_auc"] == 0.5
     assert "val_subgoal_auc" not in result  # seven classes: no AUC
+    # a distance head is ranked by its P(within 3 m): bins 0-5 against 6-11
+    near_first = torch.zeros(4, 12)
+    near_first[0, 0] = near_first[1, 3] = 4.0  # P(near) high for the two near turns
+    distance = subgoal_metrics(near_first, torch.tensor([1, 5, 6, 11]), "distance")
+    assert distance["val_subgoal_near_auc"] == 1.0 and distance["val_subgoal_near_share"] == 0.5
+    assert subgoal_metrics(near_first, torch.tensor([7, 8, 0, 2]), "distance")["val_subgoal_near_auc"] == 0.0
+    assert "val_subgoal_near_auc" not in subgoal_metrics(near_first, torch.tensor([6, 7, 8, 9]), "distance")
+
+
+def test_heads_only_trains_the_head_and_leaves_every_other_weight_as_it_was(data, tmp_path):
+    config = _config(data, weight=1.0)
+    config.subgoal_target = "distance"
+    config.heads_only = True
+    task = SFTTask(config)
+    assert {id(p) for p in task.parameters()} == {id(p) for p in task.policy.subgoal_head.parameters()}
+    before = {k: v.detach().clone() for k, v in task.policy.state_dict().items()}
+    train_policy(config, tmp_path / "run", policy=task.policy, log=lambda m: None)
+    after = AdaGeoVLNPolicy.from_pretrained(tmp_path / "run" / "final").state_dict()
+    changed = {k for k, v in before.items() if not torch.equal(v, after[k])}
+    assert changed and all(k.startswith("subgoal_head.") for k in changed)
+    config.subgoal_weight = 0.0
+    with pytest.raises(ConfigError, match="heads_only.*neither.*--subgoal-weight"):
+        SFTTask(config)
 
 
 def test_trajectories_without_subgoal_rooms_are_one_clear_error(tmp_path):
@@ -221,7 +258,10 @@ def _head_task(data, target: str, classes: int, first_window: list[int]) -> SFTT
 
 
 def test_a_distance_head_trains_on_the_goal_distance_bins(data):
-    _head_task(data, "distance", 12, [11, 8, 5])
+    task = _head_task(data, "distance", 12, [11, 8, 5])
+    result = held_out_validator(data, max_samples=6, batch=3)(task.policy)
+    assert result["val_subgoal_near_share"] == pytest.approx(3 / 5)  # bins 11, 8, 5, 2, 0 per trajectory
+    assert 0 <= result["val_subgoal_near_auc"] <= 1
 
 
 def test_a_goal_view_head_trains_on_whether_the_frame_sees_the_goal_landmark(data, tmp_path):

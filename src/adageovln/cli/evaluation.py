@@ -354,7 +354,7 @@ COMMANDS: list[Command] = [
     ("merge", "merge the per-rank results of a run (offline, works if a rank died)", merge_args, merge_run_command),
     ("stop-rules", "score STOP rules (argmax, P(STOP) thresholds, no STOP before N forward moves, the goal-view "
      "ceiling) exactly from one never-stopping eval run", _stop_rules_args, _stop_rules_run),
-    ("stop-signal", "how well each per-call signal (P(STOP), a goal_view head) ranks the calls near or in view of the "
+    ("stop-signal", "how well each per-call signal (P(STOP), a goal_view or goal-distance head) ranks the calls near or in view of the "
      "goal on the run's own walk (AUC; built-in world runs)", _stop_signal_args, _stop_signal_run),
     ("metrics", "recompute VLN-CE metrics offline from saved trajectories and a gt file", _metrics_args, _metrics_run),
 ]

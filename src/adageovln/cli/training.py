@@ -154,6 +154,10 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         help="what earlier turns of a dialogue window show as their answer: the actions chosen, or "
                         "<|im_end|> alone (processor answer_history; also applied to an --init policy)")
     parser.add_argument("--freeze-vision", action="store_true", help="keep the VLM vision tower frozen (JanusVLN)")
+    parser.add_argument("--heads-only", action="store_true",
+                        help="train the sub-goal / match heads alone (needs --subgoal-weight or --match-weight > 0): "
+                        "the policy's actions stay exactly its --init's, e.g. a goal-distance head fitted on the "
+                        "learner's own walks and read as a STOP rule")
     parser.add_argument("--dtype", choices=DTYPE_CHOICES,
                         help="compute dtype: fp32, bf16 (autocast) or auto (bf16 only where the device computes it "
                         "natively: CUDA with bf16, a CPU with AMX / AVX512-BF16); default: the preset's (loop.dtype)")
@@ -241,6 +245,7 @@ def _train_run(args: argparse.Namespace) -> int:
             config.processor = {**config.processor, key: flag}
             config.init_processor = {**config.init_processor, key: flag}
     config.freeze_vision = config.freeze_vision or args.freeze_vision
+    config.heads_only = config.heads_only or args.heads_only
     if args.dtype is not None:
         config.loop.dtype = args.dtype
     _override_loop(args, config)

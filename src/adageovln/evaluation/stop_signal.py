@@ -10,7 +10,9 @@ information):
 
 - `p_stop`: P(STOP) over the actions' first tokens, recorded by every evaluation;
 - `p_goal_view`: for a policy with a `goal_view` sub-goal head, the head's probability that the
-  frame sees the goal landmark (`subgoal_probs[1]`), what it was trained to tell.
+  frame sees the goal landmark (`subgoal_probs[1]`), what it was trained to tell;
+- `p_near`: for a policy with a goal-distance head (`distance`), its probability that the goal is
+  within the success radius (`envs.world.subgoals.near_goal_probability` of `subgoal_probs`).
 
 Any run serves (one that stops has fewer calls near its end than a never-stopping one); the
 episodes' walks decide which calls are positive, so two policies are compared on their own walks.
@@ -51,10 +53,15 @@ def call_facts(record: dict[str, Any], view, max_distance: float, hfov_deg: floa
 
 
 def call_signals(record: dict[str, Any]) -> dict[str, list[float]]:
-    """The per-call signals `record` holds: `p_stop`, and `p_goal_view` for a goal_view head."""
+    """The per-call signals `record` holds: `p_stop`, `p_goal_view` for a goal_view head and
+    `p_near` for a goal-distance head."""
+    from adageovln.envs.world.subgoals import near_goal_probability
+
     signals = {"p_stop": [float(p) for p in record["p_stop"]]}
     if record.get("subgoal_target") == "goal_view":
         signals["p_goal_view"] = [float(p[1]) for p in record["subgoal_probs"]]
+    if record.get("subgoal_target") == "distance":
+        signals["p_near"] = [float(near_goal_probability(torch.tensor(p))) for p in record["subgoal_probs"]]
     return signals
 
 

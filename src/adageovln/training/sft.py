@@ -28,7 +28,7 @@ from adageovln.constants import ACTION_NAMES, ROOM_HINT_FIELDS, SUBGOAL_FIELDS
 from adageovln.data.trajectories import Trajectories
 from adageovln.envs.world.house import ROOM_TYPES
 from adageovln.envs.world.instructions import ROOM_NAMES
-from adageovln.envs.world.subgoals import subgoal_classes
+from adageovln.envs.world.subgoals import near_goal_bins, near_goal_probability, subgoal_classes
 from adageovln.errors import ConfigError
 from adageovln.evaluation.stop_signal import rank_auc
 from adageovln.policy.batching import example_turns, objective_units, turn_decision_positions
@@ -61,6 +61,10 @@ class SFTConfig:
       oracle and DAgger trajectories; R2R and RxR); `max_trajectories`: use only the first N of
       each; `cache`: the feature cache folder of each root (optional; one per root when a list).
     - `freeze_vision`: keep the VLM vision tower fixed.
+    - `heads_only`: train the sub-goal and instruction-match heads alone (at least one weight > 0);
+      every other parameter stays fixed, so the policy's actions are exactly its init's. A head
+      read as a decision rule (e.g. the goal-distance head on the learner's own walks) is trained
+      this way without changing the walk it is scored on.
     - `class_balance`: exponent p of the per-sample loss weight `w_a ∝ (1 / freq_a)^p` of the sample's
       first target action a (frequencies over the training samples, weights normalised to mean 1
       over them): 0 is plain cross-entropy; 1 weighs the four actions equally. Oracle data is
@@ -115,6 +119,7 @@ class SFTConfig:
     max_trajectories: int | None = None
     cache: str | list | None = None
     freeze_vision: bool = False
+    heads_only: bool = False
     class_balance: float = 0.0
     repeat: dict = field(default_factory=dict)
     data_weights: list = field(default_factory=list)
@@ -272,6 +277,8 @@ class SFTTask:
         self.model = self.policy = policy
         if config.freeze_vision:
             policy.vlm.model.visual.requires_grad_(False)
+        if config.heads_only:
+            freeze_all_but_heads(policy)
         self.samples = ConcatSamples([
             StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=config.loop.seed,
                         subgoals=config.subgoal_target if config.subgoal_weight > 0 else None,
@@ -484,12 +491,12 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
     trajectories = Trajectories(data)
 
     def validate(policy) -> dict[str, float]:
-        target = subgoal_target_of(policy, trajectories)
-        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed, subgoals=target,
+        subgoal_kind = subgoal_target_of(policy, trajectories)
+        samples = StepSamples(trajectories, policy, FeatureCache(cache) if cache else None, seed=seed, subgoals=subgoal_kind,
                               weighted_only=weighted_only)
         chosen = evenly_spaced_indices(len(samples), max_samples)
         capture = LogitsCapture(policy.vlm.lm_head)
-        subgoal_capture = LogitsCapture(policy.subgoal_head) if target is not None else None
+        subgoal_capture = LogitsCapture(policy.subgoal_head) if subgoal_kind is not None else None
         subgoal_scores, subgoal_targets = [], []
         first_tokens = torch.tensor([p[0] for p in policy.processor.action_pieces(0)])
         was_training = policy.training
@@ -537,7 +544,7 @@ def held_out_validator(data: str | Path, cache: str | Path | None = None, max_sa
             out.update(false_stop_by_window(predicted, target, torch.tensor(windows)))
         out.update({f"val_auc_{name}": auc for name, auc in one_vs_rest_auc(scores_all, target).items()})
         if subgoal_scores:
-            out.update(subgoal_metrics(torch.cat(subgoal_scores), torch.cat(subgoal_targets)))
+            out.update(subgoal_metrics(torch.cat(subgoal_scores), torch.cat(subgoal_targets), subgoal_kind))
         if room_pairs:
             rooms_predicted, rooms_true = (torch.cat(part) for part in zip(*room_pairs, strict=True))
             out["val_room_accuracy"] = float((rooms_predicted == rooms_true).float().mean())
@@ -562,11 +569,26 @@ def room_name_predictions(processor, logits: torch.Tensor, batch: dict) -> tuple
     return predicted.cpu(), true.cpu()
 
 
-def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor) -> dict[str, float]:
+def freeze_all_but_heads(policy) -> None:
+    """`heads_only`: every parameter of `policy` fixed except its sub-goal and match heads; a
+    ConfigError when it has neither (nothing would train)."""
+    heads = [head for head in (policy.subgoal_head, policy.match_head) if head is not None]
+    if not heads:
+        raise ConfigError("heads_only trains the sub-goal and match heads alone, but this policy has neither: "
+                          "give --subgoal-weight > 0 or --match-weight > 0")
+    policy.requires_grad_(False)
+    for head in heads:
+        head.requires_grad_(True)
+
+
+def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor, kind: str | None = None) -> dict[str, float]:
     """The sub-goal head's `val_subgoal_accuracy` and `val_subgoal_ce` (nats) on the turns with a
     target (`scores [N, C]`, `target [N]`, -100 = none), beside its trivial baselines: the share of
     the commonest class (`val_subgoal_majority`) and the entropy of the targets' distribution
-    (`val_subgoal_entropy`). Empty when no turn has a target."""
+    (`val_subgoal_entropy`). A two-class head adds `val_subgoal_auc`; a goal-distance head (`kind`
+    "distance") adds `val_subgoal_near_auc`, the AUC of its P(goal within the 3 m success radius)
+    (`near_goal_probability`) for the turns that are, and their share `val_subgoal_near_share`.
+    Empty when no turn has a target."""
     has = target >= 0
     if not bool(has.any()):
         return {}
@@ -576,8 +598,13 @@ def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor) -> dict[str, flo
            "val_subgoal_ce": float(torch.nn.functional.cross_entropy(scores, target)),
            "val_subgoal_majority": float(freq.max()),
            "val_subgoal_entropy": entropy(freq)}
-    auc = rank_auc(scores[:, 1] - scores[:, 0], target == 1) if scores.shape[1] == 2 else None
-    return out if auc is None else {**out, "val_subgoal_auc": auc}
+    if scores.shape[1] == 2:
+        out["val_subgoal_auc"] = rank_auc(scores[:, 1] - scores[:, 0], target == 1)
+    if kind == "distance":
+        near = target < near_goal_bins()
+        out["val_subgoal_near_share"] = float(near.double().mean())
+        out["val_subgoal_near_auc"] = rank_auc(near_goal_probability(torch.softmax(scores, dim=1)), near)
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def class_frequencies(target: torch.Tensor, classes: int) -> torch.Tensor:

@@ -45,7 +45,7 @@ import math
 
 import numpy as np
 
-from adageovln.constants import SUBGOAL_FIELDS
+from adageovln.constants import SUBGOAL_FIELDS, SUCCESS_DISTANCE
 from adageovln.envs.world.house import ROOM_TYPES, House
 
 LOOKAHEAD = 12  # waypoints progress may advance per frame (the gt routes' waypoints are ~0.25 m apart)
@@ -226,6 +226,22 @@ def goal_distance_bins(distances) -> list[int]:
     d = np.asarray(distances, dtype=np.float64).reshape(-1)
     bins = np.searchsorted(np.asarray(GOAL_DISTANCE_EDGES_M), d, side="right")
     return [int(b) if math.isfinite(x) else -1 for b, x in zip(bins, d, strict=True)]
+
+
+def near_goal_bins(radius: float = SUCCESS_DISTANCE) -> int:
+    """How many of the first `goal_distance_bins` classes lie strictly within `radius` m of the
+    goal (6 for the 3 m success radius: bins 0-5 end at 0.5 ... 3.0 m). `radius` must be one of
+    `GOAL_DISTANCE_EDGES_M`, else a ValueError."""
+    if radius not in GOAL_DISTANCE_EDGES_M:
+        raise ValueError(f"near-goal radius {radius} m is not a goal-distance bin edge {GOAL_DISTANCE_EDGES_M}")
+    return GOAL_DISTANCE_EDGES_M.index(radius) + 1
+
+
+def near_goal_probability(probs, radius: float = SUCCESS_DISTANCE):
+    """P(distance to the goal < `radius`) from a distance head's class probabilities
+    `probs [..., len(GOAL_DISTANCE_EDGES_M) + 1]` (a tensor or array): the sum of its first
+    `near_goal_bins(radius)` classes, shape `[...]`."""
+    return probs[..., : near_goal_bins(radius)].sum(-1)
 
 
 def route_targets(env, episode, poses) -> dict[str, list[int]]:
