@@ -120,7 +120,7 @@ def test_the_probe_reads_seven_room_classes_when_the_target_is_rooms():
     assert result["val"]["balanced_accuracy"] > 0.9
     assert result["majority_baseline_val"]["balanced_accuracy"] == pytest.approx(1 / 7)
     with pytest.raises(ValueError, match="target"):
-        ProbeConfig(target="doors")
+        ProbeConfig(target="windows")
 
 
 def test_the_rooms_target_is_the_room_type_at_each_pose(tmp_path):
@@ -167,6 +167,32 @@ def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_pat
     named = [nearest_in_view(house, (x, y, z), heading, 6.0, 90.0) for x, y, z, heading in poses]
     assert colors == [0 if o is None else COLOR_CLASSES.index(o.color or "unnamed") for o in named]
     assert [c > 0 for c in colors] == [o > 0 for o in objects]  # a colour exactly where an object is seen
+
+
+def test_the_doors_target_is_the_room_the_nearest_doorway_in_view_opens_into(tmp_path):
+    import json
+    import math
+
+    from adageovln.envs.world.goal_view import DOORWAY_VIEW_M, doorway_in_view
+    from adageovln.training.action_probe import DOOR_CLASSES
+
+    house = world_root(tmp_path)
+    assert house.doorways
+    path = tmp_path / "traj" / "annotations.json"
+    entries = json.loads(path.read_text())
+    room = house.rooms[0]
+    poses = [[room.center[0], 0.0, room.center[1], k * math.pi / 2] for k in range(4)] + [[-50.0, 0.0, -50.0, 0.0]]
+    entries[0]["poses"] = poses
+    path.write_text(json.dumps(entries))
+    doors = frame_targets("doors", tmp_path / "world")(Trajectories(tmp_path / "traj").entries[0])
+    expected = []
+    for x, y, z, heading in poses:
+        seen = doorway_in_view(house, (x, y, z), heading, DOORWAY_VIEW_M, 90.0)
+        expected.append(0 if seen is None else DOOR_CLASSES.index(house.rooms[seen[1]].type))
+    assert doors == expected
+    assert doors[-1] == 0 and any(d > 0 for d in doors[:4])  # outside: none; the room's centre sees a doorway
+    assert all(DOOR_CLASSES[d] != house.rooms[0].type for d in doors if d > 0 and len({r.type for r in house.rooms}) ==
+               len(house.rooms))  # a doorway leads out of the room (when room types are distinct)
 
 
 def test_image_token_features_are_the_policys_own_tokens(tmp_path):

@@ -7,8 +7,8 @@ import math
 import pytest
 
 from adageovln.data.episodes import load_episodes
-from adageovln.envs.world.goal_view import GoalView, goal_landmark, nearest_in_view
-from adageovln.envs.world.house import House, Room, WorldObject
+from adageovln.envs.world.goal_view import GoalView, doorway_in_view, goal_landmark, nearest_in_view
+from adageovln.envs.world.house import Doorway, House, Room, WorldObject
 from adageovln.envs.world.instructions import ROOM_NAMES
 from adageovln.envs.world.scenes import SceneStore
 from adageovln.evaluation.world_data import locate_split
@@ -108,3 +108,20 @@ def test_the_nearest_landmark_in_view_keeps_to_the_room_the_field_of_view_and_th
     assert nearest_in_view(house, (-1.0, 0.0, 2.0), 0.0, 9.0, 360.0) is None  # in no room
     with pytest.raises(ValueError, match="max_distance > 0"):
         nearest_in_view(house, (2.0, 0.0, 2.0), 0.0, 0.0, 90.0)
+
+
+def test_the_doorway_in_view_is_the_nearest_of_the_agents_room_with_the_room_beyond():
+    house = _house([])
+    between = Doorway((0, 1), "x", (4.0, 2.0), 0.9)
+    elsewhere = Doorway((1, 2), "z", (6.0, 4.0), 0.9)  # the bedroom's other door: not the kitchen's
+    house.doorways = [between, elsewhere]
+    # in the kitchen facing +x (heading -pi/2): the doorway 2 m ahead opens into the bedroom (room 1)
+    assert doorway_in_view(house, (2.0, 0.0, 2.0), -math.pi / 2, 6.0, 90.0) == (between, 1)
+    assert doorway_in_view(house, (2.0, 0.0, 2.0), -math.pi / 2, 1.5, 90.0) is None  # too far
+    assert doorway_in_view(house, (2.0, 0.0, 2.0), math.pi / 2, 6.0, 90.0) is None  # facing away
+    # from the bedroom: the same doorway leads back into the kitchen; the nearer one in view wins
+    assert doorway_in_view(house, (5.0, 0.0, 2.0), math.pi / 2, 6.0, 90.0) == (between, 0)
+    assert doorway_in_view(house, (6.0, 0.0, 3.0), math.pi, 6.0, 90.0) == (elsewhere, 2)
+    assert doorway_in_view(house, (-1.0, 0.0, 2.0), 0.0, 6.0, 360.0) is None  # in no room
+    with pytest.raises(ValueError, match="max_distance > 0"):
+        doorway_in_view(house, (2.0, 0.0, 2.0), 0.0, -1.0, 90.0)

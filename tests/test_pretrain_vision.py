@@ -36,13 +36,15 @@ def _config(root, steps: int, **kwargs) -> VisionPretrainConfig:
 
 
 def test_every_frame_carries_its_targets_from_the_house_and_its_pose(setup):
-    frames = WorldFrames([str(setup / "traj")], str(setup / "world"), ("objects", "rooms"), 3.0, 90.0)
+    frames = WorldFrames([str(setup / "traj")], str(setup / "world"), ("objects", "rooms", "doors"), 3.0, 90.0)
     entries = Trajectories(setup / "traj").entries
     assert len(frames) == sum(e.num_frames for e in entries) == 10
-    expected = [[o, r] for e in entries for o, r in zip(frame_targets("objects", setup / "world")(e),
-                                                       frame_targets("rooms", setup / "world")(e), strict=True)]
+    expected = [[o, r, d] for e in entries for o, r, d in zip(frame_targets("objects", setup / "world")(e),
+                                                             frame_targets("rooms", setup / "world")(e),
+                                                             frame_targets("doors", setup / "world")(e), strict=True)]
     assert frames.targets.tolist() == expected
     assert frames.index[7] == (0, 1, 2)
+    assert VisionPretrainConfig().targets == ("objects", "colors", "rooms")  # doors only when asked for
 
 
 def test_only_the_vision_tower_trains_and_the_result_is_a_policy_checkpoint(setup):
@@ -68,7 +70,7 @@ def test_the_loss_falls_on_frames_it_can_fit(setup):
 
 def test_bad_input_is_one_clear_error(setup):
     with pytest.raises(ConfigError, match="subset of"):
-        VisionPretrainConfig(targets=("doors",))
+        VisionPretrainConfig(targets=("windows",))
     with pytest.raises(ConfigError, match="--init"):
         pretrain_vision(VisionPretrainConfig(data=[str(setup / "traj")], world=str(setup / "world")), setup / "x")
 

@@ -74,7 +74,7 @@ def _pretrain_geometry_run(args: argparse.Namespace) -> int:
 
 
 def _pretrain_vision_args(parser: argparse.ArgumentParser) -> None:
-    from adageovln.training.pretrain_vision import VISION_TARGETS
+    from adageovln.training.pretrain_vision import DEFAULT_VISION_TARGETS, VISION_TARGETS
 
     parser.add_argument("--init", required=True, help="the policy checkpoint whose vision tower is trained "
                                                       "(e.g. checkpoints/small)")
@@ -83,8 +83,9 @@ def _pretrain_vision_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world", required=True, help="the world build (adageovln world build --out, or world views "
                                                        "--out) whose houses label the --data frames")
     parser.add_argument("--val-world", help="the world build whose houses label --val-data (default: --world)")
-    parser.add_argument("--targets", nargs="+", choices=VISION_TARGETS, default=list(VISION_TARGETS),
-                        help="what each frame is labelled with: the nearest landmark in view, its colour, the room")
+    parser.add_argument("--targets", nargs="+", choices=VISION_TARGETS, default=list(DEFAULT_VISION_TARGETS),
+                        help="what each frame is labelled with: the nearest landmark in view, its colour, the room, "
+                             "the room the nearest doorway in view opens into (default: the first three)")
     parser.add_argument("--view-m", type=float, default=3.0, help="how far a landmark in view may stand (m)")
     parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
@@ -455,10 +456,10 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
                         help="linear: pooled frame + change; token_mean: per-token MLP averaged over the "
                              "frame's grouped tokens (the policy's readout shape)")
     parser.add_argument("--no-position", action="store_true", help="token_mean without the token position embedding")
-    parser.add_argument("--target", choices=["actions", "rooms", "objects", "colors"], default="actions",
+    parser.add_argument("--target", choices=["actions", "rooms", "objects", "colors", "doors"], default="actions",
                         help="what the probe reads: the oracle's action, the type of the room the agent stands in, "
-                             "the category of the nearest landmark in view or its colour (the last three: built-in "
-                             "world trajectories; need --world)")
+                             "the category of the nearest landmark in view or its colour, or the room the nearest "
+                             "doorway in view opens into (the last four: built-in world trajectories; need --world)")
     parser.add_argument("--world", help="the world build (adageovln world build --out) whose houses --target "
                                         "rooms|objects reads")
     parser.add_argument("--view-m", type=float, default=3.0,

@@ -24,7 +24,9 @@ pose: `envs.world.subgoals.room_types`); `objects`, the category of the nearest 
 frame sees within `view_m` m in its room and field of view `hfov_deg` (`OBJECT_CLASSES`:
 "nothing" or one of the world's furniture categories; `envs.world.goal_view.nearest_in_view`);
 `colors`, that landmark's colour as instructions name it (`COLOR_CLASSES`; "unnamed" for a
-category whose colour they do not say, e.g. "the fireplace").
+category whose colour they do not say, e.g. "the fireplace"); `doors`, the type of the room that
+the nearest doorway in view (of the agent's room, within `goal_view.DOORWAY_VIEW_M`) opens into
+(`DOOR_CLASSES`: "no doorway" or a room type; `envs.world.goal_view.doorway_in_view`).
 The rooms probe asks whether the features carry what the instructions name after their opening
 phrase ("into the kitchen"), the objects probe whether they carry what an instruction's goal names
 ("stand beside the green plant"): a policy cannot follow a name it cannot see. Both need
@@ -87,8 +89,9 @@ class ProbeConfig:
 READOUTS = ("linear", "token_mean")
 OBJECT_CLASSES = ("nothing", *ITEMS)  # the objects target: what the nearest landmark in view is
 COLOR_CLASSES = ("nothing", "unnamed", *COLORS)  # the colors target: its colour ("unnamed": instructions say none)
+DOOR_CLASSES = ("no doorway", *ROOM_TYPES)  # the doors target: the room the doorway in view opens into
 TARGET_CLASSES = {"actions": ACTION_NAMES, "rooms": ROOM_TYPES, "objects": OBJECT_CLASSES,
-                  "colors": COLOR_CLASSES}  # target -> class names
+                  "colors": COLOR_CLASSES, "doors": DOOR_CLASSES}  # target -> class names
 
 
 class TokenMeanReadout(nn.Module):
@@ -113,7 +116,8 @@ def frame_targets(target: str, world: str | Path | None = None, view_m: float = 
     """The per-frame classes of `target` for one trajectory entry (-1: no class, the frame is left
     out): its action labels, the ROOM_TYPES index of the room at each pose, or the OBJECT_CLASSES
     (COLOR_CLASSES) index of the nearest landmark (its colour) each pose sees within `view_m` m
-    (field of view `hfov_deg`), the last three read from the houses of the world build `world`."""
+    (field of view `hfov_deg`), or the DOOR_CLASSES index of the room the nearest doorway in view
+    opens into (within `DOORWAY_VIEW_M`), the last four read from the houses of the world build `world`."""
     if target == "actions":
         return lambda entry: entry.step_labels()[: entry.num_frames]
     if target not in TARGET_CLASSES:
@@ -121,7 +125,7 @@ def frame_targets(target: str, world: str | Path | None = None, view_m: float = 
     if world is None or not (Path(world) / "scenes").is_dir():
         raise DatasetError(f"the {target} probe reads the houses of a world build: {world!r} has no scenes/ folder; "
                            "pass the folder `adageovln world build --out` wrote (e.g. runs/world_v2)")
-    from adageovln.envs.world.goal_view import nearest_in_view
+    from adageovln.envs.world.goal_view import DOORWAY_VIEW_M, doorway_in_view, nearest_in_view
     from adageovln.envs.world.scenes import SceneStore
     from adageovln.envs.world.subgoals import room_types
 
@@ -149,7 +153,12 @@ def frame_targets(target: str, world: str | Path | None = None, view_m: float = 
     def colors(entry: Annotation) -> list[int]:
         return [0 if o is None else COLOR_CLASSES.index(o.color or "unnamed") for o in nearest(entry)]
 
-    return {"rooms": rooms, "objects": objects, "colors": colors}[target]
+    def doors(entry: Annotation) -> list[int]:
+        house = store.house(entry.extra["scene_id"])
+        seen = [doorway_in_view(house, pose[:3], float(pose[3]), DOORWAY_VIEW_M, hfov_deg) for pose in poses(entry)]
+        return [0 if d is None else DOOR_CLASSES.index(house.rooms[d[1]].type) for d in seen]
+
+    return {"rooms": rooms, "objects": objects, "colors": colors, "doors": doors}[target]
 
 
 def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | None,

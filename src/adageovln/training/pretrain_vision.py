@@ -38,7 +38,8 @@ from adageovln.training.distributed import DistContext
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, finished_before, save_recipe, train
 from adageovln.training.sft import action_weights, per_action_recall
 
-VISION_TARGETS = ("objects", "colors", "rooms")  # the per-frame targets this stage may train on
+VISION_TARGETS = ("objects", "colors", "rooms", "doors")  # the per-frame targets this stage may train on
+DEFAULT_VISION_TARGETS = ("objects", "colors", "rooms")
 HEADS_FILE = "vision_heads.safetensors"
 
 
@@ -59,7 +60,7 @@ class VisionPretrainConfig:
     val_data: str | None = None
     world: str = ""
     val_world: str | None = None
-    targets: tuple[str, ...] = VISION_TARGETS
+    targets: tuple[str, ...] = DEFAULT_VISION_TARGETS
     view_m: float = 3.0
     hfov_deg: float = 90.0
     hidden: int = 128

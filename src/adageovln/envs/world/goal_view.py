@@ -14,6 +14,9 @@ not checked. For a goal without a landmark it is whether the agent stands in the
 
 `nearest_in_view(house, position, heading, max_distance, hfov)` is the same view without a
 goal: the nearest landmark the pose sees (the target of `probe-actions --target objects`).
+`doorway_in_view(house, position, heading, max_distance, hfov)` is the nearest doorway of the
+agent's room whose centre lies in view, with the room it leads to (`--target doors`: which room
+a doorway the agent sees opens into, what "enter the kitchen" asks it to find).
 
 This knows the goal, so it is never an input to a policy: it scores what a perfect goal detector
 would do on a walk (`adageovln.evaluation.stop_rules`) and places visually grounded STOP labels
@@ -27,10 +30,11 @@ import math
 import numpy as np
 
 from adageovln.envs.base import forward_vector
-from adageovln.envs.world.house import House, WorldObject
+from adageovln.envs.world.house import Doorway, House, WorldObject
 
 GOAL_LANDMARK_REACH_M = 2.2  # the generator names a landmark whose footprint edge is this close to the goal
 GOAL_LANDMARK_SKIP = ("door",)  # categories an instruction never names as a landmark
+DOORWAY_VIEW_M = 6.0  # `doorway_in_view` as the doors target reads it: a doorway seen up to this far (m)
 
 
 def landmarks(house: House) -> list[WorldObject]:
@@ -82,12 +86,29 @@ class GoalView:
         return [self.sees(pose[:3], float(pose[3]), max_distance, hfov_deg) for pose in poses]
 
 
+def doorway_in_view(house: House, position, heading: float, max_distance: float,
+                    hfov_deg: float) -> tuple[Doorway, int] | None:
+    """The doorway of the agent's room whose centre is nearest `position` among those inside the
+    field of view within `max_distance` m, and the index of the room it leads to; None when the
+    agent stands in no room or sees no doorway of its room."""
+    _check_view(max_distance, hfov_deg)
+    here = house.room_at(float(position[0]), float(position[2]))
+    if here < 0:
+        return None
+    seen = [(view_distance(d, position, heading, hfov_deg), i, d) for i, d in enumerate(house.doorways) if here in d.rooms]
+    seen = [(dist, i, d) for dist, i, d in seen if dist <= max_distance]
+    if not seen:
+        return None
+    door = min(seen, key=lambda t: t[:2])[2]
+    return door, door.rooms[1] if door.rooms[0] == here else door.rooms[0]
+
+
 def _check_view(max_distance: float, hfov_deg: float) -> None:
     if not max_distance > 0 or not 0 < hfov_deg <= 360:
         raise ValueError(f"a view needs max_distance > 0 and hfov_deg in (0, 360], got {max_distance}, {hfov_deg}")
 
 
-def view_distance(obj: WorldObject, position, heading: float, hfov_deg: float) -> float:
+def view_distance(obj: WorldObject | Doorway, position, heading: float, hfov_deg: float) -> float:
     """The distance (m, on the floor) from `position` to `obj`'s centre if that centre lies inside
     the horizontal field of view `hfov_deg` of an agent facing `heading`, else inf. Rooms are not
     checked: callers keep to the agent's room."""
