@@ -225,6 +225,9 @@ def test_image_token_features_are_the_policys_own_tokens(tmp_path):
 
 def test_probe_actions_cli_needs_the_caches_or_a_policy(tmp_path, capsys):
     from adageovln.cli import main
+    from adageovln.training.action_probe import TARGET_CLASSES, TARGET_DESCRIPTIONS
+
+    assert set(TARGET_DESCRIPTIONS) == set(TARGET_CLASSES)  # every target the CLI offers is described
 
     write_synthetic(tmp_path / "traj", num_trajectories=1, frames=3, size=64)
     root = str(tmp_path / "traj")

@@ -444,6 +444,8 @@ def _mark_changes_run(args: argparse.Namespace) -> int:
 
 
 def _probe_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.training.action_probe import TARGET_CLASSES
+
     parser.add_argument("--data", required=True, help="training trajectory root")
     parser.add_argument("--cache", help="its GFM feature cache (cache-features); not read with --policy")
     parser.add_argument("--val-data", required=True, help="held-out trajectory root (e.g. val_unseen houses)")
@@ -456,7 +458,7 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
                         help="linear: pooled frame + change; token_mean: per-token MLP averaged over the "
                              "frame's grouped tokens (the policy's readout shape)")
     parser.add_argument("--no-position", action="store_true", help="token_mean without the token position embedding")
-    parser.add_argument("--target", choices=["actions", "rooms", "objects", "colors", "doors"], default="actions",
+    parser.add_argument("--target", choices=list(TARGET_CLASSES), default="actions",
                         help="what the probe reads: the oracle's action, the type of the room the agent stands in, "
                              "the category of the nearest landmark in view or its colour, or the room the nearest "
                              "doorway in view opens into (the last four: built-in world trajectories; need --world)")
@@ -477,7 +479,7 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
 def _probe_run(args: argparse.Namespace) -> int:
     import json
 
-    from adageovln.training.action_probe import ProbeConfig, action_probe
+    from adageovln.training.action_probe import TARGET_DESCRIPTIONS, ProbeConfig, action_probe
 
     set_threads(args)
     config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
@@ -489,14 +491,14 @@ def _probe_run(args: argparse.Namespace) -> int:
 
         policy = AdaGeoVLNPolicy.from_pretrained(args.policy).eval()
     result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world, policy=policy)
-    what = {"actions": "action", "rooms": "room type", "objects": "object in view", "colors": "colour in view"}[args.target]
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    what = TARGET_DESCRIPTIONS[args.target]
     source = f"{args.policy}'s image tokens" if policy is not None else f"depth-{args.depth} GFM features"
     print(f"{args.readout} {what} probe on {source} ({result['features']} inputs, "
           f"{result['samples']['train']} train / {result['samples']['val']} held-out frames): recall per class")
     for split in ("train", "val", "majority_baseline_val"):
         print(f"  {split:22s} " + "  ".join(f"{k} {v:.3f}" for k, v in result[split].items()))
-    if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 

@@ -92,6 +92,8 @@ COLOR_CLASSES = ("nothing", "unnamed", *COLORS)  # the colors target: its colour
 DOOR_CLASSES = ("no doorway", *ROOM_TYPES)  # the doors target: the room the doorway in view opens into
 TARGET_CLASSES = {"actions": ACTION_NAMES, "rooms": ROOM_TYPES, "objects": OBJECT_CLASSES,
                   "colors": COLOR_CLASSES, "doors": DOOR_CLASSES}  # target -> class names
+TARGET_DESCRIPTIONS = {"actions": "action", "rooms": "room type", "objects": "object in view",
+                       "colors": "colour in view", "doors": "room beyond the doorway in view"}  # what a probe reads
 
 
 class TokenMeanReadout(nn.Module):
