@@ -28,7 +28,10 @@
 # what the frames show, 150 steps on the round with a head told whether the frame sees the goal
 # landmark from the shipped and from the pretrained-vision policy, both on gate C3 (tb_round); views of
 # 400 new houses, the vision tower pretrained on them, 200 steps of SFT from it, gate C3 (vision_views);
-# session 34: 600 steps from it with the tower frozen and trained, and on a world of 256 new houses (houses_v3).
+# session 34: 600 steps from it with the tower frozen and trained, and on a world of 256 new houses (houses_v3);
+# session 35: a goal-distance head trained alone on the learner's own walks, the doors probes, the tower
+# pretrained on doors too and SFT from it, gate C3 (near_doors); world_v4's 1,536 oracle trajectories of 512 more
+# new houses and their caches (houses_v4).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -47,7 +50,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -59,7 +62,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3)
+        tb_round vision_views houses_v3 near_doors houses_v4)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -596,6 +599,54 @@ houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on
         --threads "$SFT_THREADS" --max-steps 150 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
         --out "$R/s34_v3w_nostop150" $(run_resumed "$R/s34_v3w_nostop150")
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_nostop150/final" --workers 2 $(resumed "$R/eval_s34_v3w_nostop150_vu100h")
+}
+
+near_doors() {  # session 35: a goal-distance head trained alone (the policy frozen) on learner walks, scored on
+                # s34_v3w_sft600's walks in 80 other houses; the doors probe of the shipped and visviews3000 towers;
+                # visviews3000 pretrained 1,500 more steps with doors as a fourth target (visdoors1500), its probe,
+                # s34_v3w_sft600's recipe from it (s35_doors_v3w_sft600), teacher-forced and gate C3 (argmax)
+    mkdir -p "$R/s35"
+    "${CLI[@]}" train --init "$R/s34_v3w_sft600/final" --heads-only --subgoal-weight 1 --subgoal-target distance \
+        --data "$R"/traj_nostop_v3_a_d "$R"/traj_tb_s33_{a,b}_d --cache "$R"/cache_nostop_v3_a "$R"/cache_tb_s33_{a,b} \
+        --threads 1 --max-steps 300 --batch 8 --lr 3e-3 --save-every 100 --out "$R/s35_head_near" \
+        $(run_resumed "$R/s35_head_near")
+    local part policy
+    for part in a b; do
+        "${CLI[@]}" validate-sft --policy "$R/s35_head_near/final" --data "$R/traj_nostop_v3_${part}_d" \
+            --cache "$R/cache_nostop_v3_$part" --max-samples 200 --threads 1 --out "$R/s35/val_head_near_$part.json"
+    done
+    local probe=(probe-actions --data "$R/traj_v5/train_a" --val-data "$R/traj_v5/val_unseen" --target doors
+                 --world "$WORLD" --readout token_mean --threads 1)
+    both "${CLI[*]} ${probe[*]} --policy checkpoints/small --out $R/s35/probe_doors_shipped.json" \
+         "${CLI[*]} ${probe[*]} --policy $R/s33/visviews3000/final --out $R/s35/probe_doors_visviews3000.json"
+    "${CLI[@]}" pretrain-vision --init "$R/s33/visviews3000/final" --data "$R/views_s33/frames" --world "$R/views_s33" \
+        --val-data "$R/traj_v5/val_unseen" --val-world "$WORLD" --targets objects colors rooms doors \
+        --out "$R/s35/visdoors1500" --max-steps 1500 --val-every 500 --threads 2 $(run_resumed "$R/s35/visdoors1500")
+    "${CLI[@]}" "${probe[@]}" --policy "$R/s35/visdoors1500/final" --out "$R/s35/probe_doors_visdoors1500.json"
+    policy=$R/s35_doors_v3w_sft600
+    "${CLI[@]}" train --init "$R/s35/visdoors1500/final" --data "${ORACLE_DATA[@]}" "$R"/traj_v3w_rtd/train_{a,b} \
+        --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" --max-steps 600 --batch 8 \
+        --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
+    "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_v5_rtd/val_unseen" --cache "$R/cache_v5_val" \
+        --max-samples 64 --threads 2 --out "$R/s35/val_s35_doors_v3w_sft600.json"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s35_doors_v3w_sft600_vu100h")
+}
+
+houses_v4() {  # session 35 (started in session 34): world_v4 (seed 2: 512 more training houses, none of world_v2's
+               # or world_v3's), the oracle trajectories of its 1,536 paths in two roots, STOP relabelled within
+               # 1 m, their caches; not yet trained on
+    local v4=$R/world_v4 part
+    [[ -e $v4/summary.json ]] || "${CLI[@]}" world build --out "$v4" --seed 2 --train-houses 512 --val-unseen-houses 2 \
+        --r2r-train-paths 1536 --r2r-val-seen-paths 8 --r2r-val-unseen-paths 8 --rxr-train-paths 8 --rxr-val-seen-paths 2 \
+        --rxr-val-unseen-paths 2 --quiet
+    local c="${CLI[*]} collect-trajectories --episodes $v4 --split train --threads 1"
+    both "$c --paths 0:768 --out $R/traj_v4w/train_a" "$c --paths 768:1536 --out $R/traj_v4w/train_b"
+    for part in a b; do
+        [[ -e $R/traj_v4w_rtd/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v4w/train_$part" \
+            --out "$R/traj_v4w_rtd/train_$part" --episodes "$v4" --split train --radius 1.0
+    done
+    c="${CLI[*]} cache-features --gfm $GFM --threads 1"
+    both "$c --data $R/traj_v4w/train_a --out $R/cache_v4w_train_a" "$c --data $R/traj_v4w/train_b --out $R/cache_v4w_train_b"
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process
