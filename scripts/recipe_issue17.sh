@@ -563,21 +563,11 @@ houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on
                # its 768 paths (two roots), STOP relabelled within 1 m, their caches, and the trained-tower
                # recipe on train_a + b and both roots (s34_v3w_sft600), gate C3 with the argmax and both rules;
                # a never-stopping round of it on world_v3 and 150 steps with it (s34_v3w_nostop150)
-    local v3=$R/world_v3 part
+    local v3=$R/world_v3 part c
     both "bash $SELF _v3arm $R/s34_vv3000_fz600 --freeze-vision" "bash $SELF _v3arm $R/s34_vv3000_sft600"
     both "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_fz600/final $(resumed "$R/eval_s34_vv3000_fz600_vu100h")" \
          "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_sft600/final $(resumed "$R/eval_s34_vv3000_sft600_vu100h")"
-    [[ -e $v3/summary.json ]] || "${CLI[@]}" world build --out "$v3" --seed 1 --train-houses 256 --val-unseen-houses 2 \
-        --r2r-train-paths 768 --r2r-val-seen-paths 8 --r2r-val-unseen-paths 8 --rxr-train-paths 8 --rxr-val-seen-paths 2 \
-        --rxr-val-unseen-paths 2 --quiet
-    local c="${CLI[*]} collect-trajectories --episodes $v3 --split train --threads 1"
-    both "$c --paths 0:384 --out $R/traj_v3w/train_a" "$c --paths 384:768 --out $R/traj_v3w/train_b"
-    for part in a b; do
-        [[ -e $R/traj_v3w_rtd/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v3w/train_$part" \
-            --out "$R/traj_v3w_rtd/train_$part" --episodes "$v3" --split train --radius 1.0
-    done
-    c="${CLI[*]} cache-features --gfm $GFM --threads 1"
-    both "$c --data $R/traj_v3w/train_a --out $R/cache_v3w_train_a" "$c --data $R/traj_v3w/train_b --out $R/cache_v3w_train_b"
+    new_houses "$v3" 1 256 768 v3w
     "${CLI[@]}" train --init "$R/s33/visviews3000/final" --data "${ORACLE_DATA[@]}" "$R"/traj_v3w_rtd/train_{a,b} \
         --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" --max-steps 600 --batch 8 \
         --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$R/s34_v3w_sft600" $(run_resumed "$R/s34_v3w_sft600")
@@ -635,18 +625,26 @@ near_doors() {  # session 35: a goal-distance head trained alone (the policy fro
 houses_v4() {  # session 35 (started in session 34): world_v4 (seed 2: 512 more training houses, none of world_v2's
                # or world_v3's), the oracle trajectories of its 1,536 paths in two roots, STOP relabelled within
                # 1 m, their caches; not yet trained on
-    local v4=$R/world_v4 part
-    [[ -e $v4/summary.json ]] || "${CLI[@]}" world build --out "$v4" --seed 2 --train-houses 512 --val-unseen-houses 2 \
-        --r2r-train-paths 1536 --r2r-val-seen-paths 8 --r2r-val-unseen-paths 8 --rxr-train-paths 8 --rxr-val-seen-paths 2 \
-        --rxr-val-unseen-paths 2 --quiet
-    local c="${CLI[*]} collect-trajectories --episodes $v4 --split train --threads 1"
-    both "$c --paths 0:768 --out $R/traj_v4w/train_a" "$c --paths 768:1536 --out $R/traj_v4w/train_b"
+    new_houses "$R/world_v4" 2 512 1536 v4w
+}
+
+new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
+                # a seed other than 0 makes houses none of world_v2's), the oracle trajectories of its PATHS train
+                # paths in two roots traj_TAG/train_{a,b}, STOP relabelled within 1 m (traj_TAG_rtd), their caches
+    local world=$1 seed=$2 houses=$3 paths=$4 tag=$5 part
+    local half=$((paths / 2))
+    [[ -e $world/summary.json ]] || "${CLI[@]}" world build --out "$world" --seed "$seed" --train-houses "$houses" \
+        --val-unseen-houses 2 --r2r-train-paths "$paths" --r2r-val-seen-paths 8 --r2r-val-unseen-paths 8 \
+        --rxr-train-paths 8 --rxr-val-seen-paths 2 --rxr-val-unseen-paths 2 --quiet
+    local c="${CLI[*]} collect-trajectories --episodes $world --split train --threads 1"
+    both "$c --paths 0:$half --out $R/traj_$tag/train_a" "$c --paths $half:$paths --out $R/traj_$tag/train_b"
     for part in a b; do
-        [[ -e $R/traj_v4w_rtd/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_v4w/train_$part" \
-            --out "$R/traj_v4w_rtd/train_$part" --episodes "$v4" --split train --radius 1.0
+        [[ -e $R/traj_${tag}_rtd/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
+            --data "$R/traj_$tag/train_$part" --out "$R/traj_${tag}_rtd/train_$part" --episodes "$world" --split train \
+            --radius 1.0
     done
     c="${CLI[*]} cache-features --gfm $GFM --threads 1"
-    both "$c --data $R/traj_v4w/train_a --out $R/cache_v4w_train_a" "$c --data $R/traj_v4w/train_b --out $R/cache_v4w_train_b"
+    both "$c --data $R/traj_$tag/train_a --out $R/cache_${tag}_train_a" "$c --data $R/traj_$tag/train_b --out $R/cache_${tag}_train_b"
 }
 
 case ${1:-} in  # the pieces run by the stages above in a child process

@@ -140,12 +140,11 @@ def test_the_rooms_target_is_the_room_type_at_each_pose(tmp_path):
         rooms(Trajectories(plain).entries[0])
 
 
-def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_path):
+def _posed_world(tmp_path):
+    """A world root whose first trajectory stands at its first room's centre facing the four ways,
+    then once outside the house: (house, poses [5, 4])."""
     import json
     import math
-
-    from adageovln.envs.world.goal_view import nearest_in_view
-    from adageovln.training.action_probe import COLOR_CLASSES, OBJECT_CLASSES
 
     house = world_root(tmp_path)
     path = tmp_path / "traj" / "annotations.json"
@@ -154,6 +153,14 @@ def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_pat
     poses = [[room.center[0], 0.0, room.center[1], k * math.pi / 2] for k in range(4)] + [[-50.0, 0.0, -50.0, 0.0]]
     entries[0]["poses"] = poses
     path.write_text(json.dumps(entries))
+    return house, poses
+
+
+def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_path):
+    from adageovln.envs.world.goal_view import nearest_in_view
+    from adageovln.training.action_probe import COLOR_CLASSES, OBJECT_CLASSES
+
+    house, poses = _posed_world(tmp_path)
     objects = frame_targets("objects", tmp_path / "world", view_m=6.0)(Trajectories(tmp_path / "traj").entries[0])
     expected = []
     for x, y, z, heading in poses:
@@ -170,20 +177,11 @@ def test_the_objects_target_is_the_nearest_landmark_in_view_at_each_pose(tmp_pat
 
 
 def test_the_doors_target_is_the_room_the_nearest_doorway_in_view_opens_into(tmp_path):
-    import json
-    import math
-
     from adageovln.envs.world.goal_view import DOORWAY_VIEW_M, doorway_in_view
     from adageovln.training.action_probe import DOOR_CLASSES
 
-    house = world_root(tmp_path)
+    house, poses = _posed_world(tmp_path)
     assert house.doorways
-    path = tmp_path / "traj" / "annotations.json"
-    entries = json.loads(path.read_text())
-    room = house.rooms[0]
-    poses = [[room.center[0], 0.0, room.center[1], k * math.pi / 2] for k in range(4)] + [[-50.0, 0.0, -50.0, 0.0]]
-    entries[0]["poses"] = poses
-    path.write_text(json.dumps(entries))
     doors = frame_targets("doors", tmp_path / "world")(Trajectories(tmp_path / "traj").entries[0])
     expected = []
     for x, y, z, heading in poses:
