@@ -192,7 +192,7 @@ def test_the_train_command_gives_an_init_policy_its_k_and_window(monkeypatch, tm
     seen = {}
     monkeypatch.setattr(sft, "train_policy", lambda config, out, **kwargs: seen.setdefault("config", config))
     assert main(["train", "--init", str(tmp_path / "ckpt"), "--data", str(tmp_path), "--out", str(tmp_path / "run"),
-                 "--actions-per-call", "4", "--window-turns", "8"]) == 0
+                 "--actions-per-call", "4", "--window-turns", "8", "--num-history", "0"]) == 0
     config = seen["config"]
-    assert config.init_processor == {"actions_per_call": 4, "window_turns": 8}
+    assert config.init_processor == {"actions_per_call": 4, "window_turns": 8, "num_history": 0}
     assert config.processor["actions_per_call"] == 4 and config.processor["window_turns"] == 8

@@ -138,7 +138,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--init", help="start from this policy checkpoint folder")
     parser.add_argument("--vlm-path", help="local Qwen3.5 folder (full preset)")
     parser.add_argument("--num-history", type=int, help="history frames per prompt, memory frames per dialogue window "
-                        "(processor num_history)")
+                        "(processor num_history; also applied to an --init policy: 0 re-prefills a window with the "
+                        "instruction alone)")
     parser.add_argument("--prompt-mode", choices=["per_step", "dialogue"],
                         help="per_step: a whole prompt per step (JanusVLN); dialogue: windows of turns, every action "
                         "supervised (processor prompt_mode)")
@@ -236,12 +237,11 @@ def _train_run(args: argparse.Namespace) -> int:
         config.mapping = args.mapping
     if args.text_layers:
         config.text_layers = args.text_layers
-    for flag, key in ((args.num_history, "num_history"), (args.prompt_mode, "prompt_mode"),
-                      (args.turn_style, "turn_style")):
+    for flag, key in ((args.prompt_mode, "prompt_mode"), (args.turn_style, "turn_style")):
         if flag is not None:
             config.processor = {**config.processor, key: flag}
     for flag, key in ((args.answer_history, "answer_history"), (args.actions_per_call, "actions_per_call"),
-                      (args.window_turns, "window_turns")):
+                      (args.window_turns, "window_turns"), (args.num_history, "num_history")):
         if flag is not None:
             config.processor = {**config.processor, key: flag}
             config.init_processor = {**config.init_processor, key: flag}
