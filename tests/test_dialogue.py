@@ -28,10 +28,10 @@ def data(tmp_path_factory):
     return root
 
 
-def _policy(seed=0, answer_history="shown", text_layers="hybrid", turn_style="chat"):
+def _policy(seed=0, answer_history="shown", text_layers="hybrid", turn_style="chat", memory=MEMORY):
     torch.manual_seed(seed)
     return AdaGeoVLNPolicy.from_preset(
-        "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": MEMORY,
+        "tiny", processor={"prompt_mode": "dialogue", "window_turns": WINDOW, "num_history": memory,
                            "answer_history": answer_history, "turn_style": turn_style},
         fusion={"scale_init": 0.5}, corpus=["walk to the sofa and stop."], text_layers=text_layers,
     ).eval()
@@ -83,6 +83,20 @@ def test_training_windows_give_the_agents_per_turn_logits_with_full_retention(da
     assert torch.allclose(other[:2], scores[:2], atol=1e-6)
     assert not torch.allclose(other[2:4], scores[2:4], atol=1e-4)
     assert torch.allclose(other[4:], scores[4:], atol=1e-6)
+
+
+def test_windows_without_memory_frames_give_the_agents_per_turn_logits(data):
+    policy = _policy(memory=0)
+    trajectories = Trajectories(data)
+    rgb = trajectories.rgb(0, list(range(trajectories.entries[0].num_frames)))
+    _, actions, logits = _run_agent(policy, rgb)
+    built = [StepSamples(trajectories, policy).example(i, position=0) for i in range(3)]
+    assert [ex["num_history"] for ex in built] == [0, 0, 0]  # every window re-prefills the instruction alone
+    for ex, s in zip(built, (0, WINDOW, 2 * WINDOW), strict=True):
+        ex["turns"] = [[a] for a in actions[s : s + WINDOW]]
+        ex["instruction"] = "walk to the sofa and stop."
+    scores = teacher_forced_scores(policy, built)
+    assert torch.allclose(scores, logits, atol=1e-4), (scores - logits).abs().max()
 
 
 @pytest.mark.parametrize("text_layers", ["hybrid", "full_attention", "alternating"])
