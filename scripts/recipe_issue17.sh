@@ -30,7 +30,7 @@
 # 400 new houses, the vision tower pretrained on them, 200 steps of SFT from it, gate C3 (vision_views);
 # session 34: 600 steps from it with the tower frozen and trained, and on a world of 256 new houses (houses_v3);
 # session 35: a goal-distance head trained alone on the learner's own walks, the doors probes, the tower
-# pretrained on doors too and SFT from it, gate C3 (near_doors); world_v4's 1,536 oracle trajectories of 512 more
+# pretrained on doors too and SFT from it, the SFT recipe without memory frames, gate C3 (near_doors); world_v4's 1,536 oracle trajectories of 512 more
 # new houses and their caches (houses_v4).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
@@ -594,7 +594,8 @@ houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on
 near_doors() {  # session 35: a goal-distance head trained alone (the policy frozen) on learner walks, scored on
                 # s34_v3w_sft600's walks in 80 other houses; the doors probe of the shipped and visviews3000 towers;
                 # visviews3000 pretrained 1,500 more steps with doors as a fourth target (visdoors1500), its probe,
-                # s34_v3w_sft600's recipe from it (s35_doors_v3w_sft600), teacher-forced and gate C3 (argmax)
+                # s34_v3w_sft600's recipe from it (s35_doors_v3w_sft600), teacher-forced and gate C3 (argmax);
+                # the same recipe with no memory frames (s35_mem0_v3w_sft600)
     mkdir -p "$R/s35"
     "${CLI[@]}" train --init "$R/s34_v3w_sft600/final" --heads-only --subgoal-weight 1 --subgoal-target distance \
         --data "$R"/traj_nostop_v3_a_d "$R"/traj_tb_s33_{a,b}_d --cache "$R"/cache_nostop_v3_a "$R"/cache_tb_s33_{a,b} \
@@ -620,6 +621,17 @@ near_doors() {  # session 35: a goal-distance head trained alone (the policy fro
     "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_v5_rtd/val_unseen" --cache "$R/cache_v5_val" \
         --max-samples 64 --threads 2 --out "$R/s35/val_s35_doors_v3w_sft600.json"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s35_doors_v3w_sft600_vu100h")
+    # s34_v3w_sft600's recipe with no memory frames (s35_mem0_v3w_sft600): teacher-forced on val_unseen and on
+    # s34_v3w_sft600's never-stopping walks, gate C3 (argmax)
+    policy=$R/s35_mem0_v3w_sft600
+    "${CLI[@]}" train --init "$R/s33/visviews3000/final" --num-history 0 --data "${ORACLE_DATA[@]}" \
+        "$R"/traj_v3w_rtd/train_{a,b} --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" \
+        --max-steps 600 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
+    "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_v5_rtd/val_unseen" --cache "$R/cache_v5_val" \
+        --max-samples 64 --threads 2 --out "$R/s35/val_s35_mem0_v3w_sft600.json"
+    "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_nostop_v3_b_d" --cache "$R/cache_nostop_v3_b" \
+        --max-samples 200 --threads 2 --out "$R/s35/val_mem0_nostop_b.json"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s35_mem0_v3w_sft600_vu100h")
 }
 
 houses_v4() {  # session 35 (started in session 34): world_v4 (seed 2: 512 more training houses, none of world_v2's
