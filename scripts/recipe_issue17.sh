@@ -30,8 +30,8 @@
 # 400 new houses, the vision tower pretrained on them, 200 steps of SFT from it, gate C3 (vision_views);
 # session 34: 600 steps from it with the tower frozen and trained, and on a world of 256 new houses (houses_v3);
 # session 35: a goal-distance head trained alone on the learner's own walks, the doors probes, the tower
-# pretrained on doors too and SFT from it, the SFT recipe without memory frames, gate C3 (near_doors); world_v4's 1,536 oracle trajectories of 512 more
-# new houses and their caches (houses_v4).
+# pretrained on doors too and SFT from it, the SFT recipe without memory frames, gate C3 (near_doors);
+# world_v4's 1,536 oracle trajectories of 512 more new houses and their caches (houses_v4).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -568,9 +568,7 @@ houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on
     both "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_fz600/final $(resumed "$R/eval_s34_vv3000_fz600_vu100h")" \
          "${CLI[*]} ${C3[*]} --checkpoint $R/s34_vv3000_sft600/final $(resumed "$R/eval_s34_vv3000_sft600_vu100h")"
     new_houses "$v3" 1 256 768 v3w
-    "${CLI[@]}" train --init "$R/s33/visviews3000/final" --data "${ORACLE_DATA[@]}" "$R"/traj_v3w_rtd/train_{a,b} \
-        --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" --max-steps 600 --batch 8 \
-        --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$R/s34_v3w_sft600" $(run_resumed "$R/s34_v3w_sft600")
+    v3w_sft600 "$R/s33/visviews3000/final" "$R/s34_v3w_sft600"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_sft600/final" --workers 2 $(resumed "$R/eval_s34_v3w_sft600_vu100h")
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_sft600/final" --workers 2 --turn-when-blocked --stop-after-forward 28 \
         $(resumed "$R/eval_s34_v3w_sft600_vu100h_tb_saf28")
@@ -589,6 +587,15 @@ houses_v3() {  # session 34: ctrl200's recipe from visviews3000 for 600 steps on
         --threads "$SFT_THREADS" --max-steps 150 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
         --out "$R/s34_v3w_nostop150" $(run_resumed "$R/s34_v3w_nostop150")
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s34_v3w_nostop150/final" --workers 2 $(resumed "$R/eval_s34_v3w_nostop150_vu100h")
+}
+
+v3w_sft600() {  # v3w_sft600 INIT OUT [train args]: s34_v3w_sft600's recipe from INIT (600 steps on train_a + b and
+                # world_v3's two oracle roots)
+    local init=$1 out=$2
+    shift 2
+    "${CLI[@]}" train --init "$init" --data "${ORACLE_DATA[@]}" "$R"/traj_v3w_rtd/train_{a,b} \
+        --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" --max-steps 600 --batch 8 \
+        --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$out" $(run_resumed "$out") "$@"
 }
 
 near_doors() {  # session 35: a goal-distance head trained alone (the policy frozen) on learner walks, scored on
@@ -615,18 +622,14 @@ near_doors() {  # session 35: a goal-distance head trained alone (the policy fro
         --out "$R/s35/visdoors1500" --max-steps 1500 --val-every 500 --threads 2 $(run_resumed "$R/s35/visdoors1500")
     "${CLI[@]}" "${probe[@]}" --policy "$R/s35/visdoors1500/final" --out "$R/s35/probe_doors_visdoors1500.json"
     policy=$R/s35_doors_v3w_sft600
-    "${CLI[@]}" train --init "$R/s35/visdoors1500/final" --data "${ORACLE_DATA[@]}" "$R"/traj_v3w_rtd/train_{a,b} \
-        --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" --max-steps 600 --batch 8 \
-        --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
+    v3w_sft600 "$R/s35/visdoors1500/final" "$policy"
     "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_v5_rtd/val_unseen" --cache "$R/cache_v5_val" \
         --max-samples 64 --threads 2 --out "$R/s35/val_s35_doors_v3w_sft600.json"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s35_doors_v3w_sft600_vu100h")
     # s34_v3w_sft600's recipe with no memory frames (s35_mem0_v3w_sft600): teacher-forced on val_unseen and on
     # s34_v3w_sft600's never-stopping walks, gate C3 (argmax)
     policy=$R/s35_mem0_v3w_sft600
-    "${CLI[@]}" train --init "$R/s33/visviews3000/final" --num-history 0 --data "${ORACLE_DATA[@]}" \
-        "$R"/traj_v3w_rtd/train_{a,b} --cache "${ORACLE_CACHE[@]}" "$R"/cache_v3w_train_{a,b} --threads "$SFT_THREADS" \
-        --max-steps 600 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
+    v3w_sft600 "$R/s33/visviews3000/final" "$policy" --num-history 0
     "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_v5_rtd/val_unseen" --cache "$R/cache_v5_val" \
         --max-samples 64 --threads 2 --out "$R/s35/val_s35_mem0_v3w_sft600.json"
     "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_nostop_v3_b_d" --cache "$R/cache_nostop_v3_b" \

@@ -61,7 +61,7 @@ def call_signals(record: dict[str, Any]) -> dict[str, list[float]]:
     if record.get("subgoal_target") == "goal_view":
         signals["p_goal_view"] = [float(p[1]) for p in record["subgoal_probs"]]
     if record.get("subgoal_target") == "distance":
-        signals["p_near"] = [float(near_goal_probability(torch.tensor(p))) for p in record["subgoal_probs"]]
+        signals["p_near"] = near_goal_probability(torch.tensor(record["subgoal_probs"], dtype=torch.float64)).tolist()
     return signals
 
 

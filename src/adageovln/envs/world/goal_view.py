@@ -95,12 +95,18 @@ def doorway_in_view(house: House, position, heading: float, max_distance: float,
     here = house.room_at(float(position[0]), float(position[2]))
     if here < 0:
         return None
-    seen = [(view_distance(d, position, heading, hfov_deg), i, d) for i, d in enumerate(house.doorways) if here in d.rooms]
-    seen = [(dist, i, d) for dist, i, d in seen if dist <= max_distance]
-    if not seen:
+    door = _nearest_seen([d for d in house.doorways if here in d.rooms], position, heading, max_distance, hfov_deg)
+    if door is None:
         return None
-    door = min(seen, key=lambda t: t[:2])[2]
     return door, door.rooms[1] if door.rooms[0] == here else door.rooms[0]
+
+
+def _nearest_seen(candidates: list, position, heading: float, max_distance: float, hfov_deg: float):
+    """The candidate (a `WorldObject` or `Doorway`) whose centre is nearest `position` among those
+    inside the field of view within `max_distance` m (the first of equals), or None."""
+    seen = [(view_distance(c, position, heading, hfov_deg), i) for i, c in enumerate(candidates)]
+    seen = [t for t in seen if t[0] <= max_distance]
+    return candidates[min(seen)[1]] if seen else None
 
 
 def _check_view(max_distance: float, hfov_deg: float) -> None:
@@ -129,6 +135,4 @@ def nearest_in_view(house: House, position, heading: float, max_distance: float,
     here = house.room_at(float(position[0]), float(position[2]))
     if here < 0:
         return None
-    seen = [(view_distance(o, position, heading, hfov_deg), i, o) for i, o in enumerate(landmarks(house)) if o.room == here]
-    seen = [(d, i, o) for d, i, o in seen if d <= max_distance]
-    return min(seen, key=lambda t: t[:2])[2] if seen else None
+    return _nearest_seen([o for o in landmarks(house) if o.room == here], position, heading, max_distance, hfov_deg)
