@@ -209,6 +209,29 @@ def test_a_larger_stop_radius_makes_the_oracle_stop_earlier_within_it(world, tmp
         collect_in_world(world, "r2r", "train", tmp_path / "bad", stop_radius=0.0)
 
 
+def test_the_explorer_teacher_drives_to_the_goal_and_its_walk_replays_there(world, tmp_path):
+    import numpy as np
+
+    stats = collect_in_world(world, "r2r", "train", tmp_path / "explorer", teacher="explorer")
+    route = collect_in_world(world, "r2r", "train", tmp_path / "route")
+    assert stats.written == route.written == 2
+    env, episodes = world_env(world, "r2r", "train", render_depth=False)
+    by_id = {e.episode_id: e for e in episodes}
+    for entry in Trajectories(tmp_path / "explorer").entries:
+        labels = entry.step_labels()
+        assert labels[-1] == 0 and 0 not in labels[:-1]
+        episode = by_id[entry.extra["episode_ids"][0]]
+        env.reset(episode)
+        for action in labels[:-1]:
+            env.step(action)
+        assert float(np.linalg.norm((np.asarray(env.position) - np.asarray(episode.goal_position))[[0, 2]])) <= 0.25
+    env.close()
+    with pytest.raises(ValueError, match="teacher must be one of"):
+        collect_in_world(world, "r2r", "train", tmp_path / "bad", teacher="magic")
+    with pytest.raises(ValueError, match="no teacher"):
+        collect_in_world(world, "r2r", "train", tmp_path / "bad", mode="gt", teacher="explorer")
+
+
 def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(world, tmp_path):
     from adageovln.cli import main
     from adageovln.training.relabel import goal_distances, relabel_stop

@@ -94,6 +94,10 @@ def _collect_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="trajectory root to write (resumable)")
     parser.add_argument("--mode", choices=("oracle", "gt", "dagger"), default="oracle",
                         help="oracle: the world's path follower; gt: replay the split's gt actions; dagger: learner drives")
+    parser.add_argument("--teacher", choices=("route", "explorer"), default="route",
+                        help="oracle/dagger: who labels (and in oracle mode drives). route: the geodesic follower of "
+                             "the gt route; explorer: finds the route's next room by looking through the doorways of "
+                             "the room it stands in, nearest first (labels the frames can explain)")
     parser.add_argument("--policy", help="learner policy checkpoint (dagger)")
     parser.add_argument("--beta", type=float, default=0.0, help="dagger: probability that the teacher drives a step")
     parser.add_argument("--geometry", action="store_true", help="also store depth and cameras (geometry pretraining)")
@@ -137,7 +141,7 @@ def _collect_run(args: argparse.Namespace) -> int:
                              features=args.features, max_actions=args.max_actions,
                              learner_stop_threshold=args.learner_stop_threshold,
                              learner_stop_after_forward=args.learner_stop_after_forward,
-                             learner_turn_when_blocked=args.learner_turn_when_blocked)
+                             learner_turn_when_blocked=args.learner_turn_when_blocked, teacher=args.teacher)
     print(f"written {stats.written} trajectories ({stats.frames} frames), skipped {stats.skipped_existing} existing, "
           f"dropped {stats.dropped}")
     return 0

@@ -14,7 +14,9 @@ whose `instructions` lists all of them (StreamVLN's layout), so each path is ren
   dialogue shows the action that ran, as a DAgger window trains it.
 
 A teacher is a callable `teacher(env, episode) -> label_fn`, `label_fn() -> action id` for the
-env's current state; `world_teacher` is the built-in world's reference-path follower.
+env's current state; `world_teacher` is the built-in world's reference-path follower,
+`world_explorer` its explorer (looks through doorways for the route's next room); `WORLD_TEACHERS`
+names both.
 """
 
 from __future__ import annotations
@@ -49,6 +51,25 @@ def world_teacher(env, episode, stop_radius: float = 0.25) -> Callable[[], int]:
     follower = PathFollower(env.grid, route_waypoints(env, episode), agent.forward_step, agent.turn_angle_deg,
                             goal_radius=stop_radius, allow_sliding=agent.allow_sliding)
     return lambda: follower.act(env.position, env.heading)
+
+
+def world_explorer(env, episode, stop_radius: float = 0.25) -> Callable[[], int]:
+    """The built-in world's explorer teacher for `episode` (`adageovln.envs.world.explorer.
+    DoorExplorer` on the route `world_teacher` follows): it finds the route's next room by looking
+    through the doorways of the room it stands in, nearest first, so its labels depend only on what
+    the agent could have seen. STOP within `stop_radius` m of the goal, as `world_teacher`. Query it
+    at every state of the episode in order: it remembers the rooms seen."""
+    from adageovln.envs.world.explorer import DoorExplorer
+    from adageovln.envs.world.subgoals import route_waypoints
+
+    agent = env.config.agent
+    explorer = DoorExplorer(env.house, env.grid, route_waypoints(env, episode), episode.goal_position,
+                            agent.forward_step, agent.turn_angle_deg, goal_radius=stop_radius,
+                            allow_sliding=agent.allow_sliding)
+    return lambda: explorer.act(env.position, env.heading)
+
+
+WORLD_TEACHERS: dict[str, Teacher] = {"route": world_teacher, "explorer": world_explorer}
 
 
 @dataclass
@@ -256,7 +277,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
                      camera_preset: str = DEFAULT_CAMERA_PRESET, seed: int = 0, paths: tuple[int, int | None] | None = None,
                      one_per_path: bool = False, stop_radius: float = 0.25, features: str | None = None,
                      max_actions: int = 498, learner_stop_threshold: float | None = None,
-                     learner_stop_after_forward: int = 0, learner_turn_when_blocked: bool = False):
+                     learner_stop_after_forward: int = 0, learner_turn_when_blocked: bool = False,
+                     teacher: str = "route"):
     """Collect trajectories of a world split (see the collectors above); `paths` and
     `one_per_path` choose the episodes (`select_paths`); `stop_radius`: where the oracle teacher
     answers STOP (`world_teacher`). `features` (dagger): a feature cache folder that receives the
@@ -267,7 +289,8 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
     `max_actions` and the teacher also labels the states after what would have been a false STOP);
     `learner_stop_after_forward`, `learner_turn_when_blocked` (dagger): its other two decision rules
     (the Agent's `stop_after_forward`, `turn_when_blocked`; 0 / False: off), so the round visits the
-    states an agent with those rules reaches."""
+    states an agent with those rules reaches. `teacher`: a key of `WORLD_TEACHERS` (oracle and
+    dagger: who labels, and in oracle mode drives)."""
     if stop_radius <= 0:
         raise ValueError(f"stop_radius must be > 0 m, got {stop_radius}")
     if max_actions < 1:
@@ -280,13 +303,17 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
             raise ValueError(f"{name} is a rule of the DAgger learner: it needs --mode dagger, got {mode!r}")
     if features is not None and mode != "dagger":
         raise ValueError(f"features are saved while the learner drives: --features needs --mode dagger, got {mode!r}")
-    teacher = functools.partial(world_teacher, stop_radius=stop_radius)
+    if teacher not in WORLD_TEACHERS:
+        raise ValueError(f"teacher must be one of {sorted(WORLD_TEACHERS)}, got {teacher!r}")
+    if teacher != "route" and mode == "gt":
+        raise ValueError(f"--mode gt replays the gt actions: it has no teacher, got --teacher {teacher}")
+    label = functools.partial(WORLD_TEACHERS[teacher], stop_radius=stop_radius)
     env, episodes = world_env(root, dataset, split, camera_preset, render_depth=with_geometry)
     episodes = select_paths(episodes, paths, one_per_path)
     writer = TrajectoryWriter(out, image_format=image_format, flush_every=10)
     try:
         if mode == "oracle":
-            return collect_oracle(env, episodes, writer, teacher, with_geometry=with_geometry, limit=limit,
+            return collect_oracle(env, episodes, writer, label, with_geometry=with_geometry, limit=limit,
                                   max_actions=max_actions)
         if mode == "gt":
             return collect_gt_replay(env, episodes, env.gt, writer, with_geometry=with_geometry, limit=limit,
@@ -307,7 +334,7 @@ def collect_in_world(root, dataset: str, split: str, out, mode: str = "oracle", 
             if saver is not None:  # a kill between the two writers' flushes: drive those trajectories again
                 writer.discard([e.id for e in writer.entries if e.id not in saver.writer])
             try:
-                return collect_dagger(env, episodes, writer, learner, teacher, beta=beta, seed=seed,
+                return collect_dagger(env, episodes, writer, learner, label, beta=beta, seed=seed,
                                       with_geometry=with_geometry, limit=limit, max_actions=max_actions,
                                       on_written=saver)
             finally:

@@ -44,6 +44,7 @@ _TURN = {
     "around": ["turn around", "turn back", "face the other way"],
 }
 _CONNECT = ["then", "and", "then", "after that", "next"]
+MIN_VISIT_M = 0.6  # a room a path crosses for less than this (a doorway's corner) is not named
 
 
 @dataclass
@@ -86,6 +87,44 @@ def _turn_word(delta: float) -> str | None:
     return "around"
 
 
+def _room_visits(house: House, path) -> tuple[np.ndarray, np.ndarray, list[int], list[list]]:
+    """The rooms `path` (world points [n, 3]) passes as its instruction names them: the path
+    sampled every 0.2 m (`s_dense` [m] arc lengths, `dense` [m, 3] points), each sample's room
+    (`rooms` [m], a wall crossing takes the next known room) and the visits in order
+    (`[room, s_in, s_out]`, visits shorter than `MIN_VISIT_M` inside the path dropped, a room
+    left and re-entered around one merged)."""
+    pts = np.asarray(path, dtype=np.float64).reshape(-1, 3)
+    seg = np.linalg.norm(np.diff(pts[:, [0, 2]], axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    total = float(cum[-1])
+    s_dense = np.linspace(0.0, total, max(2, int(total / 0.2) + 1))
+    dense = np.stack([np.interp(s_dense, cum, pts[:, k]) for k in range(3)], axis=1)
+    rooms = [house.room_at(p[0], p[2]) for p in dense]
+    for i in range(len(rooms) - 2, -1, -1):
+        if rooms[i] < 0:
+            rooms[i] = rooms[i + 1]
+    runs: list[list] = []
+    for i, r in enumerate(rooms):
+        if not runs or runs[-1][0] != r:
+            runs.append([r, s_dense[i], s_dense[i]])
+        else:
+            runs[-1][2] = s_dense[i]
+    runs = [r for k, r in enumerate(runs) if k in (0, len(runs) - 1) or r[2] - r[1] >= MIN_VISIT_M]
+    merged: list[list] = []
+    for r in runs:
+        if merged and merged[-1][0] == r[0]:
+            merged[-1][2] = r[2]
+        else:
+            merged.append(r)
+    return s_dense, dense, rooms, merged
+
+
+def route_rooms(house: House, path) -> list[int]:
+    """The room indices (`house.rooms`) an instruction of `path` ([n, 3] world points) names, in
+    order: the path's room visits of at least `MIN_VISIT_M` (the start and goal rooms always)."""
+    return [int(room) for room, _, _ in _room_visits(house, path)[3]]
+
+
 def describe_path(house: House, path, start_heading: float) -> PathDescription:
     """Events along `path` (world points [x, y, z], the agent's route) for an agent starting with
     `start_heading` (radians about +Y)."""
@@ -93,14 +132,7 @@ def describe_path(house: House, path, start_heading: float) -> PathDescription:
     seg = np.linalg.norm(np.diff(pts[:, [0, 2]], axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     total = float(cum[-1])
-    n = max(2, int(total / 0.2) + 1)
-    s_dense = np.linspace(0.0, total, n)
-    dense = np.stack([np.interp(s_dense, cum, pts[:, k]) for k in range(3)], axis=1)
-    rooms = [house.room_at(p[0], p[2]) for p in dense]
-    # fill wall crossings (-1) with the next known room
-    for i in range(len(rooms) - 2, -1, -1):
-        if rooms[i] < 0:
-            rooms[i] = rooms[i + 1]
+    s_dense, dense, rooms, merged = _room_visits(house, pts)
     desc = PathDescription(length=total)
     desc.start_room = house.rooms[rooms[0]].type
     desc.goal_room = house.rooms[rooms[-1]].type
@@ -110,20 +142,6 @@ def describe_path(house: House, path, start_heading: float) -> PathDescription:
         word = _turn_word(delta)
         if word:
             events.append(PathEvent("start_turn", 0.0, direction=word))
-    # room changes (ignore visits shorter than 0.6 m)
-    runs = []
-    for i, r in enumerate(rooms):
-        if not runs or runs[-1][0] != r:
-            runs.append([r, s_dense[i], s_dense[i]])
-        else:
-            runs[-1][2] = s_dense[i]
-    runs = [r for k, r in enumerate(runs) if k in (0, len(runs) - 1) or r[2] - r[1] >= 0.6]
-    merged = []
-    for r in runs:
-        if merged and merged[-1][0] == r[0]:
-            merged[-1][2] = r[2]
-        else:
-            merged.append(r)
     for (ra, _, end_a), (rb, start_b, _) in itertools.pairwise(merged):
         s = (end_a + start_b) / 2
         events.append(PathEvent("exit", s, room=house.rooms[ra].type, doorway=True))
