@@ -226,6 +226,24 @@ def test_the_explorer_teacher_drives_to_the_goal_and_its_walk_replays_there(worl
             env.step(action)
         assert float(np.linalg.norm((np.asarray(env.position) - np.asarray(episode.goal_position))[[0, 2]])) <= 0.25
     env.close()
+    # mark-looks finds the frames after each look by replaying the walk, and refuses the route teacher's
+    from adageovln.errors import DatasetError
+    from adageovln.training.frame_weights import mark_looks
+
+    counts = mark_looks([tmp_path / "explorer"], tmp_path / "looks", world, "train", weight=3.0, span=2)
+    marked = Trajectories(tmp_path / "looks" / "explorer").entries
+    assert counts["looks"] >= 1 and counts["frames"] == sum(sum(w != 1.0 for w in e.extra["frame_weights"]) for e in marked)
+    assert all(set(e.extra["frame_weights"]) <= {1.0, 3.0} for e in marked)
+    import json
+    import shutil
+
+    shutil.copytree(tmp_path / "explorer", tmp_path / "other" / "explorer")  # one label another teacher's
+    annotations = tmp_path / "other" / "explorer" / "annotations.json"
+    entries = json.loads(annotations.read_text())
+    entries[0]["actions"][3] = 1 if entries[0]["actions"][3] != 1 else 2
+    annotations.write_text(json.dumps(entries))
+    with pytest.raises(DatasetError, match="explorer teacher answers .* at frame 2"):
+        mark_looks([tmp_path / "other" / "explorer"], tmp_path / "other_looks", world, "train", weight=3.0)
     with pytest.raises(ValueError, match="teacher must be one of"):
         collect_in_world(world, "r2r", "train", tmp_path / "bad", teacher="magic")
     with pytest.raises(ValueError, match="no teacher"):

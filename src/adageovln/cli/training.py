@@ -443,6 +443,33 @@ def _mark_changes_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mark_looks_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, nargs="+",
+                        help="explorer-teacher trajectory roots (collect-trajectories --teacher explorer; out/NAME per root)")
+    parser.add_argument("--episodes", required=True, help="the world dataset root they were collected in")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--weight", type=float, required=True, help="loss multiplier of the frames after a look")
+    parser.add_argument("--span", type=int, default=1, help="weighted frames from each look on")
+    parser.add_argument("--out", required=True, help="folder for the new roots (frames linked)")
+
+
+def _mark_looks_run(args: argparse.Namespace) -> int:
+    from adageovln.errors import InputError
+    from adageovln.training.frame_weights import mark_looks
+
+    try:
+        result = mark_looks(args.data, args.out, args.episodes, args.split, args.weight, args.span, args.dataset)
+    except InputError:
+        raise
+    except ValueError as exc:  # the weight or span
+        raise InputError(f"--weight/--span: {exc}") from exc
+    print(f"{args.out}: {result['looks']} looks through a doorway ({result['looks_next']} at the route's next room), "
+          f"{result['frames']} frames of {result['trajectories']} trajectories weighted x{args.weight:g}; the roots' "
+          "feature caches serve the new roots unchanged")
+    return 0
+
+
 def _probe_args(parser: argparse.ArgumentParser) -> None:
     from adageovln.training.action_probe import TARGET_CLASSES
 
@@ -559,6 +586,8 @@ COMMANDS: list[Command] = [
      _mark_args, _mark_run),
     ("mark-label-changes", "weight the frames where the label changes (the ends of turn runs: copying the last answer "
                            "fails there)", _mark_changes_args, _mark_changes_run),
+    ("mark-looks", "weight the frames where the explorer teacher has looked through a doorway (go through it or on: "
+                   "the instruction's room against the view)", _mark_looks_args, _mark_looks_run),
     ("probe-actions", "how well a small probe reads the oracle's actions (or the room type) from cached GFM "
                       "features (held out)",
      _probe_args, _probe_run),

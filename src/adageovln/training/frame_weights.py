@@ -1,7 +1,7 @@
 """Per-frame loss multipliers of trajectories (`frame_weights`), and the roots that carry them.
 
 A trajectory may carry `frame_weights` in its annotation's extra fields: one number ≥ 0 per frame,
-which SFT multiplies into the weight of the turn that frame shows (`step_samples`, `sft`). Two
+which SFT multiplies into the weight of the turn that frame shows (`step_samples`, `sft`). Three
 writers put them where the labels need the most of the model:
 
 - `mark_partings` (`sibling_pairs`, `adageovln mark-partings`): the frames where a path and its
@@ -13,7 +13,12 @@ writers put them where the labels need the most of the model:
   right on 98.9% of the turn frames of its own training trajectories' openings but on 32.8% of the
   frames that end those turn runs.
 
-Both write new roots over the old frames (`data.annotations.write_linked_root`): the same ids and
+- `mark_looks` (`adageovln mark-looks`): the frames of explorer-teacher trajectories
+  (`collect-trajectories --teacher explorer`) where the teacher has just looked through a doorway
+  and goes through it or on to the next one (`envs.world.explorer.look_frames`): the room the
+  instruction names against the room the view shows.
+
+All three write new roots over the old frames (`data.annotations.write_linked_root`): the same ids and
 frames, so the source roots' feature caches serve them unchanged.
 """
 
@@ -22,7 +27,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from adageovln.constants import ACTION_NAMES
+from adageovln.constants import ACTION_NAMES, STOP
 from adageovln.data.annotations import Annotation, check_new_root, write_linked_root
 from adageovln.data.trajectories import Trajectories
 from adageovln.errors import DatasetError
@@ -107,3 +112,86 @@ def mark_label_changes(sources: list[str | Path], out: str | Path, weight: float
         raise DatasetError(f"{[str(r) for r in roots]}: no label changes after runs of >= {min_run} "
                            f"{'turns' if after_turns else 'labels'}; lower --min-run")
     return {"trajectories": marked, "frames": frames}
+
+
+def mark_looks(sources: list[str | Path], out: str | Path, world: str | Path, split: str, weight: float,
+               span: int = 1, dataset: str = "r2r") -> dict[str, int]:
+    """Write `out/{name}` for each root of `sources` (explorer-teacher trajectories of `split` of the
+    built world `world`): the same trajectories and frames (linked), with
+    `frame_weights` multiplied by `weight` at each frame where the teacher looked through a doorway
+    (`_explorer_looks`) and the `span` − 1 frames after it. Returns `trajectories` (with a weighted
+    frame), `frames` (weighted frames), `looks` and `looks_next` (looks that showed the route's next
+    room)."""
+    from adageovln.data.episodes import find_episode_file, find_gt_file, load_episodes, load_gt
+    from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
+
+    roots = checked_marking("mark_looks", sources, out, weight, span)
+    world, out = Path(world), Path(out)
+    episodes = {str(e.episode_id): e for e in load_episodes(world, dataset, split)}
+    env = WorldEnv(WorldEnvConfig(render_rgb=False, render_depth=False), scenes_dir=world / "scenes",
+                   gt=load_gt(find_gt_file(find_episode_file(world, dataset, split))))
+    counts = {"trajectories": 0, "frames": 0, "looks": 0, "looks_next": 0}
+    try:
+        for root in roots:
+            entries = []
+            for entry in Trajectories(root).entries:
+                ids = entry.extra.get("episode_ids") or []
+                if not ids or str(ids[0]) not in episodes:
+                    raise DatasetError(f"trajectory {entry.id} of {root}: no episode of {world} {dataset}/{split}; "
+                                       "mark-looks needs the world and split it was collected in")
+                looks = _explorer_looks(env, episodes[str(ids[0])], entry, root)
+                chosen = sorted({f + d for f, _ in looks for d in range(span) if f + d < entry.num_frames})
+                counts["looks"] += len(looks)
+                counts["looks_next"] += sum(nxt for _, nxt in looks)
+                if chosen:
+                    entry = scale_frames(entry, chosen, weight)
+                    counts["trajectories"] += 1
+                    counts["frames"] += len(chosen)
+                entries.append(entry)
+            write_linked_root(root, out / root.name, entries)
+    finally:
+        env.close()
+    if not counts["frames"]:
+        raise DatasetError(f"{[str(r) for r in roots]}: the explorer looked through no doorway on these trajectories; "
+                           "were they collected with --teacher explorer?")
+    return counts
+
+
+def _explorer_looks(env, episode, entry: Annotation, root: Path) -> list[tuple[int, bool]]:
+    """The explorer teacher's looks on `entry` (`DoorExplorer.looks`: frame, whether it showed the
+    route's next room), found by replaying its recorded moves in `env` from `episode`'s start and
+    asking a new explorer at every frame; its answers must be the trajectory's teacher labels."""
+    from adageovln.envs.world.explorer import DoorExplorer
+    from adageovln.envs.world.subgoals import route_waypoints
+    from adageovln.evaluation.rollouts import rollout
+    from adageovln.training.relabel import recorded_moves
+
+    moves = recorded_moves(entry)
+    original = entry.extra.get("original_actions")  # a relabelled root keeps the teacher's labels there
+    labels = [*original[1:], STOP] if original is not None else entry.step_labels()
+    answers: list[int] = []
+    holder: dict[str, DoorExplorer] = {}
+
+    def actor(env_, episode_):
+        agent = env_.config.agent
+        holder["explorer"] = explorer = DoorExplorer(env_.house, env_.grid, route_waypoints(env_, episode_),
+                                                     episode_.goal_position, agent.forward_step, agent.turn_angle_deg,
+                                                     allow_sliding=agent.allow_sliding)
+        replay = iter(moves)
+
+        def act(obs, info) -> int:
+            answers.append(explorer.act(env_.position, env_.heading))
+            return next(replay)
+
+        return act
+
+    rollout(env, episode, actor, max_actions=len(moves))
+    answers.append(holder["explorer"].act(env.position, env.heading))
+    wrong = next((t for t, (a, b) in enumerate(zip(answers, labels, strict=False)) if a != b), None)
+    if wrong is not None or len(answers) != len(labels):
+        what = (f"the explorer teacher answers {answers[wrong]} at frame {wrong} where its label is {labels[wrong]}"
+                if wrong is not None else f"the replay gave {len(answers)} of {len(labels)} frames")
+        raise DatasetError(f"trajectory {entry.id} of {root}: {what}; mark-looks reads trajectories the explorer "
+                           "teacher labelled (collect-trajectories --teacher explorer), in the world and split they "
+                           "came from")
+    return holder["explorer"].looks

@@ -46,13 +46,20 @@ class RelabelStats:
     stop_labels: int = 0  # STOP labels after relabelling, the last frames' included
 
 
-def goal_distances(env, episode, entry: Annotation) -> list[float]:
-    """Geodesic distance to the goal at each frame 0..T of `entry`, by replaying its moves from
-    `episode`'s start through the episode loop (`env` a `WorldEnv` of the split it was collected in)."""
+def recorded_moves(entry: Annotation) -> list[int]:
+    """The T − 1 actions that took the agent from each frame of `entry` (T frames) to the next:
+    `executed_actions` for DAgger data, the labels themselves for oracle data."""
     executed = entry.extra.get("executed_actions")
     moves = list(executed[:-1]) if executed is not None else list(entry.actions[1:])
     if len(moves) != entry.num_frames - 1:
         raise DatasetError(f"trajectory {entry.id}: {len(moves)} executed moves for {entry.num_frames} frames")
+    return moves
+
+
+def goal_distances(env, episode, entry: Annotation) -> list[float]:
+    """Geodesic distance to the goal at each frame 0..T of `entry`, by replaying its moves from
+    `episode`'s start through the episode loop (`env` a `WorldEnv` of the split it was collected in)."""
+    moves = recorded_moves(entry)
     distances: list[float] = []
     replay = iter(moves)
     done = rollout(env, episode, lambda env_, episode_: lambda obs, info: next(replay),

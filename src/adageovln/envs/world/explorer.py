@@ -28,8 +28,11 @@ room the agent stands in (in a doorway: the last room it stood in):
 
 A room of the route's next type that is not the route's room counts as not it: the words cannot
 tell two bedrooms apart, so such a peek is a label the frames cannot explain; `same_type_peeks`
-counts them. The explorer knows the house's doorways and rooms and the route, so, like the
-follower, it is a teacher (collection's labels), never a policy's input.
+counts them. `looks` lists every look (the call it came at, and whether it showed the route's next
+room): the frames where a policy must read the instruction's room against the view
+(`training.frame_weights.mark_looks` finds them in recorded trajectories). The explorer knows the
+house's doorways and rooms and the route, so, like the follower, it is a teacher (collection's
+labels), never a policy's input.
 """
 
 from __future__ import annotations
@@ -72,6 +75,8 @@ class DoorExplorer:
         self.known: set[int] = set()
         self.given_up: set[int] = set()  # doorway indices that could not be looked through
         self.same_type_peeks = 0
+        self.calls = 0
+        self.looks: list[tuple[int, bool]] = []  # (call index, the room beyond is the route's next) per look
         self._here = self.rooms[0]
         self._target: int | None = None  # the doorway being looked at
         self._followers: dict[tuple, PathFollower] = {}
@@ -80,6 +85,7 @@ class DoorExplorer:
     def act(self, position, heading: float) -> int:
         """The next action id for an agent at `position` (world [3]) facing `heading` (radians)."""
         p = np.asarray(position, dtype=np.float64).reshape(3)
+        self.calls += 1
         room = self.house.room_at(float(p[0]), float(p[2]))
         if room >= 0:
             self._here = room
@@ -108,6 +114,7 @@ class DoorExplorer:
             beyond = _other(door, here)
             if beyond not in self.known and view_distance(door, p, heading, PEEK_HFOV_DEG) <= PEEK_M:
                 self.known.add(beyond)
+                self.looks.append((self.calls - 1, beyond == nxt))
                 if beyond != nxt and self.house.rooms[beyond].type == self.house.rooms[nxt].type:
                     self.same_type_peeks += 1
 
