@@ -31,7 +31,10 @@
 # session 34: 600 steps from it with the tower frozen and trained, and on a world of 256 new houses (houses_v3);
 # session 35: a goal-distance head trained alone on the learner's own walks, the doors probes, the tower
 # pretrained on doors too and SFT from it, the SFT recipe without memory frames, gate C3 (near_doors);
-# world_v4's 1,536 oracle trajectories of 512 more new houses and their caches (houses_v4).
+# world_v4's 1,536 oracle trajectories of 512 more new houses and their caches (houses_v4);
+# session 36: the explorer teacher's trajectories of world_v4's paths 0-767 and of 80 val_unseen paths,
+# their look frames, 400 SFT steps on them from s34_v3w_sft600, teacher-forced, gate C3 argmax and with
+# session 32's rules, its never-stopping walk (explorer).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -50,7 +53,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3, near_doors, houses_v4. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4, explorer. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -62,7 +65,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3 near_doors houses_v4)
+        tb_round vision_views houses_v3 near_doors houses_v4 explorer)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -641,6 +644,53 @@ houses_v4() {  # session 35 (started in session 34): world_v4 (seed 2: 512 more 
                # or world_v3's), the oracle trajectories of its 1,536 paths in two roots, STOP relabelled within
                # 1 m, their caches; not yet trained on
     new_houses "$R/world_v4" 2 512 1536 v4w
+}
+
+explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher explorer) on world_v4's train
+              # paths 0-767 and on 80 val_unseen paths (one instruction each), STOP relabelled within 1 m, caches,
+              # the frames after its looks through a doorway marked (val); 400 SFT steps from s34_v3w_sft600 on
+              # the train roots alone; teacher-forced (all frames and the look frames) and gate C3 (argmax)
+    mkdir -p "$R/s36"
+    local c="${CLI[*]} collect-trajectories --teacher explorer --threads 1" part policy
+    both "$c --episodes $R/world_v4 --split train --paths 0:384 --out $R/traj_v4x/train_a" \
+         "$c --episodes $R/world_v4 --split train --paths 384:768 --out $R/traj_v4x/train_b"
+    both "$c --episodes $WORLD --split val_unseen --one-per-path --paths 0:40 --out $R/traj_x_val/val_a" \
+         "$c --episodes $WORLD --split val_unseen --one-per-path --paths 40:80 --out $R/traj_x_val/val_b"
+    for part in a b; do
+        [[ -e $R/traj_v4x_rtd/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
+            --data "$R/traj_v4x/train_$part" --out "$R/traj_v4x_rtd/train_$part" --episodes "$R/world_v4" \
+            --split train --radius 1.0
+        [[ -e $R/traj_x_val_rtd/val_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
+            --data "$R/traj_x_val/val_$part" --out "$R/traj_x_val_rtd/val_$part" --episodes "$WORLD" \
+            --split val_unseen --radius 1.0
+    done
+    c="${CLI[*]} cache-features --gfm $GFM --threads 1"
+    both "$c --data $R/traj_v4x/train_a --out $R/cache_v4x_train_a" "$c --data $R/traj_v4x/train_b --out $R/cache_v4x_train_b"
+    both "$c --data $R/traj_x_val/val_a --out $R/cache_x_val_a" "$c --data $R/traj_x_val/val_b --out $R/cache_x_val_b"
+    [[ -e $R/traj_x_val_looks/val_b/annotations.json ]] || "${CLI[@]}" mark-looks \
+        --data "$R"/traj_x_val_rtd/val_{a,b} --episodes "$WORLD" --split val_unseen --weight 2 --out "$R/traj_x_val_looks"
+    policy=$R/s36_x400
+    "${CLI[@]}" train --init "$R/s34_v3w_sft600/final" --data "$R"/traj_v4x_rtd/train_{a,b} \
+        --cache "$R"/cache_v4x_train_{a,b} --threads "$SFT_THREADS" --max-steps 400 --batch 8 --lr 5e-4 \
+        --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
+    for policy in "$R/s34_v3w_sft600" "$R/s36_x400"; do
+        for part in a b; do
+            "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks/val_$part" \
+                --cache "$R/cache_x_val_$part" --max-samples 128 --threads 2 \
+                --out "$R/s36/val_$(basename "$policy")_$part.json"
+            "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks/val_$part" \
+                --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
+                --out "$R/s36/val_looks_$(basename "$policy")_$part.json"
+        done
+    done
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s36_x400/final" --workers 2 $(resumed "$R/eval_s36_x400_vu100h")
+    # its walk never stopping (200 steps, turning when blocked), scored by the STOP rules; C3 with session 32's rules
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s36_x400/final" --workers 2 --max-steps 200 --stop-threshold inf \
+        --turn-when-blocked $(resumed "$R/eval_s36_x400_never200_tb")
+    "${CLI[@]}" stop-rules "$R/eval_s36_x400_never200_tb" --min-forward 0 28 --goal-view 2.5 3 \
+        --out "$R/eval_s36_x400_never200_tb.rules.json"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s36_x400/final" --workers 2 --turn-when-blocked --stop-after-forward 28 \
+        $(resumed "$R/eval_s36_x400_vu100h_tb_saf28")
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
