@@ -244,6 +244,8 @@ def test_the_explorer_teacher_drives_to_the_goal_and_its_walk_replays_there(worl
     annotations.write_text(json.dumps(entries))
     with pytest.raises(DatasetError, match="explorer teacher answers .* at frame 2"):
         mark_looks([tmp_path / "other" / "explorer"], tmp_path / "other_looks", world, "train", weight=3.0)
+    with pytest.raises(DatasetError, match="no such episode in .* r2r/val_unseen"):  # another split's episode ids
+        mark_looks([tmp_path / "explorer"], tmp_path / "split_looks", world, "val_unseen", weight=3.0)
     with pytest.raises(ValueError, match="teacher must be one of"):
         collect_in_world(world, "r2r", "train", tmp_path / "bad", teacher="magic")
     with pytest.raises(ValueError, match="no teacher"):

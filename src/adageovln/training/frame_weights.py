@@ -136,10 +136,12 @@ def mark_looks(sources: list[str | Path], out: str | Path, world: str | Path, sp
             entries = []
             for entry in Trajectories(root).entries:
                 ids = entry.extra.get("episode_ids") or []
-                if not ids or str(ids[0]) not in episodes:
-                    raise DatasetError(f"trajectory {entry.id} of {root}: no episode of {world} {dataset}/{split}; "
-                                       "mark-looks needs the world and split it was collected in")
-                looks = _explorer_looks(env, episodes[str(ids[0])], entry, root)
+                episode = episodes.get(str(ids[0])) if ids else None
+                if episode is None or episode.scene_id != entry.extra.get("scene_id", episode.scene_id):
+                    raise DatasetError(f"trajectory {entry.id} of {root} (scene {entry.extra.get('scene_id')}): no such "
+                                       f"episode in {world} {dataset}/{split}; mark-looks needs the world and split "
+                                       "it was collected in (--episodes, --split)")
+                looks = _explorer_looks(env, episode, entry, root)
                 chosen = sorted({f + d for f, _ in looks for d in range(span) if f + d < entry.num_frames})
                 counts["looks"] += len(looks)
                 counts["looks_next"] += sum(nxt for _, nxt in looks)
