@@ -34,7 +34,7 @@
 # world_v4's 1,536 oracle trajectories of 512 more new houses and their caches (houses_v4);
 # session 36: the explorer teacher's trajectories of world_v4's paths 0-767 and of 80 val_unseen paths,
 # their look frames, 400 SFT steps on them from s34_v3w_sft600, teacher-forced, gate C3 argmax and with
-# session 32's rules, its never-stopping walk (explorer).
+# session 32's rules, its never-stopping walk; the same steps with the look frames weighted (explorer).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -676,9 +676,6 @@ explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher
     for policy in "$R/s34_v3w_sft600" "$R/s36_x400"; do
         for part in a b; do
             "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks/val_$part" \
-                --cache "$R/cache_x_val_$part" --max-samples 128 --threads 2 \
-                --out "$R/s36/val_$(basename "$policy")_$part.json"
-            "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks/val_$part" \
                 --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
                 --out "$R/s36/val_looks_$(basename "$policy")_$part.json"
         done
@@ -691,6 +688,22 @@ explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher
         --out "$R/eval_s36_x400_never200_tb.rules.json"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s36_x400/final" --workers 2 --turn-when-blocked --stop-after-forward 28 \
         $(resumed "$R/eval_s36_x400_vu100h_tb_saf28")
+    # the same 400 steps with the frames after each look weighted x3 (and the next one): s36_x400_looks
+    [[ -e $R/traj_v4x_looks/train_b/annotations.json ]] || "${CLI[@]}" mark-looks \
+        --data "$R"/traj_v4x_rtd/train_{a,b} --episodes "$R/world_v4" --split train --weight 3 --span 2 \
+        --out "$R/traj_v4x_looks"
+    policy=$R/s36_x400_looks
+    "${CLI[@]}" train --init "$R/s34_v3w_sft600/final" --data "$R"/traj_v4x_looks/train_{a,b} \
+        --cache "$R"/cache_v4x_train_{a,b} --threads "$SFT_THREADS" --max-steps 400 --batch 8 --lr 5e-4 \
+        --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
+    for part in a b; do
+        "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks/val_$part" \
+            --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
+            --out "$R/s36/val_looks_s36_x400_looks_$part.json"
+    done
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --turn-when-blocked --stop-after-forward 28 \
+        $(resumed "$R/eval_s36_x400_looks_vu100h_tb_saf28")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s36_x400_looks_vu100h")
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
