@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from adageovln.constants import MOVE_FORWARD, STOP, TURN_LEFT
-from adageovln.envs.base import forward_vector
+from adageovln.envs.base import forward_vector, wrap_angle
 from adageovln.envs.world.explorer import DoorExplorer
 from adageovln.envs.world.generator import generate_house
 from adageovln.envs.world.instructions import route_rooms
@@ -29,8 +29,7 @@ def _walk(teacher, grid, start, heading, max_steps=600):
         if a == MOVE_FORWARD:
             p, _ = grid.try_move(p, 0.25 * forward_vector(h))
         else:
-            h = math.atan2(math.sin(h + (1 if a == TURN_LEFT else -1) * math.radians(15)),
-                           math.cos(h + (1 if a == TURN_LEFT else -1) * math.radians(15)))
+            h = wrap_angle(h + (1 if a == TURN_LEFT else -1) * math.radians(15))
     return actions, where
 
 

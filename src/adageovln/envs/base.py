@@ -72,6 +72,11 @@ def quaternion_to_heading(q: Any) -> float:
     return math.atan2(-fx, -fz)
 
 
+def wrap_angle(angle: float) -> float:
+    """`angle` (radians) wrapped into (-π, π]."""
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
 def forward_vector(heading: float) -> np.ndarray:
     """Unit forward direction float64 [3] of an agent with this heading (identity looks along -Z)."""
     return np.array([-math.sin(heading), 0.0, -math.cos(heading)])

@@ -60,12 +60,8 @@ def world_explorer(env, episode, stop_radius: float = 0.25) -> Callable[[], int]
     the agent could have seen. STOP within `stop_radius` m of the goal, as `world_teacher`. Query it
     at every state of the episode in order: it remembers the rooms seen."""
     from adageovln.envs.world.explorer import DoorExplorer
-    from adageovln.envs.world.subgoals import route_waypoints
 
-    agent = env.config.agent
-    explorer = DoorExplorer(env.house, env.grid, route_waypoints(env, episode), episode.goal_position,
-                            agent.forward_step, agent.turn_angle_deg, goal_radius=stop_radius,
-                            allow_sliding=agent.allow_sliding)
+    explorer = DoorExplorer.for_episode(env, episode, goal_radius=stop_radius)
     return lambda: explorer.act(env.position, env.heading)
 
 

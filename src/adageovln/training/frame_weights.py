@@ -15,8 +15,8 @@ writers put them where the labels need the most of the model:
 
 - `mark_looks` (`adageovln mark-looks`): the frames of explorer-teacher trajectories
   (`collect-trajectories --teacher explorer`) where the teacher has just looked through a doorway
-  and goes through it or on to the next one (`envs.world.explorer.look_frames`): the room the
-  instruction names against the room the view shows.
+  and goes through it or on to the next one (`envs.world.explorer.DoorExplorer.looks`, found by
+  replaying the recorded moves): the room the instruction names against the room the view shows.
 
 All three write new roots over the old frames (`data.annotations.write_linked_root`): the same ids and
 frames, so the source roots' feature caches serve them unchanged.
@@ -164,7 +164,6 @@ def _explorer_looks(env, episode, entry: Annotation, root: Path) -> list[tuple[i
     route's next room), found by replaying its recorded moves in `env` from `episode`'s start and
     asking a new explorer at every frame; its answers must be the trajectory's teacher labels."""
     from adageovln.envs.world.explorer import DoorExplorer
-    from adageovln.envs.world.subgoals import route_waypoints
     from adageovln.evaluation.rollouts import rollout
     from adageovln.training.relabel import recorded_moves
 
@@ -175,10 +174,7 @@ def _explorer_looks(env, episode, entry: Annotation, root: Path) -> list[tuple[i
     holder: dict[str, DoorExplorer] = {}
 
     def actor(env_, episode_):
-        agent = env_.config.agent
-        holder["explorer"] = explorer = DoorExplorer(env_.house, env_.grid, route_waypoints(env_, episode_),
-                                                     episode_.goal_position, agent.forward_step, agent.turn_angle_deg,
-                                                     allow_sliding=agent.allow_sliding)
+        holder["explorer"] = explorer = DoorExplorer.for_episode(env_, episode_)
         replay = iter(moves)
 
         def act(obs, info) -> int:

@@ -24,6 +24,7 @@ from adageovln.envs.base import (
     forward_vector,
     heading_to_quaternion,
     quaternion_to_heading,
+    wrap_angle,
 )
 from adageovln.envs.measures import EpisodeMeasures, MetricsConfig
 from adageovln.envs.world.generator import CONNECTIVITY_RESOLUTION
@@ -157,7 +158,7 @@ class WorldEnv:
         elif action in (TURN_LEFT, TURN_RIGHT):
             sign = 1.0 if action == TURN_LEFT else -1.0
             h = self._heading + sign * math.radians(agent.turn_angle_deg)
-            self._heading = math.atan2(math.sin(h), math.cos(h))
+            self._heading = wrap_angle(h)
         elif action != STOP:
             raise ValueError(f"unknown action id {action}; expected STOP=0, MOVE_FORWARD=1, TURN_LEFT=2, TURN_RIGHT=3")
         self.steps += 1

@@ -42,6 +42,7 @@ import math
 import numpy as np
 
 from adageovln.constants import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT
+from adageovln.envs.base import wrap_angle
 from adageovln.envs.world.goal_view import view_distance
 from adageovln.envs.world.house import Doorway, House
 from adageovln.envs.world.instructions import route_rooms
@@ -80,7 +81,16 @@ class DoorExplorer:
         self._here = self.rooms[0]
         self._target: int | None = None  # the doorway being looked at
         self._followers: dict[tuple, PathFollower] = {}
-        self._fields: dict[int, np.ndarray] = {}
+
+    @classmethod
+    def for_episode(cls, env, episode, goal_radius: float = 0.25) -> DoorExplorer:
+        """The explorer of `episode` in a world env that has just been reset to it: the route the
+        follower teacher takes (`subgoals.route_waypoints`) and the env's agent dynamics."""
+        from adageovln.envs.world.subgoals import route_waypoints
+
+        agent = env.config.agent
+        return cls(env.house, env.grid, route_waypoints(env, episode), episode.goal_position, agent.forward_step,
+                   agent.turn_angle_deg, goal_radius=goal_radius, allow_sliding=agent.allow_sliding)
 
     def act(self, position, heading: float) -> int:
         """The next action id for an agent at `position` (world [3]) facing `heading` (radians)."""
@@ -110,7 +120,8 @@ class DoorExplorer:
     # what the agent sees
     def _look(self, p: np.ndarray, heading: float, here: int) -> None:
         nxt = self.rooms[min(self.reached + 1, len(self.rooms) - 1)]
-        for door in self._doors_of(here):
+        for i in self._doors_of(here):
+            door = self.house.doorways[i]
             beyond = _other(door, here)
             if beyond not in self.known and view_distance(door, p, heading, PEEK_HFOV_DEG) <= PEEK_M:
                 self.known.add(beyond)
@@ -118,8 +129,9 @@ class DoorExplorer:
                 if beyond != nxt and self.house.rooms[beyond].type == self.house.rooms[nxt].type:
                     self.same_type_peeks += 1
 
-    def _doors_of(self, room: int) -> list[Doorway]:
-        return [d for d in self.house.doorways if room in d.rooms]
+    def _doors_of(self, room: int) -> list[int]:
+        """Indices (`house.doorways`) of the doorways of `room`."""
+        return [i for i, d in enumerate(self.house.doorways) if room in d.rooms]
 
     # moving
     def _follow(self, key: tuple, point, radius: float) -> PathFollower:
@@ -130,7 +142,7 @@ class DoorExplorer:
     def _through(self, p: np.ndarray, heading: float, here: int, into: int) -> int:
         """Towards room `into`: through the doorway joining it to `here` nearest the agent, else
         along the geodesic to the route's first point in it."""
-        doors = [i for i, d in enumerate(self.house.doorways) if set(d.rooms) == {here, into}]
+        doors = [i for i in self._doors_of(here) if _other(self.house.doorways[i], here) == into]
         if doors:
             i = min(doors, key=lambda i: np.hypot(*(np.array(self.house.doorways[i].center) - p[[0, 2]])))
             key, point = ("through", i, into), self._beside(self.house.doorways[i], into, THROUGH_M)
@@ -143,31 +155,27 @@ class DoorExplorer:
     def _explore(self, p: np.ndarray, heading: float, here: int, nxt: int) -> int | None:
         """Towards the next doorway to look through, or None when the next route room is known
         (by elimination) or no doorway is left to look through."""
-        unknown = [i for i, d in enumerate(self.house.doorways)
-                   if here in d.rooms and _other(d, here) not in self.known and i not in self.given_up]
+        unknown = [i for i in self._doors_of(here)
+                   if _other(self.house.doorways[i], here) not in self.known and i not in self.given_up]
         if len(unknown) <= 1 or all(_other(self.house.doorways[i], here) != nxt for i in unknown):
             self.known.add(nxt)  # the one doorway left is the route's (or none can be looked through)
             return None
-        if self._target not in unknown:
-            self._target = self._nearest(p, here, unknown)
+        if self._target not in unknown:  # the nearest on the geodesic
+            self._target = min(unknown, key=lambda i: (self._peek(i, here).distance(p), i))
         door = self.house.doorways[self._target]
-        peek = self._beside(door, here, PEEK_STAND_M)
-        action = self._follow(("peek", self._target), peek, ARRIVE_M).act(p, heading)
+        action = self._peek(self._target, here).act(p, heading)
         if action != STOP:
             return action
-        bearing = _wrap(math.atan2(-(door.center[0] - p[0]), -(door.center[1] - p[2])) - heading)
+        bearing = wrap_angle(math.atan2(-(door.center[0] - p[0]), -(door.center[1] - p[2])) - heading)
         if abs(bearing) <= self.turn / 2:  # facing it and still not looked through: give it up
             self.given_up.add(self._target)
             return self._explore(p, heading, here, nxt)
         return TURN_LEFT if bearing > 0 else TURN_RIGHT
 
-    def _nearest(self, p: np.ndarray, here: int, doors: list[int]) -> int:
-        def distance(i: int) -> float:
-            if i not in self._fields:
-                self._fields[i] = self.grid.distance_field(self._beside(self.house.doorways[i], here, PEEK_STAND_M))
-            return self.grid.lookup(self._fields[i], p)
-
-        return min(doors, key=lambda i: (distance(i), i))
+    def _peek(self, door: int, here: int) -> PathFollower:
+        """The follower to the peek point of doorway `door` on the side of room `here`."""
+        return self._follow(("peek", door, here), self._beside(self.house.doorways[door], here, PEEK_STAND_M),
+                            ARRIVE_M)
 
     def _beside(self, door: Doorway, room: int, offsets) -> np.ndarray:
         """The first navigable point `offsets` m from `door`'s centre into `room`, on the line across the doorway."""
@@ -184,7 +192,3 @@ class DoorExplorer:
 
 def _other(door: Doorway, room: int) -> int:
     return door.rooms[1] if door.rooms[0] == room else door.rooms[0]
-
-
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from adageovln.envs.base import wrap_angle
 from adageovln.envs.world.goal_view import goal_landmark, landmarks
 from adageovln.envs.world.house import House
 
@@ -69,10 +70,6 @@ class PathDescription:
 
 def _heading(d: np.ndarray) -> float:
     return math.atan2(-d[0], -d[2])
-
-
-def _wrap(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 def _turn_word(delta: float) -> str | None:
@@ -138,7 +135,7 @@ def describe_path(house: House, path, start_heading: float) -> PathDescription:
     desc.goal_room = house.rooms[rooms[-1]].type
     events: list[PathEvent] = []
     if len(pts) > 1 and seg[0] > 0:
-        delta = _wrap(_heading(pts[1] - pts[0]) - start_heading)
+        delta = wrap_angle(_heading(pts[1] - pts[0]) - start_heading)
         word = _turn_word(delta)
         if word:
             events.append(PathEvent("start_turn", 0.0, direction=word))
@@ -150,7 +147,7 @@ def describe_path(house: House, path, start_heading: float) -> PathDescription:
     for i in range(1, len(pts) - 1):
         if seg[i - 1] < 0.3 or seg[i] < 0.3:
             continue
-        delta = _wrap(_heading(pts[i + 1] - pts[i]) - _heading(pts[i] - pts[i - 1]))
+        delta = wrap_angle(_heading(pts[i + 1] - pts[i]) - _heading(pts[i] - pts[i - 1]))
         word = _turn_word(delta)
         if word and word != "around":
             events.append(PathEvent("turn", float(cum[i]), direction=word,

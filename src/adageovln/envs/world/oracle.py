@@ -62,6 +62,11 @@ class PathFollower:
         gains[np.linalg.norm(new - p, axis=1) <= 1e-4] = -np.inf
         return gains
 
+    def distance(self, position) -> float:
+        """The geodesic distance (m) from `position` (world [3]) to the current waypoint (inf where
+        the grid does not join them)."""
+        return self.grid.lookup(self._field(), np.asarray(position, dtype=np.float64))
+
     def act(self, position, heading: float) -> int:
         """The next action id for an agent at `position` (world [3]) with `heading` (radians)."""
         p = np.asarray(position, dtype=np.float64)
