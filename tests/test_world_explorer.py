@@ -77,15 +77,15 @@ def test_it_reaches_every_room_beyond_the_hallway_and_stops_only_there(hall_hous
 def test_routes_that_share_a_start_act_alike_until_a_doorway_shows_one_of_their_rooms(hall_house):
     house, grid, hall, beside = hall_house
     start = beside[0]
-    goals = [g for g in sorted(set(beside) - {start})
-             if route_rooms(house, _route(house, grid, start, g)) == [start, hall, g]]
+    routes = {g: _route(house, grid, start, g) for g in sorted(set(beside) - {start})}
+    goals = [g for g, route in routes.items() if route_rooms(house, route) == [start, hall, g]]
     assert len(goals) >= 3
+    origin = routes[goals[0]][0]  # every route starts at the start room's centre
+    assert all(np.array_equal(routes[g][0], origin) for g in goals)
     runs = {}
     for g in goals:
-        route = _route(house, grid, start, g)
-        route[0] = _route(house, grid, start, goals[0])[0]  # one start pose for all
-        explorer = DoorExplorer(house, grid, route, route[-1])
-        actions, _ = _walk(explorer, grid, route[0], 0.0)
+        explorer = DoorExplorer(house, grid, routes[g], routes[g][-1])
+        actions, _ = _walk(explorer, grid, origin, 0.0)
         runs[g] = (actions, explorer)
     lengths = [len(a) for a, _ in runs.values()]
     prefix = 0
@@ -93,8 +93,7 @@ def test_routes_that_share_a_start_act_alike_until_a_doorway_shows_one_of_their_
         prefix += 1
     # a geodesic follower parts the routes where the hallway begins; the explorer only after
     # it has walked the hallway to a doorway and looked through it
-    followers = {g: _walk(PathFollower(grid, [_route(house, grid, start, g)[-1]]), grid,
-                          _route(house, grid, start, goals[0])[0], 0.0)[0] for g in goals}
+    followers = {g: _walk(PathFollower(grid, [routes[g][-1]]), grid, origin, 0.0)[0] for g in goals}
     follower_prefix = 0
     while follower_prefix < 600 and len({tuple(followers[g][follower_prefix:follower_prefix + 1]) for g in goals}) == 1:
         follower_prefix += 1
