@@ -294,6 +294,22 @@ def test_held_out_validation_reports_how_often_labels_repeat_within_windows(data
     assert all(0 <= v <= 1 for v in by_window.values())
 
 
+def test_marked_accuracy_splits_the_marked_turns_by_their_label():
+    from adageovln.training.sft import marked_accuracy
+
+    # labels: STOP 0, MOVE_FORWARD 1, TURN_LEFT 2, TURN_RIGHT 3; the last two turns are not marked
+    target = torch.tensor([1, 1, 2, 2, 3, 3, 1])
+    predicted = torch.tensor([1, 2, 2, 2, 2, 3, 3])
+    marked = torch.tensor([True, True, True, True, True, False, False])
+    out = marked_accuracy(predicted, target, marked)
+    assert out["val_marked_accuracy"] == pytest.approx(3 / 5) and out["val_marked_labels"] == 5
+    assert out["val_marked_acc_MOVE_FORWARD"] == pytest.approx(0.5) and out["val_marked_labels_MOVE_FORWARD"] == 2
+    assert out["val_marked_acc_TURN_LEFT"] == 1.0 and out["val_marked_labels_TURN_LEFT"] == 2
+    assert out["val_marked_acc_TURN_RIGHT"] == 0.0 and out["val_marked_labels_TURN_RIGHT"] == 1
+    assert "val_marked_acc_STOP" not in out  # no marked STOP label
+    assert marked_accuracy(predicted, target, torch.zeros(7, dtype=torch.bool)) == {}
+
+
 def test_held_out_validation_scores_the_marked_turns_of_a_marked_root(data, tmp_path):
     from adageovln.data.annotations import write_linked_root
     from adageovln.training.frame_weights import label_changes, mark_label_changes, scale_frames

@@ -466,12 +466,19 @@ def repeat_rates(predicted: torch.Tensor, target: torch.Tensor, previous: torch.
 def marked_accuracy(predicted: torch.Tensor, target: torch.Tensor, marked: torch.Tensor) -> dict[str, float]:
     """`val_marked_accuracy` / `val_marked_labels`: the accuracy and the count of the turns whose
     frame carries a `frame_weights` entry other than 1 (`marked [N]` bool; the frames that
-    `mark-partings` or `mark-label-changes` weighted, so marking a held-out root scores a policy
-    exactly there). Empty when no turn is marked."""
+    `mark-partings`, `mark-label-changes` or `mark-looks` weighted, so marking a held-out root scores
+    a policy exactly there), and per action label present there its recall and count
+    (`val_marked_acc_TURN_LEFT`, `val_marked_labels_TURN_LEFT`, ...). Empty when no turn is marked."""
     if not bool(marked.any()):
         return {}
-    return {"val_marked_accuracy": float((predicted[marked] == target[marked]).float().mean()),
-            "val_marked_labels": float(marked.sum())}
+    out = {"val_marked_accuracy": float((predicted[marked] == target[marked]).float().mean()),
+           "val_marked_labels": float(marked.sum())}
+    for action, name in enumerate(ACTION_NAMES):
+        subset = marked & (target == action)
+        if bool(subset.any()):
+            out[f"val_marked_acc_{name}"] = float((predicted[subset] == action).float().mean())
+            out[f"val_marked_labels_{name}"] = float(subset.sum())
+    return out
 
 
 def held_out_validator(data: str | Path, cache: str | Path | None = None, max_samples: int = 256,
