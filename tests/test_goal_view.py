@@ -8,7 +8,7 @@ import pytest
 
 from adageovln.data.episodes import load_episodes
 from adageovln.envs.world.goal_view import GoalView, doorway_in_view, goal_landmark, nearest_in_view
-from adageovln.envs.world.house import Doorway, House, Room, WorldObject
+from adageovln.envs.world.house import ROOM_TYPES, Doorway, House, Room, WorldObject
 from adageovln.envs.world.instructions import ROOM_NAMES
 from adageovln.envs.world.scenes import SceneStore
 from adageovln.evaluation.world_data import locate_split
@@ -125,3 +125,23 @@ def test_the_doorway_in_view_is_the_nearest_of_the_agents_room_with_the_room_bey
     assert doorway_in_view(house, (-1.0, 0.0, 2.0), 0.0, 6.0, 360.0) is None  # in no room
     with pytest.raises(ValueError, match="max_distance > 0"):
         doorway_in_view(house, (2.0, 0.0, 2.0), 0.0, -1.0, 90.0)
+
+
+def test_door_next_tells_whether_the_doorway_looked_at_opens_into_the_routes_next_room_type():
+    from adageovln.envs.world.subgoals import DOOR_NEXT_M, door_next
+
+    house = _house([])
+    house.doorways = [Doorway((0, 1), "x", (4.0, 2.0), 0.9)]
+    bedroom, hallway = ROOM_TYPES.index("bedroom"), ROOM_TYPES.index("hallway")
+    east, west = -math.pi / 2, math.pi / 2
+    poses = [[2.0, 0.0, 2.0, east],  # the doorway 2 m ahead opens into the bedroom
+             [2.0, 0.0, 2.0, east],
+             [4.0 - DOOR_NEXT_M - 0.5, 0.0, 2.0, east],  # too far
+             [2.0, 0.0, 2.0, west],  # facing away
+             [5.0, 0.0, 2.0, west]]  # from the bedroom it leads back into the kitchen
+    next_rooms = [bedroom, hallway, bedroom, bedroom, bedroom]
+    assert door_next(house, poses, next_rooms, 90.0) == [1, 2, 0, 0, 2]
+    assert door_next(house, poses[4:], [ROOM_TYPES.index("kitchen")], 90.0) == [1]
+    with pytest.raises(ValueError, match="one next room per pose"):
+        door_next(house, poses, next_rooms[:2], 90.0)
+

@@ -106,6 +106,7 @@ def test_route_turns_count_the_turns_to_face_the_route_ahead():
     assert route_turns(route, [[x, 0.0, 1.0, east] for x in (0.3, 1.5, 3.0, 4.5, 5.6)]) == [0, 0, 0, 0, -1]
     assert subgoal_classes("turns") == 24 and subgoal_classes("turns", 30.0) == 12 and subgoal_classes("rooms") == 7
     assert subgoal_classes("distance") == len(GOAL_DISTANCE_EDGES_M) + 1 and subgoal_classes("goal_view") == 2
+    assert subgoal_classes("door_next") == 3
     with pytest.raises(ValueError, match="must be one of"):
         subgoal_classes("doors")
 
@@ -113,8 +114,8 @@ def test_route_turns_count_the_turns_to_face_the_route_ahead():
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     """Synthetic dialogue-ready trajectories with per-frame sub-goal rooms (class = frame index mod 7)
-    route turns (5, none, 23, repeating), goal-distance bins (11 down to 0) and the goal landmark in
-    view from frame 2 on."""
+    route turns (5, none, 23, repeating), goal-distance bins (11 down to 0), the goal landmark in
+    view from frame 2 on and door_next classes 0, 1, 2 repeating."""
     root = tmp_path_factory.mktemp("subgoal_data")
     write_synthetic(root, num_trajectories=3, frames=5, size=64)
     path = root / "annotations.json"
@@ -124,6 +125,7 @@ def data(tmp_path_factory):
         e["route_turns"] = [[5, -1, 23][i % 3] for i in range(len(e["actions"]))]
         e["goal_distance_bins"] = [max(11 - 3 * i, 0) for i in range(len(e["actions"]))]
         e["goal_in_view"] = [int(i >= 2) for i in range(len(e["actions"]))]
+        e["door_next"] = [[0, 1, 2][i % 3] for i in range(len(e["actions"]))]
     path.write_text(json.dumps(entries))
     return root
 
@@ -198,6 +200,12 @@ def test_validation_reports_the_subgoal_accuracy_beside_its_baselines(data):
     assert distance["val_subgoal_near_auc"] == 1.0 and distance["val_subgoal_near_share"] == 0.5
     assert subgoal_metrics(near_first, torch.tensor([7, 8, 0, 2]), "distance")["val_subgoal_near_auc"] == 0.0
     assert "val_subgoal_near_auc" not in subgoal_metrics(near_first, torch.tensor([6, 7, 8, 9]), "distance")
+    # a door_next head is ranked on the turns facing a doorway: "the route's" (1) against "another" (2)
+    door_scores = torch.tensor([[9.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.5]])
+    door = subgoal_metrics(door_scores, torch.tensor([0, 1, 2, 1]), "door_next")
+    assert door["val_subgoal_door_auc"] == 1.0 and door["val_subgoal_accuracy"] == 1.0
+    assert subgoal_metrics(door_scores, torch.tensor([0, 2, 1, 2]), "door_next")["val_subgoal_door_auc"] == 0.0
+    assert "val_subgoal_door_auc" not in subgoal_metrics(door_scores, torch.tensor([0, 0, 0, 0]), "door_next")
 
 
 def test_heads_only_trains_the_head_and_leaves_every_other_weight_as_it_was(data, tmp_path):
@@ -262,6 +270,12 @@ def test_a_distance_head_trains_on_the_goal_distance_bins(data):
     result = held_out_validator(data, max_samples=6, batch=3)(task.policy)
     assert result["val_subgoal_near_share"] == pytest.approx(3 / 5)  # bins 11, 8, 5, 2, 0 per trajectory
     assert 0 <= result["val_subgoal_near_auc"] <= 1
+
+
+def test_a_door_next_head_trains_on_whether_the_doorway_in_view_is_the_routes(data):
+    task = _head_task(data, "door_next", 3, [0, 1, 2])
+    result = held_out_validator(data, max_samples=6, batch=3)(task.policy)
+    assert 0 <= result["val_subgoal_door_auc"] <= 1
 
 
 def test_a_goal_view_head_trains_on_whether_the_frame_sees_the_goal_landmark(data, tmp_path):

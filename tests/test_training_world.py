@@ -258,7 +258,7 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
 
     collect_in_world(world, "r2r", "train", tmp_path / "oracle")
     collected = json.loads((tmp_path / "oracle" / "annotations.json").read_text())
-    fields = ("subgoal_rooms", "route_turns", "goal_distance_bins", "goal_in_view")
+    fields = ("subgoal_rooms", "route_turns", "goal_distance_bins", "goal_in_view", "door_next")
     targets = [{k: e.pop(k) for k in fields} for e in collected]
     (tmp_path / "oracle" / "annotations.json").write_text(json.dumps(collected))  # as collected before the targets
     assert main(["relabel-stop", "--data", str(tmp_path / "oracle"), "--out", str(tmp_path / "r10"),

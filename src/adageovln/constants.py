@@ -14,7 +14,8 @@ DEFAULT_CAMERA_PRESET = "vlnce_224"  # the VLN-CE R2R camera: RGB 224x224, HFOV 
 FUSION_DEPTHS = (11, 17, 23)  # the GFM aggregator depths fused into the VLM (paper §III-B)
 # what a sub-goal head can predict → the per-frame trajectory field holding it (adageovln.envs.world.subgoals)
 SUBGOAL_FIELDS = {"rooms": "subgoal_rooms", "room_words": "subgoal_rooms", "turns": "route_turns",
-                  "distance": "goal_distance_bins", "here": "here_rooms", "goal_view": "goal_in_view"}
+                  "distance": "goal_distance_bins", "here": "here_rooms", "goal_view": "goal_in_view",
+                  "door_next": "door_next"}
 HERE_ROOMS_FIELD = SUBGOAL_FIELDS["here"]  # the room the agent stands in at each frame: also the room hints' source
 # which room a room hint names (`ProcessorConfig.room_source`) → the per-frame trajectory field holding it:
 # the room the agent stands in, or the room its route enters next (an oracle that knows the route)

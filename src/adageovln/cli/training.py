@@ -175,7 +175,8 @@ def _train_args(parser: argparse.ArgumentParser) -> None:
                         "turns (the turns still needed to face the route 1 m ahead, route_turns) or distance (the "
                         "geodesic distance to the goal in bins, goal_distance_bins) or here (the room the agent "
                         "stands in, here_rooms) or goal_view (whether the frame sees the instruction's goal landmark "
-                        "within 3 m, goal_in_view); default rooms")
+                        "within 3 m, goal_in_view) or door_next (whether the doorway in view within 3 m opens into the "
+                        "route's next room type, door_next; relabel-stop writes it); default rooms")
     parser.add_argument("--room-hints", action="store_true",
                         help="every turn's query names the room the agent stands in (' You are in the kitchen.'; needs "
                              "per-frame here_rooms, which relabel-stop writes): the room word becomes a token the "

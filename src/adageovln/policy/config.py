@@ -40,7 +40,8 @@ class PolicyConfig:
       route enters next), "room_words" (the same, scored by the language-model head's logits of the
       room names: `adageovln.policy.room_words`), "turns" (the turns still needed to face the route
       ahead), "distance" (the geodesic distance to the goal, binned), "here" (the room the agent
-      stands in) or "goal_view" (whether the frame sees the instruction's goal landmark within 3 m).
+      stands in), "goal_view" (whether the frame sees the instruction's goal landmark within 3 m) or
+      "door_next" (whether the doorway in view opens into the route's next room type).
     - `subgoal_words`: for "room_words", the names of each class's room (the world's
       `ROOM_NAMES`, saved so that the head is rebuilt from the checkpoint alone); empty otherwise.
     - `match_head`: an auxiliary two-class head at each turn's decision state telling the window's

@@ -23,7 +23,7 @@ radius under `stop_relabel_radius`, and the actions that moved the agent under `
 supervises the relabelled STOP (`adageovln.training.step_samples`).
 
 In the built-in world, an entry with recorded `poses` also gets its per-frame sub-goal targets
-(`subgoal_rooms`, `route_turns`, `goal_distance_bins`: `adageovln.envs.world.subgoals.route_targets`)
+(`subgoal_rooms`, `route_turns`, `goal_distance_bins`, ...: `adageovln.envs.world.subgoals.route_targets`)
 written anew, so trajectories collected before a target existed gain it here.
 """
 

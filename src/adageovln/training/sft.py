@@ -87,7 +87,8 @@ class SFTConfig:
     - `subgoal_target`: which target ("rooms": the room the route enters next, `subgoal_rooms`;
       "turns": the turns still needed to face the route 1 m ahead, `route_turns`; "distance": the
       geodesic distance to the goal in bins, `goal_distance_bins`; "here": the room the agent stands
-      in, `here_rooms`; "goal_view": whether the frame sees the goal landmark within 3 m, `goal_in_view`).
+      in, `here_rooms`; "goal_view": whether the frame sees the goal landmark within 3 m, `goal_in_view`;
+      "door_next": whether the doorway in view opens into the route's next room type, `door_next`).
     - `match_weight`: weight of the instruction-match loss (`adageovln.training.instruction_match`:
       a share `match_fraction` of the samples is shown a second time with another path's
       instruction, actions unsupervised, and a two-class head at every scored turn tells own from
@@ -594,7 +595,9 @@ def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor, kind: str | None
     the commonest class (`val_subgoal_majority`) and the entropy of the targets' distribution
     (`val_subgoal_entropy`). A two-class head adds `val_subgoal_auc`; a goal-distance head (`kind`
     "distance") adds `val_subgoal_near_auc`, the AUC of its P(goal within the 3 m success radius)
-    (`near_goal_probability`) for the turns that are, and their share `val_subgoal_near_share`.
+    (`near_goal_probability`) for the turns that are, and their share `val_subgoal_near_share`; a
+    `door_next` head adds `val_subgoal_door_auc`, on the turns that face a doorway the AUC of its
+    logit of "the route's next room" over "another room" for the doorways that are the route's.
     Empty when no turn has a target."""
     has = target >= 0
     if not bool(has.any()):
@@ -611,6 +614,10 @@ def subgoal_metrics(scores: torch.Tensor, target: torch.Tensor, kind: str | None
         near = target < near_goal_bins()
         out["val_subgoal_near_share"] = float(near.double().mean())
         out["val_subgoal_near_auc"] = rank_auc(near_goal_probability(torch.softmax(scores, dim=1)), near)
+    if kind == "door_next":
+        door = target > 0
+        if bool(door.any()):
+            out["val_subgoal_door_auc"] = rank_auc(scores[door, 1] - scores[door, 2], target[door] == 1)
     return {k: v for k, v in out.items() if v is not None}
 
 

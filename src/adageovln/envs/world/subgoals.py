@@ -32,7 +32,14 @@ positions), which the room hints of a dialogue policy name (`ProcessorConfig.roo
 `GOAL_VIEW_M` (the success radius) in the camera's field of view, else 0 (`envs.world.goal_view`;
 for a goal named by its room, standing in that room). It is what a STOP the view can tell needs:
 the goal's phrase from the instruction and the object from the frame.
-`route_targets` gives the five targets of one trajectory, as collection and STOP relabelling
+`door_next` is the sixth: whether the doorway the frame looks at is the one the route takes, by
+the words' measure. Of the agent's room's doorways whose centre is in the field of view within
+`DOOR_NEXT_M`, the nearest (`goal_view.doorway_in_view`): class 0 where there is none, 1 where it
+opens into a room of the type the route enters next (the frame's `subgoal_rooms`), 2 where it opens
+into another type. It is the comparison the explorer teacher makes at each look (the room beyond,
+from the frame, against the route's next room, from the instruction), asked at every frame that
+faces a doorway instead of at the looks alone.
+`route_targets` gives the six targets of one trajectory, as collection and STOP relabelling
 store them.
 
 `route_rooms_walked` says how far a walk got along its route's rooms (`room_sequence`: the rooms
@@ -53,6 +60,8 @@ TURN_AHEAD_M = 1.0  # how far along the route `route_turns` aims
 TURN_MIN_M = 0.3  # closer than this to the aim point the direction is undefined: no target
 GOAL_DISTANCE_EDGES_M = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.5, 8.0, 10.0)  # `goal_distance_bins`
 GOAL_VIEW_M = 3.0  # `goal_in_view`: how near the goal landmark must be (the VLN-CE success radius)
+DOOR_NEXT_M = 3.0  # `door_next`: how near the doorway looked at must be (m)
+DOOR_NEXT_CLASSES = ("no doorway", "the route's next room", "another room")  # `door_next` class names
 
 
 def route_waypoints(env, episode) -> np.ndarray:
@@ -129,6 +138,8 @@ def subgoal_classes(target: str, turn_angle_deg: float = 15.0) -> int:
         return len(GOAL_DISTANCE_EDGES_M) + 1
     if target == "goal_view":
         return 2
+    if target == "door_next":
+        return len(DOOR_NEXT_CLASSES)
     return len(ROOM_TYPES) if target in ("rooms", "room_words", "here") else int(round(360.0 / turn_angle_deg))
 
 
@@ -198,6 +209,25 @@ class NextRoomOracle:
         return self._room
 
 
+def door_next(house: House, poses, next_rooms, hfov_deg: float) -> list[int]:
+    """Per pose (`poses` [T, 4] rows [x, y, z, heading]) its `door_next` class (module docstring),
+    given the ROOM_TYPES index of the room the route enters next at each frame (`next_rooms` [T],
+    `subgoal_rooms`); the camera's horizontal field of view `hfov_deg`."""
+    from adageovln.envs.world.goal_view import doorway_in_view
+
+    rows = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
+    if len(next_rooms) != len(rows):
+        raise ValueError(f"door_next needs one next room per pose, got {len(next_rooms)} for {len(rows)} poses")
+    out = []
+    for row, nxt in zip(rows, next_rooms, strict=True):
+        seen = doorway_in_view(house, row[:3], float(row[3]), DOOR_NEXT_M, hfov_deg)
+        if seen is None:
+            out.append(0)
+        else:
+            out.append(1 if ROOM_TYPES.index(house.rooms[seen[1]].type) == int(nxt) else 2)
+    return out
+
+
 def route_turns(waypoints, poses, turn_angle_deg: float = 15.0) -> list[int]:
     """Per pose (`poses` [T, 4] rows [x, y, z, heading], heading in radians, frames in order) the
     class of the turns still needed to face the route `TURN_AHEAD_M` ahead (module docstring):
@@ -245,7 +275,7 @@ def near_goal_probability(probs, radius: float = SUCCESS_DISTANCE):
 
 
 def route_targets(env, episode, poses) -> dict[str, list[int]]:
-    """The five sub-goal targets of one trajectory of `episode` in the world env `env` (reset to
+    """The six sub-goal targets of one trajectory of `episode` in the world env `env` (reset to
     `episode`, so its goal is loaded), keyed by their trajectory extra field (`SUBGOAL_FIELDS`);
     `poses` [T, 4] as recorded."""
     from adageovln.envs.world.goal_view import GoalView
@@ -253,7 +283,9 @@ def route_targets(env, episode, poses) -> dict[str, list[int]]:
     waypoints = route_waypoints(env, episode)
     rows = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
     view = GoalView(env.house, episode.goal_position)
-    return {SUBGOAL_FIELDS["rooms"]: subgoal_rooms(env.house, waypoints, rows[:, :3]),
+    next_rooms = subgoal_rooms(env.house, waypoints, rows[:, :3])
+    return {SUBGOAL_FIELDS["rooms"]: next_rooms,
+            SUBGOAL_FIELDS["door_next"]: door_next(env.house, rows, next_rooms, env.camera.hfov_deg),
             SUBGOAL_FIELDS["here"]: room_types(env.house, rows[:, :3]).tolist(),
             SUBGOAL_FIELDS["turns"]: route_turns(waypoints, rows, env.config.agent.turn_angle_deg),
             SUBGOAL_FIELDS["distance"]: goal_distance_bins([env.distance_to_goal(p) for p in rows[:, :3]]),
