@@ -138,6 +138,17 @@ def test_the_rooms_target_is_the_room_type_at_each_pose(tmp_path):
     write_synthetic(plain, num_trajectories=1, frames=3, size=64)
     with pytest.raises(DatasetError, match="no scene_id"):
         rooms(Trajectories(plain).entries[0])
+    # the held-out set's targets come from its own build where one is given
+    from adageovln.policy import AdaGeoVLNPolicy
+
+    policy = AdaGeoVLNPolicy.from_preset("tiny").eval()
+    config = ProbeConfig(epochs=1, target="rooms")
+    traj = tmp_path / "traj"
+    same = action_probe(traj, None, traj, None, config, world=tmp_path / "world", policy=policy,
+                        val_world=tmp_path / "world")
+    assert same["samples"]["val"] == sum(e.num_frames for e in Trajectories(traj).entries)
+    with pytest.raises(DatasetError, match="scenes/ folder"):
+        action_probe(traj, None, traj, None, config, world=tmp_path / "world", policy=policy, val_world=traj)
 
 
 def _posed_world(tmp_path):
@@ -219,6 +230,35 @@ def test_image_token_features_are_the_policys_own_tokens(tmp_path):
     assert result["samples"]["val"] == 8 and result["features"] == 2 * width
     with pytest.raises(ConfigError, match="feature cache of both trajectory sets.*--val-cache"):
         action_probe(tmp_path / "traj", None, tmp_path / "traj", None, ProbeConfig(epochs=2))
+
+
+def test_marked_only_probes_the_weighted_frames_alone_and_encodes_only_them(tmp_path):
+    from adageovln.data.annotations import write_linked_root
+    from adageovln.policy import AdaGeoVLNPolicy
+    from adageovln.training.action_probe import marked_frames_only
+    from adageovln.training.frame_weights import scale_frames
+
+    write_synthetic(tmp_path / "traj", num_trajectories=2, frames=4, size=64)
+    entries = Trajectories(tmp_path / "traj").entries
+    marked = {0: [1, 3], 1: [2]}  # trajectory index -> weighted frames
+    write_linked_root(tmp_path / "traj", tmp_path / "marked",
+                      [scale_frames(e, marked[i], 2.0) for i, e in enumerate(entries)])
+    targets = marked_frames_only(frame_targets("actions"))
+    marked_entries = Trajectories(tmp_path / "marked").entries
+    labels = [e.step_labels() for e in entries]
+    assert targets(marked_entries[0]) == [-1, labels[0][1], -1, labels[0][3]]
+    assert targets(entries[0]) == [-1] * 4  # no frame_weights: nothing marked
+    torch.manual_seed(0)
+    policy = AdaGeoVLNPolicy.from_preset("tiny").eval()
+    every, _ = image_token_features(tmp_path / "traj", policy, pooled=False)
+    tokens, y = image_token_features(tmp_path / "marked", policy, pooled=False, targets=targets)
+    assert y.tolist() == [labels[0][1], labels[0][3], labels[1][2]]
+    assert torch.allclose(tokens, every[[1, 3, 4 + 2]], atol=1e-5)  # the same tokens as encoding every frame
+    config = ProbeConfig(epochs=2, readout="token_mean", marked_only=True)
+    result = action_probe(tmp_path / "marked", None, tmp_path / "marked", None, config, policy=policy)
+    assert result["samples"] == {"train": 3, "val": 3}
+    with pytest.raises(DatasetError, match="no frame has a class.*mark-looks"):
+        action_probe(tmp_path / "traj", None, tmp_path / "marked", None, config, policy=policy)
 
 
 def test_probe_actions_cli_needs_the_caches_or_a_policy(tmp_path, capsys):

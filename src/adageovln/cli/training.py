@@ -491,12 +491,16 @@ def _probe_args(parser: argparse.ArgumentParser) -> None:
                              "the category of the nearest landmark in view or its colour, or the room the nearest "
                              "doorway in view opens into (the last four: built-in world trajectories; need --world)")
     parser.add_argument("--world", help="the world build (adageovln world build --out) whose houses --target "
-                                        "rooms|objects reads")
+                                        "rooms|objects|colors|doors reads")
+    parser.add_argument("--val-world", help="the world build of --val-data where it is another than --world")
     parser.add_argument("--view-m", type=float, default=3.0,
                         help="--target objects|colors: the farthest a landmark may stand from the agent (m)")
     parser.add_argument("--hfov", type=float, default=90.0,
                         help="--target objects|colors: the camera's horizontal field of view in degrees (default: the "
                              "VLN-CE R2R camera, collect-trajectories' default)")
+    parser.add_argument("--marked-only", action="store_true",
+                        help="probe only the frames whose frame_weights differ from 1 (both roots), e.g. the frames "
+                             "of roots written by mark-looks where the explorer teacher looked through a doorway")
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--lr", type=float, default=1e-3)
@@ -512,13 +516,14 @@ def _probe_run(args: argparse.Namespace) -> int:
     set_threads(args)
     config = ProbeConfig(depth=args.depth, epochs=args.epochs, batch=args.batch, lr=args.lr, train_limit=args.limit,
                          readout=args.readout, position=not args.no_position, target=args.target,
-                         view_m=args.view_m, hfov_deg=args.hfov)
+                         view_m=args.view_m, hfov_deg=args.hfov, marked_only=args.marked_only)
     policy = None
     if args.policy is not None:
         from adageovln.policy import AdaGeoVLNPolicy
 
         policy = AdaGeoVLNPolicy.from_pretrained(args.policy).eval()
-    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world, policy=policy)
+    result = action_probe(args.data, args.cache, args.val_data, args.val_cache, config, world=args.world, policy=policy,
+                          val_world=args.val_world)
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     what = TARGET_DESCRIPTIONS[args.target]

@@ -37,6 +37,11 @@ With a policy (`action_probe(..., policy=...)`) the inputs are that policy's own
 instead (its VLM vision tower and merger, `AdaGeoVLNPolicy.encode_images`, what the decoder reads
 for a frame before any fusion Δ): `linear` then reads the mean token and its change from the
 previous frame, `token_mean` the tokens.
+
+With `marked_only` only the frames whose `frame_weights` differ from 1 are probed (both sets):
+on roots written by `mark-looks`, the frames where the explorer teacher looked through a doorway,
+so the doors target asks what a policy's tokens tell of the room beyond at the moment it must
+decide.
 """
 
 from __future__ import annotations
@@ -76,6 +81,7 @@ class ProbeConfig:
     hidden: int = 64  # token_mean: width of the per-token MLP
     position: bool = True  # token_mean: add a learned embedding per token position
     target: str = "actions"  # or "rooms", "objects", "colors" (see the module doc)
+    marked_only: bool = False  # only the frames whose frame_weights differ from 1 (see the module doc)
     view_m: float = 3.0  # objects / colors: how far a landmark may stand from the agent
     hfov_deg: float = 90.0  # objects / colors: the camera's horizontal field of view (the VLN-CE R2R camera's)
 
@@ -163,6 +169,25 @@ def frame_targets(target: str, world: str | Path | None = None, view_m: float = 
     return {"rooms": rooms, "objects": objects, "colors": colors, "doors": doors}[target]
 
 
+def marked_frames_only(targets: Callable[[Annotation], list[int]]) -> Callable[[Annotation], list[int]]:
+    """`targets` with every frame whose `frame_weights` entry is 1 (or that has none) given no class (-1)."""
+    from adageovln.training.frame_weights import read_frame_weights
+
+    def marked(entry: Annotation) -> list[int]:
+        weights = read_frame_weights(entry) or [1.0] * entry.num_frames
+        return [y if w != 1.0 else -1 for y, w in zip(targets(entry), weights, strict=True)]
+
+    return marked
+
+
+def _stacked(xs: list[torch.Tensor], ys: list[int], data: str | Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """The probe inputs of every kept frame of `data`, or one clear error when no frame has a class."""
+    if not ys:
+        raise DatasetError(f"{data}: no frame has a class for this probe (with --marked-only: no frame_weights other "
+                           "than 1; mark the root first, e.g. adageovln mark-looks)")
+    return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
+
+
 def _cached_grids(data: str | Path, cache: str | Path, depth: int, limit: int | None,
                   targets: Callable[[Annotation], list[int]]):
     """Per trajectory of `data` (its first `limit`): (features `[T, grid_h · grid_w, 2C]` float32
@@ -214,7 +239,7 @@ def probe_features(data: str | Path, cache: str | Path, depth: int, pool: tuple[
         x, y = _kept(_with_change(pooled), labels)
         xs.append(x)
         ys.extend(y)
-    return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
+    return _stacked(xs, ys, data)
 
 
 def token_features(data: str | Path, cache: str | Path, depth: int, limit: int | None = None,
@@ -226,7 +251,7 @@ def token_features(data: str | Path, cache: str | Path, depth: int, limit: int |
         x, y = _kept(group_2x2(tokens, rows, cols), labels)
         xs.append(x)
         ys.extend(y)
-    return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
+    return _stacked(xs, ys, data)
 
 
 @torch.no_grad()
@@ -235,22 +260,28 @@ def image_token_features(data: str | Path, policy, pooled: bool, limit: int | No
     """Probe inputs from `policy`'s image tokens, frames in the order of `probe_features` (the
     frames `targets` gives a class): (X, y `[samples]`), X the tokens `[samples, tokens_per_image, D]`
     (`token_mean`), or with `pooled` the mean token and its change from the previous frame (zero at
-    a trajectory's first frame), `[samples, 2D]` (`linear`)."""
+    a trajectory's first frame), `[samples, 2D]` (`linear`). Without `pooled` only the frames with
+    a class are encoded."""
     trajectories = _first_trajectories(data, limit)
     targets = targets or frame_targets("actions")
     xs, ys = [], []
     for j, entry in enumerate(trajectories.entries):
-        frames = list(range(entry.num_frames))
+        labels = targets(entry)
+        # the change from the previous frame needs every frame; the tokens alone only the kept ones
+        frames = list(range(entry.num_frames)) if pooled else [i for i, y in enumerate(labels) if y >= 0]
+        if not frames:
+            continue
         pixels = torch.cat([policy.processor.preprocess(np.ascontiguousarray(rgb))[1]
                             for rgb in trajectories.rgb(j, frames)])
         tokens = policy.encode_images(pixels.to(policy.device, policy.dtype), len(frames)).float().cpu()
         tokens = tokens.reshape(len(frames), -1, tokens.shape[-1])
         if pooled:
-            tokens = _with_change(tokens.mean(1))
-        x, y = _kept(tokens, targets(entry))
+            x, y = _kept(_with_change(tokens.mean(1)), labels)
+        else:
+            x, y = tokens, [labels[i] for i in frames]
         xs.append(x)
         ys.extend(y)
-    return torch.cat(xs), torch.tensor(ys, dtype=torch.long)
+    return _stacked(xs, ys, data)
 
 
 def fit_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor, y_val: torch.Tensor,
@@ -293,26 +324,34 @@ def fit_probe(x_train: torch.Tensor, y_train: torch.Tensor, x_val: torch.Tensor,
 
 
 def action_probe(data: str | Path, cache: str | Path | None, val_data: str | Path, val_cache: str | Path | None,
-                 config: ProbeConfig | None = None, world: str | Path | None = None, policy=None) -> dict:
+                 config: ProbeConfig | None = None, world: str | Path | None = None, policy=None,
+                 val_world: str | Path | None = None) -> dict:
     """`fit_probe` on the features of two trajectory sets (train on `data`, score `val_data`):
     their cached GFM features at `config.depth`, or with `policy` its image tokens (the caches are
-    then not read); `world`: the world build whose houses the "rooms" and "objects" targets read."""
+    then not read); `world`: the world build whose houses the world targets ("rooms", "objects",
+    ...) read, `val_world` the held-out set's where it comes from another build (default `world`)."""
     config = config or ProbeConfig()
-    targets = frame_targets(config.target, world, config.view_m, config.hfov_deg)
+
+    def of(build):
+        targets = frame_targets(config.target, build, config.view_m, config.hfov_deg)
+        return marked_frames_only(targets) if config.marked_only else targets
+
+    targets = of(world)
+    val_targets = targets if val_world is None else of(val_world)
     if policy is not None:
         pooled = config.readout == "linear"
         x_train, y_train = image_token_features(data, policy, pooled, config.train_limit, targets)
-        x_val, y_val = image_token_features(val_data, policy, pooled, targets=targets)
+        x_val, y_val = image_token_features(val_data, policy, pooled, targets=val_targets)
     elif cache is None or val_cache is None:
         raise ConfigError("the action probe reads cached GFM features: give the feature cache of both trajectory "
                           "sets (probe-actions --cache and --val-cache, made by adageovln cache-features), or a "
                           "policy to probe its image tokens (--policy CKPT)")
     elif config.readout == "linear":
         x_train, y_train = probe_features(data, cache, config.depth, config.pool, config.train_limit, targets)
-        x_val, y_val = probe_features(val_data, val_cache, config.depth, config.pool, targets=targets)
+        x_val, y_val = probe_features(val_data, val_cache, config.depth, config.pool, targets=val_targets)
     else:
         x_train, y_train = token_features(data, cache, config.depth, config.train_limit, targets)
-        x_val, y_val = token_features(val_data, val_cache, config.depth, targets=targets)
+        x_val, y_val = token_features(val_data, val_cache, config.depth, targets=val_targets)
     result = fit_probe(x_train, y_train, x_val, y_val, config)
     result["config"] = dataclasses.asdict(config)
     return result
