@@ -34,7 +34,10 @@
 # world_v4's 1,536 oracle trajectories of 512 more new houses and their caches (houses_v4);
 # session 36: the explorer teacher's trajectories of world_v4's paths 0-767 and of 80 val_unseen paths,
 # their look frames, 400 SFT steps on them from s34_v3w_sft600, teacher-forced, gate C3 argmax and with
-# session 32's rules, its never-stopping walk; the same steps with the look frames weighted (explorer).
+# session 32's rules, its never-stopping walk; the same steps with the look frames weighted (explorer);
+# session 37: the room beyond a doorway at the explorer's looks probed from two towers, a DAgger round of
+# s36_x400 labelled by the explorer, 300 steps on it with and without a door_next head, teacher-forced on
+# the looks, gate C3; 300 steps told the route's next room (explorer_dagger).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -53,7 +56,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3, near_doors, houses_v4, explorer. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4, explorer, explorer_dagger. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -65,7 +68,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3 near_doors houses_v4 explorer)
+        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -706,6 +709,59 @@ explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s36_x400_looks_vu100h")
 }
 
+explorer_dagger() {  # session 37: what two towers' image tokens tell of the room beyond a doorway at the explorer's
+                     # looks; the explorer roots relabelled anew (they gain door_next) and the val looks marked again;
+                     # s36_x400 drives 128 world_v4 train paths alone, never stopping, turning when blocked, the
+                     # explorer labelling (DAgger); 300 steps from s36_x400 on the roots and the round, with and without
+                     # a door_next head (side by side); both teacher-forced on the looks, gate C3 (argmax); 300 steps
+                     # on the roots told the route's next room (oracle hints, never taught), teacher-forced on the looks
+    mkdir -p "$R/s37"
+    local probe=(probe-actions --data "$R/traj_v4x_looks/train_a" --val-data "$R/traj_x_val_looks/val_a"
+                 --world "$R/world_v4" --val-world "$WORLD" --target doors --readout token_mean --marked-only --threads 1)
+    both "${CLI[*]} ${probe[*]} --policy $R/s36_x400/final --out $R/s37/probe_peek_doors_s36_x400.json" \
+         "${CLI[*]} ${probe[*]} --policy $R/s35/visdoors1500/final --out $R/s37/probe_peek_doors_visdoors1500.json"
+    local part policy
+    for part in a b; do
+        [[ -e $R/traj_v4x_rtd2/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
+            --data "$R/traj_v4x/train_$part" --out "$R/traj_v4x_rtd2/train_$part" --episodes "$R/world_v4" \
+            --split train --radius 1.0
+        [[ -e $R/traj_x_val_rtd2/val_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
+            --data "$R/traj_x_val/val_$part" --out "$R/traj_x_val_rtd2/val_$part" --episodes "$WORLD" \
+            --split val_unseen --radius 1.0
+    done
+    [[ -e $R/traj_x_val_looks2/val_b/annotations.json ]] || "${CLI[@]}" mark-looks \
+        --data "$R"/traj_x_val_rtd2/val_{a,b} --episodes "$WORLD" --split val_unseen --weight 2 --out "$R/traj_x_val_looks2"
+    local c="${CLI[*]} collect-trajectories --episodes $R/world_v4 --split train --mode dagger --teacher explorer \
+--policy $R/s36_x400/final --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf \
+--learner-turn-when-blocked --threads 1"
+    both "$c --paths 768:832 --features $R/cache_xd_a --out $R/traj_xd_a --seed 51" \
+         "$c --paths 1152:1216 --features $R/cache_xd_b --out $R/traj_xd_b --seed 52"
+    for part in a b; do
+        [[ -e $R/traj_xd_${part}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_xd_$part" \
+            --out "$R/traj_xd_${part}_d" --episodes "$R/world_v4" --split train --radius 1.0
+    done
+    both "bash $SELF _xdarm $R/s37_xd300" "bash $SELF _xdarm $R/s37_xd300_door --subgoal-weight 0.5 --subgoal-target door_next"
+    for policy in s36_x400 s37_xd300 s37_xd300_door; do
+        for part in a b; do
+            "${CLI[@]}" validate-sft --policy "$R/$policy/final" --data "$R/traj_x_val_looks2/val_$part" \
+                --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
+                --out "$R/s37/val_looks_${policy}_$part.json"
+        done
+    done
+    for policy in s37_xd300 s37_xd300_door; do
+        "${CLI[@]}" "${C3[@]}" --checkpoint "$R/$policy/final" --workers 2 $(resumed "$R/eval_${policy}_vu100h")
+    done
+    policy=$R/s37_x300_next
+    "${CLI[@]}" train --init "$R/s36_x400/final" --data "$R"/traj_v4x_rtd2/train_{a,b} --cache "$R"/cache_v4x_train_{a,b} \
+        --room-hints --room-source next --room-weight 0 --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 \
+        --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
+    for part in a b; do
+        "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks2/val_$part" \
+            --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
+            --out "$R/s37/val_looks_s37_x300_next_$part.json"
+    done
+}
+
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
                 # a seed other than 0 makes houses none of world_v2's), the oracle trajectories of its PATHS train
                 # paths in two roots traj_TAG/train_{a,b}, STOP relabelled within 1 m (traj_TAG_rtd), their caches
@@ -740,6 +796,11 @@ case ${1:-} in  # the pieces run by the stages above in a child process
         "${CLI[@]}" train --init "$R/s33/visviews3000/final" --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" \
             --threads 1 --max-steps 600 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 --out "$out" \
             $(run_resumed "$out") "$@"
+        exit 0 ;;
+    _xdarm) out=$2; shift 2  # explorer_dagger's arms: the explorer roots and the DAgger round, from s36_x400
+        "${CLI[@]}" train --init "$R/s36_x400/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
+            --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} --threads 1 --max-steps 300 --batch 8 --lr 5e-4 \
+            --class-balance 0.25 --save-every 25 --out "$out" $(run_resumed "$out") "$@"
         exit 0 ;;
     _hint) out=$2; shift 2; resume=(); [[ -d $out/checkpoints ]] && resume=(--resume)
         "${CLI[@]}" train --init checkpoints/small --data "${ORACLE_DATA[@]}" --cache "${ORACLE_CACHE[@]}" --threads 1 \
