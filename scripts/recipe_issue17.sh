@@ -127,6 +127,11 @@ relabel_root() {  # relabel_root ROOT SPLIT: STOP within 1 m and the per-frame t
         --out "$R/traj_v5_rtd/$1" --episodes "$WORLD" --split "$2" --radius 1.0
 }
 
+relabel_once() {  # relabel_once SRC DST WORLD SPLIT: STOP within 1 m and the per-frame targets, unless DST exists
+    [[ -e $2/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$1" --out "$2" --episodes "$3" --split "$4" \
+        --radius 1.0
+}
+
 oracle() {  # train paths 0-339 in two roots (one cache process each later), val_unseen for validation
     local c="${CLI[*]} collect-trajectories --episodes $WORLD --threads 1"
     both "$c --split train --paths 0:200 --out $R/traj_v5/train_a" \
@@ -649,6 +654,15 @@ houses_v4() {  # session 35 (started in session 34): world_v4 (seed 2: 512 more 
     new_houses "$R/world_v4" 2 512 1536 v4w
 }
 
+val_looks() {  # val_looks POLICY LOOKS OUT: POLICY/final teacher-forced on the windows with a look of LOOKS/val_{a,b}
+               # (the 80 val_unseen explorer walks, mark-looks), into OUT_a.json and OUT_b.json
+    local part
+    for part in a b; do
+        "${CLI[@]}" validate-sft --policy "$1/final" --data "$2/val_$part" --cache "$R/cache_x_val_$part" \
+            --max-samples 128 --marked-windows-only --threads 2 --out "${3}_$part.json"
+    done
+}
+
 explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher explorer) on world_v4's train
               # paths 0-767 and on 80 val_unseen paths (one instruction each), STOP relabelled within 1 m, caches,
               # the frames after its looks through a doorway marked (val); 400 SFT steps from s34_v3w_sft600 on
@@ -660,12 +674,8 @@ explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher
     both "$c --episodes $WORLD --split val_unseen --one-per-path --paths 0:40 --out $R/traj_x_val/val_a" \
          "$c --episodes $WORLD --split val_unseen --one-per-path --paths 40:80 --out $R/traj_x_val/val_b"
     for part in a b; do
-        [[ -e $R/traj_v4x_rtd/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
-            --data "$R/traj_v4x/train_$part" --out "$R/traj_v4x_rtd/train_$part" --episodes "$R/world_v4" \
-            --split train --radius 1.0
-        [[ -e $R/traj_x_val_rtd/val_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
-            --data "$R/traj_x_val/val_$part" --out "$R/traj_x_val_rtd/val_$part" --episodes "$WORLD" \
-            --split val_unseen --radius 1.0
+        relabel_once "$R/traj_v4x/train_$part" "$R/traj_v4x_rtd/train_$part" "$R/world_v4" train
+        relabel_once "$R/traj_x_val/val_$part" "$R/traj_x_val_rtd/val_$part" "$WORLD" val_unseen
     done
     c="${CLI[*]} cache-features --gfm $GFM --threads 1"
     both "$c --data $R/traj_v4x/train_a --out $R/cache_v4x_train_a" "$c --data $R/traj_v4x/train_b --out $R/cache_v4x_train_b"
@@ -677,11 +687,7 @@ explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher
         --cache "$R"/cache_v4x_train_{a,b} --threads "$SFT_THREADS" --max-steps 400 --batch 8 --lr 5e-4 \
         --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
     for policy in "$R/s34_v3w_sft600" "$R/s36_x400"; do
-        for part in a b; do
-            "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks/val_$part" \
-                --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
-                --out "$R/s36/val_looks_$(basename "$policy")_$part.json"
-        done
+        val_looks "$policy" "$R/traj_x_val_looks" "$R/s36/val_looks_$(basename "$policy")"
     done
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s36_x400/final" --workers 2 $(resumed "$R/eval_s36_x400_vu100h")
     # its walk never stopping (200 steps, turning when blocked), scored by the STOP rules; C3 with session 32's rules
@@ -699,11 +705,7 @@ explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher
     "${CLI[@]}" train --init "$R/s34_v3w_sft600/final" --data "$R"/traj_v4x_looks/train_{a,b} \
         --cache "$R"/cache_v4x_train_{a,b} --threads "$SFT_THREADS" --max-steps 400 --batch 8 --lr 5e-4 \
         --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
-    for part in a b; do
-        "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks/val_$part" \
-            --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
-            --out "$R/s36/val_looks_s36_x400_looks_$part.json"
-    done
+    val_looks "$policy" "$R/traj_x_val_looks" "$R/s36/val_looks_s36_x400_looks"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --turn-when-blocked --stop-after-forward 28 \
         $(resumed "$R/eval_s36_x400_looks_vu100h_tb_saf28")
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s36_x400_looks_vu100h")
@@ -722,12 +724,8 @@ explorer_dagger() {  # session 37: what two towers' image tokens tell of the roo
          "${CLI[*]} ${probe[*]} --policy $R/s35/visdoors1500/final --out $R/s37/probe_peek_doors_visdoors1500.json"
     local part policy
     for part in a b; do
-        [[ -e $R/traj_v4x_rtd2/train_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
-            --data "$R/traj_v4x/train_$part" --out "$R/traj_v4x_rtd2/train_$part" --episodes "$R/world_v4" \
-            --split train --radius 1.0
-        [[ -e $R/traj_x_val_rtd2/val_$part/annotations.json ]] || "${CLI[@]}" relabel-stop \
-            --data "$R/traj_x_val/val_$part" --out "$R/traj_x_val_rtd2/val_$part" --episodes "$WORLD" \
-            --split val_unseen --radius 1.0
+        relabel_once "$R/traj_v4x/train_$part" "$R/traj_v4x_rtd2/train_$part" "$R/world_v4" train
+        relabel_once "$R/traj_x_val/val_$part" "$R/traj_x_val_rtd2/val_$part" "$WORLD" val_unseen
     done
     [[ -e $R/traj_x_val_looks2/val_b/annotations.json ]] || "${CLI[@]}" mark-looks \
         --data "$R"/traj_x_val_rtd2/val_{a,b} --episodes "$WORLD" --split val_unseen --weight 2 --out "$R/traj_x_val_looks2"
@@ -737,16 +735,11 @@ explorer_dagger() {  # session 37: what two towers' image tokens tell of the roo
     both "$c --paths 768:832 --features $R/cache_xd_a --out $R/traj_xd_a --seed 51" \
          "$c --paths 1152:1216 --features $R/cache_xd_b --out $R/traj_xd_b --seed 52"
     for part in a b; do
-        [[ -e $R/traj_xd_${part}_d/annotations.json ]] || "${CLI[@]}" relabel-stop --data "$R/traj_xd_$part" \
-            --out "$R/traj_xd_${part}_d" --episodes "$R/world_v4" --split train --radius 1.0
+        relabel_once "$R/traj_xd_$part" "$R/traj_xd_${part}_d" "$R/world_v4" train
     done
     both "bash $SELF _xdarm $R/s37_xd300" "bash $SELF _xdarm $R/s37_xd300_door --subgoal-weight 0.5 --subgoal-target door_next"
     for policy in s36_x400 s37_xd300 s37_xd300_door; do
-        for part in a b; do
-            "${CLI[@]}" validate-sft --policy "$R/$policy/final" --data "$R/traj_x_val_looks2/val_$part" \
-                --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
-                --out "$R/s37/val_looks_${policy}_$part.json"
-        done
+        val_looks "$R/$policy" "$R/traj_x_val_looks2" "$R/s37/val_looks_$policy"
     done
     for policy in s37_xd300 s37_xd300_door; do
         "${CLI[@]}" "${C3[@]}" --checkpoint "$R/$policy/final" --workers 2 $(resumed "$R/eval_${policy}_vu100h")
@@ -755,11 +748,7 @@ explorer_dagger() {  # session 37: what two towers' image tokens tell of the roo
     "${CLI[@]}" train --init "$R/s36_x400/final" --data "$R"/traj_v4x_rtd2/train_{a,b} --cache "$R"/cache_v4x_train_{a,b} \
         --room-hints --room-source next --room-weight 0 --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 \
         --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
-    for part in a b; do
-        "${CLI[@]}" validate-sft --policy "$policy/final" --data "$R/traj_x_val_looks2/val_$part" \
-            --cache "$R/cache_x_val_$part" --max-samples 128 --marked-windows-only --threads 2 \
-            --out "$R/s37/val_looks_s37_x300_next_$part.json"
-    done
+    val_looks "$policy" "$R/traj_x_val_looks2" "$R/s37/val_looks_s37_x300_next"
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
