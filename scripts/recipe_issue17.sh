@@ -744,6 +744,13 @@ explorer_dagger() {  # session 37: what two towers' image tokens tell of the roo
     for policy in s37_xd300 s37_xd300_door; do
         "${CLI[@]}" "${C3[@]}" --checkpoint "$R/$policy/final" --workers 2 $(resumed "$R/eval_${policy}_vu100h")
     done
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s37_xd300/final" --workers 2 --turn-when-blocked \
+        $(resumed "$R/eval_s37_xd300_vu100h_tb")
+    # the door arm's walk never stopping (200 steps, turning when blocked), scored by the STOP rules
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s37_xd300_door/final" --workers 2 --max-steps 200 --stop-threshold inf \
+        --turn-when-blocked $(resumed "$R/eval_s37_xd300_door_never200_tb")
+    "${CLI[@]}" stop-rules "$R/eval_s37_xd300_door_never200_tb" --min-forward 0 10 20 28 --goal-view 2.5 3 \
+        --out "$R/eval_s37_xd300_door_never200_tb.rules.json"
     policy=$R/s37_x300_next
     "${CLI[@]}" train --init "$R/s36_x400/final" --data "$R"/traj_v4x_rtd2/train_{a,b} --cache "$R"/cache_v4x_train_{a,b} \
         --room-hints --room-source next --room-weight 0 --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 \
