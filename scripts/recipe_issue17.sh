@@ -751,6 +751,13 @@ explorer_dagger() {  # session 37: what two towers' image tokens tell of the roo
         --turn-when-blocked $(resumed "$R/eval_s37_xd300_door_never200_tb")
     "${CLI[@]}" stop-rules "$R/eval_s37_xd300_door_never200_tb" --min-forward 0 10 20 28 --goal-view 2.5 3 \
         --out "$R/eval_s37_xd300_door_never200_tb.rules.json"
+    "${CLI[@]}" stop-rules "$R/eval_s37_xd300_door_never200_tb" --min-forward 0 20 --thresholds 0.15 0.25 0.35 0.5
+    # the same walk on 40 val_seen episodes, the rules scored there (where a rule would have to be chosen)
+    "${CLI[@]}" eval --data-dir "$WORLD" --split val_seen --num-episodes 40 --episode-selection houses --threads 1 \
+        --no-progress --checkpoint "$R/s37_xd300_door/final" --workers 2 --max-steps 200 --stop-threshold inf \
+        --turn-when-blocked $(resumed "$R/eval_s37_xd300_door_never200_tb_vs40")
+    "${CLI[@]}" stop-rules "$R/eval_s37_xd300_door_never200_tb_vs40" --min-forward 0 20 --thresholds 0.15 0.25 0.35 0.5 \
+        --goal-view 2.5 --out "$R/eval_s37_xd300_door_never200_tb_vs40.rules.json"
     policy=$R/s37_x300_next
     "${CLI[@]}" train --init "$R/s36_x400/final" --data "$R"/traj_v4x_rtd2/train_{a,b} --cache "$R"/cache_v4x_train_{a,b} \
         --room-hints --room-source next --room-weight 0 --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 \
