@@ -472,13 +472,13 @@ def marked_accuracy(predicted: torch.Tensor, target: torch.Tensor, marked: torch
     (`val_marked_acc_TURN_LEFT`, `val_marked_labels_TURN_LEFT`, ...). Empty when no turn is marked."""
     if not bool(marked.any()):
         return {}
-    out = {"val_marked_accuracy": float((predicted[marked] == target[marked]).float().mean()),
-           "val_marked_labels": float(marked.sum())}
-    for action, name in enumerate(ACTION_NAMES):
-        subset = marked & (target == action)
-        if bool(subset.any()):
-            out[f"val_marked_acc_{name}"] = float((predicted[subset] == action).float().mean())
-            out[f"val_marked_labels_{name}"] = float(subset.sum())
+    predicted, target = predicted[marked], target[marked]
+    out = {"val_marked_accuracy": float((predicted == target).float().mean()), "val_marked_labels": float(marked.sum())}
+    recall = per_action_recall(predicted, target)
+    recall.pop("balanced_accuracy")
+    for name, value in recall.items():
+        out[f"val_marked_acc_{name}"] = value
+        out[f"val_marked_labels_{name}"] = float((target == ACTION_NAMES.index(name)).sum())
     return out
 
 
