@@ -549,6 +549,38 @@ def _export_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _route_length_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.policy.route_length import DEFAULT_RIDGE
+
+    parser.add_argument("--episodes", nargs="+", required=True, metavar="ROOT",
+                        help="dataset roots to fit on (a world build folder, or a VLN-CE data root)")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--split", default="train", help="the split fitted on (default train)")
+    parser.add_argument("--ridge", type=float, default=DEFAULT_RIDGE, help=f"ridge penalty (default {DEFAULT_RIDGE:g})")
+    parser.add_argument("--val-episodes", nargs="+", metavar="ROOT",
+                        help="roots whose --val-split episodes are predicted after the fit (held out)")
+    parser.add_argument("--val-split", default="val_unseen")
+    parser.add_argument("--out", required=True, help="the model's JSON file (`eval --stop-at-route-length`)")
+
+
+def _route_length_run(args: argparse.Namespace) -> int:
+    from adageovln.policy.route_length import fit_from_episodes, held_out_report
+
+    model = fit_from_episodes(args.episodes, args.dataset, args.split, args.ridge)
+    r = model.report
+    print(f"fitted on {r['episodes']} {args.dataset} {args.split} episodes ({r['words']} words); geometric mean "
+          f"route length {r['geometric_mean_length_m']:.2f} m")
+    if args.val_episodes:
+        held = held_out_report(model, args.val_episodes, args.dataset, args.val_split)
+        model.report["held_out"] = held
+        print(f"held out ({held['episodes']} {args.dataset} {args.val_split} episodes): Pearson r "
+              f"{held['pearson_r']:.3f}, mean |log(predicted / true)| {held['mean_abs_log_ratio']:.3f} "
+              f"(constant: {held['constant_mean_abs_log_ratio']:.3f})")
+    model.save(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _grow_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", help="policy checkpoint folder (e.g. a run's final/)")
     parser.add_argument("target", help="new folder for the grown policy")
@@ -584,6 +616,8 @@ COMMANDS: list[Command] = [
     ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
     ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
      _export_run),
+    ("fit-route-length", "fit the route length an instruction describes (word counts -> metres), for "
+                         "`eval --stop-at-route-length`", _route_length_args, _route_length_run),
     ("grow-policy", "append decoder layers to a trained policy, starting as the identity (same logits)", _grow_args,
      _grow_run),
     ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",

@@ -26,6 +26,14 @@ part) scores every rule that fires within it exactly; one that has not fired by 
   episodes the successes gained and lost with their sign-test p.
 - `never_stopping_records(run_dir)`: the records of such a run, or one clear error.
 
+The route-length rule (`eval --stop-at-route-length MODEL --route-length-factor f`, the Agent's
+`route_length`): `route_length_call(record, budget_m, with_argmax)` is the first call at which the
+odometry before it (MOVE_FORWARD actions × `FORWARD_STEP_M`) has reached `budget_m` (f × the
+model's prediction from the record's instruction), or with `with_argmax` also the first at which
+the argmax answers STOP, whichever comes first; `score_route_length(records, model, factors)`
+scores both variants per factor like the rules above (alone: the run `--stop-threshold inf
+--stop-at-route-length ...` gives).
+
 Ceilings (the built-in world only): `goal_view_call(record, view, max_distance, hfov_deg)` is the
 first call at which the agent sees the instruction's goal landmark within `max_distance` m
 (`adageovln.envs.world.goal_view`); `score_goal_view(records, views, distances, hfov_deg)` scores
@@ -43,7 +51,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from adageovln.constants import MAX_STEPS, MOVE_FORWARD
+from adageovln.constants import FORWARD_STEP_M, MAX_STEPS, MOVE_FORWARD
 from adageovln.errors import DatasetError
 
 DEFAULT_MIN_FORWARDS = (0, 4, 8, 12, 16, 20, 24, 28, 32, 40, 48)
@@ -110,6 +118,39 @@ def cut_metrics(record: dict[str, Any], call: int | None) -> dict[str, float]:
 def rule_metrics(record: dict[str, Any], min_forward: int = 0, threshold: float | None = None) -> dict[str, float]:
     """`cut_metrics` of the rule (`min_forward`, `threshold`) on the never-stopping `record`."""
     return cut_metrics(record, stop_call(record, min_forward, threshold))
+
+
+def route_length_call(record: dict[str, Any], budget_m: float, with_argmax: bool = False) -> int | None:
+    """Index of the first call before which the agent's odometry has reached `budget_m` metres (or,
+    `with_argmax`, at which the argmax answers STOP if that comes first), or None."""
+    actions, steps = record["actions"], record["agent_call_steps"]
+    forwards, seen = 0, 0
+    for call, step in enumerate(steps):
+        forwards += sum(a == MOVE_FORWARD for a in actions[seen:step])
+        seen = step
+        if forwards * FORWARD_STEP_M >= budget_m or (with_argmax and record["stop_won"][call]):
+            return call
+    return None
+
+
+def score_route_length(records: list[dict[str, Any]], model, factors=(1.0,)) -> list[dict[str, Any]]:
+    """Per factor f, two rows: "STOP at f × the route length `model` (a `RouteLengthModel`)
+    predicts from the instruction", alone and beside the argmax (`route_length_call`), scored like
+    `score_rules` rows (`factor`, `with_argmax`)."""
+    if not records:
+        raise ValueError("score_route_length needs at least one never-stopping episode record")
+    argmax = _argmax_successes(records)
+    predicted = [model.predict(r["instruction"]) for r in records]
+    rows = []
+    for f in factors:
+        if not f > 0:
+            raise ValueError(f"score_route_length: a factor must be > 0, got {f}")
+        for with_argmax in (False, True):
+            episodes = [cut_metrics(r, route_length_call(r, f * length, with_argmax))
+                        for r, length in zip(records, predicted, strict=True)]
+            label = f"at {f:g} x the predicted route length" + (", or the argmax" if with_argmax else "")
+            rows.append({**_row(label, episodes, argmax), "factor": f, "with_argmax": with_argmax})
+    return rows
 
 
 def goal_view_call(record: dict[str, Any], view, max_distance: float, hfov_deg: float) -> int | None:

@@ -36,10 +36,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
+from adageovln.constants import FORWARD_STEP_M, FUSION_DEPTHS, MOVE_FORWARD, STOP
 from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.processor import sample_history, window_start
+from adageovln.policy.route_length import RouteLengthModel
 
 
 @dataclass
@@ -83,6 +84,12 @@ class Agent:
     the frame before the last action, a MOVE_FORWARD (the agent bumped into something and did not
     move; the simulator renders the same view), may not answer MOVE_FORWARD first. Without it such a
     state repeats itself: the same view, the same answer. Needs decoding "scores".
+    `route_length`: a fourth rule beside the argmax, None (off) by default: a
+    `policy.route_length.RouteLengthModel`; at `reset` it predicts the route's length from the
+    instruction, and a call answers STOP by itself once the agent's odometry (MOVE_FORWARD
+    actions taken × `FORWARD_STEP_M`) reaches `route_length_factor` × that length
+    (`route_budget_m`). Before then the argmax (and the other rules) decide as before; with
+    `stop_threshold=math.inf` this is the only STOP.
     """
 
     def __init__(
@@ -96,6 +103,8 @@ class Agent:
         stop_threshold: float | None = None,
         stop_after_forward: int = 0,
         turn_when_blocked: bool = False,
+        route_length: RouteLengthModel | None = None,
+        route_length_factor: float = 1.0,
     ) -> None:
         from adageovln.geometry import GeometryStream
 
@@ -108,6 +117,8 @@ class Agent:
             raise ValueError(f"stop_threshold must be in (0, 1], inf (never STOP) or None (argmax), got {stop_threshold}")
         if stop_after_forward < 0:
             raise ValueError(f"stop_after_forward must be >= 0 (0: off), got {stop_after_forward}")
+        if not (route_length_factor > 0 and math.isfinite(route_length_factor)):
+            raise ValueError(f"route_length_factor must be a positive number, got {route_length_factor}")
         rules = {"stop_threshold": stop_threshold is not None, "stop_after_forward": stop_after_forward > 0,
                  "turn_when_blocked": turn_when_blocked}
         for name, on in rules.items():  # each rules actions out of the scoring
@@ -118,6 +129,8 @@ class Agent:
         self.stop_threshold = stop_threshold
         self.stop_after_forward = stop_after_forward
         self.turn_when_blocked = turn_when_blocked
+        self.route_length = route_length
+        self.route_length_factor = route_length_factor
         self.policy = policy.eval()
         self.processor = policy.processor
         self.reuse_history = reuse_history
@@ -171,7 +184,10 @@ class Agent:
         self.instruction = instruction
         self.episode_info = dict(episode_info or {})
         self.step = 0
-        self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`)
+        self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`, `route_length`)
+        # `route_length`: the odometry (m) at which this episode's calls answer STOP, None when off
+        self.route_budget_m = (None if self.route_length is None
+                               else self.route_length_factor * self.route_length.predict(instruction))
         self.blocked = False  # `turn_when_blocked`: this call's frame equals the one before its MOVE_FORWARD
         self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out
         self._previous_frame: np.ndarray | None = None  # the frame before the last action (turn_when_blocked)
@@ -241,6 +257,8 @@ class Agent:
             if self.stop_threshold is not None and self._stop_allowed() and \
                     stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
                 actions = [STOP]
+            if self._route_walked():
+                actions = [STOP]
         self.forward_moves += sum(a == MOVE_FORWARD for a in actions)
         self._last_action = actions[-1]
         self._remember_frame(rgb)
@@ -304,6 +322,10 @@ class Agent:
         """Keep this frame as the one before the next action (only `turn_when_blocked` reads it)."""
         if self.turn_when_blocked:
             self._previous_frame = np.array(rgb, copy=True)
+
+    def _route_walked(self) -> bool:
+        """Whether the odometry has reached this episode's `route_budget_m` (`route_length`)."""
+        return self.route_budget_m is not None and self.forward_moves * FORWARD_STEP_M >= self.route_budget_m
 
     def _stop_allowed(self) -> bool:
         """Whether this call may answer STOP at all (`stop_after_forward`)."""

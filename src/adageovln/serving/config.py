@@ -35,7 +35,10 @@ class ServerConfig:
     - `retention`, `retention_kwargs`, `reuse_history`, `decoding`: passed to each session's Agent.
     - `stop_threshold`, `stop_after_forward`: the Agent's STOP decision rules (`adageovln.policy.
       Agent`; None and 0: the argmax, the default), as `adageovln eval --stop-threshold /
-      --stop-after-forward` measured them. The simulator-only `turn_when_blocked` (exact frame
+      --stop-after-forward` measured them. `route_length_model` (a JSON file of `adageovln
+      fit-route-length`; None: off) and `route_length_factor`: the Agent's `route_length` rule
+      (STOP once the odometry of MOVE_FORWARD answers reaches the factor × the length predicted
+      from the instruction), as `eval --stop-at-route-length` measured it. The simulator-only `turn_when_blocked` (exact frame
       equality) is not offered: a real camera never repeats a frame.
     - `torch_threads`: CPU threads of each inference worker (None: torch's default).
     - `workers`: inference worker threads, i.e. how many sessions step at the same time. 1 suits a
@@ -59,6 +62,8 @@ class ServerConfig:
     decoding: str = "scores"
     stop_threshold: float | None = None
     stop_after_forward: int = 0
+    route_length_model: str | None = None
+    route_length_factor: float = 1.0
     torch_threads: int | None = None
     workers: int = 1
 

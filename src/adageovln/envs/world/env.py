@@ -15,7 +15,16 @@ from typing import Any
 
 import numpy as np
 
-from adageovln.constants import DEFAULT_CAMERA_PRESET, MAX_STEPS, MOVE_FORWARD, STOP, SUCCESS_DISTANCE, TURN_LEFT, TURN_RIGHT
+from adageovln.constants import (
+    DEFAULT_CAMERA_PRESET,
+    FORWARD_STEP_M,
+    MAX_STEPS,
+    MOVE_FORWARD,
+    STOP,
+    SUCCESS_DISTANCE,
+    TURN_LEFT,
+    TURN_RIGHT,
+)
 from adageovln.envs.base import (
     CameraConfig,
     Observation,
@@ -37,7 +46,7 @@ class AgentConfig:
 
     radius: float = 0.1
     height: float = 1.5
-    forward_step: float = 0.25
+    forward_step: float = FORWARD_STEP_M
     turn_angle_deg: float = 15.0
     allow_sliding: bool = True
 
