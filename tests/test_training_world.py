@@ -254,6 +254,7 @@ def test_the_explorer_teacher_drives_to_the_goal_and_its_walk_replays_there(worl
 
 def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(world, tmp_path):
     from adageovln.cli import main
+    from adageovln.errors import DatasetError
     from adageovln.training.relabel import goal_distances, relabel_stop
 
     collect_in_world(world, "r2r", "train", tmp_path / "oracle")
@@ -298,6 +299,17 @@ def test_relabel_stop_labels_every_frame_within_the_radius_and_keeps_the_frames(
     assert goal_distances(env, episode, dagger) == expected
     relabelled_entry, _ = relabel_stop(dagger, [5.0, 0.5, 5.0, 5.0, 5.0, 0.5], 1.0)
     assert relabelled_entry.step_labels() == [1, 0, 1, 1, 1, 0] and "final_label" not in relabelled_entry.extra
+    # relabelling a relabelled entry starts from the labels before: radii do not stack
+    wide, _ = relabel_stop(dagger, [5.0, 2.5, 0.5, 5.0, 2.5, 0.5], 3.0)
+    assert wide.step_labels() == [1, 0, 0, 1, 0, 0]
+    narrow, changed = relabel_stop(wide, [5.0, 2.5, 0.5, 5.0, 2.5, 0.5], 1.0)
+    assert narrow.step_labels() == relabel_stop(dagger, [5.0, 2.5, 0.5, 5.0, 2.5, 0.5], 1.0)[0].step_labels()
+    assert narrow.step_labels() == [1, 1, 0, 1, 1, 0] and changed == 1  # against the labels before any relabelling
+    assert narrow.extra["executed_actions"] == [*moves, 1] and narrow.extra["original_actions"] == dagger.actions
+    legacy = type(entry)(entry.id, entry.video, entry.instructions, wide.actions,
+                         {k: v for k, v in wide.extra.items() if k != "original_labels"})
+    with pytest.raises(DatasetError, match="did not keep its original labels.*source root"):
+        relabel_stop(legacy, [5.0] * 6, 1.0)
     env.close()
     with pytest.raises(ValueError, match="radius"):
         relabel_stop(dagger, expected, 0.0)

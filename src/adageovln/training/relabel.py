@@ -18,7 +18,9 @@ are deterministic, so the replay visits the recorded states.
 
 `relabel_root(src, dst, env, episodes, radius, in_view=None)` writes `dst/annotations.json` and links the frame
 folders of `src` into `dst`. Each entry keeps its original labels under `original_actions`, the
-radius under `stop_relabel_radius`, and the actions that moved the agent under `executed_actions`
+radius under `stop_relabel_radius`, its step labels before relabelling under `original_labels`
+(a relabelled root relabelled again starts from them: relabel(relabel(x, 3 m), 1 m) labels as
+relabel(x, 1 m)), and the actions that moved the agent under `executed_actions`
 (an oracle trajectory's original labels), so a dialogue window shows them as its answers and
 supervises the relabelled STOP (`adageovln.training.step_samples`).
 
@@ -74,10 +76,11 @@ def relabel_stop(entry: Annotation, distances: list[float], radius: float,
                  sees: list[bool] | None = None) -> tuple[Annotation, int]:
     """`entry` with STOP labelled at every frame whose distance is below `radius` (m) and, where
     `sees` (per frame) is given, that sees the goal, and the number of frames whose label changed
-    to STOP."""
+    to STOP. The labels relabelled are those before any earlier relabelling (`original_labels`),
+    so relabelling a relabelled entry equals relabelling its source: radii do not stack."""
     if radius <= 0:
         raise ConfigError(f"radius must be > 0 m, got {radius}")
-    labels = entry.step_labels()
+    labels = _labels_before_relabelling(entry)
     if len(distances) != len(labels) or (sees is not None and len(sees) != len(labels)):
         raise DatasetError(f"trajectory {entry.id}: {len(distances)} distances"
                            f"{'' if sees is None else f' and {len(sees)} views'} for {len(labels)} frames")
@@ -89,8 +92,22 @@ def relabel_stop(entry: Annotation, distances: list[float], radius: float,
         extra["final_label"] = new[-1]
     extra["original_actions"] = list(entry.extra.get("original_actions", entry.actions))
     extra["executed_actions"] = list(entry.extra.get("executed_actions", labels))  # what moved the agent
+    extra["original_labels"] = labels  # a later relabel starts from these, so radii never stack
     extra["stop_relabel_radius"] = radius
     return replace(entry, actions=[-1, *new[:-1]], extra=extra), changed
+
+
+def _labels_before_relabelling(entry: Annotation) -> list[int]:
+    """The step labels `entry` had before any STOP relabelling: its own, or those an earlier
+    relabel kept (`original_labels`). An entry relabelled before they were kept cannot say which
+    of its STOPs are the teacher's: one clear error instead of STOP labels that stack."""
+    if "original_labels" in entry.extra:
+        return [int(a) for a in entry.extra["original_labels"]]
+    if "stop_relabel_radius" in entry.extra:
+        raise DatasetError(f"trajectory {entry.id} was relabelled (radius {entry.extra['stop_relabel_radius']} m) by a "
+                           "version that did not keep its original labels, so relabelling it again would keep that "
+                           "run's STOP labels; relabel its source root (the collected one) instead")
+    return entry.step_labels()
 
 
 def goal_seen(env, episode, entry: Annotation, in_view: float) -> list[bool]:
