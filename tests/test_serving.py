@@ -400,28 +400,28 @@ def test_the_servers_stop_rules_are_the_agents(policy):
         PolicyServer(policy, ServerConfig(stop_after_forward=-1))
 
 
-def test_the_served_route_length_rule_answers_as_the_agent_with_it(policy, tmp_path):
+def test_the_served_route_distance_rule_answers_as_the_agent_with_it(policy, tmp_path):
     import math
 
     from adageovln.errors import DatasetError
-    from adageovln.policy.route_length import RouteLengthModel
+    from adageovln.policy.route_distance import RouteDistanceModel
 
     frames = _frames(n=6, seed=3)
-    RouteLengthModel({}, math.log(0.25), {"geometric_mean_length_m": 0.25}).save(tmp_path / "length.json")
-    rule = {"stop_threshold": float("inf")}  # only the route-length rule STOPs
-    agent = Agent(policy, **rule, route_length=RouteLengthModel.load(tmp_path / "length.json"))
+    RouteDistanceModel({}, math.log(0.25), "displacement", {"geometric_mean_m": 0.25}).save(tmp_path / "distance.json")
+    rule = {"stop_threshold": float("inf")}  # only the route-distance rule STOPs
+    agent = Agent(policy, **rule, route_distance=RouteDistanceModel.load(tmp_path / "distance.json"))
     agent.reset(INSTRUCTIONS[0])
     expected = [agent.act(f) for f in frames]
     never_agent = Agent(policy, **rule)
     never_agent.reset(INSTRUCTIONS[0])
     never = [never_agent.act(f) for f in frames]
     assert expected != never and 0 not in {a for chunk in never for a in chunk}
-    config = ServerConfig(port=0, torch_threads=1, route_length_model=str(tmp_path / "length.json"), **rule)
-    with ServerThread(PolicyServer(policy, config, name="tiny-length")) as server:
+    config = ServerConfig(port=0, torch_threads=1, route_distance_model=str(tmp_path / "distance.json"), **rule)
+    with ServerThread(PolicyServer(policy, config, name="tiny-distance")) as server:
         actions, _, _ = _episode(server.url, INSTRUCTIONS[0], frames)
     assert actions == expected
-    with pytest.raises(DatasetError, match="not a readable route-length model"):
-        PolicyServer(policy, ServerConfig(route_length_model=str(tmp_path / "missing.json")))
+    with pytest.raises(DatasetError, match="not a readable route-distance model"):
+        PolicyServer(policy, ServerConfig(route_distance_model=str(tmp_path / "missing.json")))
 
 
 def test_a_bad_retention_fails_when_the_server_is_built(policy):

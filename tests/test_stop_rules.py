@@ -23,14 +23,15 @@ from adageovln.evaluation.stop_rules import (
     goal_view_call,
     goal_views,
     never_stopping_records,
-    route_length_call,
+    route_distance_call,
     rule_metrics,
     score_goal_view,
-    score_route_length,
+    score_route_distance,
     score_rules,
     stop_call,
 )
-from adageovln.policy.route_length import RouteLengthModel
+from adageovln.policy.odometry import record_odometry
+from adageovln.policy.route_distance import RouteDistanceModel
 
 STEPS = 16
 COMPARED = ("success", "oracle_success", "distance_to_goal", "oracle_navigation_error", "spl", "path_length", "steps")
@@ -115,23 +116,27 @@ def test_the_goal_view_ceiling_stops_at_the_first_call_that_sees_the_goal(never_
         score_goal_view(records, views[:1], (1.0,), 90.0)
 
 
-def test_the_route_length_rule_cut_from_the_walk_equals_runs_of_that_rule(never_run, tiny_checkpoint, tiny_world,
-                                                                         tmp_path):
-    """A model predicting the same length for every instruction: the cut at the call where the
-    odometry reaches it (alone, and beside the argmax) equals an evaluation run with the rule."""
+@pytest.mark.parametrize("target", ["path_length", "displacement"])
+def test_the_route_distance_rule_cut_from_the_walk_equals_runs_of_that_rule(never_run, tiny_checkpoint, tiny_world,
+                                                                           tmp_path, target):
+    """A model predicting the same distance for every instruction: the cut at the call where the
+    dead-reckoned odometry reaches it (alone, and beside the argmax) equals an evaluation run with
+    the rule, whose Agent tells blocked moves from unchanged frames."""
     records = never_stopping_records(never_run)
-    forwards = sorted(sum(a == MOVE_FORWARD for a in r["actions"]) for r in records)
-    budget = 0.25 * max(1, forwards[len(forwards) // 2] // 2)  # some walks reach it within the run
-    model = RouteLengthModel({}, math.log(budget), {"geometric_mean_length_m": budget})
-    model.save(tmp_path / "length.json")
+    which = 0 if target == "path_length" else 1
+    reached = sorted(record_odometry(r["actions"], r["positions"])[-1][which] for r in records)
+    budget = reached[len(reached) // 2] / 2  # some walks reach it within the run
+    assert budget > 0
+    model = RouteDistanceModel({}, math.log(budget), target, {"geometric_mean_m": budget})
+    model.save(tmp_path / "distance.json")
     fired = 0
     for with_argmax in (False, True):
-        rule = {"route_length_model": str(tmp_path / "length.json")}
+        rule = {"route_distance_model": str(tmp_path / "distance.json")}
         if not with_argmax:
             rule["stop_threshold"] = math.inf
-        real = _run(tiny_checkpoint, tiny_world, tmp_path / f"length_{with_argmax}", **rule)
+        real = _run(tiny_checkpoint, tiny_world, tmp_path / f"distance_{with_argmax}", **rule)
         for r in records:
-            call = route_length_call(r, budget, with_argmax)
+            call = route_distance_call(r, budget, target, with_argmax)
             cut, measured = cut_metrics(r, call), real[r["episode_id"]]
             assert {k: cut[k] for k in COMPARED} == pytest.approx({k: measured["metrics"][k] for k in COMPARED})
             assert measured["route_budget_m"] == pytest.approx(budget)
@@ -139,15 +144,18 @@ def test_the_route_length_rule_cut_from_the_walk_equals_runs_of_that_rule(never_
                 step = r["agent_call_steps"][call]
                 assert measured["actions"] == [*r["actions"][:step], STOP]
                 if not with_argmax:
-                    assert sum(a == MOVE_FORWARD for a in r["actions"][:step]) * 0.25 >= budget
+                    assert record_odometry(r["actions"], r["positions"])[step][which] >= budget
             fired += call is not None
     assert fired > 0
-    rows = score_route_length(records, model, (1.0, 1e6))
+    rows = score_route_distance(records, model, (1.0, 1e6))
     assert [(row["factor"], row["with_argmax"]) for row in rows] == [(1.0, False), (1.0, True), (1e6, False), (1e6, True)]
-    assert rows[2]["stopped"] == 0 and rows[2]["capped"] == 3  # a length never walked: the walk itself
+    assert all(row["target"] == target for row in rows)
+    assert rows[2]["stopped"] == 0 and rows[2]["capped"] == 3  # a distance never reached: the walk itself
     assert rows[3]["successes"] == score_rules(records, (0,))[0]["successes"]  # then only the argmax stops
     with pytest.raises(ValueError, match="factor must be > 0"):
-        score_route_length(records, model, (0.0,))
+        score_route_distance(records, model, (0.0,))
+    with pytest.raises(ValueError, match="target must be one of"):
+        route_distance_call(records[0], budget, "steps")
 
 
 def test_bad_input_is_one_clear_error(never_run, tiny_checkpoint, tiny_world, tmp_path):
@@ -163,10 +171,10 @@ def test_bad_input_is_one_clear_error(never_run, tiny_checkpoint, tiny_world, tm
         EvalConfig(stop_after_forward=2, decoding="generate")
     with pytest.raises(ValueError, match="turn_when_blocked needs decoding"):
         EvalConfig(turn_when_blocked=True, decoding="generate")
-    with pytest.raises(ValueError, match="route_length_factor must be a positive number"):
-        EvalConfig(route_length_factor=-1.0)
-    with pytest.raises(DatasetError, match="not a readable route-length model"):
-        _run(tiny_checkpoint, tiny_world, tmp_path / "no_model", route_length_model=str(tmp_path / "missing.json"))
+    with pytest.raises(ValueError, match="route_distance_factor must be a positive number"):
+        EvalConfig(route_distance_factor=-1.0)
+    with pytest.raises(DatasetError, match="not a readable route-distance model"):
+        _run(tiny_checkpoint, tiny_world, tmp_path / "no_model", route_distance_model=str(tmp_path / "missing.json"))
     assert not (tmp_path / "no_model").exists()  # found before the run folder is written
     with pytest.raises(ValueError, match="min_forward"):
         score_rules(never_stopping_records(never_run), (-1,))

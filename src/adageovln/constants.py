@@ -8,6 +8,7 @@ Action ids are HabitatSimActions': STOP=0, MOVE_FORWARD=1 (0.25 m), TURN_LEFT=2,
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 ACTION_NAMES = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")  # indexed by action id
 FORWARD_STEP_M = 0.25  # metres one MOVE_FORWARD moves (VLN-CE); the agent's odometry counts these
+TURN_ANGLE_DEG = 15.0  # degrees one TURN_LEFT / TURN_RIGHT rotates (VLN-CE)
 
 SUCCESS_DISTANCE = 3.0  # metres, strict (VLN-CE)
 MAX_STEPS = 500  # the VLN-CE episode step limit

@@ -41,7 +41,7 @@ _CONFIG_FLAGS = {
     "force_stop_at": "force_stop_at",
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
     "stop_after_forward": "stop_after_forward", "turn_when_blocked": "turn_when_blocked",
-    "stop_at_route_length": "route_length_model", "route_length_factor": "route_length_factor",
+    "stop_at_route_distance": "route_distance_model", "route_distance_factor": "route_distance_factor",
     "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
@@ -95,12 +95,12 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--turn-when-blocked", default=d, action="store_true",
                         help="decision rule beside argmax: after a MOVE_FORWARD that left the view unchanged (a "
                              "bump), the next call may not answer MOVE_FORWARD (default: off)")
-    parser.add_argument("--stop-at-route-length", default=d, metavar="MODEL.json",
-                        help="decision rule beside argmax: STOP once the agent's odometry reaches "
-                             "--route-length-factor x the route length this model (`adageovln fit-route-length`) "
+    parser.add_argument("--stop-at-route-distance", default=d, metavar="MODEL.json",
+                        help="decision rule beside argmax: STOP once the agent's dead-reckoned odometry reaches "
+                             "--route-distance-factor x the distance this model (`adageovln fit-route-distance`) "
                              "predicts from the instruction (default: off)")
-    parser.add_argument("--route-length-factor", default=d, type=float,
-                        help="with --stop-at-route-length: STOP at this multiple of the predicted length (default 1)")
+    parser.add_argument("--route-distance-factor", default=d, type=float,
+                        help="with --stop-at-route-distance: STOP at this multiple of the prediction (default 1)")
     parser.add_argument("--window-turns", default=d, type=int,
                         help="a dialogue checkpoint's window length at inference (turns per window, each window "
                         "re-prefilled with the instruction; default: the checkpoint's own), a diagnostic")
@@ -299,10 +299,10 @@ def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-view", type=float, nargs="*", default=[], metavar="M",
                         help="also score the ceiling \"STOP at the first call that sees the goal landmark within M "
                              "m\" (a perfect goal detector; built-in world runs only)")
-    parser.add_argument("--route-length", metavar="MODEL.json",
-                        help="also score `eval --stop-at-route-length MODEL.json` (alone and beside the argmax)")
+    parser.add_argument("--route-distance", metavar="MODEL.json", nargs="+", default=[],
+                        help="also score `eval --stop-at-route-distance MODEL.json` (alone and beside the argmax)")
     parser.add_argument("--route-factors", type=float, nargs="+", default=[1.0], metavar="F",
-                        help="with --route-length: the --route-length-factor values to score (default 1)")
+                        help="with --route-distance: the --route-distance-factor values to score (default 1)")
     parser.add_argument("--out", help="write the rows (JSON)")
 
 
@@ -314,15 +314,15 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
         markdown,
         never_stopping_records,
         score_goal_view,
-        score_route_length,
+        score_route_distance,
         score_rules,
     )
-    from adageovln.policy.route_length import RouteLengthModel
+    from adageovln.policy.route_distance import RouteDistanceModel
 
     records = never_stopping_records(args.run)
     rows = score_rules(records, tuple(args.min_forward), (None, *args.thresholds))
-    if args.route_length:
-        rows += score_route_length(records, RouteLengthModel.load(args.route_length), args.route_factors)
+    for model in args.route_distance:
+        rows += score_route_distance(records, RouteDistanceModel.load(model), args.route_factors)
     if args.goal_view:
         views, hfov = goal_views(args.run, records)
         rows += score_goal_view(records, views, args.goal_view, hfov)

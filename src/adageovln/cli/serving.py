@@ -25,11 +25,11 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stop-after-forward", type=int, default=None, metavar="N",
                         help="no STOP before N MOVE_FORWARD answers in an episode, as `eval --stop-after-forward` "
                              "(default: 0, off)")
-    parser.add_argument("--stop-at-route-length", default=None, metavar="MODEL.json",
-                        help="STOP once the odometry of MOVE_FORWARD answers reaches the route length this model "
-                             "predicts from the instruction, as `eval --stop-at-route-length` (default: off)")
-    parser.add_argument("--route-length-factor", type=float, default=None,
-                        help="with --stop-at-route-length: STOP at this multiple of the predicted length (default 1)")
+    parser.add_argument("--stop-at-route-distance", default=None, metavar="MODEL.json",
+                        help="STOP once the dead-reckoned odometry of the answers reaches the distance this model "
+                             "predicts from the instruction, as `eval --stop-at-route-distance` (default: off)")
+    parser.add_argument("--route-distance-factor", type=float, default=None,
+                        help="with --stop-at-route-distance: STOP at this multiple of the prediction (default 1)")
     parser.add_argument("--max-sessions", type=int, default=None)
     parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
     add_device(parser, default="cpu", help="torch device of the policy, e.g. cuda:0")
@@ -56,8 +56,8 @@ def _serve_run(args: argparse.Namespace) -> int:
         "retention_kwargs": json_flag("--retention-kwargs", args.retention_kwargs) if args.retention_kwargs else None,
         "stop_threshold": args.stop_threshold,
         "stop_after_forward": args.stop_after_forward,
-        "route_length_model": args.stop_at_route_length,
-        "route_length_factor": args.route_length_factor,
+        "route_distance_model": args.stop_at_route_distance,
+        "route_distance_factor": args.route_distance_factor,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,
         "torch_threads": args.threads,

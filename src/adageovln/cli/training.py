@@ -549,27 +549,31 @@ def _export_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _route_length_args(parser: argparse.ArgumentParser) -> None:
-    from adageovln.policy.route_length import DEFAULT_RIDGE
+def _route_distance_args(parser: argparse.ArgumentParser) -> None:
+    from adageovln.policy.route_distance import DEFAULT_RIDGE, TARGETS
 
     parser.add_argument("--episodes", nargs="+", required=True, metavar="ROOT",
                         help="dataset roots to fit on (a world build folder, or a VLN-CE data root)")
     parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
     parser.add_argument("--split", default="train", help="the split fitted on (default train)")
+    parser.add_argument("--target", default="displacement", choices=TARGETS,
+                        help="what is predicted: the straight line from start to goal (default; the Agent compares "
+                             "it with its dead-reckoned distance from the start) or the reference path's length "
+                             "(compared with the metres its forward moves covered)")
     parser.add_argument("--ridge", type=float, default=DEFAULT_RIDGE, help=f"ridge penalty (default {DEFAULT_RIDGE:g})")
     parser.add_argument("--val-episodes", nargs="+", metavar="ROOT",
                         help="roots whose --val-split episodes are predicted after the fit (held out)")
     parser.add_argument("--val-split", default="val_unseen")
-    parser.add_argument("--out", required=True, help="the model's JSON file (`eval --stop-at-route-length`)")
+    parser.add_argument("--out", required=True, help="the model's JSON file (`eval --stop-at-route-distance`)")
 
 
-def _route_length_run(args: argparse.Namespace) -> int:
-    from adageovln.policy.route_length import fit_from_episodes, held_out_report
+def _route_distance_run(args: argparse.Namespace) -> int:
+    from adageovln.policy.route_distance import fit_from_episodes, held_out_report
 
-    model = fit_from_episodes(args.episodes, args.dataset, args.split, args.ridge)
+    model = fit_from_episodes(args.episodes, args.dataset, args.split, args.target, args.ridge)
     r = model.report
-    print(f"fitted on {r['episodes']} {args.dataset} {args.split} episodes ({r['words']} words); geometric mean "
-          f"route length {r['geometric_mean_length_m']:.2f} m")
+    print(f"{args.target}: fitted on {r['episodes']} {args.dataset} {args.split} episodes ({r['words']} words); "
+          f"geometric mean {r['geometric_mean_m']:.2f} m")
     if args.val_episodes:
         held = held_out_report(model, args.val_episodes, args.dataset, args.val_split)
         model.report["held_out"] = held
@@ -616,8 +620,8 @@ COMMANDS: list[Command] = [
     ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
     ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,
      _export_run),
-    ("fit-route-length", "fit the route length an instruction describes (word counts -> metres), for "
-                         "`eval --stop-at-route-length`", _route_length_args, _route_length_run),
+    ("fit-route-distance", "fit how far an instruction's route goes (word counts -> metres), for "
+                           "`eval --stop-at-route-distance`", _route_distance_args, _route_distance_run),
     ("grow-policy", "append decoder layers to a trained policy, starting as the identity (same logits)", _grow_args,
      _grow_run),
     ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",

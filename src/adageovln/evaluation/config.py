@@ -38,7 +38,7 @@ _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "
 # fields added after runs were recorded, with the default that leaves a run as it was: hashed only
 # when set otherwise, so those runs still resume
 _LATER_DEFAULTS = {"room_oracle": False, "paths": None, "stop_after_forward": 0, "turn_when_blocked": False,
-                   "route_length_model": None, "route_length_factor": 1.0}
+                   "route_distance_model": None, "route_distance_factor": 1.0}
 
 
 def data_root() -> Path:
@@ -87,12 +87,12 @@ class EvalConfig:
     - `turn_when_blocked`: a labelled decision rule beside the argmax (False: off): after a
       MOVE_FORWARD that left the view unchanged (the agent bumped into something), the next call
       may not answer MOVE_FORWARD first (`Agent`). Records count such calls (`blocked_calls`).
-    - `route_length_model`: a labelled decision rule beside the argmax (None: off): the JSON file
-      of a `policy.route_length.RouteLengthModel` (`adageovln fit-route-length`, fitted on a
-      training split); each call answers STOP once the agent's odometry reaches
-      `route_length_factor` × the length the model predicts from the instruction (`Agent`).
-      Records keep that odometry budget (`route_budget_m`). The command line stores the path as
-      an absolute one.
+    - `route_distance_model`: a labelled decision rule beside the argmax (None: off): the JSON
+      file of a `policy.route_distance.RouteDistanceModel` (`adageovln fit-route-distance`, fitted
+      on a training split); each call answers STOP once the agent's dead-reckoned odometry (path
+      walked, or straight-line distance from the start: the model's target) reaches
+      `route_distance_factor` × what the model predicts from the instruction (`Agent`). Records
+      keep that budget (`route_budget_m`). The command line stores the path as an absolute one.
     - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
       (the instruction of another path in the same house, `evaluation.instructions`): a language
       control, compared with the `own` run by `adageovln compare`.
@@ -138,8 +138,8 @@ class EvalConfig:
     stop_threshold: float | None = None
     stop_after_forward: int = 0
     turn_when_blocked: bool = False
-    route_length_model: str | None = None
-    route_length_factor: float = 1.0
+    route_distance_model: str | None = None
+    route_distance_factor: float = 1.0
     window_turns: int | None = None
     room_oracle: bool = False
     instruction: str = "own"
@@ -183,8 +183,9 @@ class EvalConfig:
                              f"got {self.stop_threshold}")
         if self.stop_after_forward < 0:
             raise ValueError(f"EvalConfig.stop_after_forward must be >= 0 (0: off), got {self.stop_after_forward}")
-        if not (self.route_length_factor > 0 and math.isfinite(self.route_length_factor)):
-            raise ValueError(f"EvalConfig.route_length_factor must be a positive number, got {self.route_length_factor}")
+        if not (self.route_distance_factor > 0 and math.isfinite(self.route_distance_factor)):
+            raise ValueError(f"EvalConfig.route_distance_factor must be a positive number, got "
+                             f"{self.route_distance_factor}")
         if self.window_turns is not None and self.window_turns < 1:
             raise ValueError(f"EvalConfig.window_turns must be >= 1 or None (the checkpoint's), got {self.window_turns}")
         if self.instruction not in INSTRUCTION_SOURCES:
@@ -240,7 +241,7 @@ class EvalConfig:
 
 def resolve_eval_config(config_file: str | Path | None, overrides: dict[str, Any], resume: bool) -> tuple[EvalConfig, bool]:
     """(EvalConfig, resume): the config file or the defaults, overridden by `overrides` (EvalConfig
-    fields, e.g. the `eval` flags given), with the checkpoint, data folder and route-length model
+    fields, e.g. the `eval` flags given), with the checkpoint, data folder and route-distance model
     made absolute (so the
     run folder's config.json works from any directory). Without a file and an `output_dir` the run
     folder is named after the config and resumed: runs/main for the defaults (or runs/main-<hash>
@@ -253,8 +254,8 @@ def resolve_eval_config(config_file: str | Path | None, overrides: dict[str, Any
     config = dataclasses.replace(
         config, checkpoint=None if config.checkpoint is None else str(resolve_checkpoint(config.checkpoint)),
         data_dir=None if config.data_dir is None else str(Path(config.data_dir).expanduser().resolve()),
-        route_length_model=(None if config.route_length_model is None
-                            else str(Path(config.route_length_model).expanduser().resolve())),
+        route_distance_model=(None if config.route_distance_model is None
+                              else str(Path(config.route_distance_model).expanduser().resolve())),
     ).with_checkpoint_digest()  # afresh: a --config file's digest may be of an older checkpoint
     if "output_dir" not in overrides and not config_file:
         default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)

@@ -203,7 +203,7 @@ def check_inputs(config: EvalConfig) -> list:
     for habitat that habitat is installed) and return the planned episodes (before sharding)."""
     check_checkpoint(config)
     check_retention(config)
-    route_length_model(config)
+    route_distance_model(config)
     if config.backend == "world":
         split, episodes = _world_split(config)
     else:
@@ -228,14 +228,14 @@ def check_inputs(config: EvalConfig) -> list:
     return planned
 
 
-def route_length_model(config: EvalConfig):
-    """The `RouteLengthModel` of `config.route_length_model` (None when the rule is off); one clear
-    error when the file is missing or is not such a model."""
-    if config.route_length_model is None:
+def route_distance_model(config: EvalConfig):
+    """The `RouteDistanceModel` of `config.route_distance_model` (None when the rule is off); one
+    clear error when the file is missing or is not such a model."""
+    if config.route_distance_model is None:
         return None
-    from adageovln.policy.route_length import RouteLengthModel
+    from adageovln.policy.route_distance import RouteDistanceModel
 
-    return RouteLengthModel.load(config.route_length_model)
+    return RouteDistanceModel.load(config.route_distance_model)
 
 
 def load_policy(config: EvalConfig, device: torch.device):
@@ -436,7 +436,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         **({"subgoal_probs": subgoal_probs, "subgoal_target": agent.policy.config.subgoal_target}
            if subgoal_probs else {}),
         "blocked_calls": agent.blocked_calls,  # calls at which turn_when_blocked ruled MOVE_FORWARD out
-        "route_budget_m": agent.route_budget_m,  # the odometry at which the route_length rule STOPs (None: off)
+        "route_budget_m": agent.route_budget_m,  # the odometry at which the route_distance rule STOPs (None: off)
         "kv_bytes": kv_bytes,
         "latency_s": lat,
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
@@ -533,7 +533,7 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     agent = Agent(policy, config.retention, retention_kwargs(config), reuse_history=config.reuse_history,
                   decoding=config.decoding, stop_threshold=config.stop_threshold,
                   stop_after_forward=config.stop_after_forward, turn_when_blocked=config.turn_when_blocked,
-                  route_length=route_length_model(config), route_length_factor=config.route_length_factor)
+                  route_distance=route_distance_model(config), route_distance_factor=config.route_distance_factor)
     run_dir = prepare_run_dir(config, resume, shard)  # nothing is written before the inputs are valid
     env, _, env_facts = make_env(config)
     write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})

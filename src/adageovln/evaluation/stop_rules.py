@@ -26,13 +26,15 @@ part) scores every rule that fires within it exactly; one that has not fired by 
   episodes the successes gained and lost with their sign-test p.
 - `never_stopping_records(run_dir)`: the records of such a run, or one clear error.
 
-The route-length rule (`eval --stop-at-route-length MODEL --route-length-factor f`, the Agent's
-`route_length`): `route_length_call(record, budget_m, with_argmax)` is the first call at which the
-odometry before it (MOVE_FORWARD actions × `FORWARD_STEP_M`) has reached `budget_m` (f × the
-model's prediction from the record's instruction), or with `with_argmax` also the first at which
-the argmax answers STOP, whichever comes first; `score_route_length(records, model, factors)`
-scores both variants per factor like the rules above (alone: the run `--stop-threshold inf
---stop-at-route-length ...` gives).
+The route-distance rule (`eval --stop-at-route-distance MODEL --route-distance-factor f`, the
+Agent's `route_distance`): `route_distance_call(record, budget_m, target, with_argmax)` is the first
+call at which the agent's dead-reckoned odometry before it (`policy.odometry.record_odometry`: the
+path its forward moves covered, or its straight-line distance from the start, as `target` says; a
+forward move that left the recorded position unchanged was blocked, which the Agent tells from the
+unchanged frame) has reached `budget_m` (f × the model's prediction from the record's
+instruction), or with `with_argmax` also the first at which the argmax answers STOP, whichever
+comes first; `score_route_distance(records, model, factors)` scores both variants per factor like
+the rules above (alone: what the run `--stop-threshold inf --stop-at-route-distance ...` gives).
 
 Ceilings (the built-in world only): `goal_view_call(record, view, max_distance, hfov_deg)` is the
 first call at which the agent sees the instruction's goal landmark within `max_distance` m
@@ -51,7 +53,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from adageovln.constants import FORWARD_STEP_M, MAX_STEPS, MOVE_FORWARD
+from adageovln.constants import MAX_STEPS, MOVE_FORWARD
 from adageovln.errors import DatasetError
 
 DEFAULT_MIN_FORWARDS = (0, 4, 8, 12, 16, 20, 24, 28, 32, 40, 48)
@@ -120,36 +122,42 @@ def rule_metrics(record: dict[str, Any], min_forward: int = 0, threshold: float 
     return cut_metrics(record, stop_call(record, min_forward, threshold))
 
 
-def route_length_call(record: dict[str, Any], budget_m: float, with_argmax: bool = False) -> int | None:
-    """Index of the first call before which the agent's odometry has reached `budget_m` metres (or,
-    `with_argmax`, at which the argmax answers STOP if that comes first), or None."""
-    actions, steps = record["actions"], record["agent_call_steps"]
-    forwards, seen = 0, 0
-    for call, step in enumerate(steps):
-        forwards += sum(a == MOVE_FORWARD for a in actions[seen:step])
-        seen = step
-        if forwards * FORWARD_STEP_M >= budget_m or (with_argmax and record["stop_won"][call]):
+def route_distance_call(record: dict[str, Any], budget_m: float, target: str = "path_length",
+                        with_argmax: bool = False) -> int | None:
+    """Index of the first call before which the agent's odometry of kind `target` has reached
+    `budget_m` metres (or, `with_argmax`, at which the argmax answers STOP if that comes first),
+    or None."""
+    from adageovln.policy.odometry import record_odometry
+    from adageovln.policy.route_distance import TARGETS
+
+    if target not in TARGETS:
+        raise ValueError(f"route_distance_call: target must be one of {TARGETS}, got {target!r}")
+    odometry = record_odometry(record["actions"], record["positions"])
+    which = 0 if target == "path_length" else 1
+    for call, step in enumerate(record["agent_call_steps"]):
+        if odometry[step][which] >= budget_m or (with_argmax and record["stop_won"][call]):
             return call
     return None
 
 
-def score_route_length(records: list[dict[str, Any]], model, factors=(1.0,)) -> list[dict[str, Any]]:
-    """Per factor f, two rows: "STOP at f × the route length `model` (a `RouteLengthModel`)
-    predicts from the instruction", alone and beside the argmax (`route_length_call`), scored like
-    `score_rules` rows (`factor`, `with_argmax`)."""
+def score_route_distance(records: list[dict[str, Any]], model, factors=(1.0,)) -> list[dict[str, Any]]:
+    """Per factor f, two rows: "STOP at f × the distance `model` (a `RouteDistanceModel`) predicts
+    from the instruction", alone and beside the argmax (`route_distance_call` with the model's
+    target), scored like `score_rules` rows (`target`, `factor`, `with_argmax`)."""
     if not records:
-        raise ValueError("score_route_length needs at least one never-stopping episode record")
+        raise ValueError("score_route_distance needs at least one never-stopping episode record")
     argmax = _argmax_successes(records)
     predicted = [model.predict(r["instruction"]) for r in records]
     rows = []
     for f in factors:
         if not f > 0:
-            raise ValueError(f"score_route_length: a factor must be > 0, got {f}")
+            raise ValueError(f"score_route_distance: a factor must be > 0, got {f}")
         for with_argmax in (False, True):
-            episodes = [cut_metrics(r, route_length_call(r, f * length, with_argmax))
-                        for r, length in zip(records, predicted, strict=True)]
-            label = f"at {f:g} x the predicted route length" + (", or the argmax" if with_argmax else "")
-            rows.append({**_row(label, episodes, argmax), "factor": f, "with_argmax": with_argmax})
+            episodes = [cut_metrics(r, route_distance_call(r, f * distance, model.target, with_argmax))
+                        for r, distance in zip(records, predicted, strict=True)]
+            label = f"at {f:g} x the predicted {model.target.replace('_', ' ')}" + (", or the argmax" if with_argmax else "")
+            rows.append({**_row(label, episodes, argmax), "target": model.target, "factor": f,
+                         "with_argmax": with_argmax})
     return rows
 
 

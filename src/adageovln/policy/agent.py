@@ -36,11 +36,12 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from adageovln.constants import FORWARD_STEP_M, FUSION_DEPTHS, MOVE_FORWARD, STOP
+from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
 from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
+from adageovln.policy.odometry import DeadReckoning
 from adageovln.policy.processor import sample_history, window_start
-from adageovln.policy.route_length import RouteLengthModel
+from adageovln.policy.route_distance import RouteDistanceModel
 
 
 @dataclass
@@ -84,10 +85,12 @@ class Agent:
     the frame before the last action, a MOVE_FORWARD (the agent bumped into something and did not
     move; the simulator renders the same view), may not answer MOVE_FORWARD first. Without it such a
     state repeats itself: the same view, the same answer. Needs decoding "scores".
-    `route_length`: a fourth rule beside the argmax, None (off) by default: a
-    `policy.route_length.RouteLengthModel`; at `reset` it predicts the route's length from the
-    instruction, and a call answers STOP by itself once the agent's odometry (MOVE_FORWARD
-    actions taken × `FORWARD_STEP_M`) reaches `route_length_factor` × that length
+    `route_distance`: a fourth rule beside the argmax, None (off) by default: a
+    `policy.route_distance.RouteDistanceModel`; at `reset` it predicts from the instruction how far
+    the route goes (its path length, or the straight line from start to goal: the model's
+    `target`), and a call answers STOP by itself once the agent's own odometry of the same kind
+    (`odometry`, a `DeadReckoning` of the executed actions; a MOVE_FORWARD after which the frame
+    did not change did not move it) reaches `route_distance_factor` × that distance
     (`route_budget_m`). Before then the argmax (and the other rules) decide as before; with
     `stop_threshold=math.inf` this is the only STOP.
     """
@@ -103,8 +106,8 @@ class Agent:
         stop_threshold: float | None = None,
         stop_after_forward: int = 0,
         turn_when_blocked: bool = False,
-        route_length: RouteLengthModel | None = None,
-        route_length_factor: float = 1.0,
+        route_distance: RouteDistanceModel | None = None,
+        route_distance_factor: float = 1.0,
     ) -> None:
         from adageovln.geometry import GeometryStream
 
@@ -117,8 +120,8 @@ class Agent:
             raise ValueError(f"stop_threshold must be in (0, 1], inf (never STOP) or None (argmax), got {stop_threshold}")
         if stop_after_forward < 0:
             raise ValueError(f"stop_after_forward must be >= 0 (0: off), got {stop_after_forward}")
-        if not (route_length_factor > 0 and math.isfinite(route_length_factor)):
-            raise ValueError(f"route_length_factor must be a positive number, got {route_length_factor}")
+        if not (route_distance_factor > 0 and math.isfinite(route_distance_factor)):
+            raise ValueError(f"route_distance_factor must be a positive number, got {route_distance_factor}")
         rules = {"stop_threshold": stop_threshold is not None, "stop_after_forward": stop_after_forward > 0,
                  "turn_when_blocked": turn_when_blocked}
         for name, on in rules.items():  # each rules actions out of the scoring
@@ -129,8 +132,9 @@ class Agent:
         self.stop_threshold = stop_threshold
         self.stop_after_forward = stop_after_forward
         self.turn_when_blocked = turn_when_blocked
-        self.route_length = route_length
-        self.route_length_factor = route_length_factor
+        self.route_distance = route_distance
+        self.route_distance_factor = route_distance_factor
+        self._track_frames = turn_when_blocked or route_distance is not None  # compare each frame with the last
         self.policy = policy.eval()
         self.processor = policy.processor
         self.reuse_history = reuse_history
@@ -184,14 +188,15 @@ class Agent:
         self.instruction = instruction
         self.episode_info = dict(episode_info or {})
         self.step = 0
-        self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`, `route_length`)
-        # `route_length`: the odometry (m) at which this episode's calls answer STOP, None when off
-        self.route_budget_m = (None if self.route_length is None
-                               else self.route_length_factor * self.route_length.predict(instruction))
+        self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`)
+        self.odometry = DeadReckoning()  # the executed actions integrated (`route_distance`)
+        # `route_distance`: the odometry (m) at which this episode's calls answer STOP, None when off
+        self.route_budget_m = (None if self.route_distance is None
+                               else self.route_distance_factor * self.route_distance.predict(instruction))
         self.blocked = False  # `turn_when_blocked`: this call's frame equals the one before its MOVE_FORWARD
         self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out
-        self._previous_frame: np.ndarray | None = None  # the frame before the last action (turn_when_blocked)
-        self._last_action: int | None = None  # the last action of the previous call
+        self._previous_frame: np.ndarray | None = None  # the frame before the last action (`_track_frames`)
+        self._pending: list[int] = []  # actions of the last call whose frame has not arrived yet
         self.stats = []
         self.decisions = []
         self.rooms: list[int] = []  # the room class each turn's query named (room hints only)
@@ -236,8 +241,7 @@ class Agent:
         if room is not None:
             self.processor.room_name_ids(room)  # a policy without room hints, or a class out of range: one clear error
         device = self.policy.device
-        self.blocked = (self.turn_when_blocked and self._last_action == MOVE_FORWARD
-                        and np.array_equal(rgb, self._previous_frame))
+        self.blocked = self._arrive(rgb) and self.turn_when_blocked
         self.blocked_calls += self.blocked
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
 
@@ -260,7 +264,7 @@ class Agent:
             if self._route_walked():
                 actions = [STOP]
         self.forward_moves += sum(a == MOVE_FORWARD for a in actions)
-        self._last_action = actions[-1]
+        self._pending = list(actions)
         self._remember_frame(rgb)
 
         self.stats.append(
@@ -292,6 +296,7 @@ class Agent:
         if not self.between_calls:
             raise ValueError(f"Agent.observe at frame {self.step}: with {k} action(s) per call this frame is a "
                              "call's (Agent.act); observe only the frames between calls")
+        self._arrive(rgb)
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
         self._remember_frame(rgb)
         self.step += 1
@@ -318,14 +323,31 @@ class Agent:
         self._keep_frame(pixels, projections)
         return gfm_and_retention, retention_s, kv_bytes
 
+    def _arrive(self, rgb) -> bool:
+        """A new frame: the outcome of the oldest action not yet seen, integrated into `odometry`.
+        Returns whether that action was a MOVE_FORWARD that left the frame unchanged (blocked);
+        frames are compared only when a rule reads them (`_track_frames`)."""
+        if not self._pending:
+            return False
+        action = self._pending.pop(0)
+        blocked = (self._track_frames and action == MOVE_FORWARD and self._previous_frame is not None
+                   and np.array_equal(rgb, self._previous_frame))
+        self.odometry.step(action, moved=not blocked)
+        return blocked
+
     def _remember_frame(self, rgb) -> None:
-        """Keep this frame as the one before the next action (only `turn_when_blocked` reads it)."""
-        if self.turn_when_blocked:
+        """Keep this frame as the one before the next action (only `_arrive` reads it, for
+        `turn_when_blocked` and the odometry of `route_distance`)."""
+        if self._track_frames:
             self._previous_frame = np.array(rgb, copy=True)
 
     def _route_walked(self) -> bool:
-        """Whether the odometry has reached this episode's `route_budget_m` (`route_length`)."""
-        return self.route_budget_m is not None and self.forward_moves * FORWARD_STEP_M >= self.route_budget_m
+        """Whether the odometry of the model's kind has reached this episode's `route_budget_m`
+        (`route_distance`)."""
+        if self.route_budget_m is None:
+            return False
+        walked = self.odometry.path_m if self.route_distance.target == "path_length" else self.odometry.displacement_m
+        return walked >= self.route_budget_m
 
     def _stop_allowed(self) -> bool:
         """Whether this call may answer STOP at all (`stop_after_forward`)."""

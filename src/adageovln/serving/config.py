@@ -35,11 +35,12 @@ class ServerConfig:
     - `retention`, `retention_kwargs`, `reuse_history`, `decoding`: passed to each session's Agent.
     - `stop_threshold`, `stop_after_forward`: the Agent's STOP decision rules (`adageovln.policy.
       Agent`; None and 0: the argmax, the default), as `adageovln eval --stop-threshold /
-      --stop-after-forward` measured them. `route_length_model` (a JSON file of `adageovln
-      fit-route-length`; None: off) and `route_length_factor`: the Agent's `route_length` rule
-      (STOP once the odometry of MOVE_FORWARD answers reaches the factor × the length predicted
-      from the instruction), as `eval --stop-at-route-length` measured it. The simulator-only `turn_when_blocked` (exact frame
-      equality) is not offered: a real camera never repeats a frame.
+      --stop-after-forward` measured them. `route_distance_model` (a JSON file of `adageovln
+      fit-route-distance`; None: off) and `route_distance_factor`: the Agent's `route_distance`
+      rule (STOP once its dead-reckoned odometry reaches the factor × the distance predicted from
+      the instruction), as `eval --stop-at-route-distance` measured it. The simulator-only
+      `turn_when_blocked` (exact frame equality) is not offered: a real camera never repeats a
+      frame, so a served agent's odometry counts every MOVE_FORWARD as a full step.
     - `torch_threads`: CPU threads of each inference worker (None: torch's default).
     - `workers`: inference worker threads, i.e. how many sessions step at the same time. 1 suits a
       CPU (one step already uses every intra-op thread); a GPU deployment may overlap sessions with
@@ -62,8 +63,8 @@ class ServerConfig:
     decoding: str = "scores"
     stop_threshold: float | None = None
     stop_after_forward: int = 0
-    route_length_model: str | None = None
-    route_length_factor: float = 1.0
+    route_distance_model: str | None = None
+    route_distance_factor: float = 1.0
     torch_threads: int | None = None
     workers: int = 1
 

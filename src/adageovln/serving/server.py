@@ -52,24 +52,24 @@ class PolicyServer:
         self.policy = policy.eval()
         self.config = config or ServerConfig()
         c = self.config
-        route_length = None
-        if c.route_length_model is not None:  # a missing or bad file fails here, at start (one clear error)
-            from adageovln.policy.route_length import RouteLengthModel
+        route_distance = None
+        if c.route_distance_model is not None:  # a missing or bad file fails here, at start (one clear error)
+            from adageovln.policy.route_distance import RouteDistanceModel
 
-            route_length = RouteLengthModel.load(c.route_length_model)
+            route_distance = RouteDistanceModel.load(c.route_distance_model)
 
         def make_agent():
             return Agent(policy, c.retention, c.retention_kwargs, reuse_history=c.reuse_history, decoding=c.decoding,
                          stop_threshold=c.stop_threshold, stop_after_forward=c.stop_after_forward,
-                         route_length=route_length, route_length_factor=c.route_length_factor)
+                         route_distance=route_distance, route_distance_factor=c.route_distance_factor)
 
         try:  # a bad retention or decision rule fails here, at start, not in the first session
             make_agent()
         except (KeyError, TypeError, ValueError) as exc:
             text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
             raise ConfigError(f"--retention {c.retention!r} / --retention-kwargs {c.retention_kwargs} / --stop-threshold "
-                              f"{c.stop_threshold} / --stop-after-forward {c.stop_after_forward} / --route-length-factor "
-                              f"{c.route_length_factor}: {text}") from None
+                              f"{c.stop_threshold} / --stop-after-forward {c.stop_after_forward} / --route-distance-factor "
+                              f"{c.route_distance_factor}: {text}") from None
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
         self.scheduler = FairScheduler(workers=config.workers, initializer=self._init_worker)

@@ -22,6 +22,7 @@ from adageovln.constants import (
     MOVE_FORWARD,
     STOP,
     SUCCESS_DISTANCE,
+    TURN_ANGLE_DEG,
     TURN_LEFT,
     TURN_RIGHT,
 )
@@ -47,7 +48,7 @@ class AgentConfig:
     radius: float = 0.1
     height: float = 1.5
     forward_step: float = FORWARD_STEP_M
-    turn_angle_deg: float = 15.0
+    turn_angle_deg: float = TURN_ANGLE_DEG
     allow_sliding: bool = True
 
 
