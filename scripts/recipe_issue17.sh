@@ -37,7 +37,10 @@
 # session 32's rules, its never-stopping walk; the same steps with the look frames weighted (explorer);
 # session 37: the room beyond a doorway at the explorer's looks probed from two towers, a DAgger round of
 # s36_x400 labelled by the explorer, 300 steps on it with and without a door_next head, teacher-forced on
-# the looks, gate C3; 300 steps told the route's next room (explorer_dagger).
+# the looks, gate C3; 300 steps told the route's next room (explorer_dagger); session 38: the route's distance
+# read from the instruction (path length and start-goal line) and the STOP rule at it, scored on the walks of
+# sessions 34-37, a second explorer-labelled DAgger round with the teacher mixed in, the door arm's walk on
+# unseen train paths, gate C3 with the rule (route_distance).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -56,7 +59,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3, near_doors, houses_v4, explorer, explorer_dagger. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -68,7 +71,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger)
+        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -763,6 +766,52 @@ explorer_dagger() {  # session 37: what two towers' image tokens tell of the roo
         --room-hints --room-source next --room-weight 0 --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 \
         --class-balance 0.25 --save-every 25 --out "$policy" $(run_resumed "$policy")
     val_looks "$policy" "$R/traj_x_val_looks2" "$R/s37/val_looks_s37_x300_next"
+}
+
+route_distance() {  # session 38: how far the route goes, read from the instruction (ridge on word counts: the
+                    # reference path's length, the start-goal line), fitted on world_v2 + world_v4 train; the
+                    # STOP rule at it scored on the never-stopping walks of sessions 34-37; a second DAgger
+                    # round labelled by the explorer, driven by s37_xd300_door with the teacher mixed in (beta
+                    # 0.25), 300 steps on it; the door arm's never-stopping walk on 100 unseen world_v4 train paths
+                    # (where a rule may be chosen); gate C3 of the door arm with the path-length rule (f = 1);
+                    # the new arm's never-stopping C3 walk
+    mkdir -p "$R/s38"
+    local target run part
+    for target in path displacement; do
+        local file=$R/s38/route_${target:0:4}_v2v4.json
+        [[ -e $file ]] || "${CLI[@]}" fit-route-distance --episodes "$WORLD" "$R/world_v4" --val-episodes "$WORLD" \
+            --target "$([[ $target == path ]] && echo path_length || echo displacement)" --out "$file"
+    done
+    local models=("$R/s38/route_path_v2v4.json" "$R/s38/route_disp_v2v4.json")
+    for run in eval_s34_v3w_never200_tb eval_s36_x400_never200_tb eval_s37_xd300_door_never200_tb \
+               eval_s37_xd300_door_never200_tb_vs40; do
+        "${CLI[@]}" stop-rules "$R/$run" --min-forward 0 --route-distance "${models[@]}" --route-factors 0.8 1 1.2 \
+            --goal-view 2.5 --out "$R/s38/$run.route.json"
+    done
+    local c="${CLI[*]} collect-trajectories --episodes $R/world_v4 --split train --mode dagger --teacher explorer \
+--policy $R/s37_xd300_door/final --beta 0.25 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf \
+--learner-turn-when-blocked --threads 1"
+    both "$c --paths 832:896 --features $R/cache_xd2_a --out $R/traj_xd2_a --seed 61" \
+         "$c --paths 1216:1280 --features $R/cache_xd2_b --out $R/traj_xd2_b --seed 62"
+    for part in a b; do
+        relabel_once "$R/traj_xd2_$part" "$R/traj_xd2_${part}_d" "$R/world_v4" train
+    done
+    local policy=$R/s38_xd2_door
+    "${CLI[@]}" train --init "$R/s37_xd300_door/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
+        "$R"/traj_xd2_{a,b}_d --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} "$R"/cache_xd2_{a,b} \
+        --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
+        --subgoal-weight 0.5 --subgoal-target door_next --out "$policy" $(run_resumed "$policy")
+    "${CLI[@]}" eval --data-dir "$R/world_v4" --split train --paths 1408:1536 --num-episodes 100 \
+        --episode-selection houses --threads 1 --no-progress --workers 2 --checkpoint "$R/s37_xd300_door/final" \
+        --max-steps 200 --stop-threshold inf --turn-when-blocked $(resumed "$R/eval_s38_door_never200_tb_v4train")
+    "${CLI[@]}" stop-rules "$R/eval_s38_door_never200_tb_v4train" --min-forward 0 --route-distance "${models[@]}" \
+        --route-factors 0.8 1 1.2 1.5 --goal-view 2.5 --out "$R/s38/eval_s38_door_never200_tb_v4train.route.json"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s37_xd300_door/final" --workers 2 --turn-when-blocked --stop-threshold inf \
+        --stop-at-route-distance "$R/s38/route_path_v2v4.json" $(resumed "$R/eval_s38_door_vu100h_tb_path")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --max-steps 200 --stop-threshold inf \
+        --turn-when-blocked $(resumed "$R/eval_s38_xd2_door_never200_tb")
+    "${CLI[@]}" stop-rules "$R/eval_s38_xd2_door_never200_tb" --min-forward 0 --route-distance "${models[@]}" \
+        --route-factors 1 --goal-view 2.5 --out "$R/s38/eval_s38_xd2_door_never200_tb.route.json"
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
