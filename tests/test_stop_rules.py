@@ -22,6 +22,7 @@ from adageovln.evaluation.stop_rules import (
     cut_metrics,
     goal_view_call,
     goal_views,
+    markdown,
     never_stopping_records,
     route_distance_call,
     rule_metrics,
@@ -178,3 +179,16 @@ def test_bad_input_is_one_clear_error(never_run, tiny_checkpoint, tiny_world, tm
     assert not (tmp_path / "no_model").exists()  # found before the run folder is written
     with pytest.raises(ValueError, match="min_forward"):
         score_rules(never_stopping_records(never_run), (-1,))
+
+
+def test_an_episode_whose_goal_is_unreachable_leaves_the_means_finite(never_run):
+    """An episode whose every distance is unknown (the env found no path to the goal) scores 0 and
+    is left out of NE, oracle NE and SPL, which stay the other episodes' means; it is counted."""
+    records = never_stopping_records(never_run)
+    lost = {**records[0], "distance_to_goal": [None] * len(records[0]["distance_to_goal"])}
+    alone, with_lost = score_rules(records, (0,))[0], score_rules([*records, lost], (0,))[0]
+    assert with_lost["non_finite"] == 1 and alone["non_finite"] == 0
+    for key in ("NE", "oracle_NE", "SPL"):
+        assert with_lost[key] == pytest.approx(alone[key])
+    assert with_lost["successes"] == alone["successes"] and with_lost["episodes"] == 4
+    assert "inf" not in markdown([with_lost]) and "nan" not in markdown([with_lost])

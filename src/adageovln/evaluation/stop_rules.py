@@ -185,14 +185,18 @@ def _row(rule: str, episodes: list[dict[str, float]], argmax: list[float]) -> di
     gained = sum(e["success"] > a for e, a in zip(episodes, argmax, strict=True))
     lost = sum(e["success"] < a for e, a in zip(episodes, argmax, strict=True))
     low, high = wilson_interval(successes, n)
-    finite = [e["distance_to_goal"] for e in episodes if math.isfinite(e["distance_to_goal"])]
+    def finite_mean(key: str, scale: float = 1.0) -> float | None:
+        """Mean over the episodes where `key` is finite (an unreachable goal gives inf / nan), None if none."""
+        values = [scale * e[key] for e in episodes if math.isfinite(e[key])]
+        return sum(values) / len(values) if values else None
+
     return {
         "rule": rule, "episodes": n, "successes": successes,
         "SR": 100.0 * successes / n, "SR_low": 100.0 * low, "SR_high": 100.0 * high,
         "OS": 100.0 * sum(e["oracle_success"] for e in episodes) / n,
-        "NE": sum(finite) / len(finite) if finite else None,
-        "oracle_NE": sum(e["oracle_navigation_error"] for e in episodes) / n,
-        "SPL": 100.0 * sum(e["spl"] for e in episodes) / n,
+        "NE": finite_mean("distance_to_goal"), "oracle_NE": finite_mean("oracle_navigation_error"),
+        "SPL": finite_mean("spl", 100.0),
+        "non_finite": sum(not math.isfinite(e["distance_to_goal"]) for e in episodes),
         "steps": sum(e["steps"] for e in episodes) / n,
         "stopped": int(sum(e["stopped"] for e in episodes)),
         "capped": int(sum(e["capped"] for e in episodes)),
@@ -203,7 +207,8 @@ def _row(rule: str, episodes: list[dict[str, float]], argmax: list[float]) -> di
 def score_rules(records: list[dict[str, Any]], min_forwards=DEFAULT_MIN_FORWARDS,
                 thresholds: tuple[float | None, ...] = (None,)) -> list[dict[str, Any]]:
     """One row per (min_forward, threshold): its `rule` (a label), SR (percent, Wilson 95%), OS,
-    NE, oracle NE, SPL, mean steps, episodes that stopped, episodes `capped` (see `cut_metrics`),
+    NE, oracle NE and SPL (means over the episodes where they are finite; `non_finite` counts those
+    whose goal the env could not reach), mean steps, episodes that stopped, episodes `capped` (see `cut_metrics`),
     and the successes `gained` / `lost` against the plain argmax (min_forward 0) with their
     sign-test p. `threshold` None is the argmax."""
     if not records:
@@ -259,11 +264,14 @@ def goal_views(run_dir: str | Path, records: list[dict[str, Any]]) -> tuple[list
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
+    def shown(value, digits: int) -> str:
+        return "n/a" if value is None else f"{value:.{digits}f}"
+
     lines = ["| rule | SR (Wilson 95%) | OS | NE | oracle NE | SPL | steps | stopped | capped "
              "| vs argmax: gained / lost (sign p) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        ne = "n/a" if r["NE"] is None else f"{r['NE']:.2f}"
         lines.append(f"| {r['rule']} | {r['SR']:.1f} ({r['SR_low']:.1f}-{r['SR_high']:.1f}) | "
-                     f"{r['OS']:.1f} | {ne} | {r['oracle_NE']:.2f} | {r['SPL']:.1f} | {r['steps']:.1f} | "
+                     f"{r['OS']:.1f} | {shown(r['NE'], 2)} | {shown(r['oracle_NE'], 2)} | {shown(r['SPL'], 1)} | "
+                     f"{r['steps']:.1f} | "
                      f"{r['stopped']}/{r['episodes']} | {r['capped']} | {r['gained']} / {r['lost']} ({r['sign_p']:.3f}) |")
     return "\n".join(lines)
