@@ -714,6 +714,21 @@ explorer() {  # session 36: the explorer teacher (collect-trajectories --teacher
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 $(resumed "$R/eval_s36_x400_looks_vu100h")
 }
 
+explorer_round() {  # explorer_round POLICY BETA TAG PATHS_A PATHS_B SEED: POLICY drives world_v4 train paths PATHS_A
+                    # and PATHS_B (two processes, seeds SEED and SEED + 1) never stopping, turning when blocked,
+                    # 120 actions, the explorer labelling and driving a step with probability BETA, into
+                    # traj_TAG_{a,b} (features into cache_TAG_{a,b}); STOP relabelled within 1 m into traj_TAG_{a,b}_d
+    local policy=$1 beta=$2 tag=$3 part
+    local c="${CLI[*]} collect-trajectories --episodes $R/world_v4 --split train --mode dagger --teacher explorer \
+--policy $policy --beta $beta --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf \
+--learner-turn-when-blocked --threads 1"
+    both "$c --paths $4 --features $R/cache_${tag}_a --out $R/traj_${tag}_a --seed $6" \
+         "$c --paths $5 --features $R/cache_${tag}_b --out $R/traj_${tag}_b --seed $(($6 + 1))"
+    for part in a b; do
+        relabel_once "$R/traj_${tag}_$part" "$R/traj_${tag}_${part}_d" "$R/world_v4" train
+    done
+}
+
 explorer_dagger() {  # session 37: what two towers' image tokens tell of the room beyond a doorway at the explorer's
                      # looks; the explorer roots relabelled anew (they gain door_next) and the val looks marked again;
                      # s36_x400 drives 128 world_v4 train paths alone, never stopping, turning when blocked, the
@@ -732,14 +747,7 @@ explorer_dagger() {  # session 37: what two towers' image tokens tell of the roo
     done
     [[ -e $R/traj_x_val_looks2/val_b/annotations.json ]] || "${CLI[@]}" mark-looks \
         --data "$R"/traj_x_val_rtd2/val_{a,b} --episodes "$WORLD" --split val_unseen --weight 2 --out "$R/traj_x_val_looks2"
-    local c="${CLI[*]} collect-trajectories --episodes $R/world_v4 --split train --mode dagger --teacher explorer \
---policy $R/s36_x400/final --beta 0 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf \
---learner-turn-when-blocked --threads 1"
-    both "$c --paths 768:832 --features $R/cache_xd_a --out $R/traj_xd_a --seed 51" \
-         "$c --paths 1152:1216 --features $R/cache_xd_b --out $R/traj_xd_b --seed 52"
-    for part in a b; do
-        relabel_once "$R/traj_xd_$part" "$R/traj_xd_${part}_d" "$R/world_v4" train
-    done
+    explorer_round "$R/s36_x400/final" 0 xd 768:832 1152:1216 51
     both "bash $SELF _xdarm $R/s37_xd300" "bash $SELF _xdarm $R/s37_xd300_door --subgoal-weight 0.5 --subgoal-target door_next"
     for policy in s36_x400 s37_xd300 s37_xd300_door; do
         val_looks "$R/$policy" "$R/traj_x_val_looks2" "$R/s37/val_looks_$policy"
@@ -776,7 +784,7 @@ route_distance() {  # session 38: how far the route goes, read from the instruct
                     # (where a rule may be chosen); gate C3 of the door arm with the path-length rule (f = 1);
                     # the new arm's never-stopping C3 walk
     mkdir -p "$R/s38"
-    local target run part
+    local target run
     for target in path displacement; do
         local file=$R/s38/route_${target:0:4}_v2v4.json
         [[ -e $file ]] || "${CLI[@]}" fit-route-distance --episodes "$WORLD" "$R/world_v4" --val-episodes "$WORLD" \
@@ -788,14 +796,7 @@ route_distance() {  # session 38: how far the route goes, read from the instruct
         "${CLI[@]}" stop-rules "$R/$run" --min-forward 0 --route-distance "${models[@]}" --route-factors 0.8 1 1.2 \
             --goal-view 2.5 --out "$R/s38/$run.route.json"
     done
-    local c="${CLI[*]} collect-trajectories --episodes $R/world_v4 --split train --mode dagger --teacher explorer \
---policy $R/s37_xd300_door/final --beta 0.25 --one-per-path --max-actions 120 --stop-radius 1.0 --learner-stop-threshold inf \
---learner-turn-when-blocked --threads 1"
-    both "$c --paths 832:896 --features $R/cache_xd2_a --out $R/traj_xd2_a --seed 61" \
-         "$c --paths 1216:1280 --features $R/cache_xd2_b --out $R/traj_xd2_b --seed 62"
-    for part in a b; do
-        relabel_once "$R/traj_xd2_$part" "$R/traj_xd2_${part}_d" "$R/world_v4" train
-    done
+    explorer_round "$R/s37_xd300_door/final" 0.25 xd2 832:896 1216:1280 61
     local policy=$R/s38_xd2_door
     "${CLI[@]}" train --init "$R/s37_xd300_door/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
         "$R"/traj_xd2_{a,b}_d --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} "$R"/cache_xd2_{a,b} \
