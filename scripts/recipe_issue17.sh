@@ -781,8 +781,8 @@ route_distance() {  # session 38: how far the route goes, read from the instruct
                     # STOP rule at it scored on the never-stopping walks of sessions 34-37; a second DAgger
                     # round labelled by the explorer, driven by s37_xd300_door with the teacher mixed in (beta
                     # 0.25), 300 steps on it; the door arm's never-stopping walk on 100 unseen world_v4 train paths
-                    # (where a rule may be chosen); gate C3 of the door arm with the path-length rule (f = 1);
-                    # the new arm's never-stopping C3 walk
+                    # (where a rule may be chosen); gate C3 of the door arm with the path-length rule (f = 1,
+                    # fixed before), and of both arms with the straight-line rule (chosen on that walk)
     mkdir -p "$R/s38"
     local target run
     for target in path displacement; do
@@ -809,10 +809,12 @@ route_distance() {  # session 38: how far the route goes, read from the instruct
         --route-factors 0.8 1 1.2 1.5 --goal-view 2.5 --out "$R/s38/eval_s38_door_never200_tb_v4train.route.json"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s37_xd300_door/final" --workers 2 --turn-when-blocked --stop-threshold inf \
         --stop-at-route-distance "$R/s38/route_path_v2v4.json" $(resumed "$R/eval_s38_door_vu100h_tb_path")
-    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --max-steps 200 --stop-threshold inf \
-        --turn-when-blocked $(resumed "$R/eval_s38_xd2_door_never200_tb")
-    "${CLI[@]}" stop-rules "$R/eval_s38_xd2_door_never200_tb" --min-forward 0 --route-distance "${models[@]}" \
-        --route-factors 1 --goal-view 2.5 --out "$R/s38/eval_s38_xd2_door_never200_tb.route.json"
+    # the straight-line rule, which the train-path walk chose, on C3 for both arms
+    local arm
+    for arm in s37_xd300_door s38_xd2_door; do
+        "${CLI[@]}" "${C3[@]}" --checkpoint "$R/$arm/final" --workers 2 --turn-when-blocked --stop-threshold inf \
+            --stop-at-route-distance "$R/s38/route_disp_v2v4.json" $(resumed "$R/eval_s38_${arm#s3?_}_vu100h_tb_disp")
+    done
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
