@@ -17,14 +17,8 @@ from adageovln.constants import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
 from adageovln.errors import DatasetError
 from adageovln.policy import AdaGeoVLNPolicy, Agent
 from adageovln.policy.odometry import DeadReckoning, record_odometry
-from adageovln.policy.route_distance import (
-    RouteDistanceModel,
-    fit_from_episodes,
-    held_out_report,
-    route_length_m,
-    start_goal_m,
-    words,
-)
+from adageovln.policy.route_distance import RouteDistanceModel, route_length_m, start_goal_m, words
+from adageovln.training.route_distance_fit import fit_from_episodes, held_out_report
 
 
 def _rooms_corpus(n=200, seed=0):

@@ -568,7 +568,7 @@ def _route_distance_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _route_distance_run(args: argparse.Namespace) -> int:
-    from adageovln.policy.route_distance import fit_from_episodes, held_out_report
+    from adageovln.training.route_distance_fit import fit_from_episodes, held_out_report
 
     model = fit_from_episodes(args.episodes, args.dataset, args.split, args.target, args.ridge)
     r = model.report

@@ -24,10 +24,9 @@ named where a result uses it.
 - `route_length_m(reference_path)`, `start_goal_m(episode)`: the two targets of an episode.
 - `RouteDistanceModel.fit(instructions, distances_m, target, ridge)`, `.predict(instruction)`
   (metres), `.save(path)` / `RouteDistanceModel.load(path)` (JSON, with the fit's report).
-- `fit_from_episodes(sources, dataset, split, target, ridge)`: the model of every episode of one
-  split of one or more dataset roots; `held_out_report(model, sources, dataset, split)`: Pearson r
-  of predicted and true distances and the mean |log(predicted / true)| on other episodes, beside a
-  constant prediction's.
+- `target_m(episode, target)`: that distance of an `Episode`.
+
+Fitting from a dataset's files and scoring on held-out episodes is `training.route_distance_fit`.
 """
 
 from __future__ import annotations
@@ -47,7 +46,7 @@ from adageovln.errors import DatasetError
 _WORD = re.compile(r"[a-z]+|[.,]")
 DEFAULT_RIDGE = 30.0  # chosen by fitting world_v2's train paths and scoring world_v4's, and the reverse
 TARGETS = ("path_length", "displacement")  # what a model predicts; which odometry the Agent compares it with
-_FIT_HINT = "write one with `adageovln fit-route-distance --episodes ROOT --out FILE.json`"
+FIT_HINT = "write one with `adageovln fit-route-distance --episodes ROOT --out FILE.json`"
 
 
 def words(text: str) -> list[str]:
@@ -66,11 +65,12 @@ def start_goal_m(episode) -> float:
     return float(math.dist(episode.start_position, episode.goal_position))
 
 
-def _target_m(episode, target: str) -> float:
+def target_m(episode, target: str) -> float:
+    """The `target` distance (metres) of an `Episode`: its reference path's length or its start-goal line."""
     return route_length_m(episode.reference_path) if target == "path_length" else start_goal_m(episode)
 
 
-def _check_target(target: str) -> None:
+def check_target(target: str) -> None:
     if target not in TARGETS:
         raise ValueError(f"a route-distance target must be one of {TARGETS}, got {target!r}")
 
@@ -86,14 +86,14 @@ class RouteDistanceModel:
     report: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        _check_target(self.target)
+        check_target(self.target)
 
     @classmethod
     def fit(cls, instructions: list[str], distances_m: list[float], target: str = "path_length",
             ridge: float = DEFAULT_RIDGE) -> RouteDistanceModel:
         """Closed-form ridge regression (penalty `ridge` on the word weights, not on the bias) of
         log(`distances_m`) on the word counts of `instructions`."""
-        _check_target(target)
+        check_target(target)
         if len(instructions) != len(distances_m) or len(instructions) < 2:
             raise ValueError(f"RouteDistanceModel.fit needs as many distances as instructions, at least 2; got "
                              f"{len(instructions)} instructions and {len(distances_m)} distances")
@@ -132,49 +132,9 @@ class RouteDistanceModel:
         try:
             data = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as e:
-            raise DatasetError(f"{path}: not a readable route-distance model ({e}); {_FIT_HINT}") from None
+            raise DatasetError(f"{path}: not a readable route-distance model ({e}); {FIT_HINT}") from None
         if not isinstance(data, dict) or data.get("kind") != "route_distance" or data.get("target") not in TARGETS:
             raise DatasetError(f"{path} is not a route-distance model (\"kind\": \"route_distance\" and a target in "
-                               f"{TARGETS}); {_FIT_HINT}")
+                               f"{TARGETS}); {FIT_HINT}")
         return cls({str(k): float(v) for k, v in data["weights"].items()}, float(data["bias"]), data["target"],
                    data.get("report", {}))
-
-
-def _episodes(sources, dataset: str, split: str) -> list:
-    from adageovln.data.episodes import load_episodes
-
-    episodes = [e for source in sources for e in load_episodes(source, dataset, split)]
-    if len(episodes) < 2:
-        raise DatasetError(f"{dataset} {split} of {[str(s) for s in sources]} holds {len(episodes)} episodes; "
-                           "a route-distance model needs at least 2")
-    return episodes
-
-
-def fit_from_episodes(sources, dataset: str = "r2r", split: str = "train", target: str = "path_length",
-                      ridge: float = DEFAULT_RIDGE) -> RouteDistanceModel:
-    """The model of `target` over every episode of (`dataset`, `split`) under each root in `sources`."""
-    _check_target(target)
-    episodes = _episodes(sources, dataset, split)
-    model = RouteDistanceModel.fit([e.instruction_text for e in episodes], [_target_m(e, target) for e in episodes],
-                                   target, ridge)
-    model.report.update({"sources": [str(s) for s in sources], "dataset": dataset, "split": split})
-    return model
-
-
-def held_out_report(model: RouteDistanceModel, sources, dataset: str, split: str) -> dict[str, Any]:
-    """How `model` predicts its target on the episodes of (`dataset`, `split`) under `sources`:
-    Pearson r of predicted and true distances, the mean |log(predicted / true)|, and the same for a
-    constant prediction of the fitting episodes' geometric mean (the trivial baseline)."""
-    episodes = _episodes(sources, dataset, split)
-    true = np.array([_target_m(e, model.target) for e in episodes])
-    if np.any(true <= 0):
-        raise DatasetError(f"{dataset} {split} of {[str(s) for s in sources]} has an episode whose {model.target} is 0")
-    constant = model.report.get("geometric_mean_m")
-    if constant is None:
-        raise DatasetError(f"this route-distance model's report has no geometric_mean_m (the trivial baseline); "
-                           f"{_FIT_HINT}")
-    predicted = np.array([model.predict(e.instruction_text) for e in episodes])
-    return {"sources": [str(s) for s in sources], "dataset": dataset, "split": split, "episodes": len(episodes),
-            "pearson_r": float(np.corrcoef(predicted, true)[0, 1]),
-            "mean_abs_log_ratio": float(np.mean(np.abs(np.log(predicted / true)))),
-            "constant_mean_abs_log_ratio": float(np.mean(np.abs(np.log(constant / true))))}
