@@ -123,17 +123,17 @@ def rule_metrics(record: dict[str, Any], min_forward: int = 0, threshold: float 
 
 
 def route_distance_call(record: dict[str, Any], budget_m: float, target: str = "path_length",
-                        with_argmax: bool = False) -> int | None:
+                        with_argmax: bool = False, odometry: list[tuple[float, float]] | None = None) -> int | None:
     """Index of the first call before which the agent's odometry of kind `target` has reached
     `budget_m` metres (or, `with_argmax`, at which the argmax answers STOP if that comes first),
-    or None."""
+    or None. `odometry`: the record's `record_odometry`, when the caller has it already."""
     from adageovln.policy.odometry import record_odometry
-    from adageovln.policy.route_distance import TARGETS
+    from adageovln.policy.route_distance import TARGETS, check_target
 
-    if target not in TARGETS:
-        raise ValueError(f"route_distance_call: target must be one of {TARGETS}, got {target!r}")
-    odometry = record_odometry(record["actions"], record["positions"])
-    which = 0 if target == "path_length" else 1
+    check_target(target)
+    if odometry is None:
+        odometry = record_odometry(record["actions"], record["positions"])
+    which = TARGETS.index(target)  # record_odometry's (path, displacement) follow TARGETS' order
     for call, step in enumerate(record["agent_call_steps"]):
         if odometry[step][which] >= budget_m or (with_argmax and record["stop_won"][call]):
             return call
@@ -146,15 +146,18 @@ def score_route_distance(records: list[dict[str, Any]], model, factors=(1.0,)) -
     target), scored like `score_rules` rows (`target`, `factor`, `with_argmax`)."""
     if not records:
         raise ValueError("score_route_distance needs at least one never-stopping episode record")
+    from adageovln.policy.odometry import record_odometry
+
     argmax = _argmax_successes(records)
     predicted = [model.predict(r["instruction"]) for r in records]
+    odometries = [record_odometry(r["actions"], r["positions"]) for r in records]  # once, for every row
     rows = []
     for f in factors:
         if not f > 0:
             raise ValueError(f"score_route_distance: a factor must be > 0, got {f}")
         for with_argmax in (False, True):
-            episodes = [cut_metrics(r, route_distance_call(r, f * distance, model.target, with_argmax))
-                        for r, distance in zip(records, predicted, strict=True)]
+            episodes = [cut_metrics(r, route_distance_call(r, f * distance, model.target, with_argmax, odometry))
+                        for r, distance, odometry in zip(records, predicted, odometries, strict=True)]
             label = f"at {f:g} x the predicted {model.target.replace('_', ' ')}" + (", or the argmax" if with_argmax else "")
             rows.append({**_row(label, episodes, argmax), "target": model.target, "factor": f,
                          "with_argmax": with_argmax})
