@@ -59,7 +59,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance, learner_round. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -71,7 +71,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance)
+        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance learner_round)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -815,6 +815,27 @@ route_distance() {  # session 38: how far the route goes, read from the instruct
         "${CLI[@]}" "${C3[@]}" --checkpoint "$R/$arm/final" --workers 2 --turn-when-blocked --stop-threshold inf \
             --stop-at-route-distance "$R/s38/route_disp_v2v4.json" $(resumed "$R/eval_s38_${arm#s3?_}_vu100h_tb_disp")
     done
+}
+
+learner_round() {  # session 39: a second DAgger round labelled by the explorer with the learner alone driving (beta 0,
+                   # as the first round; session 38's beta 0.25 round made the walk worse), s37_xd300_door on 128
+                   # new world_v4 train paths; 300 steps from it on the explorer roots, round 1 and this round (not
+                   # session 38's) with the door_next head; its never-stopping C3 walk scored by the STOP rules, and
+                   # gate C3 with the straight-line rule
+    mkdir -p "$R/s39"
+    explorer_round "$R/s37_xd300_door/final" 0 xd3 896:960 1280:1344 71
+    local policy=$R/s39_xd3_door
+    "${CLI[@]}" train --init "$R/s37_xd300_door/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
+        "$R"/traj_xd3_{a,b}_d --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} "$R"/cache_xd3_{a,b} \
+        --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
+        --subgoal-weight 0.5 --subgoal-target door_next --out "$policy" $(run_resumed "$policy")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --max-steps 200 --stop-threshold inf \
+        --turn-when-blocked $(resumed "$R/eval_s39_xd3_door_never200_tb")
+    "${CLI[@]}" stop-rules "$R/eval_s39_xd3_door_never200_tb" --min-forward 0 --route-distance \
+        "$R/s38/route_path_v2v4.json" "$R/s38/route_disp_v2v4.json" --route-factors 0.8 1 1.2 --goal-view 2.5 \
+        --out "$R/s39/eval_s39_xd3_door_never200_tb.route.json"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --turn-when-blocked --stop-threshold inf \
+        --stop-at-route-distance "$R/s38/route_disp_v2v4.json" $(resumed "$R/eval_s39_xd3_door_vu100h_tb_disp")
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
