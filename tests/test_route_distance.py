@@ -16,7 +16,7 @@ import torch
 from adageovln.constants import MOVE_FORWARD, TURN_LEFT, TURN_RIGHT
 from adageovln.errors import DatasetError
 from adageovln.policy import AdaGeoVLNPolicy, Agent
-from adageovln.policy.odometry import DeadReckoning, record_odometry
+from adageovln.policy.odometry import DeadReckoning, MeasuredOdometry, record_odometry
 from adageovln.policy.route_distance import RouteDistanceModel, route_length_m, start_goal_m, words
 from adageovln.training.route_distance_fit import fit_from_episodes, held_out_report
 
@@ -192,6 +192,52 @@ def test_the_agent_stops_once_its_odometry_reaches_the_predicted_distance():
     assert plain.route_budget_m is None and [plain.act(f)[0] for f in frames] == [1] * 6
     with pytest.raises(ValueError, match="route_distance_factor must be a positive number"):
         Agent(policy, "full", route_distance=_constant_model(1.0), route_distance_factor=0.0)
+
+
+def test_measured_odometry_sums_the_moves_and_tells_a_blocked_forward_move():
+    odometry = MeasuredOdometry([1.0, 0.5, 2.0])
+    assert not odometry.step(MOVE_FORWARD, [1.0, 0.5, 1.75])  # a full step
+    assert not odometry.step(TURN_LEFT, [1.0, 0.5, 1.75])  # a turn in place is not blocked
+    assert odometry.step(MOVE_FORWARD, [1.0, 0.5, 1.74])  # 1 cm: less than a fifth of a step
+    assert not odometry.step(MOVE_FORWARD, [0.9, 0.5, 1.66])  # slid along a wall, but moved
+    assert not odometry.step(None, [0.9, 0.5, 1.66])  # a frame no action of the agent's preceded
+    assert odometry.forward_moves == 3
+    assert odometry.path_m == pytest.approx(0.25 + 0.01 + math.hypot(0.1, 0.08))
+    assert odometry.displacement_m == pytest.approx(math.hypot(0.1, 0.34))
+    for bad in ([0.0, 1.0], [0.0, math.nan, 1.0], "here"):
+        with pytest.raises(ValueError, match="three finite numbers"):
+            odometry.step(MOVE_FORWARD, bad)
+
+
+def test_the_agent_reads_measured_positions_for_its_odometry_and_blocked_moves():
+    policy = _forward_policy()
+    rng = np.random.default_rng(1)
+    frames = [rng.integers(0, 256, size=(60, 80, 3), dtype=np.uint8) for _ in range(6)]  # never equal
+    # the robot moved 0.25 m after the first two forward answers, then not at all (a wall)
+    positions = [[0.0, 0.0, 0.0], [0.0, 0.0, -0.25], [0.0, 0.0, -0.5], [0.0, 0.0, -0.5], [0.01, 0.0, -0.5],
+                 [0.01, 0.0, -0.5]]
+    rules = {"route_distance": _constant_model(0.6), "turn_when_blocked": True, "stop_threshold": math.inf}
+    agent = Agent(policy, "full", **rules)
+    agent.reset("walk ahead", {})
+    answers = [agent.act(f, position=p)[0] for f, p in zip(frames, positions, strict=True)]
+    # the fourth and sixth calls follow a forward move that did not move: MOVE_FORWARD is ruled out
+    # there; the fifth follows a turn (1 cm of drift), so it may go forward again
+    assert answers[:3] == [1, 1, 1] and answers[4] == 1 and {answers[3], answers[5]} <= {TURN_LEFT, TURN_RIGHT}
+    assert agent.blocked_calls == 2 and agent.odometry.path_m == pytest.approx(0.51)
+    assert agent.route_budget_m == pytest.approx(0.6)  # 0.51 m measured < 0.6 m: no STOP
+    # the same frames without positions: never equal, so never blocked, and dead reckoning counts 0.25 m a move
+    reckoned = Agent(policy, "full", **rules)
+    reckoned.reset("walk ahead", {})
+    assert [reckoned.act(f)[0] for f in frames] == [1, 1, 1, 0, 0, 0]
+    mixed = Agent(policy, "full")
+    mixed.reset("walk ahead", {})
+    mixed.act(frames[0], position=positions[0])
+    with pytest.raises(ValueError, match="first frame came with a position"):
+        mixed.act(frames[1])
+    mixed.reset("walk ahead", {})
+    mixed.act(frames[0])
+    with pytest.raises(ValueError, match="first frame came without one"):
+        mixed.act(frames[1], position=positions[1])
 
 
 def test_fit_route_distance_command_writes_a_model_eval_reads_as_an_absolute_path(tiny_world, tmp_path, capsys,

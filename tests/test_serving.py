@@ -249,6 +249,10 @@ def _bad_steps():
         ("bad array header", msgpack.packb({"type": "step", "image": {"__ndarray__": True, "dtype": "|O",
                                             "shape": [1], "data": b"x"}}), "bad_field"),
         ("timestamp as text", pack({"type": "step", "image": encode_image(_frames(1)[0]), "timestamp": "now"}), "bad_field"),
+        ("pose position of two numbers", pack({"type": "step", "image": encode_image(_frames(1)[0]),
+                                               "pose": {"position": [1.0, 2.0]}}), "bad_field"),
+        ("a position where the episode's first frame had none", pack({
+            "type": "step", "image": encode_image(_frames(1)[0]), "pose": {"position": [0.0, 0.0, 0.0]}}), "bad_field"),
     ]
 
 
@@ -422,6 +426,41 @@ def test_the_served_route_distance_rule_answers_as_the_agent_with_it(policy, tmp
     assert actions == expected
     with pytest.raises(DatasetError, match="not a readable route-distance model"):
         PolicyServer(policy, ServerConfig(route_distance_model=str(tmp_path / "missing.json")))
+
+
+def test_served_positions_are_the_agent_s_odometry(policy, tmp_path):
+    """Frames sent with `pose.position` answer as the Agent given those positions: the route-distance
+    STOP counts the measured path, not the forward answers, and turn-when-blocked reads a forward
+    move that did not move from them; an episode mixing frames with and without a position is
+    refused."""
+    import math
+
+    from adageovln.cli import build_parser
+    from adageovln.policy.route_distance import RouteDistanceModel
+
+    frames = _frames(n=6, seed=3)
+    positions = [[0.0, 0.0, -z] for z in (0.0, 0.1, 0.2, 0.2, 0.3, 0.4)]  # whatever the answers
+    RouteDistanceModel({}, math.log(0.3), "path_length", {"geometric_mean_m": 0.3}).save(tmp_path / "distance.json")
+    rule = {"stop_threshold": float("inf"), "turn_when_blocked": True}
+    agent = Agent(policy, **rule, route_distance=RouteDistanceModel.load(tmp_path / "distance.json"))
+    agent.reset(INSTRUCTIONS[0])
+    expected = [agent.act(f, position=p) for f, p in zip(frames, positions, strict=True)]
+    # 0.3 m measured before the fifth call: it and the sixth STOP, none before
+    assert [0 in chunk for chunk in expected] == [False] * 4 + [True] * 2
+    assert agent.odometry.path_m == pytest.approx(0.4)
+    config = ServerConfig(port=0, torch_threads=1, route_distance_model=str(tmp_path / "distance.json"), **rule)
+    with ServerThread(PolicyServer(policy, config, name="tiny-poses")) as server, PolicyClient.connect(server.url) as client:
+        client.reset(INSTRUCTIONS[0])
+        served = [client.step(f, pose={"position": p}).actions for f, p in zip(frames, positions, strict=True)]
+        assert served == expected
+        client.reset(INSTRUCTIONS[0])
+        client.step(frames[0], pose={"position": positions[0]})
+        with pytest.raises(ServerError, match="episode's first frame carried one") as info:
+            client.step(frames[1])
+        assert info.value.code == "bad_field"
+    args = build_parser().parse_args(["serve", "--checkpoint", "ckpt", "--turn-when-blocked"])
+    assert args.turn_when_blocked is True
+    assert build_parser().parse_args(["serve", "--checkpoint", "ckpt"]).turn_when_blocked is None
 
 
 def test_a_bad_retention_fails_when_the_server_is_built(policy):

@@ -30,6 +30,10 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
                              "predicts from the instruction, as `eval --stop-at-route-distance` (default: off)")
     parser.add_argument("--route-distance-factor", type=float, default=None,
                         help="with --stop-at-route-distance: STOP at this multiple of the prediction (default 1)")
+    parser.add_argument("--turn-when-blocked", action="store_true", default=None,
+                        help="after a forward answer that did not move (measured from the frames' pose.position, "
+                             "else an unchanged frame), the next call may not answer MOVE_FORWARD first, as `eval "
+                             "--turn-when-blocked` (default: off)")
     parser.add_argument("--max-sessions", type=int, default=None)
     parser.add_argument("--idle-timeout", type=float, default=None, help="seconds without a message")
     add_device(parser, default="cpu", help="torch device of the policy, e.g. cuda:0")
@@ -58,6 +62,7 @@ def _serve_run(args: argparse.Namespace) -> int:
         "stop_after_forward": args.stop_after_forward,
         "route_distance_model": args.stop_at_route_distance,
         "route_distance_factor": args.route_distance_factor,
+        "turn_when_blocked": args.turn_when_blocked,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,
         "torch_threads": args.threads,

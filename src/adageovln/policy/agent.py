@@ -39,7 +39,7 @@ import torch
 from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
 from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
-from adageovln.policy.odometry import DeadReckoning
+from adageovln.policy.odometry import DeadReckoning, MeasuredOdometry
 from adageovln.policy.processor import sample_history, window_start
 from adageovln.policy.route_distance import RouteDistanceModel
 
@@ -84,13 +84,16 @@ class Agent:
     `turn_when_blocked`: a third rule beside the argmax, off by default: a call whose frame equals
     the frame before the last action, a MOVE_FORWARD (the agent bumped into something and did not
     move; the simulator renders the same view), may not answer MOVE_FORWARD first. Without it such a
-    state repeats itself: the same view, the same answer. Needs decoding "scores".
+    state repeats itself: the same view, the same answer. Needs decoding "scores". Where the frames
+    come with measured positions (`act(..., position=)`, a robot's odometry), a MOVE_FORWARD that
+    moved less than `policy.odometry.BLOCKED_FRACTION` of a step was blocked instead.
     `route_distance`: a fourth rule beside the argmax, None (off) by default: a
     `policy.route_distance.RouteDistanceModel`; at `reset` it predicts from the instruction how far
     the route goes (its path length, or the straight line from start to goal: the model's
     `target`), and a call answers STOP by itself once the agent's own odometry of the same kind
-    (`odometry`, a `DeadReckoning` of the executed actions; a MOVE_FORWARD after which the frame
-    did not change did not move it) reaches `route_distance_factor` × that distance
+    (`odometry`, a `DeadReckoning` of the executed actions, a MOVE_FORWARD after which the frame
+    did not change did not move it; or, where every frame of the episode comes with its measured
+    position, a `MeasuredOdometry` of those) reaches `route_distance_factor` × that distance
     (`route_budget_m`). Before then the argmax (and the other rules) decide as before; with
     `stop_threshold=math.inf` this is the only STOP.
     """
@@ -189,7 +192,9 @@ class Agent:
         self.episode_info = dict(episode_info or {})
         self.step = 0
         self.forward_moves = 0  # MOVE_FORWARD actions answered so far (`stop_after_forward`)
-        self.odometry = DeadReckoning()  # the executed actions integrated (`route_distance`)
+        # the executed actions integrated (`route_distance`); a MeasuredOdometry once the first frame
+        # comes with a position
+        self.odometry: DeadReckoning | MeasuredOdometry = DeadReckoning()
         # `route_distance`: the odometry (m) at which this episode's calls answer STOP, None when off
         self.route_budget_m = (None if self.route_distance is None
                                else self.route_distance_factor * self.route_distance.predict(instruction))
@@ -220,7 +225,7 @@ class Agent:
         return self.step % self.processor.config.actions_per_call != 0
 
     @torch.no_grad()
-    def act(self, rgb, executed: list[int] | None = None, room: int | None = None) -> list[int]:
+    def act(self, rgb, executed: list[int] | None = None, room: int | None = None, position=None) -> list[int]:
         """`rgb: uint8 [H, W, 3]` → the k actions of this step (Habitat ids); see `last_stats`.
 
         `executed`: the k actions that run at this step instead of the policy's (a DAgger
@@ -229,7 +234,10 @@ class Agent:
         the later turns see what the agent did, as a DAgger window trains them.
         `room`: with room hints (`Processor.room_hints`), the room class this turn's query names
         (told, e.g. by a simulator: an oracle); None reads it from the policy's own logits at the
-        name's position, restricted to the rooms' first tokens. `rooms` keeps each step's."""
+        name's position, restricted to the rooms' first tokens. `rooms` keeps each step's.
+        `position`: where the camera was when `rgb` was taken, [x, y, z] metres in any fixed frame
+        (a robot's odometry); given at every frame of an episode (`act` and `observe`), the
+        odometry and the blocked test read it instead of the actions and frames (class docstring)."""
         if self.instruction is None:
             raise RuntimeError("Agent.act called before Agent.reset(instruction)")
         k = self.processor.config.actions_per_call
@@ -241,7 +249,7 @@ class Agent:
         if room is not None:
             self.processor.room_name_ids(room)  # a policy without room hints, or a class out of range: one clear error
         device = self.policy.device
-        self.blocked = self._arrive(rgb) and self.turn_when_blocked
+        self.blocked = self._arrive(rgb, position) and self.turn_when_blocked
         self.blocked_calls += self.blocked
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
 
@@ -284,19 +292,20 @@ class Agent:
         return actions
 
     @torch.no_grad()
-    def observe(self, rgb) -> tuple[float, float, int]:
+    def observe(self, rgb, position=None) -> tuple[float, float, int]:
         """`rgb: uint8 [H, W, 3]`, a frame seen between two calls of a policy answering k > 1
         actions per call (after each of a call's first k - 1 actions): streamed through the GFM
         and kept as a possible memory frame, with no VLM turn, as training's feature cache (every
         frame streamed) and memory frames assume. A dialogue policy needs all k - 1 of them.
-        Returns (GFM s, retention s, KV-memory bytes) of the frame."""
+        `position`: the frame's measured position, as for `act`. Returns (GFM s, retention s,
+        KV-memory bytes) of the frame."""
         if self.instruction is None:
             raise RuntimeError("Agent.observe called before Agent.reset(instruction)")
         k = self.processor.config.actions_per_call
         if not self.between_calls:
             raise ValueError(f"Agent.observe at frame {self.step}: with {k} action(s) per call this frame is a "
                              "call's (Agent.act); observe only the frames between calls")
-        self._arrive(rgb)
+        self._arrive(rgb, position)
         gfm_and_retention, retention_s, kv_bytes = self._stream(rgb)
         self._remember_frame(rgb)
         self.step += 1
@@ -323,13 +332,26 @@ class Agent:
         self._keep_frame(pixels, projections)
         return gfm_and_retention, retention_s, kv_bytes
 
-    def _arrive(self, rgb) -> bool:
-        """A new frame: the outcome of the oldest action not yet seen, integrated into `odometry`.
-        Returns whether that action was a MOVE_FORWARD that left the frame unchanged (blocked);
-        frames are compared only when a rule reads them (`_track_frames`)."""
-        if not self._pending:
+    def _arrive(self, rgb, position=None) -> bool:
+        """A new frame (and its measured `position`, or None): the outcome of the oldest action not
+        yet seen, integrated into `odometry`. Returns whether that action was a MOVE_FORWARD that
+        did not move: it left the frame unchanged (frames are compared only when a rule reads them,
+        `_track_frames`) or, with positions, moved less than `BLOCKED_FRACTION` of a step. The
+        episode's first frame decides whether positions are read; every later one must agree."""
+        measured = isinstance(self.odometry, MeasuredOdometry)
+        if self.step == 0:
+            if position is not None:
+                self.odometry = MeasuredOdometry(position)
             return False
-        action = self._pending.pop(0)
+        if (position is not None) != measured:
+            said = "came with a position" if measured else "came without one"
+            raise ValueError(f"frame {self.step}: the episode's first frame {said}; give every frame of an episode "
+                             "its measured position, or none")
+        action = self._pending.pop(0) if self._pending else None
+        if measured:
+            return self.odometry.step(action, position)
+        if action is None:
+            return False
         blocked = (self._track_frames and action == MOVE_FORWARD and self._previous_frame is not None
                    and np.array_equal(rgb, self._previous_frame))
         self.odometry.step(action, moved=not blocked)

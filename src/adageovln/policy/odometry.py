@@ -1,4 +1,5 @@
-"""The agent's own odometry: where its actions have taken it, from the actions alone.
+"""The agent's own odometry: where its actions have taken it, from the actions alone or from
+positions a robot measures.
 
 VLN-CE's actions are fixed: MOVE_FORWARD moves `FORWARD_STEP_M` (0.25 m) along the heading, a turn
 rotates by `TURN_ANGLE_DEG` (15°). Dead reckoning integrates them from the episode's start, with
@@ -11,13 +12,22 @@ is counted as a full step along the heading, the error dead reckoning has.
 - `record_odometry(actions, positions)`: the odometry before each step of an evaluation record,
   a forward move counted as blocked where the recorded position did not change (what the frame
   comparison sees, since a blocked move leaves position and heading, so the view, unchanged).
+- `MeasuredOdometry(start)`: the same quantities from measured positions (a robot's own odometry,
+  the serving protocol's `pose.position`): `.step(action, position)` adds the straight distance
+  between consecutive positions to the path and says whether a MOVE_FORWARD was blocked (it moved
+  less than `BLOCKED_FRACTION` of a forward step). On a real camera no two frames are equal, so
+  this is how a robot tells a blocked move.
 """
 
 from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from adageovln.constants import FORWARD_STEP_M, MOVE_FORWARD, TURN_ANGLE_DEG, TURN_LEFT, TURN_RIGHT
+
+BLOCKED_FRACTION = 0.2  # a measured MOVE_FORWARD shorter than this share of FORWARD_STEP_M was blocked
 
 
 class DeadReckoning:
@@ -57,3 +67,40 @@ def record_odometry(actions: list[int], positions: list) -> list[tuple[float, fl
         odometry.step(action, moved=list(before) != list(after))
         out.append((odometry.path_m, odometry.displacement_m))
     return out
+
+
+class MeasuredOdometry:
+    """Path and straight-line distance (metres) of measured positions since the episode's start.
+    Positions are [x, y, z] in metres in any fixed frame (3-D distances: the up axis need not be
+    known)."""
+
+    def __init__(self, start) -> None:
+        self.start = self.last = self._point(start)
+        self.path_m = 0.0
+        self.forward_moves = 0
+
+    @property
+    def displacement_m(self) -> float:
+        """Straight-line metres from the start."""
+        return float(np.linalg.norm(self.last - self.start))
+
+    def step(self, action: int | None, position) -> bool:
+        """Integrate one executed action (None: a frame no action of the agent's preceded) and the
+        position measured after it; returns whether it was a MOVE_FORWARD that did not move (less
+        than `BLOCKED_FRACTION` of a step)."""
+        point = self._point(position)
+        moved = float(np.linalg.norm(point - self.last))
+        self.path_m += moved
+        self.last = point
+        self.forward_moves += action == MOVE_FORWARD
+        return action == MOVE_FORWARD and moved < BLOCKED_FRACTION * FORWARD_STEP_M
+
+    @staticmethod
+    def _point(position) -> np.ndarray:
+        try:
+            point = np.asarray(position, dtype=np.float64)
+        except (TypeError, ValueError):
+            point = np.empty(0)
+        if point.shape != (3,) or not np.all(np.isfinite(point)):
+            raise ValueError(f"a measured position must be three finite numbers [x, y, z] (metres), got {position!r}")
+        return point

@@ -37,10 +37,13 @@ class ServerConfig:
       Agent`; None and 0: the argmax, the default), as `adageovln eval --stop-threshold /
       --stop-after-forward` measured them. `route_distance_model` (a JSON file of `adageovln
       fit-route-distance`; None: off) and `route_distance_factor`: the Agent's `route_distance`
-      rule (STOP once its dead-reckoned odometry reaches the factor × the distance predicted from
-      the instruction), as `eval --stop-at-route-distance` measured it. The simulator-only
-      `turn_when_blocked` (exact frame equality) is not offered: a real camera never repeats a
-      frame, so a served agent's odometry counts every MOVE_FORWARD as a full step.
+      rule (STOP once its odometry reaches the factor × the distance predicted from the
+      instruction), as `eval --stop-at-route-distance` measured it. `turn_when_blocked`: after a
+      MOVE_FORWARD that did not move, the next call may not answer MOVE_FORWARD first, as `eval
+      --turn-when-blocked`. Both read the robot's measured positions where its frames carry
+      `pose.position` (every frame of an episode). Without them the odometry is dead reckoning
+      of the answers, and a blocked move is a frame equal to the one before, which a simulator
+      renders and a real camera never does: a forward answer then counts as a full step.
     - `torch_threads`: CPU threads of each inference worker (None: torch's default).
     - `workers`: inference worker threads, i.e. how many sessions step at the same time. 1 suits a
       CPU (one step already uses every intra-op thread); a GPU deployment may overlap sessions with
@@ -65,6 +68,7 @@ class ServerConfig:
     stop_after_forward: int = 0
     route_distance_model: str | None = None
     route_distance_factor: float = 1.0
+    turn_when_blocked: bool = False
     torch_threads: int | None = None
     workers: int = 1
 

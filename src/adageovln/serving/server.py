@@ -61,7 +61,8 @@ class PolicyServer:
         def make_agent():
             return Agent(policy, c.retention, c.retention_kwargs, reuse_history=c.reuse_history, decoding=c.decoding,
                          stop_threshold=c.stop_threshold, stop_after_forward=c.stop_after_forward,
-                         route_distance=route_distance, route_distance_factor=c.route_distance_factor)
+                         route_distance=route_distance, route_distance_factor=c.route_distance_factor,
+                         turn_when_blocked=c.turn_when_blocked)
 
         try:  # a bad retention or decision rule fails here, at start, not in the first session
             make_agent()
@@ -238,7 +239,7 @@ class PolicyServer:
             raise ProtocolError(
                 "episode_limit", f"the episode reached {self.config.max_episode_steps} steps; send reset to start anew"
             )
-        result = await self._infer(session, "step", lambda: session.act(rgb))
+        result = await self._infer(session, "step", lambda: session.act(rgb, step.position))
         out = result.value
         latency = {
             "decode_s": decode_s,
@@ -253,7 +254,7 @@ class PolicyServer:
 
     async def _observe(self, session: Session, message: dict, received: float) -> dict:
         frame, rgb, decode_s = await self._frame(session, message, "observe")
-        result = await self._infer(session, "observe", lambda: session.observe(rgb))
+        result = await self._infer(session, "observe", lambda: session.observe(rgb, frame.position))
         out = result.value
         latency = {"decode_s": decode_s, "queue_s": result.queue_s, "gfm_s": out.pop("gfm_s"),
                    "retention_s": out.pop("retention_s"), "server_s": time.perf_counter() - received}
@@ -271,6 +272,7 @@ class PolicyServer:
         rgb = await loop.run_in_executor(self._decoders, decode_image, parsed.image, self.config.max_image_pixels)
         decode_s = time.perf_counter() - start
         session.check_frame(rgb)
+        session.check_position(parsed.position)
         return parsed, rgb, decode_s
 
     async def _infer(self, session: Session, request: str, job):

@@ -28,12 +28,19 @@ class ResetRequest:
 
 @dataclass
 class StepRequest:
-    """`pose` is validated and accepted for the robot's own logs; the model uses no pose (the
-    GFM estimates its camera from the frames)."""
+    """`pose` is validated and kept for the robot's own logs; the model reads no pose (the GFM
+    estimates its camera from the frames). Its `position` ([x, y, z] metres in any fixed frame),
+    sent with every frame of an episode, is the agent's odometry (`Agent.act(..., position=)`: the
+    route-distance STOP and the blocked test of turn-when-blocked read it)."""
 
     image: object  # the undecoded `image` field
     timestamp: float | None
     pose: dict | None
+
+    @property
+    def position(self) -> list[float] | None:
+        """The pose's position, or None where the frame came without one."""
+        return None if self.pose is None else self.pose.get("position")
 
 
 @dataclass
@@ -49,6 +56,7 @@ class Session:
     intrinsics: dict | None = None
     image_hw: tuple[int, int] | None = None
     steps: int = 0
+    with_positions: bool | None = None  # whether this episode's frames carry `pose.position` (its first says)
 
     def reset(self, request: ResetRequest) -> None:
         """Runs on the inference worker: new episode, every per-episode state cleared."""
@@ -62,6 +70,7 @@ class Session:
         self.intrinsics = request.intrinsics
         self.image_hw = (request.intrinsics["height"], request.intrinsics["width"]) if request.intrinsics else None
         self.steps = 0
+        self.with_positions = None
 
     def check_frame(self, rgb: np.ndarray) -> None:
         """The frame must keep the episode's size (the GFM's memory holds frames of one camera)."""
@@ -75,6 +84,18 @@ class Session:
                 f"image is {hw[0]}x{hw[1]} but the episode's frames are {self.image_hw[0]}x{self.image_hw[1]} "
                 f"({source}); send every frame at one size, or reset with new intrinsics",
             )
+
+    def check_position(self, position: list[float] | None) -> None:
+        """Every frame of an episode carries `pose.position`, or none does (the first frame says):
+        the agent's odometry reads either the positions or its own actions, not a mix."""
+        given = position is not None
+        if self.with_positions is None:
+            self.with_positions = given
+        elif given != self.with_positions:
+            first = "carried" if self.with_positions else "did not carry"
+            raise ProtocolError("bad_field", f'this frame {"carries" if given else "lacks"} "pose.position" but the '
+                                f"episode's first frame {first} one; send it with every frame of an episode or with "
+                                "none (reset to change)")
 
     def check_turn(self, request: str) -> None:
         """A `step` must come at a call's frame of a dialogue policy answering k > 1 actions per
@@ -92,14 +113,16 @@ class Session:
                                 f'actions per call and streams every frame; send the frames after each of a chunk\'s '
                                 f'first {k - 1} actions as "observe" (metadata observe_between)')
 
-    def observe(self, rgb: np.ndarray) -> dict:
-        """Runs on the inference worker: one frame between calls streamed (`Agent.observe`)."""
-        gfm_s, retention_s, kv_bytes = self.agent.observe(rgb)
+    def observe(self, rgb: np.ndarray, position: list[float] | None = None) -> dict:
+        """Runs on the inference worker: one frame between calls streamed (`Agent.observe`), with
+        its measured position or None."""
+        gfm_s, retention_s, kv_bytes = self.agent.observe(rgb, position)
         return {"step": int(self.agent.step - 1), "kv_bytes": int(kv_bytes), "gfm_s": gfm_s, "retention_s": retention_s}
 
-    def act(self, rgb: np.ndarray) -> dict:
-        """Runs on the inference worker: one Agent step → the fields of the `actions` answer."""
-        actions = self.agent.act(rgb)
+    def act(self, rgb: np.ndarray, position: list[float] | None = None) -> dict:
+        """Runs on the inference worker: one Agent step (the frame and its measured position, or
+        None) → the fields of the `actions` answer."""
+        actions = self.agent.act(rgb, position=position)
         stats = self.agent.last_stats
         self.steps += 1
         return {
@@ -172,4 +195,10 @@ def parse_step(message: dict) -> StepRequest:
         raise ProtocolError("missing_field", '"step" needs the field "image" (uint8 [H, W, 3] or {"format", "data"})')
     timestamp = _field(message, "timestamp", (int, float), False, "a number (seconds)")
     pose = _field(message, "pose", (dict,), False, 'a map such as {"position": [x, y, z], "rotation": [x, y, z, w]}')
+    if pose is not None and pose.get("position") is not None:
+        position = pose["position"]
+        if not (isinstance(position, (list, tuple)) and len(position) == 3 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in position)):
+            raise ProtocolError("bad_field", f'"{message["type"]}.pose.position" must be three finite numbers [x, y, z] '
+                                f"(metres), got {position!r}")
     return StepRequest(image, None if timestamp is None else float(timestamp), pose)
