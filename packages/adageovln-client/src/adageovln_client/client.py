@@ -149,7 +149,10 @@ class PolicyClient:
         timeout: float | None = None,
     ) -> StepResult:
         """Send a frame (`uint8 [H, W, 3]`, or an already encoded image) and get the actions.
-        `pose`: optional odometry, e.g. `{"position": [x, y, z], "rotation": [x, y, z, w]}`."""
+        `pose`: optional odometry, e.g. `{"position": [x, y, z], "rotation": [x, y, z, w]}`; a
+        `position` (metres, any fixed frame) sent with every frame of an episode is what the
+        server's route-distance STOP and turn-when-blocked rules measure progress and blocked
+        moves by (else they count the answers)."""
         start = time.perf_counter()
         answer = self.request(_frame_message("step", image, image_format, timestamp, pose), timeout)
         latency = {k: float(v) for k, v in dict(answer.get("latency", {})).items()}
