@@ -61,6 +61,30 @@ def test_a_passage_narrower_than_a_cell_joins_the_grid_as_it_joins_the_dynamics(
     assert 3.0 <= grid.geodesic_distance(inside, b) <= 3.0 * 1.02 + 0.05
 
 
+@pytest.mark.parametrize("gap", [0.219, 0.203])
+def test_a_gap_between_a_wall_end_and_a_long_face_joins_the_grid_as_the_agent_slides_through_it(gap):
+    # issue s39 (world_v4 train_0455_s2, train_0085_s2): a wall x in [4.98, 5.02] ends at z = 3, a block's
+    # face lies `gap` beyond it and runs to the far wall, so the halves x < 5 and x > 5 meet only in the
+    # gap; its band of agent centres z in [3.1, 2.9 + gap] (19 mm, 3 mm) holds no cell centre (3.075,
+    # 3.125) and the cell centres beyond it are blocked by the face: no straight segment between cell
+    # centres crosses it, while the agent, sliding along the face, walks through
+    grid = NavGrid([(4.98, 0.0, 5.02, 3.0), (3.5, 3.0 + gap, 6.5, 6.0)], BOX, radius=0.1, resolution=0.05)
+    p, step = np.array([4.0, 0.0, 2.95]), 0.25 * np.array([math.cos(math.radians(15)), 0.0, math.sin(math.radians(15))])
+    for _ in range(6):
+        p, _hit = grid.try_move(p, step)
+    assert p[0] > 5.3 and grid.is_navigable(p)
+    a, b = np.array([4.0, 0.0, 2.0]), np.array([6.0, 0.0, 2.0])
+    taut = 2 * math.hypot(1.0, 1.1)  # over the wall's end at (5, 3.1)
+    g = grid.geodesic_distance(a, b)
+    assert taut <= g <= taut * 1.05
+    for smooth in (False, True):  # the grid path walks the bridge's points in the gap, not through the wall's end
+        path = grid.shortest_path(a, b, smooth=smooth)
+        assert path is not None and all(grid.segment_clear(p, q) for p, q in itertools.pairwise(path))
+    # a wall without the gap still splits the house
+    closed = NavGrid([(4.98, 0.0, 5.02, 3.0), (3.5, 3.0 + 0.19, 6.5, 6.0)], BOX, radius=0.1, resolution=0.05)
+    assert closed.geodesic_distance(a, b) == math.inf
+
+
 def test_sliding_does_not_take_the_agent_where_the_grid_cannot_read_a_distance():
     # the obstacle leaves a band of agent centres z in [5.8984, 5.9] (1.6 mm) along the house's far
     # wall: navigable, but no cell centre lies in it and, from inside, none is in clear view
@@ -125,7 +149,8 @@ def test_random_walks_never_enter_obstacles(sliding):
 def test_the_world_grid_reaches_the_cells_behind_passages_narrower_than_its_old_cells():
     """Issue 19: in house val_unseen_0006_s0 the agent slides through a band whose 0.1 m cell centres
     are all blocked, into cells from which the 0.1 m grid reads no distance to the goal. WorldEnv's
-    grid has the generator's connectivity resolution (0.05 m), which reaches them."""
+    grid has the generator's connectivity resolution (0.05 m), which reaches them. (The 0.1 m grid
+    now reaches the second position through a throat bridge, not the first.)"""
     from adageovln.envs.world.env import WorldEnv, WorldEnvConfig
     from adageovln.envs.world.generator import CONNECTIVITY_RESOLUTION
 
@@ -136,7 +161,7 @@ def test_the_world_grid_reaches_the_cells_behind_passages_narrower_than_its_old_
     house = env.store.house(scene)
     coarse = NavGrid(house.obstacle_footprints(), (0.0, 0.0, house.width, house.depth), radius=0.1, resolution=0.1)
     assert grid.resolution == CONNECTIVITY_RESOLUTION and all(grid.is_navigable(p) for p in positions)
-    assert np.isinf(coarse.lookup_many(coarse.distance_field(goal), positions)).all()
+    assert np.isinf(coarse.lookup_many(coarse.distance_field(goal), positions[:1])).all()
     distances = grid.lookup_many(grid.distance_field(goal), positions)
     assert np.isfinite(distances).all() and (distances >= np.hypot(*(positions - goal)[:, [0, 2]].T)).all()
 

@@ -5,12 +5,15 @@ A point is navigable when it lies inside the house and at least `radius` from ev
 footprint (walls, collider furniture) -- an exact test in the plane, used by the dynamics. The grid
 (cell size `resolution`) marks a cell free when its centre is navigable; geodesics are Dijkstra
 distances on the grid with a 32-neighbourhood (moves up to (3, 2) cells whose swept cells are all
-free), whose worst-case excess over the euclidean length is about 1%. Unreachable -> inf.
+free), whose worst-case excess over the euclidean length is about 1%. Where a passage the agent
+walks through holds no chain of free cells, bridge edges join the grid's components
+(`_component_bridges`, `_throat_bridges`). Unreachable -> inf.
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections import OrderedDict
 
@@ -22,6 +25,11 @@ _OFFSETS = [(0, 1), (1, 0), (1, 1), (1, -1), (1, 2), (2, 1), (1, -2), (2, -1),
 
 BRIDGE_LENGTH = 0.6  # m: the longest straight segment that joins two grid components (`_component_bridges`)
 ENTRY_REACH = 1.0  # m: how far a position off the grid's cells looks for a cell in clear view (`_entry_cell`)
+
+
+def _polyline_length(points) -> float:
+    """Length (m, in the plane) of the polyline through world points float [3]."""
+    return float(sum(math.hypot(*(q - p)[[0, 2]]) for p, q in itertools.pairwise(points)))
 
 
 @functools.cache
@@ -154,16 +162,28 @@ class NavGrid:
         local = sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(n, n))
         self._node = node
         self._bridges = {}
-        bridges = self._component_bridges(local[:-1, :-1])
-        if bridges:
-            a = np.array([node[cell] for cell, _ in bridges])
-            b = np.array([node[other] for _, other in bridges])
-            w = np.array([math.hypot(cell[0] - other[0], cell[1] - other[1]) * self.resolution for cell, other in bridges])
-            local = local + sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([a, b]), np.concatenate([b, a]))), shape=(n, n))
-            for cell, other in bridges:
-                self._bridges.setdefault(cell, []).append(other)
-                self._bridges.setdefault(other, []).append(cell)
-        self._graph = local
+        straight = [(cell, other, []) for cell, other in self._component_bridges(local[:-1, :-1])]
+        local = self._add_bridges(local, straight)
+        self._graph = self._add_bridges(local, self._throat_bridges(local[:-1, :-1]))
+
+    def _add_bridges(self, graph, bridges):
+        """`graph` (sparse [n, n]) plus an undirected edge per bridge (cell, other cell, points walked
+        between their centres: float [3] each), weighted by the polyline's length; the bridges are
+        kept in `_bridges` for `shortest_path`."""
+        import scipy.sparse as sp
+
+        if not bridges:
+            return graph
+        a = np.array([self._node[cell] for cell, _, _ in bridges])
+        b = np.array([self._node[other] for _, other, _ in bridges])
+        w = np.array([_polyline_length([self.cell_center(*cell), *via, self.cell_center(*other)]) if via
+                      else math.hypot(cell[0] - other[0], cell[1] - other[1]) * self.resolution
+                      for cell, other, via in bridges])
+        for cell, other, via in bridges:
+            self._bridges.setdefault(cell, []).append((other, via))
+            self._bridges.setdefault(other, []).append((cell, via[::-1]))
+        return graph + sp.csr_matrix((np.concatenate([w, w]), (np.concatenate([a, b]), np.concatenate([b, a]))),
+                                     shape=graph.shape)
 
     def _component_bridges(self, graph) -> list[tuple[tuple[int, int], tuple[int, int]]]:
         """Edges joining the grid's connected components where the dynamics join them.
@@ -201,6 +221,86 @@ class NavGrid:
             if i is not None:
                 bridges.append(((int(row), int(col)), (int(rows[i]), int(cols[i]))))
         return bridges
+
+    def _throat_bridges(self, graph) -> list[tuple[tuple[int, int], tuple[int, int], list[np.ndarray]]]:
+        """Bridges through the throats of gaps that the grid's components do not cross.
+
+        Between a wall's end and a long obstacle face, a gap a little wider than the agent leaves
+        a band of navigable centres that can lie between two rows of cell centres, with every cell
+        centre beyond the band blocked by the face: no straight segment between cell centres
+        crosses it (`_component_bridges` finds none), while the agent slides along the face
+        through it. A throat is the point of largest clearance between two footprints (or one and
+        the house's edge) whose gap leaves a band under two cells wide; the agent crosses it along
+        the line through that point perpendicular to the gap. Each component that sees a point of
+        that line (reached from the throat along it, within BRIDGE_LENGTH / 2) along a clear
+        straight segment is joined to the others through those points: (cell, other cell,
+        [entry point, exit point] as float [3]).
+        """
+        from scipy.sparse.csgraph import connected_components
+
+        count, labels = connected_components(graph, directed=False)
+        if count < 2:
+            return []
+        label = -np.ones(self.free.shape, dtype=np.int64)
+        label[self.free] = labels
+        bridges = []
+        for throat, axis in self._throats():
+            rows, cols, _ = self._cells_in_reach(throat, self.free, BRIDGE_LENGTH)
+            if len(np.unique(label[rows, cols])) < 2:
+                continue
+            ports = self._axis_points(throat, axis)
+            best: dict[int, tuple[float, tuple[int, int], np.ndarray]] = {}
+            for port in ports:
+                along = float(np.linalg.norm((port - throat)[[0, 2]]))
+                for comp in np.unique(label[rows, cols]):
+                    mine = label[rows, cols] == comp
+                    leg = np.hypot(self.bounds[0] + (cols[mine] + 0.5) * self.resolution - port[0],
+                                   self.bounds[1] + (rows[mine] + 0.5) * self.resolution - port[2])
+                    i = self._first_in_view(port[[0, 2]], rows[mine], cols[mine], leg)
+                    if i is not None and along + leg[i] < best.get(int(comp), (math.inf,))[0]:
+                        best[int(comp)] = (along + float(leg[i]), (int(rows[mine][i]), int(cols[mine][i])), port)
+            joined = sorted(best.values(), key=lambda entry: entry[0])
+            for (_, cell, port), (_, other, exit_port) in itertools.combinations(joined, 2):
+                bridges.append((cell, other, [port, exit_port]))
+        return bridges
+
+    def _throats(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(throat float [3], unit crossing direction float [3]) for each pair of footprints, the
+        house's edges counted as footprints outside its bounds, whose gap d leaves a band of
+        navigable centres narrower than two cells (2 radius <= d < 2 radius + 2 resolution) and
+        whose point of largest clearance between them (the throat) is navigable."""
+        bx0, bz0, bx1, bz1 = self.bounds
+        edges = [(bx0 - 1.0, bz0 - 1.0, bx0, bz1 + 1.0), (bx1, bz0 - 1.0, bx1 + 1.0, bz1 + 1.0),
+                 (bx0 - 1.0, bz0 - 1.0, bx1 + 1.0, bz0), (bx0 - 1.0, bz1, bx1 + 1.0, bz1 + 1.0)]
+        o = np.concatenate([self.obstacles, np.array(edges)])
+        a, b = np.triu_indices(len(o), k=1)
+        gap_x = np.maximum(o[b, 0] - o[a, 2], o[a, 0] - o[b, 2])  # > 0: apart along x, by that much
+        gap_z = np.maximum(o[b, 1] - o[a, 3], o[a, 1] - o[b, 3])
+        gx = np.where(o[b, 0] > o[a, 2], 1.0, -1.0) * np.maximum(gap_x, 0.0)  # from footprint a towards b
+        gz = np.where(o[b, 1] > o[a, 3], 1.0, -1.0) * np.maximum(gap_z, 0.0)
+        d = np.hypot(gx, gz)
+        keep = (d > 0.0) & (d >= 2 * self.radius) & (d < 2 * self.radius + 2 * self.resolution)
+        out = []
+        for i, j, dx, dz, length in zip(a[keep], b[keep], gx[keep], gz[keep], d[keep], strict=True):
+            lo, hi = np.maximum(o[i], o[j]), np.minimum(o[i], o[j])
+            throat = np.array([(lo[0] + hi[2]) / 2.0, self.floor_y, (lo[1] + hi[3]) / 2.0])
+            if self.is_navigable(throat):
+                out.append((throat, np.array([-dz, 0.0, dx]) / length))
+        return out
+
+    def _axis_points(self, throat: np.ndarray, axis: np.ndarray) -> list[np.ndarray]:
+        """Points float [3] of the line through `throat` along `axis`, half a cell apart, that the
+        agent reaches from the throat along it (every sample between navigable), within
+        BRIDGE_LENGTH / 2 on either side; the throat first."""
+        step = self.resolution / 2.0
+        points = [throat]
+        for sign in (1.0, -1.0):
+            for k in range(1, int(BRIDGE_LENGTH / 2 / step) + 1):
+                q = throat + sign * k * step * axis
+                if not self.segment_clear(q - sign * step * axis, q):
+                    break
+                points.append(q)
+        return points
 
     def _first_in_view(self, origin: np.ndarray, rows: np.ndarray, cols: np.ndarray, key: np.ndarray) -> int | None:
         """Index of the cell (rows[i], cols[i]) with the smallest `key` whose centre `origin` (x, z)
@@ -333,17 +433,18 @@ class NavGrid:
         i = self._first_in_view(p[[0, 2]], rows, cols, values)
         return None if i is None else ((int(rows[i]), int(cols[i])), float(values[i]))
 
-    def _cells_in_reach(self, p: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _cells_in_reach(self, p: np.ndarray, mask: np.ndarray, reach: float = ENTRY_REACH
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(rows, cols, euclidean distance) of the cells where bool [nz, nx] `mask` holds whose
-        centre lies within `ENTRY_REACH` of world point `p`."""
+        centre lies within `reach` (m) of world point `p`."""
         row, col = self.cell_of(p)
-        k = int(math.ceil(ENTRY_REACH / self.resolution))
+        k = int(math.ceil(reach / self.resolution))
         r0, c0 = max(row - k, 0), max(col - k, 0)
         rows, cols = np.nonzero(mask[r0:row + k + 1, c0:col + k + 1])
         rows, cols = rows + r0, cols + c0
         euclid = np.hypot(self.bounds[0] + (cols + 0.5) * self.resolution - p[0],
                           self.bounds[1] + (rows + 0.5) * self.resolution - p[2])
-        near = euclid <= ENTRY_REACH
+        near = euclid <= reach
         return rows[near], cols[near], euclid[near]
 
     def on_grid(self, positions: np.ndarray) -> np.ndarray:
@@ -377,13 +478,14 @@ class NavGrid:
             entry = self._entry_cell(field, start)
             cell = entry[0] if entry is not None else cell
         cells = [cell]
+        walked: list[list[np.ndarray]] = [[]]  # walked[i]: the points between cells[i - 1] and cells[i]
         moves = []  # (dz, dx, mask, mask is indexed at the source (True) or at the target (False))
         for (dz, dx), ok in self._move_ok.items():
             moves.append((dz, dx, ok, True))
             moves.append((-dz, -dx, ok, False))
         while True:
             r, c = cells[-1]
-            best, best_v = None, field[r, c]
+            best, best_v, best_via = None, field[r, c], []
             for dz, dx, ok, at_source in moves:
                 rr, cc = r + dz, c + dx
                 if not (0 <= rr < self.nz and 0 <= cc < self.nx):
@@ -393,13 +495,15 @@ class NavGrid:
                 v = field[rr, cc]
                 if v < best_v - 1e-9:
                     best, best_v = (rr, cc), v
-            for other in self._bridges.get((r, c), ()):
+            for other, via in self._bridges.get((r, c), ()):
                 if field[other] < best_v - 1e-9:
-                    best, best_v = other, field[other]
+                    best, best_v, best_via = other, field[other], via
             if best is None:
                 break
             cells.append(best)
-        points = [start] + [self.cell_center(r, c) for r, c in cells[1:]] + [goal]
+            walked.append(best_via)
+        points = [start] + [p for (r, c), via in zip(cells[1:], walked[1:], strict=True)
+                            for p in (*via, self.cell_center(r, c))] + [goal]
         points = [np.array([p[0], start[1], p[2]]) for p in points]
         if not smooth:
             return points
