@@ -81,6 +81,27 @@ def test_bad_inputs_are_named(store):
         env.step(7)
 
 
+def test_check_episode_names_an_episode_whose_goal_the_grid_cannot_reach(tmp_path):
+    from adageovln.envs.world.house import House, Room, WorldObject
+    from adageovln.envs.world.scenes import scene_file
+    from adageovln.errors import DatasetError
+
+    scene = "world/train_0000_s9"  # a saved house stands in for the generated one of that name
+    room = Room(0, "living room", (0.0, 0.0, 6.0, 4.0), "plain", (0.5, 0.5, 0.5), "plain", (0.8, 0.8, 0.8))
+    shelf = WorldObject("shelf", "white", 0, (2.9, 0.0, 3.1, 4.0), [])  # spans the house: x < 2.9 and x > 3.1 never meet
+    house = House(scene, 6.0, 4.0, 2.6, [room], [], [], [shelf])
+    house.save(scene_file(tmp_path, scene))
+    env = WorldEnv(WorldEnvConfig(render_rgb=False, render_depth=False), scenes_dir=tmp_path)
+
+    def episode(goal):
+        return Episode("7", "7", scene, (1.0, 0.0, 2.0), tuple(heading_to_quaternion(0.0)), goal, 3.0,
+                       [(1.0, 0.0, 2.0), goal], "walk ahead and stop")
+
+    env.check_episode(episode((2.0, 0.0, 3.0)))
+    with pytest.raises(DatasetError, match=r"episode 7: .*unreachable .* in world/train_0000_s9 .*drop that episode"):
+        env.check_episode(episode((5.0, 0.0, 2.0)))
+
+
 def test_observation_pose_and_sensors(store):
     env = WorldEnv(WorldEnvConfig(camera_preset="streamvln_640x480", agent=AgentConfig(turn_angle_deg=30.0)), store=store)
     p = _open_point(store)

@@ -112,8 +112,10 @@ class WorldEnv:
 
     # ------------------------------------------------------------------ protocol
     def check_episode(self, episode) -> None:
-        """A DatasetError naming the episode unless its scene loads and its start and goal are
-        navigable for the agent (a cheap check of a whole split before a run starts)."""
+        """A DatasetError naming the episode unless its scene loads, its start and goal are
+        navigable for the agent and the goal is reachable from the start on this env's grid (a
+        finite geodesic): a check of a whole split before a run starts, one distance field per
+        goal (cached by the grid)."""
         try:
             grid = self.store.grid(episode.scene_id, self.config.agent.radius)
         except (ValueError, OSError) as exc:
@@ -125,6 +127,13 @@ class WorldEnv:
                     f"episode {episode.episode_id}: {name} {list(point)} is not navigable in {episode.scene_id} for "
                     f"agent radius {self.config.agent.radius}; fix or drop that episode"
                 )
+        if not math.isfinite(grid.geodesic_distance(episode.start_position, episode.goal_position)):
+            raise DatasetError(
+                f"episode {episode.episode_id}: its goal {list(episode.goal_position)} is unreachable from its "
+                f"start_position {list(episode.start_position)} in {episode.scene_id} on the env's "
+                f"{grid.resolution} m grid (agent radius {self.config.agent.radius}); drop that episode from the "
+                "split, or leave its path out with --paths"
+            )
 
     def reset(self, episode) -> Observation:
         self.episode = episode
