@@ -5,7 +5,7 @@ although a fine grid reaches them (issue 19: the world's unreachable cells).
 
 Per split of the default world build (train and val_seen draw from the train houses, val_unseen
 from its own houses), for `--goals` goals per house drawn like episode goals (free cells of the
-largest component with 0.3 m clearance, `_PathSampler.free_points`) and `--points` uniformly
+largest component with 0.3 m clearance, `PathSampler.free_points`) and `--points` uniformly
 random positions per goal that are navigable for the agent (the dynamics' exact test), it counts
 the positions whose `NavGrid.lookup` is inf at each resolution under test, and of those how many
 a reference grid of `--reference` m reaches (finite): the latter are the unreachable cells, the
@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adageovln.envs.world.build import SPLITS, WorldBuildConfig, _PathSampler
+from adageovln.envs.world.build import SPLITS, WorldBuildConfig, PathSampler
 from adageovln.envs.world.generator import house_name
 from adageovln.envs.world.navgrid import NavGrid
 from adageovln.envs.world.scenes import SceneStore
@@ -42,7 +42,7 @@ def navigable_points(grid: NavGrid, rng: np.random.Generator, n: int) -> np.ndar
 
 def count_split(split: str, houses: list[str], resolutions: list[float], reference: float, goals: int, points: int,
                 cfg: WorldBuildConfig) -> dict:
-    sampler = _PathSampler(SceneStore(house_config=cfg.house), cfg)
+    sampler = PathSampler(SceneStore(house_config=cfg.house), cfg)
     result = {"houses": len(houses), "goals": 0, "points": 0,
               "inf": {str(r): 0 for r in resolutions}, "inf_but_reachable": {str(r): 0 for r in resolutions},
               "examples": []}
