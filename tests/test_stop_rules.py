@@ -20,12 +20,15 @@ from adageovln.evaluation.results import run_records
 from adageovln.evaluation.runner import Shard, run_eval
 from adageovln.evaluation.stop_rules import (
     cut_metrics,
+    goal_room_call,
     goal_view_call,
     goal_views,
     markdown,
     never_stopping_records,
     route_distance_call,
     rule_metrics,
+    run_houses,
+    score_goal_room,
     score_goal_view,
     score_route_distance,
     score_rules,
@@ -115,6 +118,48 @@ def test_the_goal_view_ceiling_stops_at_the_first_call_that_sees_the_goal(never_
     assert rows[1]["successes"] == sum(e["success"] for e in episodes)
     with pytest.raises(ValueError, match="one GoalView per record"):
         score_goal_view(records, views[:1], (1.0,), 90.0)
+
+
+class _TwoRooms:
+    """A house stub: room 0 at x < 1, room 1 at 1 <= x < 3, no room beyond (a corridor)."""
+
+    @staticmethod
+    def room_at(x: float, z: float) -> int:
+        return 0 if x < 1.0 else 1 if x < 3.0 else -1
+
+
+def test_the_goal_room_ceiling_waits_for_the_dwell_in_the_goal_s_room():
+    xs = [0.0, 0.5, 1.0, 1.5, 3.5, 2.0, 2.5, 2.5]  # enters room 1 at step 2, leaves at 4, back from 5
+    record = {"goal": [2.0, 0.0, 0.0], "positions": [[x, 0.0, 0.0] for x in xs],
+              "agent_call_steps": [0, 2, 3, 4, 5, 6, 7]}
+    assert goal_room_call(record, _TwoRooms(), 0) == 1  # step 2, the first in the room
+    assert goal_room_call(record, _TwoRooms(), 1) == 2  # steps 2-3
+    assert goal_room_call(record, _TwoRooms(), 2) == 6  # steps 5-7: leaving at step 4 restarts the count
+    assert goal_room_call(record, _TwoRooms(), 3) is None
+    assert goal_room_call({**record, "goal": [4.0, 0.0, 0.0]}, _TwoRooms(), 0) is None  # the goal is in no room
+    with pytest.raises(ValueError, match="dwell must be >= 0"):
+        goal_room_call(record, _TwoRooms(), -1)
+
+
+def test_the_goal_room_ceiling_rows_cut_the_walk_there(never_run, tmp_path):
+    import json
+
+    from adageovln.cli import main
+
+    records = never_stopping_records(never_run)
+    houses = run_houses(never_run, records)
+    rows = score_goal_room(records, houses, (0, STEPS + 1))
+    calls = [goal_room_call(r, h, 0) for r, h in zip(records, houses, strict=True)]
+    assert rows[0]["stopped"] == sum(c is not None for c in calls) and rows[0]["dwell"] == 0
+    assert rows[0]["successes"] == sum(cut_metrics(r, c)["success"] for r, c in zip(records, calls, strict=True))
+    assert rows[1]["stopped"] == 0 and rows[1]["capped"] == len(records)  # longer than the walk: never fires
+    with pytest.raises(ValueError, match="one house per record"):
+        score_goal_room(records, houses[:1])
+    out = tmp_path / "rules.json"
+    assert main(["stop-rules", str(never_run), "--min-forward", "0", "--goal-room", "0", "--out", str(out)]) == 0
+    written = json.loads(out.read_text())["rows"]
+    assert [r["rule"] for r in written] == ["argmax", "ceiling: in the goal's room for 0 steps"]
+    assert written[1]["successes"] == rows[0]["successes"] and written[1]["stopped"] == rows[0]["stopped"]
 
 
 @pytest.mark.parametrize("target", ["path_length", "displacement"])

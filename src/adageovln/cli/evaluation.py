@@ -299,6 +299,9 @@ def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-view", type=float, nargs="*", default=[], metavar="M",
                         help="also score the ceiling \"STOP at the first call that sees the goal landmark within M "
                              "m\" (a perfect goal detector; built-in world runs only)")
+    parser.add_argument("--goal-room", type=int, nargs="*", default=[], metavar="N",
+                        help="also score the ceiling \"STOP once in the goal's room for N steps\" (a perfect room "
+                             "classifier; built-in world runs only)")
     parser.add_argument("--route-distance", metavar="MODEL.json", nargs="+", default=[],
                         help="also score `eval --stop-at-route-distance MODEL.json` (alone and beside the argmax)")
     parser.add_argument("--route-factors", type=float, nargs="+", default=[1.0], metavar="F",
@@ -313,6 +316,8 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
         goal_views,
         markdown,
         never_stopping_records,
+        run_houses,
+        score_goal_room,
         score_goal_view,
         score_route_distance,
         score_rules,
@@ -326,6 +331,8 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
     if args.goal_view:
         views, hfov = goal_views(args.run, records)
         rows += score_goal_view(records, views, args.goal_view, hfov)
+    if args.goal_room:
+        rows += score_goal_room(records, run_houses(args.run, records, "--goal-room"), args.goal_room)
     print(f"{args.run}: {len(records)} episodes")
     print(markdown(rows))
     if args.out:

@@ -43,6 +43,11 @@ first call at which the agent sees the instruction's goal landmark within `max_d
 perfect goal detector would score on this walk, an upper bound for any STOP that reads the view,
 and what is left beyond it is the walk's (it never came near, or never faced the landmark).
 `goal_views(run_dir, records)` builds each episode's `GoalView` from the run's world.
+`goal_room_call(record, house, dwell)` is the first call before which the agent has stood in the
+goal's room for the last `dwell` steps (its position at the call and the `dwell` before it);
+`score_goal_room(records, houses, dwells)` scores "STOP there": what a perfect room classifier
+would give a STOP that waits to be in the goal's room, which knows the room but not where in it
+the goal is (`run_houses(run_dir, records)`: each record's house).
 
 Tune a rule on one split (val_seen, or training paths), report it on another.
 """
@@ -174,6 +179,40 @@ def goal_view_call(record: dict[str, Any], view, max_distance: float, hfov_deg: 
     return None
 
 
+def goal_room_call(record: dict[str, Any], house, dwell: int = 0) -> int | None:
+    """Index of the first call at whose step s the positions of steps s - `dwell` .. s all lie in
+    the room of the record's goal (`house.room_at`), or None (also where the goal is in no room)."""
+    if dwell < 0:
+        raise ValueError(f"goal_room_call: dwell must be >= 0 steps, got {dwell}")
+    goal_room = house.room_at(float(record["goal"][0]), float(record["goal"][2]))
+    if goal_room < 0:
+        return None
+    inside = [house.room_at(float(p[0]), float(p[2])) == goal_room for p in record["positions"]]
+    run = 0  # consecutive steps in the goal's room up to step s
+    runs = []
+    for here in inside:
+        run = run + 1 if here else 0
+        runs.append(run)
+    for call, step in enumerate(record["agent_call_steps"]):
+        if runs[step] > dwell:
+            return call
+    return None
+
+
+def score_goal_room(records: list[dict[str, Any]], houses: list, dwells=(0,)) -> list[dict[str, Any]]:
+    """One row per dwell N: the ceiling rule "STOP once in the goal's room for N steps"
+    (`goal_room_call`; `houses[i]` is `records[i]`'s house), scored like `score_rules` rows
+    (`dwell`)."""
+    if not records or len(houses) != len(records):
+        raise ValueError(f"score_goal_room needs one house per record, got {len(houses)} for {len(records)}")
+    argmax = _argmax_successes(records)
+    rows = []
+    for n in dwells:
+        episodes = [cut_metrics(r, goal_room_call(r, h, n)) for r, h in zip(records, houses, strict=True)]
+        rows.append({**_row(f"ceiling: in the goal's room for {n} steps", episodes, argmax), "dwell": n})
+    return rows
+
+
 def _argmax_successes(records: list[dict[str, Any]]) -> list[float]:
     """Each record's success under the plain argmax: the baseline every row is paired with."""
     return [rule_metrics(r)["success"] for r in records]
@@ -244,22 +283,31 @@ def score_goal_view(records: list[dict[str, Any]], views: list, distances, hfov_
     return rows
 
 
-def goal_views(run_dir: str | Path, records: list[dict[str, Any]]) -> tuple[list, float]:
-    """Each record's `GoalView` in the built-in world the run of `run_dir` evaluated, and its
-    camera's horizontal field of view (degrees)."""
-    from adageovln.constants import DEFAULT_CAMERA_PRESET
-    from adageovln.envs.base import camera_preset
-    from adageovln.envs.world.goal_view import GoalView
+def run_houses(run_dir: str | Path, records: list[dict[str, Any]], flag: str = "--goal-view") -> list:
+    """Each record's `House` in the built-in world the run of `run_dir` evaluated (a ceiling row
+    needs them: `flag` names it in the error for another backend)."""
     from adageovln.envs.world.scenes import SceneStore
     from adageovln.evaluation.config import EvalConfig
     from adageovln.evaluation.world_data import ensure_world_split
 
     config = EvalConfig.load(Path(run_dir) / "config.json")
     if config.backend != "world":
-        raise DatasetError(f"{run_dir} ran on backend {config.backend!r}: the goal-view ceiling needs the built-in "
-                           "world's houses (drop --goal-view)")
+        raise DatasetError(f"{run_dir} ran on backend {config.backend!r}: the {flag} ceiling needs the built-in "
+                           f"world's houses (drop {flag})")
     store = SceneStore(ensure_world_split(config.dataset, config.split, config.data_dir, progress=False).scenes_dir)
-    views = [GoalView(store.house(r["scene_id"]), r["goal"]) for r in records]
+    return [store.house(r["scene_id"]) for r in records]
+
+
+def goal_views(run_dir: str | Path, records: list[dict[str, Any]]) -> tuple[list, float]:
+    """Each record's `GoalView` in the built-in world the run of `run_dir` evaluated, and its
+    camera's horizontal field of view (degrees)."""
+    from adageovln.constants import DEFAULT_CAMERA_PRESET
+    from adageovln.envs.base import camera_preset
+    from adageovln.envs.world.goal_view import GoalView
+    from adageovln.evaluation.config import EvalConfig
+
+    config = EvalConfig.load(Path(run_dir) / "config.json")
+    views = [GoalView(house, r["goal"]) for house, r in zip(run_houses(run_dir, records), records, strict=True)]
     presets = {r.get("preset", config.camera_preset or DEFAULT_CAMERA_PRESET) for r in records}
     if len(presets) != 1:
         raise DatasetError(f"{run_dir}: episodes ran with several cameras {sorted(presets)}")
