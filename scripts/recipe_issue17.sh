@@ -833,7 +833,7 @@ learner_round() {  # session 39: a second DAgger round labelled by the explorer 
         --turn-when-blocked $(resumed "$R/eval_s39_xd3_door_never200_tb")
     "${CLI[@]}" stop-rules "$R/eval_s39_xd3_door_never200_tb" --min-forward 0 --route-distance \
         "$R/s38/route_path_v2v4.json" "$R/s38/route_disp_v2v4.json" --route-factors 0.8 1 1.2 --goal-view 2.5 \
-        --out "$R/s39/eval_s39_xd3_door_never200_tb.route.json"
+        --goal-room 0 4 --out "$R/s39/eval_s39_xd3_door_never200_tb.route.json"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --turn-when-blocked --stop-threshold inf \
         --stop-at-route-distance "$R/s38/route_disp_v2v4.json" $(resumed "$R/eval_s39_xd3_door_vu100h_tb_disp")
 }
