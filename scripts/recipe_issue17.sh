@@ -59,7 +59,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance, learner_round. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance, learner_round, door_long. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -71,7 +71,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance learner_round)
+        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance learner_round door_long)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -836,6 +836,20 @@ learner_round() {  # session 39: a second DAgger round labelled by the explorer 
         --goal-room 0 4 --out "$R/s39/eval_s39_xd3_door_never200_tb.route.json"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --turn-when-blocked --stop-threshold inf \
         --stop-at-route-distance "$R/s38/route_disp_v2v4.json" $(resumed "$R/eval_s39_xd3_door_vu100h_tb_disp")
+}
+
+door_long() {  # session 39: the door arm's recipe (s36_x400, the explorer roots and round 1, the door_next head)
+               # three times as long (900 steps), its never-stopping C3 walk scored by the STOP rules
+    local policy=$R/s39_door900
+    "${CLI[@]}" train --init "$R/s36_x400/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
+        --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} --threads "$SFT_THREADS" --max-steps 900 --batch 8 \
+        --lr 5e-4 --class-balance 0.25 --save-every 25 --subgoal-weight 0.5 --subgoal-target door_next \
+        --out "$policy" $(run_resumed "$policy")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --max-steps 200 --stop-threshold inf \
+        --turn-when-blocked $(resumed "$R/eval_s39_door900_never200_tb")
+    "${CLI[@]}" stop-rules "$R/eval_s39_door900_never200_tb" --min-forward 0 --route-distance \
+        "$R/s38/route_path_v2v4.json" "$R/s38/route_disp_v2v4.json" --route-factors 0.8 1 1.2 --goal-view 2.5 \
+        --goal-room 0 4 --out "$R/s39/eval_s39_door900_never200_tb.route.json"
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
