@@ -40,7 +40,9 @@
 # the looks, gate C3; 300 steps told the route's next room (explorer_dagger); session 38: the route's distance
 # read from the instruction (path length and start-goal line) and the STOP rule at it, scored on the walks of
 # sessions 34-37, a second explorer-labelled DAgger round with the teacher mixed in, the door arm's walk on
-# unseen train paths, gate C3 with the rule (route_distance).
+# unseen train paths, gate C3 with the rule (route_distance); session 39: a second explorer-labelled round
+# with the learner alone driving, 300 steps on it, its never-stopping C3 walk (learner_round), and the door
+# arm's recipe at 900 steps with its walk (door_long).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
