@@ -731,6 +731,15 @@ explorer_round() {  # explorer_round POLICY BETA TAG PATHS_A PATHS_B SEED: POLIC
     done
 }
 
+round_arm() {  # round_arm TAG OUT: 300 steps from s37_xd300_door on the explorer roots, round 1 (xd) and the
+               # DAgger round traj_TAG_{a,b}_d, with the door_next head, into OUT
+    "${CLI[@]}" train --init "$R/s37_xd300_door/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
+        "$R/traj_${1}_a_d" "$R/traj_${1}_b_d" --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} \
+        "$R/cache_${1}_a" "$R/cache_${1}_b" --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 \
+        --class-balance 0.25 --save-every 25 --subgoal-weight 0.5 --subgoal-target door_next --out "$2" \
+        $(run_resumed "$2")
+}
+
 explorer_dagger() {  # session 37: what two towers' image tokens tell of the room beyond a doorway at the explorer's
                      # looks; the explorer roots relabelled anew (they gain door_next) and the val looks marked again;
                      # s36_x400 drives 128 world_v4 train paths alone, never stopping, turning when blocked, the
@@ -799,11 +808,7 @@ route_distance() {  # session 38: how far the route goes, read from the instruct
             --goal-view 2.5 --out "$R/s38/$run.route.json"
     done
     explorer_round "$R/s37_xd300_door/final" 0.25 xd2 832:896 1216:1280 61
-    local policy=$R/s38_xd2_door
-    "${CLI[@]}" train --init "$R/s37_xd300_door/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
-        "$R"/traj_xd2_{a,b}_d --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} "$R"/cache_xd2_{a,b} \
-        --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
-        --subgoal-weight 0.5 --subgoal-target door_next --out "$policy" $(run_resumed "$policy")
+    round_arm xd2 "$R/s38_xd2_door"
     "${CLI[@]}" eval --data-dir "$R/world_v4" --split train --paths 1408:1536 --num-episodes 100 \
         --episode-selection houses --threads 1 --no-progress --workers 2 --checkpoint "$R/s37_xd300_door/final" \
         --max-steps 200 --stop-threshold inf --turn-when-blocked $(resumed "$R/eval_s38_door_never200_tb_v4train")
@@ -827,10 +832,7 @@ learner_round() {  # session 39: a second DAgger round labelled by the explorer 
     mkdir -p "$R/s39"
     explorer_round "$R/s37_xd300_door/final" 0 xd3 896:960 1280:1344 71
     local policy=$R/s39_xd3_door
-    "${CLI[@]}" train --init "$R/s37_xd300_door/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
-        "$R"/traj_xd3_{a,b}_d --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} "$R"/cache_xd3_{a,b} \
-        --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 5e-4 --class-balance 0.25 --save-every 25 \
-        --subgoal-weight 0.5 --subgoal-target door_next --out "$policy" $(run_resumed "$policy")
+    round_arm xd3 "$policy"
     "${CLI[@]}" "${C3[@]}" --checkpoint "$policy/final" --workers 2 --max-steps 200 --stop-threshold inf \
         --turn-when-blocked $(resumed "$R/eval_s39_xd3_door_never200_tb")
     "${CLI[@]}" stop-rules "$R/eval_s39_xd3_door_never200_tb" --min-forward 0 --route-distance \

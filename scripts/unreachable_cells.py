@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from adageovln.envs.world.build import SPLITS, WorldBuildConfig, PathSampler
+from adageovln.envs.world.build import SPLITS, PathSampler, WorldBuildConfig
 from adageovln.envs.world.generator import house_name
 from adageovln.envs.world.navgrid import NavGrid
 from adageovln.envs.world.scenes import SceneStore
