@@ -187,11 +187,9 @@ def goal_room_call(record: dict[str, Any], house, dwell: int = 0) -> int | None:
     goal_room = house.room_at(float(record["goal"][0]), float(record["goal"][2]))
     if goal_room < 0:
         return None
-    inside = [house.room_at(float(p[0]), float(p[2])) == goal_room for p in record["positions"]]
-    run = 0  # consecutive steps in the goal's room up to step s
-    runs = []
-    for here in inside:
-        run = run + 1 if here else 0
+    runs, run = [], 0  # runs[s]: consecutive steps in the goal's room up to step s
+    for p in record["positions"]:
+        run = run + 1 if house.room_at(float(p[0]), float(p[2])) == goal_room else 0
         runs.append(run)
     for call, step in enumerate(record["agent_call_steps"]):
         if runs[step] > dwell:

@@ -16,12 +16,13 @@ is counted as a full step along the heading, the error dead reckoning has.
   the serving protocol's `pose.position`): `.step(action, position)` adds the straight distance
   between consecutive positions to the path and says whether a MOVE_FORWARD was blocked (it moved
   less than `BLOCKED_FRACTION` of a forward step). On a real camera no two frames are equal, so
-  this is how a robot tells a blocked move.
+  this is how a robot tells a blocked move. `measured_point(position)` checks one such position.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 
 import numpy as np
 
@@ -75,7 +76,7 @@ class MeasuredOdometry:
     known)."""
 
     def __init__(self, start) -> None:
-        self.start = self.last = self._point(start)
+        self.start = self.last = measured_point(start)
         self.path_m = 0.0
         self.forward_moves = 0
 
@@ -88,19 +89,19 @@ class MeasuredOdometry:
         """Integrate one executed action (None: a frame no action of the agent's preceded) and the
         position measured after it; returns whether it was a MOVE_FORWARD that did not move (less
         than `BLOCKED_FRACTION` of a step)."""
-        point = self._point(position)
+        point = measured_point(position)
         moved = float(np.linalg.norm(point - self.last))
         self.path_m += moved
         self.last = point
         self.forward_moves += action == MOVE_FORWARD
         return action == MOVE_FORWARD and moved < BLOCKED_FRACTION * FORWARD_STEP_M
 
-    @staticmethod
-    def _point(position) -> np.ndarray:
-        try:
-            point = np.asarray(position, dtype=np.float64)
-        except (TypeError, ValueError):
-            point = np.empty(0)
-        if point.shape != (3,) or not np.all(np.isfinite(point)):
-            raise ValueError(f"a measured position must be three finite numbers [x, y, z] (metres), got {position!r}")
-        return point
+
+def measured_point(position) -> np.ndarray:
+    """float64 [3] of a measured position: three finite real numbers [x, y, z] (metres), as a list,
+    tuple or array; anything else is one ValueError."""
+    values = list(position) if isinstance(position, (list, tuple, np.ndarray)) else []
+    if len(values) != 3 or not all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_))
+                                   and math.isfinite(v) for v in values):
+        raise ValueError(f"a measured position must be three finite numbers [x, y, z] (metres), got {position!r}")
+    return np.array(values, dtype=np.float64)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from adageovln_client.protocol import ProtocolError
 
+from adageovln.policy.odometry import measured_point
 from adageovln.serving.config import ServerConfig
 
 INTRINSIC_KEYS = ("width", "height", "fx", "fy", "cx", "cy")
@@ -196,9 +197,8 @@ def parse_step(message: dict) -> StepRequest:
     timestamp = _field(message, "timestamp", (int, float), False, "a number (seconds)")
     pose = _field(message, "pose", (dict,), False, 'a map such as {"position": [x, y, z], "rotation": [x, y, z, w]}')
     if pose is not None and pose.get("position") is not None:
-        position = pose["position"]
-        if not (isinstance(position, (list, tuple)) and len(position) == 3 and all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in position)):
-            raise ProtocolError("bad_field", f'"{message["type"]}.pose.position" must be three finite numbers [x, y, z] '
-                                f"(metres), got {position!r}")
+        try:
+            measured_point(pose["position"])
+        except ValueError as exc:
+            raise ProtocolError("bad_field", f'"{message["type"]}.pose.position": {exc}') from None
     return StepRequest(image, None if timestamp is None else float(timestamp), pose)
