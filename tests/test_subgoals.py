@@ -224,6 +224,19 @@ def test_heads_only_trains_the_head_and_leaves_every_other_weight_as_it_was(data
         SFTTask(config)
 
 
+def test_a_heads_only_run_replaces_a_head_of_another_target_and_a_full_run_refuses_it(data):
+    rooms = SFTTask(_config(data, weight=1.0)).policy  # a head of the default target: 7 room classes
+    assert (rooms.config.subgoal_target, rooms.config.subgoal_classes) == ("rooms", 7)
+    config = _config(data, weight=1.0)
+    config.subgoal_target = "distance"
+    with pytest.raises(ValueError, match="predicts 'rooms' with 7 classes, not 'distance' with 12"):
+        SFTTask(config, policy=rooms)
+    config.heads_only = True
+    policy = SFTTask(config, policy=rooms).policy
+    assert (policy.config.subgoal_target, policy.config.subgoal_classes) == ("distance", 12)
+    assert policy.subgoal_head.out_features == 12 and policy.subgoal_head.weight.requires_grad
+
+
 def test_trajectories_without_subgoal_rooms_are_one_clear_error(tmp_path):
     write_synthetic(tmp_path, num_trajectories=1, frames=4, size=64)
     with pytest.raises(DatasetError, match="no per-frame subgoal_rooms"):

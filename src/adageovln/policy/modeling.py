@@ -183,10 +183,16 @@ class AdaGeoVLNPolicy(nn.Module):
             if getattr(pc, ours) != value:
                 raise ValueError(f"processor {ours}={getattr(pc, ours)} but the VLM vision tower has {theirs}={value}")
 
-    def add_subgoal_head(self, classes: int, target: str = "rooms", words: list[list[str]] | None = None) -> None:
+    def add_subgoal_head(self, classes: int, target: str = "rooms", words: list[list[str]] | None = None,
+                         replace: bool = False) -> None:
         """Give this policy a freshly initialised sub-goal head of `classes` outputs predicting
         `target` (see `PolicyConfig.subgoal_classes` / `subgoal_target`; "room_words" needs `words`,
-        the names of each class's room); a policy that already has one of that size and target keeps it."""
+        the names of each class's room); a policy that already has one of that size and target keeps it.
+        A head of another size or target is an error, unless `replace` (a heads-only run, where the
+        head is all that trains): then the new head takes its place."""
+        if self.subgoal_head is not None and replace and (self.config.subgoal_classes, self.config.subgoal_target) \
+                != (classes, target):
+            self.subgoal_head = None
         if self.subgoal_head is not None:
             have = (self.config.subgoal_classes, self.config.subgoal_target)
             if have != (classes, target):

@@ -64,7 +64,8 @@ class SFTConfig:
     - `heads_only`: train the sub-goal and instruction-match heads alone (at least one weight > 0);
       every other parameter stays fixed, so the policy's actions are exactly its init's. A head
       read as a decision rule (e.g. the goal-distance head on the learner's own walks) is trained
-      this way without changing the walk it is scored on.
+      this way without changing the walk it is scored on. An `--init` policy whose head predicts
+      another target gets a fresh head of this one in its place (only with `heads_only`).
     - `class_balance`: exponent p of the per-sample loss weight `w_a ∝ (1 / freq_a)^p` of the sample's
       first target action a (frequencies over the training samples, weights normalised to mean 1
       over them): 0 is plain cross-entropy; 1 weighs the four actions equally. Oracle data is
@@ -270,7 +271,8 @@ class SFTTask:
             raise ConfigError(f"subgoal_target must be one of {sorted(SUBGOAL_FIELDS)}, got {config.subgoal_target!r}")
         if config.subgoal_weight > 0:
             words = [ROOM_NAMES[room] for room in ROOM_TYPES] if config.subgoal_target == "room_words" else None
-            policy.add_subgoal_head(subgoal_classes(config.subgoal_target), config.subgoal_target, words)
+            policy.add_subgoal_head(subgoal_classes(config.subgoal_target), config.subgoal_target, words,
+                                    replace=config.heads_only)
         if config.match_weight < 0:
             raise ConfigError(f"match_weight must be >= 0 (0 = no instruction-match loss), got {config.match_weight}")
         if config.match_weight > 0:
