@@ -428,6 +428,34 @@ def test_the_served_route_distance_rule_answers_as_the_agent_with_it(policy, tmp
         PolicyServer(policy, ServerConfig(route_distance_model=str(tmp_path / "missing.json")))
 
 
+def test_the_served_goal_room_rule_answers_as_the_agent_with_it(checkpoint, policy, tmp_path):
+    from adageovln.errors import ConfigError
+    from adageovln.policy.goal_room import GoalRoomRule, GoalRoomWords
+
+    frames = _frames(n=5, seed=4)
+    words = GoalRoomWords(["kitchen", "bedroom", "hallway"], {"kitchen": 0, "bedroom": 1, "hallway": 2})
+    words.save(tmp_path / "words.json")
+    here = AdaGeoVLNPolicy.from_pretrained(checkpoint)
+    here.add_subgoal_head(3, "here")
+    with torch.no_grad():  # the head names the bedroom at every call
+        here.subgoal_head.weight.zero_()
+        here.subgoal_head.bias.copy_(torch.tensor([0.0, 20.0, 0.0]))
+    rule = {"stop_threshold": float("inf")}  # only the goal-room rule STOPs
+    agent = Agent(here, **rule, goal_room=GoalRoomRule(words, calls=2, threshold=0.9))
+    agent.reset(INSTRUCTIONS[1])  # "... wait at the bedroom doorway."
+    expected = [agent.act(f) for f in frames]
+    assert [0 in chunk for chunk in expected] == [False, True, True, True, True]
+    config = ServerConfig(port=0, torch_threads=1, goal_room_words=str(tmp_path / "words.json"), goal_room_calls=2,
+                          goal_room_threshold=0.9, **rule)
+    with ServerThread(PolicyServer(here, config, name="tiny-room")) as server:
+        actions, _, _ = _episode(server.url, INSTRUCTIONS[1], frames)
+    assert actions == expected
+    with pytest.raises(ConfigError, match="--stop-in-goal-room .*target 'here'.*no sub-goal head"):
+        PolicyServer(policy, ServerConfig(goal_room_words=str(tmp_path / "words.json")))
+    with pytest.raises(ConfigError, match="--goal-room-calls .*calls >= 1"):
+        PolicyServer(here, ServerConfig(goal_room_words=str(tmp_path / "words.json"), goal_room_calls=0))
+
+
 def test_served_positions_are_the_agent_s_odometry(policy, tmp_path):
     """Frames sent with `pose.position` answer as the Agent given those positions: the route-distance
     STOP counts the measured path, not the forward answers, and turn-when-blocked reads a forward

@@ -42,6 +42,8 @@ _CONFIG_FLAGS = {
     "camera_preset": "camera_preset", "decoding": "decoding", "stop_threshold": "stop_threshold",
     "stop_after_forward": "stop_after_forward", "turn_when_blocked": "turn_when_blocked",
     "stop_at_route_distance": "route_distance_model", "route_distance_factor": "route_distance_factor",
+    "stop_in_goal_room": "goal_room_words", "goal_room_calls": "goal_room_calls",
+    "goal_room_threshold": "goal_room_threshold", "goal_room_after": "goal_room_after",
     "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
@@ -101,6 +103,18 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
                              "predicts from the instruction (default: off)")
     parser.add_argument("--route-distance-factor", default=d, type=float,
                         help="with --stop-at-route-distance: STOP at this multiple of the prediction (default 1)")
+    parser.add_argument("--stop-in-goal-room", default=d, metavar="WORDS.json",
+                        help="decision rule beside argmax, for a policy with a sub-goal head of the room it stands in "
+                             "(--subgoal-target here): STOP once the head has given the room type the instruction "
+                             "names last (these words: `adageovln goal-room-words`) at least --goal-room-threshold "
+                             "at the last --goal-room-calls calls (default: off)")
+    parser.add_argument("--goal-room-calls", default=d, type=int,
+                        help="with --stop-in-goal-room: calls in a row the head must name the goal's room (default 4)")
+    parser.add_argument("--goal-room-threshold", default=d, type=float,
+                        help="with --stop-in-goal-room: the head's least probability of the goal's room (default 0.5)")
+    parser.add_argument("--goal-room-after", default=d, type=float,
+                        help="with --stop-in-goal-room and --stop-at-route-distance: not before the odometry reached "
+                             "this fraction of the route model's prediction (default 0: from the first call)")
     parser.add_argument("--window-turns", default=d, type=int,
                         help="a dialogue checkpoint's window length at inference (turns per window, each window "
                         "re-prefilled with the instruction; default: the checkpoint's own), a diagnostic")
@@ -306,6 +320,21 @@ def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
                         help="also score `eval --stop-at-route-distance MODEL.json` (alone and beside the argmax)")
     parser.add_argument("--route-factors", type=float, nargs="+", default=[1.0], metavar="F",
                         help="with --route-distance: the --route-distance-factor values to score (default 1)")
+    parser.add_argument("--goal-room-words", metavar="WORDS.json",
+                        help="also score `eval --stop-in-goal-room WORDS.json` (a run of a policy with a 'here' head)")
+    parser.add_argument("--room-calls", type=int, nargs="+", default=[4], metavar="N",
+                        help="with --goal-room-words: the --goal-room-calls values (default 4)")
+    parser.add_argument("--room-thresholds", type=float, nargs="+", default=[0.5], metavar="P",
+                        help="with --goal-room-words: the --goal-room-threshold values (default 0.5)")
+    parser.add_argument("--room-afters", type=float, nargs="+", default=[0.0], metavar="A",
+                        help="with --goal-room-words: the --goal-room-after values (default 0; > 0 needs "
+                             "--room-route)")
+    parser.add_argument("--room-route", metavar="MODEL.json",
+                        help="with --goal-room-words: the route-distance model of --goal-room-after (and of "
+                             "--room-route-factor)")
+    parser.add_argument("--room-route-factor", type=float, nargs="+", default=[], metavar="F",
+                        help="with --room-route: also score each row with the route-distance STOP at F x the "
+                             "prediction beside it (the run's --route-distance-factor)")
     parser.add_argument("--out", help="write the rows (JSON)")
 
 
@@ -318,6 +347,7 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
         never_stopping_records,
         run_houses,
         score_goal_room,
+        score_goal_room_head,
         score_goal_view,
         score_route_distance,
         score_rules,
@@ -333,6 +363,14 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
         rows += score_goal_view(records, views, args.goal_view, hfov)
     if args.goal_room:
         rows += score_goal_room(records, run_houses(args.run, records, "--goal-room"), args.goal_room)
+    if args.goal_room_words:
+        from adageovln.policy.goal_room import GoalRoomWords
+
+        words = GoalRoomWords.load(args.goal_room_words)
+        route = RouteDistanceModel.load(args.room_route) if args.room_route else None
+        for factor in [None, *args.room_route_factor]:
+            rows += score_goal_room_head(records, words, args.room_calls, args.room_thresholds, args.room_afters,
+                                         route, factor)
     print(f"{args.run}: {len(records)} episodes")
     print(markdown(rows))
     if args.out:

@@ -30,6 +30,13 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
                              "predicts from the instruction, as `eval --stop-at-route-distance` (default: off)")
     parser.add_argument("--route-distance-factor", type=float, default=None,
                         help="with --stop-at-route-distance: STOP at this multiple of the prediction (default 1)")
+    parser.add_argument("--stop-in-goal-room", default=None, metavar="WORDS.json",
+                        help="STOP once the policy's 'here' head has named the room the instruction names last at the "
+                             "last --goal-room-calls calls, as `eval --stop-in-goal-room` (default: off)")
+    parser.add_argument("--goal-room-calls", type=int, default=None, help="with --stop-in-goal-room (default 4)")
+    parser.add_argument("--goal-room-threshold", type=float, default=None, help="with --stop-in-goal-room (default 0.5)")
+    parser.add_argument("--goal-room-after", type=float, default=None,
+                        help="with --stop-in-goal-room and --stop-at-route-distance (default 0)")
     parser.add_argument("--turn-when-blocked", action="store_true", default=None,
                         help="after a forward answer that did not move (measured from the frames' pose.position, "
                              "else an unchanged frame), the next call may not answer MOVE_FORWARD first, as `eval "
@@ -62,6 +69,10 @@ def _serve_run(args: argparse.Namespace) -> int:
         "stop_after_forward": args.stop_after_forward,
         "route_distance_model": args.stop_at_route_distance,
         "route_distance_factor": args.route_distance_factor,
+        "goal_room_words": args.stop_in_goal_room,
+        "goal_room_calls": args.goal_room_calls,
+        "goal_room_threshold": args.goal_room_threshold,
+        "goal_room_after": args.goal_room_after,
         "turn_when_blocked": args.turn_when_blocked,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,

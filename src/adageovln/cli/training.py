@@ -585,6 +585,28 @@ def _route_distance_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _goal_room_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--episodes", nargs="+", required=True, metavar="ROOT",
+                        help="built-in world builds whose --split episodes the words are checked on")
+    parser.add_argument("--dataset", default="r2r", choices=("r2r", "rxr"))
+    parser.add_argument("--split", default="train", help="the split checked (default train)")
+    parser.add_argument("--out", required=True, help="the words' JSON file (`eval --stop-in-goal-room`)")
+
+
+def _goal_room_run(args: argparse.Namespace) -> int:
+    from adageovln.training.goal_room_fit import goal_room_report, world_goal_room_words
+
+    words = world_goal_room_words()
+    report = goal_room_report(words, args.episodes, args.dataset, args.split)
+    words.report["checked"] = report
+    print(f"the room the instruction names last is the goal room's type in {100 * report['accuracy']:.1f}% of "
+          f"{report['episodes']} {args.dataset} {args.split} episodes (names none: {100 * report['unnamed']:.1f}%; "
+          f"most common goal room type: {100 * report['majority']:.1f}%)")
+    words.save(args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _grow_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", help="policy checkpoint folder (e.g. a run's final/)")
     parser.add_argument("target", help="new folder for the grown policy")
@@ -622,6 +644,8 @@ COMMANDS: list[Command] = [
      _export_run),
     ("fit-route-distance", "fit how far an instruction's route goes (word counts -> metres), for "
                            "`eval --stop-at-route-distance`", _route_distance_args, _route_distance_run),
+    ("goal-room-words", "write the words that name the goal's room type (the room an instruction names last), for "
+                        "`eval --stop-in-goal-room`", _goal_room_args, _goal_room_run),
     ("grow-policy", "append decoder layers to a trained policy, starting as the identity (same logits)", _grow_args,
      _grow_run),
     ("validate-sft", "teacher-forced loss, accuracy and AUC per action of a policy on held-out trajectories",

@@ -38,7 +38,8 @@ _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "
 # fields added after runs were recorded, with the default that leaves a run as it was: hashed only
 # when set otherwise, so those runs still resume
 _LATER_DEFAULTS = {"room_oracle": False, "paths": None, "stop_after_forward": 0, "turn_when_blocked": False,
-                   "route_distance_model": None, "route_distance_factor": 1.0}
+                   "route_distance_model": None, "route_distance_factor": 1.0, "goal_room_words": None,
+                   "goal_room_calls": 4, "goal_room_threshold": 0.5, "goal_room_after": 0.0}
 
 
 def data_root() -> Path:
@@ -93,6 +94,14 @@ class EvalConfig:
       walked, or straight-line distance from the start: the model's target) reaches
       `route_distance_factor` × what the model predicts from the instruction (`Agent`). Records
       keep that budget (`route_budget_m`). The command line stores the path as an absolute one.
+    - `goal_room_words`: a labelled decision rule beside the argmax (None: off), for a policy with a
+      sub-goal head of the room it stands in (target "here"): the JSON file of a
+      `policy.goal_room.GoalRoomWords` (`adageovln goal-room-words`); each call answers STOP once the
+      head has given the goal's room type (the room the instruction names last) at least
+      `goal_room_threshold` at each of the last `goal_room_calls` calls, and the odometry has reached
+      `goal_room_after` × the route-distance model's prediction (0: from the first call; > 0 needs
+      `route_distance_model`, whose own STOP at its factor stays). Records keep the class
+      (`goal_room_class`). The command line stores the path as an absolute one.
     - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
       (the instruction of another path in the same house, `evaluation.instructions`): a language
       control, compared with the `own` run by `adageovln compare`.
@@ -140,6 +149,10 @@ class EvalConfig:
     turn_when_blocked: bool = False
     route_distance_model: str | None = None
     route_distance_factor: float = 1.0
+    goal_room_words: str | None = None
+    goal_room_calls: int = 4
+    goal_room_threshold: float = 0.5
+    goal_room_after: float = 0.0
     window_turns: int | None = None
     room_oracle: bool = False
     instruction: str = "own"
@@ -186,6 +199,17 @@ class EvalConfig:
         if not (self.route_distance_factor > 0 and math.isfinite(self.route_distance_factor)):
             raise ValueError(f"EvalConfig.route_distance_factor must be a positive number, got "
                              f"{self.route_distance_factor}")
+        if self.goal_room_words is not None:
+            from adageovln.policy.goal_room import GoalRoomRule, GoalRoomWords
+
+            try:  # the rule's own checks, on a stand-in vocabulary (the file is read when the run starts)
+                GoalRoomRule(GoalRoomWords(["room"], {"room": 0}), self.goal_room_calls, self.goal_room_threshold,
+                             self.goal_room_after)
+            except ValueError as exc:
+                raise ValueError(f"EvalConfig goal_room_*: {exc}") from None
+            if self.goal_room_after > 0 and self.route_distance_model is None:
+                raise ValueError(f"EvalConfig.goal_room_after={self.goal_room_after:g} is a fraction of the predicted "
+                                 "route distance: set route_distance_model too (or goal_room_after 0)")
         if self.window_turns is not None and self.window_turns < 1:
             raise ValueError(f"EvalConfig.window_turns must be >= 1 or None (the checkpoint's), got {self.window_turns}")
         if self.instruction not in INSTRUCTION_SOURCES:
@@ -256,6 +280,8 @@ def resolve_eval_config(config_file: str | Path | None, overrides: dict[str, Any
         data_dir=None if config.data_dir is None else str(Path(config.data_dir).expanduser().resolve()),
         route_distance_model=(None if config.route_distance_model is None
                               else str(Path(config.route_distance_model).expanduser().resolve())),
+        goal_room_words=(None if config.goal_room_words is None
+                         else str(Path(config.goal_room_words).expanduser().resolve())),
     ).with_checkpoint_digest()  # afresh: a --config file's digest may be of an older checkpoint
     if "output_dir" not in overrides and not config_file:
         default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)

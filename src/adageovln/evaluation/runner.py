@@ -204,6 +204,7 @@ def check_inputs(config: EvalConfig) -> list:
     check_checkpoint(config)
     check_retention(config)
     route_distance_model(config)
+    goal_room_rule(config)
     if config.backend == "world":
         split, episodes = _world_split(config)
     else:
@@ -236,6 +237,17 @@ def route_distance_model(config: EvalConfig):
     from adageovln.policy.route_distance import RouteDistanceModel
 
     return RouteDistanceModel.load(config.route_distance_model)
+
+
+def goal_room_rule(config: EvalConfig):
+    """The `GoalRoomRule` of `config.goal_room_*` (None when the rule is off); one clear error when
+    the words file is missing or is not such a file."""
+    if config.goal_room_words is None:
+        return None
+    from adageovln.policy.goal_room import GoalRoomRule, GoalRoomWords
+
+    return GoalRoomRule(GoalRoomWords.load(config.goal_room_words), config.goal_room_calls,
+                        config.goal_room_threshold, config.goal_room_after)
 
 
 def load_policy(config: EvalConfig, device: torch.device):
@@ -437,6 +449,7 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
            if subgoal_probs else {}),
         "blocked_calls": agent.blocked_calls,  # calls at which turn_when_blocked ruled MOVE_FORWARD out
         "route_budget_m": agent.route_budget_m,  # the odometry at which the route_distance rule STOPs (None: off)
+        "goal_room_class": agent.goal_room_class,  # the goal's room type the goal_room rule waits for (None: off/none)
         "kv_bytes": kv_bytes,
         "latency_s": lat,
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
@@ -533,7 +546,8 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
     agent = Agent(policy, config.retention, retention_kwargs(config), reuse_history=config.reuse_history,
                   decoding=config.decoding, stop_threshold=config.stop_threshold,
                   stop_after_forward=config.stop_after_forward, turn_when_blocked=config.turn_when_blocked,
-                  route_distance=route_distance_model(config), route_distance_factor=config.route_distance_factor)
+                  route_distance=route_distance_model(config), route_distance_factor=config.route_distance_factor,
+                  goal_room=goal_room_rule(config))
     run_dir = prepare_run_dir(config, resume, shard)  # nothing is written before the inputs are valid
     env, _, env_facts = make_env(config)
     write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})

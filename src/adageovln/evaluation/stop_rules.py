@@ -49,6 +49,15 @@ goal's room for the last `dwell` steps (its position at the call and the `dwell`
 would give a STOP that waits to be in the goal's room, which knows the room but not where in it
 the goal is (`run_houses(run_dir, records)`: each record's house).
 
+The goal-room rule (`eval --stop-in-goal-room WORDS --goal-room-calls N --goal-room-threshold p
+--goal-room-after a`, the Agent's `goal_room`), for a run of a policy whose sub-goal head predicts
+the room it stands in: `goal_room_head_call(record, room, calls, threshold, after_m, odometry,
+target)` is the first call at which the recorded head probabilities (`subgoal_probs`) gave the
+goal's room type `room` at least `threshold` at each of the last `calls` calls, once the odometry
+before it has reached `after_m`; `score_goal_room_head(records, words, calls, thresholds, afters,
+route_model, route_factor)` scores every combination, with the route-distance model's own STOP at
+`route_factor` beside it (whichever first; None: the room rule alone) as the Agent runs the two.
+
 Tune a rule on one split (val_seen, or training paths), report it on another.
 """
 
@@ -208,6 +217,64 @@ def score_goal_room(records: list[dict[str, Any]], houses: list, dwells=(0,)) ->
     for n in dwells:
         episodes = [cut_metrics(r, goal_room_call(r, h, n)) for r, h in zip(records, houses, strict=True)]
         rows.append({**_row(f"ceiling: in the goal's room for {n} steps", episodes, argmax), "dwell": n})
+    return rows
+
+
+def goal_room_head_call(record: dict[str, Any], room: int | None, calls: int, threshold: float,
+                        after_m: float = 0.0, odometry: list[tuple[float, float]] | None = None,
+                        target: str = "path_length") -> int | None:
+    """Index of the first call at which the record's `here` head gave class `room` at least
+    `threshold` at each of the last `calls` calls and the odometry of kind `target` before it had
+    reached `after_m` (needs `odometry`, the record's `record_odometry`, when `after_m` > 0), or
+    None (also where `room` is None: the instruction names no room)."""
+    from adageovln.policy.route_distance import TARGETS
+
+    if room is None:
+        return None
+    if record.get("subgoal_target") != "here":
+        raise DatasetError(f"episode {record.get('episode_id')}: the goal-room rule reads a 'here' sub-goal head's "
+                           f"probabilities; this run's head is {record.get('subgoal_target')!r} (evaluate a policy with "
+                           "one: `train --heads-only --subgoal-target here`)")
+    which = TARGETS.index(target)
+    run = 0
+    for call, (step, probs) in enumerate(zip(record["agent_call_steps"], record["subgoal_probs"], strict=True)):
+        run = run + 1 if probs[room] >= threshold else 0
+        if run >= calls and (after_m <= 0 or odometry[step][which] >= after_m):
+            return call
+    return None
+
+
+def score_goal_room_head(records: list[dict[str, Any]], words, calls=(4,), thresholds=(0.5,), afters=(0.0,),
+                         route_model=None, route_factor: float | None = None) -> list[dict[str, Any]]:
+    """One row per (calls, threshold, after): the goal-room rule (`goal_room_head_call`; `words` a
+    `GoalRoomWords`, `after` a fraction of `route_model`'s prediction, > 0 needs the model), with
+    the route-distance STOP at `route_factor` × the prediction beside it when that is given;
+    scored like `score_rules` rows (`calls`, `threshold`, `after`, `route_factor`)."""
+    if not records:
+        raise ValueError("score_goal_room_head needs at least one never-stopping episode record")
+    if route_model is None and (route_factor is not None or any(a > 0 for a in afters)):
+        raise ValueError("score_goal_room_head: an after > 0 or a route_factor needs a route-distance model")
+    from adageovln.policy.odometry import record_odometry
+
+    argmax = _argmax_successes(records)
+    rooms = [words.room(r["instruction"]) for r in records]
+    predicted = [route_model.predict(r["instruction"]) if route_model else 0.0 for r in records]
+    odometries = [record_odometry(r["actions"], r["positions"]) for r in records]
+    target = route_model.target if route_model else "path_length"
+    fallback = [None if route_factor is None else route_distance_call(r, route_factor * d, target, False, o)
+                for r, d, o in zip(records, predicted, odometries, strict=True)]
+    rows = []
+    for n in calls:
+        for p in thresholds:
+            for a in afters:
+                episodes = []
+                for r, room, d, o, f in zip(records, rooms, predicted, odometries, fallback, strict=True):
+                    hits = [c for c in (goal_room_head_call(r, room, n, p, a * d, o, target), f) if c is not None]
+                    episodes.append(cut_metrics(r, min(hits) if hits else None))
+                label = f"goal room: head >= {p:g} at {n} calls" + (f", after {a:g} x the prediction" if a else "") + \
+                    (f"; or at {route_factor:g} x the predicted {target.replace('_', ' ')}" if route_factor else "")
+                rows.append({**_row(label, episodes, argmax), "calls": n, "threshold": p, "after": a,
+                             "route_factor": route_factor})
     return rows
 
 

@@ -41,6 +41,7 @@ from adageovln.memory import build_retention
 from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.odometry import DeadReckoning, MeasuredOdometry
 from adageovln.policy.processor import sample_history, window_start
+from adageovln.policy.goal_room import GoalRoomRule, check_goal_room_head
 from adageovln.policy.route_distance import RouteDistanceModel
 
 
@@ -96,6 +97,14 @@ class Agent:
     position, a `MeasuredOdometry` of those) reaches `route_distance_factor` × that distance
     (`route_budget_m`). Before then the argmax (and the other rules) decide as before; with
     `stop_threshold=math.inf` this is the only STOP.
+    `goal_room`: a fifth rule beside the argmax, None (off) by default: a
+    `policy.goal_room.GoalRoomRule`, for a policy whose sub-goal head predicts the type of the room
+    it stands in (`subgoal_target` "here"). At `reset` its words name the goal's room type
+    (`goal_room_class`, the room the instruction names last; None: the rule never fires in this
+    episode), and a call answers STOP by itself once the head has given that type at least the
+    rule's `threshold` at each of the last `calls` calls (`goal_room_run` counts them), and the
+    odometry of the `route_distance` model's kind has reached the rule's `after` × the distance the
+    model predicts (`route_predicted_m`; `after` 0 needs no model). Either rule that fires first STOPs.
     """
 
     def __init__(
@@ -111,6 +120,7 @@ class Agent:
         turn_when_blocked: bool = False,
         route_distance: RouteDistanceModel | None = None,
         route_distance_factor: float = 1.0,
+        goal_room: GoalRoomRule | None = None,
     ) -> None:
         from adageovln.geometry import GeometryStream
 
@@ -125,8 +135,13 @@ class Agent:
             raise ValueError(f"stop_after_forward must be >= 0 (0: off), got {stop_after_forward}")
         if not (route_distance_factor > 0 and math.isfinite(route_distance_factor)):
             raise ValueError(f"route_distance_factor must be a positive number, got {route_distance_factor}")
+        if goal_room is not None:
+            check_goal_room_head(policy, goal_room)
+            if goal_room.after > 0 and route_distance is None:
+                raise ValueError(f"the goal-room rule's after={goal_room.after:g} is a fraction of the predicted route "
+                                 "distance: it needs a route_distance model (or after=0)")
         rules = {"stop_threshold": stop_threshold is not None, "stop_after_forward": stop_after_forward > 0,
-                 "turn_when_blocked": turn_when_blocked}
+                 "turn_when_blocked": turn_when_blocked, "goal_room": goal_room is not None}
         for name, on in rules.items():  # each rules actions out of the scoring
             if on and decoding != "scores":
                 raise ValueError(f"{name} needs decoding='scores', got decoding={decoding!r}")
@@ -137,6 +152,7 @@ class Agent:
         self.turn_when_blocked = turn_when_blocked
         self.route_distance = route_distance
         self.route_distance_factor = route_distance_factor
+        self.goal_room = goal_room
         self._track_frames = turn_when_blocked or route_distance is not None  # compare each frame with the last
         self.policy = policy.eval()
         self.processor = policy.processor
@@ -196,8 +212,12 @@ class Agent:
         # comes with a position
         self.odometry: DeadReckoning | MeasuredOdometry = DeadReckoning()
         # `route_distance`: the odometry (m) at which this episode's calls answer STOP, None when off
-        self.route_budget_m = (None if self.route_distance is None
-                               else self.route_distance_factor * self.route_distance.predict(instruction))
+        self.route_predicted_m = None if self.route_distance is None else self.route_distance.predict(instruction)
+        self.route_budget_m = None if self.route_distance is None else self.route_distance_factor * self.route_predicted_m
+        # `goal_room`: the goal's room type the words name (None: none named, or the rule is off), and
+        # how many calls in a row the head has put it at or above the rule's threshold
+        self.goal_room_class = None if self.goal_room is None else self.goal_room.words.room(instruction)
+        self.goal_room_run = 0
         self.blocked = False  # `turn_when_blocked`: this call's frame equals the one before its MOVE_FORWARD
         self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out
         self._previous_frame: np.ndarray | None = None  # the frame before the last action (`_track_frames`)
@@ -269,7 +289,7 @@ class Agent:
             if self.stop_threshold is not None and self._stop_allowed() and \
                     stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
                 actions = [STOP]
-            if self._route_walked():
+            if self._route_walked() or self._in_goal_room(decision):
                 actions = [STOP]
         self.forward_moves += sum(a == MOVE_FORWARD for a in actions)
         self._pending = list(actions)
@@ -366,10 +386,23 @@ class Agent:
     def _route_walked(self) -> bool:
         """Whether the odometry of the model's kind has reached this episode's `route_budget_m`
         (`route_distance`)."""
-        if self.route_budget_m is None:
+        return self.route_budget_m is not None and self._walked_m() >= self.route_budget_m
+
+    def _walked_m(self) -> float:
+        """The odometry of the `route_distance` model's kind: path covered, or distance from the start (m)."""
+        return self.odometry.path_m if self.route_distance.target == "path_length" else self.odometry.displacement_m
+
+    def _in_goal_room(self, decision) -> bool:
+        """Whether the `goal_room` rule fires at this call (class docstring); counts the run of
+        calls whose head gives the goal's room type at least the threshold."""
+        if self.goal_room_class is None:
             return False
-        walked = self.odometry.path_m if self.route_distance.target == "path_length" else self.odometry.displacement_m
-        return walked >= self.route_budget_m
+        rule = self.goal_room
+        self.goal_room_run = self.goal_room_run + 1 if \
+            float(decision.subgoal_probs[self.goal_room_class]) >= rule.threshold else 0
+        if self.goal_room_run < rule.calls:
+            return False
+        return rule.after == 0 or self._walked_m() >= rule.after * self.route_predicted_m
 
     def _stop_allowed(self) -> bool:
         """Whether this call may answer STOP at all (`stop_after_forward`)."""

@@ -38,7 +38,10 @@ class ServerConfig:
       --stop-after-forward` measured them. `route_distance_model` (a JSON file of `adageovln
       fit-route-distance`; None: off) and `route_distance_factor`: the Agent's `route_distance`
       rule (STOP once its odometry reaches the factor × the distance predicted from the
-      instruction), as `eval --stop-at-route-distance` measured it. `turn_when_blocked`: after a
+      instruction), as `eval --stop-at-route-distance` measured it. `goal_room_words` (a JSON file
+      of `adageovln goal-room-words`; None: off), `goal_room_calls`, `goal_room_threshold`,
+      `goal_room_after`: the Agent's `goal_room` rule (STOP once the policy's `here` head has named
+      the goal's room type at the last calls), as `eval --stop-in-goal-room`. `turn_when_blocked`: after a
       MOVE_FORWARD that did not move, the next call may not answer MOVE_FORWARD first, as `eval
       --turn-when-blocked`. Both read the robot's measured positions where its frames carry
       `pose.position` (every frame of an episode). Without them the odometry is dead reckoning
@@ -68,6 +71,10 @@ class ServerConfig:
     stop_after_forward: int = 0
     route_distance_model: str | None = None
     route_distance_factor: float = 1.0
+    goal_room_words: str | None = None
+    goal_room_calls: int = 4
+    goal_room_threshold: float = 0.5
+    goal_room_after: float = 0.0
     turn_when_blocked: bool = False
     torch_threads: int | None = None
     workers: int = 1

@@ -57,12 +57,21 @@ class PolicyServer:
             from adageovln.policy.route_distance import RouteDistanceModel
 
             route_distance = RouteDistanceModel.load(c.route_distance_model)
+        goal_room = None
+        if c.goal_room_words is not None:  # as the route-distance file: checked at start
+            from adageovln.policy.goal_room import GoalRoomRule, GoalRoomWords
+
+            words = GoalRoomWords.load(c.goal_room_words)
+            try:
+                goal_room = GoalRoomRule(words, c.goal_room_calls, c.goal_room_threshold, c.goal_room_after)
+            except ValueError as exc:
+                raise ConfigError(f"--goal-room-calls / --goal-room-threshold / --goal-room-after: {exc}") from None
 
         def make_agent():
             return Agent(policy, c.retention, c.retention_kwargs, reuse_history=c.reuse_history, decoding=c.decoding,
                          stop_threshold=c.stop_threshold, stop_after_forward=c.stop_after_forward,
                          route_distance=route_distance, route_distance_factor=c.route_distance_factor,
-                         turn_when_blocked=c.turn_when_blocked)
+                         turn_when_blocked=c.turn_when_blocked, goal_room=goal_room)
 
         try:  # a bad retention or decision rule fails here, at start, not in the first session
             make_agent()
@@ -70,7 +79,7 @@ class PolicyServer:
             text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
             raise ConfigError(f"--retention {c.retention!r} / --retention-kwargs {c.retention_kwargs} / --stop-threshold "
                               f"{c.stop_threshold} / --stop-after-forward {c.stop_after_forward} / --route-distance-factor "
-                              f"{c.route_distance_factor}: {text}") from None
+                              f"{c.route_distance_factor} / --stop-in-goal-room {c.goal_room_words}: {text}") from None
         self._make_agent = make_agent
         self.sessions: dict[str, Session] = {}
         self.scheduler = FairScheduler(workers=config.workers, initializer=self._init_worker)
