@@ -38,10 +38,10 @@ import torch
 
 from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
 from adageovln.memory import build_retention
+from adageovln.policy.goal_room import GoalRoomRule, check_goal_room_head
 from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.odometry import DeadReckoning, MeasuredOdometry
 from adageovln.policy.processor import sample_history, window_start
-from adageovln.policy.goal_room import GoalRoomRule, check_goal_room_head
 from adageovln.policy.route_distance import RouteDistanceModel
 
 
