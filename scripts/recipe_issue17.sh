@@ -42,7 +42,9 @@
 # sessions 34-37, a second explorer-labelled DAgger round with the teacher mixed in, the door arm's walk on
 # unseen train paths, gate C3 with the rule (route_distance); session 39: a second explorer-labelled round
 # with the learner alone driving, 300 steps on it, its never-stopping C3 walk (learner_round), and the door
-# arm's recipe at 900 steps with its walk (door_long).
+# arm's recipe at 900 steps with its walk (door_long); session 40: the goal-room STOP rule, a here head
+# trained alone on the door arm and its walk on unseen train paths, the door arm's recipe with a here head and
+# with another seed, their never-stopping C3 walks scored by the STOP rules (goal_room).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -61,7 +63,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance, learner_round, door_long. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance, learner_round, door_long, goal_room. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -73,7 +75,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance learner_round door_long)
+        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance learner_round door_long goal_room)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -854,6 +856,40 @@ door_long() {  # session 39: the door arm's recipe (s36_x400, the explorer roots
     "${CLI[@]}" stop-rules "$R/eval_s39_door900_never200_tb" --min-forward 0 --route-distance \
         "$R/s38/route_path_v2v4.json" "$R/s38/route_disp_v2v4.json" --route-factors 0.8 1 1.2 --goal-view 2.5 \
         --goal-room 0 4 --out "$R/s39/eval_s39_door900_never200_tb.route.json"
+}
+
+goal_room() {  # session 40: the words that name the goal's room (the room an instruction names last); a here head
+               # trained alone on s37_xd300_door (its walk unchanged) and that walk on 100 unseen world_v4 train
+               # paths for 300 steps (session 40 stopped it at 28 episodes), scored with the goal-room rule; the door
+               # arm's recipe with a here head instead of door_next, and with seed 1 (side by side); both
+               # never-stopping C3 walks, side by side, scored by the STOP rules
+    mkdir -p "$R/s40"
+    local words=$R/s40/goal_room_words.json models=("$R/s38/route_path_v2v4.json" "$R/s38/route_disp_v2v4.json") run
+    [[ -e $words ]] || "${CLI[@]}" goal-room-words --episodes "$WORLD" "$R/world_v4" --split train --out "$words"
+    local roots=("$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d "$R"/traj_xd2_{a,b}_d "$R"/traj_xd3_{a,b}_d)
+    local caches=("$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} "$R"/cache_xd2_{a,b} "$R"/cache_xd3_{a,b})
+    "${CLI[@]}" train --init "$R/s37_xd300_door/final" --heads-only --subgoal-weight 1 --subgoal-target here \
+        --data "${roots[@]}" --cache "${caches[@]}" --threads "$SFT_THREADS" --max-steps 300 --batch 8 --lr 3e-3 \
+        --save-every 50 --out "$R/s40_door_here" $(run_resumed "$R/s40_door_here")
+    "${CLI[@]}" eval --data-dir "$R/world_v4" --split train --paths 1408:1536 --num-episodes 100 \
+        --episode-selection houses --threads 1 --no-progress --workers 2 --checkpoint "$R/s40_door_here/final" \
+        --max-steps 300 --stop-threshold inf --turn-when-blocked $(resumed "$R/eval_s40_here_never300_tb_v4train")
+    "${CLI[@]}" stop-rules "$R/eval_s40_here_never300_tb_v4train" --min-forward 0 --goal-room 0 4 8 \
+        --route-distance "$R/s38/route_disp_v2v4.json" --goal-room-words "$words" --room-calls 2 4 8 \
+        --room-thresholds 0.2 0.3 0.5 --room-afters 0 0.5 --room-route "$R/s38/route_disp_v2v4.json" \
+        --room-route-factor 1.5 --out "$R/s40/v4train_rules.json"
+    both "bash $SELF _xdarm $R/s40_xd300_here --subgoal-weight 0.5 --subgoal-target here" \
+         "bash $SELF _xdarm $R/s40_xd300_door_seed1 --subgoal-weight 0.5 --subgoal-target door_next --seed 1"
+    local walk="${CLI[*]} ${C3[*]} --max-steps 200 --stop-threshold inf --turn-when-blocked"
+    both "$walk --checkpoint $R/s40_xd300_here/final $(resumed "$R/eval_s40_xd300_here_never200_tb")" \
+         "$walk --checkpoint $R/s40_xd300_door_seed1/final $(resumed "$R/eval_s40_xd300_door_seed1_never200_tb")"
+    for run in eval_s40_xd300_here_never200_tb eval_s40_xd300_door_seed1_never200_tb; do
+        "${CLI[@]}" stop-rules "$R/$run" --min-forward 0 --route-distance "${models[@]}" --route-factors 0.8 1 1.2 \
+            --goal-view 2.5 --goal-room 0 4 8 --out "$R/s40/$run.route.json"
+    done
+    "${CLI[@]}" stop-rules "$R/eval_s40_xd300_here_never200_tb" --min-forward 0 --goal-room-words "$words" \
+        --room-calls 2 4 8 --room-thresholds 0.3 0.5 --room-afters 0 0.5 --room-route "$R/s38/route_disp_v2v4.json" \
+        --room-route-factor 1 --out "$R/s40/eval_s40_xd300_here_never200_tb.room.json"
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
