@@ -44,7 +44,7 @@
 # with the learner alone driving, 300 steps on it, its never-stopping C3 walk (learner_round), and the door
 # arm's recipe at 900 steps with its walk (door_long); session 40: the goal-room STOP rule, a here head
 # trained alone on the door arm and its walk on unseen train paths, the door arm's recipe with a here head and
-# with another seed, their never-stopping C3 walks scored by the STOP rules, gate C3 for the here arm's argmax (goal_room).
+# with another seed, their never-stopping C3 walks scored by the STOP rules, gate C3 for the here arm's argmax and for its recipe with seed 1 (goal_room).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -890,9 +890,16 @@ goal_room() {  # session 40: the words that name the goal's room (the room an in
     "${CLI[@]}" stop-rules "$R/eval_s40_xd300_here_never200_tb" --min-forward 0 --goal-room-words "$words" \
         --room-calls 2 4 8 --room-thresholds 0.3 0.5 --room-afters 0 0.5 --room-route "$R/s38/route_disp_v2v4.json" \
         --room-route-factor 1 --out "$R/s40/eval_s40_xd300_here_never200_tb.room.json"
-    # gate C3 for the here arm: its argmax, turning when blocked
+    # gate C3 for the here arm: its argmax, turning when blocked; then the here arm's recipe with seed 1, the same gate
     "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s40_xd300_here/final" --workers 2 --turn-when-blocked \
         $(resumed "$R/eval_s40_xd300_here_vu100h_tb")
+    local seed1=$R/s40_xd300_here_seed1
+    "${CLI[@]}" train --init "$R/s36_x400/final" --data "$R"/traj_v4x_rtd2/train_{a,b} "$R"/traj_xd_{a,b}_d \
+        --cache "$R"/cache_v4x_train_{a,b} "$R"/cache_xd_{a,b} --threads "$SFT_THREADS" --max-steps 300 --batch 8 \
+        --lr 5e-4 --class-balance 0.25 --save-every 25 --subgoal-weight 0.5 --subgoal-target here --seed 1 \
+        --out "$seed1" $(run_resumed "$seed1")
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$seed1/final" --workers 2 --turn-when-blocked \
+        $(resumed "$R/eval_s40_xd300_here_seed1_vu100h_tb")
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
