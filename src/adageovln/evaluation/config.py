@@ -200,11 +200,10 @@ class EvalConfig:
             raise ValueError(f"EvalConfig.route_distance_factor must be a positive number, got "
                              f"{self.route_distance_factor}")
         if self.goal_room_words is not None:
-            from adageovln.policy.goal_room import GoalRoomRule, GoalRoomWords
+            from adageovln.policy.goal_room import check_rule_values
 
-            try:  # the rule's own checks, on a stand-in vocabulary (the file is read when the run starts)
-                GoalRoomRule(GoalRoomWords(["room"], {"room": 0}), self.goal_room_calls, self.goal_room_threshold,
-                             self.goal_room_after)
+            try:  # the rule's own checks (the words file is read when the run starts)
+                check_rule_values(self.goal_room_calls, self.goal_room_threshold, self.goal_room_after)
             except ValueError as exc:
                 raise ValueError(f"EvalConfig goal_room_*: {exc}") from None
             if self.goal_room_after > 0 and self.route_distance_model is None:

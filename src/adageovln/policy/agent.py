@@ -141,7 +141,7 @@ class Agent:
                 raise ValueError(f"the goal-room rule's after={goal_room.after:g} is a fraction of the predicted route "
                                  "distance: it needs a route_distance model (or after=0)")
         rules = {"stop_threshold": stop_threshold is not None, "stop_after_forward": stop_after_forward > 0,
-                 "turn_when_blocked": turn_when_blocked, "goal_room": goal_room is not None}
+                 "turn_when_blocked": turn_when_blocked}
         for name, on in rules.items():  # each rules actions out of the scoring
             if on and decoding != "scores":
                 raise ValueError(f"{name} needs decoding='scores', got decoding={decoding!r}")

@@ -45,13 +45,20 @@ class GoalRoomRule:
     after: float = 0.0
 
     def __post_init__(self) -> None:
-        if isinstance(self.calls, bool) or not isinstance(self.calls, int) or self.calls < 1:
-            raise ValueError(f"the goal-room rule waits for calls >= 1 consecutive calls, got {self.calls!r}")
-        if not 0.0 < self.threshold <= 1.0:
-            raise ValueError(f"the goal-room rule's threshold must lie in (0, 1], got {self.threshold!r}")
-        if not (self.after >= 0.0 and math.isfinite(self.after)):
-            raise ValueError(f"the goal-room rule's after must be a fraction >= 0 of the predicted route distance, "
-                             f"got {self.after!r}")
+        check_rule_values(self.calls, self.threshold, self.after)
+
+
+def check_rule_values(calls, threshold, after) -> None:
+    """One ValueError unless `calls` is an integer >= 1, `threshold` lies in (0, 1] and `after` is
+    a finite fraction >= 0 (the checks of `GoalRoomRule`, for a config that holds the values before
+    the words file is read)."""
+    if isinstance(calls, bool) or not isinstance(calls, int) or calls < 1:
+        raise ValueError(f"the goal-room rule waits for calls >= 1 consecutive calls, got {calls!r}")
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"the goal-room rule's threshold must lie in (0, 1], got {threshold!r}")
+    if not (after >= 0.0 and math.isfinite(after)):
+        raise ValueError(f"the goal-room rule's after must be a fraction >= 0 of the predicted route distance, "
+                         f"got {after!r}")
 
 
 def check_goal_room_head(policy, rule: GoalRoomRule) -> None:

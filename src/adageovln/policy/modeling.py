@@ -190,11 +190,10 @@ class AdaGeoVLNPolicy(nn.Module):
         the names of each class's room); a policy that already has one of that size and target keeps it.
         A head of another size or target is an error, unless `replace` (a heads-only run, where the
         head is all that trains): then the new head takes its place."""
-        if self.subgoal_head is not None and replace and (self.config.subgoal_classes, self.config.subgoal_target) \
-                != (classes, target):
+        have = (self.config.subgoal_classes, self.config.subgoal_target)
+        if self.subgoal_head is not None and have != (classes, target) and replace:
             self.subgoal_head = None
         if self.subgoal_head is not None:
-            have = (self.config.subgoal_classes, self.config.subgoal_target)
             if have != (classes, target):
                 raise ValueError(f"this policy's sub-goal head predicts {have[1]!r} with {have[0]} classes, "
                                  f"not {target!r} with {classes}")
