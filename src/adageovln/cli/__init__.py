@@ -19,7 +19,7 @@ from adageovln.cli.common import Command
 
 _BY_NAME = {c[0]: c for area in (info, world, memory, training, serving, evaluation) for c in area.COMMANDS}
 # the order of `adageovln --help`
-_ORDER = ("info", "world", "metrics", "serve", "serve-replay", "memory", "calibrate-budget", "pretrain-geometry", "pretrain-vision", "train",
+_ORDER = ("info", "world", "metrics", "serve", "serve-replay", "memory", "calibrate-budget", "pretrain-geometry", "pretrain-vision", "train-goal-detector", "train",
           "cache-features", "collect-trajectories", "export-checkpoint", "fit-route-distance", "goal-room-words", "grow-policy", "validate-sft", "mark-partings", "mark-label-changes", "mark-looks",
           "probe-actions", "relabel-stop",
           "world-rollouts", "eval", "stop-rules", "stop-signal", "ablate", "report", "compare", "merge")

@@ -44,6 +44,8 @@ _CONFIG_FLAGS = {
     "stop_at_route_distance": "route_distance_model", "route_distance_factor": "route_distance_factor",
     "stop_in_goal_room": "goal_room_words", "goal_room_calls": "goal_room_calls",
     "goal_room_threshold": "goal_room_threshold", "goal_room_after": "goal_room_after",
+    "stop_at_goal_detector": "goal_detector", "detector_threshold": "goal_detector_threshold",
+    "detector_calls": "goal_detector_calls",
     "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
@@ -115,6 +117,14 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-room-after", default=d, type=float,
                         help="with --stop-in-goal-room and --stop-at-route-distance: not before the odometry reached "
                              "this fraction of the route model's prediction (default 0: from the first call)")
+    parser.add_argument("--stop-at-goal-detector", default=d, metavar="DETECTOR",
+                        help="decision rule beside argmax: STOP once this goal detector (`adageovln "
+                             "train-goal-detector`) gives the landmark of the instruction's stop clause at least "
+                             "--detector-threshold at the last --detector-calls calls (default: off)")
+    parser.add_argument("--detector-threshold", default=d, type=float,
+                        help="with --stop-at-goal-detector: the least P(goal landmark in view) (default 0.5)")
+    parser.add_argument("--detector-calls", default=d, type=int,
+                        help="with --stop-at-goal-detector: calls in a row it must reach it (default 2)")
     parser.add_argument("--window-turns", default=d, type=int,
                         help="a dialogue checkpoint's window length at inference (turns per window, each window "
                         "re-prefilled with the instruction; default: the checkpoint's own), a diagnostic")
@@ -335,6 +345,16 @@ def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--room-route-factor", type=float, nargs="+", default=[], metavar="F",
                         help="with --room-route: also score each row with the route-distance STOP at F x the "
                              "prediction beside it (the run's --route-distance-factor)")
+    parser.add_argument("--goal-detector", metavar="DETECTOR",
+                        help="also score `eval --stop-at-goal-detector DETECTOR` (built-in world runs: the call "
+                             "frames are rendered again from the recorded poses)")
+    parser.add_argument("--detector-thresholds", type=float, nargs="+", default=[0.5], metavar="P",
+                        help="with --goal-detector: the --detector-threshold values (default 0.5)")
+    parser.add_argument("--detector-calls", type=int, nargs="+", default=[2], metavar="N",
+                        help="with --goal-detector: the --detector-calls values (default 2)")
+    parser.add_argument("--detector-probabilities", metavar="FILE.json",
+                        help="with --goal-detector: keep the per-call probabilities in this file and read them "
+                             "from it when it exists for the same run and detector (rendering is the slow part)")
     parser.add_argument("--out", help="write the rows (JSON)")
 
 
@@ -371,6 +391,11 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
         for factor in [None, *args.room_route_factor]:
             rows += score_goal_room_head(records, words, args.room_calls, args.room_thresholds, args.room_afters,
                                          route, factor)
+    if args.goal_detector:
+        from adageovln.evaluation.detector_rules import cached_probabilities, score_goal_detector
+
+        probabilities = cached_probabilities(args.run, records, args.goal_detector, args.detector_probabilities)
+        rows += score_goal_detector(records, probabilities, args.detector_thresholds, args.detector_calls)
     print(f"{args.run}: {len(records)} episodes")
     print(markdown(rows))
     if args.out:

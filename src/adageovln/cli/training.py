@@ -112,6 +112,43 @@ def _pretrain_vision_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _goal_detector_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, nargs="+", help="built-in world trajectory roots (world views --out "
+                                                                 "DIR/frames, collect-trajectories)")
+    parser.add_argument("--world", required=True, nargs="+", help="the world builds whose scenes/ hold the --data houses")
+    parser.add_argument("--val-data", nargs="+", default=[], help="held-out trajectory roots (other houses) for AUC, "
+                                                                  "precision and recall")
+    parser.add_argument("--val-world", nargs="+", default=[], help="the builds of --val-data's houses (default: --world)")
+    parser.add_argument("--view-m", type=float, default=2.5, help="how near a landmark in view counts as seen (m)")
+    parser.add_argument("--image-size", type=int, default=112, help="the side frames are resized to")
+    parser.add_argument("--positive-weight", type=float, default=4.0, help="weight of a positive label in the BCE")
+    parser.add_argument("--out", required=True, help="run folder (checkpoints/, log.jsonl, final/)")
+    parser.add_argument("--resume", action="store_true", help="continue the run in --out from its latest checkpoint")
+    _loop_args(parser, batch_help="global batch (frames per optimizer step)",
+               val_help="validate every N steps (with --val-data)")
+
+
+def _goal_detector_run(args: argparse.Namespace) -> int:
+    from adageovln.policy.goal_detector import GoalDetectorConfig
+    from adageovln.training.distributed import init_distributed, shutdown
+    from adageovln.training.goal_detector_fit import GoalDetectorFitConfig, fit_goal_detector
+
+    set_threads(args)
+    config = GoalDetectorFitConfig(data=list(args.data), world=list(args.world), val_data=list(args.val_data),
+                                   val_world=list(args.val_world), positive_weight=args.positive_weight,
+                                   detector=GoalDetectorConfig(image_size=args.image_size, view_m=args.view_m))
+    _override_loop(args, config)
+    ctx = init_distributed()
+    try:
+        _, result = fit_goal_detector(config, args.out, resume=args.resume, ctx=ctx,
+                                      log=print if ctx.is_main else (lambda _m: None))
+    finally:
+        shutdown(ctx)
+    if ctx.is_main and result.writes_final:
+        print(f"{args.out}/final: the goal detector (eval --stop-at-goal-detector it)")
+    return 0
+
+
 def _action_repeat(text: str) -> tuple[str, int]:
     name, _, count = text.partition("=")
     if not count.isdigit() or int(count) < 1:
@@ -638,6 +675,8 @@ COMMANDS: list[Command] = [
      _pretrain_geometry_run),
     ("pretrain-vision", "pretrain a policy's vision tower on world frames: the landmark in view, its colour, the room",
      _pretrain_vision_args, _pretrain_vision_run),
+    ("train-goal-detector", "train a goal detector on world frames: which landmark phrases a frame sees up close, for "
+                            "`eval --stop-at-goal-detector`", _goal_detector_args, _goal_detector_run),
     ("train", "policy SFT with the GFM frozen (teacher forcing on action tokens)", _train_args, _train_run),
     ("cache-features", "compute the frozen GFM's features of a trajectory root once (resumable)", _cache_args, _cache_run),
     ("export-checkpoint", "copy a checkpoint with float16 weights (half the size; loads unchanged)", _export_args,

@@ -39,7 +39,8 @@ _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "
 # when set otherwise, so those runs still resume
 _LATER_DEFAULTS = {"room_oracle": False, "paths": None, "stop_after_forward": 0, "turn_when_blocked": False,
                    "route_distance_model": None, "route_distance_factor": 1.0, "goal_room_words": None,
-                   "goal_room_calls": 4, "goal_room_threshold": 0.5, "goal_room_after": 0.0}
+                   "goal_room_calls": 4, "goal_room_threshold": 0.5, "goal_room_after": 0.0,
+                   "goal_detector": None, "goal_detector_threshold": 0.5, "goal_detector_calls": 2}
 
 
 def data_root() -> Path:
@@ -102,6 +103,12 @@ class EvalConfig:
       `goal_room_after` × the route-distance model's prediction (0: from the first call; > 0 needs
       `route_distance_model`, whose own STOP at its factor stays). Records keep the class
       (`goal_room_class`). The command line stores the path as an absolute one.
+    - `goal_detector`: a labelled decision rule beside the argmax (None: off): the folder of a
+      `policy.goal_detector.GoalDetector` (`adageovln train-goal-detector`); each call answers STOP
+      once its P(the instruction's goal landmark in view up close) has reached
+      `goal_detector_threshold` at each of the last `goal_detector_calls` calls. Records keep the
+      phrase (`goal_phrase`) and the P of every call (`goal_detector_p`). The command line stores
+      the path as an absolute one.
     - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
       (the instruction of another path in the same house, `evaluation.instructions`): a language
       control, compared with the `own` run by `adageovln compare`.
@@ -153,6 +160,9 @@ class EvalConfig:
     goal_room_calls: int = 4
     goal_room_threshold: float = 0.5
     goal_room_after: float = 0.0
+    goal_detector: str | None = None
+    goal_detector_threshold: float = 0.5
+    goal_detector_calls: int = 2
     window_turns: int | None = None
     room_oracle: bool = False
     instruction: str = "own"
@@ -209,6 +219,13 @@ class EvalConfig:
             if self.goal_room_after > 0 and self.route_distance_model is None:
                 raise ValueError(f"EvalConfig.goal_room_after={self.goal_room_after:g} is a fraction of the predicted "
                                  "route distance: set route_distance_model too (or goal_room_after 0)")
+        if self.goal_detector is not None:
+            from adageovln.policy.goal_detector import check_detector_values
+
+            try:
+                check_detector_values(self.goal_detector_threshold, self.goal_detector_calls)
+            except ValueError as exc:
+                raise ValueError(f"EvalConfig goal_detector_*: {exc}") from None
         if self.window_turns is not None and self.window_turns < 1:
             raise ValueError(f"EvalConfig.window_turns must be >= 1 or None (the checkpoint's), got {self.window_turns}")
         if self.instruction not in INSTRUCTION_SOURCES:
@@ -281,6 +298,7 @@ def resolve_eval_config(config_file: str | Path | None, overrides: dict[str, Any
                               else str(Path(config.route_distance_model).expanduser().resolve())),
         goal_room_words=(None if config.goal_room_words is None
                          else str(Path(config.goal_room_words).expanduser().resolve())),
+        goal_detector=(None if config.goal_detector is None else str(Path(config.goal_detector).expanduser().resolve())),
     ).with_checkpoint_digest()  # afresh: a --config file's digest may be of an older checkpoint
     if "output_dir" not in overrides and not config_file:
         default = EvalConfig(progress=config.progress, device=config.device, threads=config.threads)

@@ -205,6 +205,7 @@ def check_inputs(config: EvalConfig) -> list:
     check_retention(config)
     route_distance_model(config)
     goal_room_rule(config)
+    goal_detector_rule(config)
     if config.backend == "world":
         split, episodes = _world_split(config)
     else:
@@ -237,6 +238,17 @@ def route_distance_model(config: EvalConfig):
     from adageovln.policy.route_distance import RouteDistanceModel
 
     return RouteDistanceModel.load(config.route_distance_model)
+
+
+def goal_detector_rule(config: EvalConfig):
+    """The `GoalDetectorRule` of `config.goal_detector*` (None when the rule is off); one clear
+    error when the folder is missing or holds no goal detector."""
+    if config.goal_detector is None:
+        return None
+    from adageovln.policy.goal_detector import GoalDetector, GoalDetectorRule
+
+    return GoalDetectorRule(GoalDetector.load(config.goal_detector), config.goal_detector_threshold,
+                            config.goal_detector_calls)
 
 
 def goal_room_rule(config: EvalConfig):
@@ -450,6 +462,9 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "blocked_calls": agent.blocked_calls,  # calls at which turn_when_blocked ruled MOVE_FORWARD out
         "route_budget_m": agent.route_budget_m,  # the odometry at which the route_distance rule STOPs (None: off)
         "goal_room_class": agent.goal_room_class,  # the goal's room type the goal_room rule waits for (None: off/none)
+        # the landmark phrase the goal_detector rule looks for (None: off/none) and its P at each call
+        **({"goal_phrase": agent.goal_phrase, "goal_detector_p": agent.goal_detector_p}
+           if agent.goal_detector is not None else {}),
         "kv_bytes": kv_bytes,
         "latency_s": lat,
         "memory": {"gfm_kv": _per_episode(kv_bytes), **probe.summary()},
@@ -547,7 +562,7 @@ def run_eval(config: EvalConfig, resume: bool = False, shard: Shard | None = Non
                   decoding=config.decoding, stop_threshold=config.stop_threshold,
                   stop_after_forward=config.stop_after_forward, turn_when_blocked=config.turn_when_blocked,
                   route_distance=route_distance_model(config), route_distance_factor=config.route_distance_factor,
-                  goal_room=goal_room_rule(config))
+                  goal_room=goal_room_rule(config), goal_detector=goal_detector_rule(config))
     run_dir = prepare_run_dir(config, resume, shard)  # nothing is written before the inputs are valid
     env, _, env_facts = make_env(config)
     write_json(run_dir / "plan.json", {"episodes": [str(e.episode_id) for e in planned], "world_size": shard.world})

@@ -162,7 +162,7 @@ def score_route_distance(records: list[dict[str, Any]], model, factors=(1.0,)) -
         raise ValueError("score_route_distance needs at least one never-stopping episode record")
     from adageovln.policy.odometry import record_odometry
 
-    argmax = _argmax_successes(records)
+    argmax = argmax_successes(records)
     predicted = [model.predict(r["instruction"]) for r in records]
     odometries = [record_odometry(r["actions"], r["positions"]) for r in records]  # once, for every row
     rows = []
@@ -173,7 +173,7 @@ def score_route_distance(records: list[dict[str, Any]], model, factors=(1.0,)) -
             episodes = [cut_metrics(r, route_distance_call(r, f * distance, model.target, with_argmax, odometry))
                         for r, distance, odometry in zip(records, predicted, odometries, strict=True)]
             label = f"at {f:g} x the predicted {model.target.replace('_', ' ')}" + (", or the argmax" if with_argmax else "")
-            rows.append({**_row(label, episodes, argmax), "target": model.target, "factor": f,
+            rows.append({**rule_row(label, episodes, argmax), "target": model.target, "factor": f,
                          "with_argmax": with_argmax})
     return rows
 
@@ -212,11 +212,11 @@ def score_goal_room(records: list[dict[str, Any]], houses: list, dwells=(0,)) ->
     (`dwell`)."""
     if not records or len(houses) != len(records):
         raise ValueError(f"score_goal_room needs one house per record, got {len(houses)} for {len(records)}")
-    argmax = _argmax_successes(records)
+    argmax = argmax_successes(records)
     rows = []
     for n in dwells:
         episodes = [cut_metrics(r, goal_room_call(r, h, n)) for r, h in zip(records, houses, strict=True)]
-        rows.append({**_row(f"ceiling: in the goal's room for {n} steps", episodes, argmax), "dwell": n})
+        rows.append({**rule_row(f"ceiling: in the goal's room for {n} steps", episodes, argmax), "dwell": n})
     return rows
 
 
@@ -256,7 +256,7 @@ def score_goal_room_head(records: list[dict[str, Any]], words, calls=(4,), thres
         raise ValueError("score_goal_room_head: an after > 0 or a route_factor needs a route-distance model")
     from adageovln.policy.odometry import record_odometry
 
-    argmax = _argmax_successes(records)
+    argmax = argmax_successes(records)
     rooms = [words.room(r["instruction"]) for r in records]
     predicted = [route_model.predict(r["instruction"]) if route_model else 0.0 for r in records]
     odometries = [record_odometry(r["actions"], r["positions"]) for r in records]
@@ -273,17 +273,17 @@ def score_goal_room_head(records: list[dict[str, Any]], words, calls=(4,), thres
                     episodes.append(cut_metrics(r, min(hits) if hits else None))
                 label = f"goal room: head >= {p:g} at {n} calls" + (f", after {a:g} x the prediction" if a else "") + \
                     (f"; or at {route_factor:g} x the predicted {target.replace('_', ' ')}" if route_factor else "")
-                rows.append({**_row(label, episodes, argmax), "calls": n, "threshold": p, "after": a,
+                rows.append({**rule_row(label, episodes, argmax), "calls": n, "threshold": p, "after": a,
                              "route_factor": route_factor})
     return rows
 
 
-def _argmax_successes(records: list[dict[str, Any]]) -> list[float]:
+def argmax_successes(records: list[dict[str, Any]]) -> list[float]:
     """Each record's success under the plain argmax: the baseline every row is paired with."""
     return [rule_metrics(r)["success"] for r in records]
 
 
-def _row(rule: str, episodes: list[dict[str, float]], argmax: list[float]) -> dict[str, Any]:
+def rule_row(rule: str, episodes: list[dict[str, float]], argmax: list[float]) -> dict[str, Any]:
     from adageovln.evaluation.metrics import wilson_interval
     from adageovln.evaluation.paired import sign_test_p
 
@@ -321,7 +321,7 @@ def score_rules(records: list[dict[str, Any]], min_forwards=DEFAULT_MIN_FORWARDS
     if not records:
         raise ValueError("score_rules needs at least one never-stopping episode record")
     rows = []
-    argmax = _argmax_successes(records)
+    argmax = argmax_successes(records)
     for threshold in thresholds:
         for min_forward in min_forwards:
             if min_forward < 0:
@@ -329,7 +329,7 @@ def score_rules(records: list[dict[str, Any]], min_forwards=DEFAULT_MIN_FORWARDS
             decides = "argmax" if threshold is None else f"P(STOP) >= {threshold:g}"
             label = decides if min_forward == 0 else f"{decides}, after {min_forward} forward moves"
             episodes = [rule_metrics(r, min_forward, threshold) for r in records]
-            rows.append({**_row(label, episodes, argmax), "min_forward": min_forward, "threshold": threshold})
+            rows.append({**rule_row(label, episodes, argmax), "min_forward": min_forward, "threshold": threshold})
     return rows
 
 
@@ -339,11 +339,11 @@ def score_goal_view(records: list[dict[str, Any]], views: list, distances, hfov_
     `score_rules` rows (`max_distance` d, `hfov_deg`)."""
     if not records or len(views) != len(records):
         raise ValueError(f"score_goal_view needs one GoalView per record, got {len(views)} for {len(records)}")
-    argmax = _argmax_successes(records)
+    argmax = argmax_successes(records)
     rows = []
     for d in distances:
         episodes = [cut_metrics(r, goal_view_call(r, v, d, hfov_deg)) for r, v in zip(records, views, strict=True)]
-        rows.append({**_row(f"ceiling: sees the goal landmark within {d:g} m", episodes, argmax),
+        rows.append({**rule_row(f"ceiling: sees the goal landmark within {d:g} m", episodes, argmax),
                      "max_distance": d, "hfov_deg": hfov_deg})
     return rows
 

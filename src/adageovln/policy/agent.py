@@ -38,6 +38,7 @@ import torch
 
 from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
 from adageovln.memory import build_retention
+from adageovln.policy.goal_detector import GoalDetectorRule, goal_phrase
 from adageovln.policy.goal_room import GoalRoomRule, check_goal_room_head
 from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.odometry import DeadReckoning, MeasuredOdometry
@@ -104,7 +105,13 @@ class Agent:
     episode), and a call answers STOP by itself once the head has given that type at least the
     rule's `threshold` at each of the last `calls` calls (`goal_room_run` counts them), and the
     odometry of the `route_distance` model's kind has reached the rule's `after` × the distance the
-    model predicts (`route_predicted_m`; `after` 0 needs no model). Either rule that fires first STOPs.
+    model predicts (`route_predicted_m`; `after` 0 needs no model).
+    `goal_detector`: a sixth rule beside the argmax, None (off) by default: a
+    `policy.goal_detector.GoalDetectorRule`. At `reset` the instruction's last stop clause names the
+    goal's landmark (`goal_phrase`; None: the rule never fires in this episode); at every call the
+    detector reads the call's frame and gives P(that landmark in view up close), kept per call in
+    `goal_detector_p`, and the call answers STOP by itself once the last `calls` of them reach the
+    rule's `threshold`. Whichever rule fires first STOPs.
     """
 
     def __init__(
@@ -121,6 +128,7 @@ class Agent:
         route_distance: RouteDistanceModel | None = None,
         route_distance_factor: float = 1.0,
         goal_room: GoalRoomRule | None = None,
+        goal_detector: GoalDetectorRule | None = None,
     ) -> None:
         from adageovln.geometry import GeometryStream
 
@@ -153,6 +161,7 @@ class Agent:
         self.route_distance = route_distance
         self.route_distance_factor = route_distance_factor
         self.goal_room = goal_room
+        self.goal_detector = goal_detector
         self._track_frames = turn_when_blocked or route_distance is not None  # compare each frame with the last
         self.policy = policy.eval()
         self.processor = policy.processor
@@ -218,6 +227,10 @@ class Agent:
         # how many calls in a row the head has put it at or above the rule's threshold
         self.goal_room_class = None if self.goal_room is None else self.goal_room.words.room(instruction)
         self.goal_room_run = 0
+        # `goal_detector`: the landmark phrase the words stop at (None: none, or the rule is off) and
+        # the detector's P(it in view) at each call
+        self.goal_phrase = None if self.goal_detector is None else goal_phrase(instruction)
+        self.goal_detector_p: list[float] = []
         self.blocked = False  # `turn_when_blocked`: this call's frame equals the one before its MOVE_FORWARD
         self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out
         self._previous_frame: np.ndarray | None = None  # the frame before the last action (`_track_frames`)
@@ -289,7 +302,7 @@ class Agent:
             if self.stop_threshold is not None and self._stop_allowed() and \
                     stop_probability(self.processor, decision.first_logits) >= self.stop_threshold:
                 actions = [STOP]
-            if self._route_walked() or self._in_goal_room(decision):
+            if self._route_walked() or self._in_goal_room(decision) or self._sees_goal(rgb):
                 actions = [STOP]
         self.forward_moves += sum(a == MOVE_FORWARD for a in actions)
         self._pending = list(actions)
@@ -403,6 +416,13 @@ class Agent:
         if self.goal_room_run < rule.calls:
             return False
         return rule.after == 0 or self._walked_m() >= rule.after * self.route_predicted_m
+
+    def _sees_goal(self, rgb) -> bool:
+        """Whether the `goal_detector` rule fires at this call (class docstring); records its P."""
+        if self.goal_phrase is None:
+            return False
+        self.goal_detector_p.append(self.goal_detector.detector.probability(rgb, self.goal_phrase))
+        return self.goal_detector.fires(self.goal_detector_p)
 
     def _stop_allowed(self) -> bool:
         """Whether this call may answer STOP at all (`stop_after_forward`)."""

@@ -13,7 +13,9 @@ the rooms' bounds, so "the same room" stands for a clear line of sight; furnitur
 not checked. For a goal without a landmark it is whether the agent stands in the goal's room.
 
 `nearest_in_view(house, position, heading, max_distance, hfov)` is the same view without a
-goal: the nearest landmark the pose sees (the target of `probe-actions --target objects`).
+goal: the nearest landmark the pose sees (the target of `probe-actions --target objects`), and
+`phrases_in_view` the names of every landmark it sees (what a goal detector is trained to tell,
+`adageovln.policy.goal_detector`).
 `doorway_in_view(house, position, heading, max_distance, hfov)` is the nearest doorway of the
 agent's room whose centre lies in view, with the room it leads to (`--target doors`: which room
 a doorway the agent sees opens into, what "enter the kitchen" asks it to find).
@@ -136,3 +138,15 @@ def nearest_in_view(house: House, position, heading: float, max_distance: float,
     if here < 0:
         return None
     return _nearest_seen([o for o in landmarks(house) if o.room == here], position, heading, max_distance, hfov_deg)
+
+
+def phrases_in_view(house: House, position, heading: float, max_distance: float, hfov_deg: float) -> set[str]:
+    """The instruction phrases (`WorldObject.phrase`, e.g. "white bookshelf") of every landmark of
+    the agent's room whose centre lies inside the field of view within `max_distance` m (empty
+    where the agent stands in no room or sees none)."""
+    _check_view(max_distance, hfov_deg)
+    here = house.room_at(float(position[0]), float(position[2]))
+    if here < 0:
+        return set()
+    return {o.phrase() for o in landmarks(house)
+            if o.room == here and view_distance(o, position, heading, hfov_deg) <= max_distance}

@@ -34,7 +34,7 @@ _THROUGH = ["through the doorway", "through the door", "via the doorway", "throu
 _MOVE = ["walk out of the {a} into the {b}", "go from the {a} into the {b}", "leave the {a} and enter the {b}",
          "exit the {a} into the {b}", "head out of the {a} and into the {b}"]
 _PASS = ["pass the {o}", "walk past the {o}", "go past the {o}", "continue past the {o}"]
-_STOP_AT = ["stop next to the {o}", "stop by the {o}", "wait near the {o}", "stop in front of the {o}",
+STOP_AT = ["stop next to the {o}", "stop by the {o}", "wait near the {o}", "stop in front of the {o}",
             "stand beside the {o}", "halt next to the {o}"]
 _STOP_IN = ["stop in the {r}", "wait inside the {r}", "stop once you are in the {r}", "stand in the {r}"]
 _TURN = {
@@ -213,7 +213,7 @@ def _clause(rng, e: PathEvent, verbose: bool) -> str:
         return text
     if e.kind == "goal":
         if e.landmark:
-            text = _pick(rng, _STOP_AT).format(o=e.landmark)
+            text = _pick(rng, STOP_AT).format(o=e.landmark)
             if verbose or rng.random() < 0.4:
                 text += " in the " + _room(rng, e.room)
             return text

@@ -1,0 +1,213 @@
+"""A learned goal detector: does the current frame show the instruction's goal landmark up close?
+
+Every landmark instruction of the built-in world ends with a stop clause that names the goal's
+landmark by its phrase ("... then stand beside the white bookshelf"). `goal_phrase(instruction)`
+reads that phrase (the last stop clause of `envs.world.instructions.STOP_AT`, the longest phrase
+first), or None where the instruction ends in a room ("stop in the kitchen").
+
+`GoalDetector` is a small convolutional network of its own (it shares nothing with the policy):
+an RGB frame `[B, H, W, 3]` uint8, resized to `image_size`², gives one logit per phrase of
+`LANDMARK_PHRASES`, trained with a per-phrase sigmoid to say whether a landmark of that phrase
+stands in the agent's room inside the field of view within `view_m` m
+(`envs.world.goal_view.phrases_in_view`; `training.goal_detector_fit` trains it). The policy's own
+vision tower reads an unseen house's landmarks at about 0.4 balanced accuracy (session 33); a
+separate network trained on thousands of generated houses is the detector a modular VLN agent
+would bring.
+
+`GoalDetectorRule(detector, threshold, calls)` is the Agent's `goal_detector` STOP rule: STOP at
+the first call at which P(goal phrase in view) >= `threshold` at each of the last `calls` calls;
+an instruction without a goal phrase never fires it.
+
+A detector is a folder: `detector.json` (its `GoalDetectorConfig`) and `model.safetensors`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from adageovln.errors import CheckpointError
+
+CONFIG_FILE = "detector.json"
+WEIGHTS_FILE = "model.safetensors"
+TRAIN_HINT = "train one with `adageovln train-goal-detector --data ROOT --world BUILD --out DIR`"
+
+
+def landmark_phrases() -> tuple[str, ...]:
+    """Every phrase an instruction may name a landmark with: "{colour} {category}" for each colour
+    of an item whose colour instructions say, the category alone otherwise (sorted)."""
+    from adageovln.envs.world.furniture import ITEMS
+
+    phrases = set()
+    for category, spec in ITEMS.items():
+        if spec.named_color:
+            phrases.update(f"{color} {category}" for color in spec.colors)
+        else:
+            phrases.add(category)
+    return tuple(sorted(phrases))
+
+
+LANDMARK_PHRASES = landmark_phrases()
+
+
+def _stop_clause_pattern(phrases: tuple[str, ...]) -> re.Pattern:
+    from adageovln.envs.world.instructions import STOP_AT
+
+    verbs = sorted((t.split("{o}")[0].strip() for t in STOP_AT), key=len, reverse=True)
+    names = sorted(phrases, key=len, reverse=True)
+    return re.compile(r"\b(?:" + "|".join(re.escape(v.lower()) for v in verbs) + r")\s+(" +
+                      "|".join(re.escape(n.lower()) for n in names) + r")\b")
+
+
+_STOP_CLAUSE = _stop_clause_pattern(LANDMARK_PHRASES)
+
+
+def goal_phrase(instruction: str) -> str | None:
+    """The landmark phrase of `instruction`'s last stop clause ("stop by the red sofa" -> "red
+    sofa"), or None where it has none."""
+    found = _STOP_CLAUSE.findall(instruction.lower())
+    if not found:
+        return None
+    lowered = {p.lower(): p for p in LANDMARK_PHRASES}
+    return lowered[found[-1]]
+
+
+@dataclass
+class GoalDetectorConfig:
+    """- `phrases`: the output classes (`LANDMARK_PHRASES` by default); `image_size`: the side the
+      frame is resized to; `widths`: channels of the four stride-2 stages.
+    - `view_m` / `hfov_deg`: the view it was trained to tell (`goal_view.phrases_in_view`)."""
+
+    phrases: tuple[str, ...] = LANDMARK_PHRASES
+    image_size: int = 112
+    widths: tuple[int, ...] = (24, 48, 96, 192)
+    view_m: float = 2.5
+    hfov_deg: float = 90.0
+    report: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.phrases = tuple(self.phrases)
+        self.widths = tuple(int(w) for w in self.widths)
+        if not self.phrases or len(set(self.phrases)) != len(self.phrases):
+            raise ValueError(f"a goal detector needs distinct phrases, got {list(self.phrases)}")
+        if self.image_size < 16 or len(self.widths) < 2 or min(self.widths) < 1:
+            raise ValueError(f"a goal detector needs image_size >= 16 and >= 2 positive stage widths, got "
+                             f"{self.image_size} and {list(self.widths)}")
+        if not (self.view_m > 0 and 0 < self.hfov_deg <= 360):
+            raise ValueError(f"a goal detector's view needs view_m > 0 and hfov_deg in (0, 360], got {self.view_m}, "
+                             f"{self.hfov_deg}")
+
+
+def _stage(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+    )
+
+
+class GoalDetector(nn.Module):
+    """`forward(rgb [B, H, W, 3] uint8)` -> logits `[B, len(config.phrases)]` (module docstring)."""
+
+    def __init__(self, config: GoalDetectorConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or GoalDetectorConfig()
+        widths = (3, *self.config.widths)
+        self.trunk = nn.Sequential(*[_stage(a, b) for a, b in itertools.pairwise(widths)])
+        self.head = nn.Linear(2 * widths[-1], len(self.config.phrases))
+        self.index = {p: i for i, p in enumerate(self.config.phrases)}
+
+    def pixels(self, rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """uint8 `[B, H, W, 3]` (or one `[H, W, 3]` frame) -> float `[B, 3, S, S]` in [-1, 1]."""
+        x = torch.as_tensor(np.asarray(rgb)) if not isinstance(rgb, torch.Tensor) else rgb
+        if x.ndim == 3:
+            x = x[None]
+        if x.ndim != 4 or x.shape[-1] != 3:
+            raise ValueError(f"a goal detector reads RGB frames [B, H, W, 3], got shape {tuple(x.shape)}")
+        x = x.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+        size = self.config.image_size
+        if x.shape[-2:] != (size, size):
+            x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+        return x
+
+    def forward(self, rgb) -> torch.Tensor:
+        features = self.trunk(self.pixels(rgb).to(self.head.weight.device))
+        pooled = torch.cat([features.mean((2, 3)), features.amax((2, 3))], dim=1)
+        return self.head(pooled)
+
+    @torch.no_grad()
+    def probability(self, rgb: np.ndarray, phrase: str) -> float:
+        """P(a landmark of `phrase` in view within `view_m` m) for one frame `[H, W, 3]` uint8."""
+        if phrase not in self.index:
+            raise ValueError(f"this goal detector knows no phrase {phrase!r}; it knows {list(self.config.phrases)}")
+        was = self.training
+        self.eval()
+        p = float(torch.sigmoid(self(rgb)[0, self.index[phrase]]))
+        self.train(was)
+        return p
+
+    def save(self, folder: str | Path) -> None:
+        from safetensors.torch import save_model
+
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / CONFIG_FILE).write_text(json.dumps(dataclasses.asdict(self.config), indent=1) + "\n")
+        save_model(self, str(folder / WEIGHTS_FILE))
+
+    @classmethod
+    def load(cls, folder: str | Path) -> GoalDetector:
+        from safetensors.torch import load_model
+
+        folder = Path(folder)
+        try:
+            raw = json.loads((folder / CONFIG_FILE).read_text())
+            detector = cls(GoalDetectorConfig(**raw))
+            load_model(detector, str(folder / WEIGHTS_FILE), strict=True)
+        except FileNotFoundError as exc:
+            raise CheckpointError(f"no goal detector at {folder} ({Path(exc.filename).name} missing); "
+                                  f"{TRAIN_HINT}") from None
+        except (json.JSONDecodeError, TypeError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"{folder} is not a goal detector ({exc}); {TRAIN_HINT}") from None
+        detector.eval()
+        return detector
+
+
+@dataclass(frozen=True)
+class GoalDetectorRule:
+    """The Agent's `goal_detector` STOP rule (module docstring): `calls` N >= 1, `threshold` in (0, 1]."""
+
+    detector: GoalDetector
+    threshold: float = 0.5
+    calls: int = 2
+
+    def __post_init__(self) -> None:
+        check_detector_values(self.threshold, self.calls)
+
+    def fires(self, history: list[float]) -> bool:
+        """Whether the rule fires at the last call of `history` (P(goal phrase) per call, oldest first)."""
+        return first_firing_call(history[-self.calls:], self.threshold, self.calls) is not None
+
+def check_detector_values(threshold, calls) -> None:
+    """One ValueError unless `threshold` lies in (0, 1] and `calls` is an integer >= 1."""
+    if isinstance(calls, bool) or not isinstance(calls, int) or calls < 1:
+        raise ValueError(f"the goal-detector rule waits for calls >= 1 consecutive calls, got {calls!r}")
+    if not 0.0 < threshold <= 1.0:
+        raise ValueError(f"the goal-detector rule's threshold must lie in (0, 1], got {threshold!r}")
+
+
+def first_firing_call(probabilities: list[float], threshold: float, calls: int) -> int | None:
+    """The first call index at which the rule fires on per-call `probabilities`, or None."""
+    run = 0
+    for i, p in enumerate(probabilities):
+        run = run + 1 if p >= threshold else 0
+        if run >= calls:
+            return i
+    return None

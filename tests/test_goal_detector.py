@@ -1,0 +1,208 @@
+"""The goal detector: the phrase an instruction stops at, the landmarks a pose sees, the network and
+its training, the Agent's STOP rule over it, and the rule scored from a never-stopping walk against
+real runs of it."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from eval_support import eval_config
+
+from adageovln.constants import STOP
+from adageovln.data import load_episodes
+from adageovln.envs.world.goal_view import GoalView, landmarks, phrases_in_view
+from adageovln.envs.world.scenes import SceneStore
+from adageovln.errors import CheckpointError, DatasetError
+from adageovln.evaluation.config import EvalConfig
+from adageovln.evaluation.detector_rules import cached_probabilities, detector_probabilities, score_goal_detector
+from adageovln.evaluation.results import run_records
+from adageovln.evaluation.runner import Shard, run_eval
+from adageovln.evaluation.stop_rules import cut_metrics, never_stopping_records
+from adageovln.policy.goal_detector import (
+    LANDMARK_PHRASES,
+    GoalDetector,
+    GoalDetectorConfig,
+    GoalDetectorRule,
+    first_firing_call,
+    goal_phrase,
+)
+from adageovln.training.goal_detector_fit import GoalDetectorFitConfig, HouseIndex, PhraseFrames, fit_goal_detector
+from adageovln.training.loop import LoopConfig
+
+STEPS = 16
+COMPARED = ("success", "oracle_success", "distance_to_goal", "oracle_navigation_error", "spl", "path_length", "steps")
+TINY = {"image_size": 32, "widths": (4, 8)}
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+
+
+def test_the_stop_clause_names_the_goal_phrase_the_longest_first():
+    assert goal_phrase("Exit the bedroom. Pass the red sofa then stop by the wooden coffee table.") == \
+        "wooden coffee table"
+    assert goal_phrase("Walk into the kitchen and Stand beside the black fridge in the kitchen.") == "black fridge"
+    assert goal_phrase("Go past the green plant and stop in the kitchen.") is None  # a room ending
+    assert goal_phrase("Wait near the TV. Then wait near the white bookshelf.") == "white bookshelf"  # the last one
+    assert goal_phrase("stop by the purple sofa") is None  # no sofa is purple
+
+
+def test_the_world_s_instructions_stop_at_the_goal_landmark_s_phrase(tiny_world):
+    store = SceneStore(tiny_world / "scenes")
+    episodes = load_episodes(tiny_world, "r2r", "val_unseen") + load_episodes(tiny_world, "r2r", "train")
+    named = 0
+    for e in episodes:
+        house = store.house(e.scene_id)
+        assert {o.phrase() for o in landmarks(house)} <= set(LANDMARK_PHRASES)
+        view = GoalView(house, e.goal_position)
+        expected = None if view.landmark is None else view.landmark.phrase()
+        assert goal_phrase(e.instruction_text) == expected, e.instruction_text
+        named += expected is not None
+    assert named > 0
+
+
+def test_a_pose_sees_the_landmarks_of_its_room_in_front_within_the_distance(tiny_world):
+    store = SceneStore(tiny_world / "scenes")
+    e = load_episodes(tiny_world, "r2r", "val_unseen")[0]
+    house = store.house(e.scene_id)
+    o = next(o for o in landmarks(house) if house.room_at(*o.center) == o.room)
+    cx, cz = o.center
+    # 1 m from its centre towards the room's middle, facing it (heading 0 looks along -z)
+    x0, z0, x1, z1 = house.rooms[o.room].rect
+    d = np.array([(x0 + x1) / 2 - cx, (z0 + z1) / 2 - cz])
+    d = d / max(np.linalg.norm(d), 1e-9)
+    position = [cx + d[0], 0.0, cz + d[1]]
+    facing = math.atan2(d[0], d[1])  # forward (-sin h, -cos h) points back at the landmark
+    assert o.phrase() in phrases_in_view(house, position, facing, 1.5, 90.0)
+    assert o.phrase() not in phrases_in_view(house, position, facing, 0.5, 90.0)  # too far for 0.5 m
+    assert o.phrase() not in phrases_in_view(house, position, facing + math.pi, 1.5, 90.0) or \
+        any(p.phrase() == o.phrase() and p is not o for p in landmarks(house))  # behind it (unless a twin)
+    with pytest.raises(ValueError, match="max_distance > 0"):
+        phrases_in_view(house, position, facing, 0.0, 90.0)
+
+
+def test_the_detector_saves_loads_and_refuses_bad_input(tmp_path):
+    torch.manual_seed(0)
+    detector = GoalDetector(GoalDetectorConfig(**TINY))
+    frames = np.random.default_rng(0).integers(0, 256, size=(3, 40, 50, 3), dtype=np.uint8)
+    detector.eval()
+    detector.save(tmp_path / "d")
+    back = GoalDetector.load(tmp_path / "d")
+    assert torch.equal(detector(frames), back(frames)) and back(frames).shape == (3, len(LANDMARK_PHRASES))
+    p = back.probability(frames[0], "red sofa")
+    with torch.no_grad():
+        expected = float(torch.sigmoid(back(frames[:1])[0, back.index["red sofa"]]))
+    assert 0.0 < p < 1.0 and p == pytest.approx(expected)
+    with pytest.raises(ValueError, match="knows no phrase 'purple sofa'"):
+        back.probability(frames[0], "purple sofa")
+    with pytest.raises(ValueError, match=r"RGB frames \[B, H, W, 3\]"):
+        back(frames[..., :2])
+    with pytest.raises(CheckpointError, match="no goal detector.*train-goal-detector"):
+        GoalDetector.load(tmp_path / "missing")
+    (tmp_path / "d" / "detector.json").write_text(json.dumps({"image_size": 4}))
+    with pytest.raises(CheckpointError, match="not a goal detector.*image_size >= 16"):
+        GoalDetector.load(tmp_path / "d")
+    for bad, match in [({"calls": 0}, "calls >= 1"), ({"threshold": 0.0}, r"threshold must lie in \(0, 1\]")]:
+        with pytest.raises(ValueError, match=match):
+            GoalDetectorRule(detector, **bad)
+    with pytest.raises(ValueError, match="EvalConfig goal_detector_.*calls >= 1"):
+        EvalConfig(goal_detector="d", goal_detector_calls=0)
+
+
+def test_the_rule_fires_at_the_first_run_of_calls_at_the_threshold():
+    p = [0.1, 0.6, 0.2, 0.7, 0.8, 0.9]
+    assert first_firing_call(p, 0.5, 1) == 1
+    assert first_firing_call(p, 0.5, 2) == 4
+    assert first_firing_call(p, 0.5, 3) == 5
+    assert first_firing_call(p, 0.95, 1) is None
+    rule = GoalDetectorRule(GoalDetector(GoalDetectorConfig(**TINY)), threshold=0.5, calls=2)
+    assert [rule.fires(p[: i + 1]) for i in range(len(p))] == [False, False, False, False, True, True]
+
+
+@pytest.fixture(scope="module")
+def views(tmp_path_factory):
+    from adageovln.envs.world.views import write_views
+
+    out = tmp_path_factory.mktemp("views") / "views"
+    write_views(out, houses=2, per_house=12, progress=False)
+    return out
+
+
+def test_training_fits_the_phrases_of_its_frames_and_validates(views, tmp_path):
+    config = GoalDetectorFitConfig(data=[str(views / "frames")], world=[str(views)], val_data=[str(views / "frames")],
+                                   detector=GoalDetectorConfig(view_m=3.0, **TINY), val_frames=24,
+                                   loop=LoopConfig(max_steps=60, global_batch=8, save_every=30, log_every=10))
+    config.optim.lr = 1e-2
+    frames = PhraseFrames(config.data, HouseIndex(config.world), config.detector)
+    assert len(frames) == 24 and frames.labels.sum() > 0  # half the views are aimed at a landmark
+    task, _result = fit_goal_detector(config, tmp_path / "run", log=lambda _m: None)
+    summary = json.loads((tmp_path / "run" / "final" / "training_summary.json").read_text())
+    v = summary["validation"]
+    assert v["val_pairs"] > v["val_positives"] > 0 and v["val_auc"] > 0.8  # it fits the frames it saw
+    trained = GoalDetector.load(tmp_path / "run" / "final")
+    assert torch.equal(trained(frames.frames([0, 1])), task.model.eval()(frames.frames([0, 1])))
+    (tmp_path / "empty" / "scenes").mkdir(parents=True)
+    with pytest.raises(DatasetError, match="is in 0 of the worlds"):
+        PhraseFrames(config.data, HouseIndex([str(tmp_path / "empty")]), config.detector)
+    with pytest.raises(DatasetError, match="has no scenes/ folder"):
+        HouseIndex([str(tmp_path / "run")])
+
+
+@pytest.fixture(scope="module")
+def never_run(tiny_checkpoint, tiny_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("detector_never") / "run"
+    run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=STEPS, stop_threshold=math.inf), shard=Shard(0, 1))
+    return out
+
+
+def test_the_rule_cut_from_the_walk_equals_runs_of_that_rule(never_run, tiny_checkpoint, tiny_world, tmp_path):
+    torch.manual_seed(1)
+    GoalDetector(GoalDetectorConfig(**TINY)).save(tmp_path / "detector")
+    records = never_stopping_records(never_run)
+    probabilities = cached_probabilities(never_run, records, tmp_path / "detector", tmp_path / "p.json")
+    assert cached_probabilities(never_run, records, tmp_path / "detector", tmp_path / "p.json") == probabilities
+    assert any(p is not None for p in probabilities)
+    values = sorted(v for p in probabilities if p is not None for v in p)
+    threshold = values[len(values) // 2]  # the detector passes it at some calls and not at others
+    fired = 0
+    for calls in (1, 2):
+        out = tmp_path / f"rule{calls}"
+        run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=STEPS, stop_threshold=math.inf,
+                             goal_detector=str(tmp_path / "detector"), goal_detector_threshold=threshold,
+                             goal_detector_calls=calls), shard=Shard(0, 1))
+        real = {r["episode_id"]: r for r in run_records(out)}
+        row = score_goal_detector(records, probabilities, (threshold,), (calls,))[0]
+        for r, p in zip(records, probabilities, strict=True):
+            measured = real[r["episode_id"]]
+            assert measured["goal_phrase"] == goal_phrase(r["instruction"])
+            call = None if p is None else first_firing_call(p, threshold, calls)
+            cut = cut_metrics(r, call)
+            assert {k: cut[k] for k in COMPARED} == pytest.approx({k: measured["metrics"][k] for k in COMPARED})
+            if p is not None:  # the frames rendered again give the probabilities the run saw
+                assert measured["goal_detector_p"] == pytest.approx(p[: len(measured["goal_detector_p"])], abs=1e-5)
+            if call is not None:
+                step = r["agent_call_steps"][call]
+                assert measured["actions"] == [*r["actions"][:step], STOP]
+            fired += call is not None
+        assert row["stopped"] == sum(first_firing_call(p, threshold, calls) is not None
+                                     for p in probabilities if p is not None)
+    assert fired > 0
+    again = detector_probabilities(never_run, records, GoalDetector.load(tmp_path / "detector"))
+    assert again == probabilities
+
+
+def test_the_commands_train_a_detector_that_eval_reads_and_stop_rules_scores(views, never_run, tmp_path, capsys):
+    from adageovln.cli import main
+
+    assert main(["train-goal-detector", "--data", str(views / "frames"), "--world", str(views), "--out",
+                 str(tmp_path / "d"), "--max-steps", "2", "--batch", "4", "--image-size", "32", "--threads", "1"]) == 0
+    assert GoalDetector.load(tmp_path / "d" / "final").config.image_size == 32
+    assert main(["stop-rules", str(never_run), "--min-forward", "0", "--goal-detector", str(tmp_path / "d" / "final"),
+                 "--detector-thresholds", "0.5", "0.9", "--detector-calls", "1", "--out", str(tmp_path / "rows.json")]) == 0
+    rows = json.loads((tmp_path / "rows.json").read_text())["rows"]
+    assert [(r.get("detector_threshold"), r.get("detector_calls")) for r in rows[-2:]] == [(0.5, 1), (0.9, 1)]
+    capsys.readouterr()
+    assert main(["stop-rules", str(never_run), "--goal-detector", str(tmp_path / "missing")]) == 2
+    assert "no goal detector" in capsys.readouterr().err
