@@ -456,6 +456,35 @@ def test_the_served_goal_room_rule_answers_as_the_agent_with_it(checkpoint, poli
         PolicyServer(here, ServerConfig(goal_room_words=str(tmp_path / "words.json"), goal_room_calls=0))
 
 
+def test_the_served_goal_detector_rule_answers_as_the_agent_with_it(policy, tmp_path):
+    from adageovln.errors import CheckpointError, ConfigError
+    from adageovln.policy.goal_detector import GoalDetector, GoalDetectorConfig, GoalDetectorRule
+
+    frames = _frames(n=5, seed=5)
+    instruction = "Walk out of the bedroom and stop by the red sofa."
+    torch.manual_seed(0)
+    detector = GoalDetector(GoalDetectorConfig(image_size=32, widths=(4, 8)))
+    with torch.no_grad():  # it sees the red sofa at every frame
+        detector.head.weight.zero_()
+        detector.head.bias.fill_(-20.0)
+        detector.head.bias[detector.index["red sofa"]] = 20.0
+    detector.save(tmp_path / "detector")
+    rule = {"stop_threshold": float("inf")}  # only the goal-detector rule STOPs
+    agent = Agent(policy, **rule, goal_detector=GoalDetectorRule(GoalDetector.load(tmp_path / "detector"), 0.9, 3))
+    agent.reset(instruction)
+    expected = [agent.act(f) for f in frames]
+    assert [0 in chunk for chunk in expected] == [False, False, True, True, True]
+    config = ServerConfig(port=0, torch_threads=1, goal_detector=str(tmp_path / "detector"), goal_detector_threshold=0.9,
+                          goal_detector_calls=3, **rule)
+    with ServerThread(PolicyServer(policy, config, name="tiny-detector")) as server:
+        actions, _, _ = _episode(server.url, instruction, frames)
+    assert actions == expected
+    with pytest.raises(CheckpointError, match="no goal detector"):
+        PolicyServer(policy, ServerConfig(goal_detector=str(tmp_path / "missing")))
+    with pytest.raises(ConfigError, match="--detector-calls: .*calls >= 1"):
+        PolicyServer(policy, ServerConfig(goal_detector=str(tmp_path / "detector"), goal_detector_calls=0))
+
+
 def test_served_positions_are_the_agent_s_odometry(policy, tmp_path):
     """Frames sent with `pose.position` answer as the Agent given those positions: the route-distance
     STOP counts the measured path, not the forward answers, and turn-when-blocked reads a forward

@@ -37,6 +37,12 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--goal-room-threshold", type=float, default=None, help="with --stop-in-goal-room (default 0.5)")
     parser.add_argument("--goal-room-after", type=float, default=None,
                         help="with --stop-in-goal-room and --stop-at-route-distance (default 0)")
+    parser.add_argument("--stop-at-goal-detector", default=None, metavar="DETECTOR",
+                        help="STOP once this goal detector has seen the landmark of the instruction's stop clause at "
+                             "the last --detector-calls calls, as `eval --stop-at-goal-detector` (default: off)")
+    parser.add_argument("--detector-threshold", type=float, default=None,
+                        help="with --stop-at-goal-detector (default 0.5)")
+    parser.add_argument("--detector-calls", type=int, default=None, help="with --stop-at-goal-detector (default 2)")
     parser.add_argument("--turn-when-blocked", action="store_true", default=None,
                         help="after a forward answer that did not move (measured from the frames' pose.position, "
                              "else an unchanged frame), the next call may not answer MOVE_FORWARD first, as `eval "
@@ -73,6 +79,9 @@ def _serve_run(args: argparse.Namespace) -> int:
         "goal_room_calls": args.goal_room_calls,
         "goal_room_threshold": args.goal_room_threshold,
         "goal_room_after": args.goal_room_after,
+        "goal_detector": args.stop_at_goal_detector,
+        "goal_detector_threshold": args.detector_threshold,
+        "goal_detector_calls": args.detector_calls,
         "turn_when_blocked": args.turn_when_blocked,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,

@@ -66,12 +66,21 @@ class PolicyServer:
                 goal_room = GoalRoomRule(words, c.goal_room_calls, c.goal_room_threshold, c.goal_room_after)
             except ValueError as exc:
                 raise ConfigError(f"--goal-room-calls / --goal-room-threshold / --goal-room-after: {exc}") from None
+        goal_detector = None
+        if c.goal_detector is not None:  # a missing or bad folder fails here, at start
+            from adageovln.policy.goal_detector import GoalDetector, GoalDetectorRule
+
+            detector = GoalDetector.load(c.goal_detector)
+            try:
+                goal_detector = GoalDetectorRule(detector, c.goal_detector_threshold, c.goal_detector_calls)
+            except ValueError as exc:
+                raise ConfigError(f"--detector-threshold / --detector-calls: {exc}") from None
 
         def make_agent():
             return Agent(policy, c.retention, c.retention_kwargs, reuse_history=c.reuse_history, decoding=c.decoding,
                          stop_threshold=c.stop_threshold, stop_after_forward=c.stop_after_forward,
                          route_distance=route_distance, route_distance_factor=c.route_distance_factor,
-                         turn_when_blocked=c.turn_when_blocked, goal_room=goal_room)
+                         turn_when_blocked=c.turn_when_blocked, goal_room=goal_room, goal_detector=goal_detector)
 
         try:  # a bad retention or decision rule fails here, at start, not in the first session
             make_agent()
