@@ -22,20 +22,26 @@ from adageovln.evaluation.detector_rules import cached_probabilities, detector_p
 from adageovln.evaluation.results import run_records
 from adageovln.evaluation.runner import Shard, run_eval
 from adageovln.evaluation.stop_rules import cut_metrics, never_stopping_records
-from adageovln.policy.goal_detector import (
-    LANDMARK_PHRASES,
-    GoalDetector,
-    GoalDetectorConfig,
-    GoalDetectorRule,
-    first_firing_call,
-    goal_phrase,
+from adageovln.policy.goal_detector import GoalDetector, GoalDetectorConfig, GoalDetectorRule, first_firing_call
+from adageovln.training.goal_detector_fit import (
+    GoalDetectorFitConfig,
+    HouseIndex,
+    PhraseFrames,
+    fit_goal_detector,
+    world_detector_config,
+    world_phrases,
 )
-from adageovln.training.goal_detector_fit import GoalDetectorFitConfig, HouseIndex, PhraseFrames, fit_goal_detector
 from adageovln.training.loop import LoopConfig
 
 STEPS = 16
 COMPARED = ("success", "oracle_success", "distance_to_goal", "oracle_navigation_error", "spl", "path_length", "steps")
 TINY = {"image_size": 32, "widths": (4, 8)}
+DETECTOR = GoalDetector(world_detector_config(**TINY))  # its phrases and stop verbs are the world's
+
+
+def goal_phrase(instruction: str) -> str | None:
+    return DETECTOR.goal_phrase(instruction)
+
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -55,7 +61,7 @@ def test_the_world_s_instructions_stop_at_the_goal_landmark_s_phrase(tiny_world)
     named = 0
     for e in episodes:
         house = store.house(e.scene_id)
-        assert {o.phrase() for o in landmarks(house)} <= set(LANDMARK_PHRASES)
+        assert {o.phrase() for o in landmarks(house)} <= set(world_phrases())
         view = GoalView(house, e.goal_position)
         expected = None if view.landmark is None else view.landmark.phrase()
         assert goal_phrase(e.instruction_text) == expected, e.instruction_text
@@ -85,12 +91,12 @@ def test_a_pose_sees_the_landmarks_of_its_room_in_front_within_the_distance(tiny
 
 def test_the_detector_saves_loads_and_refuses_bad_input(tmp_path):
     torch.manual_seed(0)
-    detector = GoalDetector(GoalDetectorConfig(**TINY))
+    detector = GoalDetector(world_detector_config(**TINY))
     frames = np.random.default_rng(0).integers(0, 256, size=(3, 40, 50, 3), dtype=np.uint8)
     detector.eval()
     detector.save(tmp_path / "d")
     back = GoalDetector.load(tmp_path / "d")
-    assert torch.equal(detector(frames), back(frames)) and back(frames).shape == (3, len(LANDMARK_PHRASES))
+    assert torch.equal(detector(frames), back(frames)) and back(frames).shape == (3, len(world_phrases()))
     p = back.probability(frames[0], "red sofa")
     with torch.no_grad():
         expected = float(torch.sigmoid(back(frames[:1])[0, back.index["red sofa"]]))
@@ -101,9 +107,14 @@ def test_the_detector_saves_loads_and_refuses_bad_input(tmp_path):
         back(frames[..., :2])
     with pytest.raises(CheckpointError, match="no goal detector.*train-goal-detector"):
         GoalDetector.load(tmp_path / "missing")
-    (tmp_path / "d" / "detector.json").write_text(json.dumps({"image_size": 4}))
+    raw = json.loads((tmp_path / "d" / "detector.json").read_text())
+    (tmp_path / "d" / "detector.json").write_text(json.dumps({**raw, "image_size": 4}))
     with pytest.raises(CheckpointError, match="not a goal detector.*image_size >= 16"):
         GoalDetector.load(tmp_path / "d")
+    with pytest.raises(ValueError, match="verbs of a stop clause"):
+        GoalDetectorConfig(phrases=("red sofa",), stop_verbs=())
+    with pytest.raises(ValueError, match="distinct phrases"):
+        GoalDetectorConfig(phrases=("red sofa", "red sofa"), stop_verbs=("stop by",))
     for bad, match in [({"calls": 0}, "calls >= 1"), ({"threshold": 0.0}, r"threshold must lie in \(0, 1\]")]:
         with pytest.raises(ValueError, match=match):
             GoalDetectorRule(detector, **bad)
@@ -117,7 +128,7 @@ def test_the_rule_fires_at_the_first_run_of_calls_at_the_threshold():
     assert first_firing_call(p, 0.5, 2) == 4
     assert first_firing_call(p, 0.5, 3) == 5
     assert first_firing_call(p, 0.95, 1) is None
-    rule = GoalDetectorRule(GoalDetector(GoalDetectorConfig(**TINY)), threshold=0.5, calls=2)
+    rule = GoalDetectorRule(GoalDetector(world_detector_config(**TINY)), threshold=0.5, calls=2)
     assert [rule.fires(p[: i + 1]) for i in range(len(p))] == [False, False, False, False, True, True]
 
 
@@ -132,7 +143,7 @@ def views(tmp_path_factory):
 
 def test_training_fits_the_phrases_of_its_frames_and_validates(views, tmp_path):
     config = GoalDetectorFitConfig(data=[str(views / "frames")], world=[str(views)], val_data=[str(views / "frames")],
-                                   detector=GoalDetectorConfig(view_m=3.0, **TINY), val_frames=24,
+                                   detector=world_detector_config(view_m=3.0, **TINY), val_frames=24,
                                    loop=LoopConfig(max_steps=60, global_batch=8, save_every=30, log_every=10))
     config.optim.lr = 1e-2
     frames = PhraseFrames(config.data, HouseIndex(config.world), config.detector)
@@ -159,7 +170,7 @@ def never_run(tiny_checkpoint, tiny_world, tmp_path_factory):
 
 def test_the_rule_cut_from_the_walk_equals_runs_of_that_rule(never_run, tiny_checkpoint, tiny_world, tmp_path):
     torch.manual_seed(1)
-    GoalDetector(GoalDetectorConfig(**TINY)).save(tmp_path / "detector")
+    GoalDetector(world_detector_config(**TINY)).save(tmp_path / "detector")
     records = never_stopping_records(never_run)
     probabilities = cached_probabilities(never_run, records, tmp_path / "detector", tmp_path / "p.json")
     assert cached_probabilities(never_run, records, tmp_path / "detector", tmp_path / "p.json") == probabilities

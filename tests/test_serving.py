@@ -458,12 +458,13 @@ def test_the_served_goal_room_rule_answers_as_the_agent_with_it(checkpoint, poli
 
 def test_the_served_goal_detector_rule_answers_as_the_agent_with_it(policy, tmp_path):
     from adageovln.errors import CheckpointError, ConfigError
-    from adageovln.policy.goal_detector import GoalDetector, GoalDetectorConfig, GoalDetectorRule
+    from adageovln.policy.goal_detector import GoalDetector, GoalDetectorRule
+    from adageovln.training.goal_detector_fit import world_detector_config
 
     frames = _frames(n=5, seed=5)
     instruction = "Walk out of the bedroom and stop by the red sofa."
     torch.manual_seed(0)
-    detector = GoalDetector(GoalDetectorConfig(image_size=32, widths=(4, 8)))
+    detector = GoalDetector(world_detector_config(image_size=32, widths=(4, 8)))
     with torch.no_grad():  # it sees the red sofa at every frame
         detector.head.weight.zero_()
         detector.head.bias.fill_(-20.0)

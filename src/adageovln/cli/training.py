@@ -129,14 +129,13 @@ def _goal_detector_args(parser: argparse.ArgumentParser) -> None:
 
 
 def _goal_detector_run(args: argparse.Namespace) -> int:
-    from adageovln.policy.goal_detector import GoalDetectorConfig
     from adageovln.training.distributed import init_distributed, shutdown
-    from adageovln.training.goal_detector_fit import GoalDetectorFitConfig, fit_goal_detector
+    from adageovln.training.goal_detector_fit import GoalDetectorFitConfig, fit_goal_detector, world_detector_config
 
     set_threads(args)
     config = GoalDetectorFitConfig(data=list(args.data), world=list(args.world), val_data=list(args.val_data),
                                    val_world=list(args.val_world), positive_weight=args.positive_weight,
-                                   detector=GoalDetectorConfig(image_size=args.image_size, view_m=args.view_m))
+                                   detector=world_detector_config(image_size=args.image_size, view_m=args.view_m))
     _override_loop(args, config)
     ctx = init_distributed()
     try:

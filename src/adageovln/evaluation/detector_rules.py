@@ -28,7 +28,7 @@ import numpy as np
 
 from adageovln.errors import DatasetError
 from adageovln.evaluation.stop_rules import argmax_successes, cut_metrics, rule_row, run_houses
-from adageovln.policy.goal_detector import first_firing_call, goal_phrase
+from adageovln.policy.goal_detector import first_firing_call
 
 
 def call_frames(run_dir: str | Path, records: list[dict[str, Any]]) -> Iterator[list[np.ndarray]]:
@@ -67,8 +67,8 @@ def detector_probabilities(run_dir: str | Path, records: list[dict[str, Any]], d
     out: list[list[float] | None] = []
     detector.eval()
     for record, frames in zip(records, call_frames(run_dir, records), strict=True):
-        phrase = goal_phrase(record["instruction"])
-        if phrase is None or phrase not in detector.index:
+        phrase = detector.goal_phrase(record["instruction"])
+        if phrase is None:
             out.append(None)
             continue
         column, probs = detector.index[phrase], []

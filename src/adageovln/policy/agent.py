@@ -38,7 +38,7 @@ import torch
 
 from adageovln.constants import FUSION_DEPTHS, MOVE_FORWARD, STOP
 from adageovln.memory import build_retention
-from adageovln.policy.goal_detector import GoalDetectorRule, goal_phrase
+from adageovln.policy.goal_detector import GoalDetectorRule
 from adageovln.policy.goal_room import GoalRoomRule, check_goal_room_head
 from adageovln.policy.modeling import AdaGeoVLNPolicy
 from adageovln.policy.odometry import DeadReckoning, MeasuredOdometry
@@ -108,8 +108,8 @@ class Agent:
     model predicts (`route_predicted_m`; `after` 0 needs no model).
     `goal_detector`: a sixth rule beside the argmax, None (off) by default: a
     `policy.goal_detector.GoalDetectorRule`. At `reset` the instruction's last stop clause names the
-    goal's landmark (`goal_phrase`; None: the rule never fires in this episode); at every call the
-    detector reads the call's frame and gives P(that landmark in view up close), kept per call in
+    goal's landmark (`GoalDetector.goal_phrase`; None: the rule never fires in this episode); at
+    every call the detector reads the call's frame and gives P(that landmark in view up close), kept per call in
     `goal_detector_p`, and the call answers STOP by itself once the last `calls` of them reach the
     rule's `threshold`. Whichever rule fires first STOPs.
     """
@@ -227,9 +227,10 @@ class Agent:
         # how many calls in a row the head has put it at or above the rule's threshold
         self.goal_room_class = None if self.goal_room is None else self.goal_room.words.room(instruction)
         self.goal_room_run = 0
+        goal_detector = self.goal_detector
         # `goal_detector`: the landmark phrase the words stop at (None: none, or the rule is off) and
         # the detector's P(it in view) at each call
-        self.goal_phrase = None if self.goal_detector is None else goal_phrase(instruction)
+        self.goal_phrase = None if goal_detector is None else goal_detector.detector.goal_phrase(instruction)
         self.goal_detector_p: list[float] = []
         self.blocked = False  # `turn_when_blocked`: this call's frame equals the one before its MOVE_FORWARD
         self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out

@@ -1,15 +1,16 @@
 """A learned goal detector: does the current frame show the instruction's goal landmark up close?
 
 Every landmark instruction of the built-in world ends with a stop clause that names the goal's
-landmark by its phrase ("... then stand beside the white bookshelf"). `goal_phrase(instruction)`
-reads that phrase (the last stop clause of `envs.world.instructions.STOP_AT`, the longest phrase
-first), or None where the instruction ends in a room ("stop in the kitchen").
+landmark by its phrase ("... then stand beside the white bookshelf"). A detector carries the
+phrases it knows and the verbs that open a stop clause ("stand beside", "stop by", ...; both
+written by `training.goal_detector_fit` from the world's vocabulary), and
+`GoalDetector.goal_phrase(instruction)` reads the phrase of the instruction's last stop clause
+(the longest phrase first), or None where the instruction ends in a room ("stop in the kitchen").
 
 `GoalDetector` is a small convolutional network of its own (it shares nothing with the policy):
-an RGB frame `[B, H, W, 3]` uint8, resized to `image_size`², gives one logit per phrase of
-`LANDMARK_PHRASES`, trained with a per-phrase sigmoid to say whether a landmark of that phrase
-stands in the agent's room inside the field of view within `view_m` m
-(`envs.world.goal_view.phrases_in_view`; `training.goal_detector_fit` trains it). The policy's own
+an RGB frame `[B, H, W, 3]` uint8, resized to `image_size`², gives one logit per phrase, trained
+with a per-phrase sigmoid to say whether a landmark of that phrase stands in the agent's room
+inside the field of view within `view_m` m (`training.goal_detector_fit` trains it). The policy's own
 vision tower reads an unseen house's landmarks at about 0.4 balanced accuracy (session 33); a
 separate network trained on thousands of generated houses is the detector a modular VLN agent
 would bring.
@@ -42,52 +43,15 @@ WEIGHTS_FILE = "model.safetensors"
 TRAIN_HINT = "train one with `adageovln train-goal-detector --data ROOT --world BUILD --out DIR`"
 
 
-def landmark_phrases() -> tuple[str, ...]:
-    """Every phrase an instruction may name a landmark with: "{colour} {category}" for each colour
-    of an item whose colour instructions say, the category alone otherwise (sorted)."""
-    from adageovln.envs.world.furniture import ITEMS
-
-    phrases = set()
-    for category, spec in ITEMS.items():
-        if spec.named_color:
-            phrases.update(f"{color} {category}" for color in spec.colors)
-        else:
-            phrases.add(category)
-    return tuple(sorted(phrases))
-
-
-LANDMARK_PHRASES = landmark_phrases()
-
-
-def _stop_clause_pattern(phrases: tuple[str, ...]) -> re.Pattern:
-    from adageovln.envs.world.instructions import STOP_AT
-
-    verbs = sorted((t.split("{o}")[0].strip() for t in STOP_AT), key=len, reverse=True)
-    names = sorted(phrases, key=len, reverse=True)
-    return re.compile(r"\b(?:" + "|".join(re.escape(v.lower()) for v in verbs) + r")\s+(" +
-                      "|".join(re.escape(n.lower()) for n in names) + r")\b")
-
-
-_STOP_CLAUSE = _stop_clause_pattern(LANDMARK_PHRASES)
-
-
-def goal_phrase(instruction: str) -> str | None:
-    """The landmark phrase of `instruction`'s last stop clause ("stop by the red sofa" -> "red
-    sofa"), or None where it has none."""
-    found = _STOP_CLAUSE.findall(instruction.lower())
-    if not found:
-        return None
-    lowered = {p.lower(): p for p in LANDMARK_PHRASES}
-    return lowered[found[-1]]
-
-
 @dataclass
 class GoalDetectorConfig:
-    """- `phrases`: the output classes (`LANDMARK_PHRASES` by default); `image_size`: the side the
-      frame is resized to; `widths`: channels of the four stride-2 stages.
-    - `view_m` / `hfov_deg`: the view it was trained to tell (`goal_view.phrases_in_view`)."""
+    """- `phrases`: the output classes (landmark phrases, "red sofa"); `stop_verbs`: the words that
+      open a stop clause before the phrase ("stop by"); `image_size`: the side the frame is
+      resized to; `widths`: channels of the stride-2 stages.
+    - `view_m` / `hfov_deg`: the view it was trained to tell."""
 
-    phrases: tuple[str, ...] = LANDMARK_PHRASES
+    phrases: tuple[str, ...] = ()
+    stop_verbs: tuple[str, ...] = ()
     image_size: int = 112
     widths: tuple[int, ...] = (24, 48, 96, 192)
     view_m: float = 2.5
@@ -96,9 +60,12 @@ class GoalDetectorConfig:
 
     def __post_init__(self) -> None:
         self.phrases = tuple(self.phrases)
+        self.stop_verbs = tuple(self.stop_verbs)
         self.widths = tuple(int(w) for w in self.widths)
         if not self.phrases or len(set(self.phrases)) != len(self.phrases):
             raise ValueError(f"a goal detector needs distinct phrases, got {list(self.phrases)}")
+        if not self.stop_verbs or not all(v.strip() for v in self.stop_verbs):
+            raise ValueError(f"a goal detector needs the non-empty verbs of a stop clause, got {list(self.stop_verbs)}")
         if self.image_size < 16 or len(self.widths) < 2 or min(self.widths) < 1:
             raise ValueError(f"a goal detector needs image_size >= 16 and >= 2 positive stage widths, got "
                              f"{self.image_size} and {list(self.widths)}")
@@ -117,13 +84,24 @@ def _stage(cin: int, cout: int) -> nn.Sequential:
 class GoalDetector(nn.Module):
     """`forward(rgb [B, H, W, 3] uint8)` -> logits `[B, len(config.phrases)]` (module docstring)."""
 
-    def __init__(self, config: GoalDetectorConfig | None = None) -> None:
+    def __init__(self, config: GoalDetectorConfig) -> None:
         super().__init__()
-        self.config = config or GoalDetectorConfig()
+        self.config = config
         widths = (3, *self.config.widths)
         self.trunk = nn.Sequential(*[_stage(a, b) for a, b in itertools.pairwise(widths)])
         self.head = nn.Linear(2 * widths[-1], len(self.config.phrases))
         self.index = {p: i for i, p in enumerate(self.config.phrases)}
+        verbs = sorted(self.config.stop_verbs, key=len, reverse=True)
+        names = sorted(self.config.phrases, key=len, reverse=True)
+        self._stop_clause = re.compile(r"\b(?:" + "|".join(re.escape(v.lower()) for v in verbs) + r")\s+(?:the\s+)?(" +
+                                       "|".join(re.escape(n.lower()) for n in names) + r")\b")
+        self._lowered = {p.lower(): p for p in self.config.phrases}
+
+    def goal_phrase(self, instruction: str) -> str | None:
+        """The landmark phrase of `instruction`'s last stop clause ("stop by the red sofa" -> "red
+        sofa"), or None where it has none."""
+        found = self._stop_clause.findall(instruction.lower())
+        return self._lowered[found[-1]] if found else None
 
     def pixels(self, rgb: torch.Tensor | np.ndarray) -> torch.Tensor:
         """uint8 `[B, H, W, 3]` (or one `[H, W, 3]` frame) -> float `[B, 3, S, S]` in [-1, 1]."""

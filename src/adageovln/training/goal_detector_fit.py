@@ -2,7 +2,7 @@
 
 Each frame of the trajectory roots (`world views` folders, oracle or DAgger walks: any root whose
 entries carry a `scene_id` and per-frame `poses`) is labelled from its house: the multi-hot set of
-`LANDMARK_PHRASES` it sees within `view_m` m (`envs.world.goal_view.phrases_in_view`). Houses are
+landmark phrases (`world_phrases`) it sees within `view_m` m (`envs.world.goal_view.phrases_in_view`). Houses are
 read from the world builds given (`--world`, one or more; a scene found in two is an error). The
 loss is the per-phrase binary cross-entropy, positives weighted by `positive_weight`; frames are
 flipped left-right at random (the label is symmetric).
@@ -31,6 +31,32 @@ from adageovln.training.distributed import DistContext
 from adageovln.training.loop import LoopConfig, OptimConfig, config_dict, finished_before, save_recipe, train
 
 
+def world_phrases() -> tuple[str, ...]:
+    """Every phrase the world's instructions may name a landmark with: "{colour} {category}" for
+    each colour of an item whose colour they say, the category alone otherwise (sorted)."""
+    from adageovln.envs.world.furniture import ITEMS
+
+    phrases = set()
+    for category, spec in ITEMS.items():
+        if spec.named_color:
+            phrases.update(f"{color} {category}" for color in spec.colors)
+        else:
+            phrases.add(category)
+    return tuple(sorted(phrases))
+
+
+def world_stop_verbs() -> tuple[str, ...]:
+    """The words that open the world's stop clauses before "the {landmark}" ("stop by", ...)."""
+    from adageovln.envs.world.instructions import STOP_AT
+
+    return tuple(t.split("{o}")[0].removesuffix(" the ").strip() for t in STOP_AT)
+
+
+def world_detector_config(**fields) -> GoalDetectorConfig:
+    """A `GoalDetectorConfig` with the world's phrases and stop verbs (`fields` set the rest)."""
+    return GoalDetectorConfig(phrases=world_phrases(), stop_verbs=world_stop_verbs(), **fields)
+
+
 @dataclass
 class GoalDetectorFitConfig:
     """- `data` / `val_data`: trajectory roots; `world` / `val_world`: the builds whose `scenes/`
@@ -42,7 +68,7 @@ class GoalDetectorFitConfig:
     world: list[str] = field(default_factory=list)
     val_data: list[str] = field(default_factory=list)
     val_world: list[str] = field(default_factory=list)
-    detector: GoalDetectorConfig = field(default_factory=GoalDetectorConfig)
+    detector: GoalDetectorConfig = field(default_factory=world_detector_config)
     positive_weight: float = 4.0
     val_frames: int = 2048
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=2e-3, weight_decay=1e-4, warmup_steps=50))
