@@ -18,11 +18,22 @@ from adageovln.envs.world.goal_view import GoalView, landmarks, phrases_in_view
 from adageovln.envs.world.scenes import SceneStore
 from adageovln.errors import CheckpointError, DatasetError
 from adageovln.evaluation.config import EvalConfig
-from adageovln.evaluation.detector_rules import cached_probabilities, detector_probabilities, score_goal_detector
+from adageovln.evaluation.detector_rules import (
+    cached_probabilities,
+    detector_call,
+    detector_probabilities,
+    score_goal_detector,
+)
 from adageovln.evaluation.results import run_records
 from adageovln.evaluation.runner import Shard, run_eval
 from adageovln.evaluation.stop_rules import cut_metrics, never_stopping_records
-from adageovln.policy.goal_detector import GoalDetector, GoalDetectorConfig, GoalDetectorRule, first_firing_call
+from adageovln.policy.goal_detector import (
+    GoalDetector,
+    GoalDetectorConfig,
+    GoalDetectorRule,
+    first_firing_call,
+    goal_scores,
+)
 from adageovln.training.goal_detector_fit import (
     GoalDetectorFitConfig,
     HouseIndex,
@@ -96,13 +107,17 @@ def test_the_detector_saves_loads_and_refuses_bad_input(tmp_path):
     detector.eval()
     detector.save(tmp_path / "d")
     back = GoalDetector.load(tmp_path / "d")
-    assert torch.equal(detector(frames), back(frames)) and back(frames).shape == (3, len(world_phrases()))
-    p = back.probability(frames[0], "red sofa")
     with torch.no_grad():
-        expected = float(torch.sigmoid(back(frames[:1])[0, back.index["red sofa"]]))
-    assert 0.0 < p < 1.0 and p == pytest.approx(expected)
+        (phrases, rooms), (phrases_back, rooms_back) = detector(frames), back(frames)
+    assert torch.equal(phrases, phrases_back) and torch.equal(rooms, rooms_back)
+    assert phrases.shape == (3, len(world_phrases())) and rooms.shape == (3, 7)
+    p, room_p = GoalDetectorRule(back).score(frames[0], "red sofa", 2)
+    assert 0.0 < p < 1.0 and p == pytest.approx(float(torch.sigmoid(phrases[0, back.index["red sofa"]])))
+    assert room_p == pytest.approx(float(torch.softmax(rooms[0], -1)[2]))
+    assert GoalDetectorRule(back).score(frames[0], "red sofa", None)[1] is None
+    assert back.goal_room("Leave the kitchen, enter the lounge and stop by the red sofa.") == 2  # living room
     with pytest.raises(ValueError, match="knows no phrase 'purple sofa'"):
-        back.probability(frames[0], "purple sofa")
+        back.probabilities(frames[0], "purple sofa")
     with pytest.raises(ValueError, match=r"RGB frames \[B, H, W, 3\]"):
         back(frames[..., :2])
     with pytest.raises(CheckpointError, match="no goal detector.*train-goal-detector"):
@@ -128,8 +143,13 @@ def test_the_rule_fires_at_the_first_run_of_calls_at_the_threshold():
     assert first_firing_call(p, 0.5, 2) == 4
     assert first_firing_call(p, 0.5, 3) == 5
     assert first_firing_call(p, 0.95, 1) is None
-    rule = GoalDetectorRule(GoalDetector(world_detector_config(**TINY)), threshold=0.5, calls=2)
-    assert [rule.fires(p[: i + 1]) for i in range(len(p))] == [False, False, False, False, True, True]
+    rule = GoalDetectorRule(DETECTOR, threshold=0.5, calls=2)
+    none = [None] * len(p)
+    assert [rule.fires(p[: i + 1], none[: i + 1]) for i in range(len(p))] == [False, False, False, False, True, True]
+    rooms = [1.0, 1.0, 1.0, 0.5, 1.0, 1.0]  # the room factor halves call 3's score
+    assert [rule.fires(p[: i + 1], rooms[: i + 1]) for i in range(len(p))] == [False] * 5 + [True]
+    alone = GoalDetectorRule(DETECTOR, threshold=0.5, calls=2, with_room=False)
+    assert [alone.fires(p[: i + 1], rooms[: i + 1]) for i in range(len(p))] == [False] * 4 + [True, True]
 
 
 @pytest.fixture(scope="module")
@@ -148,12 +168,18 @@ def test_training_fits_the_phrases_of_its_frames_and_validates(views, tmp_path):
     config.optim.lr = 1e-2
     frames = PhraseFrames(config.data, HouseIndex(config.world), config.detector)
     assert len(frames) == 24 and frames.labels.sum() > 0  # half the views are aimed at a landmark
+    assert (frames.rooms >= 0).sum() > 12 and frames.rooms.max() < 7
     task, _result = fit_goal_detector(config, tmp_path / "run", log=lambda _m: None)
     summary = json.loads((tmp_path / "run" / "final" / "training_summary.json").read_text())
     v = summary["validation"]
     assert v["val_pairs"] > v["val_positives"] > 0 and v["val_auc"] > 0.8  # it fits the frames it saw
+    logged = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    room_ce = [row["room_ce"] for row in logged if "room_ce" in row]
+    assert len(room_ce) == 60 and np.mean(room_ce[-10:]) < 0.75 * np.mean(room_ce[:10])  # the room head learns too
+    assert 0.0 <= v["val_room_accuracy"] <= 1.0
     trained = GoalDetector.load(tmp_path / "run" / "final")
-    assert torch.equal(trained(frames.frames([0, 1])), task.model.eval()(frames.frames([0, 1])))
+    with torch.no_grad():
+        assert torch.equal(trained(frames.frames([0, 1]))[0], task.model.eval()(frames.frames([0, 1]))[0])
     (tmp_path / "empty" / "scenes").mkdir(parents=True)
     with pytest.raises(DatasetError, match="is in 0 of the worlds"):
         PhraseFrames(config.data, HouseIndex([str(tmp_path / "empty")]), config.detector)
@@ -175,30 +201,33 @@ def test_the_rule_cut_from_the_walk_equals_runs_of_that_rule(never_run, tiny_che
     probabilities = cached_probabilities(never_run, records, tmp_path / "detector", tmp_path / "p.json")
     assert cached_probabilities(never_run, records, tmp_path / "detector", tmp_path / "p.json") == probabilities
     assert any(p is not None for p in probabilities)
-    values = sorted(v for p in probabilities if p is not None for v in p)
-    threshold = values[len(values) // 2]  # the detector passes it at some calls and not at others
     fired = 0
-    for calls in (1, 2):
-        out = tmp_path / f"rule{calls}"
-        run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=STEPS, stop_threshold=math.inf,
-                             goal_detector=str(tmp_path / "detector"), goal_detector_threshold=threshold,
-                             goal_detector_calls=calls), shard=Shard(0, 1))
-        real = {r["episode_id"]: r for r in run_records(out)}
-        row = score_goal_detector(records, probabilities, (threshold,), (calls,))[0]
-        for r, p in zip(records, probabilities, strict=True):
-            measured = real[r["episode_id"]]
-            assert measured["goal_phrase"] == goal_phrase(r["instruction"])
-            call = None if p is None else first_firing_call(p, threshold, calls)
-            cut = cut_metrics(r, call)
-            assert {k: cut[k] for k in COMPARED} == pytest.approx({k: measured["metrics"][k] for k in COMPARED})
-            if p is not None:  # the frames rendered again give the probabilities the run saw
-                assert measured["goal_detector_p"] == pytest.approx(p[: len(measured["goal_detector_p"])], abs=1e-5)
-            if call is not None:
-                step = r["agent_call_steps"][call]
-                assert measured["actions"] == [*r["actions"][:step], STOP]
-            fired += call is not None
-        assert row["stopped"] == sum(first_firing_call(p, threshold, calls) is not None
-                                     for p in probabilities if p is not None)
+    for with_room in (True, False):
+        scores = sorted(v for p in probabilities if p is not None for v in goal_scores(p["phrase"], p["room"], with_room))
+        threshold = scores[len(scores) // 2]  # the detector passes it at some calls and not at others
+        for calls in (1, 2):
+            out = tmp_path / f"rule{calls}{with_room}"
+            run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=STEPS, stop_threshold=math.inf,
+                                 goal_detector=str(tmp_path / "detector"), goal_detector_threshold=threshold,
+                                 goal_detector_calls=calls, goal_detector_room=with_room), shard=Shard(0, 1))
+            real = {r["episode_id"]: r for r in run_records(out)}
+            row = score_goal_detector(records, probabilities, (threshold,), (calls,), (with_room,))[0]
+            for r, p in zip(records, probabilities, strict=True):
+                measured = real[r["episode_id"]]
+                assert measured["goal_phrase"] == goal_phrase(r["instruction"])
+                call = detector_call(p, threshold, calls, with_room)
+                cut = cut_metrics(r, call)
+                assert {k: cut[k] for k in COMPARED} == pytest.approx({k: measured["metrics"][k] for k in COMPARED})
+                if p is not None:  # the frames rendered again give the probabilities the run saw
+                    n = len(measured["goal_detector_p"])
+                    assert measured["goal_detector_p"] == pytest.approx(p["phrase"][:n], abs=1e-5)
+                    assert measured["goal_detector_room_p"] == pytest.approx(p["room"][:n], abs=1e-5)
+                    assert measured["goal_detector_room"] == DETECTOR.goal_room(r["instruction"])
+                if call is not None:
+                    step = r["agent_call_steps"][call]
+                    assert measured["actions"] == [*r["actions"][:step], STOP]
+                fired += call is not None
+            assert row["stopped"] == sum(detector_call(p, threshold, calls, with_room) is not None for p in probabilities)
     assert fired > 0
     again = detector_probabilities(never_run, records, GoalDetector.load(tmp_path / "detector"))
     assert again == probabilities
@@ -213,7 +242,8 @@ def test_the_commands_train_a_detector_that_eval_reads_and_stop_rules_scores(vie
     assert main(["stop-rules", str(never_run), "--min-forward", "0", "--goal-detector", str(tmp_path / "d" / "final"),
                  "--detector-thresholds", "0.5", "0.9", "--detector-calls", "1", "--out", str(tmp_path / "rows.json")]) == 0
     rows = json.loads((tmp_path / "rows.json").read_text())["rows"]
-    assert [(r.get("detector_threshold"), r.get("detector_calls")) for r in rows[-2:]] == [(0.5, 1), (0.9, 1)]
+    assert [(r.get("detector_threshold"), r.get("detector_calls"), r.get("detector_with_room")) for r in rows[-2:]] == \
+        [(0.5, 1, True), (0.9, 1, True)]
     capsys.readouterr()
     assert main(["stop-rules", str(never_run), "--goal-detector", str(tmp_path / "missing")]) == 2
     assert "no goal detector" in capsys.readouterr().err

@@ -465,10 +465,13 @@ def test_the_served_goal_detector_rule_answers_as_the_agent_with_it(policy, tmp_
     instruction = "Walk out of the bedroom and stop by the red sofa."
     torch.manual_seed(0)
     detector = GoalDetector(world_detector_config(image_size=32, widths=(4, 8)))
-    with torch.no_grad():  # it sees the red sofa at every frame
+    with torch.no_grad():  # it sees the red sofa at every frame, standing in a bedroom
         detector.head.weight.zero_()
         detector.head.bias.fill_(-20.0)
         detector.head.bias[detector.index["red sofa"]] = 20.0
+        detector.room_head.weight.zero_()
+        detector.room_head.bias.fill_(-20.0)
+        detector.room_head.bias[detector.goal_room(instruction)] = 20.0
     detector.save(tmp_path / "detector")
     rule = {"stop_threshold": float("inf")}  # only the goal-detector rule STOPs
     agent = Agent(policy, **rule, goal_detector=GoalDetectorRule(GoalDetector.load(tmp_path / "detector"), 0.9, 3))

@@ -45,7 +45,7 @@ _CONFIG_FLAGS = {
     "stop_in_goal_room": "goal_room_words", "goal_room_calls": "goal_room_calls",
     "goal_room_threshold": "goal_room_threshold", "goal_room_after": "goal_room_after",
     "stop_at_goal_detector": "goal_detector", "detector_threshold": "goal_detector_threshold",
-    "detector_calls": "goal_detector_calls",
+    "detector_calls": "goal_detector_calls", "detector_room": "goal_detector_room",
     "window_turns": "window_turns", "room_oracle": "room_oracle", "instruction": "instruction", "seed": "seed", "view_episodes": "view_episodes",
     "out": "output_dir", "device": "device", "threads": "threads", "workers": "workers",
 }
@@ -125,6 +125,9 @@ def eval_args(parser: argparse.ArgumentParser) -> None:
                         help="with --stop-at-goal-detector: the least P(goal landmark in view) (default 0.5)")
     parser.add_argument("--detector-calls", default=d, type=int,
                         help="with --stop-at-goal-detector: calls in a row it must reach it (default 2)")
+    parser.add_argument("--detector-room", default=d, action=argparse.BooleanOptionalAction,
+                        help="with --stop-at-goal-detector: the score is P(landmark) x P(standing in the room type "
+                             "the instruction names last) (default: on; --no-detector-room: P(landmark) alone)")
     parser.add_argument("--window-turns", default=d, type=int,
                         help="a dialogue checkpoint's window length at inference (turns per window, each window "
                         "re-prefilled with the instruction; default: the checkpoint's own), a diagnostic")
@@ -352,6 +355,9 @@ def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
                         help="with --goal-detector: the --detector-threshold values (default 0.5)")
     parser.add_argument("--detector-calls", type=int, nargs="+", default=[2], metavar="N",
                         help="with --goal-detector: the --detector-calls values (default 2)")
+    parser.add_argument("--detector-rooms", nargs="+", choices=("on", "off"), default=["on"],
+                        help="with --goal-detector: score with the room factor (on, eval --detector-room), without "
+                             "it (off), or both (default: on)")
     parser.add_argument("--detector-probabilities", metavar="FILE.json",
                         help="with --goal-detector: keep the per-call probabilities in this file and read them "
                              "from it when it exists for the same run and detector (rendering is the slow part)")
@@ -395,7 +401,8 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
         from adageovln.evaluation.detector_rules import cached_probabilities, score_goal_detector
 
         probabilities = cached_probabilities(args.run, records, args.goal_detector, args.detector_probabilities)
-        rows += score_goal_detector(records, probabilities, args.detector_thresholds, args.detector_calls)
+        rows += score_goal_detector(records, probabilities, args.detector_thresholds, args.detector_calls,
+                                    [r == "on" for r in args.detector_rooms])
     print(f"{args.run}: {len(records)} episodes")
     print(markdown(rows))
     if args.out:

@@ -43,6 +43,8 @@ def _serve_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector-threshold", type=float, default=None,
                         help="with --stop-at-goal-detector (default 0.5)")
     parser.add_argument("--detector-calls", type=int, default=None, help="with --stop-at-goal-detector (default 2)")
+    parser.add_argument("--detector-room", default=None, action=argparse.BooleanOptionalAction,
+                        help="with --stop-at-goal-detector: times P(the goal's room type) (default: on)")
     parser.add_argument("--turn-when-blocked", action="store_true", default=None,
                         help="after a forward answer that did not move (measured from the frames' pose.position, "
                              "else an unchanged frame), the next call may not answer MOVE_FORWARD first, as `eval "
@@ -82,6 +84,7 @@ def _serve_run(args: argparse.Namespace) -> int:
         "goal_detector": args.stop_at_goal_detector,
         "goal_detector_threshold": args.detector_threshold,
         "goal_detector_calls": args.detector_calls,
+        "goal_detector_room": args.detector_room,
         "turn_when_blocked": args.turn_when_blocked,
         "max_sessions": args.max_sessions,
         "idle_timeout_s": args.idle_timeout,

@@ -40,7 +40,8 @@ _EXECUTION_FIELDS = ("output_dir", "progress", "device", "threads", "workers", "
 _LATER_DEFAULTS = {"room_oracle": False, "paths": None, "stop_after_forward": 0, "turn_when_blocked": False,
                    "route_distance_model": None, "route_distance_factor": 1.0, "goal_room_words": None,
                    "goal_room_calls": 4, "goal_room_threshold": 0.5, "goal_room_after": 0.0,
-                   "goal_detector": None, "goal_detector_threshold": 0.5, "goal_detector_calls": 2}
+                   "goal_detector": None, "goal_detector_threshold": 0.5, "goal_detector_calls": 2,
+                   "goal_detector_room": True}
 
 
 def data_root() -> Path:
@@ -105,10 +106,11 @@ class EvalConfig:
       (`goal_room_class`). The command line stores the path as an absolute one.
     - `goal_detector`: a labelled decision rule beside the argmax (None: off): the folder of a
       `policy.goal_detector.GoalDetector` (`adageovln train-goal-detector`); each call answers STOP
-      once its P(the instruction's goal landmark in view up close) has reached
+      once its P(the instruction's goal landmark in view up close), times P(standing in the room
+      type the instruction names last) with `goal_detector_room`, has reached
       `goal_detector_threshold` at each of the last `goal_detector_calls` calls. Records keep the
-      phrase (`goal_phrase`) and the P of every call (`goal_detector_p`). The command line stores
-      the path as an absolute one.
+      phrase and room (`goal_phrase`, `goal_detector_room`) and both Ps of every call
+      (`goal_detector_p`, `goal_detector_room_p`). The command line stores the path as an absolute one.
     - `instruction`: which instruction each episode reads: `own` (the protocol) or `other_path`
       (the instruction of another path in the same house, `evaluation.instructions`): a language
       control, compared with the `own` run by `adageovln compare`.
@@ -163,6 +165,7 @@ class EvalConfig:
     goal_detector: str | None = None
     goal_detector_threshold: float = 0.5
     goal_detector_calls: int = 2
+    goal_detector_room: bool = True
     window_turns: int | None = None
     room_oracle: bool = False
     instruction: str = "own"

@@ -7,13 +7,14 @@ fires. The frames are not in the records; they are rendered again from each call
 in the run's houses with the run's camera (the simulator renders a pose the same way every time).
 
 - `call_frames(run_dir, records)` yields, per record, the RGB frame of each call (uint8 [H, W, 3]).
-- `detector_probabilities(run_dir, records, detector)` -> per record the detector's P(goal phrase)
-  at each call (None for an instruction without a stop landmark), the same numbers the Agent
-  records as `goal_detector_p`.
+- `detector_probabilities(run_dir, records, detector)` -> per record {"phrase": P(goal phrase) at
+  each call, "room": P(the goal's room type) at each call (None where the instruction names no
+  room)}, or None for an instruction without a stop landmark: the numbers the Agent records as
+  `goal_detector_p` and `goal_detector_room_p`.
 - `cached_probabilities(run_dir, records, detector_dir, cache_file)`: the same, kept in (and read
   back from) a JSON file keyed by the run, its episodes and the detector's weights digest.
-- `score_goal_detector(records, probabilities, thresholds, calls)` -> one `stop_rules` row per
-  (threshold, calls).
+- `score_goal_detector(records, probabilities, thresholds, calls, with_rooms)` -> one `stop_rules`
+  row per (threshold, calls, with_room).
 
 Tune the threshold and calls on one split (val_seen, training paths), report them on another.
 """
@@ -28,7 +29,7 @@ import numpy as np
 
 from adageovln.errors import DatasetError
 from adageovln.evaluation.stop_rules import argmax_successes, cut_metrics, rule_row, run_houses
-from adageovln.policy.goal_detector import first_firing_call
+from adageovln.policy.goal_detector import first_firing_call, goal_scores
 
 
 def call_frames(run_dir: str | Path, records: list[dict[str, Any]]) -> Iterator[list[np.ndarray]]:
@@ -59,29 +60,28 @@ def call_frames(run_dir: str | Path, records: list[dict[str, Any]]) -> Iterator[
 
 
 def detector_probabilities(run_dir: str | Path, records: list[dict[str, Any]], detector,
-                           batch: int = 64) -> list[list[float] | None]:
-    """Per record, P(the instruction's goal phrase in view) at each call (`GoalDetector`), or None
-    where the instruction names no stop landmark (the rule never fires there)."""
-    import torch
-
-    out: list[list[float] | None] = []
-    detector.eval()
+                           batch: int = 64) -> list[dict[str, list] | None]:
+    """Per record, {"phrase": P(the instruction's goal phrase in view), "room": P(the goal's room
+    type) or None} at each call (`GoalDetector`), or None where the instruction names no stop
+    landmark (the rule never fires there)."""
+    out: list[dict[str, list] | None] = []
     for record, frames in zip(records, call_frames(run_dir, records), strict=True):
         phrase = detector.goal_phrase(record["instruction"])
         if phrase is None:
             out.append(None)
             continue
-        column, probs = detector.index[phrase], []
-        with torch.no_grad():
-            for start in range(0, len(frames), batch):
-                logits = detector(np.stack(frames[start : start + batch]))
-                probs += torch.sigmoid(logits[:, column]).tolist()
-        out.append(probs)
+        room = detector.goal_room(record["instruction"])
+        phrase_p, room_p = [], []
+        for start in range(0, len(frames), batch):
+            p, rooms = detector.probabilities(np.stack(frames[start : start + batch]), phrase)
+            phrase_p += p.tolist()
+            room_p += [None] * len(p) if room is None else rooms[:, room].tolist()
+        out.append({"phrase": phrase_p, "room": room_p})
     return out
 
 
 def cached_probabilities(run_dir: str | Path, records: list[dict[str, Any]], detector_dir: str | Path,
-                         cache_file: str | Path | None = None) -> list[list[float] | None]:
+                         cache_file: str | Path | None = None) -> list[dict[str, list] | None]:
     """`detector_probabilities` of the detector in `detector_dir`, read from `cache_file` when it
     holds them for the same run, episodes and detector weights, else computed (and written there)."""
     import hashlib
@@ -103,19 +103,28 @@ def cached_probabilities(run_dir: str | Path, records: list[dict[str, Any]], det
     return probabilities
 
 
-def score_goal_detector(records: list[dict[str, Any]], probabilities: list[list[float] | None],
-                        thresholds=(0.5,), calls=(2,)) -> list[dict[str, Any]]:
-    """One row per (threshold, calls): STOP at the first call at which the last `calls`
-    probabilities reached `threshold`, scored like `stop_rules.score_rules` rows."""
+def detector_call(probabilities: dict[str, list] | None, threshold: float, calls: int, with_room: bool) -> int | None:
+    """The call at which the rule fires on one record's `detector_probabilities`, or None."""
+    if probabilities is None:
+        return None
+    return first_firing_call(goal_scores(probabilities["phrase"], probabilities["room"], with_room), threshold, calls)
+
+
+def score_goal_detector(records: list[dict[str, Any]], probabilities: list[dict[str, list] | None],
+                        thresholds=(0.5,), calls=(2,), with_rooms=(True,)) -> list[dict[str, Any]]:
+    """One row per (with_room, calls, threshold): STOP at the first call at which the last
+    `calls` scores reached `threshold` (`detector_call`), scored like `stop_rules.score_rules` rows."""
     if not records or len(probabilities) != len(records):
         raise ValueError(f"score_goal_detector needs one probability list per record, got {len(probabilities)} for "
                          f"{len(records)}")
     argmax = argmax_successes(records)
     rows = []
-    for n in calls:
-        for t in thresholds:
-            episodes = [cut_metrics(r, None if p is None else first_firing_call(p, t, n))
-                        for r, p in zip(records, probabilities, strict=True)]
-            rows.append({**rule_row(f"goal detector: P >= {t:g} at {n} calls in a row", episodes, argmax),
-                         "detector_threshold": t, "detector_calls": n})
+    for with_room in with_rooms:
+        for n in calls:
+            for t in thresholds:
+                episodes = [cut_metrics(r, detector_call(p, t, n, with_room))
+                            for r, p in zip(records, probabilities, strict=True)]
+                name = f"goal detector{' x room' if with_room else ''}: score >= {t:g} at {n} calls in a row"
+                rows.append({**rule_row(name, episodes, argmax), "detector_threshold": t, "detector_calls": n,
+                             "detector_with_room": with_room})
     return rows

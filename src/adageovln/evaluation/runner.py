@@ -248,7 +248,7 @@ def goal_detector_rule(config: EvalConfig):
     from adageovln.policy.goal_detector import GoalDetector, GoalDetectorRule
 
     return GoalDetectorRule(GoalDetector.load(config.goal_detector), config.goal_detector_threshold,
-                            config.goal_detector_calls)
+                            config.goal_detector_calls, config.goal_detector_room)
 
 
 def goal_room_rule(config: EvalConfig):
@@ -462,8 +462,9 @@ def run_episode(env, agent, episode, config: EvalConfig, probe: MemoryProbe, vie
         "blocked_calls": agent.blocked_calls,  # calls at which turn_when_blocked ruled MOVE_FORWARD out
         "route_budget_m": agent.route_budget_m,  # the odometry at which the route_distance rule STOPs (None: off)
         "goal_room_class": agent.goal_room_class,  # the goal's room type the goal_room rule waits for (None: off/none)
-        # the landmark phrase the goal_detector rule looks for (None: off/none) and its P at each call
-        **({"goal_phrase": agent.goal_phrase, "goal_detector_p": agent.goal_detector_p}
+        # the landmark phrase and room class the goal_detector rule looks for (None: off/none), their Ps per call
+        **({"goal_phrase": agent.goal_phrase, "goal_detector_room": agent.goal_detector_room,
+            "goal_detector_p": agent.goal_detector_p, "goal_detector_room_p": agent.goal_detector_room_p}
            if agent.goal_detector is not None else {}),
         "kv_bytes": kv_bytes,
         "latency_s": lat,

@@ -108,10 +108,12 @@ class Agent:
     model predicts (`route_predicted_m`; `after` 0 needs no model).
     `goal_detector`: a sixth rule beside the argmax, None (off) by default: a
     `policy.goal_detector.GoalDetectorRule`. At `reset` the instruction's last stop clause names the
-    goal's landmark (`GoalDetector.goal_phrase`; None: the rule never fires in this episode); at
-    every call the detector reads the call's frame and gives P(that landmark in view up close), kept per call in
-    `goal_detector_p`, and the call answers STOP by itself once the last `calls` of them reach the
-    rule's `threshold`. Whichever rule fires first STOPs.
+    goal's landmark (`GoalDetector.goal_phrase`; None: the rule never fires in this episode) and its
+    last room name the goal's room type (`GoalDetector.goal_room`); at every call the detector reads
+    the call's frame and gives P(that landmark in view up close) and P(standing in that room type),
+    kept per call in `goal_detector_p` and `goal_detector_room_p`, and the call answers STOP by
+    itself once the rule's score (the first, times the second `with_room`) has reached its
+    `threshold` at the last `calls` calls. Whichever rule fires first STOPs.
     """
 
     def __init__(
@@ -231,7 +233,9 @@ class Agent:
         # `goal_detector`: the landmark phrase the words stop at (None: none, or the rule is off) and
         # the detector's P(it in view) at each call
         self.goal_phrase = None if goal_detector is None else goal_detector.detector.goal_phrase(instruction)
+        self.goal_detector_room = None if goal_detector is None else goal_detector.detector.goal_room(instruction)
         self.goal_detector_p: list[float] = []
+        self.goal_detector_room_p: list[float | None] = []
         self.blocked = False  # `turn_when_blocked`: this call's frame equals the one before its MOVE_FORWARD
         self.blocked_calls = 0  # calls at which `turn_when_blocked` ruled MOVE_FORWARD out
         self._previous_frame: np.ndarray | None = None  # the frame before the last action (`_track_frames`)
@@ -419,11 +423,13 @@ class Agent:
         return rule.after == 0 or self._walked_m() >= rule.after * self.route_predicted_m
 
     def _sees_goal(self, rgb) -> bool:
-        """Whether the `goal_detector` rule fires at this call (class docstring); records its P."""
+        """Whether the `goal_detector` rule fires at this call (class docstring); records its Ps."""
         if self.goal_phrase is None:
             return False
-        self.goal_detector_p.append(self.goal_detector.detector.probability(rgb, self.goal_phrase))
-        return self.goal_detector.fires(self.goal_detector_p)
+        phrase_p, room_p = self.goal_detector.score(rgb, self.goal_phrase, self.goal_detector_room)
+        self.goal_detector_p.append(phrase_p)
+        self.goal_detector_room_p.append(room_p)
+        return self.goal_detector.fires(self.goal_detector_p, self.goal_detector_room_p)
 
     def _stop_allowed(self) -> bool:
         """Whether this call may answer STOP at all (`stop_after_forward`)."""

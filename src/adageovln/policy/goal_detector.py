@@ -10,14 +10,20 @@ written by `training.goal_detector_fit` from the world's vocabulary), and
 `GoalDetector` is a small convolutional network of its own (it shares nothing with the policy):
 an RGB frame `[B, H, W, 3]` uint8, resized to `image_size`², gives one logit per phrase, trained
 with a per-phrase sigmoid to say whether a landmark of that phrase stands in the agent's room
-inside the field of view within `view_m` m (`training.goal_detector_fit` trains it). The policy's own
+inside the field of view within `view_m` m, and a second head the type of the room the agent
+stands in (softmax over `room_classes`; `training.goal_detector_fit` trains both). The
+instruction names the goal's room last (`policy.goal_room.GoalRoomWords` over the detector's
+`room_names`), so `GoalDetector.goal_room(instruction)` gives the room type a STOP should stand
+in: the same landmark phrase ("window", "green plant") recurs in other rooms. The policy's own
 vision tower reads an unseen house's landmarks at about 0.4 balanced accuracy (session 33); a
 separate network trained on thousands of generated houses is the detector a modular VLN agent
 would bring.
 
-`GoalDetectorRule(detector, threshold, calls)` is the Agent's `goal_detector` STOP rule: STOP at
-the first call at which P(goal phrase in view) >= `threshold` at each of the last `calls` calls;
-an instruction without a goal phrase never fires it.
+`GoalDetectorRule(detector, threshold, calls, with_room)` is the Agent's `goal_detector` STOP
+rule: STOP at the first call at which the goal's score reached `threshold` at each of the last
+`calls` calls, the score being P(goal phrase in view), times P(standing in the goal's room type)
+with `with_room` (where the instruction names a room); an instruction without a goal phrase never
+fires it.
 
 A detector is a folder: `detector.json` (its `GoalDetectorConfig`) and `model.safetensors`.
 """
@@ -37,6 +43,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from adageovln.errors import CheckpointError
+from adageovln.policy.goal_room import GoalRoomWords
 
 CONFIG_FILE = "detector.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -48,10 +55,14 @@ class GoalDetectorConfig:
     """- `phrases`: the output classes (landmark phrases, "red sofa"); `stop_verbs`: the words that
       open a stop clause before the phrase ("stop by"); `image_size`: the side the frame is
       resized to; `widths`: channels of the stride-2 stages.
+    - `room_classes`: the room types of the room head; `room_names`: {phrase: class} of the words
+      that name them in instructions (`GoalRoomWords`).
     - `view_m` / `hfov_deg`: the view it was trained to tell."""
 
     phrases: tuple[str, ...] = ()
     stop_verbs: tuple[str, ...] = ()
+    room_classes: tuple[str, ...] = ()
+    room_names: dict = field(default_factory=dict)
     image_size: int = 112
     widths: tuple[int, ...] = (24, 48, 96, 192)
     view_m: float = 2.5
@@ -61,11 +72,14 @@ class GoalDetectorConfig:
     def __post_init__(self) -> None:
         self.phrases = tuple(self.phrases)
         self.stop_verbs = tuple(self.stop_verbs)
+        self.room_classes = tuple(self.room_classes)
         self.widths = tuple(int(w) for w in self.widths)
         if not self.phrases or len(set(self.phrases)) != len(self.phrases):
             raise ValueError(f"a goal detector needs distinct phrases, got {list(self.phrases)}")
         if not self.stop_verbs or not all(v.strip() for v in self.stop_verbs):
             raise ValueError(f"a goal detector needs the non-empty verbs of a stop clause, got {list(self.stop_verbs)}")
+        if not self.room_classes:
+            raise ValueError("a goal detector needs the room types of its room head (room_classes)")
         if self.image_size < 16 or len(self.widths) < 2 or min(self.widths) < 1:
             raise ValueError(f"a goal detector needs image_size >= 16 and >= 2 positive stage widths, got "
                              f"{self.image_size} and {list(self.widths)}")
@@ -90,6 +104,8 @@ class GoalDetector(nn.Module):
         widths = (3, *self.config.widths)
         self.trunk = nn.Sequential(*[_stage(a, b) for a, b in itertools.pairwise(widths)])
         self.head = nn.Linear(2 * widths[-1], len(self.config.phrases))
+        self.room_head = nn.Linear(2 * widths[-1], len(self.config.room_classes))
+        self.rooms = GoalRoomWords(list(self.config.room_classes), dict(self.config.room_names))
         self.index = {p: i for i, p in enumerate(self.config.phrases)}
         verbs = sorted(self.config.stop_verbs, key=len, reverse=True)
         names = sorted(self.config.phrases, key=len, reverse=True)
@@ -116,21 +132,27 @@ class GoalDetector(nn.Module):
             x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
         return x
 
-    def forward(self, rgb) -> torch.Tensor:
+    def forward(self, rgb) -> tuple[torch.Tensor, torch.Tensor]:
+        """(phrase logits `[B, phrases]`, room logits `[B, room_classes]`)."""
         features = self.trunk(self.pixels(rgb).to(self.head.weight.device))
         pooled = torch.cat([features.mean((2, 3)), features.amax((2, 3))], dim=1)
-        return self.head(pooled)
+        return self.head(pooled), self.room_head(pooled)
+
+    def goal_room(self, instruction: str) -> int | None:
+        """The room class `instruction` names last (the goal's), or None where it names none."""
+        return self.rooms.room(instruction)
 
     @torch.no_grad()
-    def probability(self, rgb: np.ndarray, phrase: str) -> float:
-        """P(a landmark of `phrase` in view within `view_m` m) for one frame `[H, W, 3]` uint8."""
+    def probabilities(self, rgb, phrase: str) -> tuple[torch.Tensor, torch.Tensor]:
+        """(P(a landmark of `phrase` in view within `view_m` m) `[B]`, the room softmax
+        `[B, room_classes]`) for frames `[B, H, W, 3]` (or one `[H, W, 3]`) uint8."""
         if phrase not in self.index:
             raise ValueError(f"this goal detector knows no phrase {phrase!r}; it knows {list(self.config.phrases)}")
         was = self.training
         self.eval()
-        p = float(torch.sigmoid(self(rgb)[0, self.index[phrase]]))
+        phrases, rooms = self(rgb)
         self.train(was)
-        return p
+        return torch.sigmoid(phrases[:, self.index[phrase]]), torch.softmax(rooms.float(), dim=-1)
 
     def save(self, folder: str | Path) -> None:
         from safetensors.torch import save_model
@@ -160,18 +182,31 @@ class GoalDetector(nn.Module):
 
 @dataclass(frozen=True)
 class GoalDetectorRule:
-    """The Agent's `goal_detector` STOP rule (module docstring): `calls` N >= 1, `threshold` in (0, 1]."""
+    """The Agent's `goal_detector` STOP rule (module docstring): `calls` N >= 1, `threshold` in
+    (0, 1], `with_room`: the score includes P(the goal's room type)."""
 
     detector: GoalDetector
     threshold: float = 0.5
     calls: int = 2
+    with_room: bool = True
 
     def __post_init__(self) -> None:
         check_detector_values(self.threshold, self.calls)
 
-    def fires(self, history: list[float]) -> bool:
-        """Whether the rule fires at the last call of `history` (P(goal phrase) per call, oldest first)."""
-        return first_firing_call(history[-self.calls:], self.threshold, self.calls) is not None
+    def score(self, rgb: np.ndarray, phrase: str, room: int | None) -> tuple[float, float | None]:
+        """(P(`phrase` in view), P(room class `room`) or None) for one frame `[H, W, 3]` uint8."""
+        p_phrase, p_rooms = self.detector.probabilities(rgb, phrase)
+        return float(p_phrase[0]), None if room is None else float(p_rooms[0, room])
+
+    def fires(self, phrase_p: list[float], room_p: list[float | None]) -> bool:
+        """Whether the rule fires at the last call of the per-call probabilities (oldest first)."""
+        scores = goal_scores(phrase_p[-self.calls:], room_p[-self.calls:], self.with_room)
+        return first_firing_call(scores, self.threshold, self.calls) is not None
+
+
+def goal_scores(phrase_p: list[float], room_p: list[float | None], with_room: bool) -> list[float]:
+    """The rule's per-call scores: P(phrase), times P(room) `with_room` where it is known."""
+    return [p * r if with_room and r is not None else p for p, r in zip(phrase_p, room_p, strict=True)]
 
 def check_detector_values(threshold, calls) -> None:
     """One ValueError unless `threshold` lies in (0, 1] and `calls` is an integer >= 1."""

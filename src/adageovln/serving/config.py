@@ -43,7 +43,7 @@ class ServerConfig:
       `goal_room_after`: the Agent's `goal_room` rule (STOP once the policy's `here` head has named
       the goal's room type at the last calls), as `eval --stop-in-goal-room`. `goal_detector` (a
       folder of `adageovln train-goal-detector`; None: off), `goal_detector_threshold`,
-      `goal_detector_calls`: the Agent's `goal_detector` rule (STOP once the detector has seen the
+      `goal_detector_calls`, `goal_detector_room`: the Agent's `goal_detector` rule (STOP once the detector has seen the
       instruction's stop landmark at the last calls), as `eval --stop-at-goal-detector`. `turn_when_blocked`: after a
       MOVE_FORWARD that did not move, the next call may not answer MOVE_FORWARD first, as `eval
       --turn-when-blocked`. Both read the robot's measured positions where its frames carry
@@ -81,6 +81,7 @@ class ServerConfig:
     goal_detector: str | None = None
     goal_detector_threshold: float = 0.5
     goal_detector_calls: int = 2
+    goal_detector_room: bool = True
     turn_when_blocked: bool = False
     torch_threads: int | None = None
     workers: int = 1

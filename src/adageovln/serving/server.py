@@ -72,7 +72,8 @@ class PolicyServer:
 
             detector = GoalDetector.load(c.goal_detector)
             try:
-                goal_detector = GoalDetectorRule(detector, c.goal_detector_threshold, c.goal_detector_calls)
+                goal_detector = GoalDetectorRule(detector, c.goal_detector_threshold, c.goal_detector_calls,
+                                                 c.goal_detector_room)
             except ValueError as exc:
                 raise ConfigError(f"--detector-threshold / --detector-calls: {exc}") from None
 

@@ -2,15 +2,16 @@
 
 Each frame of the trajectory roots (`world views` folders, oracle or DAgger walks: any root whose
 entries carry a `scene_id` and per-frame `poses`) is labelled from its house: the multi-hot set of
-landmark phrases (`world_phrases`) it sees within `view_m` m (`envs.world.goal_view.phrases_in_view`). Houses are
-read from the world builds given (`--world`, one or more; a scene found in two is an error). The
-loss is the per-phrase binary cross-entropy, positives weighted by `positive_weight`; frames are
-flipped left-right at random (the label is symmetric).
+landmark phrases (`world_phrases`) it sees within `view_m` m (`envs.world.goal_view.phrases_in_view`), and the type of the room it stands in (none in a
+doorway's gap: left out). Houses are read from the world builds given (`--world`, one or more; a
+scene found in two is an error). The loss is the per-phrase binary cross-entropy, positives
+weighted by `positive_weight`, plus the room head's cross-entropy; frames are flipped left-right
+at random (the labels are symmetric).
 
 Validation (`val_data`, other houses) asks what the STOP rule asks: for each frame and each phrase
 of a landmark of that frame's house, the detector's probability against whether the frame sees it:
 `val_auc` (ROC AUC over those pairs), `val_precision` / `val_recall` at 0.5, `val_pairs`,
-`val_positives`.
+`val_positives`; and the room head's `val_room_accuracy`.
 """
 
 from __future__ import annotations
@@ -53,8 +54,12 @@ def world_stop_verbs() -> tuple[str, ...]:
 
 
 def world_detector_config(**fields) -> GoalDetectorConfig:
-    """A `GoalDetectorConfig` with the world's phrases and stop verbs (`fields` set the rest)."""
-    return GoalDetectorConfig(phrases=world_phrases(), stop_verbs=world_stop_verbs(), **fields)
+    """A `GoalDetectorConfig` with the world's phrases, stop verbs and room words (`fields` set the rest)."""
+    from adageovln.training.goal_room_fit import world_goal_room_words
+
+    rooms = world_goal_room_words()
+    return GoalDetectorConfig(phrases=world_phrases(), stop_verbs=world_stop_verbs(), room_classes=tuple(rooms.classes),
+                              room_names=dict(rooms.names), **fields)
 
 
 @dataclass
@@ -112,8 +117,8 @@ class HouseIndex:
 
 class PhraseFrames:
     """Every frame of `roots` with its phrases in view: `index[i]` = (root, entry, frame),
-    `labels [N, P]` (float 0/1) over `phrases`, `house_phrases[i]` the phrase indices of frame i's
-    house's landmarks."""
+    `labels [N, P]` (float 0/1) over `phrases`, `rooms [N]` the room class it stands in (-1: none),
+    `house_phrases[i]` the phrase indices of frame i's house's landmarks."""
 
     def __init__(self, roots: list[str], houses: HouseIndex, config: GoalDetectorConfig) -> None:
         from adageovln.envs.world.goal_view import landmarks, phrases_in_view
@@ -121,6 +126,8 @@ class PhraseFrames:
         if not roots:
             raise ConfigError("the goal detector trains on trajectory roots: pass --data ROOT [ROOT ...]")
         column = {p: i for i, p in enumerate(config.phrases)}
+        room_class = {r: i for i, r in enumerate(config.room_classes)}
+        room_rows: list[int] = []
         self.roots = [Trajectories(r) for r in roots]
         self.index: list[tuple[int, int, int]] = []
         rows: list[np.ndarray] = []
@@ -139,9 +146,12 @@ class PhraseFrames:
                     row = np.zeros(len(config.phrases), dtype=np.float32)
                     row[[column[p] for p in seen if p in column]] = 1.0
                     rows.append(row)
+                    here = house.room_at(float(pose[0]), float(pose[2]))
+                    room_rows.append(room_class.get(house.rooms[here].type, -1) if here >= 0 else -1)
                     self.index.append((r, j, k))
                     self.house_phrases.append(present)
         self.labels = torch.from_numpy(np.stack(rows))
+        self.rooms = torch.tensor(room_rows, dtype=torch.long)
         self._paths: dict[tuple[int, int], list] = {}
 
     def __len__(self) -> int:
@@ -184,12 +194,15 @@ class GoalDetectorTask:
         rgb = torch.from_numpy(self.frames.frames(indices))
         flip = torch.from_numpy(self._flip.random(len(indices)) < 0.5)
         rgb[flip] = rgb[flip].flip(2)
-        logits = module(rgb)
+        logits, room_logits = module(rgb)
         target = self.frames.labels[indices].to(logits.device)
         weight = 1.0 + (self.config.positive_weight - 1.0) * target
-        loss = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="none").sum(1)
+        bce = F.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="none").sum(1).sum()
+        rooms = self.frames.rooms[indices].to(logits.device)
+        room_ce = F.cross_entropy(room_logits, rooms, ignore_index=-1, reduction="sum")
         hits = ((logits > 0).float() == target).float().mean(1)
-        return loss.sum(), {"bce": float(loss.detach().sum()), "label_acc": float(hits.sum())}
+        return bce + room_ce, {"bce": float(bce.detach()), "room_ce": float(room_ce.detach()),
+                               "label_acc": float(hits.sum()), "room_acc": float((room_logits.argmax(1) == rooms).sum())}
 
     def save_pretrained(self, folder: Path, state_dict: dict | None = None) -> None:
         if state_dict is not None:
@@ -210,36 +223,42 @@ class GoalDetectorTask:
 
 @torch.no_grad()
 def detector_scores(model: GoalDetector, frames: PhraseFrames, chosen: list[int], batch: int = 64):
-    """(scores [n], positive [n]) over every (frame of `chosen`, phrase of its house's landmarks) pair."""
+    """(scores [n], positive [n]) over every (frame of `chosen`, phrase of its house's landmarks)
+    pair, and the room head's answer per chosen frame `[len(chosen)]`."""
     was = model.training
     model.eval()
-    scores, positive = [], []
+    scores, positive, rooms = [], [], []
     for start in range(0, len(chosen), batch):
         part = chosen[start : start + batch]
-        probs = torch.sigmoid(model(frames.frames(part))).cpu()
+        logits, room_logits = model(frames.frames(part))
+        probs = torch.sigmoid(logits).cpu()
+        rooms.append(room_logits.argmax(1).cpu())
         for row, i in enumerate(part):
             cols = frames.house_phrases[i]
             scores.append(probs[row, cols])
             positive.append(frames.labels[i, cols] > 0.5)
     model.train(was)
-    return torch.cat(scores), torch.cat(positive)
+    return torch.cat(scores), torch.cat(positive), torch.cat(rooms)
 
 
 def evaluate_detector(model: GoalDetector, frames: PhraseFrames, max_frames: int) -> dict[str, float]:
-    """`val_auc`, `val_precision`, `val_recall` (at 0.5), `val_pairs`, `val_positives` on up to
-    `max_frames` frames of `frames`, spread evenly (module docstring)."""
+    """`val_auc`, `val_precision`, `val_recall` (at 0.5), `val_pairs`, `val_positives` and
+    `val_room_accuracy` on up to `max_frames` frames of `frames`, spread evenly (module docstring)."""
     from adageovln.evaluation.stop_signal import rank_auc
 
     n = len(frames)
     chosen = sorted({int(i * n / max_frames) for i in range(min(n, max_frames))})
-    score, positive = detector_scores(model, frames, chosen)
+    score, positive, rooms = detector_scores(model, frames, chosen)
+    true_rooms = frames.rooms[chosen]
+    known = true_rooms >= 0
     predicted = score >= 0.5
     hits = float((predicted & positive).sum())
     auc = rank_auc(score, positive)
     return {"val_auc": float("nan") if auc is None else auc,
             "val_precision": hits / max(1.0, float(predicted.sum())),
             "val_recall": hits / max(1.0, float(positive.sum())),
-            "val_pairs": float(len(score)), "val_positives": float(positive.sum())}
+            "val_pairs": float(len(score)), "val_positives": float(positive.sum()),
+            "val_room_accuracy": float((rooms[known] == true_rooms[known]).float().mean()) if known.any() else float("nan")}
 
 
 def fit_goal_detector(config: GoalDetectorFitConfig, out: str | Path, resume: bool = False,
