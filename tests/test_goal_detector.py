@@ -34,6 +34,7 @@ from adageovln.policy.goal_detector import (
     first_firing_call,
     goal_scores,
 )
+from adageovln.policy.route_distance import RouteDistanceModel
 from adageovln.training.goal_detector_fit import (
     GoalDetectorFitConfig,
     HouseIndex,
@@ -231,6 +232,21 @@ def test_the_rule_cut_from_the_walk_equals_runs_of_that_rule(never_run, tiny_che
     assert fired > 0
     again = detector_probabilities(never_run, records, GoalDetector.load(tmp_path / "detector"))
     assert again == probabilities
+    # with the route-distance STOP beside it: a far budget changes nothing, a near one stops at the first forward move
+    model = RouteDistanceModel({}, math.log(1.0), "path_length", {"geometric_mean_m": 1.0})
+    alone = score_goal_detector(records, probabilities, (1.0,), (1,))[0]
+    far = score_goal_detector(records, probabilities, (1.0,), (1,), (True,), model, 1e6)[0]
+    near = score_goal_detector(records, probabilities, (1.0,), (1,), (True,), model, 1e-6)[0]
+    assert alone["stopped"] == far["stopped"] == 0 and far["route_factor"] == 1e6
+    assert near["stopped"] == sum(any(a == 1 for a in r["actions"]) for r in records) > 0
+    model.save(tmp_path / "route.json")
+    out = tmp_path / "both"
+    run_eval(eval_config(tiny_checkpoint, tiny_world, out, max_steps=STEPS, stop_threshold=math.inf,
+                         goal_detector=str(tmp_path / "detector"), goal_detector_threshold=1.0,
+                         route_distance_model=str(tmp_path / "route.json"), route_distance_factor=1e-6), shard=Shard(0, 1))
+    assert sum(r["stop"] for r in run_records(out)) == near["stopped"]
+    with pytest.raises(ValueError, match="route_factor needs a route-distance model"):
+        score_goal_detector(records, probabilities, (0.5,), (1,), (True,), None, 2.0)
 
 
 def test_the_commands_train_a_detector_that_eval_reads_and_stop_rules_scores(views, never_run, tmp_path, capsys):

@@ -358,6 +358,11 @@ def _stop_rules_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detector-rooms", nargs="+", choices=("on", "off"), default=["on"],
                         help="with --goal-detector: score with the room factor (on, eval --detector-room), without "
                              "it (off), or both (default: on)")
+    parser.add_argument("--detector-route", metavar="MODEL.json",
+                        help="with --goal-detector: also score each row with the route-distance STOP of this model "
+                             "beside it, at each --detector-route-factor")
+    parser.add_argument("--detector-route-factor", type=float, nargs="+", default=[], metavar="F",
+                        help="with --detector-route: the --route-distance-factor values of those rows")
     parser.add_argument("--detector-probabilities", metavar="FILE.json",
                         help="with --goal-detector: keep the per-call probabilities in this file and read them "
                              "from it when it exists for the same run and detector (rendering is the slow part)")
@@ -401,8 +406,10 @@ def _stop_rules_run(args: argparse.Namespace) -> int:
         from adageovln.evaluation.detector_rules import cached_probabilities, score_goal_detector
 
         probabilities = cached_probabilities(args.run, records, args.goal_detector, args.detector_probabilities)
-        rows += score_goal_detector(records, probabilities, args.detector_thresholds, args.detector_calls,
-                                    [r == "on" for r in args.detector_rooms])
+        route = RouteDistanceModel.load(args.detector_route) if args.detector_route else None
+        for factor in [None, *(args.detector_route_factor if route else [])]:
+            rows += score_goal_detector(records, probabilities, args.detector_thresholds, args.detector_calls,
+                                        [r == "on" for r in args.detector_rooms], route, factor)
     print(f"{args.run}: {len(records)} episodes")
     print(markdown(rows))
     if args.out:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from adageovln.errors import DatasetError
-from adageovln.evaluation.stop_rules import argmax_successes, cut_metrics, rule_row, run_houses
+from adageovln.evaluation.stop_rules import argmax_successes, cut_metrics, route_fallback_calls, rule_row, run_houses
 from adageovln.policy.goal_detector import first_firing_call, goal_scores
 
 
@@ -111,20 +111,30 @@ def detector_call(probabilities: dict[str, list] | None, threshold: float, calls
 
 
 def score_goal_detector(records: list[dict[str, Any]], probabilities: list[dict[str, list] | None],
-                        thresholds=(0.5,), calls=(2,), with_rooms=(True,)) -> list[dict[str, Any]]:
+                        thresholds=(0.5,), calls=(2,), with_rooms=(True,), route_model=None,
+                        route_factor: float | None = None) -> list[dict[str, Any]]:
     """One row per (with_room, calls, threshold): STOP at the first call at which the last
-    `calls` scores reached `threshold` (`detector_call`), scored like `stop_rules.score_rules` rows."""
+    `calls` scores reached `threshold` (`detector_call`), or, with `route_factor`, at the
+    route-distance STOP at that multiple of `route_model`'s prediction if it comes first (the
+    Agent runs both rules so); scored like `stop_rules.score_rules` rows."""
     if not records or len(probabilities) != len(records):
         raise ValueError(f"score_goal_detector needs one probability list per record, got {len(probabilities)} for "
                          f"{len(records)}")
+    if route_factor is not None and route_model is None:
+        raise ValueError("score_goal_detector: a route_factor needs a route-distance model")
     argmax = argmax_successes(records)
+    fallback = route_fallback_calls(records, route_model, route_factor)
     rows = []
     for with_room in with_rooms:
         for n in calls:
             for t in thresholds:
-                episodes = [cut_metrics(r, detector_call(p, t, n, with_room))
-                            for r, p in zip(records, probabilities, strict=True)]
-                name = f"goal detector{' x room' if with_room else ''}: score >= {t:g} at {n} calls in a row"
+                episodes = []
+                for r, p, f in zip(records, probabilities, fallback, strict=True):
+                    hits = [c for c in (detector_call(p, t, n, with_room), f) if c is not None]
+                    episodes.append(cut_metrics(r, min(hits) if hits else None))
+                name = f"goal detector{' x room' if with_room else ''}: score >= {t:g} at {n} calls in a row" + \
+                    (f"; or at {route_factor:g} x the predicted {route_model.target.replace('_', ' ')}"
+                     if route_factor else "")
                 rows.append({**rule_row(name, episodes, argmax), "detector_threshold": t, "detector_calls": n,
-                             "detector_with_room": with_room})
+                             "detector_with_room": with_room, "route_factor": route_factor})
     return rows

@@ -244,6 +244,21 @@ def goal_room_head_call(record: dict[str, Any], room: int | None, calls: int, th
     return None
 
 
+def route_fallback_calls(records: list[dict[str, Any]], route_model, route_factor: float | None,
+                         odometries: list | None = None) -> list[int | None]:
+    """Per record, the call at which the route-distance STOP at `route_factor` × `route_model`'s
+    prediction fires alone (`route_distance_call`), the rule another STOP rule runs beside; all
+    None without a factor. `odometries`: the records' `record_odometry`, when the caller has them."""
+    if route_factor is None:
+        return [None] * len(records)
+    from adageovln.policy.odometry import record_odometry
+
+    if odometries is None:
+        odometries = [record_odometry(r["actions"], r["positions"]) for r in records]
+    return [route_distance_call(r, route_factor * route_model.predict(r["instruction"]), route_model.target, False, o)
+            for r, o in zip(records, odometries, strict=True)]
+
+
 def score_goal_room_head(records: list[dict[str, Any]], words, calls=(4,), thresholds=(0.5,), afters=(0.0,),
                          route_model=None, route_factor: float | None = None) -> list[dict[str, Any]]:
     """One row per (calls, threshold, after): the goal-room rule (`goal_room_head_call`; `words` a
@@ -261,8 +276,7 @@ def score_goal_room_head(records: list[dict[str, Any]], words, calls=(4,), thres
     predicted = [route_model.predict(r["instruction"]) if route_model else 0.0 for r in records]
     odometries = [record_odometry(r["actions"], r["positions"]) for r in records]
     target = route_model.target if route_model else "path_length"
-    fallback = [None if route_factor is None else route_distance_call(r, route_factor * d, target, False, o)
-                for r, d, o in zip(records, predicted, odometries, strict=True)]
+    fallback = route_fallback_calls(records, route_model, route_factor, odometries)
     rows = []
     for n in calls:
         for p in thresholds:
