@@ -44,7 +44,10 @@
 # with the learner alone driving, 300 steps on it, its never-stopping C3 walk (learner_round), and the door
 # arm's recipe at 900 steps with its walk (door_long); session 40: the goal-room STOP rule, a here head
 # trained alone on the door arm and its walk on unseen train paths, the door arm's recipe with a here head and
-# with another seed, their never-stopping C3 walks scored by the STOP rules, gate C3 for the here arm's argmax and for its recipe with seed 1 (goal_room).
+# with another seed, their never-stopping C3 walks scored by the STOP rules, gate C3 for the here arm's argmax and for its recipe with seed 1 (goal_room);
+# session 41: a goal detector (a small CNN of its own) trained on 1,194 houses' views and the learner's DAgger
+# walks, its STOP rule chosen on the door arm's val_seen walk and scored on a 500-step never-stopping C3 walk
+# (goal_detector).
 # Every stage writes
 # runs/recipe/STAGE.done when it has finished, so rerunning the script skips what is done and
 # resumes what was cut off (every command it calls resumes its --out folder). Two processes at a
@@ -63,7 +66,7 @@
 # scale, scale_caches, k1, eval_k1, dagger_k1, k1_cont, k1_long, eval_k1_long, turn_ends,
 # eval_turn_ends, nostop_probe, nostop_arms, nostop_round, nostop_train, nostop_mix, nostop_round3,
 # nostop_train3, language_c3, next_room, stop_rules, nostop_shipped, goal_view, tb_round, vision_views,
-# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance, learner_round, door_long, goal_room. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
+# houses_v3, near_doors, houses_v4, explorer, explorer_dagger, route_distance, learner_round, door_long, goal_room, goal_detector. Wall times on a 2-core AMD EPYC (AVX2, fp32) are in docs/training.md ("Rebuilding
 # issue 17's runs from a fresh clone", and the sessions 24-29 sections).
 set -euo pipefail
 SELF="$(cd "$(dirname "$0")" && pwd)/$(basename "$0")"
@@ -75,7 +78,7 @@ mkdir -p "$DONE"
 STAGES=(world oracle relabel caches dagger1 policy_b dagger2 policy_c evals siblings scale scale_caches k1 eval_k1
         dagger_k1 k1_cont k1_long eval_k1_long turn_ends eval_turn_ends nostop_probe nostop_arms nostop_round
         nostop_train nostop_mix nostop_round3 nostop_train3 language_c3 next_room stop_rules nostop_shipped goal_view
-        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance learner_round door_long goal_room)
+        tb_round vision_views houses_v3 near_doors houses_v4 explorer explorer_dagger route_distance learner_round door_long goal_room goal_detector)
 SFT_THREADS=${RECIPE_SFT_THREADS:-2}
 known_stage() {
     if [[ ! " ${STAGES[*]} " =~ " $1 " ]]; then
@@ -900,6 +903,27 @@ goal_room() {  # session 40: the words that name the goal's room (the room an in
         --out "$seed1" $(run_resumed "$seed1")
     "${CLI[@]}" "${C3[@]}" --checkpoint "$seed1/final" --workers 2 --turn-when-blocked \
         $(resumed "$R/eval_s40_xd300_here_seed1_vu100h_tb")
+}
+
+goal_detector() {  # session 41: a goal detector trained on world views and the learner's DAgger walks (world_v4
+                   # train houses), validated on the explorer's val_unseen walks; its rule scored on the door arm's
+                   # val_seen walk (where the rule is chosen) and on a 500-step never-stopping C3 walk
+    mkdir -p "$R/s41"
+    local detector=$R/s41/detector
+    "${CLI[@]}" train-goal-detector --data "$R/views_s33/frames" "$R"/traj_xd_{a,b} "$R"/traj_xd3_{a,b} \
+        --world "$R/views_s33" "$R/world_v4" --val-data "$R/traj_x_val_rtd/val_a" --val-world "$WORLD" \
+        --max-steps 2500 --batch 64 --val-every 500 --save-every 100 --threads 1 --out "$detector" \
+        $(run_resumed "$detector")
+    local grid=(--min-forward 0 --goal-view 2.5 --goal-detector "$detector/final" --detector-thresholds 0.3 0.5 0.7 0.9
+                --detector-calls 1 2 3 --detector-rooms on off --detector-route "$R/s38/route_disp_v2v4.json"
+                --detector-route-factor 1.5 2)
+    "${CLI[@]}" stop-rules "$R/eval_s37_xd300_door_never200_tb_vs40" "${grid[@]}" \
+        --detector-probabilities "$R/s41/p_vs40.json" --out "$R/s41/rules_vs40.json"
+    "${CLI[@]}" "${C3[@]}" --checkpoint "$R/s37_xd300_door/final" --workers 2 --max-steps 500 --stop-threshold inf \
+        --turn-when-blocked $(resumed "$R/eval_s41_door_never500_tb")
+    "${CLI[@]}" stop-rules "$R/eval_s41_door_never500_tb" "${grid[@]}" --goal-view 2.5 3 \
+        --route-distance "$R/s38/route_disp_v2v4.json" --detector-probabilities "$R/s41/p_c3_500.json" \
+        --out "$R/s41/rules_c3_500.json"
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
