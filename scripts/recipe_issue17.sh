@@ -924,6 +924,14 @@ goal_detector() {  # session 41: a goal detector trained on world views and the 
     "${CLI[@]}" stop-rules "$R/eval_s41_door_never500_tb" "${grid[@]}" --goal-view 2.5 3 \
         --route-distance "$R/s38/route_disp_v2v4.json" --detector-probabilities "$R/s41/p_c3_500.json" \
         --out "$R/s41/rules_c3_500.json"
+    # the rule chosen on val_seen, run for real: gate C3 (2 workers) and gate C2 (val_seen, 1 worker), side by side
+    local rule=(--checkpoint "$R/s37_xd300_door/final" --threads 1 --no-progress --turn-when-blocked --stop-threshold inf
+                --stop-at-goal-detector "$detector/final" --detector-threshold 0.5 --detector-calls 1
+                --stop-at-route-distance "$R/s38/route_disp_v2v4.json" --route-distance-factor 1.5)
+    both "${CLI[*]} eval --data-dir $WORLD --split val_unseen --num-episodes 100 --episode-selection houses --workers 2 \
+              ${rule[*]} $(resumed "$R/eval_s41_door_detector_route15_vu100h")" \
+         "${CLI[*]} eval --data-dir $WORLD --split val_seen --num-episodes 40 --episode-selection houses --workers 1 \
+              ${rule[*]} $(resumed "$R/eval_s41_door_detector_route15_vs40")"
 }
 
 new_houses() {  # new_houses WORLD SEED HOUSES PATHS TAG: a world of HOUSES training houses (`world build --seed SEED`;
