@@ -148,10 +148,7 @@ class GoalDetector(nn.Module):
         `[B, room_classes]`) for frames `[B, H, W, 3]` (or one `[H, W, 3]`) uint8."""
         if phrase not in self.index:
             raise ValueError(f"this goal detector knows no phrase {phrase!r}; it knows {list(self.config.phrases)}")
-        was = self.training
-        self.eval()
-        phrases, rooms = self(rgb)
-        self.train(was)
+        phrases, rooms = self(rgb)  # `load` returns the detector in eval mode; nothing here flips it (a server shares it)
         return torch.sigmoid(phrases[:, self.index[phrase]]), torch.softmax(rooms.float(), dim=-1)
 
     def save(self, folder: str | Path) -> None:
@@ -207,6 +204,7 @@ class GoalDetectorRule:
 def goal_scores(phrase_p: list[float], room_p: list[float | None], with_room: bool) -> list[float]:
     """The rule's per-call scores: P(phrase), times P(room) `with_room` where it is known."""
     return [p * r if with_room and r is not None else p for p, r in zip(phrase_p, room_p, strict=True)]
+
 
 def check_detector_values(threshold, calls) -> None:
     """One ValueError unless `threshold` lies in (0, 1] and `calls` is an integer >= 1."""
